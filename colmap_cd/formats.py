@@ -1,0 +1,187 @@
+"""Readers and writers for the ecosystem's text formats.
+
+- Poses, hloc's localisation result format: ``name qw qx qy qz tx ty tz`` per line, the
+  cam_from_world rotation (unit quaternion, w first) and translation, as in COLMAP's
+  images.txt.
+- Intrinsics, hloc's ``queries_with_intrinsics.txt``: ``name MODEL WIDTH HEIGHT params...``
+  with COLMAP camera model names.
+
+Blank lines and lines starting with ``#`` are skipped. Every error names the file and line.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath, PureWindowsPath
+
+import numpy as np
+import pycolmap
+
+from .errors import InputError
+
+QUATERNION_NORM_TOLERANCE = 1e-3
+
+#: Models the pipeline can use: perspective projections, with or without lens distortion.
+#: Homography alignment assumes a perspective image, so fisheye and panoramic models are out.
+SUPPORTED_CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV",
+                           "FULL_OPENCV", "SIMPLE_DIVISION", "DIVISION")
+
+
+@dataclass(frozen=True)
+class PoseEntry:
+    name: str
+    qvec: np.ndarray  # (4,) w, x, y, z of cam_from_world
+    tvec: np.ndarray  # (3,) cam_from_world translation
+    line: int
+
+    @property
+    def cam_from_world(self) -> pycolmap.Rigid3d:
+        w, x, y, z = self.qvec
+        return pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([x, y, z, w])), self.tvec.reshape(3, 1))
+
+
+@dataclass(frozen=True)
+class IntrinsicsEntry:
+    name: str
+    model: str
+    width: int
+    height: int
+    params: np.ndarray
+    line: int
+
+    def camera(self, camera_id: int = pycolmap.INVALID_CAMERA_ID) -> pycolmap.Camera:
+        cam = pycolmap.Camera.create_from_model_name(camera_id, self.model, 1.0, self.width, self.height)
+        cam.params = self.params
+        return cam
+
+
+def validate_image_name(name: str, where: str) -> str:
+    """Image names are relative POSIX paths inside an image folder: no '..', not absolute."""
+    if not name:
+        raise InputError(f"{where}: empty image name")
+    posix, windows = PurePosixPath(name), PureWindowsPath(name)
+    if posix.is_absolute() or windows.is_absolute() or windows.drive or "\\" in name:
+        raise InputError(f"{where}: image name {name!r} is an absolute path")
+    if ".." in posix.parts:
+        raise InputError(f"{where}: image name {name!r} escapes the image folder ('..')")
+    return name
+
+
+def _lines(path: Path):
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such file")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise InputError(f"{path}: not a UTF-8 text file ({e.reason})") from None
+    for number, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if line and not line.startswith("#"):
+            yield number, line.split()
+
+
+def _numbers(fields, where: str, what: str) -> np.ndarray:
+    try:
+        values = np.array([float(f) for f in fields], dtype=np.float64)
+    except ValueError:
+        bad = next(f for f in fields if not _is_float(f))
+        raise InputError(f"{where}: {what}: {bad!r} is not a number") from None
+    if not np.all(np.isfinite(values)):
+        raise InputError(f"{where}: {what}: non-finite value (NaN or inf)")
+    return values
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+        return True
+    except ValueError:
+        return False
+
+
+def _check_unique(name: str, seen: dict, where: str, line: int):
+    if name in seen:
+        raise InputError(f"{where}: duplicate image name {name!r} (first on line {seen[name]})")
+    seen[name] = line
+
+
+def read_poses(path: Path) -> list[PoseEntry]:
+    """Parse a poses file; raises InputError naming the line of the first bad entry."""
+    entries, seen = [], {}
+    for number, fields in _lines(path):
+        where = f"{path}:{number}"
+        if len(fields) != 8:
+            raise InputError(f"{where}: expected 8 fields 'name qw qx qy qz tx ty tz', got {len(fields)}")
+        name = validate_image_name(fields[0], where)
+        values = _numbers(fields[1:], where, "pose")
+        q = values[:4]
+        norm = float(np.linalg.norm(q))
+        if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+            raise InputError(f"{where}: quaternion norm {norm:.6f} is not 1 (tolerance "
+                             f"{QUATERNION_NORM_TOLERANCE:g})")
+        _check_unique(name, seen, str(path), number)
+        entries.append(PoseEntry(name, q / norm, values[4:], number))
+    if not entries:
+        raise InputError(f"{path}: no poses in file")
+    return entries
+
+
+def read_intrinsics(path: Path) -> list[IntrinsicsEntry]:
+    """Parse a queries_with_intrinsics file; raises InputError naming the bad line."""
+    entries, seen = [], {}
+    for number, fields in _lines(path):
+        where = f"{path}:{number}"
+        if len(fields) < 5:
+            raise InputError(f"{where}: expected 'name MODEL WIDTH HEIGHT params...', got {len(fields)} fields")
+        name = validate_image_name(fields[0], where)
+        model = fields[1]
+        if model not in pycolmap.CameraModelId.__members__ or model == "INVALID":
+            raise InputError(f"{where}: unknown camera model {model!r}")
+        if model not in SUPPORTED_CAMERA_MODELS:
+            raise InputError(f"{where}: camera model {model} is not supported "
+                             f"(supported: {', '.join(SUPPORTED_CAMERA_MODELS)})")
+        try:
+            width, height = int(fields[2]), int(fields[3])
+        except ValueError:
+            raise InputError(f"{where}: width and height must be integers, got "
+                             f"{fields[2]!r} {fields[3]!r}") from None
+        if width <= 0 or height <= 0:
+            raise InputError(f"{where}: width and height must be positive, got {width} {height}")
+        params = _numbers(fields[4:], where, "camera parameters")
+        expected = len(pycolmap.Camera.create_from_model_name(0, model, 1.0, width, height).params)
+        if len(params) != expected:
+            raise InputError(f"{where}: camera model {model} takes {expected} parameters, got {len(params)}")
+        _check_unique(name, seen, str(path), number)
+        entries.append(IntrinsicsEntry(name, model, width, height, params, number))
+    if not entries:
+        raise InputError(f"{path}: no intrinsics in file")
+    return entries
+
+
+def rotation_to_qvec(R: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation -> (4,) quaternion w, x, y, z with w >= 0."""
+    xyzw = pycolmap.Rotation3d(np.asarray(R, dtype=np.float64)).quat
+    q = np.array([xyzw[3], xyzw[0], xyzw[1], xyzw[2]])
+    return q if q[0] >= 0 else -q
+
+
+def write_poses(path: Path, entries) -> None:
+    """Write ``(name, R, t)`` cam_from_world poses in hloc's format."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as f:
+        for name, R, t in entries:
+            q = rotation_to_qvec(R)
+            f.write(f"{name} " + " ".join(f"{v:.12g}" for v in (*q, *np.asarray(t).ravel())) + "\n")
+
+
+def write_intrinsics(path: Path, entries) -> None:
+    """Write ``(name, camera)`` with camera a dict(model, width, height, params)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as f:
+        for name, cam in entries:
+            params = " ".join(f"{p:.12g}" for p in cam["params"])
+            f.write(f"{name} {cam['model']} {cam['width']} {cam['height']} {params}\n")
+

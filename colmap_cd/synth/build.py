@@ -1,0 +1,313 @@
+"""Build the sample street dataset: render the traversals, make the COLMAP map workspace
+(SIFT features, verified matches, points triangulated with the known poses) and write the
+ground truth. ``build_dataset`` is what ``colmap-cd synth`` runs; the layout it writes is
+documented in sample_reconstructions/README.md.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+from tqdm import tqdm
+
+from ..errors import InputError
+from ..formats import write_intrinsics, write_poses
+from ..segmentation.ade20k import ADE20K_ID
+from . import cameras as cams
+from .render import pixel_rays, ray_cast, shade
+from .scene import BLOCK_M, ILLUMINATION, NUISANCE_LABELS, SIZES, Scene, build_scene
+
+log = logging.getLogger(__name__)
+
+SKY_LABEL = ADE20K_ID["sky"]
+HOT_SPOTS = ((8.0, "L"), (16.0, "R"), (24.0, "L"), (32.0, "R"), (40.0, "L"), (4.0, "R"))
+QUERIES_PER_HOT_SPOT = 22
+LOCALIZATION_PER_BLOCK = 12
+MATCH_RADIUS_M = 8.0
+PATCH_CONTENT_STEP = 100_000
+
+
+@dataclass
+class SynthOptions:
+    seed: int = 0
+    size: str = "small"
+    num_workers: int = 0  # 0 = all cores
+    overwrite: bool = False
+    progress: bool = True
+
+
+# The scene is shared with the rendering workers through fork, not pickled per task.
+_SCENE: Scene | None = None
+
+
+def _content(layer, quads, time: int) -> np.ndarray:
+    """(H, W) int64 id of what a static layer shows: quad index + 1, and at t1 a patch offset
+    where the pixel lies inside a patch whose texture changed. 0 is sky."""
+    content = layer.quad_index.astype(np.int64) + 1
+    if time == 1:
+        for qi in np.unique(layer.quad_index):
+            if qi < 0:
+                continue
+            for p in quads[qi].patches:
+                inside = ((layer.quad_index == qi) & (layer.s >= p.s0) & (layer.s <= p.s1)
+                          & (layer.q >= p.q0) & (layer.q <= p.q1))
+                content[inside] += PATCH_CONTENT_STEP * p.patch_id
+    return content
+
+
+def _sky(rays_world: np.ndarray, time: int) -> np.ndarray:
+    ill = ILLUMINATION[time]
+    elevation = rays_world[..., 2] / np.linalg.norm(rays_world, axis=-1)
+    w = np.clip(elevation * 2.5, 0, 1)[..., None]
+    return (1 - w) * ill.sky_horizon_bgr + w * ill.sky_top_bgr
+
+
+def render_view(view: cams.View, scene: Scene, noise_seed: int):
+    """Render one view. Returns (BGR uint8 image, ADE20K label map uint8, GT change mask
+    uint8 0/255): change is where the static structure seen at t0 and at t1 differs, except
+    where the view's own render shows a nuisance class (sky, cars, trees, road, pavement)."""
+    K = cams.intrinsics_matrix(view.camera)
+    w, h = view.camera["width"], view.camera["height"]
+    rays = pixel_rays(K, w, h)
+    full, static0, static1 = ray_cast(
+        scene.quads, [scene.members(view.time, False), scene.members(0, True), scene.members(1, True)],
+        scene.alphas, K, view.R, view.t, w, h, rays)
+    sky = _sky(rays @ view.R.astype(np.float32), view.time)
+    linear = shade(full, scene.quads, scene.textures_at(view.time), scene.shading(view.time), sky)
+    ill = ILLUMINATION[view.time]
+    img = 255.0 * np.power(np.clip(linear / 255.0, 0, 1), ill.gamma) * ill.exposure
+    rng = np.random.default_rng(noise_seed)
+    img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.5) + rng.normal(0, 2.0, img.shape)
+    img = np.clip(img, 0, 255).astype(np.uint8)
+
+    labels_of_quads = np.array([q.label for q in scene.quads] + [SKY_LABEL], np.uint8)
+    labels = labels_of_quads[full.quad_index]  # index -1 picks the sky entry
+    changed = _content(static0, scene.quads, 0) != _content(static1, scene.quads, 1)
+    nuisance = np.isin(labels, list(NUISANCE_LABELS))
+    mask = np.where(changed & ~nuisance, 255, 0).astype(np.uint8)
+    return img, labels, mask
+
+
+def _render_task(args):
+    view, out_image, out_label, out_mask, noise_seed = args
+    img, labels, mask = render_view(view, _SCENE, noise_seed)
+    for path, data in ((out_image, img), (out_label, labels), (out_mask, mask)):
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        params = [cv2.IMWRITE_JPEG_QUALITY, 95] if str(path).endswith(".jpg") else []
+        if not cv2.imwrite(str(path), data, params):
+            raise OSError(f"could not write {path}")
+    return view.name
+
+
+def _label_name(image_name: str) -> str:
+    return str(Path(image_name).with_suffix(".png"))
+
+
+def _render_all(scene, jobs, num_workers, progress, desc):
+    global _SCENE
+    _SCENE = scene
+    try:
+        if num_workers <= 1:
+            for job in tqdm(jobs, desc=desc, disable=not progress):
+                _render_task(job)
+        else:
+            with multiprocessing.get_context("fork").Pool(num_workers) as pool:
+                for _ in tqdm(pool.imap_unordered(_render_task, jobs), total=len(jobs), desc=desc,
+                              disable=not progress):
+                    pass
+    finally:
+        _SCENE = None
+
+
+def _hot_indices(maps: list[cams.View], num_blocks: int) -> list[int]:
+    index = {m.name: i for i, m in enumerate(maps)}
+    per_block = int(BLOCK_M / cams.CAMERA_SPACING_M)
+    out = []
+    for block in range(num_blocks):
+        for x, side in HOT_SPOTS:
+            i = block * per_block + int(x / cams.CAMERA_SPACING_M)
+            out.append(index[f"map_{i:04d}_{side}.jpg"])
+    return out
+
+
+def _map_pairs(maps: list[cams.View]) -> list[tuple[str, str]]:
+    """Map image pairs to match: same side of the street, centres within MATCH_RADIUS_M."""
+    pairs = []
+    for i, a in enumerate(maps):
+        for b in maps[i + 1:]:
+            if (np.linalg.norm(a.centre - b.centre) <= MATCH_RADIUS_M
+                    and float(a.axis @ b.axis) > np.cos(np.radians(60))):
+                pairs.append((a.name, b.name))
+    return pairs
+
+
+def _colmap_map(map_dir: Path, maps: list[cams.View], num_threads: int) -> dict:
+    """Extract SIFT, match the spatial pairs, verify them and triangulate with known poses."""
+    db_path = map_dir / "database.db"
+    image_dir = map_dir / "images"
+    cam = maps[0].camera
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = cam["model"]
+    reader.camera_params = ",".join(f"{p:g}" for p in cam["params"])
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = num_threads
+    pycolmap.extract_features(db_path, image_dir, image_names=[m.name for m in maps],
+                              camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                              extraction_options=extraction, device=pycolmap.Device.cpu)
+    pairs_path = map_dir / "pairs.txt"
+    pairs = _map_pairs(maps)
+    pairs_path.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = num_threads
+    pycolmap.match_image_pairs(db_path, matching_options=matching,
+                               pairing_options=pycolmap.ImportedPairingOptions(
+                                   match_list_path=str(pairs_path)),
+                               device=pycolmap.Device.cpu)
+    pairs_path.unlink()
+
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        camera = db.read_all_cameras()[0]
+        rec = pycolmap.Reconstruction()
+        rec.add_camera_with_trivial_rig(camera)
+        by_name = {img.name: img for img in db.read_all_images()}
+        for m in maps:
+            dbimg = by_name[m.name]
+            keypoints = db.read_keypoints(dbimg.image_id)[:, :2].astype(np.float64)
+            image = pycolmap.Image(name=m.name, keypoints=keypoints, camera_id=camera.camera_id,
+                                   image_id=dbimg.image_id)
+            rec.add_image_with_trivial_frame(
+                image, pycolmap.Rigid3d(pycolmap.Rotation3d(m.R), m.t.reshape(3, 1)))
+        verified = [g.inlier_matches.shape[0] for _, g in zip(*db.read_two_view_geometries())
+                    ] if hasattr(db, "read_two_view_geometries") else []
+    finally:
+        db.close()
+    sparse = map_dir / "sparse" / "0"
+    sparse.mkdir(parents=True, exist_ok=True)
+    options = pycolmap.IncrementalPipelineOptions()
+    options.num_threads = num_threads
+    rec = pycolmap.triangulate_points(rec, db_path, image_dir, sparse, options=options)
+    rec.write(sparse)
+    return {"pairs_matched": len(pairs), "verified_matches": verified, "reconstruction": rec}
+
+
+def _point_states(rec: pycolmap.Reconstruction, gt_dir: Path) -> dict[int, dict]:
+    """Ground-truth state of every 3D point from its observations: an observation is a
+    nuisance when the map image shows a nuisance class there, changed when the static
+    structure it sees differs at t1; a point takes its observations' majority."""
+    cache = {}
+    states = {}
+    for pid, point in rec.points3D.items():
+        votes = {"changed": 0, "unchanged": 0, "nuisance": 0}
+        for el in point.track.elements:
+            image = rec.images[el.image_id]
+            if image.name not in cache:
+                cache[image.name] = (
+                    cv2.imread(str(gt_dir / "semantics" / _label_name(image.name)), cv2.IMREAD_UNCHANGED),
+                    cv2.imread(str(gt_dir / "change_masks" / _label_name(image.name)), cv2.IMREAD_UNCHANGED))
+            labels, mask = cache[image.name]
+            x, y = image.points2D[el.point2D_idx].xy
+            col = int(np.clip(np.floor(x), 0, labels.shape[1] - 1))
+            row = int(np.clip(np.floor(y), 0, labels.shape[0] - 1))
+            if labels[row, col] in NUISANCE_LABELS:
+                votes["nuisance"] += 1
+            elif mask[row, col]:
+                votes["changed"] += 1
+            else:
+                votes["unchanged"] += 1
+        n = sum(votes.values())
+        if votes["nuisance"] * 2 > n:
+            state = "nuisance"
+        elif votes["changed"] * 2 >= n - votes["nuisance"] and votes["changed"] > 0:
+            state = "changed"
+        else:
+            state = "unchanged"
+        states[pid] = dict(state=state, **votes)
+    return states
+
+
+def build_dataset(out: Path, options: SynthOptions) -> dict:
+    """Build the dataset into ``out`` (written to a temporary folder, then renamed)."""
+    out = Path(out)
+    if options.size not in SIZES:
+        raise InputError(f"unknown size {options.size!r}; choose from {', '.join(SIZES)}")
+    if out.exists() and any(out.iterdir()):
+        if not options.overwrite:
+            raise InputError(f"{out} exists and is not empty (use --overwrite to replace it)")
+    started = time.time()
+    num_workers = options.num_workers or os.cpu_count() or 1
+    scene = build_scene(options.seed, options.size)
+    rng = np.random.default_rng([options.seed, 1])
+    maps = cams.map_views(scene, rng)
+    hot = _hot_indices(maps, scene.num_blocks)
+    queries = cams.query_views(scene, maps, hot, QUERIES_PER_HOT_SPOT, rng)
+    vps = [cams.vps_pose(q, rng) for q in queries]
+    locs = cams.localization_views(scene, LOCALIZATION_PER_BLOCK * scene.num_blocks, rng)
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        gt = tmp / "gt"
+        jobs = []
+        for folder, views in (("map/images", maps), ("queries/images", queries),
+                              ("localization/images", locs)):
+            for v in views:
+                jobs.append((v, tmp / folder / v.name, gt / "semantics" / _label_name(v.name),
+                             gt / "change_masks" / _label_name(v.name),
+                             [options.seed, len(jobs)]))
+        _render_all(scene, jobs, num_workers, options.progress, "render")
+        log.info("running COLMAP feature extraction, matching and triangulation")
+        colmap = _colmap_map(tmp / "map", maps, num_workers)
+        rec = colmap["reconstruction"]
+
+        write_poses(tmp / "queries" / "poses.txt", [(q.name, R, t) for q, (R, t) in zip(queries, vps)])
+        write_poses(gt / "queries_poses_true.txt", [(q.name, q.R, q.t) for q in queries])
+        write_intrinsics(tmp / "queries" / "intrinsics.txt", [(q.name, q.camera) for q in queries])
+        write_poses(tmp / "localization" / "poses_true.txt", [(v.name, v.R, v.t) for v in locs])
+        write_intrinsics(tmp / "localization" / "intrinsics.txt", [(v.name, v.camera) for v in locs])
+
+        states = _point_states(rec, gt)
+        with open(gt / "points3D_state.txt", "w") as f:
+            f.write("# point3D_id state votes_changed votes_unchanged votes_nuisance\n")
+            for pid in sorted(states):
+                s = states[pid]
+                f.write(f"{pid} {s['state']} {s['changed']} {s['unchanged']} {s['nuisance']}\n")
+        counts = {k: sum(1 for s in states.values() if s["state"] == k)
+                  for k in ("changed", "unchanged", "nuisance")}
+        verified = colmap["verified_matches"]
+        summary = {
+            "seed": options.seed, "size": options.size,
+            "num_map_images": len(maps), "num_queries": len(queries),
+            "num_localization_images": len(locs),
+            "num_hot_map_images": len(hot),
+            "hot_map_images": [maps[i].name for i in hot],
+            "num_points3D": rec.num_points3D(), "points3D_state_counts": counts,
+            "map_pairs_matched": colmap["pairs_matched"],
+            "map_pairs_verified": int(sum(1 for v in verified if v > 0)),
+            "median_verified_matches_per_map_pair": float(np.median(verified)) if verified else 0.0,
+            "build_seconds": round(time.time() - started, 1),
+        }
+        (gt / "changes.json").write_text(json.dumps({
+            "changes": [vars(c) for c in scene.changes],
+            "nuisance_labels": sorted(int(n) for n in NUISANCE_LABELS),
+            "query_sources": {q.name: q.source for q in queries},
+        }, indent=1))
+        (tmp / "summary.json").write_text(json.dumps(summary, indent=1))
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return summary

@@ -1,0 +1,147 @@
+"""Camera poses of the synthetic traversals.
+
+A pose is stored as ``cam_from_world`` (R (3, 3), t (3,)) with COLMAP's camera axes
+(x right, y down, z forward); ``centre = -R.T @ t`` and the optical axis is ``R[2]``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .scene import CAMERA_SPACING_M, MAP_CAMERA, QUERY_CAMERA, Scene
+
+CAMERA_HEIGHT_M = 1.6
+
+
+@dataclass
+class View:
+    """One image to render. ``time`` is 0 for the map traversal, 1 for queries."""
+
+    name: str
+    R: np.ndarray  # (3, 3) cam_from_world rotation
+    t: np.ndarray  # (3,) cam_from_world translation
+    camera: dict  # MAP_CAMERA or QUERY_CAMERA
+    time: int
+    source: str = ""  # how it was generated (for the dataset README / debugging)
+
+    @property
+    def centre(self) -> np.ndarray:
+        return -self.R.T @ self.t
+
+    @property
+    def axis(self) -> np.ndarray:
+        return self.R[2]
+
+
+def intrinsics_matrix(camera: dict) -> np.ndarray:
+    f, cx, cy = camera["params"]
+    return np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
+
+
+def look(centre, yaw: float, pitch: float = 0.0, roll: float = 0.0):
+    """cam_from_world (R, t) of an upright camera at ``centre`` looking along ``yaw`` (radians
+    from +x towards +y), tilted up by ``pitch`` and rolled by ``roll``."""
+    forward = np.array([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)])
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    right, down = (np.cos(roll) * right + np.sin(roll) * down,
+                   -np.sin(roll) * right + np.cos(roll) * down)
+    R = np.stack([right, down, forward])
+    centre = np.asarray(centre, dtype=np.float64)
+    return R, -R @ centre
+
+
+def rotation_angle(R_a, R_b) -> float:
+    """Angle in radians of the rotation R_a @ R_b.T."""
+    c = (np.trace(R_a @ R_b.T) - 1) / 2
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def axis_angle_rotation(vec) -> np.ndarray:
+    """Rodrigues: rotation matrix of the axis-angle vector ``vec`` (3,)."""
+    theta = np.linalg.norm(vec)
+    if theta < 1e-12:
+        return np.eye(3)
+    k = np.asarray(vec) / theta
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(theta) * Kx + (1 - np.cos(theta)) * Kx @ Kx
+
+
+def map_views(scene: Scene, rng: np.random.Generator) -> list[View]:
+    """The t0 mapping traversal: every 2 m along the street, one view of each side."""
+    views = []
+    xs = np.arange(0.0, scene.length_m - 1e-6, CAMERA_SPACING_M)
+    for i, x in enumerate(xs):
+        for side, tag in ((+1, "L"), (-1, "R")):
+            centre = [x + rng.normal(0, 0.1), rng.uniform(-0.3, 0.3),
+                      CAMERA_HEIGHT_M + rng.normal(0, 0.03)]
+            R, t = look(centre, side * np.pi / 2 + rng.normal(0, 0.08),
+                        0.08 + rng.normal(0, 0.02), rng.normal(0, 0.01))
+            views.append(View(f"map_{i:04d}_{tag}.jpg", R, t, MAP_CAMERA, 0, f"x={x:.0f} side={tag}"))
+    return views
+
+
+def perturbed(view: View, rng, max_offset_m: float, max_angle_rad: float):
+    """A pose within max_offset_m and (about) max_angle_rad of ``view``, mostly yaw."""
+    direction = rng.normal(size=3) * [1.0, 1.0, 0.2]
+    direction /= np.linalg.norm(direction)
+    centre = view.centre + direction * rng.uniform(0, max_offset_m)
+    yaw = rng.uniform(-1, 1) * max_angle_rad
+    small = rng.normal(0, 0.15 * max_angle_rad, 2)
+    delta = axis_angle_rotation([small[0], small[1], 0.0]) @ axis_angle_rotation([0, yaw, 0])
+    R = delta @ view.R  # rotate in the camera frame: yaw about the camera's y (down) axis
+    if rotation_angle(R, view.R) > max_angle_rad:
+        R = axis_angle_rotation([0, yaw, 0]) @ view.R
+    return R, -R @ centre
+
+
+def query_views(scene: Scene, maps: list[View], hot: list[int], per_hot: int, rng) -> list[View]:
+    """t1 queries: ``per_hot`` near each hot map view, one near every map view, and a few
+    whose pose is beyond the pairing thresholds of every map view."""
+    views = []
+
+    def add(R, t, source):
+        views.append(View(f"query_{len(views):04d}.jpg", R, t, QUERY_CAMERA, 1, source))
+
+    for idx in hot:
+        for _ in range(per_hot):
+            add(*perturbed(maps[idx], rng, 0.85, 0.17), f"near {maps[idx].name} (hot)")
+    for m in maps:
+        add(*perturbed(m, rng, 0.6, 0.12), f"near {m.name}")
+    centres = np.array([m.centre for m in maps])
+    axes = np.array([m.axis for m in maps])
+    beyond = 0
+    while beyond < max(4, len(hot)):
+        x = rng.uniform(0, scene.length_m)
+        side = rng.choice([-1, 1])
+        yaw = side * np.pi / 2 + rng.choice([-1, 1]) * rng.uniform(0.35, 0.7)
+        R, t = look([x, rng.uniform(-3.5, 3.5), CAMERA_HEIGHT_M], yaw, 0.08)
+        c = -R.T @ t
+        close = np.linalg.norm(centres - c, axis=1) <= 1.0
+        aligned = np.arccos(np.clip(axes @ R[2], -1, 1)) <= 0.2
+        if not (close & aligned).any():
+            add(R, t, "beyond the pairing thresholds of every map image")
+            beyond += 1
+    return views
+
+
+def vps_pose(view: View, rng, position_sigma_m=0.03, rotation_sigma_rad=0.003):
+    """The pose a positioning service would return: the true pose with a few cm of noise."""
+    R = axis_angle_rotation(rng.normal(0, rotation_sigma_rad, 3)) @ view.R
+    centre = view.centre + rng.normal(0, position_sigma_m, 3)
+    return R, -R @ centre
+
+
+def localization_views(scene: Scene, count: int, rng) -> list[View]:
+    """Held-apart t1 images for localisation tests, anywhere along the street."""
+    views = []
+    for i in range(count):
+        x = rng.uniform(1.0, scene.length_m - 1.0)
+        side = rng.choice([-1, 1])
+        R, t = look([x, rng.uniform(-1.5, 1.5), CAMERA_HEIGHT_M + rng.normal(0, 0.05)],
+                    side * np.pi / 2 + rng.uniform(-0.35, 0.35), 0.08 + rng.normal(0, 0.03))
+        views.append(View(f"loc_{i:04d}.jpg", R, t, QUERY_CAMERA, 1, "localisation"))
+    return views
