@@ -1,0 +1,33 @@
+# colmap_cd: `make demo` runs the pipeline on the sample street scene, `make test` runs the tests.
+# Both bootstrap .venv through `make install`.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+SAMPLE := sample_reconstructions/street_small
+
+.PHONY: install demo test benchmark clean-sample
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@bash scripts/ensure-system-packages.sh
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[test]'
+	@touch $(STAMP)
+
+$(SAMPLE)/summary.json: $(STAMP)
+	$(BIN)/colmap-cd synth $(SAMPLE) --size small --seed 0 --overwrite
+
+demo: $(SAMPLE)/summary.json
+	$(BIN)/colmap-cd init $(SAMPLE)/map
+	$(BIN)/colmap-cd queries add $(SAMPLE)/map --images $(SAMPLE)/queries/images \
+		--poses $(SAMPLE)/queries/poses.txt --intrinsics $(SAMPLE)/queries/intrinsics.txt --batch demo
+	$(BIN)/colmap-cd status $(SAMPLE)/map
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+clean-sample:
+	rm -rf $(SAMPLE)

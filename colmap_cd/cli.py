@@ -1,0 +1,151 @@
+"""``colmap-cd``: the command-line tools, a thin layer over the stage functions.
+
+Bad input ends with one line ``colmap-cd: error: ...`` on stderr and exit status 2, like
+argparse's own usage errors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+from . import __version__
+from .errors import InputError
+
+log = logging.getLogger("colmap_cd")
+
+
+def _workspace(args):
+    from .workspace import Workspace
+    return Workspace.at(args.workspace, args.database, args.image_path, args.sparse)
+
+
+def _add_workspace_args(p: argparse.ArgumentParser):
+    p.add_argument("workspace", type=Path, help="COLMAP workspace folder")
+    p.add_argument("--database", type=Path, help="database path (default WS/database.db)")
+    p.add_argument("--image-path", type=Path, help="map image folder (default WS/images)")
+    p.add_argument("--sparse", type=Path, help="map model folder (default WS/sparse/0)")
+
+
+def cmd_init(args) -> int:
+    from .workspace import init_workspace
+    options = None
+    if args.extraction_options:
+        try:
+            options = json.loads(Path(args.extraction_options).read_text())
+        except FileNotFoundError:
+            raise InputError(f"{args.extraction_options}: no such file") from None
+        except json.JSONDecodeError as e:
+            raise InputError(f"{args.extraction_options}: not valid JSON ({e})") from None
+    summary = init_workspace(_workspace(args), options)
+    verb = {"created": "created", "migrated": "migrated", "current": "already initialised:"}[summary["schema"]]
+    print(f"{args.workspace}: {verb} cd_ schema version {summary['schema_version']}; "
+          f"{summary['map_images']} map images, {summary['points3D']} 3D points")
+    return 0
+
+
+def cmd_queries_add(args) -> int:
+    from .queries import QueryBatchOptions, add_queries
+    result = add_queries(_workspace(args), QueryBatchOptions(
+        images=args.images, poses=args.poses, intrinsics=args.intrinsics, batch=args.batch,
+        num_threads=args.num_threads, progress=not args.quiet))
+    print(f"batch {result.batch}: added {len(result.added)} queries, skipped {len(result.skipped)} "
+          "already ingested")
+    for name in result.skipped:
+        log.info("skipped (already ingested): %s", name)
+    return 0
+
+
+def cmd_status(args) -> int:
+    from .workspace import open_workspace
+    store, model = open_workspace(_workspace(args))
+    try:
+        counts = store.table_counts()
+        num_queries = len(store.query_image_ids())
+        print(f"workspace      {args.workspace}")
+        print(f"map images     {model.num_reg_images()}")
+        print(f"query images   {num_queries}")
+        print(f"3D points      {model.num_points3D()}")
+        for table, n in counts.items():
+            print(f"{table:<22} {n}")
+    finally:
+        store.close()
+    return 0
+
+
+def cmd_synth(args) -> int:
+    from .synth.build import SynthOptions, build_dataset
+    started = time.time()
+    summary = build_dataset(args.output, SynthOptions(
+        seed=args.seed, size=args.size, num_workers=args.num_workers, overwrite=args.overwrite,
+        progress=not args.quiet))
+    print(f"{args.output}: {summary['num_map_images']} map images, {summary['num_queries']} queries, "
+          f"{summary['num_points3D']} 3D points ({summary['points3D_state_counts']['changed']} changed), "
+          f"median {summary['median_verified_matches_per_map_pair']:.0f} verified matches per map pair, "
+          f"{time.time() - started:.1f} s")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="colmap-cd", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"colmap_cd {__version__}")
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--quiet", action="store_true", help="no progress bars or info messages")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("init", parents=[common], help="validate a COLMAP workspace and create the cd_ tables")
+    _add_workspace_args(p)
+    p.add_argument("--extraction-options", type=Path,
+                   help="JSON file of the SIFT options the map was extracted with (default COLMAP's)")
+    p.set_defaults(func=cmd_init)
+
+    p = sub.add_parser("queries", help="manage query batches")
+    qsub = p.add_subparsers(dest="queries_command", required=True)
+    p = qsub.add_parser("add", parents=[common], help="ingest a batch of query images with VPS poses")
+    _add_workspace_args(p)
+    p.add_argument("--images", type=Path, required=True, help="folder the query names are relative to")
+    p.add_argument("--poses", type=Path, required=True,
+                   help="poses file 'name qw qx qy qz tx ty tz' (cam_from_world) or a COLMAP model folder")
+    p.add_argument("--intrinsics", type=Path, help="queries_with_intrinsics.txt (name MODEL W H params...)")
+    p.add_argument("--batch", help="batch name (default: a UTC timestamp)")
+    p.add_argument("--num-threads", type=int, default=-1)
+    p.set_defaults(func=cmd_queries_add)
+
+    p = sub.add_parser("status", parents=[common], help="counts of map and query images and cd_ tables")
+    _add_workspace_args(p)
+    p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("synth", parents=[common], help="build the synthetic street sample")
+    p.add_argument("output", type=Path)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--size", choices=["small", "medium"], default="small")
+    p.add_argument("--num-workers", type=int, default=0, help="render processes (default: all cores)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    p.set_defaults(func=cmd_synth)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
+                        format="%(levelname)s: %(message)s")
+    # COLMAP's own INFO/WARNING log lines are progress chatter here; errors still show.
+    import pycolmap
+    pycolmap.logging.minloglevel = pycolmap.logging.ERROR
+    try:
+        return args.func(args)
+    except InputError as e:
+        print(f"colmap-cd: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("colmap-cd: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,89 @@
+"""SIFT extraction with the map's options, through COLMAP's own extractor.
+
+Queries must be described exactly as the map was, so extraction runs pycolmap's
+``extract_features`` (the code path COLMAP's feature_extractor uses) into a scratch database,
+and the rows it writes are copied into the workspace database by the caller.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import pycolmap
+from tqdm import tqdm
+
+from .errors import InputError
+from .store import Store
+
+_SIFT_FIELDS = ("max_num_features", "first_octave", "num_octaves", "octave_resolution",
+                "peak_threshold", "edge_threshold", "estimate_affine_shape",
+                "max_num_orientations", "upright", "darkness_adaptivity", "domain_size_pooling",
+                "dsp_min_scale", "dsp_max_scale", "dsp_num_scales", "normalization")
+CHUNK = 16  # images per extract_features call (the progress bar's step)
+
+
+def extraction_options_to_dict(options: pycolmap.FeatureExtractionOptions) -> dict:
+    """The options that change what SIFT outputs, as JSON-ready values."""
+    sift = {}
+    for name in _SIFT_FIELDS:
+        value = getattr(options.sift, name)
+        sift[name] = value.name if name == "normalization" else value
+    return {"type": options.type.name, "max_image_size": options.max_image_size, "sift": sift}
+
+
+def extraction_options_from_dict(data: dict) -> pycolmap.FeatureExtractionOptions:
+    """Inverse of extraction_options_to_dict; missing keys keep COLMAP's defaults."""
+    options = pycolmap.FeatureExtractionOptions()
+    unknown = set(data) - {"type", "max_image_size", "sift"}
+    unknown |= {f"sift.{k}" for k in set(data.get("sift", {})) - set(_SIFT_FIELDS)}
+    if unknown:
+        raise InputError(f"unknown feature extraction options: {', '.join(sorted(unknown))}")
+    if data.get("type", "SIFT") != "SIFT":
+        raise InputError(f"feature extractor {data['type']!r} is not available (pip's pycolmap has SIFT only)")
+    if "max_image_size" in data:
+        options.max_image_size = int(data["max_image_size"])
+    for name, value in data.get("sift", {}).items():
+        if name == "normalization":
+            members = pycolmap.Normalization.__members__
+            if value not in members:
+                raise InputError(f"unknown SIFT normalization {value!r} (one of {', '.join(members)})")
+            value = members[value]
+        setattr(options.sift, name, value)
+    return options
+
+
+def extract_sift(image_dir: Path, names: list[str], options: pycolmap.FeatureExtractionOptions,
+                 num_threads: int = -1, progress: bool = True) -> dict[str, tuple]:
+    """Extract SIFT for ``names`` (relative to image_dir) with COLMAP's extractor.
+
+    Returns name -> (keypoints (rows, cols, blob), descriptors (type, rows, cols, blob)) in
+    COLMAP's database layout. Raises InputError for an image COLMAP cannot read.
+    """
+    if not names:
+        return {}
+    options = extraction_options_from_dict(extraction_options_to_dict(options))
+    options.num_threads = num_threads
+    out = {}
+    with tempfile.TemporaryDirectory(prefix="colmap_cd_sift_") as tmp:
+        db_path = Path(tmp) / "features.db"
+        bar = tqdm(total=len(names), desc="extract SIFT", unit="img", disable=not progress)
+        for start in range(0, len(names), CHUNK):
+            chunk = names[start:start + CHUNK]
+            pycolmap.extract_features(db_path, image_dir, image_names=chunk,
+                                      camera_mode=pycolmap.CameraMode.PER_IMAGE,
+                                      extraction_options=options, device=pycolmap.Device.cpu)
+            bar.update(len(chunk))
+        bar.close()
+        with Store(db_path) as scratch:
+            ids = scratch.image_ids_by_name()
+            missing = [n for n in names if n not in ids]
+            if missing:
+                raise InputError(f"{image_dir / missing[0]}: COLMAP could not read this image")
+            rows = scratch.feature_rows([ids[n] for n in names])
+            for name in names:
+                keypoints, descriptors = rows[ids[name]]
+                if keypoints is None or descriptors is None:
+                    raise InputError(f"{image_dir / name}: COLMAP extracted no features")
+                out[name] = (keypoints, descriptors)
+    return out

@@ -1,0 +1,278 @@
+"""Typed access to the workspace database: the only module that writes SQL.
+
+COLMAP's own tables are read, and only ever appended to (query cameras, rigs, frames, images,
+keypoints, descriptors); the cd_ tables are created from ``sql/schema.sql`` and migrated by the
+scripts in ``sql/migrations/`` (``N.sql`` upgrades schema version N-1 to N).
+
+Work that must land whole runs inside ``with store.transaction():``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import sqlite3
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from . import __version__
+from .errors import InputError
+
+SQL_DIR = Path(__file__).resolve().parent.parent / "sql"
+SCHEMA_VERSION = 1
+
+#: Tables every COLMAP (>= 3.12, pycolmap 4) database has.
+COLMAP_TABLES = frozenset({"cameras", "images", "keypoints", "descriptors", "matches",
+                           "two_view_geometries", "rigs", "rig_sensors", "frames", "frame_data"})
+CD_TABLES = ("cd_meta", "cd_queries", "cd_pairs", "cd_alignments", "cd_pair_masks",
+             "cd_feature_votes", "cd_master_masks", "cd_global_descriptors",
+             "cd_observation_changes", "cd_point_changes", "cd_runs")
+CAMERA_SENSOR = int(pycolmap.SensorType.CAMERA.value)
+
+
+@dataclass(frozen=True)
+class DbImage:
+    image_id: int
+    name: str
+    camera_id: int
+
+
+@dataclass(frozen=True)
+class DbCamera:
+    camera_id: int
+    model: str
+    width: int
+    height: int
+    params: np.ndarray
+
+
+@dataclass(frozen=True)
+class QueryRecord:
+    """Everything one query image adds to the database."""
+
+    name: str
+    camera: pycolmap.Camera
+    prior_focal_length: bool
+    keypoints: tuple[int, int, bytes]  # rows, cols, float32 blob (COLMAP's 6-column layout)
+    descriptors: tuple[int, int, int, bytes]  # type, rows, cols, uint8 blob
+    qvec: np.ndarray  # (4,) VPS cam_from_world, w first
+    tvec: np.ndarray  # (3,)
+    batch: str
+    added_at: str
+
+
+class Store:
+    """A connection to a workspace's database.db."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise InputError(f"{self.path}: no such database")
+        try:
+            # isolation_level=None: transactions are explicit (BEGIN/COMMIT in transaction()).
+            self.conn = sqlite3.connect(f"file:{self.path}?mode=rw", uri=True, isolation_level=None)
+            self.conn.execute("SELECT count(*) FROM sqlite_master").fetchone()
+        except sqlite3.DatabaseError as e:
+            raise InputError(f"{self.path}: not an SQLite database ({e})") from None
+        self._in_transaction = False
+
+    def close(self):
+        self.conn.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    @contextlib.contextmanager
+    def transaction(self):
+        """BEGIN IMMEDIATE ... COMMIT, or ROLLBACK on any exception."""
+        if self._in_transaction:
+            yield
+            return
+        self.conn.execute("BEGIN IMMEDIATE")
+        self._in_transaction = True
+        try:
+            yield
+        except BaseException:
+            self.conn.execute("ROLLBACK")
+            raise
+        else:
+            self.conn.execute("COMMIT")
+        finally:
+            self._in_transaction = False
+
+    # --- COLMAP's tables -------------------------------------------------------------------
+
+    def tables(self) -> set[str]:
+        return {r[0] for r in self.conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+
+    def user_version(self) -> int:
+        return int(self.conn.execute("PRAGMA user_version").fetchone()[0])
+
+    def images(self) -> dict[int, DbImage]:
+        rows = self.conn.execute("SELECT image_id, name, camera_id FROM images")
+        return {r[0]: DbImage(*r) for r in rows}
+
+    def image_ids_by_name(self) -> dict[str, int]:
+        return {r[1]: r[0] for r in self.conn.execute("SELECT image_id, name FROM images")}
+
+    def cameras(self) -> dict[int, DbCamera]:
+        models = {m.value: name for name, m in pycolmap.CameraModelId.__members__.items()}
+        out = {}
+        for cid, model, w, h, params in self.conn.execute(
+                "SELECT camera_id, model, width, height, params FROM cameras"):
+            out[cid] = DbCamera(cid, models.get(model, f"unknown model id {model}"), w, h,
+                                np.frombuffer(params or b"", dtype=np.float64))
+        return out
+
+    def keypoint_counts(self) -> dict[int, int]:
+        return dict(self.conn.execute("SELECT image_id, rows FROM keypoints"))
+
+    def keypoints(self, image_id: int) -> np.ndarray:
+        """(N, cols) float32 keypoints of an image, COLMAP's layout (x, y, a11, a12, a21, a22)."""
+        row = self.conn.execute("SELECT rows, cols, data FROM keypoints WHERE image_id = ?",
+                                (image_id,)).fetchone()
+        if row is None:
+            return np.zeros((0, 6), np.float32)
+        rows, cols, data = row
+        return np.frombuffer(data, dtype=np.float32).reshape(rows, cols)
+
+    def descriptors(self, image_id: int) -> np.ndarray:
+        """(N, 128) uint8 descriptors of an image."""
+        row = self.conn.execute("SELECT rows, cols, data FROM descriptors WHERE image_id = ?",
+                                (image_id,)).fetchone()
+        if row is None:
+            return np.zeros((0, 128), np.uint8)
+        rows, cols, data = row
+        return np.frombuffer(data, dtype=np.uint8).reshape(rows, cols)
+
+    def feature_rows(self, image_ids) -> dict[int, tuple]:
+        """Raw (keypoints row, descriptors row) of images, for the no-modification checks."""
+        out = {}
+        for iid in image_ids:
+            k = self.conn.execute("SELECT rows, cols, data FROM keypoints WHERE image_id = ?", (iid,)).fetchone()
+            d = self.conn.execute("SELECT type, rows, cols, data FROM descriptors WHERE image_id = ?",
+                                  (iid,)).fetchone()
+            out[iid] = (k, d)
+        return out
+
+    def add_query_images(self, records: list[QueryRecord]) -> list[int]:
+        """Append query images (camera, trivial rig and frame, image, features, cd_queries row)
+        inside the caller's transaction. Returns the new image ids in order."""
+        ids = []
+        for r in records:
+            cam = r.camera
+            cur = self.conn.execute(
+                "INSERT INTO cameras (model, width, height, params, prior_focal_length) VALUES (?, ?, ?, ?, ?)",
+                (int(cam.model.value), cam.width, cam.height,
+                 np.asarray(cam.params, dtype=np.float64).tobytes(), int(r.prior_focal_length)))
+            camera_id = cur.lastrowid
+            cur = self.conn.execute("INSERT INTO rigs (ref_sensor_id, ref_sensor_type) VALUES (?, ?)",
+                                    (camera_id, CAMERA_SENSOR))
+            rig_id = cur.lastrowid
+            image_id = self.conn.execute("INSERT INTO images (name, camera_id) VALUES (?, ?)",
+                                         (r.name, camera_id)).lastrowid
+            frame_id = self.conn.execute("INSERT INTO frames (rig_id) VALUES (?)", (rig_id,)).lastrowid
+            self.conn.execute(
+                "INSERT INTO frame_data (frame_id, data_id, sensor_id, sensor_type) VALUES (?, ?, ?, ?)",
+                (frame_id, image_id, camera_id, CAMERA_SENSOR))
+            self.conn.execute("INSERT INTO keypoints (image_id, rows, cols, data) VALUES (?, ?, ?, ?)",
+                              (image_id, *r.keypoints))
+            self.conn.execute(
+                "INSERT INTO descriptors (image_id, type, rows, cols, data) VALUES (?, ?, ?, ?, ?)",
+                (image_id, *r.descriptors))
+            self.conn.execute(
+                "INSERT INTO cd_queries (image_id, batch, qw, qx, qy, qz, tx, ty, tz, added_at)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (image_id, r.batch, *map(float, r.qvec), *map(float, r.tvec), r.added_at))
+            ids.append(image_id)
+        return ids
+
+    # --- cd_ tables ------------------------------------------------------------------------
+
+    def schema_version(self) -> int | None:
+        """The cd_ schema version, or None when the database has no cd_ tables yet."""
+        if "cd_meta" not in self.tables():
+            return None
+        row = self.conn.execute("SELECT value FROM cd_meta WHERE key = 'schema_version'").fetchone()
+        if row is None:
+            raise InputError(f"{self.path}: cd_meta has no schema_version")
+        return int(row[0])
+
+    def create_or_migrate_schema(self, meta: dict[str, str]) -> str:
+        """Create the cd_ tables, or migrate older ones. Returns 'created', 'migrated' or
+        'current'. A newer schema than this toolkit knows is refused."""
+        found = self.schema_version()
+        if found is not None and found > SCHEMA_VERSION:
+            raise InputError(f"{self.path}: cd_ schema version {found} is newer than this "
+                             f"colmap_cd ({__version__}) supports ({SCHEMA_VERSION}); upgrade colmap_cd")
+        if found == SCHEMA_VERSION:
+            return "current"
+        with self.transaction():
+            if found is None:
+                _execute_script(self.conn, (SQL_DIR / "schema.sql").read_text())
+                for key, value in meta.items():
+                    self.set_meta(key, value)
+            else:
+                for version in range(found + 1, SCHEMA_VERSION + 1):
+                    script = SQL_DIR / "migrations" / f"{version}.sql"
+                    if not script.is_file():
+                        raise InputError(f"{self.path}: no migration from cd_ schema version "
+                                         f"{version - 1} to {version} ({script} is missing)")
+                    _execute_script(self.conn, script.read_text())
+            self.set_meta("schema_version", str(SCHEMA_VERSION))
+            self.set_meta("toolkit_version", __version__)
+        return "created" if found is None else "migrated"
+
+    def set_meta(self, key: str, value: str):
+        self.conn.execute("INSERT INTO cd_meta (key, value) VALUES (?, ?) "
+                          "ON CONFLICT(key) DO UPDATE SET value = excluded.value", (key, value))
+
+    def meta(self) -> dict[str, str]:
+        return dict(self.conn.execute("SELECT key, value FROM cd_meta"))
+
+    def query_image_ids(self) -> set[int]:
+        return {r[0] for r in self.conn.execute("SELECT image_id FROM cd_queries")}
+
+    def query_names(self) -> set[str]:
+        return {r[0] for r in self.conn.execute(
+            "SELECT images.name FROM cd_queries JOIN images USING (image_id)")}
+
+    def start_run(self, stage: str, options: dict, started_at: str) -> int:
+        return self.conn.execute(
+            "INSERT INTO cd_runs (stage, options, started_at, status) VALUES (?, ?, ?, 'running')",
+            (stage, json.dumps(options, sort_keys=True), started_at)).lastrowid
+
+    def finish_run(self, run_id: int, finished_at: str, counts: dict, status: str = "finished"):
+        self.conn.execute("UPDATE cd_runs SET finished_at = ?, status = ?, counts = ? WHERE run_id = ?",
+                          (finished_at, status, json.dumps(counts, sort_keys=True), run_id))
+
+    def table_counts(self) -> dict[str, int]:
+        present = self.tables()
+        return {t: int(self.conn.execute(f"SELECT count(*) FROM {t}").fetchone()[0])  # noqa: S608
+                for t in CD_TABLES if t in present}
+
+
+def _execute_script(conn: sqlite3.Connection, script: str):
+    """Run a multi-statement script inside the current transaction (executescript would
+    commit it)."""
+    for statement in _split_statements(script):
+        conn.execute(statement)
+
+
+def _split_statements(script: str) -> list[str]:
+    lines = [line for line in script.splitlines() if not line.strip().startswith("--")]
+    out, buf = [], []
+    for line in lines:
+        buf.append(line)
+        if sqlite3.complete_statement("\n".join(buf)):
+            out.append("\n".join(buf).strip())
+            buf = []
+    if "".join(buf).strip():
+        raise ValueError("unterminated SQL statement in script")
+    return out

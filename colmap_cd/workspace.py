@@ -1,0 +1,152 @@
+"""Open and validate a COLMAP workspace, and initialise its cd_ tables.
+
+A workspace is COLMAP's usual layout: ``WS/database.db``, ``WS/images/``, ``WS/sparse/0/``
+(binary or text model), each overridable. Validation reads everything and writes nothing;
+``init_workspace`` then creates the cd_ tables. Existing rows of COLMAP's tables and the model
+files are never modified.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import pycolmap
+
+from . import __version__
+from .errors import InputError
+from .features import extraction_options_from_dict, extraction_options_to_dict
+from .formats import SUPPORTED_CAMERA_MODELS, validate_image_name
+from .store import COLMAP_TABLES, Store
+
+log = logging.getLogger(__name__)
+
+MODEL_FILES = ("cameras", "images", "points3D")
+
+
+@dataclass(frozen=True)
+class Workspace:
+    root: Path
+    database: Path
+    images: Path
+    sparse: Path
+
+    @classmethod
+    def at(cls, root, database=None, image_path=None, sparse=None) -> "Workspace":
+        root = Path(root)
+        return cls(root, Path(database) if database else root / "database.db",
+                   Path(image_path) if image_path else root / "images",
+                   Path(sparse) if sparse else root / "sparse" / "0")
+
+    def open_store(self) -> Store:
+        return Store(self.database)
+
+    def image_file(self, name: str) -> Path:
+        """Path of a map image; names from the database never leave the image folder."""
+        return self.images / validate_image_name(name, str(self.database))
+
+
+def read_model(path: Path) -> pycolmap.Reconstruction:
+    """Read a COLMAP model folder (binary or text); InputError when it is missing or broken."""
+    path = Path(path)
+    if not path.is_dir():
+        raise InputError(f"{path}: no such model folder")
+    for stem in MODEL_FILES:
+        if not ((path / f"{stem}.bin").is_file() or (path / f"{stem}.txt").is_file()):
+            raise InputError(f"{path}: not a COLMAP model ({stem}.bin or {stem}.txt is missing)")
+    try:
+        return pycolmap.Reconstruction(path)
+    except Exception as e:  # pycolmap raises plain RuntimeError/ValueError on corrupt files
+        first_line = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
+        raise InputError(f"{path}: cannot read the COLMAP model ({first_line})") from None
+
+
+def check_colmap_database(store: Store):
+    missing = COLMAP_TABLES - store.tables()
+    if missing:
+        raise InputError(f"{store.path}: not a COLMAP (>= 3.12) database: missing tables "
+                         f"{', '.join(sorted(missing))}")
+    if store.user_version() <= 0:
+        raise InputError(f"{store.path}: not a COLMAP database (user_version is 0)")
+
+
+def validate(ws: Workspace, store: Store, model: pycolmap.Reconstruction) -> dict:
+    """Check that the database, the model and the image folder describe the same map.
+    Raises InputError on the first inconsistency; returns a summary."""
+    check_colmap_database(store)
+    db_images = store.images()
+    counts = store.keypoint_counts()
+    cameras = store.cameras()
+    if not ws.images.is_dir():
+        raise InputError(f"{ws.images}: no such image folder")
+    registered = [model.images[i] for i in model.reg_image_ids()]
+    if not registered:
+        raise InputError(f"{ws.sparse}: the model has no registered images")
+    for image in registered:
+        where = f"{ws.sparse}: image {image.image_id} {image.name!r}"
+        db_image = db_images.get(image.image_id)
+        if db_image is None:
+            raise InputError(f"{where} is not in {ws.database}")
+        if db_image.name != image.name:
+            raise InputError(f"{where} is named {db_image.name!r} in {ws.database}")
+        n_db = counts.get(image.image_id, 0)
+        if n_db != image.num_points2D():
+            raise InputError(f"{where} has {image.num_points2D()} points2D but {n_db} keypoints in "
+                             f"{ws.database}")
+        if not ws.image_file(image.name).is_file():
+            raise InputError(f"{where}: image file {ws.image_file(image.name)} is missing")
+    for camera_id in {img.camera_id for img in registered}:
+        camera = model.cameras[camera_id]
+        if camera.model.name not in SUPPORTED_CAMERA_MODELS:
+            raise InputError(f"{ws.sparse}: camera {camera_id} uses model {camera.model.name}, which "
+                             f"is not supported (supported: {', '.join(SUPPORTED_CAMERA_MODELS)})")
+        if camera_id not in cameras:
+            raise InputError(f"{ws.sparse}: camera {camera_id} is not in {ws.database}")
+    return {"map_images": len(registered), "points3D": model.num_points3D(),
+            "cameras": len({img.camera_id for img in registered})}
+
+
+def open_workspace(ws: Workspace, require_init: bool = True):
+    """Open, validate and return (store, model). The caller closes the store."""
+    store = ws.open_store()
+    try:
+        check_colmap_database(store)
+        model = read_model(ws.sparse)
+        validate(ws, store, model)
+        if require_init and store.schema_version() is None:
+            raise InputError(f"{ws.database}: no cd_ tables; run 'colmap-cd init {ws.root}' first")
+    except BaseException:
+        store.close()
+        raise
+    return store, model
+
+
+def init_workspace(ws: Workspace, extraction_options: dict | None = None) -> dict:
+    """Validate the workspace and create (or migrate) its cd_ tables. Re-running is a no-op.
+
+    ``extraction_options``: the SIFT options the map's features were extracted with (as in
+    features.extraction_options_to_dict); default COLMAP's. Recorded in cd_meta so that
+    queries are extracted the same way.
+    """
+    store = ws.open_store()
+    try:
+        check_colmap_database(store)
+        model = read_model(ws.sparse)
+        summary = validate(ws, store, model)
+        options = extraction_options_to_dict(extraction_options_from_dict(extraction_options or {}))
+        if store.schema_version() is not None and extraction_options is not None:
+            recorded = json.loads(store.meta().get("feature_extraction", "{}"))
+            if recorded != options:
+                raise InputError(f"{ws.database}: already initialised with other feature "
+                                 f"extraction options ({json.dumps(recorded, sort_keys=True)})")
+        state = store.create_or_migrate_schema({
+            "feature_extraction": json.dumps(options, sort_keys=True),
+            "created_by": f"colmap_cd {__version__}",
+        })
+        summary["schema"] = state
+        summary["schema_version"] = store.schema_version()
+        return summary
+    finally:
+        store.close()
