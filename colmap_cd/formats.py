@@ -101,6 +101,7 @@ def _is_float(text: str) -> bool:
 
 
 def _check_unique(name: str, seen: dict, where: str, line: int):
+    """``where`` is the file:line of the entry being checked."""
     if name in seen:
         raise InputError(f"{where}: duplicate image name {name!r} (first on line {seen[name]})")
     seen[name] = line
@@ -120,7 +121,7 @@ def read_poses(path: Path) -> list[PoseEntry]:
         if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
             raise InputError(f"{where}: quaternion norm {norm:.6f} is not 1 (tolerance "
                              f"{QUATERNION_NORM_TOLERANCE:g})")
-        _check_unique(name, seen, str(path), number)
+        _check_unique(name, seen, where, number)
         entries.append(PoseEntry(name, q / norm, values[4:], number))
     if not entries:
         raise InputError(f"{path}: no poses in file")
@@ -152,7 +153,7 @@ def read_intrinsics(path: Path) -> list[IntrinsicsEntry]:
         expected = len(pycolmap.Camera.create_from_model_name(0, model, 1.0, width, height).params)
         if len(params) != expected:
             raise InputError(f"{where}: camera model {model} takes {expected} parameters, got {len(params)}")
-        _check_unique(name, seen, str(path), number)
+        _check_unique(name, seen, where, number)
         entries.append(IntrinsicsEntry(name, model, width, height, params, number))
     if not entries:
         raise InputError(f"{path}: no intrinsics in file")

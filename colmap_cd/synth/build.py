@@ -152,8 +152,10 @@ def _map_pairs(maps: list[cams.View]) -> list[tuple[str, str]]:
     return pairs
 
 
-def _colmap_map(map_dir: Path, maps: list[cams.View], num_threads: int) -> dict:
-    """Extract SIFT, match the spatial pairs, verify them and triangulate with known poses."""
+def _colmap_map(map_dir: Path, maps: list[cams.View], num_threads: int, seed: int) -> dict:
+    """Extract SIFT, match the spatial pairs, verify them and triangulate with known poses.
+    RANSAC and triangulation are seeded so that a seed gives the same model."""
+    pycolmap.set_random_seed(seed)
     db_path = map_dir / "database.db"
     image_dir = map_dir / "images"
     cam = maps[0].camera
@@ -162,6 +164,10 @@ def _colmap_map(map_dir: Path, maps: list[cams.View], num_threads: int) -> dict:
     reader.camera_params = ",".join(f"{p:g}" for p in cam["params"])
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = num_threads
+    # Importing first, in order, fixes the image ids (threaded extraction inserts in any order).
+    pycolmap.Database.open(str(db_path)).close()  # creates COLMAP's schema
+    pycolmap.import_images(db_path, image_dir, camera_mode=pycolmap.CameraMode.SINGLE,
+                           image_names=[m.name for m in maps], options=reader)
     pycolmap.extract_features(db_path, image_dir, image_names=[m.name for m in maps],
                               camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                               extraction_options=extraction, device=pycolmap.Device.cpu)
@@ -170,10 +176,12 @@ def _colmap_map(map_dir: Path, maps: list[cams.View], num_threads: int) -> dict:
     pairs_path.write_text("".join(f"{a} {b}\n" for a, b in pairs))
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = num_threads
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = seed
     pycolmap.match_image_pairs(db_path, matching_options=matching,
                                pairing_options=pycolmap.ImportedPairingOptions(
                                    match_list_path=str(pairs_path)),
-                               device=pycolmap.Device.cpu)
+                               verification_options=verification, device=pycolmap.Device.cpu)
     pairs_path.unlink()
 
     db = pycolmap.Database.open(str(db_path))
@@ -197,6 +205,9 @@ def _colmap_map(map_dir: Path, maps: list[cams.View], num_threads: int) -> dict:
     sparse.mkdir(parents=True, exist_ok=True)
     options = pycolmap.IncrementalPipelineOptions()
     options.num_threads = num_threads
+    options.random_seed = seed
+    options.mapper.random_seed = seed
+    options.triangulation.random_seed = seed
     rec = pycolmap.triangulate_points(rec, db_path, image_dir, sparse, options=options)
     rec.write(sparse)
     return {"pairs_matched": len(pairs), "verified_matches": verified, "reconstruction": rec}
@@ -268,7 +279,7 @@ def build_dataset(out: Path, options: SynthOptions) -> dict:
                              [options.seed, len(jobs)]))
         _render_all(scene, jobs, num_workers, options.progress, "render")
         log.info("running COLMAP feature extraction, matching and triangulation")
-        colmap = _colmap_map(tmp / "map", maps, num_workers)
+        colmap = _colmap_map(tmp / "map", maps, num_workers, options.seed)
         rec = colmap["reconstruction"]
 
         write_poses(tmp / "queries" / "poses.txt", [(q.name, R, t) for q, (R, t) in zip(queries, vps)])

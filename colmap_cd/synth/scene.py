@@ -150,16 +150,14 @@ def _facade_quad(x0: float, width: float, height: float, side: int):
 
 
 def _paste(texture: np.ndarray, patch_tex: np.ndarray, s0: float, q0: float):
-    """Paste patch_tex into texture with its bottom-left corner at (s0, q0); returns the patch
-    rectangle (s0, s1, q0, q1) actually covered."""
+    """Paste patch_tex into texture with its bottom-left corner at (s0, q0), shifted (and
+    cropped) to stay inside; returns the rectangle (s0, s1, q0, q1) it covers."""
     h, w = texture.shape[:2]
-    ph, pw = patch_tex.shape[:2]
-    x0 = int(round(s0 * w))
-    y1 = h - int(round(q0 * h))
-    y0 = max(0, y1 - ph)
-    x1 = min(w, x0 + pw)
-    texture[y0:y1, x0:x1] = patch_tex[ph - (y1 - y0):, :x1 - x0]
-    return x0 / w, x1 / w, (h - y1) / h, (h - y0) / h
+    ph, pw = min(patch_tex.shape[0], h), min(patch_tex.shape[1], w)
+    x0 = int(np.clip(round(s0 * w), 0, w - pw))
+    y1 = int(np.clip(h - round(q0 * h), ph, h))
+    texture[y1 - ph:y1, x0:x0 + pw] = patch_tex[:ph, :pw]
+    return x0 / w, (x0 + pw) / w, (h - y1) / h, (h - y1 + ph) / h
 
 
 def build_scene(seed: int, size: str) -> Scene:
@@ -171,9 +169,11 @@ def build_scene(seed: int, size: str) -> Scene:
     length = scene.length_m
     margin = 14.0
     ground = scene.new_object("ground")
-    for key, y0, y1, label, tile in (("road", -KERB_M, KERB_M, "road", 4.0),
-                                     ("pavement_left", KERB_M, STREET_HALF_WIDTH_M, "sidewalk", 2.0),
-                                     ("pavement_right", -STREET_HALF_WIDTH_M, -KERB_M, "sidewalk", 2.0)):
+    # Ground tiles repeat every 9-14 m, more than the map pairs' baseline: a period equal to the
+    # camera spacing would match repeated paving as one point and triangulate it at infinity.
+    for key, y0, y1, label, tile in (("road", -KERB_M, KERB_M, "road", 13.7),
+                                     ("pavement_left", KERB_M, STREET_HALF_WIDTH_M, "sidewalk", 9.3),
+                                     ("pavement_right", -STREET_HALF_WIDTH_M, -KERB_M, "sidewalk", 9.7)):
         tex = tx.road_tile(rng, tile) if label == "road" else tx.sidewalk_tile(rng, tile)
         scene.add(Quad(np.array([-margin, y0, 0.0]), np.array([length + 2 * margin, 0, 0]),
                        np.array([0, y1 - y0, 0.0]), key, ADE20K_ID[label], ground, tile_m=tile), tex)

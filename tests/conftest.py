@@ -1,0 +1,54 @@
+"""Shared fixtures: the synthetic street is built once per test session."""
+
+import cv2  # noqa: F401  (before pycolmap: see colmap_cd/__init__.py)
+import shutil
+from pathlib import Path
+
+import pycolmap
+import pytest
+
+from colmap_cd.synth.build import SynthOptions, build_dataset
+from colmap_cd.workspace import Workspace, init_workspace
+
+pycolmap.logging.minloglevel = pycolmap.logging.ERROR
+
+
+@pytest.fixture(scope="session")
+def street(tmp_path_factory) -> Path:
+    """The small sample street (seed 0), built once; tests must not modify it."""
+    out = tmp_path_factory.mktemp("street") / "small"
+    build_dataset(out, SynthOptions(seed=0, size="small", progress=False))
+    return out
+
+
+@pytest.fixture
+def map_copy(street, tmp_path) -> Workspace:
+    """A private copy of the street's map workspace, not initialised."""
+    root = tmp_path / "ws"
+    shutil.copytree(street / "map", root)
+    return Workspace.at(root)
+
+
+@pytest.fixture
+def workspace(map_copy) -> Workspace:
+    """A private, initialised copy of the street's map workspace."""
+    init_workspace(map_copy)
+    return map_copy
+
+
+@pytest.fixture
+def query_subset(street, tmp_path):
+    """A batch of the street's first ``n`` queries: (images dir, poses file, intrinsics file)."""
+    def make(n=6, start=0, name="subset"):
+        folder = tmp_path / name
+        folder.mkdir()
+        poses = (street / "queries" / "poses.txt").read_text().splitlines()[start:start + n]
+        intr = (street / "queries" / "intrinsics.txt").read_text().splitlines()[start:start + n]
+        (folder / "poses.txt").write_text("\n".join(poses) + "\n")
+        (folder / "intrinsics.txt").write_text("\n".join(intr) + "\n")
+        images = folder / "images"
+        images.mkdir()
+        for line in poses:
+            shutil.copy(street / "queries" / "images" / line.split()[0], images)
+        return images, folder / "poses.txt", folder / "intrinsics.txt"
+    return make

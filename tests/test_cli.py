@@ -1,0 +1,69 @@
+"""The colmap-cd command line: outputs, and one-line errors with exit status 2."""
+
+import subprocess
+import sys
+
+import pytest
+
+from colmap_cd.cli import main
+
+from helpers import sparse_checksums
+
+
+def _run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_init_queries_status_round_trip(map_copy, query_subset, capsys):
+    ws = map_copy.root
+    code, out, _ = _run(capsys, "init", ws, "--quiet")
+    assert code == 0 and "created cd_ schema version 1; 48 map images" in out
+    code, out, _ = _run(capsys, "init", ws, "--quiet")
+    assert code == 0 and "already initialised" in out
+    images, poses, intrinsics = query_subset(3)
+    code, out, _ = _run(capsys, "queries", "add", ws, "--images", images, "--poses", poses,
+                        "--intrinsics", intrinsics, "--batch", "b1", "--quiet")
+    assert code == 0 and "batch b1: added 3 queries, skipped 0" in out
+    code, out, _ = _run(capsys, "status", ws)
+    assert code == 0
+    lines = dict(line.split(None, 1) for line in out.splitlines() if not line.startswith(("map", "query", "3D")))
+    assert lines["cd_queries"].strip() == "3" and lines["cd_runs"].strip() == "1"
+    assert "map images     48" in out and "query images   3" in out
+
+
+@pytest.mark.parametrize("case", ["missing workspace", "bad pose line", "not colmap", "status before init"])
+def test_bad_input_gives_one_line_and_exit_2(map_copy, query_subset, capsys, case, tmp_path):
+    ws = map_copy.root
+    images, poses, intrinsics = query_subset(2)
+    if case == "missing workspace":
+        argv = ["init", tmp_path / "nowhere"]
+    elif case == "bad pose line":
+        assert main(["init", str(ws), "--quiet"]) == 0
+        capsys.readouterr()
+        poses.write_text(poses.read_text() + "extra.jpg 1 0 0\n")
+        argv = ["queries", "add", ws, "--images", images, "--poses", poses, "--quiet"]
+    elif case == "not colmap":
+        map_copy.database.write_text("hello")
+        argv = ["init", ws]
+    else:
+        argv = ["status", ws]
+    before = sparse_checksums(map_copy.sparse)
+    code, out, err = _run(capsys, *argv)
+    assert code == 2
+    assert err.startswith("colmap-cd: error: ") and err.count("\n") == 1, err
+    assert sparse_checksums(map_copy.sparse) == before
+
+
+def test_console_script_exit_status(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "colmap_cd.cli", "init", str(tmp_path / "none")],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == f"colmap-cd: error: {tmp_path / 'none' / 'database.db'}: no such database"
+
+
+def test_usage_error_exit_status(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["queries", "add"])
+    assert e.value.code == 2

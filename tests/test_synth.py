@@ -1,0 +1,137 @@
+"""The synthetic street: what it promises (pairable queries, ground truth, a map triangulated
+with the known poses) and determinism."""
+
+import filecmp
+import json
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+
+from colmap_cd.errors import InputError
+from colmap_cd.formats import read_poses
+from colmap_cd.synth import cameras as cams
+from colmap_cd.synth.build import SynthOptions, build_dataset, render_view
+from colmap_cd.synth.scene import build_scene
+
+
+def _centres_axes(poses):
+    """poses: iterable of (R, t) cam_from_world -> centres (N, 3), optical axes (N, 3)."""
+    poses = list(poses)
+    Rs = np.array([R for R, _ in poses])
+    ts = np.array([np.asarray(t, dtype=float).reshape(3) for _, t in poses])
+    return -np.einsum("nji,nj->ni", Rs, ts), Rs[:, 2, :]
+
+
+def _pairable(street):
+    """Brute force: for each map image, the queries within 1 m and 0.2 rad (VPS poses)."""
+    model = pycolmap.Reconstruction(street / "map" / "sparse" / "0")
+    maps = [model.images[i] for i in sorted(model.reg_image_ids())]
+    mc, ma = _centres_axes((im.cam_from_world().rotation.matrix(), im.cam_from_world().translation)
+                           for im in maps)
+    queries = read_poses(street / "queries" / "poses.txt")
+    qc, qa = _centres_axes((q.cam_from_world.rotation.matrix(), q.tvec) for q in queries)
+    dist = np.linalg.norm(mc[:, None] - qc[None], axis=-1)
+    angle = np.arccos(np.clip(ma @ qa.T, -1, 1))
+    return [m.name for m in maps], [q.name for q in queries], (dist <= 1.0) & (angle <= 0.2)
+
+
+def test_summary_figures(street):
+    s = json.loads((street / "summary.json").read_text())
+    assert s["num_map_images"] >= 20
+    assert s["num_points3D"] > 5000
+    assert all(s["points3D_state_counts"][k] > 100 for k in ("changed", "unchanged", "nuisance"))
+    assert s["median_verified_matches_per_map_pair"] >= 100
+    assert s["map_pairs_verified"] == s["map_pairs_matched"]
+
+
+def test_hot_map_images_have_twenty_pairable_queries(street):
+    map_names, query_names, pairable = _pairable(street)
+    per_map = dict(zip(map_names, pairable.sum(axis=1)))
+    hot = json.loads((street / "summary.json").read_text())["hot_map_images"]
+    assert len(hot) >= 3
+    assert all(per_map[name] >= 20 for name in hot), {n: per_map[n] for n in hot}
+    sources = json.loads((street / "gt" / "changes.json").read_text())["query_sources"]
+    beyond = [i for i, q in enumerate(query_names) if sources[q].startswith("beyond")]
+    assert len(beyond) >= 4
+    assert not pairable[:, beyond].any()
+
+
+def test_model_has_the_known_poses(street):
+    model = pycolmap.Reconstruction(street / "map" / "sparse" / "0")
+    rng = np.random.default_rng([0, 1])
+    views = {v.name: v for v in cams.map_views(build_scene(0, "small"), rng)}
+    assert model.num_reg_images() == len(views)
+    for image in model.images.values():
+        pose = image.cam_from_world()
+        np.testing.assert_allclose(pose.rotation.matrix(), views[image.name].R, atol=1e-9)
+        np.testing.assert_allclose(pose.translation, views[image.name].t, atol=1e-9)
+
+
+def test_ground_truth_masks_follow_the_changes(street):
+    gt = street / "gt" / "change_masks"
+    changed = {}
+    for name in ("map_0004_L", "map_0008_R", "map_0012_L", "map_0016_R", "map_0020_L", "map_0002_R"):
+        mask = cv2.imread(str(gt / f"{name}.png"), cv2.IMREAD_UNCHANGED)
+        assert mask.dtype == np.uint8 and mask.shape == (480, 640)
+        assert set(np.unique(mask)) <= {0, 255}
+        changed[name] = float((mask > 0).mean())
+    assert changed["map_0002_R"] == 0.0  # an unchanged stretch (the static kiosk)
+    for name in ("map_0004_L", "map_0008_R", "map_0012_L", "map_0016_R", "map_0020_L"):
+        assert 0.01 < changed[name] < 0.95, changed
+    seen = set()
+    for path in (street / "gt" / "semantics").glob("map_*.png"):
+        seen |= set(np.unique(cv2.imread(str(path), cv2.IMREAD_UNCHANGED)).tolist())
+    assert {1, 4, 6, 11, 20, 88} <= seen  # building, tree, road, sidewalk, car, booth (kiosk)
+
+
+def test_changed_points_lie_at_the_changes(street):
+    model = pycolmap.Reconstruction(street / "map" / "sparse" / "0")
+    changes = json.loads((street / "gt" / "changes.json").read_text())["changes"]
+    states = {}
+    for line in (street / "gt" / "points3D_state.txt").read_text().splitlines()[1:]:
+        pid, state, *_ = line.split()
+        states[int(pid)] = state
+    assert set(states) == set(model.points3D)
+    xyz = np.array([model.points3D[p].xyz for p, s in states.items() if s == "changed"])
+    near = np.zeros(len(xyz), bool)
+    for c in changes:
+        same_side = np.sign(xyz[:, 1]) == c["side"]
+        near |= same_side & (np.abs(xyz[:, 0] - c["x_m"]) < 12.0)
+    assert near.mean() > 0.99
+    nuisance = np.array([model.points3D[p].xyz for p, s in states.items() if s == "nuisance"])
+    assert (np.abs(nuisance[:, 1]) < 7.9).mean() > 0.95  # cars, trees, road, pavement: not facades
+
+
+def test_same_seed_same_dataset(street, tmp_path):
+    again = tmp_path / "again"
+    build_dataset(again, SynthOptions(seed=0, size="small", progress=False))
+    for sub in ("map/images", "queries/images", "localization/images", "gt/semantics", "gt/change_masks"):
+        names = sorted(p.name for p in (street / sub).iterdir())
+        assert names == sorted(p.name for p in (again / sub).iterdir())
+        match, mismatch, errors = filecmp.cmpfiles(street / sub, again / sub, names, shallow=False)
+        assert not mismatch and not errors, (sub, mismatch[:3])
+    for f in ("queries/poses.txt", "queries/intrinsics.txt", "localization/poses_true.txt",
+              "gt/queries_poses_true.txt", "gt/points3D_state.txt", "gt/changes.json"):
+        assert (street / f).read_bytes() == (again / f).read_bytes(), f
+
+
+def test_other_seed_other_street():
+    a, b = build_scene(0, "small"), build_scene(1, "small")
+    view = cams.map_views(a, np.random.default_rng(5))[10]
+    img_a, _, _ = render_view(view, a, 0)
+    img_b, _, _ = render_view(view, b, 0)
+    assert np.abs(img_a.astype(int) - img_b.astype(int)).mean() > 10
+
+
+def test_medium_is_four_times_larger():
+    small, medium = build_scene(0, "small"), build_scene(0, "medium")
+    n_small = len(cams.map_views(small, np.random.default_rng(0)))
+    n_medium = len(cams.map_views(medium, np.random.default_rng(0)))
+    assert n_medium >= 4 * n_small and len(medium.changes) == 4 * len(small.changes)
+
+
+def test_refuses_to_overwrite(street):
+    with pytest.raises(InputError, match="exists and is not empty"):
+        build_dataset(street, SynthOptions(seed=0, size="small", progress=False))

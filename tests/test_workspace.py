@@ -1,0 +1,171 @@
+"""Workspace validation and the cd_ schema: creation, idempotency, migration, refusal."""
+
+import json
+import shutil
+import sqlite3
+
+import numpy as np
+import pycolmap
+import pytest
+
+from colmap_cd import store as store_module
+from colmap_cd.errors import InputError
+from colmap_cd.store import CD_TABLES, SCHEMA_VERSION, Store
+from colmap_cd.workspace import Workspace, init_workspace
+
+from helpers import assert_only_appended, cd_rows, colmap_rows, sparse_checksums
+
+
+def _sql(ws, statement, params=()):
+    conn = sqlite3.connect(ws.database)
+    with conn:
+        conn.execute(statement, params)
+    conn.close()
+
+
+def test_init_creates_every_cd_table_and_records_options(map_copy):
+    sparse_before = sparse_checksums(map_copy.sparse)
+    rows_before = colmap_rows(map_copy.database)
+    summary = init_workspace(map_copy)
+    assert summary["schema"] == "created" and summary["map_images"] == 48
+    with Store(map_copy.database) as s:
+        assert set(CD_TABLES) <= s.tables()
+        meta = s.meta()
+    assert meta["schema_version"] == str(SCHEMA_VERSION)
+    extraction = json.loads(meta["feature_extraction"])
+    assert extraction["type"] == "SIFT"
+    assert extraction["sift"]["max_num_features"] == pycolmap.FeatureExtractionOptions().sift.max_num_features
+    assert sparse_checksums(map_copy.sparse) == sparse_before
+    after = colmap_rows(map_copy.database)
+    assert after == rows_before  # init appends nothing to COLMAP's tables
+
+
+def test_init_twice_is_a_no_op(map_copy):
+    init_workspace(map_copy)
+    before = cd_rows(map_copy.database)
+    summary = init_workspace(map_copy)
+    assert summary["schema"] == "current"
+    assert cd_rows(map_copy.database) == before
+
+
+def test_init_refuses_other_extraction_options_on_an_initialised_workspace(map_copy):
+    init_workspace(map_copy)
+    with pytest.raises(InputError, match="other feature extraction options"):
+        init_workspace(map_copy, {"sift": {"max_num_features": 100}})
+
+
+def test_newer_schema_is_refused(map_copy):
+    init_workspace(map_copy)
+    _sql(map_copy, "UPDATE cd_meta SET value = ? WHERE key = 'schema_version'", (str(SCHEMA_VERSION + 1),))
+    before = cd_rows(map_copy.database)
+    with pytest.raises(InputError, match=f"schema version {SCHEMA_VERSION + 1} is newer"):
+        init_workspace(map_copy)
+    assert cd_rows(map_copy.database) == before
+
+
+def test_older_schema_is_migrated(map_copy, tmp_path, monkeypatch):
+    init_workspace(map_copy)
+    sql = tmp_path / "sql"
+    shutil.copytree(store_module.SQL_DIR, sql)
+    (sql / "migrations").mkdir(exist_ok=True)
+    (sql / "migrations" / f"{SCHEMA_VERSION + 1}.sql").write_text(
+        "-- test migration\nALTER TABLE cd_queries ADD COLUMN device TEXT;\n")
+    monkeypatch.setattr(store_module, "SQL_DIR", sql)
+    monkeypatch.setattr(store_module, "SCHEMA_VERSION", SCHEMA_VERSION + 1)
+    assert init_workspace(map_copy)["schema"] == "migrated"
+    with Store(map_copy.database) as s:
+        assert s.schema_version() == SCHEMA_VERSION + 1
+        columns = [r[1] for r in s.conn.execute("PRAGMA table_info(cd_queries)")]
+    assert "device" in columns
+
+
+def test_missing_migration_is_an_error_and_writes_nothing(map_copy, monkeypatch):
+    init_workspace(map_copy)
+    before = cd_rows(map_copy.database)
+    monkeypatch.setattr(store_module, "SCHEMA_VERSION", SCHEMA_VERSION + 1)
+    with pytest.raises(InputError, match="no migration from cd_ schema version"):
+        init_workspace(map_copy)
+    assert cd_rows(map_copy.database) == before
+
+
+def test_not_a_database(tmp_path, map_copy):
+    map_copy.database.write_bytes(b"this is not sqlite" * 100)
+    with pytest.raises(InputError, match="not an SQLite database"):
+        init_workspace(map_copy)
+
+
+def test_sqlite_database_that_is_not_colmaps(tmp_path, map_copy):
+    map_copy.database.unlink()
+    conn = sqlite3.connect(map_copy.database)
+    conn.execute("CREATE TABLE images (image_id INTEGER, name TEXT)")
+    conn.close()
+    with pytest.raises(InputError, match="not a COLMAP .* database: missing tables"):
+        init_workspace(map_copy)
+
+
+def test_missing_database_and_model(tmp_path, map_copy):
+    with pytest.raises(InputError, match="no such database"):
+        init_workspace(Workspace.at(map_copy.root, database=tmp_path / "none.db"))
+    with pytest.raises(InputError, match="no such model folder"):
+        init_workspace(Workspace.at(map_copy.root, sparse=tmp_path / "none"))
+    (map_copy.sparse / "points3D.bin").unlink()
+    with pytest.raises(InputError, match="points3D.bin or points3D.txt is missing"):
+        init_workspace(map_copy)
+
+
+def test_corrupt_model(map_copy):
+    (map_copy.sparse / "images.bin").write_bytes(b"\x05" * 40)
+    with pytest.raises(InputError, match="cannot read the COLMAP model"):
+        init_workspace(map_copy)
+
+
+def test_model_image_renamed_in_database(map_copy):
+    name = pycolmap.Reconstruction(map_copy.sparse).images[3].name
+    _sql(map_copy, "UPDATE images SET name = 'other.jpg' WHERE image_id = 3")
+    with pytest.raises(InputError, match=rf"image 3 '{name}' is named 'other.jpg'"):
+        init_workspace(map_copy)
+
+
+def test_model_image_missing_from_database(map_copy):
+    _sql(map_copy, "DELETE FROM images WHERE image_id = 5")
+    with pytest.raises(InputError, match="image 5 .* is not in"):
+        init_workspace(map_copy)
+
+
+def test_keypoint_count_mismatch(map_copy):
+    _sql(map_copy, "UPDATE keypoints SET rows = rows - 1 WHERE image_id = 7")
+    with pytest.raises(InputError, match=r"image 7 .* points2D but \d+ keypoints"):
+        init_workspace(map_copy)
+
+
+def test_missing_image_file(map_copy):
+    (map_copy.images / "map_0002_R.jpg").unlink()
+    with pytest.raises(InputError, match="map_0002_R.jpg is missing"):
+        init_workspace(map_copy)
+
+
+def test_database_name_escaping_the_image_folder(map_copy):
+    _sql(map_copy, "UPDATE images SET name = '../../etc/passwd' WHERE image_id = 1")
+    rec = pycolmap.Reconstruction(map_copy.sparse)
+    rec.images[1].name = "../../etc/passwd"
+    rec.write(map_copy.sparse)
+    with pytest.raises(InputError, match="escapes the image folder"):
+        init_workspace(map_copy)
+
+
+def test_unsupported_camera_model(map_copy):
+    rec = pycolmap.Reconstruction(map_copy.sparse)
+    cam = rec.cameras[1]
+    fisheye = pycolmap.Camera.create_from_model_name(1, "OPENCV_FISHEYE", 520.0, cam.width, cam.height)
+    rec.cameras[1] = fisheye
+    rec.write(map_copy.sparse)
+    with pytest.raises(InputError, match="OPENCV_FISHEYE, which is not supported"):
+        init_workspace(map_copy)
+
+
+def test_text_model_is_accepted(map_copy, tmp_path):
+    text = tmp_path / "text_model"
+    text.mkdir()
+    pycolmap.Reconstruction(map_copy.sparse).write_text(text)
+    summary = init_workspace(Workspace.at(map_copy.root, sparse=text))
+    assert summary["map_images"] == 48 and summary["points3D"] > 1000
