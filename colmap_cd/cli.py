@@ -77,6 +77,23 @@ def cmd_status(args) -> int:
     return 0
 
 
+def cmd_pairs(args) -> int:
+    from .pairs import PairOptions, main as select
+    counts = select(_workspace(args), PairOptions(args.max_distance, args.max_angle, args.batch))
+    print(f"{counts['pairs_found']} pairs within {args.max_distance:g} m and {args.max_angle:g} rad "
+          f"({counts['queries_with_pairs']} of {counts['queries']} queries), {counts['pairs_added']} new")
+    return 0
+
+
+def cmd_align(args) -> int:
+    from .align import AlignOptions, main as align
+    counts = align(_workspace(args), AlignOptions(
+        model=args.model, min_inliers=args.min_inliers, ratio=args.ratio, max_error_px=args.max_error,
+        num_workers=args.num_workers, progress=not args.quiet))
+    print(f"aligned {counts['aligned']}, rejected {counts['rejected']} of {counts['pairs']} pairs to do")
+    return 0
+
+
 def cmd_synth(args) -> int:
     from .synth.build import SynthOptions, build_dataset
     started = time.time()
@@ -118,6 +135,22 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("status", parents=[common], help="counts of map and query images and cd_ tables")
     _add_workspace_args(p)
     p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("pairs", parents=[common], help="QMGIPS: select query-map pairs by pose")
+    _add_workspace_args(p)
+    p.add_argument("--max-distance", type=float, default=1.0, help="camera centre distance, metres")
+    p.add_argument("--max-angle", type=float, default=0.2, help="optical axis angle, radians")
+    p.add_argument("--batch", help="only queries of this batch")
+    p.set_defaults(func=cmd_pairs)
+
+    p = sub.add_parser("align", parents=[common], help="QMALIGN: homography alignment of selected pairs")
+    _add_workspace_args(p)
+    p.add_argument("--model", choices=["auto", "5dof", "8dof"], default="auto")
+    p.add_argument("--min-inliers", type=int, default=80)
+    p.add_argument("--ratio", type=float, default=0.8, help="Lowe's ratio test")
+    p.add_argument("--max-error", type=float, default=3.0, help="homography inlier threshold, pixels")
+    p.add_argument("--num-workers", type=int, default=0, help="processes (default: all cores)")
+    p.set_defaults(func=cmd_align)
 
     p = sub.add_parser("synth", parents=[common], help="build the synthetic street sample")
     p.add_argument("output", type=Path)

@@ -22,7 +22,7 @@ from .errors import InputError
 from .features import extract_sift, extraction_options_from_dict
 from .formats import (SUPPORTED_CAMERA_MODELS, IntrinsicsEntry, PoseEntry, read_intrinsics,
                       read_poses, rotation_to_qvec, validate_image_name)
-from .store import QueryRecord
+from .store import QueryRecord, utc_now
 from .workspace import Workspace, open_workspace, read_model
 
 log = logging.getLogger(__name__)
@@ -44,10 +44,6 @@ class QueryBatchResult:
     added: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)  # already ingested
     inferred_cameras: list[str] = field(default_factory=list)
-
-
-def _now() -> str:
-    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
 
 def _poses_from_model(path: Path) -> tuple[list[PoseEntry], dict[str, IntrinsicsEntry]]:
@@ -140,7 +136,7 @@ def add_queries(ws: Workspace, options: QueryBatchOptions) -> QueryBatchResult:
         extraction = extraction_options_from_dict(json.loads(store.meta()["feature_extraction"]))
         features = extract_sift(images_dir, [e.name for e in new], extraction,
                                 options.num_threads, options.progress)
-        added_at = _now()
+        added_at = utc_now()
         records = [QueryRecord(e.name, cameras[e.name][0], cameras[e.name][1], *features[e.name],
                                e.qvec, e.tvec, batch, added_at) for e in new]
         with store.transaction():
@@ -149,7 +145,7 @@ def add_queries(ws: Workspace, options: QueryBatchOptions) -> QueryBatchResult:
                 "intrinsics": str(options.intrinsics) if options.intrinsics else None,
                 "batch": batch}, added_at)
             store.add_query_images(records)
-            store.finish_run(run_id, _now(), {"added": len(records), "skipped": len(result.skipped)})
+            store.finish_run(run_id, utc_now(), {"added": len(records), "skipped": len(result.skipped)})
         result.added = [r.name for r in records]
         return result
     finally:

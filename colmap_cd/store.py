@@ -10,6 +10,7 @@ Work that must land whole runs inside ``with store.transaction():``.
 from __future__ import annotations
 
 import contextlib
+import datetime
 import json
 import sqlite3
 from dataclasses import dataclass
@@ -31,6 +32,11 @@ CD_TABLES = ("cd_meta", "cd_queries", "cd_pairs", "cd_alignments", "cd_pair_mask
              "cd_feature_votes", "cd_master_masks", "cd_global_descriptors",
              "cd_observation_changes", "cd_point_changes", "cd_runs")
 CAMERA_SENSOR = int(pycolmap.SensorType.CAMERA.value)
+
+
+def utc_now() -> str:
+    """The time stamp format of the cd_ tables: ISO 8601, UTC, seconds."""
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
 
 @dataclass(frozen=True)
@@ -67,13 +73,15 @@ class QueryRecord:
 class Store:
     """A connection to a workspace's database.db."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, readonly: bool = False):
         self.path = Path(path)
         if not self.path.is_file():
             raise InputError(f"{self.path}: no such database")
+        mode = "ro" if readonly else "rw"
         try:
             # isolation_level=None: transactions are explicit (BEGIN/COMMIT in transaction()).
-            self.conn = sqlite3.connect(f"file:{self.path}?mode=rw", uri=True, isolation_level=None)
+            self.conn = sqlite3.connect(f"file:{self.path}?mode={mode}", uri=True, isolation_level=None,
+                                        timeout=60)
             self.conn.execute("SELECT count(*) FROM sqlite_master").fetchone()
         except sqlite3.DatabaseError as e:
             raise InputError(f"{self.path}: not an SQLite database ({e})") from None
@@ -243,6 +251,75 @@ class Store:
         return {r[0] for r in self.conn.execute(
             "SELECT images.name FROM cd_queries JOIN images USING (image_id)")}
 
+    def query_poses(self, batch: str | None = None):
+        """VPS poses of the queries (of one batch, or all): image ids (Q,), cam_from_world
+        rotations (Q, 3, 3) and translations (Q, 3), ordered by image id."""
+        sql = "SELECT image_id, qw, qx, qy, qz, tx, ty, tz FROM cd_queries"
+        rows = self.conn.execute(sql + (" WHERE batch = ? ORDER BY image_id" if batch else " ORDER BY image_id"),
+                                 (batch,) if batch else ()).fetchall()
+        data = np.array(rows, dtype=np.float64).reshape(-1, 8)
+        return data[:, 0].astype(np.int64), quaternions_to_rotations(data[:, 1:5]), data[:, 5:8]
+
+    def add_pairs(self, query_ids, map_ids, distances, angles) -> int:
+        """Insert selected pairs; pairs already present are left as they are. Returns how
+        many were added."""
+        before = self.conn.total_changes
+        self.conn.executemany(
+            "INSERT OR IGNORE INTO cd_pairs (query_image_id, map_image_id, distance_m, angle_rad, status)"
+            " VALUES (?, ?, ?, ?, 'selected')",
+            zip(map(int, query_ids), map(int, map_ids), map(float, distances), map(float, angles)))
+        return self.conn.total_changes - before
+
+    def pairs(self, status: str | None = None) -> list[tuple]:
+        """(pair_id, query_image_id, map_image_id, distance_m, angle_rad, status, reason)."""
+        sql = "SELECT pair_id, query_image_id, map_image_id, distance_m, angle_rad, status, reason FROM cd_pairs"
+        if status is None:
+            return self.conn.execute(sql + " ORDER BY pair_id").fetchall()
+        return self.conn.execute(sql + " WHERE status = ? ORDER BY pair_id", (status,)).fetchall()
+
+    def last_run_options(self, stage: str) -> dict | None:
+        """Options of the latest run of a stage (finished or not), or None."""
+        row = self.conn.execute("SELECT options FROM cd_runs WHERE stage = ? ORDER BY run_id DESC LIMIT 1",
+                                (stage,)).fetchone()
+        return None if row is None else json.loads(row[0])
+
+    def reset_alignments(self) -> int:
+        """Send aligned and rejected pairs back to ``selected`` and drop their alignments."""
+        self.conn.execute("DELETE FROM cd_alignments")
+        cur = self.conn.execute("UPDATE cd_pairs SET status = 'selected', reason = NULL "
+                                "WHERE status IN ('aligned', 'rejected')")
+        return cur.rowcount
+
+    def write_alignments(self, results) -> None:
+        """Record ``(pair_id, PairAlignment)`` outcomes: the pair's status and reason, and for
+        aligned pairs their cd_alignments row."""
+        for pair_id, r in results:
+            self.conn.execute("UPDATE cd_pairs SET status = ?, reason = ? WHERE pair_id = ?",
+                              (r.status, r.reason, int(pair_id)))
+            if r.status != "aligned":
+                continue
+            self.conn.execute(
+                "INSERT OR REPLACE INTO cd_alignments (pair_id, model, H, num_matches, num_inliers, sigma_x,"
+                " sigma_y, rmse_px, num_epipolar, num_inliers_initial, inliers_5dof, inliers_8dof)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (int(pair_id), r.model, np.ascontiguousarray(r.H, dtype=np.float64).tobytes(), r.num_matches,
+                 r.num_inliers, r.sigma_x, r.sigma_y, r.rmse_px, r.num_epipolar, r.num_inliers_initial,
+                 r.inliers_5dof, r.inliers_8dof))
+
+    def alignments(self) -> list[dict]:
+        """Every cd_alignments row joined with its pair, H as a (3, 3) array."""
+        cur = self.conn.execute(
+            "SELECT a.pair_id, p.query_image_id, p.map_image_id, a.model, a.H, a.num_matches, a.num_inliers,"
+            " a.sigma_x, a.sigma_y, a.rmse_px, a.num_epipolar, a.num_inliers_initial, a.inliers_5dof,"
+            " a.inliers_8dof FROM cd_alignments a JOIN cd_pairs p USING (pair_id) ORDER BY a.pair_id")
+        names = [d[0] for d in cur.description]
+        out = []
+        for row in cur:
+            item = dict(zip(names, row))
+            item["H"] = np.frombuffer(item["H"], dtype=np.float64).reshape(3, 3)
+            out.append(item)
+        return out
+
     def start_run(self, stage: str, options: dict, started_at: str) -> int:
         return self.conn.execute(
             "INSERT INTO cd_runs (stage, options, started_at, status) VALUES (?, ?, ?, 'running')",
@@ -256,6 +333,18 @@ class Store:
         present = self.tables()
         return {t: int(self.conn.execute(f"SELECT count(*) FROM {t}").fetchone()[0])  # noqa: S608
                 for t in CD_TABLES if t in present}
+
+
+def quaternions_to_rotations(q: np.ndarray) -> np.ndarray:
+    """(N, 4) unit quaternions w, x, y, z -> (N, 3, 3) rotation matrices."""
+    q = np.asarray(q, dtype=np.float64).reshape(-1, 4)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], axis=1)
 
 
 def _execute_script(conn: sqlite3.Connection, script: str):

@@ -35,11 +35,15 @@ CREATE TABLE IF NOT EXISTS cd_alignments (
     pair_id      INTEGER PRIMARY KEY NOT NULL REFERENCES cd_pairs(pair_id),
     model        TEXT    NOT NULL CHECK (model IN ('5dof', '8dof')),
     H            BLOB    NOT NULL,  -- 3x3 float64 row-major, query pixels -> map pixels
-    num_matches  INTEGER NOT NULL,
-    num_inliers  INTEGER NOT NULL,
-    sigma_x      REAL,
+    num_matches  INTEGER NOT NULL,  -- mutual ratio-test matches
+    num_inliers  INTEGER NOT NULL,  -- of the chosen model
+    sigma_x      REAL,              -- standard deviation of the inliers' map x, y (pixels)
     sigma_y      REAL,
-    rmse_px      REAL
+    rmse_px      REAL,              -- RMS transfer error of the inliers
+    num_epipolar         INTEGER,   -- matches kept by the epipolar filter
+    num_inliers_initial  INTEGER,   -- 5-DOF inliers before refinement (8-DOF: as found)
+    inliers_5dof         INTEGER,   -- each model's inliers, when it ran
+    inliers_8dof         INTEGER
 );
 
 CREATE TABLE IF NOT EXISTS cd_pair_masks (

@@ -13,6 +13,7 @@ import numpy as np
 from .scene import CAMERA_SPACING_M, MAP_CAMERA, QUERY_CAMERA, Scene
 
 CAMERA_HEIGHT_M = 1.6
+MAP_PITCH_RAD = 0.04  # slightly up, to see more of the facades
 
 
 @dataclass
@@ -78,19 +79,21 @@ def map_views(scene: Scene, rng: np.random.Generator) -> list[View]:
         for side, tag in ((+1, "L"), (-1, "R")):
             centre = [x + rng.normal(0, 0.1), rng.uniform(-0.3, 0.3),
                       CAMERA_HEIGHT_M + rng.normal(0, 0.03)]
+            # Nearly level and upright, as the paper's 5-DOF alignment assumes.
             R, t = look(centre, side * np.pi / 2 + rng.normal(0, 0.08),
-                        0.08 + rng.normal(0, 0.02), rng.normal(0, 0.01))
+                        MAP_PITCH_RAD + rng.normal(0, 0.01), rng.normal(0, 0.005))
             views.append(View(f"map_{i:04d}_{tag}.jpg", R, t, MAP_CAMERA, 0, f"x={x:.0f} side={tag}"))
     return views
 
 
 def perturbed(view: View, rng, max_offset_m: float, max_angle_rad: float):
-    """A pose within max_offset_m and (about) max_angle_rad of ``view``, mostly yaw."""
+    """A pose within max_offset_m and max_angle_rad of ``view``: mostly yaw, with the small
+    pitch and roll (about 0.01 rad) of a phone held upright."""
     direction = rng.normal(size=3) * [1.0, 1.0, 0.2]
     direction /= np.linalg.norm(direction)
     centre = view.centre + direction * rng.uniform(0, max_offset_m)
     yaw = rng.uniform(-1, 1) * max_angle_rad
-    small = rng.normal(0, 0.15 * max_angle_rad, 2)
+    small = rng.normal(0, 0.01, 2)
     delta = axis_angle_rotation([small[0], small[1], 0.0]) @ axis_angle_rotation([0, yaw, 0])
     R = delta @ view.R  # rotate in the camera frame: yaw about the camera's y (down) axis
     if rotation_angle(R, view.R) > max_angle_rad:
@@ -118,7 +121,7 @@ def query_views(scene: Scene, maps: list[View], hot: list[int], per_hot: int, rn
         x = rng.uniform(0, scene.length_m)
         side = rng.choice([-1, 1])
         yaw = side * np.pi / 2 + rng.choice([-1, 1]) * rng.uniform(0.35, 0.7)
-        R, t = look([x, rng.uniform(-3.5, 3.5), CAMERA_HEIGHT_M], yaw, 0.08)
+        R, t = look([x, rng.uniform(-3.5, 3.5), CAMERA_HEIGHT_M], yaw, MAP_PITCH_RAD)
         c = -R.T @ t
         close = np.linalg.norm(centres - c, axis=1) <= 1.0
         aligned = np.arccos(np.clip(axes @ R[2], -1, 1)) <= 0.2
@@ -142,6 +145,6 @@ def localization_views(scene: Scene, count: int, rng) -> list[View]:
         x = rng.uniform(1.0, scene.length_m - 1.0)
         side = rng.choice([-1, 1])
         R, t = look([x, rng.uniform(-1.5, 1.5), CAMERA_HEIGHT_M + rng.normal(0, 0.05)],
-                    side * np.pi / 2 + rng.uniform(-0.35, 0.35), 0.08 + rng.normal(0, 0.03))
+                    side * np.pi / 2 + rng.uniform(-0.35, 0.35), MAP_PITCH_RAD + rng.normal(0, 0.02))
         views.append(View(f"loc_{i:04d}.jpg", R, t, QUERY_CAMERA, 1, "localisation"))
     return views

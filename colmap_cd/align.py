@@ -1,0 +1,238 @@
+"""QMALIGN: align each selected query-map pair by a homography (query pixels -> map pixels).
+
+Per pair, from the SIFT features already in the database: mutual k=2 matching with the ratio
+test, an epipolar filter, then the 5-DOF homography RANSAC (with refinement) and OpenCV's
+8-DOF one; ``auto`` keeps whichever has more inliers. Pairs with fewer than ``min_inliers``
+are rejected with the reason. Pairs are aligned in parallel; results are written in batches,
+one transaction each, so an interrupted run resumes with the pairs still ``selected``.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import pycolmap
+from tqdm import tqdm
+
+from .errors import InputError
+from .homography import RansacResult, ransac_5dof, ransac_8dof, transfer
+from .matching import epipolar_inliers, mutual_ratio_matches
+from .store import Store, utc_now
+from .workspace import Workspace, open_workspace
+
+log = logging.getLogger(__name__)
+
+MODELS = ("auto", "5dof", "8dof")
+
+
+@dataclass
+class AlignOptions:
+    model: str = "auto"
+    min_inliers: int = 80
+    ratio: float = 0.8
+    max_error_px: float = 3.0  # homography inlier threshold (transfer error in the map image)
+    epipolar_max_error_px: float = 3.0
+    max_iterations: int = 10000
+    confidence: float = 0.999
+    refine: bool = True
+    # Inliers must spread over this fraction of the map image's width and height (their
+    # standard deviations sigma_x, sigma_y): a homography fitted on a small patch extrapolates
+    # poorly over the rest of the common area. 0 disables the check.
+    min_inlier_spread: float = 0.12
+    # Run-time settings: they do not change results, so they are not compared between runs.
+    num_workers: int = field(default=0, metadata={"runtime": True})
+    write_batch: int = field(default=64, metadata={"runtime": True})
+    progress: bool = field(default=True, metadata={"runtime": True})
+
+    def result_options(self) -> dict:
+        """The options that decide the results (recorded in cd_runs)."""
+        runtime = {f for f, spec in self.__dataclass_fields__.items() if spec.metadata.get("runtime")}
+        return {k: v for k, v in asdict(self).items() if k not in runtime}
+
+
+@dataclass
+class PairAlignment:
+    """The outcome of one pair. H maps query pixels to map pixels."""
+
+    status: str  # aligned / rejected
+    reason: str | None = None
+    model: str | None = None
+    H: np.ndarray | None = None
+    num_matches: int = 0
+    num_epipolar: int = 0
+    num_inliers: int = 0
+    num_inliers_initial: int = 0  # 5-DOF before refinement (8-DOF: as found)
+    inliers_5dof: int | None = None
+    inliers_8dof: int | None = None
+    sigma_x: float | None = None
+    sigma_y: float | None = None
+    rmse_px: float | None = None
+
+
+def align_features(kp_query: np.ndarray, desc_query: np.ndarray, kp_map: np.ndarray,
+                   desc_map: np.ndarray, options: AlignOptions, centre_query=(0.0, 0.0),
+                   centre_map=(0.0, 0.0), map_size=None) -> PairAlignment:
+    """Align one pair from its keypoints (N, >=2) / (M, >=2) pixels and descriptors.
+    centre_query / centre_map: the principal points (the 5-DOF model's origin); map_size
+    (width, height) of the map image, for the inlier spread check (None: no check)."""
+    if len(kp_query) == 0 or len(kp_map) == 0:
+        return PairAlignment("rejected", "an image has no keypoints")
+    matches, _ = mutual_ratio_matches(desc_query, desc_map, options.ratio)
+    if len(matches) < 3:
+        return PairAlignment("rejected", f"too few matches ({len(matches)} < 3)", num_matches=len(matches))
+    pq = np.asarray(kp_query[matches[:, 0], :2], np.float64)
+    pm = np.asarray(kp_map[matches[:, 1], :2], np.float64)
+    epi = epipolar_inliers(pq, pm, options.epipolar_max_error_px, options.confidence, options.max_iterations)
+    result = PairAlignment("rejected", num_matches=len(matches), num_epipolar=int(epi.sum()))
+    if epi.sum() < 3:
+        result.reason = f"epipolar filter kept {int(epi.sum())} of {len(matches)} matches"
+        return result
+    pq, pm = pq[epi], pm[epi]
+    candidates: dict[str, RansacResult] = {}
+    if options.model in ("auto", "5dof"):
+        candidates["5dof"] = ransac_5dof(pq, pm, options.max_error_px, options.confidence,
+                                         options.max_iterations, refine=options.refine,
+                                         centre_query=centre_query, centre_target=centre_map)
+        result.inliers_5dof = int(candidates["5dof"].inliers.sum())
+    if options.model in ("auto", "8dof"):
+        candidates["8dof"] = ransac_8dof(pq, pm, options.max_error_px, options.confidence,
+                                         options.max_iterations)
+        result.inliers_8dof = int(candidates["8dof"].inliers.sum())
+    found = {k: r for k, r in candidates.items() if r.H is not None}
+    if not found:
+        result.reason = "no homography found (degenerate matches)"
+        return result
+    # More inliers wins (the paper's rule); a tie goes to 5-DOF, the model with fewer
+    # parameters, which extrapolates better from the same support.
+    model = max(found, key=lambda k: (found[k].inliers.sum(), k == "5dof"))
+    best = found[model]
+    inliers = best.inliers
+    result.model, result.H = model, best.H
+    result.num_inliers, result.num_inliers_initial = int(inliers.sum()), best.num_inliers_initial
+    if result.num_inliers < options.min_inliers:
+        result.reason = f"too few inliers ({result.num_inliers} < {options.min_inliers}, {model})"
+        result.H = None
+        return result
+    result.sigma_x, result.sigma_y = (float(s) for s in pm[inliers].std(axis=0))
+    result.rmse_px = _rmse(best.H, pq[inliers], pm[inliers])
+    if map_size is not None and options.min_inlier_spread > 0:
+        min_x, min_y = options.min_inlier_spread * map_size[0], options.min_inlier_spread * map_size[1]
+        if result.sigma_x < min_x or result.sigma_y < min_y:
+            result.reason = (f"inliers too concentrated (sigma {result.sigma_x:.0f} x {result.sigma_y:.0f} px"
+                             f" < {min_x:.0f} x {min_y:.0f} px, {model})")
+            result.H = None
+            return result
+    result.status = "aligned"
+    return result
+
+
+def _rmse(H, query, target) -> float:
+    return float(np.sqrt(np.mean(np.sum((transfer(H, query) - target) ** 2, axis=1)))) if len(query) else np.inf
+
+
+# Worker state: each process opens its own read-only connection.
+_WORKER: dict = {}
+
+
+def _init_worker(database: str, options: AlignOptions):
+    store = Store(database, readonly=True)
+    _WORKER["store"] = store
+    _WORKER["options"] = options
+    _WORKER["cache"] = {}
+    cameras = store.cameras()
+    images = store.images().values()
+    _WORKER["principal_point"] = {i.image_id: principal_point(cameras[i.camera_id]) for i in images}
+    _WORKER["size"] = {i.image_id: (cameras[i.camera_id].width, cameras[i.camera_id].height) for i in images}
+
+
+def principal_point(camera) -> tuple[float, float]:
+    """(cx, cy) of a database camera (store.DbCamera)."""
+    cam = pycolmap.Camera.create_from_model_name(camera.camera_id, camera.model, 1.0, camera.width, camera.height)
+    cam.params = camera.params
+    return float(cam.principal_point_x), float(cam.principal_point_y)
+
+
+def _features(image_id: int):
+    cache = _WORKER["cache"]
+    if image_id not in cache:
+        if len(cache) > 256:  # map images recur across pairs; bound the memory
+            cache.pop(next(iter(cache)))
+        store = _WORKER["store"]
+        cache[image_id] = (store.keypoints(image_id)[:, :2], store.descriptors(image_id))
+    return cache[image_id]
+
+
+def _align_task(pair):
+    pair_id, query_id, map_id = pair
+    kq, dq = _features(query_id)
+    km, dm = _features(map_id)
+    centres = _WORKER["principal_point"]
+    return pair_id, align_features(kq, dq, km, dm, _WORKER["options"], centres[query_id], centres[map_id],
+                                   _WORKER["size"][map_id])
+
+
+def main(ws: Workspace, options: AlignOptions) -> dict:
+    """Align every pair still ``selected``; returns counts of this run."""
+    if options.model not in MODELS:
+        raise InputError(f"unknown homography model {options.model!r} (one of {', '.join(MODELS)})")
+    if options.min_inliers < 4:
+        raise InputError(f"--min-inliers must be at least 4, got {options.min_inliers}")
+    if not 0 < options.ratio <= 1:
+        raise InputError(f"--ratio must be in (0, 1], got {options.ratio}")
+    store, _ = open_workspace(ws)
+    try:
+        recorded = store.last_run_options("align")
+        if recorded is not None and recorded != options.result_options():
+            with store.transaction():
+                reset = store.reset_alignments()
+            log.info("align options changed since the last run: %d pairs will be aligned again", reset)
+        todo = [(p[0], p[1], p[2]) for p in store.pairs("selected")]
+        counts = {"pairs": len(todo), "aligned": 0, "rejected": 0}
+        with store.transaction():
+            run_id = store.start_run("align", options.result_options(), utc_now())
+        num_workers = options.num_workers or os.cpu_count() or 1
+        buffer = []
+
+        def flush():
+            with store.transaction():
+                store.write_alignments(buffer)
+            buffer.clear()
+
+        bar = tqdm(total=len(todo), desc="align", unit="pair", disable=not options.progress)
+        use_pool = num_workers > 1 and len(todo) >= 4
+        pool = None
+        try:
+            if use_pool:
+                pool = multiprocessing.get_context("fork").Pool(
+                    num_workers, initializer=_init_worker, initargs=(str(ws.database), options))
+                results = pool.imap_unordered(_align_task, todo, chunksize=4)
+            else:
+                _init_worker(str(ws.database), options)
+                results = map(_align_task, todo)
+            for pair_id, result in results:
+                buffer.append((pair_id, result))
+                counts[result.status] += 1
+                bar.update(1)
+                if len(buffer) >= options.write_batch:
+                    flush()
+            if buffer:
+                flush()
+            if pool is not None:
+                pool.close()
+                pool.join()
+        finally:
+            bar.close()
+            if pool is not None:
+                pool.terminate()  # only still running after an error or an interrupt
+            if "store" in _WORKER:
+                _WORKER["store"].close()
+            _WORKER.clear()
+        with store.transaction():
+            store.finish_run(run_id, utc_now(), counts)
+        return counts
+    finally:
+        store.close()

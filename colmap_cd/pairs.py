@@ -1,0 +1,114 @@
+"""QMGIPS: geometric query-map image pair selection.
+
+A (query, map image) pair is selected when the camera centres are at most ``max_distance_m``
+apart and the optical axes differ by at most ``max_angle_rad``, from the queries' VPS poses and
+the map model's poses. A k-d tree over map centres proposes candidates; the final tests use
+exactly the arithmetic of ``brute_force_pairs``, so both give the same pairs, thresholds
+included.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .store import utc_now
+from .workspace import Workspace, open_workspace
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class PairOptions:
+    max_distance_m: float = 1.0
+    max_angle_rad: float = 0.2
+    batch: str | None = None  # only queries of this batch; None: all
+
+
+def centres_and_axes(R: np.ndarray, t: np.ndarray):
+    """cam_from_world rotations (N, 3, 3) and translations (N, 3) -> camera centres in world
+    (N, 3) and optical axes (viewing directions, unit, world) (N, 3)."""
+    centres = -np.einsum("nji,nj->ni", R, t)
+    return centres, R[:, 2, :]
+
+
+def _distance_and_angle(map_centres, map_axes, query_centres, query_axes, qi, mi):
+    """The one formula both selectors use, so that they agree to the last bit."""
+    distance = np.linalg.norm(query_centres[qi] - map_centres[mi], axis=-1)
+    cosine = np.einsum("ij,ij->i", query_axes[qi], map_axes[mi])
+    angle = np.arccos(np.clip(cosine, -1.0, 1.0))
+    return distance, angle
+
+
+def select_pairs(map_centres, map_axes, query_centres, query_axes, max_distance_m, max_angle_rad):
+    """Pairs within the thresholds, via a k-d tree over map centres.
+
+    Args: map_centres (M, 3), map_axes (M, 3), query_centres (Q, 3), query_axes (Q, 3), world.
+    Returns (query_index (P,), map_index (P,), distance_m (P,), angle_rad (P,)) sorted by
+    (query_index, map_index).
+    """
+    map_centres, map_axes = np.asarray(map_centres, np.float64), np.asarray(map_axes, np.float64)
+    query_centres, query_axes = np.asarray(query_centres, np.float64), np.asarray(query_axes, np.float64)
+    if len(map_centres) == 0 or len(query_centres) == 0:
+        empty = np.zeros(0, np.int64)
+        return empty, empty, np.zeros(0), np.zeros(0)
+    tree = cKDTree(map_centres)
+    # A hair wider than the threshold: the exact test below decides at the boundary.
+    radius = max_distance_m * (1 + 1e-9) + 1e-12
+    candidates = tree.query_ball_point(query_centres, radius)
+    counts = np.fromiter((len(c) for c in candidates), np.int64, len(candidates))
+    qi = np.repeat(np.arange(len(query_centres)), counts)
+    mi = np.fromiter((m for c in candidates for m in c), np.int64, int(counts.sum()))
+    distance, angle = _distance_and_angle(map_centres, map_axes, query_centres, query_axes, qi, mi)
+    keep = (distance <= max_distance_m) & (angle <= max_angle_rad)
+    qi, mi, distance, angle = qi[keep], mi[keep], distance[keep], angle[keep]
+    order = np.lexsort((mi, qi))
+    return qi[order], mi[order], distance[order], angle[order]
+
+
+def brute_force_pairs(map_centres, map_axes, query_centres, query_axes, max_distance_m, max_angle_rad,
+                      chunk: int = 256):
+    """Reference all-pairs selection (same arguments and result as select_pairs)."""
+    map_centres, map_axes = np.asarray(map_centres, np.float64), np.asarray(map_axes, np.float64)
+    query_centres, query_axes = np.asarray(query_centres, np.float64), np.asarray(query_axes, np.float64)
+    out = []
+    for start in range(0, len(query_centres), chunk):
+        q = np.arange(start, min(start + chunk, len(query_centres)))
+        qi, mi = np.repeat(q, len(map_centres)), np.tile(np.arange(len(map_centres)), len(q))
+        distance, angle = _distance_and_angle(map_centres, map_axes, query_centres, query_axes, qi, mi)
+        keep = (distance <= max_distance_m) & (angle <= max_angle_rad)
+        out.append((qi[keep], mi[keep], distance[keep], angle[keep]))
+    if not out:
+        empty = np.zeros(0, np.int64)
+        return empty, empty, np.zeros(0), np.zeros(0)
+    return tuple(np.concatenate(parts) for parts in zip(*out))
+
+
+def main(ws: Workspace, options: PairOptions) -> dict:
+    """Select pairs for the workspace's queries and add the new ones to cd_pairs."""
+    store, model = open_workspace(ws)
+    try:
+        map_ids = np.array(sorted(model.reg_image_ids()), np.int64)
+        poses = [model.images[i].cam_from_world() for i in map_ids]
+        map_R = np.array([p.rotation.matrix() for p in poses]).reshape(-1, 3, 3)
+        map_t = np.array([np.asarray(p.translation).reshape(3) for p in poses]).reshape(-1, 3)
+        query_ids, query_R, query_t = store.query_poses(options.batch)
+        map_c, map_a = centres_and_axes(map_R, map_t)
+        query_c, query_a = centres_and_axes(query_R, query_t)
+        qi, mi, distance, angle = select_pairs(map_c, map_a, query_c, query_a,
+                                               options.max_distance_m, options.max_angle_rad)
+        started = utc_now()
+        with store.transaction():
+            run_id = store.start_run("pairs", asdict(options), started)
+            added = store.add_pairs(query_ids[qi], map_ids[mi], distance, angle)
+            counts = {"queries": len(query_ids), "map_images": len(map_ids),
+                      "pairs_found": int(len(qi)), "pairs_added": added,
+                      "queries_with_pairs": int(len(np.unique(qi)))}
+            store.finish_run(run_id, utc_now(), counts)
+        return counts
+    finally:
+        store.close()
+

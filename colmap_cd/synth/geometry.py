@@ -1,0 +1,51 @@
+"""Ground-truth geometry of the synthetic street: pixel correspondences between two views
+from the known scene and poses (for checking alignments)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..segmentation.ade20k import ADE20K_ID
+from .cameras import View, intrinsics_matrix
+from .render import pixel_rays, ray_cast
+from .scene import Scene
+
+
+def facade_correspondences(scene: Scene, view_a: View, view_b: View, step: int = 8,
+                           depth_tolerance: float = 0.02):
+    """Pixels of view_a on building facades, and where the same 3D points appear in view_b.
+
+    Samples view_a every ``step`` pixels (at pixel centres), keeps hits on facades (class
+    building) that view_b sees unoccluded (its own ray hits the same quad at the same depth).
+    Each view sees the scene at its own time. Returns (points_a (N, 2), points_b (N, 2)) in
+    COLMAP's pixel convention.
+    """
+    Ka, Kb = intrinsics_matrix(view_a.camera), intrinsics_matrix(view_b.camera)
+    wa, ha = view_a.camera["width"], view_a.camera["height"]
+    wb, hb = view_b.camera["width"], view_b.camera["height"]
+    (layer_a,) = ray_cast(scene.quads, [scene.members(view_a.time, False)], scene.alphas, Ka,
+                          view_a.R, view_a.t, wa, ha)
+    (layer_b,) = ray_cast(scene.quads, [scene.members(view_b.time, False)], scene.alphas, Kb,
+                          view_b.R, view_b.t, wb, hb)
+    building = np.array([q.label == ADE20K_ID["building"] for q in scene.quads] + [False])
+    rows, cols = np.mgrid[step // 2:ha:step, step // 2:wa:step]
+    rows, cols = rows.ravel(), cols.ravel()
+    quad = layer_a.quad_index[rows, cols]
+    keep = building[quad]
+    rows, cols, quad = rows[keep], cols[keep], quad[keep]
+    rays = pixel_rays(Ka, wa, ha)[rows, cols].astype(np.float64)
+    points_cam_a = rays * layer_a.depth[rows, cols, None]
+    world = (points_cam_a - view_a.t) @ view_a.R  # R^T (p - t)
+    cam_b = world @ view_b.R.T + view_b.t
+    in_front = cam_b[:, 2] > 0.1
+    proj = cam_b @ Kb.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xy_b = proj[:, :2] / proj[:, 2:3]
+    inside = in_front & (xy_b[:, 0] >= 0) & (xy_b[:, 0] < wb) & (xy_b[:, 1] >= 0) & (xy_b[:, 1] < hb)
+    xy_b, cam_b, quad = xy_b[inside], cam_b[inside], quad[inside]
+    pa = np.column_stack([cols[inside] + 0.5, rows[inside] + 0.5])
+    ib = np.clip(np.floor(xy_b).astype(int), 0, [wb - 1, hb - 1])
+    seen_quad = layer_b.quad_index[ib[:, 1], ib[:, 0]]
+    seen_depth = layer_b.depth[ib[:, 1], ib[:, 0]]
+    visible = (seen_quad == quad) & (np.abs(seen_depth - cam_b[:, 2]) < depth_tolerance * cam_b[:, 2])
+    return pa[visible], xy_b[visible]
