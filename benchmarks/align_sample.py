@@ -10,7 +10,6 @@ points, from the known scene and true poses), and pairs per second.
 
 import argparse
 import collections
-import json
 import shutil
 import sys
 import tempfile
@@ -22,39 +21,9 @@ import numpy as np
 import pycolmap
 
 from colmap_cd import align, pairs, queries
-from colmap_cd.formats import read_intrinsics, read_poses
-from colmap_cd.homography import transfer
 from colmap_cd.store import Store
-from colmap_cd.synth.cameras import View
-from colmap_cd.synth.geometry import facade_correspondences
-from colmap_cd.synth.scene import build_scene
+from colmap_cd.synth.geometry import pair_transfer_errors
 from colmap_cd.workspace import Workspace, init_workspace
-
-
-def transfer_errors(street: Path, ws: Workspace):
-    """Median ground-truth transfer error (pixels) per aligned pair: {pair_id: error}."""
-    summary = json.loads((street / "summary.json").read_text())
-    scene = build_scene(summary["seed"], summary["size"])
-    true = {e.name: e for e in read_poses(street / "gt" / "queries_poses_true.txt")}
-    intr = {e.name: e for e in read_intrinsics(street / "queries" / "intrinsics.txt")}
-    model = pycolmap.Reconstruction(ws.sparse)
-    with Store(ws.database) as s:
-        names = {i.image_id: i.name for i in s.images().values()}
-        rows = s.alignments()
-    out = {}
-    for row in rows:
-        qname, mimage = names[row["query_image_id"]], model.images[row["map_image_id"]]
-        q, qi = true[qname], intr[qname]
-        vq = View(qname, q.cam_from_world.rotation.matrix(), q.tvec,
-                  dict(model=qi.model, width=qi.width, height=qi.height, params=tuple(qi.params)), 1)
-        cam = model.cameras[mimage.camera_id]
-        pose = mimage.cam_from_world()
-        vm = View(mimage.name, pose.rotation.matrix(), np.asarray(pose.translation).reshape(3),
-                  dict(model=cam.model.name, width=cam.width, height=cam.height, params=tuple(cam.params)), 0)
-        pq, pm = facade_correspondences(scene, vq, vm)
-        if len(pq):
-            out[row["pair_id"]] = float(np.median(np.linalg.norm(transfer(row["H"], pq) - pm, axis=1)))
-    return out
 
 
 def run(street: Path, num_workers: int):
@@ -77,7 +46,7 @@ def run(street: Path, num_workers: int):
         reasons = collections.Counter(
             (p[6] or "").split(" (")[0] for p in all_pairs if p[5] == "rejected")
         wins = collections.Counter(r["model"] for r in rows)
-        errors = transfer_errors(street, ws)
+        errors = pair_transfer_errors(street, ws)
         print(f"| figure | value |\n|---|---|")
         print(f"| pairs selected | {pair_counts['pairs_found']} ({pair_counts['queries_with_pairs']} of "
               f"{pair_counts['queries']} queries) in {1000 * (t1 - t0):.0f} ms |")

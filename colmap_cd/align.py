@@ -224,10 +224,11 @@ def main(ws: Workspace, options: AlignOptions) -> dict:
             if pool is not None:
                 pool.close()
                 pool.join()
+                pool = None
         finally:
             bar.close()
-            if pool is not None:
-                pool.terminate()  # only still running after an error or an interrupt
+            if pool is not None:  # an error or an interrupt: stop the workers
+                pool.terminate()
             if "store" in _WORKER:
                 _WORKER["store"].close()
             _WORKER.clear()

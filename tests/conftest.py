@@ -52,3 +52,31 @@ def query_subset(street, tmp_path):
             shutil.copy(street / "queries" / "images" / line.split()[0], images)
         return images, folder / "poses.txt", folder / "intrinsics.txt"
     return make
+
+
+@pytest.fixture(scope="session")
+def aligned_street(street, tmp_path_factory) -> Workspace:
+    """The street's map with all its queries ingested, paired and aligned (default options),
+    built once; tests must not modify it (copy it with ``copy_workspace``)."""
+    from colmap_cd import align, pairs
+    from colmap_cd.queries import QueryBatchOptions, add_queries
+
+    root = tmp_path_factory.mktemp("aligned") / "ws"
+    shutil.copytree(street / "map", root)
+    ws = Workspace.at(root)
+    init_workspace(ws)
+    add_queries(ws, QueryBatchOptions(street / "queries" / "images", street / "queries" / "poses.txt",
+                                      street / "queries" / "intrinsics.txt", batch="all", progress=False))
+    pairs.main(ws, pairs.PairOptions())
+    align.main(ws, align.AlignOptions(progress=False))
+    return ws
+
+
+@pytest.fixture
+def copy_workspace(tmp_path):
+    """Copy a workspace to a private folder: copy_workspace(ws) -> Workspace."""
+    def copy(ws: Workspace) -> Workspace:
+        root = tmp_path / f"copy_{ws.root.name}"
+        shutil.copytree(ws.root, root)
+        return Workspace.at(root)
+    return copy

@@ -3,12 +3,19 @@ from the known scene and poses (for checking alignments)."""
 
 from __future__ import annotations
 
-import numpy as np
+import json
+from pathlib import Path
 
+import numpy as np
+import pycolmap
+
+from ..formats import read_intrinsics, read_poses
+from ..homography import transfer
 from ..segmentation.ade20k import ADE20K_ID
+from ..store import Store
 from .cameras import View, intrinsics_matrix
 from .render import pixel_rays, ray_cast
-from .scene import Scene
+from .scene import Scene, build_scene
 
 
 def facade_correspondences(scene: Scene, view_a: View, view_b: View, step: int = 8,
@@ -49,3 +56,31 @@ def facade_correspondences(scene: Scene, view_a: View, view_b: View, step: int =
     seen_depth = layer_b.depth[ib[:, 1], ib[:, 0]]
     visible = (seen_quad == quad) & (np.abs(seen_depth - cam_b[:, 2]) < depth_tolerance * cam_b[:, 2])
     return pa[visible], xy_b[visible]
+
+
+def pair_transfer_errors(street: Path, ws) -> dict[int, float]:
+    """Median ground-truth transfer error (pixels) of every aligned pair of workspace ``ws``
+    built on the sample street ``street``: {pair_id: error}. Facade points from the known
+    scene and the queries' true poses."""
+    summary = json.loads((street / "summary.json").read_text())
+    scene = build_scene(summary["seed"], summary["size"])
+    true = {e.name: e for e in read_poses(street / "gt" / "queries_poses_true.txt")}
+    intr = {e.name: e for e in read_intrinsics(street / "queries" / "intrinsics.txt")}
+    model = pycolmap.Reconstruction(ws.sparse)
+    with Store(ws.database) as s:
+        names = {i.image_id: i.name for i in s.images().values()}
+        rows = s.alignments()
+    out = {}
+    for row in rows:
+        qname, mimage = names[row["query_image_id"]], model.images[row["map_image_id"]]
+        q, qi = true[qname], intr[qname]
+        vq = View(qname, q.cam_from_world.rotation.matrix(), q.tvec,
+                  dict(model=qi.model, width=qi.width, height=qi.height, params=tuple(qi.params)), 1)
+        cam = model.cameras[mimage.camera_id]
+        pose = mimage.cam_from_world()
+        vm = View(mimage.name, pose.rotation.matrix(), np.asarray(pose.translation).reshape(3),
+                  dict(model=cam.model.name, width=cam.width, height=cam.height, params=tuple(cam.params)), 0)
+        pq, pm = facade_correspondences(scene, vq, vm)
+        if len(pq):
+            out[row["pair_id"]] = float(np.median(np.linalg.norm(transfer(row["H"], pq) - pm, axis=1)))
+    return out
