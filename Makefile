@@ -24,10 +24,17 @@ demo: $(SAMPLE)/summary.json
 	$(BIN)/colmap-cd init $(SAMPLE)/map
 	$(BIN)/colmap-cd queries add $(SAMPLE)/map --images $(SAMPLE)/queries/images \
 		--poses $(SAMPLE)/queries/poses.txt --intrinsics $(SAMPLE)/queries/intrinsics.txt --batch demo
+	$(BIN)/colmap-cd pairs $(SAMPLE)/map
+	$(BIN)/colmap-cd align $(SAMPLE)/map
 	$(BIN)/colmap-cd status $(SAMPLE)/map
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+benchmark: $(STAMP)
+	$(BIN)/python benchmarks/bench_pairs.py
+	$(BIN)/python benchmarks/bench_homography.py
+	$(BIN)/python benchmarks/align_sample.py
 
 clean-sample:
 	rm -rf $(SAMPLE)

@@ -1,8 +1,10 @@
 """Pair selection and alignment on the sample street, checked against the scene's geometry.
 
-    python benchmarks/align_sample.py STREET_DIR [--num-workers N]
+    python benchmarks/align_sample.py [STREET_DIR] [--num-workers N]
 
-Copies STREET_DIR/map to a temporary workspace, ingests the queries, runs `pairs` and `align`,
+Copies STREET_DIR/map (a fresh `colmap-cd synth` output; default: builds the small street,
+seed 0, in a temporary folder) to a temporary workspace, ingests the queries, runs `pairs` and
+`align`,
 and prints: pairs selected / aligned / rejected by reason, 5-DOF vs 8-DOF wins, inliers before
 and after the 5-DOF refinement, the ground-truth transfer error of every aligned pair (facade
 points, from the known scene and true poses), and pairs per second.
@@ -22,13 +24,21 @@ import pycolmap
 
 from colmap_cd import align, pairs, queries
 from colmap_cd.store import Store
+from colmap_cd.synth.build import SynthOptions, build_dataset
 from colmap_cd.synth.geometry import pair_transfer_errors
 from colmap_cd.workspace import Workspace, init_workspace
 
 
-def run(street: Path, num_workers: int):
+def run(street: Path | None, num_workers: int):
     tmp = Path(tempfile.mkdtemp(prefix="colmap_cd_align_"))
     try:
+        if street is None:
+            street = tmp / "street"
+            build_dataset(street, SynthOptions(seed=0, size="small", progress=False))
+        elif (street / "map" / "database.db").is_file():
+            with Store(street / "map" / "database.db") as s:
+                if s.schema_version() is not None:
+                    sys.exit(f"{street}/map already has cd_ tables; pass a fresh 'colmap-cd synth' output")
         ws = Workspace.at(tmp / "ws")
         shutil.copytree(street / "map", ws.root)
         init_workspace(ws)
@@ -76,7 +86,7 @@ def run(street: Path, num_workers: int):
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("street", type=Path)
+    parser.add_argument("street", type=Path, nargs="?")
     parser.add_argument("--num-workers", type=int, default=0)
     args = parser.parse_args()
     pycolmap.logging.minloglevel = pycolmap.logging.ERROR

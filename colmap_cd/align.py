@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import pycolmap
+from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from .errors import InputError
@@ -138,7 +139,10 @@ def _rmse(H, query, target) -> float:
 _WORKER: dict = {}
 
 
-def _init_worker(database: str, options: AlignOptions):
+def _init_worker(database: str, options: AlignOptions, single_threaded: bool = False):
+    if single_threaded:
+        # One BLAS thread per process: the processes already use every core.
+        _WORKER["blas_limit"] = threadpool_limits(1)
     store = Store(database, readonly=True)
     _WORKER["store"] = store
     _WORKER["options"] = options
@@ -208,7 +212,7 @@ def main(ws: Workspace, options: AlignOptions) -> dict:
         try:
             if use_pool:
                 pool = multiprocessing.get_context("fork").Pool(
-                    num_workers, initializer=_init_worker, initargs=(str(ws.database), options))
+                    num_workers, initializer=_init_worker, initargs=(str(ws.database), options, True))
                 results = pool.imap_unordered(_align_task, todo, chunksize=4)
             else:
                 _init_worker(str(ws.database), options)

@@ -124,6 +124,29 @@ def _fit_batch(xq, yq, xt, yt):
     return params, ok
 
 
+def _inlier_masks(params, xq, yq, xt, yt, thr2):
+    """(K, N) bool: transfer error below the threshold for K hypotheses on N points; float32
+    inputs, few temporaries (the RANSAC scoring loop)."""
+    p = params.astype(np.float32)
+    a, b, c, d, e = (p[:, i:i + 1] for i in range(5))
+    w = e * xq[None]
+    w += 1.0
+    front = w > 0  # points sent behind the camera are never inliers
+    np.reciprocal(w, out=w)
+    du = a * xq[None]
+    du += b
+    du *= w
+    du -= xt[None]
+    dv = c * yq[None]
+    dv += d
+    dv *= w
+    dv -= yt[None]
+    du *= du
+    dv *= dv
+    du += dv
+    return (du < np.float32(thr2)) & front
+
+
 def _squared_errors(params, xq, yq, xt, yt):
     """Transfer errors of K hypotheses on N points: params (K, 5) -> (K, N)."""
     a, b, c, d, e = (params[:, i:i + 1] for i in range(5))
@@ -157,6 +180,8 @@ def ransac_5dof(query: np.ndarray, target: np.ndarray, max_error_px: float = 3.0
     s = _scale(query, target)
     xq, yq, xt, yt = query[:, 0] / s, query[:, 1] / s, target[:, 0] / s, target[:, 1] / s
     thr2 = (max_error_px / s) ** 2
+    # Scoring is the hot loop: float32 halves its memory traffic (coordinates are ~1 here).
+    xq32, yq32, xt32, yt32 = (a.astype(np.float32) for a in (xq, yq, xt, yt))
     rng = np.random.default_rng(seed)
     best_count, best_params, best_inliers = 0, None, np.zeros(n, bool)
     needed, done = max_iterations, 0
@@ -172,7 +197,7 @@ def ransac_5dof(query: np.ndarray, target: np.ndarray, max_error_px: float = 3.0
         if not ok.any():
             continue
         params = params[ok]
-        inliers = _squared_errors(params, xq, yq, xt, yt) < thr2
+        inliers = _inlier_masks(params, xq32, yq32, xt32, yt32, thr2)
         counts = inliers.sum(axis=1)
         j = int(np.argmax(counts))
         if counts[j] > best_count:
@@ -243,10 +268,10 @@ def _polish(params, xq, yq, xt, yt):
 def _iterations_needed(inlier_ratio: float, confidence: float, sample_size: int) -> int:
     """RANSAC's adaptive stopping: iterations for ``confidence`` of one all-inlier sample."""
     good = inlier_ratio ** sample_size
+    if confidence >= 1.0 or good <= 0.0:
+        return np.iinfo(np.int64).max  # never stop early
     if good >= 1.0:
         return 0
-    if good <= 0.0:
-        return np.iinfo(np.int64).max
     return int(np.ceil(np.log(1 - confidence) / np.log(1 - good)))
 
 

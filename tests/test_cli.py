@@ -67,3 +67,16 @@ def test_usage_error_exit_status(capsys):
     with pytest.raises(SystemExit) as e:
         main(["queries", "add"])
     assert e.value.code == 2
+
+
+def test_pairs_and_align_commands(aligned_street, copy_workspace, capsys):
+    ws = copy_workspace(aligned_street)
+    code, out, _ = _run(capsys, "pairs", ws.root, "--quiet")
+    assert code == 0 and out.strip() == "180 pairs within 1 m and 0.2 rad (180 of 186 queries), 0 new"
+    code, out, _ = _run(capsys, "align", ws.root, "--quiet")
+    assert code == 0 and out.strip() == "aligned 0, rejected 0 of 0 pairs to do"
+    code, out, err = _run(capsys, "align", ws.root, "--min-inliers", "2", "--quiet")
+    assert code == 2 and err.strip() == "colmap-cd: error: --min-inliers must be at least 4, got 2"
+    with pytest.raises(SystemExit) as e:
+        main(["align", str(ws.root), "--model", "7dof"])
+    assert e.value.code == 2
