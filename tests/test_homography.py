@@ -97,3 +97,30 @@ def test_tilted_homography_is_won_by_8dof():
     eight = ransac_8dof(q, t)
     assert eight.inliers.sum() > 0.95 * 600
     assert eight.inliers.sum() > five.inliers.sum() + 100
+
+
+def _synthetic_pair(H, rng, n=600, outliers=0.3):
+    """Keypoints and SIFT-like descriptors of a query and a map image related by H."""
+    q = _points(rng, n)
+    m = transfer(H, q) + rng.normal(0, 0.5, (n, 2))
+    desc_q = rng.integers(0, 120, (n, 128)).astype(np.uint8)
+    desc_m = np.clip(desc_q.astype(int) + rng.integers(-3, 4, (n, 128)), 0, 255).astype(np.uint8)
+    bad = rng.random(n) < outliers
+    m[bad] = _points(rng, int(bad.sum()))
+    return q, desc_q, m, desc_m
+
+
+@pytest.mark.parametrize("kind, expected", [("tilted", "8dof"), ("upright", "5dof")])
+def test_auto_keeps_the_model_with_more_inliers(kind, expected):
+    from colmap_cd.align import AlignOptions, align_features
+    rng = np.random.default_rng(7)
+    if kind == "tilted":
+        H = np.array([[0.95, 0.08, 20.0], [-0.06, 1.02, 15.0], [1e-4, 2e-4, 1.0]])
+    else:
+        H = params_to_H(TRUE)
+    q, dq, m, dm = _synthetic_pair(H, rng)
+    result = align_features(q, dq, m, dm, AlignOptions(model="auto"), map_size=(640, 480))
+    assert result.status == "aligned" and result.model == expected
+    assert result.num_inliers == max(result.inliers_5dof, result.inliers_8dof)
+    if kind == "tilted":
+        assert result.inliers_8dof > result.inliers_5dof + 50
