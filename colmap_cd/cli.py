@@ -94,6 +94,33 @@ def cmd_align(args) -> int:
     return 0
 
 
+def cmd_detect(args) -> int:
+    from .change import DetectOptions, main as detect
+    from .segmentation.semantic import DEFAULT_EXCLUDED
+    excluded = tuple(n.strip() for n in args.exclude.split(",")) if args.exclude else DEFAULT_EXCLUDED
+    counts = detect(_workspace(args), DetectOptions(
+        semantics=args.semantics, segments=args.segments, excluded_classes=excluded,
+        radius_px=args.radius, descriptor_factor=args.descriptor_factor, min_depth_m=args.min_depth,
+        segment_change_ratio=args.segment_ratio, num_workers=args.num_workers, progress=not args.quiet))
+    print(f"detected changes in {counts['detected']} of {counts['pairs']} aligned pairs to do")
+    return 0
+
+
+def cmd_evaluate_masks(args) -> int:
+    from .evaluate import evaluate_masks
+    result = evaluate_masks(_workspace(args), args.gt, args.side)
+    if args.json:
+        print(json.dumps({"side": result.side, "num_pairs": result.num_pairs, "pooled": result.pooled,
+                          "mean_over_pairs": result.mean}, indent=1))
+        return 0
+    print(f"{result.side}-side masks of {result.num_pairs} pairs")
+    print(f"| | fwIOU | mIOU | F1 | precision | recall |\n|---|---|---|---|---|---|")
+    for label, sc in (("pooled", result.pooled), ("mean over pairs", result.mean)):
+        print(f"| {label} | {sc['fwIOU']:.3f} | {sc['mIOU']:.3f} | {sc['F1']:.3f} | "
+              f"{sc['precision']:.3f} | {sc['recall']:.3f} |")
+    return 0
+
+
 def cmd_synth(args) -> int:
     from .synth.build import SynthOptions, build_dataset
     started = time.time()
@@ -151,6 +178,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-error", type=float, default=3.0, help="homography inlier threshold, pixels")
     p.add_argument("--num-workers", type=int, default=0, help="processes (default: all cores)")
     p.set_defaults(func=cmd_align)
+
+    p = sub.add_parser("detect", parents=[common], help="QMCHANGE: change masks of aligned pairs")
+    _add_workspace_args(p)
+    p.add_argument("--semantics", default="none", help="none, labels:DIR or torchscript:PATH")
+    p.add_argument("--segments", default="felzenszwalb", help="felzenszwalb, slic, none or torchscript:PATH")
+    p.add_argument("--exclude", help="comma-separated ADE20K class names never counted as change "
+                                     "(default: sky, tree, grass, plant, flower, person, car, ...)")
+    p.add_argument("--radius", type=float, default=50.0, help="keypoint search radius, pixels")
+    p.add_argument("--descriptor-factor", type=float, default=1.2,
+                   help="unchanged when the descriptor distance < this x the pair's median NN distance")
+    p.add_argument("--min-depth", type=float, default=3.0, help="ignore map points closer than this (m); 0: off")
+    p.add_argument("--segment-ratio", type=float, default=0.7, help="changed share of votes that changes a segment")
+    p.add_argument("--num-workers", type=int, default=0)
+    p.set_defaults(func=cmd_detect)
+
+    p = sub.add_parser("evaluate", help="evaluate results against ground truth")
+    esub = p.add_subparsers(dest="evaluate_command", required=True)
+    p = esub.add_parser("masks", parents=[common], help="fwIOU, mIOU, F1 of the pair change masks")
+    _add_workspace_args(p)
+    p.add_argument("--gt", type=Path, required=True, help="ground-truth masks DIR/<image name>.png")
+    p.add_argument("--side", choices=["map", "query"], default="map")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_evaluate_masks)
 
     p = sub.add_parser("synth", parents=[common], help="build the synthetic street sample")
     p.add_argument("output", type=Path)

@@ -137,8 +137,9 @@ def add_queries(ws: Workspace, options: QueryBatchOptions) -> QueryBatchResult:
         features = extract_sift(images_dir, [e.name for e in new], extraction,
                                 options.num_threads, options.progress)
         added_at = utc_now()
+        image_dir = str(images_dir.resolve())
         records = [QueryRecord(e.name, cameras[e.name][0], cameras[e.name][1], *features[e.name],
-                               e.qvec, e.tvec, batch, added_at) for e in new]
+                               e.qvec, e.tvec, batch, added_at, image_dir) for e in new]
         with store.transaction():
             run_id = store.start_run("queries_add", {
                 "images": str(images_dir), "poses": str(poses_path),

@@ -16,6 +16,7 @@ import sqlite3
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pycolmap
 
@@ -68,6 +69,7 @@ class QueryRecord:
     tvec: np.ndarray  # (3,)
     batch: str
     added_at: str
+    image_dir: str  # absolute folder of the image file
 
 
 class Store:
@@ -195,9 +197,9 @@ class Store:
                 "INSERT INTO descriptors (image_id, type, rows, cols, data) VALUES (?, ?, ?, ?, ?)",
                 (image_id, *r.descriptors))
             self.conn.execute(
-                "INSERT INTO cd_queries (image_id, batch, qw, qx, qy, qz, tx, ty, tz, added_at)"
-                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (image_id, r.batch, *map(float, r.qvec), *map(float, r.tvec), r.added_at))
+                "INSERT INTO cd_queries (image_id, batch, qw, qx, qy, qz, tx, ty, tz, added_at, image_dir)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (image_id, r.batch, *map(float, r.qvec), *map(float, r.tvec), r.added_at, r.image_dir))
             ids.append(image_id)
         return ids
 
@@ -284,11 +286,55 @@ class Store:
         return None if row is None else json.loads(row[0])
 
     def reset_alignments(self) -> int:
-        """Send aligned and rejected pairs back to ``selected`` and drop their alignments."""
+        """Send aligned, rejected and detected pairs back to ``selected``; drop their
+        alignments and everything detected from them."""
+        self.reset_detections()
         self.conn.execute("DELETE FROM cd_alignments")
         cur = self.conn.execute("UPDATE cd_pairs SET status = 'selected', reason = NULL "
                                 "WHERE status IN ('aligned', 'rejected')")
         return cur.rowcount
+
+    def reset_detections(self) -> int:
+        """Send detected pairs back to ``aligned`` and drop their masks and votes."""
+        self.conn.execute("DELETE FROM cd_pair_masks")
+        self.conn.execute("DELETE FROM cd_feature_votes")
+        return self.conn.execute("UPDATE cd_pairs SET status = 'aligned' WHERE status = 'detected'").rowcount
+
+    def aligned_pairs_with_H(self) -> list[tuple]:
+        """(pair_id, query_image_id, map_image_id, H (3, 3)) of pairs still ``aligned``."""
+        rows = self.conn.execute(
+            "SELECT p.pair_id, p.query_image_id, p.map_image_id, a.H FROM cd_pairs p JOIN cd_alignments a"
+            " USING (pair_id) WHERE p.status = 'aligned' ORDER BY p.pair_id").fetchall()
+        return [(r[0], r[1], r[2], np.frombuffer(r[3], dtype=np.float64).reshape(3, 3)) for r in rows]
+
+    def write_detections(self, results) -> None:
+        """Record ``(pair_id, map SideResult, query SideResult)``: both masks as PNG, the map
+        keypoints' votes, and the pair's status ``detected``."""
+        for pair_id, map_side, query_side in results:
+            for side, r in (("map", map_side), ("query", query_side)):
+                ok, png = cv2.imencode(".png", r.mask)
+                if not ok:
+                    raise RuntimeError(f"could not encode the {side} mask of pair {pair_id}")
+                self.conn.execute("INSERT OR REPLACE INTO cd_pair_masks (pair_id, side, mask, changed_fraction)"
+                                  " VALUES (?, ?, ?, ?)", (int(pair_id), side, png.tobytes(), r.changed_fraction))
+            self.conn.execute("DELETE FROM cd_feature_votes WHERE pair_id = ?", (int(pair_id),))
+            self.conn.executemany(
+                "INSERT INTO cd_feature_votes (pair_id, point2D_idx, state, reason) VALUES (?, ?, ?, ?)",
+                ((int(pair_id), i, state, reason)
+                 for i, (state, reason) in enumerate(zip(map_side.states, map_side.reasons))))
+            self.conn.execute("UPDATE cd_pairs SET status = 'detected' WHERE pair_id = ?", (int(pair_id),))
+
+    def pair_masks(self, side: str) -> list[tuple]:
+        """(pair_id, query_image_id, map_image_id, H, mask uint8) of every detected pair."""
+        rows = self.conn.execute(
+            "SELECT p.pair_id, p.query_image_id, p.map_image_id, a.H, m.mask FROM cd_pair_masks m"
+            " JOIN cd_pairs p USING (pair_id) JOIN cd_alignments a USING (pair_id)"
+            " WHERE m.side = ? ORDER BY p.pair_id", (side,)).fetchall()
+        return [(r[0], r[1], r[2], np.frombuffer(r[3], dtype=np.float64).reshape(3, 3),
+                 cv2.imdecode(np.frombuffer(r[4], np.uint8), cv2.IMREAD_UNCHANGED)) for r in rows]
+
+    def query_image_dirs(self) -> dict[int, str]:
+        return dict(self.conn.execute("SELECT image_id, image_dir FROM cd_queries"))
 
     def write_alignments(self, results) -> None:
         """Record ``(pair_id, PairAlignment)`` outcomes: the pair's status and reason, and for

@@ -15,7 +15,8 @@ CREATE TABLE IF NOT EXISTS cd_queries (
     batch     TEXT    NOT NULL,
     qw REAL NOT NULL, qx REAL NOT NULL, qy REAL NOT NULL, qz REAL NOT NULL,  -- VPS cam_from_world
     tx REAL NOT NULL, ty REAL NOT NULL, tz REAL NOT NULL,
-    added_at  TEXT    NOT NULL  -- ISO 8601, UTC
+    added_at  TEXT    NOT NULL, -- ISO 8601, UTC
+    image_dir TEXT    NOT NULL  -- absolute folder the query's name is relative to
 );
 CREATE INDEX IF NOT EXISTS cd_queries_batch ON cd_queries(batch);
 

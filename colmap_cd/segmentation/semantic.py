@@ -1,0 +1,96 @@
+"""Semantic segmentation backends: ADE20K-150 label maps (uint8, 0-based ids) per image.
+
+Backends, chosen by a spec string:
+  ``none``              no semantics: every pixel counts
+  ``labels:DIR``        label maps given with the images, ``DIR/<image name>.png`` (the name's
+                        extension replaced by .png), the image's size
+  ``torchscript:PATH``  a TorchScript model: input (B, 3, h, w) float32 RGB in [0, 1], output
+                        (B, 150, h', w') ADE20K-150 logits; images are resized so their longer
+                        side is ``input_size``, logits are resized back (bilinear) before argmax
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+from ..formats import validate_image_name
+from .ade20k import ADE20K_ID
+
+#: Classes whose pixels are never change evidence (the paper: sky, ground, humans, plants...).
+DEFAULT_EXCLUDED = ("sky", "tree", "grass", "plant", "flower", "person", "car", "bus", "truck",
+                    "van", "bicycle", "minibike", "road", "floor", "sidewalk", "earth", "water")
+
+
+def excluded_ids(names) -> np.ndarray:
+    """ADE20K names -> sorted id array; InputError for an unknown name."""
+    unknown = [n for n in names if n not in ADE20K_ID]
+    if unknown:
+        raise InputError(f"unknown ADE20K class names: {', '.join(unknown)}")
+    return np.array(sorted(ADE20K_ID[n] for n in names), np.uint8)
+
+
+class NoSemantics:
+    spec = "none"
+
+    def predict(self, name: str, image: np.ndarray) -> None:
+        return None
+
+
+class LabelMaps:
+    """Label maps from a folder."""
+
+    def __init__(self, folder: Path):
+        self.folder = Path(folder)
+        if not self.folder.is_dir():
+            raise InputError(f"{self.folder}: no such label map folder")
+        self.spec = f"labels:{self.folder}"
+
+    def predict(self, name: str, image: np.ndarray) -> np.ndarray:
+        path = self.folder / Path(validate_image_name(name, str(self.folder))).with_suffix(".png")
+        labels = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if labels is None:
+            raise InputError(f"{path}: missing or unreadable label map")
+        if labels.ndim != 2 or labels.dtype != np.uint8:
+            raise InputError(f"{path}: label maps must be single-channel uint8, got {labels.dtype} {labels.shape}")
+        if labels.shape != image.shape[:2]:
+            raise InputError(f"{path}: label map is {labels.shape[1]}x{labels.shape[0]}, the image "
+                             f"{image.shape[1]}x{image.shape[0]}")
+        return labels
+
+
+class TorchScriptSemantics:
+    """A user-supplied TorchScript model returning ADE20K-150 logits, run on the CPU."""
+
+    def __init__(self, path: Path, input_size: int = 512):
+        from ..torchscript import load_torchscript
+        self.path = Path(path)
+        self.model = load_torchscript(self.path)
+        self.input_size = input_size
+        self.spec = f"torchscript:{self.path}"
+
+    def predict(self, name: str, image: np.ndarray) -> np.ndarray:
+        import torch
+
+        from ..torchscript import to_input
+        h, w = image.shape[:2]
+        with torch.inference_mode():
+            logits = self.model(to_input(image, self.input_size))
+        if logits.ndim != 4 or logits.shape[1] != 150:
+            raise InputError(f"{self.path}: expected (B, 150, h, w) logits, got {tuple(logits.shape)}")
+        logits = torch.nn.functional.interpolate(logits, size=(h, w), mode="bilinear", align_corners=False)
+        return logits[0].argmax(0).to(torch.uint8).numpy()
+
+
+def semantic_backend(spec: str):
+    if spec == "none":
+        return NoSemantics()
+    kind, _, arg = spec.partition(":")
+    if kind == "labels" and arg:
+        return LabelMaps(Path(arg))
+    if kind == "torchscript" and arg:
+        return TorchScriptSemantics(Path(arg))
+    raise InputError(f"unknown semantic backend {spec!r} (none, labels:DIR or torchscript:PATH)")

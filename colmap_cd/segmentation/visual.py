@@ -1,0 +1,91 @@
+"""Visual segmentation backends: fine, visually coherent regions (int32 segment ids, H x W).
+
+  ``felzenszwalb``       scikit-image's graph-based superpixels (default)
+  ``slic``               scikit-image's SLIC superpixels
+  ``torchscript:PATH``   a TorchScript model: input (1, 3, h, w) float32 RGB in [0, 1], output
+                         (1, h', w') integer segment ids or (1, K, h', w') scores (argmax);
+                         resized back with nearest neighbours
+  ``none``               no segments: changes are drawn as disks around changed keypoints
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+
+
+@dataclass
+class SuperpixelOptions:
+    felzenszwalb_scale: float = 200.0
+    felzenszwalb_sigma: float = 0.8
+    felzenszwalb_min_size: int = 200
+    slic_segments: int = 300
+    slic_compactness: float = 10.0
+
+
+class NoSegments:
+    spec = "none"
+
+    def predict(self, image: np.ndarray) -> None:
+        return None
+
+
+class Superpixels:
+    def __init__(self, method: str, options: SuperpixelOptions):
+        self.method, self.options = method, options
+        o = options
+        params = (f"{o.felzenszwalb_scale:g},{o.felzenszwalb_sigma:g},{o.felzenszwalb_min_size}"
+                  if method == "felzenszwalb" else f"{o.slic_segments},{o.slic_compactness:g}")
+        self.spec = f"{method}:{params}"
+
+    def predict(self, image: np.ndarray) -> np.ndarray:
+        from skimage.segmentation import felzenszwalb, slic
+        rgb = image[..., ::-1]
+        o = self.options
+        if self.method == "felzenszwalb":
+            seg = felzenszwalb(rgb, scale=o.felzenszwalb_scale, sigma=o.felzenszwalb_sigma,
+                               min_size=o.felzenszwalb_min_size)
+        else:
+            seg = slic(rgb, n_segments=o.slic_segments, compactness=o.slic_compactness, start_label=0)
+        return seg.astype(np.int32)
+
+
+class TorchScriptSegments:
+    def __init__(self, path: Path, input_size: int = 512):
+        from ..torchscript import load_torchscript
+        self.path = Path(path)
+        self.model = load_torchscript(self.path)
+        self.input_size = input_size
+        self.spec = f"torchscript:{self.path}"
+
+    def predict(self, image: np.ndarray) -> np.ndarray:
+        import torch
+
+        from ..torchscript import to_input
+        h, w = image.shape[:2]
+        with torch.inference_mode():
+            out = self.model(to_input(image, self.input_size))
+        if out.ndim == 4:
+            out = out.argmax(1)
+        if out.ndim != 3:
+            raise InputError(f"{self.path}: expected (1, h, w) segment ids or (1, K, h, w) scores, "
+                             f"got {tuple(out.shape)}")
+        seg = out[0].to(torch.int32).numpy()
+        return cv2.resize(seg, (w, h), interpolation=cv2.INTER_NEAREST)
+
+
+def segment_backend(spec: str, options: SuperpixelOptions | None = None):
+    options = options or SuperpixelOptions()
+    if spec == "none":
+        return NoSegments()
+    if spec in ("felzenszwalb", "slic"):
+        return Superpixels(spec, options)
+    kind, _, arg = spec.partition(":")
+    if kind == "torchscript" and arg:
+        return TorchScriptSegments(Path(arg))
+    raise InputError(f"unknown segmentation backend {spec!r} (felzenszwalb, slic, none or torchscript:PATH)")

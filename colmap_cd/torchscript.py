@@ -1,0 +1,41 @@
+"""Loading user-supplied TorchScript models (the learned backends), CPU only.
+
+torch is an optional dependency (``pip install colmap_cd[deep]``); only TorchScript archives are
+loaded (``torch.jit.load``), never pickles.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import InputError
+
+
+def load_torchscript(path: Path):
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such TorchScript model")
+    try:
+        import torch
+    except ImportError:
+        raise InputError("TorchScript backends need torch: pip install 'colmap_cd[deep]'") from None
+    try:
+        model = torch.jit.load(str(path), map_location="cpu")
+    except Exception as e:  # torch raises RuntimeError/ValueError with long messages
+        raise InputError(f"{path}: not a TorchScript model ({str(e).strip().splitlines()[0]})") from None
+    model.eval()
+    return model
+
+
+def to_input(image_bgr: np.ndarray, input_size: int):
+    """BGR uint8 (H, W, 3) -> float32 RGB tensor (1, 3, h, w) in [0, 1], longer side input_size."""
+    import torch
+    h, w = image_bgr.shape[:2]
+    scale = input_size / max(h, w)
+    resized = cv2.resize(image_bgr, (max(1, round(w * scale)), max(1, round(h * scale))),
+                         interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+    rgb = resized[..., ::-1].astype(np.float32) / 255.0
+    return torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1)))[None]
