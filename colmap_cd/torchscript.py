@@ -6,6 +6,7 @@ loaded (``torch.jit.load``), never pickles.
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import cv2
@@ -23,7 +24,9 @@ def load_torchscript(path: Path):
     except ImportError:
         raise InputError("TorchScript backends need torch: pip install 'colmap_cd[deep]'") from None
     try:
-        model = torch.jit.load(str(path), map_location="cpu")
+        with warnings.catch_warnings():  # torch 2.13 marks jit.load deprecated; it is what loads TorchScript
+            warnings.simplefilter("ignore", DeprecationWarning)
+            model = torch.jit.load(str(path), map_location="cpu")
     except Exception as e:  # torch raises RuntimeError/ValueError with long messages
         raise InputError(f"{path}: not a TorchScript model ({str(e).strip().splitlines()[0]})") from None
     model.eval()
