@@ -26,6 +26,8 @@ demo: $(SAMPLE)/summary.json
 		--poses $(SAMPLE)/queries/poses.txt --intrinsics $(SAMPLE)/queries/intrinsics.txt --batch demo
 	$(BIN)/colmap-cd pairs $(SAMPLE)/map
 	$(BIN)/colmap-cd align $(SAMPLE)/map
+	$(BIN)/colmap-cd detect $(SAMPLE)/map --semantics labels:$(SAMPLE)/gt/semantics
+	$(BIN)/colmap-cd evaluate masks $(SAMPLE)/map --gt $(SAMPLE)/gt/change_masks
 	$(BIN)/colmap-cd status $(SAMPLE)/map
 
 test: $(STAMP)
@@ -35,6 +37,7 @@ benchmark: $(STAMP)
 	$(BIN)/python benchmarks/bench_pairs.py
 	$(BIN)/python benchmarks/bench_homography.py
 	$(BIN)/python benchmarks/align_sample.py
+	$(BIN)/python benchmarks/detect_sample.py
 
 clean-sample:
 	rm -rf $(SAMPLE)

@@ -1,0 +1,91 @@
+"""Change detection on the sample street: the paper's metrics and an ablation, plus timing.
+
+    python benchmarks/detect_sample.py [STREET_DIR] [--num-workers N]
+
+Builds (or takes) the small sample street, ingests its queries, pairs and aligns them, then runs
+`detect` with the default options and three ablations (no semantics, no visual segmentation —
+keypoint disks only —, no depth filter), each on a fresh copy, and prints map- and query-side
+fwIOU / mIOU / F1 (pooled over pairs) and the time per pair with segmentations computed
+(uncached) and read from the cache.
+"""
+
+import argparse
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2  # noqa: F401  (before pycolmap)
+import pycolmap
+
+from colmap_cd import align, change, pairs, queries
+from colmap_cd.evaluate import evaluate_masks
+from colmap_cd.store import Store
+from colmap_cd.synth.build import SynthOptions, build_dataset
+from colmap_cd.workspace import Workspace, init_workspace
+
+
+def prepare(street: Path, root: Path) -> Workspace:
+    ws = Workspace.at(root)
+    shutil.copytree(street / "map", ws.root)
+    init_workspace(ws)
+    queries.add_queries(ws, queries.QueryBatchOptions(
+        street / "queries" / "images", street / "queries" / "poses.txt",
+        street / "queries" / "intrinsics.txt", batch="sample", progress=False))
+    pairs.main(ws, pairs.PairOptions())
+    align.main(ws, align.AlignOptions(progress=False))
+    return ws
+
+
+def run(street: Path | None, num_workers: int):
+    tmp = Path(tempfile.mkdtemp(prefix="colmap_cd_detect_"))
+    try:
+        if street is None:
+            street = tmp / "street"
+            build_dataset(street, SynthOptions(seed=0, size="small", progress=False))
+        base = prepare(street, tmp / "base")
+        labels = f"labels:{street / 'gt' / 'semantics'}"
+        configs = [
+            ("default (label-map semantics, Felzenszwalb segments, depth filter)", dict(semantics=labels)),
+            ("without semantics", dict(semantics="none")),
+            ("without visual segmentation (keypoint disks)", dict(semantics=labels, segments="none")),
+            ("without the depth filter", dict(semantics=labels, min_depth_m=0.0)),
+            ("default, search radius 30 px", dict(semantics=labels, radius_px=30.0)),
+        ]
+        print("| configuration | map fwIOU | map mIOU | map F1 | query fwIOU | query mIOU | query F1 | s/pair uncached | s/pair cached |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for name, kw in configs:
+            ws = Workspace.at(tmp / f"ws_{len(name)}")
+            if ws.root.exists():
+                shutil.rmtree(ws.root)
+            shutil.copytree(base.root, ws.root)
+            options = change.DetectOptions(num_workers=num_workers, progress=False, **kw)
+            t0 = time.perf_counter()
+            counts = change.main(ws, options)
+            uncached = (time.perf_counter() - t0) / max(counts["pairs"], 1)
+            with Store(ws.database) as s:
+                with s.transaction():
+                    s.reset_detections()
+            t0 = time.perf_counter()
+            change.main(ws, options)
+            cached = (time.perf_counter() - t0) / max(counts["pairs"], 1)
+            m = evaluate_masks(ws, street / "gt" / "change_masks", "map").pooled
+            q = evaluate_masks(ws, street / "gt" / "change_masks", "query").pooled
+            print(f"| {name} | {m['fwIOU']:.3f} | {m['mIOU']:.3f} | {m['F1']:.3f} | {q['fwIOU']:.3f} | "
+                  f"{q['mIOU']:.3f} | {q['F1']:.3f} | {uncached:.2f} | {cached:.2f} |", flush=True)
+            shutil.rmtree(ws.root)
+        print(f"({counts['pairs']} aligned pairs, 640x480, {num_workers or 'all'} worker processes; "
+              "times are wall-clock per pair for the whole stage)")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("street", type=Path, nargs="?")
+    parser.add_argument("--num-workers", type=int, default=0)
+    args = parser.parse_args()
+    pycolmap.logging.minloglevel = pycolmap.logging.ERROR
+    run(args.street, args.num_workers)
+    sys.exit(0)
