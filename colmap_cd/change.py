@@ -57,7 +57,7 @@ class DetectOptions:
     min_segment_votes: int = 4
     segment_change_ratio: float = 0.7
     min_blob_px: int = 400
-    max_hole_px: int = 400
+    max_hole_px: int = 2000
     disk_radius_px: int = 20
     superpixels: SuperpixelOptions = field(default_factory=SuperpixelOptions)
     num_workers: int = field(default=0, metadata={"runtime": True})

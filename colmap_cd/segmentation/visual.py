@@ -21,9 +21,11 @@ from ..errors import InputError
 
 @dataclass
 class SuperpixelOptions:
-    felzenszwalb_scale: float = 200.0
+    # Coarse regions: on the sample street scale 400 / min size 400 gave map-side F1 0.587
+    # against 0.535 at 200 / 200 and 0.467 at 100 / 100 (benchmarks/detect_sample.py).
+    felzenszwalb_scale: float = 400.0
     felzenszwalb_sigma: float = 0.8
-    felzenszwalb_min_size: int = 200
+    felzenszwalb_min_size: int = 400
     slic_segments: int = 300
     slic_compactness: float = 10.0
 
