@@ -57,7 +57,7 @@ def run(street: Path | None, num_workers: int):
             (p[6] or "").split(" (")[0] for p in all_pairs if p[5] == "rejected")
         wins = collections.Counter(r["model"] for r in rows)
         errors = pair_transfer_errors(street, ws)
-        print(f"| figure | value |\n|---|---|")
+        print("| figure | value |\n|---|---|")
         print(f"| pairs selected | {pair_counts['pairs_found']} ({pair_counts['queries_with_pairs']} of "
               f"{pair_counts['queries']} queries) in {1000 * (t1 - t0):.0f} ms |")
         print(f"| aligned | {align_counts['aligned']} |")

@@ -10,18 +10,16 @@ one transaction each, so an interrupted run resumes with the pairs still ``selec
 from __future__ import annotations
 
 import logging
-import multiprocessing
-import os
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import pycolmap
 from threadpoolctl import threadpool_limits
-from tqdm import tqdm
 
 from .errors import InputError
 from .homography import RansacResult, ransac_5dof, ransac_8dof, transfer
 from .matching import epipolar_inliers, mutual_ratio_matches
+from .parallel import run_batched
 from .store import Store, utc_now
 from .workspace import Workspace, open_workspace
 
@@ -160,6 +158,12 @@ def principal_point(camera) -> tuple[float, float]:
     return float(cam.principal_point_x), float(cam.principal_point_y)
 
 
+def _release_worker():
+    if "store" in _WORKER:
+        _WORKER["store"].close()
+    _WORKER.clear()
+
+
 def _features(image_id: int):
     cache = _WORKER["cache"]
     if image_id not in cache:
@@ -198,44 +202,15 @@ def main(ws: Workspace, options: AlignOptions) -> dict:
         counts = {"pairs": len(todo), "aligned": 0, "rejected": 0}
         with store.transaction():
             run_id = store.start_run("align", options.result_options(), utc_now())
-        num_workers = options.num_workers or os.cpu_count() or 1
-        buffer = []
-
-        def flush():
+        def write(results):
             with store.transaction():
-                store.write_alignments(buffer)
-            buffer.clear()
-
-        bar = tqdm(total=len(todo), desc="align", unit="pair", disable=not options.progress)
-        use_pool = num_workers > 1 and len(todo) >= 4
-        pool = None
-        try:
-            if use_pool:
-                pool = multiprocessing.get_context("fork").Pool(
-                    num_workers, initializer=_init_worker, initargs=(str(ws.database), options, True))
-                results = pool.imap_unordered(_align_task, todo, chunksize=4)
-            else:
-                _init_worker(str(ws.database), options)
-                results = map(_align_task, todo)
-            for pair_id, result in results:
-                buffer.append((pair_id, result))
+                store.write_alignments(results)
+            for _, result in results:
                 counts[result.status] += 1
-                bar.update(1)
-                if len(buffer) >= options.write_batch:
-                    flush()
-            if buffer:
-                flush()
-            if pool is not None:
-                pool.close()
-                pool.join()
-                pool = None
-        finally:
-            bar.close()
-            if pool is not None:  # an error or an interrupt: stop the workers
-                pool.terminate()
-            if "store" in _WORKER:
-                _WORKER["store"].close()
-            _WORKER.clear()
+
+        run_batched(todo, _align_task, _init_worker, (str(ws.database), options), write,
+                    options.num_workers, options.write_batch, "align", options.progress,
+                    chunksize=4, cleanup=_release_worker)
         with store.transaction():
             store.finish_run(run_id, utc_now(), counts)
         return counts

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import multiprocessing
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -31,11 +30,11 @@ import pycolmap
 from scipy.spatial import cKDTree
 from skimage.morphology import remove_small_holes, remove_small_objects
 from threadpoolctl import threadpool_limits
-from tqdm import tqdm
 
 from .errors import InputError
 from .formats import validate_image_name
 from .homography import transfer
+from .parallel import run_batched
 from .segmentation.semantic import DEFAULT_EXCLUDED, excluded_ids, semantic_backend
 from .segmentation.visual import SuperpixelOptions, segment_backend
 from .store import Store, utc_now
@@ -254,6 +253,12 @@ def _init_worker(ws: Workspace, options: DetectOptions, single_threaded: bool):
     _WORKER["segment_cache"] = SegmentationCache(ws.root, "segments", _WORKER["segments"].spec)
 
 
+def _release_worker():
+    if "store" in _WORKER:
+        _WORKER["store"].close()
+    _WORKER.clear()
+
+
 def _image(image_id: int) -> tuple[np.ndarray, str]:
     ws = _WORKER["ws"]
     name = _WORKER["images"][image_id].name
@@ -318,43 +323,13 @@ def main(ws: Workspace, options: DetectOptions) -> dict:
         counts = {"pairs": len(todo), "detected": 0}
         with store.transaction():
             run_id = store.start_run("detect", options.result_options(), utc_now())
-        num_workers = options.num_workers or os.cpu_count() or 1
-        use_pool = num_workers > 1 and len(todo) >= 4
-        buffer, pool = [], None
-
-        def flush():
+        def write(results):
             with store.transaction():
-                store.write_detections(buffer)
-            buffer.clear()
+                store.write_detections(results)
+            counts["detected"] += len(results)
 
-        bar = tqdm(total=len(todo), desc="detect", unit="pair", disable=not options.progress)
-        try:
-            if use_pool:
-                pool = multiprocessing.get_context("fork").Pool(
-                    num_workers, initializer=_init_worker, initargs=(ws, options, True))
-                results = pool.imap_unordered(_detect_task, todo, chunksize=2)
-            else:
-                _init_worker(ws, options, False)
-                results = map(_detect_task, todo)
-            for result in results:
-                buffer.append(result)
-                counts["detected"] += 1
-                bar.update(1)
-                if len(buffer) >= options.write_batch:
-                    flush()
-            if buffer:
-                flush()
-            if pool is not None:
-                pool.close()
-                pool.join()
-                pool = None
-        finally:
-            bar.close()
-            if pool is not None:
-                pool.terminate()
-            if "store" in _WORKER:
-                _WORKER["store"].close()
-            _WORKER.clear()
+        run_batched(todo, _detect_task, _init_worker, (ws, options), write, options.num_workers,
+                    options.write_batch, "detect", options.progress, cleanup=_release_worker)
         with store.transaction():
             store.finish_run(run_id, utc_now(), counts)
         return counts

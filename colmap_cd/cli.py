@@ -114,7 +114,7 @@ def cmd_evaluate_masks(args) -> int:
                           "mean_over_pairs": result.mean}, indent=1))
         return 0
     print(f"{result.side}-side masks of {result.num_pairs} pairs")
-    print(f"| | fwIOU | mIOU | F1 | precision | recall |\n|---|---|---|---|---|---|")
+    print("| | fwIOU | mIOU | F1 | precision | recall |\n|---|---|---|---|---|---|")
     for label, sc in (("pooled", result.pooled), ("mean over pairs", result.mean)):
         print(f"| {label} | {sc['fwIOU']:.3f} | {sc['mIOU']:.3f} | {sc['F1']:.3f} | "
               f"{sc['precision']:.3f} | {sc['recall']:.3f} |")

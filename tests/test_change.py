@@ -1,7 +1,6 @@
 """QMCHANGE on the sample street: masks and votes stored, idempotent, measured against the
 ground truth."""
 
-import cv2
 import numpy as np
 import pytest
 

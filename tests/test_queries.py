@@ -9,7 +9,7 @@ import pytest
 from colmap_cd.errors import InputError
 from colmap_cd.queries import QueryBatchOptions, add_queries
 from colmap_cd.store import Store
-from colmap_cd.workspace import Workspace, init_workspace
+from colmap_cd.workspace import init_workspace
 
 from helpers import assert_only_appended, cd_rows, colmap_rows, sparse_checksums
 

@@ -4,7 +4,6 @@ import json
 import shutil
 import sqlite3
 
-import numpy as np
 import pycolmap
 import pytest
 
@@ -13,7 +12,7 @@ from colmap_cd.errors import InputError
 from colmap_cd.store import CD_TABLES, SCHEMA_VERSION, Store
 from colmap_cd.workspace import Workspace, init_workspace
 
-from helpers import assert_only_appended, cd_rows, colmap_rows, sparse_checksums
+from helpers import cd_rows, colmap_rows, sparse_checksums
 
 
 def _sql(ws, statement, params=()):

@@ -1,0 +1,58 @@
+"""Running a stage's per-pair work over processes, writing results in batches.
+
+Workers are forked (the parent's imports and read-only state come along), each initialised once
+with its own resources (a read-only database connection, one BLAS thread); results stream back
+in any order and are handed to ``write`` every ``write_batch`` results, each call one
+transaction in the caller, so an interrupted run keeps what was written.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from typing import Callable
+
+from tqdm import tqdm
+
+MIN_ITEMS_FOR_POOL = 4
+
+
+def run_batched(items: list, task: Callable, init: Callable, init_args: tuple, write: Callable[[list], None],
+                num_workers: int = 0, write_batch: int = 64, desc: str = "", progress: bool = True,
+                chunksize: int = 2, cleanup: Callable[[], None] | None = None) -> None:
+    """Apply ``task`` to every item and pass the results, in lists of up to ``write_batch``,
+    to ``write``.
+
+    ``init(*init_args, single_threaded)`` prepares a worker (in this process when one worker is
+    enough or there are few items); ``cleanup()`` then releases this process's worker state.
+    """
+    num_workers = num_workers or os.cpu_count() or 1
+    use_pool = num_workers > 1 and len(items) >= MIN_ITEMS_FOR_POOL
+    buffer, pool = [], None
+    bar = tqdm(total=len(items), desc=desc, unit="pair", disable=not progress)
+    try:
+        if use_pool:
+            pool = multiprocessing.get_context("fork").Pool(num_workers, initializer=init,
+                                                            initargs=(*init_args, True))
+            results = pool.imap_unordered(task, items, chunksize=chunksize)
+        else:
+            init(*init_args, False)
+            results = map(task, items)
+        for result in results:
+            buffer.append(result)
+            bar.update(1)
+            if len(buffer) >= write_batch:
+                write(buffer)
+                buffer = []
+        if buffer:
+            write(buffer)
+        if pool is not None:
+            pool.close()
+            pool.join()
+            pool = None
+    finally:
+        bar.close()
+        if pool is not None:  # an error or an interrupt: stop the workers
+            pool.terminate()
+        if cleanup is not None:
+            cleanup()
