@@ -22,29 +22,17 @@ import cv2  # noqa: F401  (before pycolmap)
 import numpy as np
 import pycolmap
 
-from colmap_cd import align, pairs, queries
+from colmap_cd import align, pairs
 from colmap_cd.store import Store
-from colmap_cd.synth.build import SynthOptions, build_dataset
 from colmap_cd.synth.geometry import pair_transfer_errors
-from colmap_cd.workspace import Workspace, init_workspace
+from sample_workspace import ingested_workspace, sample_street
 
 
 def run(street: Path | None, num_workers: int):
     tmp = Path(tempfile.mkdtemp(prefix="colmap_cd_align_"))
     try:
-        if street is None:
-            street = tmp / "street"
-            build_dataset(street, SynthOptions(seed=0, size="small", progress=False))
-        elif (street / "map" / "database.db").is_file():
-            with Store(street / "map" / "database.db") as s:
-                if s.schema_version() is not None:
-                    sys.exit(f"{street}/map already has cd_ tables; pass a fresh 'colmap-cd synth' output")
-        ws = Workspace.at(tmp / "ws")
-        shutil.copytree(street / "map", ws.root)
-        init_workspace(ws)
-        queries.add_queries(ws, queries.QueryBatchOptions(
-            street / "queries" / "images", street / "queries" / "poses.txt",
-            street / "queries" / "intrinsics.txt", batch="sample", progress=False))
+        street = sample_street(street, tmp)
+        ws = ingested_workspace(street, tmp / "ws")
         t0 = time.perf_counter()
         pair_counts = pairs.main(ws, pairs.PairOptions())
         t1 = time.perf_counter()

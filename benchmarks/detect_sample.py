@@ -19,20 +19,16 @@ from pathlib import Path
 import cv2  # noqa: F401  (before pycolmap)
 import pycolmap
 
-from colmap_cd import align, change, pairs, queries
+from colmap_cd import align, change, pairs
 from colmap_cd.evaluate import evaluate_masks
 from colmap_cd.store import Store
-from colmap_cd.synth.build import SynthOptions, build_dataset
-from colmap_cd.workspace import Workspace, init_workspace
+from colmap_cd.workspace import Workspace
+from sample_workspace import ingested_workspace, sample_street
 
 
 def prepare(street: Path, root: Path) -> Workspace:
-    ws = Workspace.at(root)
-    shutil.copytree(street / "map", ws.root)
-    init_workspace(ws)
-    queries.add_queries(ws, queries.QueryBatchOptions(
-        street / "queries" / "images", street / "queries" / "poses.txt",
-        street / "queries" / "intrinsics.txt", batch="sample", progress=False))
+    """The street's map with its queries ingested, paired and aligned."""
+    ws = ingested_workspace(street, root)
     pairs.main(ws, pairs.PairOptions())
     align.main(ws, align.AlignOptions(progress=False))
     return ws
@@ -41,9 +37,7 @@ def prepare(street: Path, root: Path) -> Workspace:
 def run(street: Path | None, num_workers: int):
     tmp = Path(tempfile.mkdtemp(prefix="colmap_cd_detect_"))
     try:
-        if street is None:
-            street = tmp / "street"
-            build_dataset(street, SynthOptions(seed=0, size="small", progress=False))
+        street = sample_street(street, tmp)
         base = prepare(street, tmp / "base")
         labels = f"labels:{street / 'gt' / 'semantics'}"
         configs = [

@@ -10,7 +10,7 @@ one transaction each, so an interrupted run resumes with the pairs still ``selec
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 import pycolmap
@@ -19,7 +19,7 @@ from threadpoolctl import threadpool_limits
 from .errors import InputError
 from .homography import RansacResult, ransac_5dof, ransac_8dof, transfer
 from .matching import epipolar_inliers, mutual_ratio_matches
-from .parallel import run_batched
+from .parallel import release_worker, result_options, run_batched
 from .store import Store, utc_now
 from .workspace import Workspace, open_workspace
 
@@ -49,8 +49,7 @@ class AlignOptions:
 
     def result_options(self) -> dict:
         """The options that decide the results (recorded in cd_runs)."""
-        runtime = {f for f, spec in self.__dataclass_fields__.items() if spec.metadata.get("runtime")}
-        return {k: v for k, v in asdict(self).items() if k not in runtime}
+        return result_options(self)
 
 
 @dataclass
@@ -158,12 +157,6 @@ def principal_point(camera) -> tuple[float, float]:
     return float(cam.principal_point_x), float(cam.principal_point_y)
 
 
-def _release_worker():
-    if "store" in _WORKER:
-        _WORKER["store"].close()
-    _WORKER.clear()
-
-
 def _features(image_id: int):
     cache = _WORKER["cache"]
     if image_id not in cache:
@@ -210,7 +203,7 @@ def main(ws: Workspace, options: AlignOptions) -> dict:
 
         run_batched(todo, _align_task, _init_worker, (str(ws.database), options), write,
                     options.num_workers, options.write_batch, "align", options.progress,
-                    chunksize=4, cleanup=_release_worker)
+                    chunksize=4, cleanup=lambda: release_worker(_WORKER))
         with store.transaction():
             store.finish_run(run_id, utc_now(), counts)
         return counts

@@ -21,7 +21,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -34,7 +34,7 @@ from threadpoolctl import threadpool_limits
 from .errors import InputError
 from .formats import validate_image_name
 from .homography import transfer
-from .parallel import run_batched
+from .parallel import release_worker, result_options, run_batched
 from .segmentation.semantic import DEFAULT_EXCLUDED, excluded_ids, semantic_backend
 from .segmentation.visual import SuperpixelOptions, segment_backend
 from .store import Store, utc_now
@@ -64,10 +64,8 @@ class DetectOptions:
     progress: bool = field(default=True, metadata={"runtime": True})
 
     def result_options(self) -> dict:
-        runtime = {f for f, spec in self.__dataclass_fields__.items() if spec.metadata.get("runtime")}
-        out = {k: v for k, v in asdict(self).items() if k not in runtime}
-        out["excluded_classes"] = list(out["excluded_classes"])
-        return out
+        """The options that decide the results (recorded in cd_runs)."""
+        return result_options(self)
 
 
 @dataclass
@@ -253,12 +251,6 @@ def _init_worker(ws: Workspace, options: DetectOptions, single_threaded: bool):
     _WORKER["segment_cache"] = SegmentationCache(ws.root, "segments", _WORKER["segments"].spec)
 
 
-def _release_worker():
-    if "store" in _WORKER:
-        _WORKER["store"].close()
-    _WORKER.clear()
-
-
 def _image(image_id: int) -> tuple[np.ndarray, str]:
     ws = _WORKER["ws"]
     name = _WORKER["images"][image_id].name
@@ -329,7 +321,7 @@ def main(ws: Workspace, options: DetectOptions) -> dict:
             counts["detected"] += len(results)
 
         run_batched(todo, _detect_task, _init_worker, (ws, options), write, options.num_workers,
-                    options.write_batch, "detect", options.progress, cleanup=_release_worker)
+                    options.write_batch, "detect", options.progress, cleanup=lambda: release_worker(_WORKER))
         with store.transaction():
             store.finish_run(run_id, utc_now(), counts)
         return counts

@@ -8,8 +8,10 @@ transaction in the caller, so an interrupted run keeps what was written.
 
 from __future__ import annotations
 
+import json
 import multiprocessing
 import os
+from dataclasses import asdict
 from typing import Callable
 
 from tqdm import tqdm
@@ -56,3 +58,18 @@ def run_batched(items: list, task: Callable, init: Callable, init_args: tuple, w
             pool.terminate()
         if cleanup is not None:
             cleanup()
+
+
+def result_options(options) -> dict:
+    """A stage's options dataclass as recorded in cd_runs: JSON-ready, without the fields
+    marked ``metadata={"runtime": True}`` (they do not change results)."""
+    runtime = {f for f, spec in options.__dataclass_fields__.items() if spec.metadata.get("runtime")}
+    out = {k: v for k, v in asdict(options).items() if k not in runtime}
+    return json.loads(json.dumps(out))  # tuples become lists, as they read back from cd_runs
+
+
+def release_worker(state: dict) -> None:
+    """Close a worker's database connection and forget its state."""
+    if "store" in state:
+        state["store"].close()
+    state.clear()

@@ -1,0 +1,36 @@
+"""Shared set-up of the sample-street benchmarks: the street to use and a workspace with its
+queries ingested."""
+
+import shutil
+import sys
+from pathlib import Path
+
+import cv2  # noqa: F401  (before pycolmap)
+
+from colmap_cd import queries
+from colmap_cd.store import Store
+from colmap_cd.synth.build import SynthOptions, build_dataset
+from colmap_cd.workspace import Workspace, init_workspace
+
+
+def sample_street(street: Path | None, tmp: Path) -> Path:
+    """The given fresh `colmap-cd synth` output, or the small street (seed 0) built in tmp."""
+    if street is None:
+        street = tmp / "street"
+        build_dataset(street, SynthOptions(seed=0, size="small", progress=False))
+    elif (street / "map" / "database.db").is_file():
+        with Store(street / "map" / "database.db") as s:
+            if s.schema_version() is not None:
+                sys.exit(f"{street}/map already has cd_ tables; pass a fresh 'colmap-cd synth' output")
+    return street
+
+
+def ingested_workspace(street: Path, root: Path) -> Workspace:
+    """A copy of the street's map at root, initialised, with all its queries ingested."""
+    ws = Workspace.at(root)
+    shutil.copytree(street / "map", ws.root)
+    init_workspace(ws)
+    queries.add_queries(ws, queries.QueryBatchOptions(
+        street / "queries" / "images", street / "queries" / "poses.txt",
+        street / "queries" / "intrinsics.txt", batch="sample", progress=False))
+    return ws
