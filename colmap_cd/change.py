@@ -1,18 +1,23 @@
 """QMCHANGE: change masks for each aligned query-map pair, on both sides.
 
-For the map side (the query side is the same with roles swapped and H^-1):
-  1. the common area: the query image's footprint warped into the map image by H, minus the
-     pixels of excluded semantic classes;
-  2. each map keypoint with a 3D point is *ignored* when its point is closer than
-     ``min_depth_m`` to the map camera, lies on an excluded class or outside the common area;
-     otherwise it is *unchanged* when a query keypoint warped by H lies within ``radius_px`` with
-     a descriptor distance below ``descriptor_factor`` x the median nearest-neighbour distance
-     of the pair, and *changed* if not;
-  3. each visual segment with at least ``min_segment_votes`` votes is changed when the changed
-     share of its votes exceeds ``segment_change_ratio``; the union of changed segments within
-     the common area, without blobs smaller than ``min_blob_px`` and with holes smaller than
-     ``max_hole_px`` filled, is the mask. Without visual segments, disks of ``disk_radius_px``
-     around the changed keypoints make the mask.
+For each side of a pair (map image with H = map_from_query; query image with H^-1):
+  1. the common area: the other image's footprint warped into this image, minus the pixels of
+     excluded semantic classes;
+  2. each keypoint of this image is *ignored* when it has no 3D point (map side), its point is
+     closer than ``min_depth_m`` to the camera, it lies on an excluded class or outside the
+     common area; otherwise it is *unchanged* when a keypoint of the other image, warped into
+     this one, lies within ``radius_px`` with a descriptor distance below
+     ``descriptor_factor`` x the median nearest-neighbour distance of the pair, and *changed*
+     if not;
+  3. votes: this image's keypoints and, with ``cross_votes``, the other image's voting
+     keypoints warped into this image (a change seen only in the other image, such as new
+     texture on what was a blank wall, has no keypoints here to vote for it);
+  4. each visual segment with at least ``min_segment_votes`` votes is changed when the changed
+     share of its votes exceeds ``segment_change_ratio``. Without visual segments, disks of
+     ``disk_radius_px`` around the changed votes are used;
+  5. with ``combine_sides`` the other side's changed segments, warped into this image, join
+     this side's (the paper's combined change mask); then blobs smaller than ``min_blob_px`` are
+     removed and holes smaller than ``max_hole_px`` filled, within the common area.
 Query keypoints have no 3D points, so on the query side every keypoint votes (no depth filter).
 """
 
@@ -30,6 +35,7 @@ import pycolmap
 from scipy.spatial import cKDTree
 from skimage.morphology import remove_small_holes, remove_small_objects
 from threadpoolctl import threadpool_limits
+from tqdm import tqdm
 
 from .errors import InputError
 from .formats import validate_image_name
@@ -53,7 +59,9 @@ class DetectOptions:
     radius_px: float = 50.0
     descriptor_factor: float = 1.2
     min_depth_m: float = 3.0  # 0 disables the depth filter
-    min_segment_votes: int = 4
+    cross_votes: bool = True  # the other image's keypoints vote in this image's segments too
+    combine_sides: bool = True  # each side's mask also takes the other side's, warped
+    min_segment_votes: int = 6
     segment_change_ratio: float = 0.7
     min_blob_px: int = 400
     max_hole_px: int = 2000
@@ -61,6 +69,7 @@ class DetectOptions:
     superpixels: SuperpixelOptions = field(default_factory=SuperpixelOptions)
     num_workers: int = field(default=0, metadata={"runtime": True})
     write_batch: int = field(default=32, metadata={"runtime": True})
+    batch_size: int = field(default=8, metadata={"runtime": True})  # images per TorchScript forward pass
     progress: bool = field(default=True, metadata={"runtime": True})
 
     def result_options(self) -> dict:
@@ -105,7 +114,7 @@ def classify_keypoints(kp: np.ndarray, desc: np.ndarray, other_kp_warped: np.nda
     """(N,) bool unchanged flags for the candidate keypoints (others False).
 
     A keypoint is unchanged when some keypoint of the other image, warped into this image,
-    lies within radius_px and its descriptor is closer than ``threshold`` (L2).
+    lies within radius_px and its descriptor is no farther than ``threshold`` (L2).
     """
     unchanged = np.zeros(len(kp), bool)
     idx = np.nonzero(candidate)[0]
@@ -127,7 +136,7 @@ def classify_keypoints(kp: np.ndarray, desc: np.ndarray, other_kp_warped: np.nda
     dist = np.sqrt(np.einsum("ij,ij->i", a - b, a - b))
     best = np.full(len(idx), np.inf, np.float32)
     np.minimum.at(best, rows, dist)
-    unchanged[idx] = best < threshold
+    unchanged[idx] = best <= threshold
     return unchanged
 
 
@@ -146,27 +155,105 @@ def median_nn_distance(desc_a: np.ndarray, desc_b: np.ndarray) -> float:
     return float(np.median(best))
 
 
-def mask_from_votes(size, kp, states, segments, valid, options: DetectOptions) -> np.ndarray:
-    """The change mask of one side from its keypoint votes. size = (w, h)."""
+@dataclass
+class SideInputs:
+    """One image of a pair: keypoints in its pixels, their data and the image's segmentations."""
+    kp: np.ndarray  # (N, 2) float64 pixel coordinates (COLMAP convention, centre of pixel 0 at 0.5)
+    desc: np.ndarray  # (N, 128) uint8 SIFT descriptors
+    has_3d: np.ndarray  # (N,) bool: the keypoint observes a 3D point (all True for queries)
+    depth: np.ndarray  # (N,) float64 depth of that point in this camera, metres (inf if none)
+    labels: np.ndarray | None  # (h, w) ADE20K ids, or None without semantics
+    segments: np.ndarray | None  # (h, w) int32 segment ids, or None
+    size: tuple  # (w, h)
+
+
+@dataclass
+class _Classified:
+    states: np.ndarray  # (N,) object: changed / unchanged / ignored
+    reasons: np.ndarray  # (N,) object: why ignored (None otherwise)
+    valid: np.ndarray  # (h, w) bool common area minus excluded classes
+
+
+def _pixel_index(points: np.ndarray, size) -> tuple[np.ndarray, np.ndarray]:
     w, h = size
-    changed = states == CHANGED
-    voted = changed | (states == UNCHANGED)
+    return np.clip(points[:, 1].astype(int), 0, h - 1), np.clip(points[:, 0].astype(int), 0, w - 1)
+
+
+def _classify(this: SideInputs, other: SideInputs, this_from_other: np.ndarray, excluded: np.ndarray,
+              options: DetectOptions, median_distance: float) -> _Classified:
+    """Steps 1-2 for this image's keypoints against the other image's."""
+    common = footprint(this_from_other, other.size, this.size)
+    valid = common.copy()
+    if this.labels is not None:
+        valid &= ~np.isin(this.labels, excluded)
+    n = len(this.kp)
+    states = np.full(n, IGNORED, dtype=object)
+    reasons = np.full(n, None, dtype=object)
+    rows, cols = _pixel_index(this.kp, this.size)
+    excluded_kp = np.isin(this.labels[rows, cols], excluded) if this.labels is not None else np.zeros(n, bool)
+    outside = ~common[rows, cols]
+    too_close = (this.has_3d & (this.depth < options.min_depth_m) if options.min_depth_m > 0
+                 else np.zeros(n, bool))
+    reasons[outside] = "outside common area"
+    reasons[excluded_kp] = "excluded class"
+    reasons[too_close] = "too close"
+    reasons[~this.has_3d] = "no 3D point"
+    candidate = this.has_3d & ~too_close & ~excluded_kp & ~outside
+    unchanged = classify_keypoints(this.kp, this.desc, transfer(this_from_other, other.kp), other.desc,
+                                   candidate, options.radius_px, options.descriptor_factor * median_distance)
+    states[candidate] = CHANGED
+    states[candidate & unchanged] = UNCHANGED
+    return _Classified(states, reasons, valid)
+
+
+def _votes(this: SideInputs, own: _Classified, other: SideInputs, other_states: np.ndarray,
+           this_from_other: np.ndarray, cross_votes: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 2) vote positions in this image and (M,) bool changed flags (step 3)."""
+    voted = own.states != IGNORED
+    points, changed = [this.kp[voted]], [own.states[voted] == CHANGED]
+    if cross_votes:
+        warped = transfer(this_from_other, other.kp)
+        w, h = this.size
+        inside = (other_states != IGNORED) & np.all(np.isfinite(warped), axis=1)
+        inside &= (warped[:, 0] >= 0) & (warped[:, 0] < w) & (warped[:, 1] >= 0) & (warped[:, 1] < h)
+        rows, cols = _pixel_index(np.where(inside[:, None], warped, 0), this.size)
+        inside &= own.valid[rows, cols]  # e.g. not on a car parked in front of this image
+        points.append(warped[inside])
+        changed.append(other_states[inside] == CHANGED)
+    return np.concatenate(points), np.concatenate(changed)
+
+
+def changed_area(size, points: np.ndarray, changed: np.ndarray, segments: np.ndarray | None,
+                 options: DetectOptions) -> np.ndarray:
+    """(h, w) bool: the segments whose votes say changed (step 4); points (M, 2) pixels of this
+    image, changed (M,) bool. Without segments, disks around the changed votes."""
+    w, h = size
     if segments is None:
-        mask = np.zeros((h, w), np.uint8)
-        for x, y in kp[changed]:
-            cv2.circle(mask, (int(x), int(y)), options.disk_radius_px, 1, -1)
-        mask = mask.astype(bool)
-    else:
-        cols = np.clip(kp[voted, 0].astype(int), 0, w - 1)
-        rows = np.clip(kp[voted, 1].astype(int), 0, h - 1)
-        seg_ids = segments[rows, cols]
-        n = int(segments.max()) + 1
-        total = np.bincount(seg_ids, minlength=n)
-        bad = np.bincount(seg_ids, weights=changed[voted].astype(float), minlength=n)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            is_changed = (total >= options.min_segment_votes) & (bad / total > options.segment_change_ratio)
-        mask = is_changed[segments]
-    mask &= valid
+        area = np.zeros((h, w), np.uint8)
+        for x, y in points[changed]:
+            cv2.circle(area, (int(x), int(y)), options.disk_radius_px, 1, -1)
+        return area.astype(bool)
+    rows, cols = _pixel_index(points, size)
+    seg_ids = segments[rows, cols]
+    n = int(segments.max()) + 1
+    total = np.bincount(seg_ids, minlength=n)
+    bad = np.bincount(seg_ids, weights=changed.astype(float), minlength=n)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        is_changed = (total >= options.min_segment_votes) & (bad / total > options.segment_change_ratio)
+    return is_changed[segments]
+
+
+def warp_area(area: np.ndarray, this_from_other: np.ndarray, size) -> np.ndarray:
+    """The other image's (h', w') bool area warped into this image of size (w, h)."""
+    # COLMAP pixel coordinates are OpenCV's + 0.5: conjugate H into OpenCV's raster.
+    shift = np.array([[1.0, 0, 0.5], [0, 1, 0.5], [0, 0, 1]])
+    H = np.linalg.inv(shift) @ this_from_other @ shift
+    return cv2.warpPerspective(area.astype(np.uint8), H, tuple(size), flags=cv2.INTER_NEAREST) > 0
+
+
+def clean_mask(area: np.ndarray, valid: np.ndarray, options: DetectOptions) -> np.ndarray:
+    """(h, w) uint8 0/255: area within valid, small blobs removed and small holes filled."""
+    mask = area & valid
     if options.min_blob_px > 0:
         mask = remove_small_objects(mask, max_size=options.min_blob_px)
     if options.max_hole_px > 0:
@@ -175,34 +262,22 @@ def mask_from_votes(size, kp, states, segments, valid, options: DetectOptions) -
     return np.where(mask, 255, 0).astype(np.uint8)
 
 
-def detect_side(kp, desc, has_3d, depth, labels, segments, size, other_kp, other_desc, other_size,
-                H, excluded, options: DetectOptions, median_distance: float) -> SideResult:
-    """Change detection on one side. kp (N, 2) pixels of this image, H maps the other image's
-    pixels into this one; has_3d (N,) bool (all True on the query side), depth (N,) metres."""
-    w, h = size
-    common = footprint(H, other_size, size)
-    valid = common.copy()
-    if labels is not None:
-        valid &= ~np.isin(labels, excluded)
-    n = len(kp)
-    states = np.full(n, IGNORED, dtype=object)
-    reasons = np.full(n, None, dtype=object)
-    cols = np.clip(kp[:, 0].astype(int), 0, w - 1)
-    rows = np.clip(kp[:, 1].astype(int), 0, h - 1)
-    excluded_kp = np.isin(labels[rows, cols], excluded) if labels is not None else np.zeros(n, bool)
-    outside = ~common[rows, cols]
-    too_close = has_3d & (depth < options.min_depth_m) if options.min_depth_m > 0 else np.zeros(n, bool)
-    reasons[outside] = "outside common area"
-    reasons[excluded_kp] = "excluded class"
-    reasons[too_close] = "too close"
-    reasons[~has_3d] = "no 3D point"
-    candidate = has_3d & ~too_close & ~excluded_kp & ~outside
-    unchanged = classify_keypoints(kp, desc, transfer(H, other_kp), other_desc, candidate,
-                                   options.radius_px, options.descriptor_factor * median_distance)
-    states[candidate] = CHANGED
-    states[candidate & unchanged] = UNCHANGED
-    mask = mask_from_votes(size, kp, states, segments, valid, options)
-    return SideResult(mask, states, reasons)
+def detect_pair(map_image: SideInputs, query_image: SideInputs, map_from_query: np.ndarray,
+                excluded: np.ndarray, options: DetectOptions) -> tuple[SideResult, SideResult]:
+    """Both sides of one aligned pair: (map SideResult, query SideResult)."""
+    query_from_map = np.linalg.inv(map_from_query)
+    median = median_nn_distance(map_image.desc, query_image.desc)
+    m = _classify(map_image, query_image, map_from_query, excluded, options, median)
+    q = _classify(query_image, map_image, query_from_map, excluded, options, median)
+    map_area = changed_area(map_image.size, *_votes(map_image, m, query_image, q.states, map_from_query,
+                                                    options.cross_votes), map_image.segments, options)
+    query_area = changed_area(query_image.size, *_votes(query_image, q, map_image, m.states, query_from_map,
+                                                        options.cross_votes), query_image.segments, options)
+    if options.combine_sides:
+        map_area, query_area = (map_area | warp_area(query_area, map_from_query, map_image.size),
+                                query_area | warp_area(map_area, query_from_map, query_image.size))
+    return (SideResult(clean_mask(map_area, m.valid, options), m.states, m.reasons),
+            SideResult(clean_mask(query_area, q.valid, options), q.states, q.reasons))
 
 
 class SegmentationCache:
@@ -214,22 +289,77 @@ class SegmentationCache:
         self.folder = Path(root) / "cd_cache" / kind / key
         self.spec = spec
 
+    def _path(self, image_id: int) -> Path:
+        return self.folder / f"{image_id}.png"
+
+    def has(self, image_id: int) -> bool:
+        return self._path(image_id).is_file()
+
     def get(self, image_id: int, compute):
-        path = self.folder / f"{image_id}.png"
+        """The cached segmentation, or compute() stored and returned (None is not stored)."""
+        path = self._path(image_id)
         cached = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
         if cached is not None:
             return cached.astype(np.int32) if cached.dtype == np.uint16 else cached
         value = compute()
-        if value is None:
-            return None
+        return None if value is None else self.put(image_id, value)
+
+    def put(self, image_id: int, value: np.ndarray) -> np.ndarray:
+        """Store a uint8 label map or integer segment ids (renumbered 0.. when they exceed
+        16 bits) atomically; returns what a later get() reads back."""
+        if value.dtype != np.uint8:
+            if value.min() < 0 or value.max() > 65535:
+                value = np.unique(value, return_inverse=True)[1].reshape(value.shape)
+            if value.max() > 65535:
+                raise InputError(f"{self.spec}: more than 65,536 segments in image {image_id}")
         self.folder.mkdir(parents=True, exist_ok=True)
-        data = value.astype(np.uint16) if value.dtype != np.uint8 else value
-        if value.dtype != np.uint8 and value.max() > 65535:
-            return value  # too many segments for a 16-bit PNG: not cached
-        tmp = path.with_suffix(f".{os.getpid()}.tmp.png")
-        cv2.imwrite(str(tmp), data)
-        os.replace(tmp, path)
-        return value
+        tmp = self._path(image_id).with_suffix(f".{os.getpid()}.tmp.png")
+        if not cv2.imwrite(str(tmp), value if value.dtype == np.uint8 else value.astype(np.uint16)):
+            raise OSError(f"could not write {tmp}")
+        os.replace(tmp, self._path(image_id))
+        return value if value.dtype == np.uint8 else value.astype(np.int32)
+
+
+class ImageReader:
+    """Reads the images of pairs: map images from the workspace, queries from the folder
+    recorded at ingestion (cd_queries.image_dir)."""
+
+    def __init__(self, ws: Workspace, store: Store):
+        self.ws, self.images, self.query_dirs = ws, store.images(), store.query_image_dirs()
+
+    def read(self, image_id: int) -> tuple[np.ndarray, str]:
+        """(BGR uint8 image, image name)."""
+        name = self.images[image_id].name
+        if image_id in self.query_dirs:
+            path = Path(self.query_dirs[image_id]) / validate_image_name(name, str(self.ws.database))
+        else:
+            path = self.ws.image_file(name)
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if image is None:
+            raise InputError(f"{path}: missing or unreadable image")
+        return image, name
+
+
+def precompute_batched(ws: Workspace, store: Store, backends: dict, image_ids, batch_size: int,
+                       progress: bool = True) -> int:
+    """Fill the caches of the backends that run in batches (the TorchScript ones) for image_ids,
+    ``batch_size`` images per forward pass. backends: {cache kind: backend}. Run in the main
+    process before the pair workers start, so they only read the cache. Returns images run."""
+    reader = ImageReader(ws, store)
+    done = 0
+    for kind, backend in backends.items():
+        if not hasattr(backend, "predict_batch"):
+            continue
+        cache = SegmentationCache(ws.root, kind, backend.spec)
+        missing = [i for i in image_ids if not cache.has(i)]
+        with tqdm(total=len(missing), desc=f"{kind} ({backend.spec})", unit="image", disable=not progress) as bar:
+            for start in range(0, len(missing), batch_size):
+                ids = missing[start:start + batch_size]
+                for image_id, value in zip(ids, backend.predict_batch([reader.read(i)[0] for i in ids])):
+                    cache.put(image_id, value)
+                bar.update(len(ids))
+        done += len(missing)
+    return done
 
 
 # --- the stage --------------------------------------------------------------------------------
@@ -241,32 +371,18 @@ def _init_worker(ws: Workspace, options: DetectOptions, single_threaded: bool):
     if single_threaded:
         _WORKER["blas_limit"] = threadpool_limits(1)
     store = Store(ws.database, readonly=True)
-    model = pycolmap.Reconstruction(ws.sparse)
-    _WORKER.update(store=store, model=model, ws=ws, options=options,
-                   images=store.images(), cameras=store.cameras(),
-                   semantics=semantic_backend(options.semantics),
-                   segments=segment_backend(options.segments, options.superpixels),
-                   excluded=excluded_ids(options.excluded_classes), query_dirs=store.query_image_dirs())
-    _WORKER["semantic_cache"] = SegmentationCache(ws.root, "semantics", _WORKER["semantics"].spec)
-    _WORKER["segment_cache"] = SegmentationCache(ws.root, "segments", _WORKER["segments"].spec)
+    semantics = semantic_backend(options.semantics)
+    segments = segment_backend(options.segments, options.superpixels)
+    _WORKER.update(store=store, model=pycolmap.Reconstruction(ws.sparse), reader=ImageReader(ws, store),
+                   options=options, semantics=semantics, segments=segments,
+                   excluded=excluded_ids(options.excluded_classes),
+                   semantic_cache=SegmentationCache(ws.root, "semantics", semantics.spec),
+                   segment_cache=SegmentationCache(ws.root, "segments", segments.spec))
 
 
-def _image(image_id: int) -> tuple[np.ndarray, str]:
-    ws = _WORKER["ws"]
-    name = _WORKER["images"][image_id].name
-    if image_id in _WORKER["query_dirs"]:
-        path = Path(_WORKER["query_dirs"][image_id]) / validate_image_name(name, str(ws.database))
-    else:
-        path = ws.image_file(name)
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise InputError(f"{path}: missing or unreadable image")
-    return image, name
-
-
-def _side_inputs(image_id: int):
+def _side_inputs(image_id: int) -> SideInputs:
     store, model = _WORKER["store"], _WORKER["model"]
-    image, name = _image(image_id)
+    image, name = _WORKER["reader"].read(image_id)
     kp = store.keypoints(image_id)[:, :2].astype(np.float64)
     desc = store.descriptors(image_id)
     has_3d = np.ones(len(kp), bool)
@@ -282,27 +398,21 @@ def _side_inputs(image_id: int):
             depth[has_3d] = cam[:, 2]
     labels = _WORKER["semantic_cache"].get(image_id, lambda: _WORKER["semantics"].predict(name, image))
     segments = _WORKER["segment_cache"].get(image_id, lambda: _WORKER["segments"].predict(image))
-    size = (image.shape[1], image.shape[0])
-    return kp, desc, has_3d, depth, labels, segments, size
+    return SideInputs(kp, desc, has_3d, depth, labels, segments, (image.shape[1], image.shape[0]))
 
 
 def _detect_task(pair):
-    pair_id, query_id, map_id, H = pair
-    options, excluded = _WORKER["options"], _WORKER["excluded"]
-    mk, md, m3d, mdepth, mlab, mseg, msize = _side_inputs(map_id)
-    qk, qd, _, _, qlab, qseg, qsize = _side_inputs(query_id)
-    median = median_nn_distance(md, qd)
-    map_side = detect_side(mk, md, m3d, mdepth, mlab, mseg, msize, qk, qd, qsize, H, excluded, options, median)
-    query_side = detect_side(qk, qd, np.ones(len(qk), bool), np.full(len(qk), np.inf), qlab, qseg, qsize,
-                             mk, md, msize, np.linalg.inv(H), excluded, options, median)
+    pair_id, query_id, map_id, map_from_query = pair
+    map_side, query_side = detect_pair(_side_inputs(map_id), _side_inputs(query_id), map_from_query,
+                                       _WORKER["excluded"], _WORKER["options"])
     return pair_id, map_side, query_side
 
 
 def main(ws: Workspace, options: DetectOptions) -> dict:
     """Detect changes in every aligned pair without masks; returns counts of this run."""
     # Validate backends before any work (and before forking workers).
-    semantic_backend(options.semantics)
-    segment_backend(options.segments, options.superpixels)
+    backends = {"semantics": semantic_backend(options.semantics),
+                "segments": segment_backend(options.segments, options.superpixels)}
     excluded_ids(options.excluded_classes)
     store, _ = open_workspace(ws)
     try:
@@ -313,6 +423,10 @@ def main(ws: Workspace, options: DetectOptions) -> dict:
             log.info("detect options changed since the last run: %d pairs will be detected again", reset)
         todo = store.aligned_pairs_with_H()
         counts = {"pairs": len(todo), "detected": 0}
+        # Pre-processing: learned backends run here, in batches, so forked workers never run torch.
+        image_ids = sorted({i for _, query_id, map_id, _ in todo for i in (query_id, map_id)})
+        precompute_batched(ws, store, backends, image_ids, options.batch_size, options.progress)
+        del backends
         with store.transaction():
             run_id = store.start_run("detect", options.result_options(), utc_now())
         def write(results):

@@ -42,3 +42,17 @@ def to_input(image_bgr: np.ndarray, input_size: int):
                          interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
     rgb = resized[..., ::-1].astype(np.float32) / 255.0
     return torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1)))[None]
+
+
+def same_size_groups(images: list[np.ndarray]) -> list[list[int]]:
+    """Indices of the images grouped by (h, w), in first-seen order: one forward pass each."""
+    groups: dict[tuple, list[int]] = {}
+    for i, image in enumerate(images):
+        groups.setdefault(image.shape[:2], []).append(i)
+    return list(groups.values())
+
+
+def to_batch(images_bgr: list[np.ndarray], input_size: int):
+    """Same-size BGR uint8 images -> float32 RGB tensor (B, 3, h, w) in [0, 1]."""
+    import torch
+    return torch.cat([to_input(image, input_size) for image in images_bgr])

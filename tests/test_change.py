@@ -5,12 +5,80 @@ import numpy as np
 import pytest
 
 from colmap_cd import change
-from colmap_cd.change import DetectOptions, footprint
+from colmap_cd.change import DetectOptions, SideInputs, detect_pair, footprint, warp_area
 from colmap_cd.errors import InputError
 from colmap_cd.evaluate import evaluate_masks
 from colmap_cd.store import Store
 
 from helpers import cd_rows
+
+
+SIZE = (200, 100)  # (w, h)
+HALVES = np.repeat((np.arange(SIZE[0]) >= 100)[None].astype(np.int32), SIZE[1], axis=0)  # 0 left, 1 right
+
+
+def _grid(x0, x1, step=12):
+    xs, ys = np.meshgrid(np.arange(x0 + 6, x1 - 5, step), np.arange(10, 95, step))
+    return np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
+
+
+def _side(kp, desc, labels=None, is_map=True):
+    n = len(kp)
+    return SideInputs(kp, desc, np.ones(n, bool), np.full(n, 10.0) if is_map else np.full(n, np.inf),
+                      labels, HALVES, SIZE)
+
+
+def _blank_right_half_pair(rng):
+    """The map image has keypoints on its left half only (a blank wall on the right); the query
+    sees the same left half, with the same descriptors up to a small fixed perturbation, and new
+    texture on the right half: keypoints whose descriptors appear nowhere in the map."""
+    left = _grid(0, 100)
+    map_desc = rng.integers(0, 120, (len(left), 128), dtype=np.uint8)
+    query_desc = map_desc.copy()
+    query_desc[:, 0] += 3  # every unchanged pair at the same distance, 3
+    right = _grid(100, 200)
+    new_desc = rng.integers(0, 120, (len(right), 128), dtype=np.uint8)
+    map_image = _side(left, map_desc)
+    query_image = _side(np.concatenate([left, right]), np.concatenate([query_desc, new_desc]), is_map=False)
+    return map_image, query_image
+
+
+def test_cross_votes_mark_change_seen_only_in_the_query():
+    map_image, query_image = _blank_right_half_pair(np.random.default_rng(0))
+    H = np.eye(3)
+    right_half = HALVES == 1
+    m, q = detect_pair(map_image, query_image, H, np.array([], int), DetectOptions(min_blob_px=0, max_hole_px=0))
+    assert (m.mask[right_half] == 255).all() and not m.mask[~right_half].any()
+    assert (q.mask[right_half] == 255).all() and not q.mask[~right_half].any()
+    assert set(m.states) == {"unchanged"}  # the map's own keypoints all found their partners
+    one_way = DetectOptions(min_blob_px=0, max_hole_px=0, cross_votes=False, combine_sides=False)
+    m, q = detect_pair(map_image, query_image, H, np.array([], int), one_way)
+    assert not m.mask.any()  # no map keypoint says anything about the blank half
+    assert (q.mask[right_half] == 255).all()
+    # Combining alone brings the query side's changed half into the map image.
+    m, _ = detect_pair(map_image, query_image, H, np.array([], int),
+                       DetectOptions(min_blob_px=0, max_hole_px=0, cross_votes=False))
+    assert (m.mask[right_half] == 255).all() and not m.mask[~right_half].any()
+
+
+def test_cross_votes_skip_excluded_pixels_of_this_image():
+    map_image, query_image = _blank_right_half_pair(np.random.default_rng(1))
+    car = 20  # ADE20K "car": a car parked over the map image's right half
+    map_image.labels = np.where(HALVES == 1, car, 1).astype(np.uint8)
+    m, q = detect_pair(map_image, query_image, np.eye(3), np.array([car]),
+                       DetectOptions(min_blob_px=0, max_hole_px=0))
+    assert not m.mask.any()
+    assert (q.mask[HALVES == 1] == 255).all()  # the query's view of that half is not excluded
+
+
+def test_warp_area_follows_the_homography():
+    area = np.zeros((100, 200), bool)
+    area[20:40, 30:50] = True
+    shift = np.array([[1.0, 0, 25], [0, 1, 10], [0, 0, 1]])
+    warped = warp_area(area, shift, SIZE)
+    expected = np.zeros_like(area)
+    expected[30:50, 55:75] = True
+    assert (warped == expected).all()
 
 
 def test_every_aligned_pair_gets_two_masks_and_votes(detected_street):
@@ -31,10 +99,11 @@ def test_every_aligned_pair_gets_two_masks_and_votes(detected_street):
 
 def test_masks_follow_the_ground_truth(detected_street, street):
     result = evaluate_masks(detected_street, street / "gt" / "change_masks", "map")
-    # Regression floor, well below the measured values (see the closing note / docs).
-    assert result.pooled["fwIOU"] > 0.8 and result.pooled["F1"] > 0.4
+    # The issue's targets for the map side (measured: fwIOU 0.940, mIOU 0.809, F1 0.791).
+    assert result.pooled["fwIOU"] >= 0.75 and result.pooled["mIOU"] >= 0.65 and result.pooled["F1"] >= 0.70
     query = evaluate_masks(detected_street, street / "gt" / "change_masks", "query")
-    assert query.pooled["fwIOU"] > 0.8 and query.pooled["F1"] > 0.4
+    # Regression floor below the measured values (fwIOU 0.939, F1 0.761).
+    assert query.pooled["fwIOU"] > 0.85 and query.pooled["F1"] > 0.65
 
 
 def test_unchanged_map_image_has_little_change(detected_street):

@@ -4,7 +4,8 @@ import cv2
 import numpy as np
 import pytest
 
-from colmap_cd.change import SegmentationCache
+from colmap_cd.change import ImageReader, SegmentationCache, precompute_batched
+from colmap_cd.store import Store
 from colmap_cd.errors import InputError
 from colmap_cd.segmentation.ade20k import ADE20K_ID
 from colmap_cd.segmentation.semantic import DEFAULT_EXCLUDED, excluded_ids, semantic_backend
@@ -55,6 +56,76 @@ def test_torchscript_segments(tmp_path):
     assert len(np.unique(seg)) == 3  # sky, building, white rectangle
 
 
+class SkyWhenBatched(torch.nn.Module):
+    """Sky everywhere when called with more than one image, building for a single image: shows
+    whether images really share a forward pass."""
+
+    def forward(self, x):
+        logits = torch.full((x.shape[0], 150, x.shape[2], x.shape[3]), -1.0)
+        logits[:, 1] = 0.0
+        logits[:, 2] = float(x.shape[0]) - 1.5
+        return logits
+
+
+class WrongBatch(torch.nn.Module):
+    def forward(self, x):
+        return torch.zeros(1, 150, x.shape[2], x.shape[3])
+
+
+def test_torchscript_batches_images_of_one_size(tmp_path):
+    path = tmp_path / "semantic.pt"
+    torch.jit.script(SkyOrBuilding()).save(str(path))
+    backend = semantic_backend(f"torchscript:{path}")
+    images = [_image(), _image()[:, ::-1].copy(), cv2.resize(_image(), (80, 60)), _image()[::-1].copy()]
+    batched = backend.predict_batch(images)
+    assert [b.shape for b in batched] == [(120, 160), (120, 160), (60, 80), (120, 160)]
+    for image, labels in zip(images, batched):
+        np.testing.assert_array_equal(labels, backend.predict("x.jpg", image))
+    segments = tmp_path / "segments.pt"
+    torch.jit.script(ColourSegments()).save(str(segments))
+    seg_backend = segment_backend(f"torchscript:{segments}")
+    for image, ids in zip(images, seg_backend.predict_batch(images)):
+        np.testing.assert_array_equal(ids, seg_backend.predict(image))
+    wrong = tmp_path / "wrong.pt"
+    torch.jit.script(WrongBatch()).save(str(wrong))
+    with pytest.raises(InputError, match=r"expected \(2, 150, h, w\) logits, got \(1, 150, 384, 512\)"):
+        semantic_backend(f"torchscript:{wrong}").predict_batch(images[:2])
+
+
+def test_precompute_runs_torchscript_in_batches_into_the_cache(aligned_street, copy_workspace, tmp_path):
+    ws = copy_workspace(aligned_street)
+    path = tmp_path / "batched.pt"
+    torch.jit.script(SkyWhenBatched()).save(str(path))
+    backend = semantic_backend(f"torchscript:{path}")
+    with Store(ws.database, readonly=True) as store:
+        query_ids = sorted(store.query_image_dirs())[:5]
+        ran = precompute_batched(ws, store, {"semantics": backend, "segments": segment_backend("slic")},
+                                 query_ids, batch_size=4, progress=False)
+        image = ImageReader(ws, store).read(query_ids[0])[0]
+    assert ran == 5  # superpixels are not batched: they run in the pair workers
+    cache = SegmentationCache(ws.root, "semantics", backend.spec)
+    labels = [cache.get(i, lambda: pytest.fail("not cached")) for i in query_ids]
+    # Four images shared one pass (sky), the fifth ran alone (building).
+    assert all((lab == ADE20K_ID["sky"]).all() for lab in labels[:4])
+    assert (labels[4] == ADE20K_ID["building"]).all() and labels[4].shape == image.shape[:2]
+
+
+def test_detect_with_torchscript_semantics_in_worker_processes(detected_street, copy_workspace, tmp_path):
+    """torch runs in the main process only (batched pre-processing); the forked pair workers
+    read its results from the cache."""
+    from colmap_cd import change
+    ws = copy_workspace(detected_street)  # its superpixel cache comes along
+    path = tmp_path / "semantic.pt"
+    torch.jit.script(SkyOrBuilding()).save(str(path))
+    options = change.DetectOptions(semantics=f"torchscript:{path}", num_workers=2, progress=False)
+    counts = change.main(ws, options)
+    with Store(ws.database, readonly=True) as s:
+        image_ids = {i for (_, query_id, map_id, *_) in s.pairs("detected") for i in (query_id, map_id)}
+    cache = SegmentationCache(ws.root, "semantics", f"torchscript:{path}")
+    assert counts["detected"] == counts["pairs"] > 100
+    assert len(list(cache.folder.glob("*.png"))) == len(image_ids)
+
+
 def test_torchscript_errors(tmp_path):
     with pytest.raises(InputError, match="no such TorchScript model"):
         semantic_backend(f"torchscript:{tmp_path / 'none.pt'}")
@@ -90,7 +161,12 @@ def test_superpixels_and_cache(tmp_path):
     first = cache.get(7, compute)
     second = cache.get(7, compute)
     np.testing.assert_array_equal(first, second)
-    assert len(calls) == 1
+    assert len(calls) == 1 and cache.has(7) and not cache.has(8)
+    # Ids beyond 16 bits are renumbered (same regions), not lost.
+    wide = np.where(_image()[..., 0] > 100, 70000, -3).astype(np.int64)
+    stored = cache.put(9, wide)
+    np.testing.assert_array_equal(cache.get(9, compute), stored)
+    assert len(np.unique(stored)) == 2 and ((stored == stored[0, 0]) == (wide == wide[0, 0])).all()
 
 
 def test_excluded_class_names():

@@ -73,16 +73,24 @@ class TorchScriptSemantics:
         self.spec = f"torchscript:{self.path}"
 
     def predict(self, name: str, image: np.ndarray) -> np.ndarray:
+        return self.predict_batch([image])[0]
+
+    def predict_batch(self, images: list[np.ndarray]) -> list[np.ndarray]:
+        """(h, w) uint8 label maps of BGR images; images of one size share a forward pass."""
         import torch
 
-        from ..torchscript import to_input
-        h, w = image.shape[:2]
-        with torch.inference_mode():
-            logits = self.model(to_input(image, self.input_size))
-        if logits.ndim != 4 or logits.shape[1] != 150:
-            raise InputError(f"{self.path}: expected (B, 150, h, w) logits, got {tuple(logits.shape)}")
-        logits = torch.nn.functional.interpolate(logits, size=(h, w), mode="bilinear", align_corners=False)
-        return logits[0].argmax(0).to(torch.uint8).numpy()
+        from ..torchscript import same_size_groups, to_batch
+        out = [None] * len(images)
+        for group in same_size_groups(images):
+            h, w = images[group[0]].shape[:2]
+            with torch.inference_mode():
+                logits = self.model(to_batch([images[i] for i in group], self.input_size))
+            if logits.ndim != 4 or logits.shape[:2] != (len(group), 150):
+                raise InputError(f"{self.path}: expected ({len(group)}, 150, h, w) logits, got {tuple(logits.shape)}")
+            logits = torch.nn.functional.interpolate(logits, size=(h, w), mode="bilinear", align_corners=False)
+            for i, labels in zip(group, logits.argmax(1).to(torch.uint8).numpy()):
+                out[i] = labels
+        return out
 
 
 def semantic_backend(spec: str):

@@ -2,9 +2,9 @@
 
   ``felzenszwalb``       scikit-image's graph-based superpixels (default)
   ``slic``               scikit-image's SLIC superpixels
-  ``torchscript:PATH``   a TorchScript model: input (1, 3, h, w) float32 RGB in [0, 1], output
-                         (1, h', w') integer segment ids or (1, K, h', w') scores (argmax);
-                         resized back with nearest neighbours
+  ``torchscript:PATH``   a TorchScript model: input (B, 3, h, w) float32 RGB in [0, 1], output
+                         (B, h', w') integer segment ids or (B, K, h', w') scores (argmax);
+                         resized back with nearest neighbours; same-size images are batched
   ``none``               no segments: changes are drawn as disks around changed keypoints
 """
 
@@ -66,19 +66,26 @@ class TorchScriptSegments:
         self.spec = f"torchscript:{self.path}"
 
     def predict(self, image: np.ndarray) -> np.ndarray:
+        return self.predict_batch([image])[0]
+
+    def predict_batch(self, images: list[np.ndarray]) -> list[np.ndarray]:
+        """(h, w) int32 segment ids of BGR images; images of one size share a forward pass."""
         import torch
 
-        from ..torchscript import to_input
-        h, w = image.shape[:2]
-        with torch.inference_mode():
-            out = self.model(to_input(image, self.input_size))
-        if out.ndim == 4:
-            out = out.argmax(1)
-        if out.ndim != 3:
-            raise InputError(f"{self.path}: expected (1, h, w) segment ids or (1, K, h, w) scores, "
-                             f"got {tuple(out.shape)}")
-        seg = out[0].to(torch.int32).numpy()
-        return cv2.resize(seg, (w, h), interpolation=cv2.INTER_NEAREST)
+        from ..torchscript import same_size_groups, to_batch
+        out = [None] * len(images)
+        for group in same_size_groups(images):
+            h, w = images[group[0]].shape[:2]
+            with torch.inference_mode():
+                seg = self.model(to_batch([images[i] for i in group], self.input_size))
+            if seg.ndim == 4:
+                seg = seg.argmax(1)
+            if seg.ndim != 3 or seg.shape[0] != len(group):
+                raise InputError(f"{self.path}: expected ({len(group)}, h, w) segment ids or ({len(group)}, K, h, w) "
+                                 f"scores, got {tuple(seg.shape)}")
+            for i, ids in zip(group, seg.to(torch.int32).numpy()):
+                out[i] = cv2.resize(ids, (w, h), interpolation=cv2.INTER_NEAREST)
+        return out
 
 
 def segment_backend(spec: str, options: SuperpixelOptions | None = None):
