@@ -3,8 +3,8 @@
     python benchmarks/detect_sample.py [STREET_DIR] [--num-workers N]
 
 Builds (or takes) the small sample street, ingests its queries, pairs and aligns them, then runs
-`detect` with the default options and three ablations (no semantics, no visual segmentation —
-keypoint disks only —, no depth filter), each on a fresh copy, and prints map- and query-side
+`detect` with the default options and ablations (no semantics, no visual segmentation —
+keypoint disks only —, no depth filter, one-way votes), each on a fresh copy, and prints map- and query-side
 fwIOU / mIOU / F1 (pooled over pairs) and the time per pair with segmentations computed
 (uncached) and read from the cache.
 """
@@ -45,7 +45,10 @@ def run(street: Path | None, num_workers: int):
             ("without semantics", dict(semantics="none")),
             ("without visual segmentation (keypoint disks)", dict(semantics=labels, segments="none")),
             ("without the depth filter", dict(semantics=labels, min_depth_m=0.0)),
-            ("default, search radius 30 px", dict(semantics=labels, radius_px=30.0)),
+            ("one-way: own keypoints only, masks not combined", dict(semantics=labels, cross_votes=False,
+                                                                     combine_sides=False)),
+            ("one-way as before, with its tuning (4 votes)", dict(semantics=labels, cross_votes=False,
+                                                                 combine_sides=False, min_segment_votes=4)),
         ]
         print("| configuration | map fwIOU | map mIOU | map F1 | query fwIOU | query mIOU | query F1 | s/pair uncached | s/pair cached |")
         print("|---|---|---|---|---|---|---|---|---|")

@@ -18,7 +18,9 @@ def sample_street(street: Path | None, tmp: Path) -> Path:
     if street is None:
         street = tmp / "street"
         build_dataset(street, SynthOptions(seed=0, size="small", progress=False))
-    elif (street / "map" / "database.db").is_file():
+    elif not (street / "map" / "database.db").is_file():
+        sys.exit(f"{street}: no map/database.db; pass the output folder of 'colmap-cd synth'")
+    else:
         with Store(street / "map" / "database.db") as s:
             if s.schema_version() is not None:
                 sys.exit(f"{street}/map already has cd_ tables; pass a fresh 'colmap-cd synth' output")

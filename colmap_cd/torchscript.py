@@ -44,15 +44,14 @@ def to_input(image_bgr: np.ndarray, input_size: int):
     return torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1)))[None]
 
 
-def same_size_groups(images: list[np.ndarray]) -> list[list[int]]:
-    """Indices of the images grouped by (h, w), in first-seen order: one forward pass each."""
-    groups: dict[tuple, list[int]] = {}
-    for i, image in enumerate(images):
-        groups.setdefault(image.shape[:2], []).append(i)
-    return list(groups.values())
-
-
-def to_batch(images_bgr: list[np.ndarray], input_size: int):
-    """Same-size BGR uint8 images -> float32 RGB tensor (B, 3, h, w) in [0, 1]."""
+def forward_by_size(model, images_bgr: list[np.ndarray], input_size: int):
+    """Run the model once per group of same-size images (one forward pass each); yields
+    (indices into images_bgr, the model's output, (h, w) of those images)."""
     import torch
-    return torch.cat([to_input(image, input_size) for image in images_bgr])
+    groups: dict[tuple, list[int]] = {}
+    for i, image in enumerate(images_bgr):
+        groups.setdefault(image.shape[:2], []).append(i)
+    for (h, w), group in groups.items():
+        batch = torch.cat([to_input(images_bgr[i], input_size) for i in group])
+        with torch.inference_mode():
+            yield group, model(batch), (h, w)

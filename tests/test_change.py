@@ -71,6 +71,16 @@ def test_cross_votes_skip_excluded_pixels_of_this_image():
     assert (q.mask[HALVES == 1] == 255).all()  # the query's view of that half is not excluded
 
 
+def test_depth_filter_ignores_close_map_points():
+    map_image, query_image = _blank_right_half_pair(np.random.default_rng(2))
+    map_image.depth[::2] = 2.0  # e.g. a bollard right in front of the map camera
+    m, _ = detect_pair(map_image, query_image, np.eye(3), np.array([], int), DetectOptions())
+    assert list(m.states[::2]) == ["ignored"] * len(m.states[::2])
+    assert set(m.reasons[::2]) == {"too close"} and set(m.states[1::2]) == {"unchanged"}
+    m, _ = detect_pair(map_image, query_image, np.eye(3), np.array([], int), DetectOptions(min_depth_m=0.0))
+    assert set(m.states) == {"unchanged"}
+
+
 def test_warp_area_follows_the_homography():
     area = np.zeros((100, 200), bool)
     area[20:40, 30:50] = True

@@ -79,12 +79,9 @@ class TorchScriptSemantics:
         """(h, w) uint8 label maps of BGR images; images of one size share a forward pass."""
         import torch
 
-        from ..torchscript import same_size_groups, to_batch
+        from ..torchscript import forward_by_size
         out = [None] * len(images)
-        for group in same_size_groups(images):
-            h, w = images[group[0]].shape[:2]
-            with torch.inference_mode():
-                logits = self.model(to_batch([images[i] for i in group], self.input_size))
+        for group, logits, (h, w) in forward_by_size(self.model, images, self.input_size):
             if logits.ndim != 4 or logits.shape[:2] != (len(group), 150):
                 raise InputError(f"{self.path}: expected ({len(group)}, 150, h, w) logits, got {tuple(logits.shape)}")
             logits = torch.nn.functional.interpolate(logits, size=(h, w), mode="bilinear", align_corners=False)

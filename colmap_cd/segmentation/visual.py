@@ -72,12 +72,9 @@ class TorchScriptSegments:
         """(h, w) int32 segment ids of BGR images; images of one size share a forward pass."""
         import torch
 
-        from ..torchscript import same_size_groups, to_batch
+        from ..torchscript import forward_by_size
         out = [None] * len(images)
-        for group in same_size_groups(images):
-            h, w = images[group[0]].shape[:2]
-            with torch.inference_mode():
-                seg = self.model(to_batch([images[i] for i in group], self.input_size))
+        for group, seg, (h, w) in forward_by_size(self.model, images, self.input_size):
             if seg.ndim == 4:
                 seg = seg.argmax(1)
             if seg.ndim != 3 or seg.shape[0] != len(group):
