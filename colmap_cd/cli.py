@@ -24,6 +24,13 @@ def _workspace(args):
     return Workspace.at(args.workspace, args.database, args.image_path, args.sparse)
 
 
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def _add_workspace_args(p: argparse.ArgumentParser):
     p.add_argument("workspace", type=Path, help="COLMAP workspace folder")
     p.add_argument("--database", type=Path, help="database path (default WS/database.db)")
@@ -103,7 +110,7 @@ def cmd_detect(args) -> int:
         radius_px=args.radius, descriptor_factor=args.descriptor_factor, min_depth_m=args.min_depth,
         segment_change_ratio=args.segment_ratio, min_segment_votes=args.min_votes,
         cross_votes=not args.no_cross_votes, combine_sides=not args.no_combine,
-        num_workers=args.num_workers, progress=not args.quiet))
+        batch_size=args.batch_size, num_workers=args.num_workers, progress=not args.quiet))
     print(f"detected changes in {counts['detected']} of {counts['pairs']} aligned pairs to do")
     return 0
 
@@ -192,11 +199,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="unchanged when the descriptor distance < this x the pair's median NN distance")
     p.add_argument("--min-depth", type=float, default=3.0, help="ignore map points closer than this (m); 0: off")
     p.add_argument("--segment-ratio", type=float, default=0.7, help="changed share of votes that changes a segment")
-    p.add_argument("--min-votes", type=int, default=6, help="votes a segment needs before it can change")
+    p.add_argument("--min-votes", type=_positive_int, default=6, help="votes a segment needs before it can change")
     p.add_argument("--no-cross-votes", action="store_true",
                    help="only an image's own keypoints vote in its segments (not the other image's, warped)")
     p.add_argument("--no-combine", action="store_true",
                    help="each side's mask from its own segments only (not joined with the other side's, warped)")
+    p.add_argument("--batch-size", type=_positive_int, default=8, help="images per TorchScript forward pass")
     p.add_argument("--num-workers", type=int, default=0)
     p.set_defaults(func=cmd_detect)
 

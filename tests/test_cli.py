@@ -1,5 +1,6 @@
 """The colmap-cd command line: outputs, and one-line errors with exit status 2."""
 
+import json
 import subprocess
 import sys
 
@@ -79,4 +80,19 @@ def test_pairs_and_align_commands(aligned_street, copy_workspace, capsys):
     assert code == 2 and err.strip() == "colmap-cd: error: --min-inliers must be at least 4, got 2"
     with pytest.raises(SystemExit) as e:
         main(["align", str(ws.root), "--model", "7dof"])
+    assert e.value.code == 2
+
+
+def test_detect_and_evaluate_commands(detected_street, street, copy_workspace, capsys):
+    ws = copy_workspace(detected_street)
+    labels = f"labels:{street / 'gt' / 'semantics'}"
+    # The command's defaults are DetectOptions' defaults: nothing to detect again.
+    code, out, _ = _run(capsys, "detect", ws.root, "--semantics", labels, "--quiet")
+    assert code == 0 and out.strip() == "detected changes in 0 of 0 aligned pairs to do"
+    code, out, _ = _run(capsys, "evaluate", "masks", ws.root, "--gt", street / "gt" / "change_masks", "--json")
+    result = json.loads(out)
+    assert code == 0 and result["side"] == "map" and result["num_pairs"] == 152
+    assert result["pooled"]["F1"] >= 0.70
+    with pytest.raises(SystemExit) as e:
+        main(["detect", str(ws.root), "--batch-size", "0"])
     assert e.value.code == 2
