@@ -38,6 +38,7 @@ benchmark: $(STAMP)
 	$(BIN)/python benchmarks/bench_homography.py
 	$(BIN)/python benchmarks/align_sample.py
 	$(BIN)/python benchmarks/detect_sample.py
+	$(BIN)/python benchmarks/bench_torchscript.py
 
 clean-sample:
 	rm -rf $(SAMPLE)
