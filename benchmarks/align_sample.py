@@ -10,22 +10,19 @@ and after the 5-DOF refinement, the ground-truth transfer error of every aligned
 points, from the known scene and true poses), and pairs per second.
 """
 
-import argparse
 import collections
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import cv2  # noqa: F401  (before pycolmap)
 import numpy as np
-import pycolmap
 
 from colmap_cd import align, pairs
 from colmap_cd.store import Store
 from colmap_cd.synth.geometry import pair_transfer_errors
-from sample_workspace import ingested_workspace, sample_street
+from sample_workspace import ingested_workspace, run_from_command_line, sample_street
 
 
 def run(street: Path | None, num_workers: int):
@@ -73,10 +70,4 @@ def run(street: Path | None, num_workers: int):
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("street", type=Path, nargs="?")
-    parser.add_argument("--num-workers", type=int, default=0)
-    args = parser.parse_args()
-    pycolmap.logging.minloglevel = pycolmap.logging.ERROR
-    run(args.street, args.num_workers)
-    sys.exit(0)
+    run_from_command_line(run, __doc__)

@@ -9,21 +9,18 @@ fwIOU / mIOU / F1 (pooled over pairs) and the time per pair with segmentations c
 (uncached) and read from the cache.
 """
 
-import argparse
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import cv2  # noqa: F401  (before pycolmap)
-import pycolmap
 
 from colmap_cd import align, change, pairs
 from colmap_cd.evaluate import evaluate_masks
 from colmap_cd.store import Store
 from colmap_cd.workspace import Workspace
-from sample_workspace import ingested_workspace, sample_street
+from sample_workspace import ingested_workspace, run_from_command_line, sample_street
 
 
 def prepare(street: Path, root: Path) -> Workspace:
@@ -79,10 +76,4 @@ def run(street: Path | None, num_workers: int):
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("street", type=Path, nargs="?")
-    parser.add_argument("--num-workers", type=int, default=0)
-    args = parser.parse_args()
-    pycolmap.logging.minloglevel = pycolmap.logging.ERROR
-    run(args.street, args.num_workers)
-    sys.exit(0)
+    run_from_command_line(run, __doc__)

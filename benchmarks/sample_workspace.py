@@ -1,11 +1,13 @@
 """Shared set-up of the sample-street benchmarks: the street to use and a workspace with its
 queries ingested."""
 
+import argparse
 import shutil
 import sys
 from pathlib import Path
 
 import cv2  # noqa: F401  (before pycolmap)
+import pycolmap
 
 from colmap_cd import queries
 from colmap_cd.store import Store
@@ -36,3 +38,14 @@ def ingested_workspace(street: Path, root: Path) -> Workspace:
         street / "queries" / "images", street / "queries" / "poses.txt",
         street / "queries" / "intrinsics.txt", batch="sample", progress=False))
     return ws
+
+
+def run_from_command_line(run, doc: str) -> None:
+    """``run(street or None, num_workers)`` from ``[STREET_DIR] [--num-workers N]``."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("street", type=Path, nargs="?")
+    parser.add_argument("--num-workers", type=int, default=0)
+    args = parser.parse_args()
+    pycolmap.logging.minloglevel = pycolmap.logging.ERROR
+    run(args.street, args.num_workers)
+    sys.exit(0)

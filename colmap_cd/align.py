@@ -9,7 +9,6 @@ one transaction each, so an interrupted run resumes with the pairs still ``selec
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -19,11 +18,9 @@ from threadpoolctl import threadpool_limits
 from .errors import InputError
 from .homography import RansacResult, ransac_5dof, ransac_8dof, transfer
 from .matching import epipolar_inliers, mutual_ratio_matches
-from .parallel import release_worker, result_options, run_batched
+from .parallel import redo_if_options_changed, release_worker, result_options, run_batched
 from .store import Store, utc_now
 from .workspace import Workspace, open_workspace
-
-log = logging.getLogger(__name__)
 
 MODELS = ("auto", "5dof", "8dof")
 
@@ -186,11 +183,7 @@ def main(ws: Workspace, options: AlignOptions) -> dict:
         raise InputError(f"--ratio must be in (0, 1], got {options.ratio}")
     store, _ = open_workspace(ws)
     try:
-        recorded = store.last_run_options("align")
-        if recorded is not None and recorded != options.result_options():
-            with store.transaction():
-                reset = store.reset_alignments()
-            log.info("align options changed since the last run: %d pairs will be aligned again", reset)
+        redo_if_options_changed(store, "align", options, store.reset_alignments)
         todo = [(p[0], p[1], p[2]) for p in store.pairs("selected")]
         counts = {"pairs": len(todo), "aligned": 0, "rejected": 0}
         with store.transaction():

@@ -24,7 +24,6 @@ Query keypoints have no 3D points, so on the query side every keypoint votes (no
 from __future__ import annotations
 
 import hashlib
-import logging
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,13 +39,11 @@ from tqdm import tqdm
 from .errors import InputError
 from .formats import validate_image_name
 from .homography import transfer
-from .parallel import release_worker, result_options, run_batched
+from .parallel import redo_if_options_changed, release_worker, result_options, run_batched
 from .segmentation.semantic import DEFAULT_EXCLUDED, excluded_ids, semantic_backend
 from .segmentation.visual import SuperpixelOptions, segment_backend
 from .store import Store, utc_now
 from .workspace import Workspace, open_workspace
-
-log = logging.getLogger(__name__)
 
 CHANGED, UNCHANGED, IGNORED = "changed", "unchanged", "ignored"
 
@@ -179,9 +176,10 @@ def _pixel_index(points: np.ndarray, size) -> tuple[np.ndarray, np.ndarray]:
     return np.clip(points[:, 1].astype(int), 0, h - 1), np.clip(points[:, 0].astype(int), 0, w - 1)
 
 
-def _classify(this: SideInputs, other: SideInputs, this_from_other: np.ndarray, excluded: np.ndarray,
-              options: DetectOptions, median_distance: float) -> _Classified:
-    """Steps 1-2 for this image's keypoints against the other image's."""
+def _classify(this: SideInputs, other: SideInputs, this_from_other: np.ndarray, other_kp_here: np.ndarray,
+              excluded: np.ndarray, options: DetectOptions, median_distance: float) -> _Classified:
+    """Steps 1-2 for this image's keypoints against the other image's; other_kp_here (M, 2) are
+    the other image's keypoints warped into this image."""
     common = footprint(this_from_other, other.size, this.size)
     valid = common.copy()
     if this.labels is not None:
@@ -199,20 +197,20 @@ def _classify(this: SideInputs, other: SideInputs, this_from_other: np.ndarray, 
     reasons[too_close] = "too close"
     reasons[~this.has_3d] = "no 3D point"
     candidate = this.has_3d & ~too_close & ~excluded_kp & ~outside
-    unchanged = classify_keypoints(this.kp, this.desc, transfer(this_from_other, other.kp), other.desc,
-                                   candidate, options.radius_px, options.descriptor_factor * median_distance)
+    unchanged = classify_keypoints(this.kp, this.desc, other_kp_here, other.desc, candidate,
+                                   options.radius_px, options.descriptor_factor * median_distance)
     states[candidate] = CHANGED
     states[candidate & unchanged] = UNCHANGED
     return _Classified(states, reasons, valid)
 
 
-def _votes(this: SideInputs, own: _Classified, other: SideInputs, other_states: np.ndarray,
-           this_from_other: np.ndarray, cross_votes: bool) -> tuple[np.ndarray, np.ndarray]:
-    """(M, 2) vote positions in this image and (M,) bool changed flags (step 3)."""
+def _votes(this: SideInputs, own: _Classified, warped: np.ndarray, other_states: np.ndarray,
+           cross_votes: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 2) vote positions in this image and (M,) bool changed flags (step 3); warped (K, 2)
+    are the other image's keypoints in this image, other_states (K,) their states."""
     voted = own.states != IGNORED
     points, changed = [this.kp[voted]], [own.states[voted] == CHANGED]
     if cross_votes:
-        warped = transfer(this_from_other, other.kp)
         w, h = this.size
         inside = (other_states != IGNORED) & np.all(np.isfinite(warped), axis=1)
         inside &= (warped[:, 0] >= 0) & (warped[:, 0] < w) & (warped[:, 1] >= 0) & (warped[:, 1] < h)
@@ -267,11 +265,13 @@ def detect_pair(map_image: SideInputs, query_image: SideInputs, map_from_query: 
     """Both sides of one aligned pair: (map SideResult, query SideResult)."""
     query_from_map = np.linalg.inv(map_from_query)
     median = median_nn_distance(map_image.desc, query_image.desc)
-    m = _classify(map_image, query_image, map_from_query, excluded, options, median)
-    q = _classify(query_image, map_image, query_from_map, excluded, options, median)
-    map_area = changed_area(map_image.size, *_votes(map_image, m, query_image, q.states, map_from_query,
-                                                    options.cross_votes), map_image.segments, options)
-    query_area = changed_area(query_image.size, *_votes(query_image, q, map_image, m.states, query_from_map,
+    query_kp_in_map = transfer(map_from_query, query_image.kp)
+    map_kp_in_query = transfer(query_from_map, map_image.kp)
+    m = _classify(map_image, query_image, map_from_query, query_kp_in_map, excluded, options, median)
+    q = _classify(query_image, map_image, query_from_map, map_kp_in_query, excluded, options, median)
+    map_area = changed_area(map_image.size, *_votes(map_image, m, query_kp_in_map, q.states, options.cross_votes),
+                            map_image.segments, options)
+    query_area = changed_area(query_image.size, *_votes(query_image, q, map_kp_in_query, m.states,
                                                         options.cross_votes), query_image.segments, options)
     if options.combine_sides:
         map_area, query_area = (map_area | warp_area(query_area, map_from_query, map_image.size),
@@ -367,12 +367,13 @@ def precompute_batched(ws: Workspace, store: Store, backends: dict, image_ids, b
 _WORKER: dict = {}
 
 
-def _init_worker(ws: Workspace, options: DetectOptions, single_threaded: bool):
+def _init_worker(ws: Workspace, options: DetectOptions, backends: dict, single_threaded: bool):
+    """backends: {"semantics": ..., "segments": ...} built by main(); forked workers inherit
+    them (a TorchScript model is loaded once, in the main process)."""
     if single_threaded:
         _WORKER["blas_limit"] = threadpool_limits(1)
     store = Store(ws.database, readonly=True)
-    semantics = semantic_backend(options.semantics)
-    segments = segment_backend(options.segments, options.superpixels)
+    semantics, segments = backends["semantics"], backends["segments"]
     _WORKER.update(store=store, model=pycolmap.Reconstruction(ws.sparse), reader=ImageReader(ws, store),
                    options=options, semantics=semantics, segments=segments,
                    excluded=excluded_ids(options.excluded_classes),
@@ -416,17 +417,12 @@ def main(ws: Workspace, options: DetectOptions) -> dict:
     excluded_ids(options.excluded_classes)
     store, _ = open_workspace(ws)
     try:
-        recorded = store.last_run_options("detect")
-        if recorded is not None and recorded != options.result_options():
-            with store.transaction():
-                reset = store.reset_detections()
-            log.info("detect options changed since the last run: %d pairs will be detected again", reset)
+        redo_if_options_changed(store, "detect", options, store.reset_detections)
         todo = store.aligned_pairs_with_H()
         counts = {"pairs": len(todo), "detected": 0}
         # Pre-processing: learned backends run here, in batches, so forked workers never run torch.
         image_ids = sorted({i for _, query_id, map_id, _ in todo for i in (query_id, map_id)})
         precompute_batched(ws, store, backends, image_ids, options.batch_size, options.progress)
-        del backends
         with store.transaction():
             run_id = store.start_run("detect", options.result_options(), utc_now())
         def write(results):
@@ -434,7 +430,7 @@ def main(ws: Workspace, options: DetectOptions) -> dict:
                 store.write_detections(results)
             counts["detected"] += len(results)
 
-        run_batched(todo, _detect_task, _init_worker, (ws, options), write, options.num_workers,
+        run_batched(todo, _detect_task, _init_worker, (ws, options, backends), write, options.num_workers,
                     options.write_batch, "detect", options.progress, cleanup=lambda: release_worker(_WORKER))
         with store.transaction():
             store.finish_run(run_id, utc_now(), counts)

@@ -9,12 +9,15 @@ transaction in the caller, so an interrupted run keeps what was written.
 from __future__ import annotations
 
 import json
+import logging
 import multiprocessing
 import os
 from dataclasses import asdict
 from typing import Callable
 
 from tqdm import tqdm
+
+log = logging.getLogger(__name__)
 
 MIN_ITEMS_FOR_POOL = 4
 
@@ -66,6 +69,16 @@ def result_options(options) -> dict:
     runtime = {f for f, spec in options.__dataclass_fields__.items() if spec.metadata.get("runtime")}
     out = {k: v for k, v in asdict(options).items() if k not in runtime}
     return json.loads(json.dumps(out))  # tuples become lists, as they read back from cd_runs
+
+
+def redo_if_options_changed(store, stage: str, options, reset: Callable[[], int]) -> None:
+    """When the stage's last run (in cd_runs) had other result options, ``reset()`` sends its
+    pairs back to be done again (one transaction) and returns how many."""
+    recorded = store.last_run_options(stage)
+    if recorded is not None and recorded != options.result_options():
+        with store.transaction():
+            count = reset()
+        log.info("%s options changed since the last run: %d pairs will be done again", stage, count)
 
 
 def release_worker(state: dict) -> None:

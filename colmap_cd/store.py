@@ -143,23 +143,20 @@ class Store:
     def keypoint_counts(self) -> dict[int, int]:
         return dict(self.conn.execute("SELECT image_id, rows FROM keypoints"))
 
+    def _feature_blob(self, table: str, image_id: int, dtype, empty_cols: int) -> np.ndarray:
+        row = self.conn.execute(f"SELECT rows, cols, data FROM {table} WHERE image_id = ?", (image_id,)).fetchone()
+        if row is None:
+            return np.zeros((0, empty_cols), dtype)
+        rows, cols, data = row
+        return np.frombuffer(data, dtype=dtype).reshape(rows, cols)
+
     def keypoints(self, image_id: int) -> np.ndarray:
         """(N, cols) float32 keypoints of an image, COLMAP's layout (x, y, a11, a12, a21, a22)."""
-        row = self.conn.execute("SELECT rows, cols, data FROM keypoints WHERE image_id = ?",
-                                (image_id,)).fetchone()
-        if row is None:
-            return np.zeros((0, 6), np.float32)
-        rows, cols, data = row
-        return np.frombuffer(data, dtype=np.float32).reshape(rows, cols)
+        return self._feature_blob("keypoints", image_id, np.float32, 6)
 
     def descriptors(self, image_id: int) -> np.ndarray:
         """(N, 128) uint8 descriptors of an image."""
-        row = self.conn.execute("SELECT rows, cols, data FROM descriptors WHERE image_id = ?",
-                                (image_id,)).fetchone()
-        if row is None:
-            return np.zeros((0, 128), np.uint8)
-        rows, cols, data = row
-        return np.frombuffer(data, dtype=np.uint8).reshape(rows, cols)
+        return self._feature_blob("descriptors", image_id, np.uint8, 128)
 
     def feature_rows(self, image_ids) -> dict[int, tuple]:
         """Raw (keypoints row, descriptors row) of images, for the no-modification checks."""
