@@ -16,7 +16,8 @@ from pathlib import Path
 
 import cv2  # noqa: F401  (before pycolmap)
 
-from colmap_cd import align, change, pairs
+from colmap_cd import align, detect, pairs
+from colmap_cd.stage import invalidate
 from colmap_cd.evaluate import evaluate_masks
 from colmap_cd.store import Store
 from colmap_cd.workspace import Workspace
@@ -54,15 +55,15 @@ def run(street: Path | None, num_workers: int):
             if ws.root.exists():
                 shutil.rmtree(ws.root)
             shutil.copytree(base.root, ws.root)
-            options = change.DetectOptions(num_workers=num_workers, progress=False, **kw)
+            options = detect.DetectOptions(num_workers=num_workers, progress=False, **kw)
             t0 = time.perf_counter()
-            counts = change.main(ws, options)
+            counts = detect.main(ws, options)
             uncached = (time.perf_counter() - t0) / max(counts["pairs"], 1)
             with Store(ws.database) as s:
                 with s.transaction():
-                    s.reset_detections()
+                    invalidate(s, "detect")
             t0 = time.perf_counter()
-            change.main(ws, options)
+            detect.main(ws, options)
             cached = (time.perf_counter() - t0) / max(counts["pairs"], 1)
             m = evaluate_masks(ws, street / "gt" / "change_masks", "map").pooled
             q = evaluate_masks(ws, street / "gt" / "change_masks", "query").pooled

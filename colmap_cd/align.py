@@ -10,27 +10,26 @@ one transaction each, so an interrupted run resumes with the pairs still ``selec
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 import pycolmap
-from threadpoolctl import threadpool_limits
 
-from .errors import InputError
 from .homography import RansacResult, ransac_5dof, ransac_8dof, transfer
 from .matching import epipolar_inliers, mutual_ratio_matches
-from .parallel import redo_if_options_changed, release_worker, result_options, run_batched
-from .store import Store, utc_now
-from .workspace import Workspace, open_workspace
+from .stage import StageOptions, WorkerState, run_stage
+from .store import Store
+from .workspace import Workspace
 
 MODELS = ("auto", "5dof", "8dof")
 
 
 @dataclass
-class AlignOptions:
+class AlignOptions(StageOptions):
     model: str = "auto"
     min_inliers: int = 80
     ratio: float = 0.8
-    max_error_px: float = 3.0  # homography inlier threshold (transfer error in the map image)
+    max_error_px: float = field(default=3.0, metadata={"flag": "--max-error"})  # homography inlier threshold (map px)
     epipolar_max_error_px: float = 3.0
     max_iterations: int = 10000
     confidence: float = 0.999
@@ -39,14 +38,14 @@ class AlignOptions:
     # standard deviations sigma_x, sigma_y): a homography fitted on a small patch extrapolates
     # poorly over the rest of the common area. 0 disables the check.
     min_inlier_spread: float = 0.12
-    # Run-time settings: they do not change results, so they are not compared between runs.
-    num_workers: int = field(default=0, metadata={"runtime": True})
-    write_batch: int = field(default=64, metadata={"runtime": True})
-    progress: bool = field(default=True, metadata={"runtime": True})
 
-    def result_options(self) -> dict:
-        """The options that decide the results (recorded in cd_runs)."""
-        return result_options(self)
+    def check(self):
+        self.require("model", self.model in MODELS, f"must be one of {', '.join(MODELS)}")
+        self.require("min_inliers", self.min_inliers >= 4, "must be at least 4")
+        self.require("ratio", 0 < self.ratio <= 1, "must be in (0, 1]")
+        self.require("max_error_px", self.max_error_px > 0, "must be positive")
+        self.require("confidence", 0 < self.confidence < 1, "must be in (0, 1)")
+        self.require("min_inlier_spread", 0 <= self.min_inlier_spread < 1, "must be in [0, 1)")
 
 
 @dataclass
@@ -129,22 +128,27 @@ def _rmse(H, query, target) -> float:
     return float(np.sqrt(np.mean(np.sum((transfer(H, query) - target) ** 2, axis=1)))) if len(query) else np.inf
 
 
-# Worker state: each process opens its own read-only connection.
-_WORKER: dict = {}
+class AlignWorker(WorkerState):
+    """A worker's read-only connection, the cameras' principal points and sizes, and the
+    features of recent images (map images recur across pairs)."""
 
+    CACHE_IMAGES = 256
 
-def _init_worker(database: str, options: AlignOptions, single_threaded: bool = False):
-    if single_threaded:
-        # One BLAS thread per process: the processes already use every core.
-        _WORKER["blas_limit"] = threadpool_limits(1)
-    store = Store(database, readonly=True)
-    _WORKER["store"] = store
-    _WORKER["options"] = options
-    _WORKER["cache"] = {}
-    cameras = store.cameras()
-    images = store.images().values()
-    _WORKER["principal_point"] = {i.image_id: principal_point(cameras[i.camera_id]) for i in images}
-    _WORKER["size"] = {i.image_id: (cameras[i.camera_id].width, cameras[i.camera_id].height) for i in images}
+    def __init__(self, database: str, options: AlignOptions):
+        self.store = Store(database, readonly=True)
+        self.options = options
+        cameras = self.store.cameras()
+        images = self.store.images().values()
+        self.principal_point = {i.image_id: principal_point(cameras[i.camera_id]) for i in images}
+        self.size = {i.image_id: (cameras[i.camera_id].width, cameras[i.camera_id].height) for i in images}
+        self.features = {}  # image_id -> (keypoints (N, 2), descriptors (N, 128))
+
+    def image_features(self, image_id: int):
+        if image_id not in self.features:
+            if len(self.features) >= self.CACHE_IMAGES:
+                self.features.pop(next(iter(self.features)))
+            self.features[image_id] = (self.store.keypoints(image_id)[:, :2], self.store.descriptors(image_id))
+        return self.features[image_id]
 
 
 def principal_point(camera) -> tuple[float, float]:
@@ -154,51 +158,29 @@ def principal_point(camera) -> tuple[float, float]:
     return float(cam.principal_point_x), float(cam.principal_point_y)
 
 
-def _features(image_id: int):
-    cache = _WORKER["cache"]
-    if image_id not in cache:
-        if len(cache) > 256:  # map images recur across pairs; bound the memory
-            cache.pop(next(iter(cache)))
-        store = _WORKER["store"]
-        cache[image_id] = (store.keypoints(image_id)[:, :2], store.descriptors(image_id))
-    return cache[image_id]
-
-
-def _align_task(pair):
+def align_pair(worker: AlignWorker, pair):
+    """One work unit: (pair_id, query_image_id, map_image_id) -> (pair_id, PairAlignment)."""
     pair_id, query_id, map_id = pair
-    kq, dq = _features(query_id)
-    km, dm = _features(map_id)
-    centres = _WORKER["principal_point"]
-    return pair_id, align_features(kq, dq, km, dm, _WORKER["options"], centres[query_id], centres[map_id],
-                                   _WORKER["size"][map_id])
+    kq, dq = worker.image_features(query_id)
+    km, dm = worker.image_features(map_id)
+    centres = worker.principal_point
+    return pair_id, align_features(kq, dq, km, dm, worker.options, centres[query_id], centres[map_id],
+                                   worker.size[map_id])
 
 
 def main(ws: Workspace, options: AlignOptions) -> dict:
     """Align every pair still ``selected``; returns counts of this run."""
-    if options.model not in MODELS:
-        raise InputError(f"unknown homography model {options.model!r} (one of {', '.join(MODELS)})")
-    if options.min_inliers < 4:
-        raise InputError(f"--min-inliers must be at least 4, got {options.min_inliers}")
-    if not 0 < options.ratio <= 1:
-        raise InputError(f"--ratio must be in (0, 1], got {options.ratio}")
-    store, _ = open_workspace(ws)
-    try:
-        redo_if_options_changed(store, "align", options, store.reset_alignments)
-        todo = [(p[0], p[1], p[2]) for p in store.pairs("selected")]
-        counts = {"pairs": len(todo), "aligned": 0, "rejected": 0}
-        with store.transaction():
-            run_id = store.start_run("align", options.result_options(), utc_now())
-        def write(results):
-            with store.transaction():
-                store.write_alignments(results)
-            for _, result in results:
-                counts[result.status] += 1
+    def body(ctx):
+        # By map image: the pairs of one map image tend to meet in one worker's cache.
+        todo = sorted(((p[0], p[1], p[2]) for p in ctx.store.pairs("selected")), key=lambda p: (p[2], p[0]))
+        ctx.counts.update(pairs=len(todo), aligned=0, rejected=0)
 
-        run_batched(todo, _align_task, _init_worker, (str(ws.database), options), write,
-                    options.num_workers, options.write_batch, "align", options.progress,
-                    chunksize=4, cleanup=lambda: release_worker(_WORKER))
-        with store.transaction():
-            store.finish_run(run_id, utc_now(), counts)
-        return counts
-    finally:
-        store.close()
+        def write(store, results):
+            store.write_alignments(results)
+            for _, result in results:
+                ctx.counts[result.status] += 1
+
+        ctx.map(todo, align_pair, partial(AlignWorker, str(ws.database), options), write, unit="pair",
+                desc="align", chunksize=4)
+
+    return run_stage(ws, "align", options, body)

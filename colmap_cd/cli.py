@@ -86,7 +86,8 @@ def cmd_status(args) -> int:
 
 def cmd_pairs(args) -> int:
     from .pairs import PairOptions, main as select
-    counts = select(_workspace(args), PairOptions(args.max_distance, args.max_angle, args.batch))
+    counts = select(_workspace(args), PairOptions(max_distance_m=args.max_distance, max_angle_rad=args.max_angle,
+                                                  batch=args.batch, progress=not args.quiet))
     print(f"{counts['pairs_found']} pairs within {args.max_distance:g} m and {args.max_angle:g} rad "
           f"({counts['queries_with_pairs']} of {counts['queries']} queries), {counts['pairs_added']} new")
     return 0
@@ -102,9 +103,8 @@ def cmd_align(args) -> int:
 
 
 def cmd_detect(args) -> int:
-    from .change import DetectOptions, main as detect
-    from .segmentation.semantic import DEFAULT_EXCLUDED
-    excluded = tuple(n.strip() for n in args.exclude.split(",")) if args.exclude else DEFAULT_EXCLUDED
+    from .detect import DetectOptions, main as detect
+    excluded = tuple(n.strip() for n in args.exclude.split(",")) if args.exclude else DetectOptions.excluded_classes
     counts = detect(_workspace(args), DetectOptions(
         semantics=args.semantics, segments=args.segments, excluded_classes=excluded,
         radius_px=args.radius, descriptor_factor=args.descriptor_factor, min_depth_m=args.min_depth,
@@ -143,7 +143,14 @@ def cmd_synth(args) -> int:
     return 0
 
 
+def _add_workers_arg(p: argparse.ArgumentParser):
+    p.add_argument("--num-workers", type=int, default=0, help="processes (default: every core)")
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from .align import MODELS, AlignOptions
+    from .detect import DetectOptions
+    from .pairs import PairOptions
     parser = argparse.ArgumentParser(prog="colmap-cd", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"colmap_cd {__version__}")
     common = argparse.ArgumentParser(add_help=False)
@@ -172,40 +179,44 @@ def build_parser() -> argparse.ArgumentParser:
     _add_workspace_args(p)
     p.set_defaults(func=cmd_status)
 
+    P, A, D = PairOptions, AlignOptions, DetectOptions
     p = sub.add_parser("pairs", parents=[common], help="QMGIPS: select query-map pairs by pose")
     _add_workspace_args(p)
-    p.add_argument("--max-distance", type=float, default=1.0, help="camera centre distance, metres")
-    p.add_argument("--max-angle", type=float, default=0.2, help="optical axis angle, radians")
+    p.add_argument("--max-distance", type=float, default=P.max_distance_m, help="camera centre distance, metres")
+    p.add_argument("--max-angle", type=float, default=P.max_angle_rad, help="optical axis angle, radians")
     p.add_argument("--batch", help="only queries of this batch")
     p.set_defaults(func=cmd_pairs)
 
     p = sub.add_parser("align", parents=[common], help="QMALIGN: homography alignment of selected pairs")
     _add_workspace_args(p)
-    p.add_argument("--model", choices=["auto", "5dof", "8dof"], default="auto")
-    p.add_argument("--min-inliers", type=int, default=80)
-    p.add_argument("--ratio", type=float, default=0.8, help="Lowe's ratio test")
-    p.add_argument("--max-error", type=float, default=3.0, help="homography inlier threshold, pixels")
-    p.add_argument("--num-workers", type=int, default=0, help="processes (default: all cores)")
+    p.add_argument("--model", choices=MODELS, default=A.model)
+    p.add_argument("--min-inliers", type=int, default=A.min_inliers)
+    p.add_argument("--ratio", type=float, default=A.ratio, help="Lowe's ratio test")
+    p.add_argument("--max-error", type=float, default=A.max_error_px, help="homography inlier threshold, pixels")
+    _add_workers_arg(p)
     p.set_defaults(func=cmd_align)
 
     p = sub.add_parser("detect", parents=[common], help="QMCHANGE: change masks of aligned pairs")
     _add_workspace_args(p)
-    p.add_argument("--semantics", default="none", help="none, labels:DIR or torchscript:PATH")
-    p.add_argument("--segments", default="felzenszwalb", help="felzenszwalb, slic, none or torchscript:PATH")
+    p.add_argument("--semantics", default=D.semantics, help="none, labels:DIR or torchscript:PATH")
+    p.add_argument("--segments", default=D.segments, help="felzenszwalb, slic, none or torchscript:PATH")
     p.add_argument("--exclude", help="comma-separated ADE20K class names never counted as change "
-                                     "(default: sky, tree, grass, plant, flower, person, car, ...)")
-    p.add_argument("--radius", type=float, default=50.0, help="keypoint search radius, pixels")
-    p.add_argument("--descriptor-factor", type=float, default=1.2,
+                                     f"(default: {', '.join(D.excluded_classes)})")
+    p.add_argument("--radius", type=float, default=D.radius_px, help="keypoint search radius, pixels")
+    p.add_argument("--descriptor-factor", type=float, default=D.descriptor_factor,
                    help="unchanged when the descriptor distance < this x the pair's median NN distance")
-    p.add_argument("--min-depth", type=float, default=3.0, help="ignore map points closer than this (m); 0: off")
-    p.add_argument("--segment-ratio", type=float, default=0.7, help="changed share of votes that changes a segment")
-    p.add_argument("--min-votes", type=_positive_int, default=6, help="votes a segment needs before it can change")
+    p.add_argument("--min-depth", type=float, default=D.min_depth_m,
+                   help="ignore map points closer than this (m); 0: off")
+    p.add_argument("--segment-ratio", type=float, default=D.segment_change_ratio,
+                   help="changed share of votes that changes a segment")
+    p.add_argument("--min-votes", type=_positive_int, default=D.min_segment_votes,
+                   help="votes a segment needs before it can change")
     p.add_argument("--no-cross-votes", action="store_true",
                    help="only an image's own keypoints vote in its segments (not the other image's, warped)")
     p.add_argument("--no-combine", action="store_true",
                    help="each side's mask from its own segments only (not joined with the other side's, warped)")
-    p.add_argument("--batch-size", type=_positive_int, default=8, help="images per TorchScript forward pass")
-    p.add_argument("--num-workers", type=int, default=0)
+    p.add_argument("--batch-size", type=_positive_int, default=D.batch_size, help="images per TorchScript forward pass")
+    _add_workers_arg(p)
     p.set_defaults(func=cmd_detect)
 
     p = sub.add_parser("evaluate", help="evaluate results against ground truth")

@@ -14,9 +14,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .change import footprint
 from .errors import InputError
 from .formats import validate_image_name
+from .homography import footprint
 from .metrics import confusion, scores
 from .workspace import Workspace, open_workspace
 

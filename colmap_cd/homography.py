@@ -60,6 +60,38 @@ def transfer(H: np.ndarray, points: np.ndarray) -> np.ndarray:
     return out
 
 
+def footprint(H: np.ndarray, source_size, target_size) -> np.ndarray:
+    """(h, w) bool: where the source image's rectangle of size (w', h') lands in the target
+    image of size (w, h) under H (target_from_source)."""
+    w, h = source_size
+    corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64)
+    # Densify the edges: a homography maps straight lines to straight lines, but corners
+    # behind the camera would not; points along the edges keep the polygon sane.
+    t = np.linspace(0, 1, 16, endpoint=False)[:, None]
+    edge = np.concatenate([corners[i] + t * (corners[(i + 1) % 4] - corners[i]) for i in range(4)])
+    hom = edge @ H[:, :2].T + H[:, 2]
+    front = hom[:, 2] > 0
+    out = np.zeros((target_size[1], target_size[0]), np.uint8)
+    if front.sum() < 3:
+        return out.astype(bool)
+    pts = hom[front, :2] / hom[front, 2:3]
+    pts = np.clip(pts, -1e4, 1e4)
+    # COLMAP pixel centres are at +0.5: shift to OpenCV's integer-centred raster.
+    cv2.fillPoly(out, [np.round((pts - 0.5) * 16).astype(np.int32)], 1, cv2.LINE_8, shift=4)
+    return out.astype(bool)
+
+
+def warp_image(image: np.ndarray, target_from_source: np.ndarray, target_size, nearest: bool = False) -> np.ndarray:
+    """Warp a source image (h', w'[, c]) into the target image's raster of size (w, h) by H in
+    COLMAP pixel coordinates; pixels with no source are 0. nearest: nearest-neighbour
+    sampling (masks, labels) instead of bilinear."""
+    # COLMAP pixel coordinates are OpenCV's + 0.5: conjugate H into OpenCV's raster.
+    shift = np.array([[1.0, 0, 0.5], [0, 1, 0.5], [0, 0, 1]])
+    H = np.linalg.inv(shift) @ target_from_source @ shift
+    return cv2.warpPerspective(image, H, tuple(int(v) for v in target_size),
+                               flags=cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR)
+
+
 def _scale(query: np.ndarray, target: np.ndarray) -> float:
     """One scale for every coordinate: shifts would break the 5-DOF form in v."""
     s = float(np.abs(np.concatenate([query, target])).max()) if len(query) else 1.0

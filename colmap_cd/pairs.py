@@ -10,22 +10,26 @@ included.
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .store import utc_now
-from .workspace import Workspace, open_workspace
+from .stage import StageOptions, run_stage
+from .workspace import Workspace
 
 log = logging.getLogger(__name__)
 
 
 @dataclass
-class PairOptions:
-    max_distance_m: float = 1.0
-    max_angle_rad: float = 0.2
+class PairOptions(StageOptions):
+    max_distance_m: float = field(default=1.0, metadata={"flag": "--max-distance"})
+    max_angle_rad: float = field(default=0.2, metadata={"flag": "--max-angle"})
     batch: str | None = None  # only queries of this batch; None: all
+
+    def check(self):
+        self.require("max_distance_m", self.max_distance_m >= 0, "must be at least 0")
+        self.require("max_angle_rad", 0 <= self.max_angle_rad <= np.pi, "must be in [0, pi]")
 
 
 def centres_and_axes(R: np.ndarray, t: np.ndarray):
@@ -88,27 +92,27 @@ def brute_force_pairs(map_centres, map_axes, query_centres, query_axes, max_dist
 
 
 def main(ws: Workspace, options: PairOptions) -> dict:
-    """Select pairs for the workspace's queries and add the new ones to cd_pairs."""
-    store, model = open_workspace(ws)
-    try:
+    """Select pairs for the workspace's queries and add the new ones to cd_pairs. Pairs are
+    only ever added: other thresholds add the pairs they find, and keep those already there."""
+    def body(ctx):
+        store, model = ctx.store, ctx.model
         map_ids = np.array(sorted(model.reg_image_ids()), np.int64)
-        poses = [model.images[i].cam_from_world() for i in map_ids]
-        map_R = np.array([p.rotation.matrix() for p in poses]).reshape(-1, 3, 3)
-        map_t = np.array([np.asarray(p.translation).reshape(3) for p in poses]).reshape(-1, 3)
+        map_c, map_a = map_centres_and_axes(model, map_ids)
         query_ids, query_R, query_t = store.query_poses(options.batch)
-        map_c, map_a = centres_and_axes(map_R, map_t)
         query_c, query_a = centres_and_axes(query_R, query_t)
         qi, mi, distance, angle = select_pairs(map_c, map_a, query_c, query_a,
                                                options.max_distance_m, options.max_angle_rad)
-        started = utc_now()
         with store.transaction():
-            run_id = store.start_run("pairs", asdict(options), started)
             added = store.add_pairs(query_ids[qi], map_ids[mi], distance, angle)
-            counts = {"queries": len(query_ids), "map_images": len(map_ids),
-                      "pairs_found": int(len(qi)), "pairs_added": added,
-                      "queries_with_pairs": int(len(np.unique(qi)))}
-            store.finish_run(run_id, utc_now(), counts)
-        return counts
-    finally:
-        store.close()
+        ctx.counts.update(queries=len(query_ids), map_images=len(map_ids), pairs_found=int(len(qi)),
+                          pairs_added=added, queries_with_pairs=int(len(np.unique(qi))))
 
+    return run_stage(ws, "pairs", options, body, invalidates=False)
+
+
+def map_centres_and_axes(model, image_ids):
+    """Camera centres (N, 3) and optical axes (N, 3), world frame, of the model's images."""
+    poses = [model.images[int(i)].cam_from_world() for i in image_ids]
+    R = np.array([p.rotation.matrix() for p in poses]).reshape(-1, 3, 3)
+    t = np.array([np.asarray(p.translation).reshape(3) for p in poses]).reshape(-1, 3)
+    return centres_and_axes(R, t)

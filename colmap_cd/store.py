@@ -24,13 +24,13 @@ from . import __version__
 from .errors import InputError
 
 SQL_DIR = Path(__file__).resolve().parent.parent / "sql"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 #: Tables every COLMAP (>= 3.12, pycolmap 4) database has.
 COLMAP_TABLES = frozenset({"cameras", "images", "keypoints", "descriptors", "matches",
                            "two_view_geometries", "rigs", "rig_sensors", "frames", "frame_data"})
 CD_TABLES = ("cd_meta", "cd_queries", "cd_pairs", "cd_alignments", "cd_pair_masks",
-             "cd_feature_votes", "cd_master_masks", "cd_global_descriptors",
+             "cd_feature_votes", "cd_master_masks", "cd_global_descriptors", "cd_retrieval_models",
              "cd_observation_changes", "cd_point_changes", "cd_runs")
 CAMERA_SENSOR = int(pycolmap.SensorType.CAMERA.value)
 
@@ -282,20 +282,28 @@ class Store:
                                 (stage,)).fetchone()
         return None if row is None else json.loads(row[0])
 
-    def reset_alignments(self) -> int:
-        """Send aligned, rejected and detected pairs back to ``selected``; drop their
-        alignments and everything detected from them."""
-        self.reset_detections()
-        self.conn.execute("DELETE FROM cd_alignments")
-        cur = self.conn.execute("UPDATE cd_pairs SET status = 'selected', reason = NULL "
-                                "WHERE status IN ('aligned', 'rejected')")
-        return cur.rowcount
-
-    def reset_detections(self) -> int:
-        """Send detected pairs back to ``aligned`` and drop their masks and votes."""
-        self.conn.execute("DELETE FROM cd_pair_masks")
-        self.conn.execute("DELETE FROM cd_feature_votes")
-        return self.conn.execute("UPDATE cd_pairs SET status = 'aligned' WHERE status = 'detected'").rowcount
+    def clear_results(self, stage: str) -> int:
+        """Delete what ``stage`` wrote, so it is done again (stage.invalidate calls this in
+        dependency order). Returns how many work units go back: pairs for align and detect,
+        map images for aggregate and describe, observations for propagate."""
+        if stage == "align":
+            self.conn.execute("DELETE FROM cd_alignments")
+            return self.conn.execute("UPDATE cd_pairs SET status = 'selected', reason = NULL "
+                                     "WHERE status IN ('aligned', 'rejected')").rowcount
+        if stage == "detect":
+            self.conn.execute("DELETE FROM cd_pair_masks")
+            self.conn.execute("DELETE FROM cd_feature_votes")
+            return self.conn.execute("UPDATE cd_pairs SET status = 'aligned' WHERE status = 'detected'").rowcount
+        if stage == "aggregate":
+            self.conn.execute("DELETE FROM cd_observation_changes WHERE source = 'direct'")
+            return self.conn.execute("DELETE FROM cd_master_masks").rowcount
+        if stage == "describe":
+            self.conn.execute("DELETE FROM cd_retrieval_models")
+            return self.conn.execute("DELETE FROM cd_global_descriptors").rowcount
+        if stage == "propagate":
+            self.conn.execute("DELETE FROM cd_point_changes")
+            return self.conn.execute("DELETE FROM cd_observation_changes WHERE source = 'indirect'").rowcount
+        raise ValueError(f"no results to clear for stage {stage!r}")
 
     def aligned_pairs_with_H(self) -> list[tuple]:
         """(pair_id, query_image_id, map_image_id, H (3, 3)) of pairs still ``aligned``."""

@@ -6,6 +6,7 @@ loaded (``torch.jit.load``), never pickles.
 
 from __future__ import annotations
 
+import hashlib
 import warnings
 from pathlib import Path
 
@@ -31,6 +32,16 @@ def load_torchscript(path: Path):
         raise InputError(f"{path}: not a TorchScript model ({str(e).strip().splitlines()[0]})") from None
     model.eval()
     return model
+
+
+def model_spec(path: Path) -> str:
+    """The identity of a model file, by content: caches and recorded runs use it, so new
+    weights at the same path are never mistaken for the old ones."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return f"torchscript:sha256={digest.hexdigest()[:16]}"
 
 
 def to_input(image_bgr: np.ndarray, input_size: int):

@@ -19,7 +19,7 @@ from . import __version__
 from .errors import InputError
 from .features import extraction_options_from_dict, extraction_options_to_dict
 from .formats import SUPPORTED_CAMERA_MODELS, validate_image_name
-from .store import COLMAP_TABLES, Store
+from .store import COLMAP_TABLES, SCHEMA_VERSION, Store
 
 log = logging.getLogger(__name__)
 
@@ -115,8 +115,15 @@ def open_workspace(ws: Workspace, require_init: bool = True):
         check_colmap_database(store)
         model = read_model(ws.sparse)
         validate(ws, store, model)
-        if require_init and store.schema_version() is None:
+        version = store.schema_version()
+        if require_init and version is None:
             raise InputError(f"{ws.database}: no cd_ tables; run 'colmap-cd init {ws.root}' first")
+        if require_init and version > SCHEMA_VERSION:
+            raise InputError(f"{ws.database}: cd_ schema version {version} is newer than this colmap_cd "
+                             f"supports ({SCHEMA_VERSION}); upgrade colmap_cd")
+        if require_init and version < SCHEMA_VERSION:
+            raise InputError(f"{ws.database}: cd_ schema version {version} is older than this colmap_cd's "
+                             f"({SCHEMA_VERSION}); run 'colmap-cd init {ws.root}' to migrate it")
     except BaseException:
         store.close()
         raise

@@ -65,16 +65,27 @@ CREATE TABLE IF NOT EXISTS cd_feature_votes (
 
 CREATE TABLE IF NOT EXISTS cd_master_masks (
     map_image_id  INTEGER PRIMARY KEY NOT NULL REFERENCES images(image_id),
-    num_pairs     INTEGER NOT NULL,
-    mean_mask     BLOB    NOT NULL,  -- PNG, uint8 0-255
-    binary_mask   BLOB    NOT NULL   -- PNG, uint8 0/255
+    num_pairs     INTEGER NOT NULL,  -- detected pairs averaged
+    mean_mask     BLOB    NOT NULL,  -- PNG, uint8 0-255: mean of the pairs' map-side masks
+    binary_mask   BLOB    NOT NULL,  -- PNG, uint8 0/255: mean_mask >= threshold
+    mean_query    BLOB,              -- JPEG, BGR: mean of the pairs' query images warped onto the map image
+    threshold     REAL               -- of the mean, in [0, 1]
 );
 
 CREATE TABLE IF NOT EXISTS cd_global_descriptors (
     image_id    INTEGER PRIMARY KEY NOT NULL REFERENCES images(image_id),
-    backend     TEXT    NOT NULL,
+    backend     TEXT    NOT NULL,  -- the backend and its options or model hash (cd_retrieval_models)
     dim         INTEGER NOT NULL,
-    descriptor  BLOB    NOT NULL  -- float32, dim values
+    descriptor  BLOB    NOT NULL   -- float32, dim values, L2-normalised
+);
+
+-- What a global descriptor backend learned from the map (VLAD: codebook and PCA-whitening),
+-- so that later images (queries to localise) are described the same way.
+CREATE TABLE IF NOT EXISTS cd_retrieval_models (
+    backend     TEXT    PRIMARY KEY NOT NULL,
+    model       BLOB    NOT NULL,  -- numpy .npz of float arrays (no pickles)
+    num_images  INTEGER NOT NULL,  -- map images it was trained on
+    created_at  TEXT    NOT NULL
 );
 
 CREATE TABLE IF NOT EXISTS cd_observation_changes (
@@ -82,7 +93,9 @@ CREATE TABLE IF NOT EXISTS cd_observation_changes (
     point2D_idx  INTEGER NOT NULL,
     point3D_id   INTEGER NOT NULL,
     source       TEXT    NOT NULL CHECK (source IN ('direct', 'indirect')),
-    evidence     REAL,
+    evidence     REAL,     -- direct: the mean mask at the keypoint (0-1); indirect: distance (m)
+                           -- to the nearest changed point of the master image
+    master_image_id  INTEGER,  -- the master image the change was seen in (direct: this image)
     PRIMARY KEY (image_id, point2D_idx)
 );
 CREATE INDEX IF NOT EXISTS cd_observation_changes_point ON cd_observation_changes(point3D_id);

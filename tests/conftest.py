@@ -85,10 +85,10 @@ def copy_workspace(tmp_path):
 @pytest.fixture(scope="session")
 def detected_street(aligned_street, street, tmp_path_factory) -> Workspace:
     """aligned_street copied, with change detection run (label-map semantics); read only."""
-    from colmap_cd import change
+    from colmap_cd import detect
 
     root = tmp_path_factory.mktemp("detected") / "ws"
     shutil.copytree(aligned_street.root, root)
     ws = Workspace.at(root)
-    change.main(ws, change.DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}", progress=False))
+    detect.main(ws, detect.DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}", progress=False))
     return ws

@@ -1,12 +1,15 @@
 """QMALIGN on the sample street: alignments checked against the scene's geometry, reasons for
 rejections, re-runs, option changes and resuming an interrupted run."""
 
+import json
+
 import numpy as np
 import pytest
 
 from colmap_cd import align
 from colmap_cd.align import AlignOptions, align_features
 from colmap_cd.errors import InputError
+from colmap_cd.stage import invalidate
 from colmap_cd.store import Store
 from colmap_cd.synth.geometry import pair_transfer_errors
 
@@ -70,7 +73,7 @@ def test_interrupted_run_resumes_where_it_stopped(aligned_street, copy_workspace
     reference = _status(ws)
     with Store(ws.database) as s:
         with s.transaction():
-            s.reset_alignments()
+            invalidate(s, "align")
     calls = {"n": 0}
     real = align.align_features
 
@@ -86,6 +89,10 @@ def test_interrupted_run_resumes_where_it_stopped(aligned_street, copy_workspace
     partial = _status(ws)
     done = [p for p, (status, _) in partial.items() if status != "selected"]
     assert len(done) == 64  # four full batches of 16 were committed
+    with Store(ws.database) as s:
+        stage, status, counts = s.conn.execute(
+            "SELECT stage, status, counts FROM cd_runs ORDER BY run_id DESC LIMIT 1").fetchone()
+    assert (stage, status) == ("align", "failed") and json.loads(counts)["aligned"] + json.loads(counts)["rejected"] == 64
     monkeypatch.setattr(align, "align_features", real)
     counts = align.main(ws, AlignOptions(progress=False, num_workers=1))
     assert counts["pairs"] == len(reference) - 64
@@ -120,9 +127,8 @@ def test_degenerate_pairs_are_rejected_with_a_reason(aligned_street):
     assert r.status == "rejected" and r.reason
 
 
-def test_bad_options_are_input_errors(aligned_street, copy_workspace):
-    ws = copy_workspace(aligned_street)
-    with pytest.raises(InputError, match="unknown homography model"):
-        align.main(ws, AlignOptions(model="7dof"))
+def test_bad_options_are_input_errors():
+    with pytest.raises(InputError, match="--model must be one of auto, 5dof, 8dof, got '7dof'"):
+        AlignOptions(model="7dof")
     with pytest.raises(InputError, match="--min-inliers must be at least 4"):
-        align.main(ws, AlignOptions(min_inliers=2))
+        AlignOptions(min_inliers=2)

@@ -20,7 +20,7 @@ def _run(capsys, *argv):
 def test_init_queries_status_round_trip(map_copy, query_subset, capsys):
     ws = map_copy.root
     code, out, _ = _run(capsys, "init", ws, "--quiet")
-    assert code == 0 and "created cd_ schema version 1; 48 map images" in out
+    assert code == 0 and "created cd_ schema version 2; 48 map images" in out
     code, out, _ = _run(capsys, "init", ws, "--quiet")
     assert code == 0 and "already initialised" in out
     images, poses, intrinsics = query_subset(3)

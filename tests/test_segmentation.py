@@ -4,8 +4,9 @@ import cv2
 import numpy as np
 import pytest
 
-from colmap_cd.change import ImageReader, SegmentationCache, precompute_batched
+from colmap_cd.detect import ImageReader, SegmentationCache, precompute_batched
 from colmap_cd.store import Store
+from colmap_cd.torchscript import model_spec
 from colmap_cd.errors import InputError
 from colmap_cd.segmentation.ade20k import ADE20K_ID
 from colmap_cd.segmentation.semantic import DEFAULT_EXCLUDED, excluded_ids, semantic_backend
@@ -113,15 +114,15 @@ def test_precompute_runs_torchscript_in_batches_into_the_cache(aligned_street, c
 def test_detect_with_torchscript_semantics_in_worker_processes(detected_street, copy_workspace, tmp_path):
     """torch runs in the main process only (batched pre-processing); the forked pair workers
     read its results from the cache."""
-    from colmap_cd import change
+    from colmap_cd import detect
     ws = copy_workspace(detected_street)  # its superpixel cache comes along
     path = tmp_path / "semantic.pt"
     torch.jit.script(SkyOrBuilding()).save(str(path))
-    options = change.DetectOptions(semantics=f"torchscript:{path}", num_workers=2, progress=False)
-    counts = change.main(ws, options)
+    options = detect.DetectOptions(semantics=f"torchscript:{path}", num_workers=2, progress=False)
+    counts = detect.main(ws, options)
     with Store(ws.database, readonly=True) as s:
         image_ids = {i for (_, query_id, map_id, *_) in s.pairs("detected") for i in (query_id, map_id)}
-    cache = SegmentationCache(ws.root, "semantics", f"torchscript:{path}")
+    cache = SegmentationCache(ws.root, "semantics", model_spec(path))
     assert counts["detected"] == counts["pairs"] > 100
     assert len(list(cache.folder.glob("*.png"))) == len(image_ids)
 

@@ -3,6 +3,7 @@
 import json
 import shutil
 import sqlite3
+from pathlib import Path
 
 import pycolmap
 import pytest
@@ -10,7 +11,7 @@ import pytest
 from colmap_cd import store as store_module
 from colmap_cd.errors import InputError
 from colmap_cd.store import CD_TABLES, SCHEMA_VERSION, Store
-from colmap_cd.workspace import Workspace, init_workspace
+from colmap_cd.workspace import Workspace, init_workspace, open_workspace
 
 from helpers import cd_rows, colmap_rows, sparse_checksums
 
@@ -76,6 +77,30 @@ def test_older_schema_is_migrated(map_copy, tmp_path, monkeypatch):
         assert s.schema_version() == SCHEMA_VERSION + 1
         columns = [r[1] for r in s.conn.execute("PRAGMA table_info(cd_queries)")]
     assert "device" in columns
+
+
+def test_version_1_database_migrates_to_the_current_tables(street, workspace, tmp_path):
+    """A database initialised by colmap_cd 0.1 (schema version 1, kept in tests/data) migrates
+    to exactly the tables and columns a fresh one gets; until then the stages refuse it."""
+    v1 = Path(__file__).parent / "data" / "schema_v1.sql"
+    old = tmp_path / "old"
+    shutil.copytree(street / "map", old)
+    old_ws = Workspace.at(old)
+    with Store(workspace.database) as s:
+        extraction = s.meta()["feature_extraction"]
+    with Store(old_ws.database) as s:
+        with s.transaction():
+            store_module._execute_script(s.conn, v1.read_text())
+            s.set_meta("schema_version", "1")
+            s.set_meta("feature_extraction", extraction)
+    with pytest.raises(InputError, match="cd_ schema version 1 is older .* run 'colmap-cd init"):
+        open_workspace(old_ws)
+    assert init_workspace(old_ws)["schema"] == "migrated"
+
+    def columns(ws):
+        with Store(ws.database) as s:
+            return {t: [r[1:] for r in s.conn.execute(f"PRAGMA table_info({t})")] for t in store_module.CD_TABLES}
+    assert columns(old_ws) == columns(workspace)
 
 
 def test_missing_migration_is_an_error_and_writes_nothing(map_copy, monkeypatch):

@@ -66,11 +66,11 @@ class TorchScriptSemantics:
     """A user-supplied TorchScript model returning ADE20K-150 logits, run on the CPU."""
 
     def __init__(self, path: Path, input_size: int = 512):
-        from ..torchscript import load_torchscript
+        from ..torchscript import load_torchscript, model_spec
         self.path = Path(path)
         self.model = load_torchscript(self.path)
         self.input_size = input_size
-        self.spec = f"torchscript:{self.path}"
+        self.spec = model_spec(self.path)
 
     def predict(self, name: str, image: np.ndarray) -> np.ndarray:
         return self.predict_batch([image])[0]

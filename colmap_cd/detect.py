@@ -26,6 +26,7 @@ from __future__ import annotations
 import hashlib
 import os
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -33,45 +34,47 @@ import numpy as np
 import pycolmap
 from scipy.spatial import cKDTree
 from skimage.morphology import remove_small_holes, remove_small_objects
-from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from .errors import InputError
 from .formats import validate_image_name
-from .homography import transfer
-from .parallel import redo_if_options_changed, release_worker, result_options, run_batched
+from .homography import footprint, transfer, warp_image
 from .segmentation.semantic import DEFAULT_EXCLUDED, excluded_ids, semantic_backend
 from .segmentation.visual import SuperpixelOptions, segment_backend
-from .store import Store, utc_now
-from .workspace import Workspace, open_workspace
+from .stage import RUNTIME, StageOptions, WorkerState, run_stage
+from .store import Store
+from .workspace import Workspace
 
 CHANGED, UNCHANGED, IGNORED = "changed", "unchanged", "ignored"
 
 
 @dataclass
-class DetectOptions:
+class DetectOptions(StageOptions):
     semantics: str = "none"  # none | labels:DIR | torchscript:PATH
     segments: str = "felzenszwalb"  # felzenszwalb | slic | none | torchscript:PATH
-    excluded_classes: tuple = DEFAULT_EXCLUDED
-    radius_px: float = 50.0
+    excluded_classes: tuple = field(default=DEFAULT_EXCLUDED, metadata={"flag": "--exclude"})
+    radius_px: float = field(default=50.0, metadata={"flag": "--radius"})
     descriptor_factor: float = 1.2
-    min_depth_m: float = 3.0  # 0 disables the depth filter
+    min_depth_m: float = field(default=3.0, metadata={"flag": "--min-depth"})  # 0 disables the depth filter
     cross_votes: bool = True  # the other image's keypoints vote in this image's segments too
     combine_sides: bool = True  # each side's mask also takes the other side's, warped
-    min_segment_votes: int = 6
-    segment_change_ratio: float = 0.7
+    min_segment_votes: int = field(default=6, metadata={"flag": "--min-votes"})
+    segment_change_ratio: float = field(default=0.7, metadata={"flag": "--segment-ratio"})
     min_blob_px: int = 400
     max_hole_px: int = 2000
     disk_radius_px: int = 20
     superpixels: SuperpixelOptions = field(default_factory=SuperpixelOptions)
-    num_workers: int = field(default=0, metadata={"runtime": True})
-    write_batch: int = field(default=32, metadata={"runtime": True})
-    batch_size: int = field(default=8, metadata={"runtime": True})  # images per TorchScript forward pass
-    progress: bool = field(default=True, metadata={"runtime": True})
+    write_batch: int = field(default=32, metadata=RUNTIME)
+    batch_size: int = field(default=8, metadata=RUNTIME)  # images per TorchScript forward pass
 
-    def result_options(self) -> dict:
-        """The options that decide the results (recorded in cd_runs)."""
-        return result_options(self)
+    def check(self):
+        excluded_ids(self.excluded_classes)
+        self.require("radius_px", self.radius_px > 0, "must be positive")
+        self.require("descriptor_factor", self.descriptor_factor > 0, "must be positive")
+        self.require("min_depth_m", self.min_depth_m >= 0, "must be at least 0")
+        self.require("min_segment_votes", self.min_segment_votes >= 1, "must be at least 1")
+        self.require("segment_change_ratio", 0 <= self.segment_change_ratio < 1, "must be in [0, 1)")
+        self.require("batch_size", self.batch_size >= 1, "must be at least 1")
 
 
 @dataclass
@@ -83,26 +86,6 @@ class SideResult:
     @property
     def changed_fraction(self) -> float:
         return float((self.mask > 0).mean())
-
-
-def footprint(H: np.ndarray, source_size, target_size) -> np.ndarray:
-    """(h, w) bool: where the source image's rectangle lands in the target image under H."""
-    w, h = source_size
-    corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64)
-    # Densify the edges: a homography maps straight lines to straight lines, but corners
-    # behind the camera would not; points along the edges keep the polygon sane.
-    t = np.linspace(0, 1, 16, endpoint=False)[:, None]
-    edge = np.concatenate([corners[i] + t * (corners[(i + 1) % 4] - corners[i]) for i in range(4)])
-    hom = edge @ H[:, :2].T + H[:, 2]
-    front = hom[:, 2] > 0
-    out = np.zeros((target_size[1], target_size[0]), np.uint8)
-    if front.sum() < 3:
-        return out.astype(bool)
-    pts = hom[front, :2] / hom[front, 2:3]
-    pts = np.clip(pts, -1e4, 1e4)
-    # COLMAP pixel centres are at +0.5: shift to OpenCV's integer-centred raster.
-    cv2.fillPoly(out, [np.round((pts - 0.5) * 16).astype(np.int32)], 1, cv2.LINE_8, shift=4)
-    return out.astype(bool)
 
 
 def classify_keypoints(kp: np.ndarray, desc: np.ndarray, other_kp_warped: np.ndarray,
@@ -243,10 +226,7 @@ def changed_area(size, points: np.ndarray, changed: np.ndarray, segments: np.nda
 
 def warp_area(area: np.ndarray, this_from_other: np.ndarray, size) -> np.ndarray:
     """The other image's (h', w') bool area warped into this image of size (w, h)."""
-    # COLMAP pixel coordinates are OpenCV's + 0.5: conjugate H into OpenCV's raster.
-    shift = np.array([[1.0, 0, 0.5], [0, 1, 0.5], [0, 0, 1]])
-    H = np.linalg.inv(shift) @ this_from_other @ shift
-    return cv2.warpPerspective(area.astype(np.uint8), H, tuple(size), flags=cv2.INTER_NEAREST) > 0
+    return warp_image(area.astype(np.uint8), this_from_other, size, nearest=True) > 0
 
 
 def clean_mask(area: np.ndarray, valid: np.ndarray, options: DetectOptions) -> np.ndarray:
@@ -364,76 +344,83 @@ def precompute_batched(ws: Workspace, store: Store, backends: dict, image_ids, b
 
 # --- the stage --------------------------------------------------------------------------------
 
-_WORKER: dict = {}
+class DetectWorker(WorkerState):
+    """A worker's read-only connection, the map model, its backends (built once by main() and
+    inherited through fork, so a TorchScript model is loaded once) and the inputs of recent map
+    images, which recur across pairs."""
+
+    CACHE_MAP_IMAGES = 64
+
+    def __init__(self, ws: Workspace, options: DetectOptions, semantics, segments):
+        self.store = Store(ws.database, readonly=True)
+        self.model = pycolmap.Reconstruction(ws.sparse)
+        self.reader = ImageReader(ws, self.store)
+        self.options = options
+        self.excluded = excluded_ids(options.excluded_classes)
+        self.semantics, self.segments = semantics, segments
+        self.semantic_cache = SegmentationCache(ws.root, "semantics", semantics.spec)
+        self.segment_cache = SegmentationCache(ws.root, "segments", segments.spec)
+        self.map_inputs: dict[int, SideInputs] = {}
+
+    def side_inputs(self, image_id: int) -> SideInputs:
+        if image_id in self.map_inputs:
+            return self.map_inputs[image_id]
+        inputs = self._read(image_id)
+        if image_id in self.model.images:
+            if len(self.map_inputs) >= self.CACHE_MAP_IMAGES:
+                self.map_inputs.pop(next(iter(self.map_inputs)))
+            self.map_inputs[image_id] = inputs
+        return inputs
+
+    def _read(self, image_id: int) -> SideInputs:
+        image, name = self.reader.read(image_id)
+        kp = self.store.keypoints(image_id)[:, :2].astype(np.float64)
+        desc = self.store.descriptors(image_id)
+        has_3d = np.ones(len(kp), bool)
+        depth = np.full(len(kp), np.inf)
+        if image_id in self.model.images and self.model.images[image_id].has_pose:
+            im = self.model.images[image_id]
+            points2D = im.points2D
+            has_3d = np.array([p.has_point3D() for p in points2D], bool)
+            if has_3d.any():
+                xyz = np.array([self.model.points3D[points2D[i].point3D_id].xyz for i in np.nonzero(has_3d)[0]])
+                pose = im.cam_from_world()
+                cam = xyz @ pose.rotation.matrix().T + np.asarray(pose.translation).reshape(3)
+                depth[has_3d] = cam[:, 2]
+        labels = self.semantic_cache.get(image_id, lambda: self.semantics.predict(name, image))
+        segments = self.segment_cache.get(image_id, lambda: self.segments.predict(image))
+        return SideInputs(kp, desc, has_3d, depth, labels, segments, (image.shape[1], image.shape[0]))
 
 
-def _init_worker(ws: Workspace, options: DetectOptions, backends: dict, single_threaded: bool):
-    """backends: {"semantics": ..., "segments": ...} built by main(); forked workers inherit
-    them (a TorchScript model is loaded once, in the main process)."""
-    if single_threaded:
-        _WORKER["blas_limit"] = threadpool_limits(1)
-    store = Store(ws.database, readonly=True)
-    semantics, segments = backends["semantics"], backends["segments"]
-    _WORKER.update(store=store, model=pycolmap.Reconstruction(ws.sparse), reader=ImageReader(ws, store),
-                   options=options, semantics=semantics, segments=segments,
-                   excluded=excluded_ids(options.excluded_classes),
-                   semantic_cache=SegmentationCache(ws.root, "semantics", semantics.spec),
-                   segment_cache=SegmentationCache(ws.root, "segments", segments.spec))
-
-
-def _side_inputs(image_id: int) -> SideInputs:
-    store, model = _WORKER["store"], _WORKER["model"]
-    image, name = _WORKER["reader"].read(image_id)
-    kp = store.keypoints(image_id)[:, :2].astype(np.float64)
-    desc = store.descriptors(image_id)
-    has_3d = np.ones(len(kp), bool)
-    depth = np.full(len(kp), np.inf)
-    if image_id in model.images and model.images[image_id].has_pose:
-        im = model.images[image_id]
-        points2D = im.points2D
-        has_3d = np.array([p.has_point3D() for p in points2D], bool)
-        if has_3d.any():
-            xyz = np.array([model.points3D[points2D[i].point3D_id].xyz for i in np.nonzero(has_3d)[0]])
-            pose = im.cam_from_world()
-            cam = xyz @ pose.rotation.matrix().T + np.asarray(pose.translation).reshape(3)
-            depth[has_3d] = cam[:, 2]
-    labels = _WORKER["semantic_cache"].get(image_id, lambda: _WORKER["semantics"].predict(name, image))
-    segments = _WORKER["segment_cache"].get(image_id, lambda: _WORKER["segments"].predict(image))
-    return SideInputs(kp, desc, has_3d, depth, labels, segments, (image.shape[1], image.shape[0]))
-
-
-def _detect_task(pair):
+def detect_pair_unit(worker: DetectWorker, pair):
+    """One work unit: (pair_id, query_image_id, map_image_id, H) -> (pair_id, map, query)."""
     pair_id, query_id, map_id, map_from_query = pair
-    map_side, query_side = detect_pair(_side_inputs(map_id), _side_inputs(query_id), map_from_query,
-                                       _WORKER["excluded"], _WORKER["options"])
+    map_side, query_side = detect_pair(worker.side_inputs(map_id), worker.side_inputs(query_id), map_from_query,
+                                       worker.excluded, worker.options)
     return pair_id, map_side, query_side
 
 
 def main(ws: Workspace, options: DetectOptions) -> dict:
     """Detect changes in every aligned pair without masks; returns counts of this run."""
-    # Validate backends before any work (and before forking workers).
-    backends = {"semantics": semantic_backend(options.semantics),
-                "segments": segment_backend(options.segments, options.superpixels)}
-    excluded_ids(options.excluded_classes)
-    store, _ = open_workspace(ws)
-    try:
-        redo_if_options_changed(store, "detect", options, store.reset_detections)
-        todo = store.aligned_pairs_with_H()
-        counts = {"pairs": len(todo), "detected": 0}
-        # Pre-processing: learned backends run here, in batches, so forked workers never run torch.
-        image_ids = sorted({i for _, query_id, map_id, _ in todo for i in (query_id, map_id)})
-        precompute_batched(ws, store, backends, image_ids, options.batch_size, options.progress)
-        with store.transaction():
-            run_id = store.start_run("detect", options.result_options(), utc_now())
-        def write(results):
-            with store.transaction():
-                store.write_detections(results)
-            counts["detected"] += len(results)
+    # Backends are built (and validated) before any work and before workers are forked.
+    semantics = semantic_backend(options.semantics)
+    segments = segment_backend(options.segments, options.superpixels)
 
-        run_batched(todo, _detect_task, _init_worker, (ws, options, backends), write, options.num_workers,
-                    options.write_batch, "detect", options.progress, cleanup=lambda: release_worker(_WORKER))
-        with store.transaction():
-            store.finish_run(run_id, utc_now(), counts)
-        return counts
-    finally:
-        store.close()
+    def body(ctx):
+        # By map image: the pairs of one map image tend to meet in one worker's cache.
+        todo = sorted(ctx.store.aligned_pairs_with_H(), key=lambda p: (p[2], p[0]))
+        ctx.counts.update(pairs=len(todo), detected=0)
+        # Learned backends run here, in batches, so forked workers never run torch.
+        image_ids = sorted({i for _, query_id, map_id, _ in todo for i in (query_id, map_id)})
+        precompute_batched(ws, ctx.store, {"semantics": semantics, "segments": segments}, image_ids,
+                           options.batch_size, options.progress)
+
+        def write(store, results):
+            store.write_detections(results)
+            ctx.counts["detected"] += len(results)
+
+        ctx.map(todo, detect_pair_unit, partial(DetectWorker, ws, options, semantics, segments), write,
+                unit="pair", desc="detect", chunksize=2)
+
+    return run_stage(ws, "detect", options, body,
+                     identity={"semantics_backend": semantics.spec, "segments_backend": segments.spec})

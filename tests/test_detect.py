@@ -4,8 +4,9 @@ ground truth."""
 import numpy as np
 import pytest
 
-from colmap_cd import change
-from colmap_cd.change import DetectOptions, SideInputs, detect_pair, footprint, warp_area
+from colmap_cd import detect
+from colmap_cd.detect import DetectOptions, SideInputs, detect_pair, warp_area
+from colmap_cd.homography import footprint
 from colmap_cd.errors import InputError
 from colmap_cd.evaluate import evaluate_masks
 from colmap_cd.store import Store
@@ -129,7 +130,7 @@ def test_unchanged_map_image_has_little_change(detected_street):
 def test_rerun_does_nothing(detected_street, street, copy_workspace):
     ws = copy_workspace(detected_street)
     before = cd_rows(ws.database)
-    counts = change.main(ws, DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}", progress=False))
+    counts = detect.main(ws, DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}", progress=False))
     assert counts == {"pairs": 0, "detected": 0}
     after = cd_rows(ws.database)
     assert {k: v for k, v in after.items() if k != "cd_runs"} == {k: v for k, v in before.items() if k != "cd_runs"}
@@ -138,9 +139,9 @@ def test_rerun_does_nothing(detected_street, street, copy_workspace):
 def test_bad_backends_are_input_errors(detected_street, copy_workspace, tmp_path):
     ws = copy_workspace(detected_street)
     with pytest.raises(InputError, match="no such label map folder"):
-        change.main(ws, DetectOptions(semantics=f"labels:{tmp_path / 'none'}"))
+        detect.main(ws, DetectOptions(semantics=f"labels:{tmp_path / 'none'}"))
     with pytest.raises(InputError, match="unknown segmentation backend"):
-        change.main(ws, DetectOptions(segments="watershed"))
+        detect.main(ws, DetectOptions(segments="watershed"))
 
 
 def test_evaluate_errors(detected_street, tmp_path):

@@ -1,0 +1,221 @@
+"""The shape every stage shares: typed options, one recorded run, declared invalidation and an
+executor that maps work units over processes.
+
+A stage is a module with a ``main(ws, options)`` that calls ``run_stage`` with a body. The body
+gets a ``StageContext``: the open store and model, the options, the run's counts (recorded in
+cd_runs whether the run finishes or fails) and ``ctx.map`` to run work units (pairs or images)
+in parallel, results written by this process in batches, one transaction each, so an
+interrupted run keeps what it wrote and the next run does the rest.
+
+Results depend on the stages before them (``DEPENDS_ON``). When a stage runs with other
+result options than its last run, its results and those of every stage downstream are
+cleared first, in one transaction (``invalidate``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing
+import os
+from dataclasses import asdict, dataclass, field, fields
+from typing import Callable
+
+from threadpoolctl import threadpool_limits
+from tqdm import tqdm
+
+from .errors import InputError
+from .store import Store, utc_now
+from .workspace import Workspace, open_workspace
+
+log = logging.getLogger(__name__)
+
+#: Which stages' results each stage's results are computed from.
+DEPENDS_ON = {
+    "align": ("pairs",),
+    "detect": ("align",),
+    "aggregate": ("detect",),
+    "describe": (),
+    "propagate": ("aggregate", "describe"),
+}
+
+RUNTIME = {"runtime": True}
+MIN_ITEMS_FOR_POOL = 4
+
+
+def downstream(stage: str) -> list[str]:
+    """The stage and every stage that depends on it, directly or not, upstream first."""
+    out = [stage]
+    for s in out:
+        out.extend(d for d, inputs in DEPENDS_ON.items() if s in inputs and d not in out)
+    return out
+
+
+def invalidate(store: Store, stage: str) -> int:
+    """Clear the results of ``stage`` and of everything downstream (inside the caller's
+    transaction); returns how many work units of ``stage`` itself were sent back."""
+    chain = downstream(stage)
+    cleared = {s: store.clear_results(s) for s in reversed(chain)}
+    return cleared[stage]
+
+
+@dataclass
+class StageOptions:
+    """Base of the stages' options. Fields with ``metadata=RUNTIME`` do not change results, so
+    they are not compared between runs. Values are checked at construction (``check``)."""
+
+    num_workers: int = field(default=0, metadata=RUNTIME)  # processes; 0: every core
+    write_batch: int = field(default=64, metadata=RUNTIME)  # results per transaction
+    progress: bool = field(default=True, metadata=RUNTIME)
+
+    def __post_init__(self):
+        self.require("num_workers", self.num_workers >= 0, "must be at least 0 (0: every core)")
+        self.require("write_batch", self.write_batch >= 1, "must be at least 1")
+        self.check()
+
+    def check(self) -> None:
+        """Stage-specific checks (``self.require``); the base has none."""
+
+    @classmethod
+    def flag(cls, name: str) -> str:
+        """The command-line flag of a field (``metadata={"flag": ...}`` where it differs)."""
+        spec = cls.__dataclass_fields__[name]
+        return spec.metadata.get("flag", "--" + name.replace("_", "-"))
+
+    def require(self, name: str, ok: bool, rule: str) -> None:
+        if not ok:
+            raise InputError(f"{self.flag(name)} {rule}, got {getattr(self, name)!r}")
+
+    def result_options(self) -> dict:
+        """The options that decide the results, JSON-ready (as recorded in cd_runs)."""
+        out = {f.name: v for f, v in ((f, getattr(self, f.name)) for f in fields(self))
+               if not f.metadata.get("runtime")}
+        out = {k: asdict(v) if hasattr(v, "__dataclass_fields__") else v for k, v in out.items()}
+        return json.loads(json.dumps(out))  # tuples become lists, as they read back from cd_runs
+
+
+class WorkerState:
+    """What a worker keeps between work units (a read-only connection, caches). Built by a
+    stage's picklable factory in each worker process; ``close`` releases it."""
+
+    def close(self) -> None:
+        store = getattr(self, "store", None)
+        if store is not None:
+            store.close()
+
+
+# The one worker slot of this process: (task, state), set by the executor's initialiser.
+_ACTIVE: tuple | None = None
+
+
+def _start_worker(task: Callable, make_state: Callable[[], WorkerState], single_threaded: bool):
+    global _ACTIVE
+    if single_threaded:
+        # One BLAS thread per process: the processes already use every core. Kept for the
+        # worker's life (the limiter restores the old limits when collected).
+        limiter = threadpool_limits(1)
+    else:
+        limiter = None
+    _ACTIVE = (task, make_state(), limiter)
+
+
+def _run_unit(item):
+    task, state, _ = _ACTIVE
+    return task(state, item)
+
+
+def _stop_worker():
+    global _ACTIVE
+    if _ACTIVE is not None:
+        _ACTIVE[1].close()
+        _ACTIVE = None
+
+
+@dataclass
+class StageContext:
+    ws: Workspace
+    store: Store
+    model: object  # pycolmap.Reconstruction of the map
+    options: StageOptions
+    counts: dict = field(default_factory=dict)
+
+    def map(self, items: list, task: Callable, make_state: Callable[[], WorkerState],
+            write: Callable[[Store, list], None], unit: str = "pair", desc: str = "",
+            chunksize: int = 2) -> None:
+        """Apply ``task(state, item)`` to every item and hand the results to
+        ``write(store, results)``, ``write_batch`` at a time, each call one transaction.
+
+        Workers are forked processes (the parent's imports and read-only state come along),
+        each with the state ``make_state()`` builds; with one worker, or few items, the work
+        runs in this process. Results arrive in any order.
+        """
+        o = self.options
+        num_workers = o.num_workers or os.cpu_count() or 1
+        use_pool = num_workers > 1 and len(items) >= MIN_ITEMS_FOR_POOL
+        buffer, pool = [], None
+
+        def flush():
+            with self.store.transaction():
+                write(self.store, buffer)
+            buffer.clear()
+
+        bar = tqdm(total=len(items), desc=desc, unit=unit, disable=not o.progress)
+        try:
+            if use_pool:
+                pool = multiprocessing.get_context("fork").Pool(
+                    num_workers, initializer=_start_worker, initargs=(task, make_state, True))
+                results = pool.imap_unordered(_run_unit, items, chunksize=chunksize)
+            else:
+                _start_worker(task, make_state, False)
+                results = map(_run_unit, items)
+            for result in results:
+                buffer.append(result)
+                bar.update(1)
+                if len(buffer) >= o.write_batch:
+                    flush()
+            if buffer:
+                flush()
+            if pool is not None:
+                pool.close()
+                pool.join()
+                pool = None
+        finally:
+            bar.close()
+            if pool is not None:  # an error or an interrupt: stop the workers
+                pool.terminate()
+            _stop_worker()
+
+
+def run_stage(ws: Workspace, stage: str, options: StageOptions, body: Callable[[StageContext], None],
+              identity: dict | None = None, invalidates: bool = True) -> dict:
+    """Open the workspace, clear stale results, record the run, run ``body(ctx)`` and record
+    how it ended (``finished``, or ``failed`` when it raised); returns the run's counts.
+
+    identity: what else decides the results besides the options (e.g. a model file's content
+    hash), recorded with them. invalidates: when the recorded options differ from the last
+    run's, clear this stage's and downstream results first (stages that only add, like
+    ``pairs``, pass False).
+    """
+    recorded = {**options.result_options(), **(identity or {})}
+    store, model = open_workspace(ws)
+    try:
+        last = store.last_run_options(stage)
+        if invalidates and last is not None and last != recorded:
+            with store.transaction():
+                count = invalidate(store, stage)
+            log.info("%s options changed since the last run: %d %s will be done again (and everything after %s)",
+                     stage, count, "results" if count != 1 else "result", stage)
+        ctx = StageContext(ws, store, model, options)
+        with store.transaction():
+            run_id = store.start_run(stage, recorded, utc_now())
+        try:
+            body(ctx)
+        except BaseException:
+            with store.transaction():
+                store.finish_run(run_id, utc_now(), ctx.counts, status="failed")
+            raise
+        with store.transaction():
+            store.finish_run(run_id, utc_now(), ctx.counts)
+        return ctx.counts
+    finally:
+        store.close()

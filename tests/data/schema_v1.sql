@@ -1,0 +1,106 @@
+-- colmap_cd tables, kept inside the workspace's COLMAP database.db.
+-- Names and key columns are a contract other tools read (docs/tables.md); columns may be
+-- added in later schema versions, through a migration in sql/migrations/.
+-- image_id and point3D_id refer to COLMAP's images table and the workspace's input model.
+-- Executed as one script inside a transaction by colmap_cd/store.py.
+
+CREATE TABLE IF NOT EXISTS cd_meta (
+    key   TEXT PRIMARY KEY NOT NULL,
+    value TEXT NOT NULL
+);
+
+-- One row per ingested query image; the image itself is a row of COLMAP's images table.
+CREATE TABLE IF NOT EXISTS cd_queries (
+    image_id  INTEGER PRIMARY KEY NOT NULL REFERENCES images(image_id),
+    batch     TEXT    NOT NULL,
+    qw REAL NOT NULL, qx REAL NOT NULL, qy REAL NOT NULL, qz REAL NOT NULL,  -- VPS cam_from_world
+    tx REAL NOT NULL, ty REAL NOT NULL, tz REAL NOT NULL,
+    added_at  TEXT    NOT NULL, -- ISO 8601, UTC
+    image_dir TEXT    NOT NULL  -- absolute folder the query's name is relative to
+);
+CREATE INDEX IF NOT EXISTS cd_queries_batch ON cd_queries(batch);
+
+CREATE TABLE IF NOT EXISTS cd_pairs (
+    pair_id         INTEGER PRIMARY KEY AUTOINCREMENT NOT NULL,
+    query_image_id  INTEGER NOT NULL REFERENCES images(image_id),
+    map_image_id    INTEGER NOT NULL REFERENCES images(image_id),
+    distance_m      REAL    NOT NULL,
+    angle_rad       REAL    NOT NULL,
+    status          TEXT    NOT NULL CHECK (status IN ('selected', 'aligned', 'rejected', 'detected')),
+    reason          TEXT,
+    UNIQUE (query_image_id, map_image_id)
+);
+CREATE INDEX IF NOT EXISTS cd_pairs_map ON cd_pairs(map_image_id);
+
+CREATE TABLE IF NOT EXISTS cd_alignments (
+    pair_id      INTEGER PRIMARY KEY NOT NULL REFERENCES cd_pairs(pair_id),
+    model        TEXT    NOT NULL CHECK (model IN ('5dof', '8dof')),
+    H            BLOB    NOT NULL,  -- 3x3 float64 row-major, query pixels -> map pixels
+    num_matches  INTEGER NOT NULL,  -- mutual ratio-test matches
+    num_inliers  INTEGER NOT NULL,  -- of the chosen model
+    sigma_x      REAL,              -- standard deviation of the inliers' map x, y (pixels)
+    sigma_y      REAL,
+    rmse_px      REAL,              -- RMS transfer error of the inliers
+    num_epipolar         INTEGER,   -- matches kept by the epipolar filter
+    num_inliers_initial  INTEGER,   -- 5-DOF inliers before refinement (8-DOF: as found)
+    inliers_5dof         INTEGER,   -- each model's inliers, when it ran
+    inliers_8dof         INTEGER
+);
+
+CREATE TABLE IF NOT EXISTS cd_pair_masks (
+    pair_id           INTEGER NOT NULL REFERENCES cd_pairs(pair_id),
+    side              TEXT    NOT NULL CHECK (side IN ('map', 'query')),
+    mask              BLOB    NOT NULL,  -- PNG, uint8 0/255, the image's full size
+    changed_fraction  REAL    NOT NULL,
+    PRIMARY KEY (pair_id, side)
+);
+
+CREATE TABLE IF NOT EXISTS cd_feature_votes (
+    pair_id      INTEGER NOT NULL REFERENCES cd_pairs(pair_id),
+    point2D_idx  INTEGER NOT NULL,  -- map image keypoint index
+    state        TEXT    NOT NULL CHECK (state IN ('changed', 'unchanged', 'ignored')),
+    reason       TEXT,
+    PRIMARY KEY (pair_id, point2D_idx)
+);
+
+CREATE TABLE IF NOT EXISTS cd_master_masks (
+    map_image_id  INTEGER PRIMARY KEY NOT NULL REFERENCES images(image_id),
+    num_pairs     INTEGER NOT NULL,
+    mean_mask     BLOB    NOT NULL,  -- PNG, uint8 0-255
+    binary_mask   BLOB    NOT NULL   -- PNG, uint8 0/255
+);
+
+CREATE TABLE IF NOT EXISTS cd_global_descriptors (
+    image_id    INTEGER PRIMARY KEY NOT NULL REFERENCES images(image_id),
+    backend     TEXT    NOT NULL,
+    dim         INTEGER NOT NULL,
+    descriptor  BLOB    NOT NULL  -- float32, dim values
+);
+
+CREATE TABLE IF NOT EXISTS cd_observation_changes (
+    image_id     INTEGER NOT NULL REFERENCES images(image_id),
+    point2D_idx  INTEGER NOT NULL,
+    point3D_id   INTEGER NOT NULL,
+    source       TEXT    NOT NULL CHECK (source IN ('direct', 'indirect')),
+    evidence     REAL,
+    PRIMARY KEY (image_id, point2D_idx)
+);
+CREATE INDEX IF NOT EXISTS cd_observation_changes_point ON cd_observation_changes(point3D_id);
+
+CREATE TABLE IF NOT EXISTS cd_point_changes (
+    point3D_id     INTEGER PRIMARY KEY NOT NULL,
+    changed        INTEGER NOT NULL CHECK (changed IN (0, 1)),
+    source         TEXT,
+    votes_changed  INTEGER NOT NULL,
+    votes_total    INTEGER NOT NULL
+);
+
+CREATE TABLE IF NOT EXISTS cd_runs (
+    run_id       INTEGER PRIMARY KEY AUTOINCREMENT NOT NULL,
+    stage        TEXT    NOT NULL,
+    options      TEXT    NOT NULL,  -- JSON
+    started_at   TEXT    NOT NULL,
+    finished_at  TEXT,
+    status       TEXT    NOT NULL CHECK (status IN ('running', 'finished', 'failed')),
+    counts       TEXT               -- JSON
+);
