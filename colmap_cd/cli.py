@@ -115,18 +115,103 @@ def cmd_detect(args) -> int:
     return 0
 
 
+def cmd_aggregate(args) -> int:
+    from .aggregate import AggregateOptions, main as aggregate
+    counts = aggregate(_workspace(args), AggregateOptions(
+        min_pairs=args.min_pairs, threshold=args.threshold, min_coverage=args.min_coverage,
+        mean_queries=not args.no_mean_queries, num_workers=args.num_workers, progress=not args.quiet))
+    print(f"{counts['master_masks']} master masks ({counts['map_images']} map images to do, "
+          f"{counts['images_below_min_pairs']} with fewer than {args.min_pairs} detected pairs), "
+          f"{counts['observations_changed']} observations marked changed")
+    return 0
+
+
+def cmd_describe(args) -> int:
+    from .retrieval import DescribeOptions, main as describe
+    counts = describe(_workspace(args), DescribeOptions(
+        backend=args.global_backend, clusters=args.clusters, pca_dim=args.pca_dim, batch_size=args.batch_size,
+        num_workers=args.num_workers, progress=not args.quiet))
+    print(f"described {counts['described']} of {counts['map_images']} map images ({counts['backend']})")
+    return 0
+
+
+def cmd_propagate(args) -> int:
+    from .propagate import PropagateOptions, main as propagate
+    counts = propagate(_workspace(args), PropagateOptions(
+        min_similarity=args.min_similarity, max_angle_rad=args.max_angle, radius_m=args.radius,
+        min_changed_fraction=args.min_changed_fraction, indirect=not args.no_indirect, rule=args.rule,
+        progress=not args.quiet))
+    if counts.get("skipped"):
+        print("nothing changed since the last propagation")
+        return 0
+    print(f"{counts['points_changed']} changed 3D points ({counts['points_changed_direct']} direct, "
+          f"{counts['points_changed_indirect']} indirect) of {counts['points_with_votes']} with votes; "
+          f"{counts['observations_direct']} direct and {counts['observations_indirect']} indirect observations "
+          f"from {counts['master_images']} master images")
+    return 0
+
+
+def cmd_changes(args) -> int:
+    import csv
+    from .propagate import summarise_changes
+    result = summarise_changes(_workspace(args), args.significant)
+    if result["stale"]:
+        log.warning("master masks or descriptors changed since the last propagation: run 'colmap-cd propagate'")
+    if args.format == "json":
+        print(json.dumps(result, indent=1))
+        return 0
+    rows = result[args.list]
+    if args.format == "csv":
+        writer = csv.DictWriter(sys.stdout, fieldnames=list(rows[0]) if rows else ["image_id"], lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(rows)
+        return 0
+    s = result["summary"]
+    print(f"{s['points_changed']} of {s['points3D']} 3D points changed ({s['points_changed_direct']} direct, "
+          f"{s['points_changed_indirect']} indirect); {s['significant_images']} of {s['map_images']} map images "
+          f"significantly changed (>= {100 * result['significant_fraction']:g} % of their 3D-backed features)")
+    if args.list == "images":
+        print("| image | 3D features | changed direct | changed indirect | fraction |\n|---|---|---|---|---|")
+        for r in rows:
+            if r["significant"]:
+                print(f"| {r['name']} | {r['features_3d']} | {r['changed_direct']} | {r['changed_indirect']} | "
+                      f"{r['fraction']:.3f} |")
+    else:
+        print("| point3D_id | x | y | z | source | votes |\n|---|---|---|---|---|---|")
+        for r in rows:
+            print(f"| {r['point3D_id']} | {r['x']:.2f} | {r['y']:.2f} | {r['z']:.2f} | {r['source']} | "
+                  f"{r['votes_changed']}/{r['votes_total']} |")
+    return 0
+
+
 def cmd_evaluate_masks(args) -> int:
     from .evaluate import evaluate_masks
-    result = evaluate_masks(_workspace(args), args.gt, args.side)
+    result = evaluate_masks(_workspace(args), args.gt, args.side, args.masks, args.region, args.per)
     if args.json:
-        print(json.dumps({"side": result.side, "num_pairs": result.num_pairs, "pooled": result.pooled,
-                          "mean_over_pairs": result.mean}, indent=1))
+        print(json.dumps(result.as_dict(), indent=1))
         return 0
-    print(f"{result.side}-side masks of {result.num_pairs} pairs")
+    unit = "pairs" if result.masks == "pair" else "map images"
+    print(f"{result.side}-side {result.masks} masks: {result.num_masks} masks of {result.num_images} images, "
+          f"{result.region} region, pooled per {result.per}")
     print("| | fwIOU | mIOU | F1 | precision | recall |\n|---|---|---|---|---|---|")
-    for label, sc in (("pooled", result.pooled), ("mean over pairs", result.mean)):
+    for label, sc in (("pooled", result.pooled), (f"mean over {unit}", result.mean)):
         print(f"| {label} | {sc['fwIOU']:.3f} | {sc['mIOU']:.3f} | {sc['F1']:.3f} | "
               f"{sc['precision']:.3f} | {sc['recall']:.3f} |")
+    return 0
+
+
+def cmd_evaluate_points(args) -> int:
+    from .evaluate import evaluate_points
+    result = evaluate_points(_workspace(args), args.gt)
+    if args.json:
+        print(json.dumps(result, indent=1))
+        return 0
+    print(f"changed 3D points: {result['points_changed_truth']} of {result['points_scored']} scored points "
+          f"are truly changed ({result['nuisance_left_out']} nuisance points left out)")
+    print("| source | predicted | precision | recall | F1 |\n|---|---|---|---|---|")
+    for source in ("direct", "indirect", "all"):
+        sc = result[source]
+        print(f"| {source} | {sc['predicted']} | {sc['precision']:.3f} | {sc['recall']:.3f} | {sc['F1']:.3f} |")
     return 0
 
 
@@ -148,9 +233,12 @@ def _add_workers_arg(p: argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .aggregate import AggregateOptions
     from .align import MODELS, AlignOptions
     from .detect import DetectOptions
     from .pairs import PairOptions
+    from .propagate import RULES, SIGNIFICANT_FRACTION, PropagateOptions
+    from .retrieval import DescribeOptions
     parser = argparse.ArgumentParser(prog="colmap-cd", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"colmap_cd {__version__}")
     common = argparse.ArgumentParser(add_help=False)
@@ -219,14 +307,71 @@ def build_parser() -> argparse.ArgumentParser:
     _add_workers_arg(p)
     p.set_defaults(func=cmd_detect)
 
+    G = AggregateOptions
+    p = sub.add_parser("aggregate", parents=[common], help="QMPOST: master change masks and direct marking")
+    _add_workspace_args(p)
+    p.add_argument("--min-pairs", type=_positive_int, default=G.min_pairs,
+                   help="detected pairs a map image needs for a master mask")
+    p.add_argument("--threshold", type=float, default=G.threshold, help="share of the pairs' masks a pixel needs")
+    p.add_argument("--min-coverage", type=float, default=G.min_coverage,
+                   help="share of the pairs that must cover a pixel for their mean to count")
+    p.add_argument("--no-mean-queries", action="store_true",
+                   help="do not store the mean of the aligned queries (it is for the report)")
+    _add_workers_arg(p)
+    p.set_defaults(func=cmd_aggregate)
+
+    R, Q = DescribeOptions, PropagateOptions
+    p = sub.add_parser("describe", parents=[common], help="global descriptors of the map images")
+    _add_workspace_args(p)
+    p.add_argument("--global", dest="global_backend", default=R.backend, help="vlad or torchscript:PATH")
+    p.add_argument("--clusters", type=_positive_int, default=R.clusters, help="VLAD codebook size")
+    p.add_argument("--pca-dim", type=_positive_int, default=R.pca_dim,
+                   help="VLAD dimensions kept by the PCA-whitening (at most the map images - 1)")
+    p.add_argument("--batch-size", type=_positive_int, default=R.batch_size, help="images per TorchScript forward pass")
+    _add_workers_arg(p)
+    p.set_defaults(func=cmd_describe)
+
+    p = sub.add_parser("propagate", parents=[common], help="QMPOST: indirect change and 3D point states")
+    _add_workspace_args(p)
+    p.add_argument("--min-similarity", type=float, default=Q.min_similarity,
+                   help="global descriptor similarity (rho) a master image needs")
+    p.add_argument("--max-angle", type=float, default=Q.max_angle_rad, help="optical axis angle to the master, radians")
+    p.add_argument("--radius", type=float, default=Q.radius_m, help="search radius around changed points, metres")
+    p.add_argument("--min-changed-fraction", type=float, default=Q.min_changed_fraction,
+                   help="share of a point's observations that must be changed")
+    p.add_argument("--rule", choices=RULES, default=Q.rule,
+                   help="nearest: a point takes the verdict of the master's nearest judged point; "
+                        "radius: changed when any changed point of the master is within the radius (the paper)")
+    p.add_argument("--no-indirect", action="store_true", help="point states from the master masks' marks only")
+    p.set_defaults(func=cmd_propagate)
+
+    p = sub.add_parser("changes", parents=[common], help="changed 3D points and significantly changed map images")
+    _add_workspace_args(p)
+    p.add_argument("--format", choices=["text", "csv", "json"], default="text")
+    p.add_argument("--list", choices=["images", "points"], default="images",
+                   help="what text and csv list (json has both)")
+    p.add_argument("--significant", type=float, default=SIGNIFICANT_FRACTION,
+                   help="share of an image's 3D-backed features that makes it significantly changed")
+    p.set_defaults(func=cmd_changes)
+
     p = sub.add_parser("evaluate", help="evaluate results against ground truth")
     esub = p.add_subparsers(dest="evaluate_command", required=True)
-    p = esub.add_parser("masks", parents=[common], help="fwIOU, mIOU, F1 of the pair change masks")
+    p = esub.add_parser("masks", parents=[common], help="fwIOU, mIOU, F1 of pair or master change masks")
     _add_workspace_args(p)
     p.add_argument("--gt", type=Path, required=True, help="ground-truth masks DIR/<image name>.png")
     p.add_argument("--side", choices=["map", "query"], default="map")
+    p.add_argument("--masks", choices=["pair", "master"], default="pair")
+    p.add_argument("--region", choices=["common", "full"], default="common",
+                   help="pixels scored: the pairs' common area, or every pixel")
+    p.add_argument("--per", choices=["pair", "image"], default="pair",
+                   help="pool every mask (pair) or weigh every image once (image)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_evaluate_masks)
+    p = esub.add_parser("points", parents=[common], help="precision, recall, F1 of the changed 3D points")
+    _add_workspace_args(p)
+    p.add_argument("--gt", type=Path, required=True, help="points3D_state.txt: point3D_id state ...")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_evaluate_points)
 
     p = sub.add_parser("synth", parents=[common], help="build the synthetic street sample")
     p.add_argument("output", type=Path)

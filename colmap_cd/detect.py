@@ -37,13 +37,12 @@ from skimage.morphology import remove_small_holes, remove_small_objects
 from tqdm import tqdm
 
 from .errors import InputError
-from .formats import validate_image_name
 from .homography import footprint, transfer, warp_image
 from .segmentation.semantic import DEFAULT_EXCLUDED, excluded_ids, semantic_backend
 from .segmentation.visual import SuperpixelOptions, segment_backend
 from .stage import RUNTIME, StageOptions, WorkerState, run_stage
 from .store import Store
-from .workspace import Workspace
+from .workspace import ImageReader, Workspace
 
 CHANGED, UNCHANGED, IGNORED = "changed", "unchanged", "ignored"
 
@@ -298,26 +297,6 @@ class SegmentationCache:
             raise OSError(f"could not write {tmp}")
         os.replace(tmp, self._path(image_id))
         return value if value.dtype == np.uint8 else value.astype(np.int32)
-
-
-class ImageReader:
-    """Reads the images of pairs: map images from the workspace, queries from the folder
-    recorded at ingestion (cd_queries.image_dir)."""
-
-    def __init__(self, ws: Workspace, store: Store):
-        self.ws, self.images, self.query_dirs = ws, store.images(), store.query_image_dirs()
-
-    def read(self, image_id: int) -> tuple[np.ndarray, str]:
-        """(BGR uint8 image, image name)."""
-        name = self.images[image_id].name
-        if image_id in self.query_dirs:
-            path = Path(self.query_dirs[image_id]) / validate_image_name(name, str(self.ws.database))
-        else:
-            path = self.ws.image_file(name)
-        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if image is None:
-            raise InputError(f"{path}: missing or unreadable image")
-        return image, name
 
 
 def precompute_batched(ws: Workspace, store: Store, backends: dict, image_ids, batch_size: int,

@@ -14,9 +14,10 @@ import numpy as np
 
 
 def confusion(gt: np.ndarray, pred: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
-    """(2, 2) int64 p_ij over the valid pixels; gt and pred are masks (non-zero = change)."""
-    g = np.asarray(gt) != 0
-    p = np.asarray(pred) != 0
+    """(2, 2) int64 p_ij over the valid pixels; gt and pred are uint8 masks, binarised at > 127
+    as CSNet's evaluation code does (0/255 masks are unaffected)."""
+    g = np.asarray(gt) > 127
+    p = np.asarray(pred) > 127
     if valid is not None:
         g, p = g[valid], p[valid]
     return np.bincount(2 * g.ravel().astype(np.int64) + p.ravel(), minlength=4).reshape(2, 2)

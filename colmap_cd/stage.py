@@ -187,24 +187,30 @@ class StageContext:
 
 
 def run_stage(ws: Workspace, stage: str, options: StageOptions, body: Callable[[StageContext], None],
-              identity: dict | None = None, invalidates: bool = True) -> dict:
+              identity: dict | Callable[[Store], dict] | None = None, invalidates: bool = True,
+              skip_unchanged: bool = False) -> dict:
     """Open the workspace, clear stale results, record the run, run ``body(ctx)`` and record
     how it ended (``finished``, or ``failed`` when it raised); returns the run's counts.
 
-    identity: what else decides the results besides the options (e.g. a model file's content
-    hash), recorded with them. invalidates: when the recorded options differ from the last
-    run's, clear this stage's and downstream results first (stages that only add, like
-    ``pairs``, pass False).
+    identity: what else decides the results besides the options (a model file's content hash,
+    a digest of the inputs), recorded with them; a callable gets the open store. invalidates:
+    when the recorded options differ from the last run's, clear this stage's and downstream
+    results first (stages that only add, like ``pairs``, pass False). skip_unchanged: for
+    stages that redo everything each time, do nothing when the last finished run recorded
+    the same options and identity (counts ``{"skipped": True}``).
     """
-    recorded = {**options.result_options(), **(identity or {})}
     store, model = open_workspace(ws)
     try:
+        recorded = {**options.result_options(), **((identity(store) if callable(identity) else identity) or {})}
+        if skip_unchanged and store.last_finished_run_options(stage) == recorded:
+            log.info("%s: nothing changed since its last run", stage)
+            return {"skipped": True}
         last = store.last_run_options(stage)
         if invalidates and last is not None and last != recorded:
             with store.transaction():
                 count = invalidate(store, stage)
-            log.info("%s options changed since the last run: %d %s will be done again (and everything after %s)",
-                     stage, count, "results" if count != 1 else "result", stage)
+            log.info("%s options or inputs changed since the last run: %d %s will be done again "
+                     "(and what depends on them)", stage, count, "results" if count != 1 else "result")
         ctx = StageContext(ws, store, model, options)
         with store.transaction():
             run_id = store.start_run(stage, recorded, utc_now())

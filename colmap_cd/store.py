@@ -317,11 +317,8 @@ class Store:
         keypoints' votes, and the pair's status ``detected``."""
         for pair_id, map_side, query_side in results:
             for side, r in (("map", map_side), ("query", query_side)):
-                ok, png = cv2.imencode(".png", r.mask)
-                if not ok:
-                    raise RuntimeError(f"could not encode the {side} mask of pair {pair_id}")
                 self.conn.execute("INSERT OR REPLACE INTO cd_pair_masks (pair_id, side, mask, changed_fraction)"
-                                  " VALUES (?, ?, ?, ?)", (int(pair_id), side, png.tobytes(), r.changed_fraction))
+                                  " VALUES (?, ?, ?, ?)", (int(pair_id), side, _encode(r.mask), r.changed_fraction))
             self.conn.execute("DELETE FROM cd_feature_votes WHERE pair_id = ?", (int(pair_id),))
             self.conn.executemany(
                 "INSERT INTO cd_feature_votes (pair_id, point2D_idx, state, reason) VALUES (?, ?, ?, ?)",
@@ -335,8 +332,130 @@ class Store:
             "SELECT p.pair_id, p.query_image_id, p.map_image_id, a.H, m.mask FROM cd_pair_masks m"
             " JOIN cd_pairs p USING (pair_id) JOIN cd_alignments a USING (pair_id)"
             " WHERE m.side = ? ORDER BY p.pair_id", (side,)).fetchall()
-        return [(r[0], r[1], r[2], np.frombuffer(r[3], dtype=np.float64).reshape(3, 3),
-                 cv2.imdecode(np.frombuffer(r[4], np.uint8), cv2.IMREAD_UNCHANGED)) for r in rows]
+        return [(r[0], r[1], r[2], np.frombuffer(r[3], dtype=np.float64).reshape(3, 3), _decode(r[4])) for r in rows]
+
+    def detected_pair_counts(self) -> dict[int, int]:
+        """map_image_id -> number of its pairs with a map-side mask."""
+        return dict(self.conn.execute(
+            "SELECT p.map_image_id, count(*) FROM cd_pair_masks m JOIN cd_pairs p USING (pair_id)"
+            " WHERE m.side = 'map' GROUP BY p.map_image_id"))
+
+    def map_side_masks(self, map_image_id: int) -> list[tuple]:
+        """(pair_id, query_image_id, H (3, 3) map_from_query, mask (h, w) uint8) of the map
+        image's detected pairs, by pair id."""
+        rows = self.conn.execute(
+            "SELECT p.pair_id, p.query_image_id, a.H, m.mask FROM cd_pair_masks m JOIN cd_pairs p USING (pair_id)"
+            " JOIN cd_alignments a USING (pair_id) WHERE m.side = 'map' AND p.map_image_id = ? ORDER BY p.pair_id",
+            (int(map_image_id),)).fetchall()
+        return [(r[0], r[1], np.frombuffer(r[2], dtype=np.float64).reshape(3, 3), _decode(r[3])) for r in rows]
+
+    def master_mask_pair_counts(self) -> dict[int, int]:
+        """map_image_id -> number of pairs its master mask was made of."""
+        return dict(self.conn.execute("SELECT map_image_id, num_pairs FROM cd_master_masks"))
+
+    def write_master_masks(self, results, threshold: float) -> None:
+        """Record aggregate.MasterMask results: the masks, and the image's direct observation
+        changes in place of any it had (an image with a master mask gets no indirect ones)."""
+        for r in results:
+            mean_query = _encode(r.mean_query, ".jpg") if r.mean_query is not None else None
+            self.conn.execute(
+                "INSERT OR REPLACE INTO cd_master_masks (map_image_id, num_pairs, mean_mask, binary_mask,"
+                " mean_query, threshold, support_mask) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                (int(r.map_image_id), int(r.num_pairs), _encode(np.round(r.mean * 255).astype(np.uint8)),
+                 _encode(np.where(r.binary, 255, 0).astype(np.uint8)), mean_query, float(threshold),
+                 _encode(np.where(r.support, 255, 0).astype(np.uint8))))
+            self.conn.execute("DELETE FROM cd_observation_changes WHERE image_id = ?", (int(r.map_image_id),))
+            self.conn.executemany(
+                "INSERT INTO cd_observation_changes (image_id, point2D_idx, point3D_id, source, evidence,"
+                " master_image_id) VALUES (?, ?, ?, 'direct', ?, ?)",
+                ((int(r.map_image_id), int(i), int(p), float(e), int(r.map_image_id))
+                 for i, p, e in zip(r.point2D_idx, r.point3D_ids, r.evidence)))
+
+    def master_masks(self, with_mean_query: bool = False) -> list[dict]:
+        """Every master mask, by map image id: map_image_id, num_pairs, threshold, mean (h, w)
+        uint8 0-255, binary and support (h, w) uint8 0/255 and, when asked for, mean_query
+        (h, w, 3) BGR."""
+        out = []
+        for image_id, num_pairs, mean, binary, mean_query, threshold, support in self.conn.execute(
+                "SELECT map_image_id, num_pairs, mean_mask, binary_mask, mean_query, threshold, support_mask"
+                " FROM cd_master_masks ORDER BY map_image_id"):
+            out.append({"map_image_id": image_id, "num_pairs": num_pairs, "threshold": threshold,
+                        "mean": _decode(mean), "binary": _decode(binary), "support": _decode(support),
+                        "mean_query": _decode(mean_query, cv2.IMREAD_COLOR)
+                        if with_mean_query and mean_query is not None else None})
+        return out
+
+    # --- global descriptors -------------------------------------------------------------------
+
+    def global_descriptor_backends(self) -> list[str]:
+        return [r[0] for r in self.conn.execute("SELECT DISTINCT backend FROM cd_global_descriptors ORDER BY backend")]
+
+    def global_descriptor_ids(self, backend: str) -> set[int]:
+        return {r[0] for r in self.conn.execute("SELECT image_id FROM cd_global_descriptors WHERE backend = ?",
+                                                (backend,))}
+
+    def global_descriptors(self, backend: str) -> dict[int, np.ndarray]:
+        """image_id -> (dim,) float32 descriptor of one backend."""
+        return {r[0]: np.frombuffer(r[1], np.float32) for r in self.conn.execute(
+            "SELECT image_id, descriptor FROM cd_global_descriptors WHERE backend = ?", (backend,))}
+
+    def write_global_descriptors(self, backend: str, results) -> None:
+        """Record (image_id, (dim,) float32 descriptor) pairs."""
+        self.conn.executemany(
+            "INSERT OR REPLACE INTO cd_global_descriptors (image_id, backend, dim, descriptor) VALUES (?, ?, ?, ?)",
+            ((int(i), backend, int(d.shape[0]), np.ascontiguousarray(d, np.float32).tobytes()) for i, d in results))
+
+    def retrieval_model(self, backend: str) -> bytes | None:
+        row = self.conn.execute("SELECT model FROM cd_retrieval_models WHERE backend = ?", (backend,)).fetchone()
+        return None if row is None else row[0]
+
+    def write_retrieval_model(self, backend: str, model: bytes, num_images: int, created_at: str) -> None:
+        self.conn.execute("INSERT OR REPLACE INTO cd_retrieval_models (backend, model, num_images, created_at)"
+                          " VALUES (?, ?, ?, ?)", (backend, model, int(num_images), created_at))
+
+    # --- observation and point changes -----------------------------------------------------------
+
+    def observation_changes(self, source: str) -> list[tuple]:
+        """(image_id, point2D_idx, point3D_id) of one source, ordered."""
+        return self.conn.execute("SELECT image_id, point2D_idx, point3D_id FROM cd_observation_changes"
+                                 " WHERE source = ? ORDER BY image_id, point2D_idx", (source,)).fetchall()
+
+    def observation_change_counts(self) -> dict[int, tuple[int, int]]:
+        """image_id -> (direct, indirect) observations marked changed."""
+        out = {}
+        for image_id, source, n in self.conn.execute(
+                "SELECT image_id, source, count(*) FROM cd_observation_changes GROUP BY image_id, source"):
+            d, i = out.get(image_id, (0, 0))
+            out[image_id] = (n, i) if source == "direct" else (d, n)
+        return out
+
+    def propagate_inputs_summary(self) -> list[tuple]:
+        """Rows that change whenever propagate's inputs do: master masks with their pair
+        counts, direct marks per image, descriptors per backend."""
+        rows = self.conn.execute("SELECT 'master', map_image_id, num_pairs FROM cd_master_masks"
+                                 " ORDER BY map_image_id").fetchall()
+        rows += self.conn.execute("SELECT 'direct', image_id, count(*), sum(point3D_id) FROM cd_observation_changes"
+                                  " WHERE source = 'direct' GROUP BY image_id ORDER BY image_id").fetchall()
+        rows += self.conn.execute("SELECT 'descriptors', backend, count(*) FROM cd_global_descriptors"
+                                  " GROUP BY backend ORDER BY backend").fetchall()
+        return rows
+
+    def write_propagation(self, marks, states) -> None:
+        """Replace the indirect observation changes with ``marks`` (image_id, point2D_idx,
+        point3D_id, distance, master_image_id) and the point states with ``states``
+        (point3D_id, changed, source, votes_changed, votes_total)."""
+        self.clear_results("propagate")
+        self.conn.executemany(
+            "INSERT INTO cd_observation_changes (image_id, point2D_idx, point3D_id, source, evidence, master_image_id)"
+            " VALUES (?, ?, ?, 'indirect', ?, ?)", marks)
+        self.conn.executemany(
+            "INSERT INTO cd_point_changes (point3D_id, changed, source, votes_changed, votes_total)"
+            " VALUES (?, ?, ?, ?, ?)", states)
+
+    def point_changes(self) -> list[tuple]:
+        """(point3D_id, changed, source, votes_changed, votes_total) of every point with votes."""
+        return self.conn.execute("SELECT point3D_id, changed, source, votes_changed, votes_total"
+                                 " FROM cd_point_changes ORDER BY point3D_id").fetchall()
 
     def query_image_dirs(self) -> dict[int, str]:
         return dict(self.conn.execute("SELECT image_id, image_dir FROM cd_queries"))
@@ -371,6 +490,23 @@ class Store:
             out.append(item)
         return out
 
+    def last_run(self, stage: str) -> tuple[dict, str] | None:
+        """(options, status) of the latest run of a stage, or None."""
+        row = self.conn.execute("SELECT options, status FROM cd_runs WHERE stage = ? ORDER BY run_id DESC LIMIT 1",
+                                (stage,)).fetchone()
+        return None if row is None else (json.loads(row[0]), row[1])
+
+    def last_finished_run_options(self, stage: str, default=None) -> dict | None:
+        row = self.conn.execute("SELECT options FROM cd_runs WHERE stage = ? AND status = 'finished'"
+                                " ORDER BY run_id DESC LIMIT 1", (stage,)).fetchone()
+        return default if row is None else json.loads(row[0])
+
+    def runs(self) -> list[dict]:
+        cur = self.conn.execute("SELECT run_id, stage, options, started_at, finished_at, status, counts"
+                                " FROM cd_runs ORDER BY run_id")
+        return [{"run_id": r[0], "stage": r[1], "options": json.loads(r[2]), "started_at": r[3],
+                 "finished_at": r[4], "status": r[5], "counts": json.loads(r[6]) if r[6] else None} for r in cur]
+
     def start_run(self, stage: str, options: dict, started_at: str) -> int:
         return self.conn.execute(
             "INSERT INTO cd_runs (stage, options, started_at, status) VALUES (?, ?, ?, 'running')",
@@ -384,6 +520,17 @@ class Store:
         present = self.tables()
         return {t: int(self.conn.execute(f"SELECT count(*) FROM {t}").fetchone()[0])  # noqa: S608
                 for t in CD_TABLES if t in present}
+
+
+def _encode(image: np.ndarray, ext: str = ".png") -> bytes:
+    ok, data = cv2.imencode(ext, image)
+    if not ok:
+        raise RuntimeError(f"could not encode an image as {ext}")
+    return data.tobytes()
+
+
+def _decode(blob: bytes, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
+    return cv2.imdecode(np.frombuffer(blob, np.uint8), flags)
 
 
 def quaternions_to_rotations(q: np.ndarray) -> np.ndarray:

@@ -13,6 +13,8 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pycolmap
 
 from . import __version__
@@ -157,3 +159,23 @@ def init_workspace(ws: Workspace, extraction_options: dict | None = None) -> dic
         return summary
     finally:
         store.close()
+
+
+class ImageReader:
+    """Reads the images of pairs: map images from the workspace, queries from the folder
+    recorded at ingestion (cd_queries.image_dir)."""
+
+    def __init__(self, ws: Workspace, store: Store):
+        self.ws, self.images, self.query_dirs = ws, store.images(), store.query_image_dirs()
+
+    def read(self, image_id: int) -> tuple[np.ndarray, str]:
+        """(BGR uint8 image, image name)."""
+        name = self.images[image_id].name
+        if image_id in self.query_dirs:
+            path = Path(self.query_dirs[image_id]) / validate_image_name(name, str(self.ws.database))
+        else:
+            path = self.ws.image_file(name)
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if image is None:
+            raise InputError(f"{path}: missing or unreadable image")
+        return image, name

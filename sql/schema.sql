@@ -69,7 +69,8 @@ CREATE TABLE IF NOT EXISTS cd_master_masks (
     mean_mask     BLOB    NOT NULL,  -- PNG, uint8 0-255: mean of the pairs' map-side masks
     binary_mask   BLOB    NOT NULL,  -- PNG, uint8 0/255: mean_mask >= threshold
     mean_query    BLOB,              -- JPEG, BGR: mean of the pairs' query images warped onto the map image
-    threshold     REAL               -- of the mean, in [0, 1]
+    threshold     REAL,              -- of the mean, in [0, 1]
+    support_mask  BLOB               -- PNG, uint8 0/255: where enough pairs cover the image for the mean to count
 );
 
 CREATE TABLE IF NOT EXISTS cd_global_descriptors (

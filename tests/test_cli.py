@@ -91,7 +91,7 @@ def test_detect_and_evaluate_commands(detected_street, street, copy_workspace, c
     assert code == 0 and out.strip() == "detected changes in 0 of 0 aligned pairs to do"
     code, out, _ = _run(capsys, "evaluate", "masks", ws.root, "--gt", street / "gt" / "change_masks", "--json")
     result = json.loads(out)
-    assert code == 0 and result["side"] == "map" and result["num_pairs"] == 152
+    assert code == 0 and result["side"] == "map" and result["num_masks"] == 152
     assert result["pooled"]["F1"] >= 0.70
     with pytest.raises(SystemExit) as e:
         main(["detect", str(ws.root), "--batch-size", "0"])

@@ -8,12 +8,18 @@ from colmap_cd.metrics import confusion, scores
 
 def test_confusion_counts_pixels_by_truth_and_prediction():
     gt = np.array([[1, 1, 0, 0], [1, 0, 0, 0]], np.uint8) * 255
-    pred = np.array([[1, 0, 1, 0], [1, 0, 0, 0]], np.uint8)
+    pred = np.array([[1, 0, 1, 0], [1, 0, 0, 0]], np.uint8) * 255
     # truth change: 3 px (2 predicted), truth background: 5 px (1 predicted)
     np.testing.assert_array_equal(confusion(gt, pred), [[4, 1], [1, 2]])
     valid = np.ones_like(gt, bool)
     valid[0, 2] = False
     np.testing.assert_array_equal(confusion(gt, pred, valid), [[4, 0], [1, 2]])
+
+
+def test_confusion_binarises_at_127_like_csnet():
+    gt = np.array([[255, 255, 0, 0]], np.uint8)
+    mean_mask = np.array([[128, 127, 200, 1]], np.uint8)  # e.g. a mean mask, 0-255
+    np.testing.assert_array_equal(confusion(gt, mean_mask), [[1, 1], [1, 1]])
 
 
 def test_scores_hand_computed():

@@ -1,0 +1,158 @@
+"""QMPOST, change mask aggregation: master change masks per map image, and direct marking.
+
+A single pair's mask is noisy (segments that do not follow the change, a query that saw a
+car, an alignment off by a few pixels). For each map image with at least ``min_pairs`` detected
+pairs, the map-side masks of its pairs are averaged into a mean mask; the master mask is where
+the mean reaches ``threshold`` (the paper: 20 pairs, 50 %, i.e. a pixel must be changed in half
+of the masks). Each pair says something only inside its common area (the query's footprint
+under H), so the mean at a pixel is taken over the pairs whose footprint covers it, and pixels
+covered by fewer than ``min_coverage`` of the pairs get none (0).
+
+The mean of the pairs' query images warped onto the map image (the paper's "average of the
+aligned supporting queries") is stored with each master mask, for the report.
+
+Map keypoints with a 3D point inside a master mask are marked changed in
+cd_observation_changes (source ``direct``, evidence the mean mask at the keypoint).
+
+Work units are map images: an image is done again when it has more detected pairs than its
+master mask was made of (a new batch of queries adds to the evidence).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import partial
+
+import numpy as np
+import pycolmap
+
+from .homography import footprint, warp_image
+from .stage import StageOptions, WorkerState, run_stage
+from .store import Store
+from .workspace import ImageReader, Workspace
+
+
+@dataclass
+class AggregateOptions(StageOptions):
+    min_pairs: int = 20
+    threshold: float = 0.5
+    # A pixel needs this share of the image's pairs to cover it before their mean counts:
+    # near the image border only a few queries overlap, and their mean is as noisy as one mask.
+    min_coverage: float = 0.25
+    mean_queries: bool = field(default=True, metadata={"flag": "--no-mean-queries"})
+    write_batch: int = field(default=8, metadata={"runtime": True})
+
+    def check(self):
+        self.require("min_pairs", self.min_pairs >= 1, "must be at least 1")
+        self.require("threshold", 0 < self.threshold <= 1, "must be in (0, 1]")
+        self.require("min_coverage", 0 <= self.min_coverage <= 1, "must be in [0, 1]")
+
+
+@dataclass
+class MasterMask:
+    """The aggregate of one map image's pairs, and the observations it marks changed."""
+
+    map_image_id: int
+    num_pairs: int
+    mean: np.ndarray  # (h, w) float32 in [0, 1]: mean of the covering pairs' masks
+    binary: np.ndarray  # (h, w) bool: mean >= threshold
+    support: np.ndarray  # (h, w) bool: covered by enough pairs for the mean to count
+    mean_query: np.ndarray | None  # (h, w, 3) uint8 BGR, or None
+    point2D_idx: np.ndarray  # (K,) map keypoints with a 3D point inside the binary mask
+    point3D_ids: np.ndarray  # (K,) their 3D points
+    evidence: np.ndarray  # (K,) the mean mask at those keypoints
+
+
+def aggregate_masks(masks: list[np.ndarray], coverages: list[np.ndarray], threshold: float,
+                    min_coverage: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean (h, w) float32, binary (h, w) bool master mask and support (h, w) bool (where the
+    mean counts) of one map image.
+
+    masks: the pairs' map-side masks, (h, w) uint8 0/255 each; coverages: (h, w) bool, where
+    each pair's query image lands (its common area). The mean at a pixel is over the pairs
+    covering it; pixels covered by fewer than ``min_coverage`` x len(masks) pairs (and at
+    least one) get 0.
+    """
+    changed = np.zeros(masks[0].shape, np.float32)
+    covered = np.zeros(masks[0].shape, np.float32)
+    for mask, cover in zip(masks, coverages):
+        changed += (mask > 127) & cover
+        covered += cover
+    support = covered >= max(1.0, min_coverage * len(masks))
+    mean = np.where(support, changed / np.maximum(covered, 1), 0).astype(np.float32)
+    return mean, mean >= threshold, support
+
+
+def at_keypoints(image: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
+    """(N,) values of an (h, w) image at (N, 2) keypoints (COLMAP pixel coordinates)."""
+    h, w = image.shape[:2]
+    return image[np.clip(keypoints[:, 1].astype(int), 0, h - 1), np.clip(keypoints[:, 0].astype(int), 0, w - 1)]
+
+
+def direct_marks(keypoints: np.ndarray, point3D_ids: np.ndarray, mean: np.ndarray, binary: np.ndarray):
+    """Keypoints (N, 2) of the map image with a 3D point (point3D_ids (N,), -1 for none) that
+    fall inside the binary mask: (point2D_idx (K,), point3D_id (K,), evidence (K,) the mean
+    mask there)."""
+    idx = np.nonzero((point3D_ids >= 0) & (at_keypoints(binary, keypoints) > 0))[0]
+    return idx, point3D_ids[idx], at_keypoints(mean, keypoints[idx]).astype(np.float64)
+
+
+class AggregateWorker(WorkerState):
+    def __init__(self, ws: Workspace, options: AggregateOptions):
+        self.store = Store(ws.database, readonly=True)
+        self.model = pycolmap.Reconstruction(ws.sparse)
+        self.reader = ImageReader(ws, self.store)
+        self.cameras = self.store.cameras()
+        self.images = self.store.images()
+        self.options = options
+
+
+def aggregate_image(worker: AggregateWorker, map_image_id: int) -> MasterMask:
+    """One work unit: a map image id -> its MasterMask."""
+    o = worker.options
+    pairs = worker.store.map_side_masks(map_image_id)  # (pair_id, query_image_id, H, mask)
+    size = (pairs[0][3].shape[1], pairs[0][3].shape[0])
+    coverages, masks = [], []
+    query_sum = np.zeros((size[1], size[0], 3), np.float32) if o.mean_queries else None
+    query_count = np.zeros((size[1], size[0]), np.float32)
+    for _, query_id, map_from_query, mask in pairs:
+        camera = worker.cameras[worker.images[query_id].camera_id]
+        cover = footprint(map_from_query, (camera.width, camera.height), size)
+        coverages.append(cover)
+        masks.append(mask)
+        if o.mean_queries:
+            image, _ = worker.reader.read(query_id)
+            query_sum += warp_image(image, map_from_query, size).astype(np.float32) * cover[..., None]
+            query_count += cover
+    mean, binary, support = aggregate_masks(masks, coverages, o.threshold, o.min_coverage)
+    mean_query = None
+    if o.mean_queries:
+        mean_query = np.clip(query_sum / np.maximum(query_count, 1)[..., None] + 0.5, 0, 255).astype(np.uint8)
+    image = worker.model.images[map_image_id]
+    keypoints = np.array([p.xy for p in image.points2D], np.float64).reshape(-1, 2)
+    point_ids = np.array([p.point3D_id if p.has_point3D() else -1 for p in image.points2D], np.int64)
+    return MasterMask(map_image_id, len(pairs), mean, binary, support, mean_query,
+                      *direct_marks(keypoints, point_ids, mean, binary))
+
+
+def main(ws: Workspace, options: AggregateOptions) -> dict:
+    """Master masks of every map image with enough detected pairs that has none yet or got
+    new pairs since; returns counts of this run."""
+    def body(ctx):
+        store = ctx.store
+        detected = store.detected_pair_counts()  # map_image_id -> detected pairs
+        done = store.master_mask_pair_counts()  # map_image_id -> pairs its master mask has
+        todo = sorted(i for i, n in detected.items() if n >= options.min_pairs and done.get(i) != n)
+        ctx.counts.update(map_images=len(todo), master_masks=0, observations_changed=0,
+                          images_below_min_pairs=sum(1 for n in detected.values() if n < options.min_pairs))
+
+        def write(store, results):
+            store.write_master_masks(results, options.threshold)
+            ctx.counts["master_masks"] += len(results)
+            ctx.counts["observations_changed"] += sum(len(r.point2D_idx) for r in results)
+
+        ctx.map(todo, aggregate_image, partial(AggregateWorker, ws, options), write, unit="image",
+                desc="aggregate", chunksize=1)
+
+    return run_stage(ws, "aggregate", options, body)
+
