@@ -75,8 +75,11 @@ def aligned_street(street, tmp_path_factory) -> Workspace:
 @pytest.fixture
 def copy_workspace(tmp_path):
     """Copy a workspace to a private folder: copy_workspace(ws) -> Workspace."""
+    made = []
+
     def copy(ws: Workspace) -> Workspace:
-        root = tmp_path / f"copy_{ws.root.name}"
+        made.append(ws)
+        root = tmp_path / f"copy{len(made)}_{ws.root.name}"
         shutil.copytree(ws.root, root)
         return Workspace.at(root)
     return copy
@@ -91,4 +94,19 @@ def detected_street(aligned_street, street, tmp_path_factory) -> Workspace:
     shutil.copytree(aligned_street.root, root)
     ws = Workspace.at(root)
     detect.main(ws, detect.DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}", progress=False))
+    return ws
+
+
+@pytest.fixture(scope="session")
+def propagated_street(detected_street, tmp_path_factory) -> Workspace:
+    """detected_street copied, with aggregate, describe (VLAD) and propagate run with default
+    options; read only."""
+    from colmap_cd import aggregate, propagate, retrieval
+
+    root = tmp_path_factory.mktemp("propagated") / "ws"
+    shutil.copytree(detected_street.root, root)
+    ws = Workspace.at(root)
+    aggregate.main(ws, aggregate.AggregateOptions(progress=False))
+    retrieval.main(ws, retrieval.DescribeOptions(progress=False))
+    propagate.main(ws, propagate.PropagateOptions(progress=False))
     return ws

@@ -1,0 +1,136 @@
+"""Indirect change and point states: the kernels on constructed data, against the brute-force
+reference, and the stage, `changes` and `evaluate points` on the sample street."""
+
+import json
+
+import numpy as np
+import pytest
+
+from colmap_cd import propagate
+from colmap_cd.cli import main as cli
+from colmap_cd.errors import InputError
+from colmap_cd.evaluate import evaluate_points
+from colmap_cd.propagate import (ImageObservations, MasterVerdicts, PropagateOptions, brute_force_indirect,
+                                 choose_masters, indirect_marks, point_states)
+from colmap_cd.store import Store
+
+
+def _unit(v):
+    v = np.asarray(v, float)
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def test_choose_masters_takes_the_most_similar_within_the_angle():
+    masters_desc = _unit([[1, 0, 0], [0.8, 0.6, 0], [0, 0, 1]])
+    masters_axis = _unit([[1, 0, 0], [0, 1, 0], [1, 0, 0]])
+    images_desc = _unit([[0.9, 0.45, 0], [0, 0.1, 1], [0, 1, 0]])
+    images_axis = _unit([[1, 0.1, 0], [1, 0, 0], [1, 0, 0]])
+    best, sim = choose_masters(images_desc, images_axis, masters_desc, masters_axis, 0.25, 0.4)
+    # Image 0 is most similar to master 1, but master 1 looks 90 degrees away: master 0.
+    assert best.tolist() == [0, 2, -1]
+    assert np.isclose(sim[0], images_desc[0] @ masters_desc[0]) and np.isnan(sim[2])
+
+
+def _street_side():
+    """A master that judged a 1 m wide sign changed (x in [0, 1]) and the wall around it
+    unchanged; an image whose points lie on the same wall, 5 cm in front of it."""
+    xs = np.arange(-2.0, 3.0, 0.1)
+    wall = np.stack([xs, np.full_like(xs, 8.0), np.full_like(xs, 2.0)], 1)
+    master = MasterVerdicts(wall, (xs >= 0) & (xs <= 1.0))
+    seen = wall + [0.05, -0.05, 0.0]
+    obs = ImageObservations(np.arange(len(xs)), np.arange(100, 100 + len(xs)), seen)
+    return master, obs, xs + 0.05
+
+
+def test_nearest_verdict_stops_at_the_change_radius_rule_does_not():
+    master, obs, x = _street_side()
+    (hit, dist), = indirect_marks([obs], np.array([0]), [master], radius_m=1.0, rule="nearest")
+    assert set(np.round(x[hit], 2)) == set(np.round(x[(x >= 0.05) & (x <= 1.0)], 2))
+    assert (dist < 0.1).all()
+    (hit, _), = indirect_marks([obs], np.array([0]), [master], radius_m=1.0, rule="radius")
+    assert x[hit].min() < -0.8 and x[hit].max() > 1.8  # the 1 m halo around the sign
+    (hit, _), = indirect_marks([obs], np.array([-1]), [master], radius_m=1.0)
+    assert len(hit) == 0
+
+
+@pytest.mark.parametrize("rule", ["nearest", "radius"])
+def test_fast_path_equals_brute_force(rule):
+    rng = np.random.default_rng(3)
+    n_images, n_masters, d = 60, 7, 16
+    desc, master_desc = _unit(rng.normal(size=(n_images, d))), _unit(rng.normal(size=(n_masters, d)))
+    axes, master_axes = _unit(rng.normal(size=(n_images, 3)) * [1, 1, 0.1]), _unit(rng.normal(size=(n_masters, 3)) * [1, 1, 0.1])
+    observations = [ImageObservations(np.arange(k), np.arange(k), rng.uniform(0, 10, (k, 3)))
+                    for k in rng.integers(0, 60, n_images)]
+    masters = [MasterVerdicts(rng.uniform(0, 10, (k, 3)), rng.random(k) < 0.3) for k in rng.integers(0, 80, n_masters)]
+    options = PropagateOptions(min_similarity=-0.2, max_angle_rad=1.2, radius_m=1.5, rule=rule)
+    chosen, _ = choose_masters(desc, axes, master_desc, master_axes, options.min_similarity, options.max_angle_rad)
+    fast = indirect_marks(observations, chosen, masters, options.radius_m, rule)
+    slow = brute_force_indirect(desc, axes, master_desc, master_axes, observations, masters, options)
+    assert sum(len(h) for h, _ in fast) > 50
+    for (h1, d1), (h2, d2) in zip(fast, slow):
+        np.testing.assert_array_equal(h1, h2)
+        np.testing.assert_allclose(d1, d2)
+
+
+def test_point_states_need_the_changed_share_of_the_track():
+    changed = [(1, "direct"), (1, "indirect"), (2, "indirect"), (3, "direct")]
+    rows = point_states(changed, {1: 3, 2: 4, 3: 2}, 0.5)
+    assert rows == [(1, 1, "direct", 2, 3), (2, 0, "indirect", 1, 4), (3, 1, "direct", 1, 2)]
+
+
+def test_changed_points_on_the_sample(propagated_street, street):
+    result = evaluate_points(propagated_street, street / "gt" / "points3D_state.txt")
+    # Measured on seed 0: precision 0.938, recall 0.425. Recall is bounded by the rebuilt
+    # facade: 730 of the 1,507 changed points are on it and none of its pairs aligns.
+    assert result["all"]["precision"] >= 0.9 and result["all"]["recall"] > 0.35
+    assert result["direct"]["predicted"] > 500 and result["indirect"]["predicted"] > 0
+    assert result["all"]["predicted"] == result["direct"]["predicted"] + result["indirect"]["predicted"]
+    assert result["nuisance_left_out"] == 530
+
+
+def test_rerun_is_skipped_until_inputs_change(propagated_street, copy_workspace):
+    ws = copy_workspace(propagated_street)
+    assert propagate.main(ws, PropagateOptions(progress=False)) == {"skipped": True}
+    with Store(ws.database) as s:
+        before = s.point_changes()
+        with s.transaction():  # as if aggregate redid one master image
+            s.conn.execute("UPDATE cd_master_masks SET num_pairs = num_pairs + 1 WHERE map_image_id ="
+                           " (SELECT min(map_image_id) FROM cd_master_masks)")
+    counts = propagate.main(ws, PropagateOptions(progress=False))
+    assert counts["points_changed"] > 0
+    with Store(ws.database) as s:
+        assert s.point_changes() == before
+    without = propagate.main(ws, PropagateOptions(indirect=False, progress=False))
+    assert without["observations_indirect"] == 0 and without["points_changed"] < counts["points_changed"]
+
+
+def test_changes_command(propagated_street, capsys):
+    assert cli(["changes", str(propagated_street.root), "--format", "json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    s = result["summary"]
+    assert not result["stale"] and s["points_changed"] == len(result["points"]) > 500
+    significant = [i for i in result["images"] if i["significant"]]
+    assert s["significant_images"] == len(significant) >= 3
+    assert all(i["fraction"] >= 0.05 for i in significant)
+    for image in result["images"]:
+        assert image["fraction"] == pytest.approx((image["changed_direct"] + image["changed_indirect"])
+                                                  / image["features_3d"])
+    assert cli(["changes", str(propagated_street.root), "--format", "csv", "--list", "points"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "point3D_id,x,y,z,source,votes_changed,votes_total" and len(lines) == s["points_changed"] + 1
+    assert cli(["evaluate", "points", str(propagated_street.root), "--gt",
+                str(propagated_street.root.parent.parent.parent / "missing.txt")]) == 2
+
+
+def test_missing_inputs_are_input_errors(detected_street, propagated_street, copy_workspace):
+    ws = copy_workspace(detected_street)
+    with pytest.raises(InputError, match="no master masks; run 'colmap-cd aggregate' first"):
+        propagate.main(ws, PropagateOptions(progress=False))
+    ws = copy_workspace(propagated_street)
+    with Store(ws.database) as s:
+        with s.transaction():
+            s.conn.execute("DELETE FROM cd_global_descriptors WHERE image_id = 1")
+    with pytest.raises(InputError, match="1 map images have no vlad.* descriptor"):
+        propagate.main(ws, PropagateOptions(progress=False))
+    with pytest.raises(InputError, match="--rule must be one of nearest, radius"):
+        PropagateOptions(rule="knn")

@@ -1,0 +1,110 @@
+"""The stage skeleton: options checked at construction, runs recorded (also when they fail),
+the declared invalidation chain, and results that depend on a model file's content."""
+
+import json
+from dataclasses import dataclass, field
+
+import pytest
+
+from colmap_cd.errors import InputError
+from colmap_cd.stage import RUNTIME, StageOptions, WorkerState, downstream, invalidate, run_stage
+from colmap_cd.store import Store
+
+
+@dataclass
+class _Options(StageOptions):
+    radius_px: float = field(default=50.0, metadata={"flag": "--radius"})
+    min_votes: int = 6
+    batch_size: int = field(default=8, metadata=RUNTIME)
+
+    def check(self):
+        self.require("radius_px", self.radius_px > 0, "must be positive")
+        self.require("min_votes", self.min_votes >= 1, "must be at least 1")
+
+
+def test_options_are_checked_at_construction_with_the_flag_in_the_message():
+    with pytest.raises(InputError, match=r"^--radius must be positive, got -1\.0$"):
+        _Options(radius_px=-1.0)
+    with pytest.raises(InputError, match=r"^--min-votes must be at least 1, got 0$"):
+        _Options(min_votes=0)
+    with pytest.raises(InputError, match=r"^--num-workers must be at least 0"):
+        _Options(num_workers=-2)
+    # Run-time fields do not decide results, so they are not recorded.
+    assert _Options(batch_size=2, num_workers=3, progress=False).result_options() == {"radius_px": 50.0, "min_votes": 6}
+
+
+def test_dependency_chain():
+    assert downstream("align") == ["align", "detect", "aggregate", "propagate"]
+    assert downstream("detect") == ["detect", "aggregate", "propagate"]
+    assert downstream("describe") == ["describe", "propagate"]
+    assert downstream("propagate") == ["propagate"]
+
+
+def _table_counts(ws):
+    with Store(ws.database) as s:
+        counts = s.table_counts()
+        counts["direct"], counts["indirect"] = (s.conn.execute(
+            "SELECT count(*) FROM cd_observation_changes WHERE source = ?", (src,)).fetchone()[0]
+            for src in ("direct", "indirect"))
+        counts["detected"] = len(s.pairs("detected"))
+    return counts
+
+
+def test_invalidating_aggregate_clears_exactly_what_depends_on_it(propagated_street, copy_workspace):
+    ws = copy_workspace(propagated_street)
+    before = _table_counts(ws)
+    assert before["cd_master_masks"] and before["direct"] and before["indirect"] and before["cd_point_changes"]
+    with Store(ws.database) as s:
+        with s.transaction():
+            assert invalidate(s, "aggregate") == before["cd_master_masks"]
+    after = _table_counts(ws)
+    assert after["cd_master_masks"] == after["cd_observation_changes"] == after["cd_point_changes"] == 0
+    kept = ("cd_pair_masks", "cd_feature_votes", "cd_alignments", "cd_global_descriptors", "cd_retrieval_models",
+            "detected")
+    assert {k: after[k] for k in kept} == {k: before[k] for k in kept}
+
+
+def test_invalidating_describe_keeps_master_masks(propagated_street, copy_workspace):
+    ws = copy_workspace(propagated_street)
+    before = _table_counts(ws)
+    with Store(ws.database) as s:
+        with s.transaction():
+            invalidate(s, "describe")
+    after = _table_counts(ws)
+    assert after["cd_global_descriptors"] == after["cd_retrieval_models"] == after["indirect"] == 0
+    assert after["cd_point_changes"] == 0
+    assert after["cd_master_masks"] == before["cd_master_masks"] and after["direct"] == before["direct"]
+
+
+class _Worker(WorkerState):
+    def __init__(self):
+        self.seen = []
+
+
+def _fail_on_three(worker, item):
+    if item == 3:
+        raise RuntimeError("unit 3 failed")
+    return item
+
+
+def test_a_run_that_raises_is_recorded_failed_with_what_it_wrote(propagated_street, copy_workspace):
+    ws = copy_workspace(propagated_street)
+    options = _Options(num_workers=1, write_batch=2, progress=False)
+    written = []
+
+    def body(ctx):
+        ctx.counts["written"] = 0
+
+        def write(store, results):
+            written.extend(results)
+            ctx.counts["written"] += len(results)
+
+        ctx.map([1, 2, 3, 4], _fail_on_three, _Worker, write, unit="image")
+
+    with pytest.raises(RuntimeError, match="unit 3 failed"):
+        run_stage(ws, "test_stage", options, body)
+    with Store(ws.database) as s:
+        run = s.runs()[-1]
+    assert run["stage"] == "test_stage" and run["status"] == "failed" and run["finished_at"]
+    assert run["counts"] == {"written": 2} and written == [1, 2]
+    assert run["options"] == options.result_options()
