@@ -28,6 +28,12 @@ demo: $(SAMPLE)/summary.json
 	$(BIN)/colmap-cd align $(SAMPLE)/map
 	$(BIN)/colmap-cd detect $(SAMPLE)/map --semantics labels:$(SAMPLE)/gt/semantics
 	$(BIN)/colmap-cd evaluate masks $(SAMPLE)/map --gt $(SAMPLE)/gt/change_masks
+	$(BIN)/colmap-cd aggregate $(SAMPLE)/map
+	$(BIN)/colmap-cd evaluate masks $(SAMPLE)/map --gt $(SAMPLE)/gt/change_masks --masks master --region full
+	$(BIN)/colmap-cd describe $(SAMPLE)/map
+	$(BIN)/colmap-cd propagate $(SAMPLE)/map
+	$(BIN)/colmap-cd evaluate points $(SAMPLE)/map --gt $(SAMPLE)/gt/points3D_state.txt
+	$(BIN)/colmap-cd changes $(SAMPLE)/map
 	$(BIN)/colmap-cd status $(SAMPLE)/map
 
 test: $(STAMP)
@@ -39,6 +45,8 @@ benchmark: $(STAMP)
 	$(BIN)/python benchmarks/align_sample.py
 	$(BIN)/python benchmarks/detect_sample.py
 	$(BIN)/python benchmarks/bench_torchscript.py
+	$(BIN)/python benchmarks/propagate_sample.py
+	$(BIN)/python benchmarks/bench_propagate.py
 
 clean-sample:
 	rm -rf $(SAMPLE)

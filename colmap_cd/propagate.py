@@ -185,7 +185,7 @@ def point_states(changed_observations: list[tuple[int, str]], track_lengths: dic
 
 def _observations(model, image_id: int) -> ImageObservations:
     image = model.images[image_id]
-    idx = np.array([i for i, p in enumerate(image.points2D) if p.has_point3D()], np.int64)
+    idx = np.asarray(image.get_observation_point2D_idxs(), np.int64)
     ids = np.array([image.points2D[i].point3D_id for i in idx], np.int64)
     xyz = np.array([model.points3D[p].xyz for p in ids], np.float64).reshape(-1, 3)
     return ImageObservations(idx, ids, xyz)

@@ -128,6 +128,21 @@ def test_detect_with_torchscript_semantics_in_worker_processes(detected_street, 
     assert len(list(cache.folder.glob("*.png"))) == len(image_ids)
 
 
+def test_torchscript_backends_are_keyed_on_the_file_content(tmp_path):
+    """New weights at the same path get another identity (cache folder and recorded options),
+    the same weights at another path the same one."""
+    path = tmp_path / "model.pt"
+    torch.jit.script(SkyOrBuilding()).save(str(path))
+    first = semantic_backend(f"torchscript:{path}").spec
+    copy = tmp_path / "elsewhere.pt"
+    copy.write_bytes(path.read_bytes())
+    assert semantic_backend(f"torchscript:{copy}").spec == first
+    torch.jit.script(ColourSegments()).save(str(path))
+    assert segment_backend(f"torchscript:{path}").spec != first
+    assert SegmentationCache(tmp_path, "semantics", first).folder != SegmentationCache(
+        tmp_path, "semantics", segment_backend(f"torchscript:{path}").spec).folder
+
+
 def test_torchscript_errors(tmp_path):
     with pytest.raises(InputError, match="no such TorchScript model"):
         semantic_backend(f"torchscript:{tmp_path / 'none.pt'}")
