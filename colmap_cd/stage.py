@@ -56,6 +56,7 @@ def invalidate(store: Store, stage: str) -> int:
     transaction); returns how many work units of ``stage`` itself were sent back."""
     chain = downstream(stage)
     cleared = {s: store.clear_results(s) for s in reversed(chain)}
+    store.count_invalidation()  # stages that redo everything see that their results went
     return cleared[stage]
 
 
@@ -110,25 +111,30 @@ _ACTIVE: tuple | None = None
 
 def _start_worker(task: Callable, make_state: Callable[[], WorkerState], single_threaded: bool):
     global _ACTIVE
-    if single_threaded:
-        # One BLAS thread per process: the processes already use every core. Kept for the
-        # worker's life (the limiter restores the old limits when collected).
-        limiter = threadpool_limits(1)
-    else:
-        limiter = None
-    _ACTIVE = (task, make_state(), limiter)
+    # One BLAS thread per process when the processes already use every core; kept for the
+    # worker's life (the limiter restores the old limits when collected).
+    limiter = threadpool_limits(1) if single_threaded else None
+    try:
+        state = make_state()
+    except Exception as e:  # noqa: BLE001
+        # Raised from each work unit instead: an initialiser that raises makes a pool start
+        # new workers for ever.
+        state = e
+    _ACTIVE = (task, state, limiter)
 
 
 def _run_unit(item):
     task, state, _ = _ACTIVE
+    if isinstance(state, Exception):
+        raise state
     return task(state, item)
 
 
 def _stop_worker():
     global _ACTIVE
-    if _ACTIVE is not None:
+    if _ACTIVE is not None and isinstance(_ACTIVE[1], WorkerState):
         _ACTIVE[1].close()
-        _ACTIVE = None
+    _ACTIVE = None
 
 
 @dataclass
@@ -201,7 +207,10 @@ def run_stage(ws: Workspace, stage: str, options: StageOptions, body: Callable[[
     """
     store, model = open_workspace(ws)
     try:
-        recorded = {**options.result_options(), **((identity(store) if callable(identity) else identity) or {})}
+        def record():
+            return {**options.result_options(), **((identity(store) if callable(identity) else identity) or {})}
+
+        recorded = record()
         if skip_unchanged and store.last_finished_run_options(stage) == recorded:
             log.info("%s: nothing changed since its last run", stage)
             return {"skipped": True}
@@ -211,6 +220,7 @@ def run_stage(ws: Workspace, stage: str, options: StageOptions, body: Callable[[
                 count = invalidate(store, stage)
             log.info("%s options or inputs changed since the last run: %d %s will be done again "
                      "(and what depends on them)", stage, count, "results" if count != 1 else "result")
+            recorded = record()  # an identity may read what was just cleared
         ctx = StageContext(ws, store, model, options)
         with store.transaction():
             run_id = store.start_run(stage, recorded, utc_now())

@@ -334,6 +334,11 @@ class Store:
             " WHERE m.side = ? ORDER BY p.pair_id", (side,)).fetchall()
         return [(r[0], r[1], r[2], np.frombuffer(r[3], dtype=np.float64).reshape(3, 3), _decode(r[4])) for r in rows]
 
+    def count_invalidation(self) -> None:
+        """cd_meta.invalidations counts how often results were cleared (stage.invalidate)."""
+        self.conn.execute("INSERT INTO cd_meta (key, value) VALUES ('invalidations', '1') "
+                          "ON CONFLICT(key) DO UPDATE SET value = CAST(value AS INTEGER) + 1")
+
     def detected_pair_counts(self) -> dict[int, int]:
         """map_image_id -> number of its pairs with a map-side mask."""
         return dict(self.conn.execute(
@@ -431,13 +436,15 @@ class Store:
 
     def propagate_inputs_summary(self) -> list[tuple]:
         """Rows that change whenever propagate's inputs do: master masks with their pair
-        counts, direct marks per image, descriptors per backend."""
+        counts, direct marks per image, descriptors per backend, and the count of
+        invalidations (results cleared and made again with the same counts are new inputs)."""
         rows = self.conn.execute("SELECT 'master', map_image_id, num_pairs FROM cd_master_masks"
                                  " ORDER BY map_image_id").fetchall()
         rows += self.conn.execute("SELECT 'direct', image_id, count(*), sum(point3D_id) FROM cd_observation_changes"
                                   " WHERE source = 'direct' GROUP BY image_id ORDER BY image_id").fetchall()
         rows += self.conn.execute("SELECT 'descriptors', backend, count(*) FROM cd_global_descriptors"
                                   " GROUP BY backend ORDER BY backend").fetchall()
+        rows += self.conn.execute("SELECT key, value FROM cd_meta WHERE key = 'invalidations'").fetchall()
         return rows
 
     def write_propagation(self, marks, states) -> None:

@@ -134,3 +134,18 @@ def test_missing_inputs_are_input_errors(detected_street, propagated_street, cop
         propagate.main(ws, PropagateOptions(progress=False))
     with pytest.raises(InputError, match="--rule must be one of nearest, radius"):
         PropagateOptions(rule="knn")
+
+
+def test_results_cleared_and_rebuilt_with_the_same_inputs_are_propagated_again(propagated_street, copy_workspace):
+    """describe with other options and back: the descriptors look as before, but propagation's
+    results were cleared on the way, so it must run again, not be skipped."""
+    from colmap_cd import retrieval
+    ws = copy_workspace(propagated_street)
+    with Store(ws.database) as s:
+        before = s.point_changes()
+    retrieval.main(ws, retrieval.DescribeOptions(clusters=16, progress=False))
+    retrieval.main(ws, retrieval.DescribeOptions(progress=False))
+    counts = propagate.main(ws, PropagateOptions(progress=False))
+    assert not counts.get("skipped")
+    with Store(ws.database) as s:
+        assert s.point_changes() == before

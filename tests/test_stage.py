@@ -108,3 +108,18 @@ def test_a_run_that_raises_is_recorded_failed_with_what_it_wrote(propagated_stre
     assert run["stage"] == "test_stage" and run["status"] == "failed" and run["finished_at"]
     assert run["counts"] == {"written": 2} and written == [1, 2]
     assert run["options"] == options.result_options()
+
+
+def _broken_worker():
+    raise InputError("worker could not open its inputs")
+
+
+@pytest.mark.parametrize("num_workers", [1, 2])
+def test_a_worker_that_cannot_start_fails_the_run(propagated_street, copy_workspace, num_workers):
+    ws = copy_workspace(propagated_street)
+
+    def body(ctx):
+        ctx.map(list(range(8)), _fail_on_three, _broken_worker, lambda store, results: None, unit="image")
+
+    with pytest.raises(InputError, match="worker could not open its inputs"):
+        run_stage(ws, "test_stage", _Options(num_workers=num_workers, progress=False), body)
