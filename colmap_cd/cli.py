@@ -184,6 +184,57 @@ def cmd_changes(args) -> int:
     return 0
 
 
+def cmd_export(args) -> int:
+    from .update import ExportOptions, main as export
+    c = export(_workspace(args), ExportOptions(output=str(args.output), include=args.include,
+                                               overwrite=args.overwrite, text=args.text, progress=not args.quiet))
+    print(f"{args.output}: {c['points3D_after']} 3D points ({c['points3D_removed']} removed), "
+          f"{c['observations_after']} observations ({c['observations_removed']} removed: "
+          f"{c['observations_marked']} marked {c['include']}, the rest on deleted points)")
+    return 0
+
+
+def cmd_localize(args) -> int:
+    from .localize import LocalizeOptions, localize
+    c = localize(args.model, args.database, args.images, args.intrinsics, args.out, LocalizeOptions(
+        top_k=args.top_k, ratio=args.ratio, max_error_px=args.max_error, min_inliers=args.min_inliers,
+        global_backend=args.global_backend, num_workers=args.num_workers, progress=not args.quiet))
+    print(f"localized {c['localized']} of {c['queries']} queries ({c['failed']} failed), median "
+          f"{c['median_inliers']:.0f} inliers; poses {c['poses']}, log {c['log']}")
+    return 0
+
+
+def cmd_evaluate_localization(args) -> int:
+    from .localize import evaluate_localization
+    names = None
+    if args.names:
+        names = {line.split()[0] for line in Path(args.names).read_text().splitlines()
+                 if line.strip() and not line.startswith("#")}
+    r = evaluate_localization(args.poses, args.gt, names)
+    if args.json:
+        print(json.dumps(r, indent=1))
+        return 0
+    print(f"{r['localized']} of {r['queries']} queries localized")
+    print("| queries | median inliers | median error (m) | 0-1 m | 1-3 m | > 3 m | median rotation (deg) | s/query |")
+    print("|---|---|---|---|---|---|---|---|")
+    print(f"| {r['queries']} | {r['median_inliers']:.0f} | {r['median_error_m']:.3f} | {100 * r['within_1m']:.1f} % | "
+          f"{100 * r['within_1_3m']:.1f} % | {100 * r['beyond_3m']:.1f} % | {r['median_rotation_deg']:.3f} | "
+          f"{r['seconds_per_query']:.2f} |")
+    return 0
+
+
+def cmd_remap(args) -> int:
+    from .remap import RemapOptions, main as remap
+    c = remap(_workspace(args), RemapOptions(
+        output=str(args.out), images=str(args.images) if args.images else None, icp=args.icp,
+        overwrite=args.overwrite, progress=not args.quiet))
+    print(f"{args.out}: {c['new_images']} query images of {c['sites']} sites ({c['area_queries']} in the changed area of "
+          f"{c['changed_map_images']} map images) merged with {c['new_points3D']} new 3D points, "
+          f"{c['map_points_tied']} map points tied; camera centres {c['median_centre_error_to_vps_after_ba_m']:.3f} m "
+          f"from their VPS positions (median); {c['sub_models_dropped']} sub-models dropped")
+    return 0
+
+
 def cmd_evaluate_masks(args) -> int:
     from .evaluate import evaluate_masks
     result = evaluate_masks(_workspace(args), args.gt, args.side, args.masks, args.region, args.per)
@@ -236,7 +287,9 @@ def build_parser() -> argparse.ArgumentParser:
     from .aggregate import AggregateOptions
     from .align import MODELS, AlignOptions
     from .detect import DetectOptions
+    from .localize import LocalizeOptions
     from .pairs import PairOptions
+    from .remap import RemapOptions
     from .propagate import RULES, SIGNIFICANT_FRACTION, PropagateOptions
     from .retrieval import DescribeOptions
     parser = argparse.ArgumentParser(prog="colmap-cd", description=__doc__.splitlines()[0])
@@ -354,6 +407,40 @@ def build_parser() -> argparse.ArgumentParser:
                    help="share of an image's 3D-backed features that makes it significantly changed")
     p.set_defaults(func=cmd_changes)
 
+    p = sub.add_parser("export", parents=[common], help="a filtered COLMAP model without the changed observations")
+    _add_workspace_args(p)
+    p.add_argument("output", type=Path, metavar="OUT", help="model folder to write")
+    p.add_argument("--include", choices=["direct", "all"], default="all",
+                   help="which marked observations to remove: direct only, or direct and indirect")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
+    p.add_argument("--text", action="store_true", help="write a text model (.txt) instead of binary")
+    p.set_defaults(func=cmd_export)
+
+    L = LocalizeOptions
+    p = sub.add_parser("localize", parents=[common], help="localise query images against a COLMAP model")
+    p.add_argument("--model", type=Path, required=True, help="COLMAP model to localise against (e.g. a filtered one)")
+    p.add_argument("--database", type=Path, required=True, help="the workspace's database.db (features, descriptors)")
+    p.add_argument("--images", type=Path, required=True, help="folder the query names are relative to")
+    p.add_argument("--intrinsics", type=Path, required=True, help="queries_with_intrinsics.txt")
+    p.add_argument("--out", type=Path, required=True, help="poses file to write (hloc format); the log goes beside it")
+    p.add_argument("--top-k", type=_positive_int, default=L.top_k, help="map images retrieved per query")
+    p.add_argument("--ratio", type=float, default=L.ratio, help="Lowe's ratio test")
+    p.add_argument("--max-error", type=float, default=L.max_error_px, help="PnP RANSAC threshold, pixels")
+    p.add_argument("--min-inliers", type=int, default=L.min_inliers, help="fewer PnP inliers: the query failed")
+    p.add_argument("--global", dest="global_backend", help="torchscript:PATH when the map was described with one")
+    _add_workers_arg(p)
+    p.set_defaults(func=cmd_localize)
+
+    M = RemapOptions
+    p = sub.add_parser("remap", parents=[common], help="re-map the changed areas by SfM and merge them into the filtered map")
+    _add_workspace_args(p)
+    p.add_argument("--out", type=Path, required=True, help="model folder to write")
+    p.add_argument("--images", type=Path, help="folder of the query images (default: as recorded at ingestion)")
+    p.add_argument("--icp", choices=["point", "plane", "none"], default=M.icp,
+                   help="ICP after the Sim3 alignment (kept only when it improves the fit)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
+    p.set_defaults(func=cmd_remap)
+
     p = sub.add_parser("evaluate", help="evaluate results against ground truth")
     esub = p.add_subparsers(dest="evaluate_command", required=True)
     p = esub.add_parser("masks", parents=[common], help="fwIOU, mIOU, F1 of pair or master change masks")
@@ -372,6 +459,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gt", type=Path, required=True, help="points3D_state.txt: point3D_id state ...")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_evaluate_points)
+    p = esub.add_parser("localization", parents=[common], help="the paper's localisation table")
+    p.add_argument("--poses", type=Path, required=True, help="poses written by 'colmap-cd localize'")
+    p.add_argument("--gt", type=Path, required=True, help="true poses, hloc format (cam_from_world)")
+    p.add_argument("--names", type=Path, help="only these queries (one name per line)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_evaluate_localization)
 
     p = sub.add_parser("synth", parents=[common], help="build the synthetic street sample")
     p.add_argument("output", type=Path)

@@ -14,6 +14,7 @@ cleared first, in one transaction (``invalidate``).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import multiprocessing
@@ -148,48 +149,59 @@ class StageContext:
     def map(self, items: list, task: Callable, make_state: Callable[[], WorkerState],
             write: Callable[[Store, list], None], unit: str = "pair", desc: str = "",
             chunksize: int = 2) -> None:
-        """Apply ``task(state, item)`` to every item and hand the results to
-        ``write(store, results)``, ``write_batch`` at a time, each call one transaction.
-
-        Workers are forked processes (the parent's imports and read-only state come along),
-        each with the state ``make_state()`` builds; with one worker, or few items, the work
-        runs in this process. Results arrive in any order.
-        """
+        """Apply ``task(state, item)`` to every item (``parallel_map``) and hand the results to
+        ``write(store, results)``, ``write_batch`` at a time, each call one transaction."""
         o = self.options
-        num_workers = o.num_workers or os.cpu_count() or 1
-        use_pool = num_workers > 1 and len(items) >= MIN_ITEMS_FOR_POOL
-        buffer, pool = [], None
+        buffer = []
 
         def flush():
             with self.store.transaction():
                 write(self.store, buffer)
             buffer.clear()
 
-        bar = tqdm(total=len(items), desc=desc, unit=unit, disable=not o.progress)
-        try:
-            if use_pool:
-                pool = multiprocessing.get_context("fork").Pool(
-                    num_workers, initializer=_start_worker, initargs=(task, make_state, True))
-                results = pool.imap_unordered(_run_unit, items, chunksize=chunksize)
-            else:
-                _start_worker(task, make_state, False)
-                results = map(_run_unit, items)
+        # closing(): a write that raises stops the workers at once, not when collected.
+        with contextlib.closing(parallel_map(items, task, make_state, o.num_workers, o.progress, unit, desc,
+                                             chunksize)) as results:
             for result in results:
                 buffer.append(result)
-                bar.update(1)
                 if len(buffer) >= o.write_batch:
                     flush()
-            if buffer:
-                flush()
-            if pool is not None:
-                pool.close()
-                pool.join()
-                pool = None
-        finally:
-            bar.close()
-            if pool is not None:  # an error or an interrupt: stop the workers
-                pool.terminate()
-            _stop_worker()
+        if buffer:
+            flush()
+
+
+def parallel_map(items: list, task: Callable, make_state: Callable[[], WorkerState], num_workers: int = 0,
+                 progress: bool = True, unit: str = "item", desc: str = "", chunksize: int = 2):
+    """Yield ``task(state, item)`` for every item, in any order, with a progress bar.
+
+    Workers are forked processes (the parent's imports and read-only state come along), each
+    with the state ``make_state()`` builds (0 workers: every core); with one worker, or few
+    items, the work runs in this process.
+    """
+    num_workers = num_workers or os.cpu_count() or 1
+    use_pool = num_workers > 1 and len(items) >= MIN_ITEMS_FOR_POOL
+    pool = None
+    bar = tqdm(total=len(items), desc=desc, unit=unit, disable=not progress)
+    try:
+        if use_pool:
+            pool = multiprocessing.get_context("fork").Pool(
+                num_workers, initializer=_start_worker, initargs=(task, make_state, True))
+            results = pool.imap_unordered(_run_unit, items, chunksize=chunksize)
+        else:
+            _start_worker(task, make_state, False)
+            results = map(_run_unit, items)
+        for result in results:
+            bar.update(1)
+            yield result
+        if pool is not None:
+            pool.close()
+            pool.join()
+            pool = None
+    finally:
+        bar.close()
+        if pool is not None:  # an error or an interrupt: stop the workers
+            pool.terminate()
+        _stop_worker()
 
 
 def run_stage(ws: Workspace, stage: str, options: StageOptions, body: Callable[[StageContext], None],

@@ -269,6 +269,35 @@ class Store:
             zip(map(int, query_ids), map(int, map_ids), map(float, distances), map(float, angles)))
         return self.conn.total_changes - before
 
+    def pair_image_ids(self) -> list[tuple[int, int]]:
+        """(query_image_id, map_image_id) of every pair, whatever its status."""
+        return self.conn.execute("SELECT query_image_id, map_image_id FROM cd_pairs ORDER BY pair_id").fetchall()
+
+    def copy_images_to(self, database: Path, image_ids) -> None:
+        """Copy images with their ids into another COLMAP database of the same schema (an empty
+        one): their cameras, rigs, frames, keypoints and descriptors (remap's scratch database)."""
+        ids = sorted({int(i) for i in image_ids})
+        marks = ",".join("?" * len(ids))
+        self.conn.execute("ATTACH DATABASE ? AS scratch", (str(database),))
+        try:
+            self.conn.execute("BEGIN")
+            frames = f"SELECT frame_id FROM frame_data WHERE data_id IN ({marks}) AND sensor_type = {CAMERA_SENSOR}"
+            rigs = f"SELECT rig_id FROM frames WHERE frame_id IN ({frames})"
+            for table, where in (
+                    ("cameras", f"camera_id IN (SELECT camera_id FROM images WHERE image_id IN ({marks}))"),
+                    ("rigs", f"rig_id IN ({rigs})"), ("rig_sensors", f"rig_id IN ({rigs})"),
+                    ("frames", f"frame_id IN ({frames})"), ("frame_data", f"frame_id IN ({frames})"),
+                    ("images", f"image_id IN ({marks})"), ("keypoints", f"image_id IN ({marks})"),
+                    ("descriptors", f"image_id IN ({marks})")):
+                self.conn.execute(f"INSERT INTO scratch.{table} SELECT * FROM main.{table} WHERE {where}",  # noqa: S608
+                                  ids * (where.count("?") // len(ids)))
+            self.conn.execute("COMMIT")
+        except BaseException:
+            self.conn.execute("ROLLBACK")
+            raise
+        finally:
+            self.conn.execute("DETACH DATABASE scratch")
+
     def pairs(self, status: str | None = None) -> list[tuple]:
         """(pair_id, query_image_id, map_image_id, distance_m, angle_rad, status, reason)."""
         sql = "SELECT pair_id, query_image_id, map_image_id, distance_m, angle_rad, status, reason FROM cd_pairs"

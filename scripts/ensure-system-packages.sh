@@ -1,14 +1,18 @@
 #!/usr/bin/env bash
-# Debian packages the Python dependencies need at run time: Open3D's import loads libusb-1.0.
+# Debian packages the project needs besides its Python dependencies:
+#   libusb-1.0-0  Open3D's import loads libusb-1.0;
+#   colmap        COLMAP 3.8's command line, the real client the tests check exported and
+#                 merged models against (model_analyzer).
 set -euo pipefail
-if ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
-    exit 0
-fi
+missing=()
+ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0' || missing+=(libusb-1.0-0)
+command -v colmap >/dev/null || missing+=(colmap)
+[ ${#missing[@]} -eq 0 ] && exit 0
 if [ "$(id -u)" -eq 0 ] && command -v apt-get >/dev/null; then
-    echo "installing libusb-1.0-0 (needed by Open3D)"
+    echo "installing ${missing[*]} from Debian"
     apt-get update -qq
-    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
 else
-    echo "Open3D needs libusb-1.0; install it first:  sudo apt-get install libusb-1.0-0" >&2
+    echo "missing Debian packages; install them first:  sudo apt-get install ${missing[*]}" >&2
     exit 1
 fi

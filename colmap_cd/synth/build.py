@@ -126,6 +126,10 @@ def _render_all(scene, jobs, num_workers, progress, desc):
                 for _ in tqdm(pool.imap_unordered(_render_task, jobs), total=len(jobs), desc=desc,
                               disable=not progress):
                     pass
+                # Let the workers exit: the context manager's terminate() sends SIGTERM, and
+                # pycolmap's glog handler prints a stack trace for each worker.
+                pool.close()
+                pool.join()
     finally:
         _SCENE = None
 
