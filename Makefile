@@ -34,6 +34,15 @@ demo: $(SAMPLE)/summary.json
 	$(BIN)/colmap-cd propagate $(SAMPLE)/map
 	$(BIN)/colmap-cd evaluate points $(SAMPLE)/map --gt $(SAMPLE)/gt/points3D_state.txt
 	$(BIN)/colmap-cd changes $(SAMPLE)/map
+	$(BIN)/colmap-cd export $(SAMPLE)/map $(SAMPLE)/map/filtered --overwrite
+	$(BIN)/colmap-cd remap $(SAMPLE)/map --out $(SAMPLE)/map/merged --overwrite
+	for m in sparse/0 filtered merged; do \
+		$(BIN)/colmap-cd localize --model $(SAMPLE)/map/$$m --database $(SAMPLE)/map/database.db \
+			--images $(SAMPLE)/localization/images --intrinsics $(SAMPLE)/localization/intrinsics.txt \
+			--out $(SAMPLE)/localization/results_$$(basename $$m).txt --quiet && \
+		$(BIN)/colmap-cd evaluate localization --poses $(SAMPLE)/localization/results_$$(basename $$m).txt \
+			--gt $(SAMPLE)/localization/poses_true.txt || exit 1; \
+	done
 	$(BIN)/colmap-cd status $(SAMPLE)/map
 
 test: $(STAMP)
@@ -47,6 +56,7 @@ benchmark: $(STAMP)
 	$(BIN)/python benchmarks/bench_torchscript.py
 	$(BIN)/python benchmarks/propagate_sample.py
 	$(BIN)/python benchmarks/bench_propagate.py
+	$(BIN)/python benchmarks/map_update_sample.py
 
 clean-sample:
 	rm -rf $(SAMPLE)

@@ -80,6 +80,12 @@ class MapIndex(WorkerState):
         self.model = read_model(model_dir)
         self.options = options
         _, descriptors = load_descriptors(self.store, backend)
+        # Images of the model that describe did not see (the queries a remap merged in) are
+        # described here from their SIFT when the backend is VLAD.
+        missing = [i for i in self.model.reg_image_ids() if i not in descriptors]
+        if missing and backend.startswith("vlad:"):
+            vlad = VladModel.from_bytes(self.store.retrieval_model(backend))
+            descriptors = {**descriptors, **{i: vlad.describe(self.store.descriptors(i)) for i in missing}}
         self.image_ids = np.array(sorted(i for i in self.model.reg_image_ids() if i in descriptors), np.int64)
         if len(self.image_ids) == 0:
             raise InputError(f"{database}: no global descriptors for the images of {model_dir}")

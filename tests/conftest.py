@@ -110,3 +110,30 @@ def propagated_street(detected_street, tmp_path_factory) -> Workspace:
     retrieval.main(ws, retrieval.DescribeOptions(progress=False))
     propagate.main(ws, propagate.PropagateOptions(progress=False))
     return ws
+
+
+@pytest.fixture(scope="session")
+def remapped_street(propagated_street, tmp_path_factory) -> Workspace:
+    """propagated_street copied, with the filtered map exported to WS/filtered and the changed
+    areas re-mapped into WS/merged (default options); read only."""
+    from colmap_cd import remap, update
+
+    root = tmp_path_factory.mktemp("remapped") / "ws"
+    shutil.copytree(propagated_street.root, root)
+    ws = Workspace.at(root)
+    update.main(ws, update.ExportOptions(output=str(root / "filtered"), progress=False))
+    remap.main(ws, remap.RemapOptions(output=str(root / "merged"), progress=False))
+    return ws
+
+
+def colmap_model_analyzer(path: Path) -> dict:
+    """COLMAP 3.8's own reading of a model folder: its counts (Debian's colmap command)."""
+    import os
+    import re
+    import subprocess
+    proc = subprocess.run(["colmap", "model_analyzer", "--path", str(path)], capture_output=True, text=True,
+                          env={**os.environ, "QT_QPA_PLATFORM": "offscreen"}, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    text = proc.stdout + proc.stderr
+    return {key: int(re.search(rf"^.*\b{key}: (\d+)$", text, re.M).group(1))
+            for key in ("Cameras", "Images", "Registered images", "Points", "Observations")}

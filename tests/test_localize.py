@@ -1,0 +1,103 @@
+"""The built-in localiser on the sample street, its log, and the localisation table."""
+
+import numpy as np
+import pycolmap
+import pytest
+
+from colmap_cd.cli import main as cli
+from colmap_cd.errors import InputError
+from colmap_cd.formats import write_poses
+from colmap_cd.localize import LOG_COLUMNS, LocalizeOptions, evaluate_localization, localize, log_path, write_results
+
+
+@pytest.fixture(scope="module")
+def localized_full(propagated_street, street, tmp_path_factory):
+    out = tmp_path_factory.mktemp("loc") / "full.txt"
+    loc = street / "localization"
+    counts = localize(propagated_street.sparse, propagated_street.database, loc / "images", loc / "intrinsics.txt",
+                      out, LocalizeOptions(num_workers=2, progress=False))
+    return counts, out
+
+
+def test_localiser_is_accurate_against_the_full_map(localized_full, street):
+    counts, out = localized_full
+    assert counts["queries"] == counts["localized"] == 12
+    r = evaluate_localization(out, street / "localization" / "poses_true.txt")
+    # The issue's target: median error under 0.1 m (measured on seed 0: 0.002 m).
+    assert r["median_error_m"] < 0.1 and r["within_1m"] == 1.0 and r["median_inliers"] > 100
+    lines = log_path(out).read_text().splitlines()
+    assert tuple(lines[0].split("\t")) == LOG_COLUMNS and len(lines) == 13
+
+
+def test_a_map_without_points_fails_every_query_and_lists_it(propagated_street, street, tmp_path, capsys):
+    empty = pycolmap.Reconstruction(propagated_street.sparse)
+    for point_id in list(empty.point3D_ids()):
+        empty.delete_point3D(point_id)
+    empty.write(tmp_path)
+    loc = street / "localization"
+    out = tmp_path / "poses.txt"
+    assert cli(["localize", "--model", str(tmp_path), "--database", str(propagated_street.database),
+                "--images", str(loc / "images"), "--intrinsics", str(loc / "intrinsics.txt"), "--out", str(out),
+                "--quiet"]) == 0
+    assert "localized 0 of 12 queries (12 failed)" in capsys.readouterr().out
+    assert out.read_text() == ""
+    log = log_path(out).read_text().splitlines()[1:]
+    assert len(log) == 12 and all(line.split("\t")[1:3] == ["failed", "0 2D-3D matches"] for line in log)
+    r = evaluate_localization(out, loc / "poses_true.txt")
+    assert r["localized"] == 0 and r["beyond_3m"] == 1.0
+
+
+def test_localization_table_on_constructed_poses(tmp_path):
+    R = np.eye(3)
+    truth = [(f"q{i}.jpg", R, np.array([float(i), 0, 0])) for i in range(4)]
+    write_poses(tmp_path / "gt.txt", truth)
+    # q0 exact, q1 0.5 m off, q2 2 m off, q3 failed.
+    rows = []
+    for (name, _, t), offset, ok in zip(truth, (0.0, 0.5, 2.0, 0.0), (True, True, True, False)):
+        row = {"name": name, "status": "localized" if ok else "failed", "reason": None if ok else "no pose found",
+               "num_retrieved": 10, "num_matches_2d3d": 100, "num_inliers": 50 + 10 * len(rows), "seconds": 0.5}
+        if ok:
+            row.update(R=R, t=t + [offset, 0, 0])
+        rows.append(row)
+    write_results(tmp_path / "est.txt", rows)
+    r = evaluate_localization(tmp_path / "est.txt", tmp_path / "gt.txt")
+    assert r["queries"] == 4 and r["localized"] == 3
+    assert r["within_1m"] == 0.5 and r["within_1_3m"] == 0.25 and r["beyond_3m"] == 0.25
+    assert r["median_error_m"] == pytest.approx(1.25) and r["median_inliers"] == 65
+    sub = evaluate_localization(tmp_path / "est.txt", tmp_path / "gt.txt", {"q0.jpg", "q2.jpg"})
+    assert sub["queries"] == 2 and sub["median_error_m"] == pytest.approx(1.0)
+    with pytest.raises(InputError, match="no true pose for 'q9.jpg'"):
+        evaluate_localization(tmp_path / "est.txt", tmp_path / "gt.txt", {"q9.jpg"})
+
+
+def test_bad_input(propagated_street, street, tmp_path):
+    loc = street / "localization"
+    with pytest.raises(InputError, match="no such image folder"):
+        localize(propagated_street.sparse, propagated_street.database, tmp_path / "none", loc / "intrinsics.txt",
+                 tmp_path / "p.txt", LocalizeOptions(progress=False))
+    with pytest.raises(InputError, match="no such file"):
+        localize(propagated_street.sparse, propagated_street.database, loc / "images", tmp_path / "none.txt",
+                 tmp_path / "p.txt", LocalizeOptions(progress=False))
+    with pytest.raises(InputError, match="--top-k must be at least 1"):
+        LocalizeOptions(top_k=0)
+    assert not (tmp_path / "p.txt").exists()
+
+
+def test_merged_map_gives_more_inliers_than_the_filtered_map(remapped_street, street, tmp_path):
+    """The re-mapped queries' images are retrieved too (described from their SIFT), and their
+    new points add inliers where the map changed."""
+    import cv2
+    loc = street / "localization"
+    results = {}
+    for name in ("filtered", "merged"):
+        out = tmp_path / f"{name}.txt"
+        localize(remapped_street.root / name, remapped_street.database, loc / "images", loc / "intrinsics.txt", out,
+                 LocalizeOptions(num_workers=2, progress=False))
+        results[name] = out
+    changed = {line.split()[0] for line in (loc / "intrinsics.txt").read_text().splitlines()
+               if (cv2.imread(str(street / "gt" / "change_masks" / line.split()[0].replace(".jpg", ".png")), 0) > 127).mean()
+               >= 0.05}
+    assert changed
+    filtered = evaluate_localization(results["filtered"], loc / "poses_true.txt", changed)
+    merged = evaluate_localization(results["merged"], loc / "poses_true.txt", changed)
+    assert merged["median_inliers"] > filtered["median_inliers"] and merged["median_error_m"] < 0.1

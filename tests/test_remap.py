@@ -1,0 +1,76 @@
+"""Re-mapping changed areas: the alignment on constructed data, and SfM, alignment and merge
+on the sample street, checked with pycolmap and COLMAP 3.8."""
+
+import numpy as np
+import pycolmap
+import pytest
+
+from colmap_cd import remap
+from colmap_cd.errors import InputError
+from colmap_cd.formats import read_poses
+from colmap_cd.remap import RemapOptions, align_centres, apply_sim3, median_scale, sim3_from, split_sites
+from colmap_cd.store import quaternions_to_rotations
+
+from conftest import colmap_model_analyzer
+
+
+def _rotation(rng):
+    q = rng.normal(size=4)
+    return quaternions_to_rotations(q / np.linalg.norm(q))[0]
+
+
+def test_alignment_recovers_a_known_sim3_with_30_percent_outliers():
+    rng = np.random.default_rng(4)
+    sub = rng.uniform(-5, 5, (40, 3))
+    truth = sim3_from(3.7, _rotation(rng), np.array([10.0, -4.0, 2.0]))
+    target = apply_sim3(truth, sub) + rng.normal(0, 0.02, (40, 3))
+    outliers = rng.choice(40, 12, replace=False)
+    target[outliers] += rng.uniform(3, 10, (12, 3)) * rng.choice([-1, 1], (12, 3))
+    found, inliers, scale = align_centres(sub, target, max_error_m=0.2)
+    assert set(np.nonzero(~inliers)[0]) == set(outliers.tolist())
+    assert abs(found.scale - 3.7) < 0.02 and 3.0 < scale < 4.5
+    clean = np.setdiff1d(np.arange(40), outliers)
+    assert np.abs(apply_sim3(found, sub[clean]) - apply_sim3(truth, sub[clean])).max() < 0.1
+
+
+def test_median_scale_ignores_outlier_pairs():
+    rng = np.random.default_rng(5)
+    sub = rng.uniform(0, 1, (10, 3))
+    target = 2.5 * sub
+    target[0] += 100
+    assert median_scale(sub, target) == pytest.approx(2.5, rel=0.05)
+    with pytest.raises(InputError, match="all sit at one point"):
+        median_scale(np.zeros((4, 3)), target[:4])
+
+
+def test_sites_split_by_distance_and_direction():
+    centres = np.array([[0, 0, 0], [2, 0, 0], [4, 0, 0], [20, 0, 0], [2, 0.5, 0]], float)
+    axes = np.array([[0, 1, 0], [0, 1, 0], [0, 1, 0], [0, 1, 0], [0, -1, 0]], float)
+    sites = split_sites(centres, axes, radius_m=3.0, max_angle_rad=0.5)
+    assert [sorted(s.tolist()) for s in sites] == [[0, 1, 2], [3], [4]]
+
+
+def test_merged_map_places_the_new_cameras_at_the_true_query_positions(remapped_street, street):
+    merged = pycolmap.Reconstruction(remapped_street.root / "merged")
+    original = pycolmap.Reconstruction(remapped_street.sparse)
+    true = {e.name: -quaternions_to_rotations(e.qvec)[0].T @ e.tvec
+            for e in read_poses(street / "gt" / "queries_poses_true.txt")}
+    new = [im for im in merged.images.values() if im.name in true]
+    errors = [np.linalg.norm(im.projection_center() - true[im.name]) for im in new]
+    # The issue's target: within 0.1 m (measured on seed 0: median 0.003 m, max 0.033 m).
+    assert len(new) >= 30 and np.median(errors) < 0.1
+    for image_id, image in original.images.items():  # the map's images keep their poses
+        assert merged.images[image_id].cam_from_world().matrix() == pytest.approx(image.cam_from_world().matrix())
+    counts = colmap_model_analyzer(remapped_street.root / "merged")
+    assert counts["Registered images"] == merged.num_reg_images() == 48 + len(new)
+    assert counts["Points"] == merged.num_points3D() and counts["Observations"] == merged.compute_num_observations()
+
+
+def test_too_few_images_fail_with_a_clear_message_and_write_nothing(propagated_street, copy_workspace, tmp_path):
+    ws = copy_workspace(propagated_street)
+    out = tmp_path / "merged"
+    with pytest.raises(InputError, match="the changed area has 0 query images .* fewer than 3: nothing to re-map"):
+        remap.main(ws, RemapOptions(output=str(out), significant_fraction=1.0, progress=False))
+    assert not out.exists() and not list(tmp_path.glob(".merged*"))
+    with pytest.raises(InputError, match="--min-images must be at least 3"):
+        RemapOptions(output=str(out), min_images=2)
