@@ -1,7 +1,6 @@
 """The stage skeleton: options checked at construction, runs recorded (also when they fail),
 the declared invalidation chain, and results that depend on a model file's content."""
 
-import json
 from dataclasses import dataclass, field
 
 import pytest
