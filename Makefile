@@ -39,8 +39,8 @@ demo: $(SAMPLE)/summary.json
 	for m in sparse/0 filtered merged; do \
 		$(BIN)/colmap-cd localize --model $(SAMPLE)/map/$$m --database $(SAMPLE)/map/database.db \
 			--images $(SAMPLE)/localization/images --intrinsics $(SAMPLE)/localization/intrinsics.txt \
-			--out $(SAMPLE)/localization/results_$$(basename $$m).txt --quiet && \
-		$(BIN)/colmap-cd evaluate localization --poses $(SAMPLE)/localization/results_$$(basename $$m).txt \
+			--out $(SAMPLE)/localization/results_$$(echo $$m | tr / _).txt --quiet && \
+		$(BIN)/colmap-cd evaluate localization --poses $(SAMPLE)/localization/results_$$(echo $$m | tr / _).txt \
 			--gt $(SAMPLE)/localization/poses_true.txt || exit 1; \
 	done
 	$(BIN)/colmap-cd status $(SAMPLE)/map

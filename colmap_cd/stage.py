@@ -106,7 +106,7 @@ class WorkerState:
             store.close()
 
 
-# The one worker slot of this process: (task, state), set by the executor's initialiser.
+# The one worker slot of this process: (task, state, BLAS limiter), set by _start_worker.
 _ACTIVE: tuple | None = None
 
 
