@@ -235,6 +235,42 @@ def cmd_remap(args) -> int:
     return 0
 
 
+def cmd_run(args) -> int:
+    from .run import BatchOptions, run_batch
+    result = run_batch(_workspace(args), BatchOptions(
+        images=args.images, poses=args.poses, intrinsics=args.intrinsics, batch=args.batch, config=args.config,
+        semantics=args.semantics, export=args.export, remap=args.remap, num_workers=args.num_workers,
+        progress=not args.quiet))
+    s = result["summary"]
+    print(f"batch {result['batch']}: {s['queries']} queries, {s['pairs']} pairs, {s['aligned']} aligned, "
+          f"{s['masks']} with masks, {s['master_masks']} master masks, changed points {s['points_changed_direct']} "
+          f"direct / {s['points_changed_indirect']} indirect, {s['significant_images']} significantly changed images")
+    print("| stage | did | seconds |\n|---|---|---|")
+    for stage, (counts, seconds) in result["stages"].items():
+        did = "skipped (nothing changed)" if counts == {"skipped": True} else ", ".join(
+            f"{k} {v}" for k, v in counts.items() if isinstance(v, (int, float)) and not isinstance(v, bool))
+        print(f"| {stage} | {did} | {seconds:.1f} |")
+    return 0
+
+
+def cmd_runs(args) -> int:
+    from .store import Store
+    from .workspace import open_workspace
+    store, _ = open_workspace(_workspace(args))
+    try:
+        runs = store.runs()
+    finally:
+        store.close()
+    if args.json:
+        print(json.dumps(runs, indent=1))
+        return 0
+    print("| run | stage | status | started | finished | options |\n|---|---|---|---|---|---|")
+    for r in runs:
+        print(f"| {r['run_id']} | {r['stage']} | {r['status']} | {r['started_at']} | {r['finished_at'] or ''} | "
+              f"{json.dumps(r['options'], sort_keys=True)} |")
+    return 0
+
+
 def cmd_evaluate_masks(args) -> int:
     from .evaluate import evaluate_masks
     result = evaluate_masks(_workspace(args), args.gt, args.side, args.masks, args.region, args.per)
@@ -440,6 +476,24 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ICP after the Sim3 alignment (kept only when it improves the fit)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
     p.set_defaults(func=cmd_remap)
+
+    p = sub.add_parser("run", parents=[common], help="ingest a batch and run every stage on it")
+    _add_workspace_args(p)
+    p.add_argument("--images", type=Path, required=True, help="folder the query names are relative to")
+    p.add_argument("--poses", type=Path, required=True, help="VPS poses (hloc format) or a COLMAP model folder")
+    p.add_argument("--intrinsics", type=Path, help="queries_with_intrinsics.txt")
+    p.add_argument("--batch", help="batch name (default: a UTC timestamp)")
+    p.add_argument("--semantics", help="detect's semantic backend: none, labels:DIR or torchscript:PATH")
+    p.add_argument("--config", type=Path, help="TOML file of stage options: [align] min_inliers = 80, ...")
+    p.add_argument("--export", type=Path, help="also export the filtered model here")
+    p.add_argument("--remap", type=Path, help="also re-map the changed areas into this model folder")
+    _add_workers_arg(p)
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("runs", parents=[common], help="the recorded runs and the options each ran with")
+    _add_workspace_args(p)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_runs)
 
     p = sub.add_parser("evaluate", help="evaluate results against ground truth")
     esub = p.add_subparsers(dest="evaluate_command", required=True)

@@ -1,0 +1,82 @@
+"""`colmap-cd run`: one command for a batch, options from TOML, and `colmap-cd runs`."""
+
+import json
+
+import pytest
+
+from colmap_cd.cli import main as cli
+from colmap_cd.errors import InputError
+from colmap_cd.run import BatchOptions, read_config, run_batch, stage_options
+from colmap_cd.store import Store
+
+from helpers import cd_rows
+
+
+def _config(tmp_path, text):
+    path = tmp_path / "options.toml"
+    path.write_text(text)
+    return path
+
+
+def test_config_errors_name_the_file_table_and_key(tmp_path):
+    with pytest.raises(InputError, match=r"options.toml: unknown table \[allign\]"):
+        read_config(_config(tmp_path, "[allign]\nmin_inliers = 80\n"))
+    with pytest.raises(InputError, match=r"options.toml: \[align\] has unknown option 'min_inlier'"):
+        read_config(_config(tmp_path, "[align]\nmin_inlier = 80\n"))
+    with pytest.raises(InputError, match="options.toml: not valid TOML"):
+        read_config(_config(tmp_path, "[align\n"))
+    with pytest.raises(InputError, match="no such config file"):
+        read_config(tmp_path / "none.toml")
+    config = read_config(_config(tmp_path, "[align]\nmin_inliers = 2\n"))
+    with pytest.raises(InputError, match="--min-inliers must be at least 4, got 2"):
+        stage_options("align", config, {})
+
+
+def test_defaults_config_and_flags_in_that_order(tmp_path):
+    config = read_config(_config(tmp_path, '[detect]\nsemantics = "none"\nradius_px = 40.0\n'
+                                           '[aggregate]\nmin_pairs = 10\n'))
+    detect = stage_options("detect", config, {"semantics": "labels:/x"})
+    assert detect.semantics == "labels:/x" and detect.radius_px == 40.0 and detect.min_segment_votes == 6
+    assert stage_options("aggregate", config, {}).min_pairs == 10
+    assert stage_options("propagate", config, {}).min_similarity == 0.25
+
+
+def test_a_small_first_batch_runs_every_stage(map_copy, query_subset, street, tmp_path, capsys):
+    """Six queries: with the default 20 pairs per master mask nothing can be propagated yet;
+    with min_pairs = 1 from the config the whole pipeline runs, export included."""
+    ws = map_copy.root
+    assert cli(["init", str(ws), "--quiet"]) == 0
+    images, poses, intrinsics = query_subset(6)
+    argv = ["run", str(ws), "--images", str(images), "--poses", str(poses), "--intrinsics", str(intrinsics),
+            "--semantics", f"labels:{street / 'gt' / 'semantics'}", "--batch", "first", "--num-workers", "1", "--quiet"]
+    assert cli(argv) == 0
+    out = capsys.readouterr().out
+    assert "batch first: 6 queries" in out and "| propagate" not in out and "| describe |" in out
+    config = _config(tmp_path, "[aggregate]\nmin_pairs = 1\n")
+    assert cli(argv + ["--config", str(config), "--export", str(tmp_path / "filtered")]) == 0
+    out = capsys.readouterr().out
+    assert "| queries add | added 0, skipped 6 |" in out and "| propagate |" in out and "| export |" in out
+    assert (tmp_path / "filtered" / "points3D.bin").is_file()
+    assert cli(["runs", str(ws), "--json"]) == 0
+    runs = json.loads(capsys.readouterr().out)
+    aggregate_runs = [r for r in runs if r["stage"] == "aggregate"]
+    assert [r["options"]["min_pairs"] for r in aggregate_runs] == [20, 1]
+    assert all(r["status"] == "finished" for r in runs)
+
+
+def test_rerunning_a_batch_changes_nothing(propagated_street, copy_workspace, street):
+    ws = copy_workspace(propagated_street)
+    before = cd_rows(ws.database)
+    q = street / "queries"
+    result = run_batch(ws, BatchOptions(q / "images", q / "poses.txt", q / "intrinsics.txt", batch="all",
+                                        semantics=f"labels:{street / 'gt' / 'semantics'}", progress=False))
+    stages = result["stages"]
+    assert stages["queries add"][0] == {"added": 0, "skipped": 186}
+    assert stages["align"][0]["pairs"] == stages["detect"][0]["pairs"] == stages["aggregate"][0]["map_images"] == 0
+    assert stages["describe"][0]["described"] == 0 and stages["propagate"][0] == {"skipped": True}
+    after = cd_rows(ws.database)
+    assert {k: v for k, v in after.items() if k != "cd_runs"} == {k: v for k, v in before.items() if k != "cd_runs"}
+    s = result["summary"]
+    assert (s["pairs"], s["aligned"], s["masks"], s["master_masks"]) == (180, 152, 152, 5)
+    with Store(ws.database) as store:
+        assert s["points_changed_direct"] + s["points_changed_indirect"] == sum(r[1] for r in store.point_changes())
