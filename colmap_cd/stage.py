@@ -236,8 +236,16 @@ def run_stage(ws: Workspace, stage: str, options: StageOptions, body: Callable[[
         ctx = StageContext(ws, store, model, options)
         with store.transaction():
             run_id = store.start_run(stage, recorded, utc_now())
+        changes_at_start = store.conn.total_changes
         try:
             body(ctx)
+        except InputError:
+            with store.transaction():
+                if store.conn.total_changes == changes_at_start:
+                    store.delete_run(run_id)  # bad input, found before anything was written
+                else:
+                    store.finish_run(run_id, utc_now(), ctx.counts, status="failed")
+            raise
         except BaseException:
             with store.transaction():
                 store.finish_run(run_id, utc_now(), ctx.counts, status="failed")

@@ -548,6 +548,9 @@ class Store:
             "INSERT INTO cd_runs (stage, options, started_at, status) VALUES (?, ?, ?, 'running')",
             (stage, json.dumps(options, sort_keys=True), started_at)).lastrowid
 
+    def delete_run(self, run_id: int) -> None:
+        self.conn.execute("DELETE FROM cd_runs WHERE run_id = ?", (run_id,))
+
     def finish_run(self, run_id: int, finished_at: str, counts: dict, status: str = "finished"):
         self.conn.execute("UPDATE cd_runs SET finished_at = ?, status = ?, counts = ? WHERE run_id = ?",
                           (finished_at, status, json.dumps(counts, sort_keys=True), run_id))

@@ -11,7 +11,7 @@ from colmap_cd.errors import InputError
 from colmap_cd.store import Store
 
 from conftest import colmap_model_analyzer
-from helpers import sparse_checksums
+from helpers import cd_rows, sparse_checksums
 
 
 def test_export_removes_exactly_the_changed_observations(remapped_street):
@@ -72,6 +72,8 @@ def test_export_leaves_the_workspace_untouched_and_refuses_to_overwrite(propagat
 
 def test_export_before_change_detection_is_an_input_error(aligned_street, copy_workspace, tmp_path):
     ws = copy_workspace(aligned_street)
+    before = cd_rows(ws.database)
     with pytest.raises(InputError, match="no changes detected yet"):
         update.main(ws, update.ExportOptions(output=str(tmp_path / "out")))
     assert not (tmp_path / "out").exists()
+    assert cd_rows(ws.database) == before  # not even a cd_runs row: nothing was done
