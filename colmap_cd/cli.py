@@ -254,7 +254,6 @@ def cmd_run(args) -> int:
 
 
 def cmd_runs(args) -> int:
-    from .store import Store
     from .workspace import open_workspace
     store, _ = open_workspace(_workspace(args))
     try:

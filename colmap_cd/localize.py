@@ -156,8 +156,10 @@ def _query_describer(store: Store, spec: str, options: LocalizeOptions):
         raise InputError(f"{store.path}: map images are described by {spec}; pass --global torchscript:PATH "
                          "with that model")
     import cv2
-    network = TorchScriptGlobal(Path(options.global_backend.partition(":")[2]), 640)
-    if not spec.startswith(network.spec.split(",")[0]):
+    # The spec names the input size the map images were described at (retrieval.TorchScriptGlobal).
+    input_size = int(spec.rpartition("input_size=")[2]) if "input_size=" in spec else 640
+    network = TorchScriptGlobal(Path(options.global_backend.partition(":")[2]), input_size)
+    if network.spec != spec:
         raise InputError(f"{options.global_backend}: not the model the map was described with ({spec})")
 
     def describe(sift, path):

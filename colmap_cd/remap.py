@@ -170,7 +170,8 @@ def changed_area(store: Store, model: pycolmap.Reconstruction, fraction: float) 
     counts = store.observation_change_counts()
     changed = sorted(i for i in model.reg_image_ids()
                      if model.images[i].num_points3D and sum(counts.get(i, (0, 0))) / model.images[i].num_points3D >= fraction)
-    queries = sorted({q for q, m in store.pair_image_ids() if m in set(changed)})
+    changed_set = set(changed)
+    queries = sorted({q for q, m in store.pair_image_ids() if m in changed_set})
     return changed, queries
 
 
@@ -300,6 +301,7 @@ def _tie_to_map(rec, store: Store, new_ids, paired_map_images: dict[int, list[in
     map point, which keeps the map's position. Returns the ids of the map points now tied."""
     new = set(new_ids)
     tied = set()
+    map_descriptors = {}  # one map image is paired with many new images
     for image_id in new_ids:
         image = rec.images[image_id]
         camera = rec.cameras[image.camera_id]
@@ -310,7 +312,9 @@ def _tie_to_map(rec, store: Store, new_ids, paired_map_images: dict[int, list[in
             if map_id not in rec.images or map_id in new:
                 continue
             map_image = rec.images[map_id]
-            matches, _ = mutual_ratio_matches(descriptors, store.descriptors(map_id))
+            if map_id not in map_descriptors:
+                map_descriptors[map_id] = store.descriptors(map_id)
+            matches, _ = mutual_ratio_matches(descriptors, map_descriptors[map_id])
             for i, j in matches.tolist():
                 if not map_image.points2D[j].has_point3D():
                     continue

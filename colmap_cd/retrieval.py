@@ -28,9 +28,11 @@ from __future__ import annotations
 import io
 from dataclasses import dataclass, field
 from functools import partial
+from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from .errors import InputError
 from .stage import RUNTIME, StageOptions, WorkerState, run_stage
@@ -218,7 +220,6 @@ def main(ws: Workspace, options: DescribeOptions) -> dict:
     if options.backend == "vlad":
         spec = vlad_spec(options)
     else:
-        from pathlib import Path
         network = TorchScriptGlobal(Path(options.backend.partition(":")[2]), options.input_size)
         spec = network.spec
 
@@ -235,7 +236,6 @@ def main(ws: Workspace, options: DescribeOptions) -> dict:
 
         if network is not None:
             reader = ImageReader(ws, store)
-            from tqdm import tqdm
             with tqdm(total=len(todo), desc="describe", unit="image", disable=not options.progress) as bar:
                 for start in range(0, len(todo), options.batch_size):
                     ids = todo[start:start + options.batch_size]
