@@ -17,33 +17,11 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[test]'
 	@touch $(STAMP)
 
-$(SAMPLE)/summary.json: $(STAMP)
-	$(BIN)/colmap-cd synth $(SAMPLE) --size small --seed 0 --overwrite
-
-demo: $(SAMPLE)/summary.json
-	$(BIN)/colmap-cd init $(SAMPLE)/map
-	$(BIN)/colmap-cd queries add $(SAMPLE)/map --images $(SAMPLE)/queries/images \
-		--poses $(SAMPLE)/queries/poses.txt --intrinsics $(SAMPLE)/queries/intrinsics.txt --batch demo
-	$(BIN)/colmap-cd pairs $(SAMPLE)/map
-	$(BIN)/colmap-cd align $(SAMPLE)/map
-	$(BIN)/colmap-cd detect $(SAMPLE)/map --semantics labels:$(SAMPLE)/gt/semantics
-	$(BIN)/colmap-cd evaluate masks $(SAMPLE)/map --gt $(SAMPLE)/gt/change_masks
-	$(BIN)/colmap-cd aggregate $(SAMPLE)/map
-	$(BIN)/colmap-cd evaluate masks $(SAMPLE)/map --gt $(SAMPLE)/gt/change_masks --masks master --region full
-	$(BIN)/colmap-cd describe $(SAMPLE)/map
-	$(BIN)/colmap-cd propagate $(SAMPLE)/map
-	$(BIN)/colmap-cd evaluate points $(SAMPLE)/map --gt $(SAMPLE)/gt/points3D_state.txt
-	$(BIN)/colmap-cd changes $(SAMPLE)/map
-	$(BIN)/colmap-cd export $(SAMPLE)/map $(SAMPLE)/map/filtered --overwrite
-	$(BIN)/colmap-cd remap $(SAMPLE)/map --out $(SAMPLE)/map/merged --overwrite
-	for m in sparse/0 filtered merged; do \
-		$(BIN)/colmap-cd localize --model $(SAMPLE)/map/$$m --database $(SAMPLE)/map/database.db \
-			--images $(SAMPLE)/localization/images --intrinsics $(SAMPLE)/localization/intrinsics.txt \
-			--out $(SAMPLE)/localization/results_$$(echo $$m | tr / _).txt --quiet && \
-		$(BIN)/colmap-cd evaluate localization --poses $(SAMPLE)/localization/results_$$(echo $$m | tr / _).txt \
-			--gt $(SAMPLE)/localization/poses_true.txt || exit 1; \
-	done
-	$(BIN)/colmap-cd status $(SAMPLE)/map
+# The whole mission on the sample street (built on first use, reused after): one `run` of its
+# query batch with export and re-mapping, metrics against its ground truth, localisation
+# against the original, filtered and re-mapped maps, and the HTML report in $(SAMPLE)/report.
+demo: $(STAMP)
+	$(BIN)/colmap-cd demo $(SAMPLE)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
@@ -57,6 +35,7 @@ benchmark: $(STAMP)
 	$(BIN)/python benchmarks/propagate_sample.py
 	$(BIN)/python benchmarks/bench_propagate.py
 	$(BIN)/python benchmarks/map_update_sample.py
+	$(BIN)/python benchmarks/compare_tsunami.py
 
 clean-sample:
 	rm -rf $(SAMPLE)

@@ -103,15 +103,61 @@ def cmd_align(args) -> int:
 
 
 def cmd_detect(args) -> int:
-    from .detect import DetectOptions, main as detect
-    excluded = tuple(n.strip() for n in args.exclude.split(",")) if args.exclude else DetectOptions.excluded_classes
-    counts = detect(_workspace(args), DetectOptions(
-        semantics=args.semantics, segments=args.segments, excluded_classes=excluded,
-        radius_px=args.radius, descriptor_factor=args.descriptor_factor, min_depth_m=args.min_depth,
-        segment_change_ratio=args.segment_ratio, min_segment_votes=args.min_votes,
-        cross_votes=not args.no_cross_votes, combine_sides=not args.no_combine,
-        batch_size=args.batch_size, num_workers=args.num_workers, progress=not args.quiet))
+    from .detect import main as detect
+    counts = detect(_workspace(args), _kernel_options(args, batch_size=args.batch_size, num_workers=args.num_workers,
+                                                      progress=not args.quiet))
     print(f"detected changes in {counts['detected']} of {counts['pairs']} aligned pairs to do")
+    return 0
+
+
+def cmd_compare(args) -> int:
+    import cv2
+
+    from .align import AlignOptions
+    from .compare import compare_images, overlay, read_image, write_image_atomically
+    from .metrics import confusion, scores
+    from .segmentation.semantic import semantic_backend
+    from .segmentation.visual import segment_backend
+    options = _kernel_options(args)
+    a, b = read_image(args.image_a), read_image(args.image_b)
+    gt = None
+    if args.gt is not None:
+        gt = cv2.imread(str(args.gt), cv2.IMREAD_GRAYSCALE)
+        if gt is None:
+            raise InputError(f"{args.gt}: missing or unreadable ground-truth mask")
+        if gt.shape != a.shape[:2]:
+            raise InputError(f"{args.gt}: ground truth is {gt.shape[1]}x{gt.shape[0]}, "
+                             f"{args.image_a} is {a.shape[1]}x{a.shape[0]}")
+    for out in (args.out, args.overlay):
+        if out is not None and not out.parent.is_dir():
+            raise InputError(f"{out.parent}: no such output folder")
+    align_options = None if args.align == "identity" else AlignOptions(model=args.align, min_inliers=args.min_inliers)
+    result = compare_images(a, b, options, align=args.align, align_options=align_options,
+                            semantics=semantic_backend(options.semantics),
+                            segments=segment_backend(options.segments, options.superpixels),
+                            names=(args.image_a.name, args.image_b.name))
+    write_image_atomically(args.out, result.mask)
+    if args.overlay is not None:
+        write_image_atomically(args.overlay, overlay(a, b, result.a_from_b, result.mask))
+    aligned = "identity" if result.num_inliers is None else f"{result.alignment}, {result.num_inliers} inliers"
+    print(f"{args.out}: {100 * result.changed_fraction:.1f} % of {args.image_a.name} changed "
+          f"(alignment {aligned}; keypoints changed/unchanged A {result.num_changed[0]}/{result.num_unchanged[0]}"
+          f" of {result.num_keypoints[0]}, B {result.num_changed[1]}/{result.num_unchanged[1]} of {result.num_keypoints[1]})")
+    if gt is not None:
+        s = scores(confusion(gt, result.mask))
+        print(f"against {args.gt}: F1 {s['F1']:.3f}, precision {s['precision']:.3f}, recall {s['recall']:.3f}")
+    return 0
+
+
+def cmd_report(args) -> int:
+    from .report import ReportOptions, parse_localization, write_report
+    localization = parse_localization(args.localization, args.localization_gt)
+    result = write_report(_workspace(args), ReportOptions(
+        out=args.out, gt=args.gt, localization=localization, localization_gt=args.localization_gt,
+        per_page=args.per_page, thumb_width=args.thumb_width, overwrite=args.overwrite,
+        num_workers=args.num_workers, progress=not args.quiet))
+    print(f"report: {result['index']} ({result['pairs']} pairs, {result['masters']} master masks, "
+          f"{result['pages']} pages)")
     return 0
 
 
@@ -301,6 +347,23 @@ def cmd_evaluate_points(args) -> int:
     return 0
 
 
+def cmd_demo(args) -> int:
+    from .demo import run_demo
+    result = run_demo(args.output, num_workers=args.num_workers, progress=not args.quiet)
+    m, s = result["metrics"], result["batch"]["summary"]
+    points = m["changed_points"]
+    print(f"demo: {s['queries']} queries, {s['aligned']} of {s['pairs']} pairs aligned, {s['master_masks']} master "
+          f"masks, {s['points_changed_direct']} + {s['points_changed_indirect']} changed 3D points "
+          f"(direct + indirect), {s['significant_images']} significantly changed map images")
+    print(f"change masks F1: pairs (map side) {m['pair_masks_map_F1']:.3f}, master masks {m['master_masks_F1']:.3f}; "
+          f"changed 3D points precision {points['precision']:.3f}, recall {points['recall']:.3f}")
+    print("| map | localised | median inliers | median error (m) |\n|---|---|---|---|")
+    for label, r in result["localization"].items():
+        print(f"| {label} | {r['localized']}/{r['queries']} | {r['median_inliers']:.0f} | {r['median_error_m']:.3f} |")
+    print(f"report: {result['report']}  ({result['seconds']:.0f} s)")
+    return 0
+
+
 def cmd_synth(args) -> int:
     from .synth.build import SynthOptions, build_dataset
     started = time.time()
@@ -318,9 +381,48 @@ def _add_workers_arg(p: argparse.ArgumentParser):
     p.add_argument("--num-workers", type=int, default=0, help="processes (default: every core)")
 
 
+def _add_kernel_args(p: argparse.ArgumentParser, with_3d: bool = True):
+    """The QMCHANGE kernel's options, shared by detect and compare (no 3D points: no depth filter)."""
+    from .detect import MATCH_TESTS, DetectOptions as D
+    p.add_argument("--semantics", default=D.semantics, help="none, labels:DIR or torchscript:PATH")
+    p.add_argument("--segments", default=D.segments, help="felzenszwalb, slic, none or torchscript:PATH")
+    p.add_argument("--exclude", help="comma-separated ADE20K class names never counted as change "
+                                     f"(default: {', '.join(D.excluded_classes)})")
+    p.add_argument("--radius", type=float, default=D.radius_px, help="keypoint search radius, pixels")
+    p.add_argument("--match", choices=MATCH_TESTS, default=D.match,
+                   help="how a keypoint is found unchanged: its descriptor at the transferred frame in the "
+                        "other image (guided), the nearest detected keypoints (detected, the paper's), or either")
+    p.add_argument("--guided-quantile", type=float, default=D.guided_quantile,
+                   help="guided test: unchanged when closer than this quantile of distances to unrelated positions")
+    p.add_argument("--descriptor-factor", type=float, default=D.descriptor_factor,
+                   help="unchanged when the descriptor distance < this x the pair's median NN distance")
+    if with_3d:
+        p.add_argument("--min-depth", type=float, default=D.min_depth_m,
+                       help="ignore map points closer than this (m); 0: off")
+    p.add_argument("--segment-ratio", type=float, default=D.segment_change_ratio,
+                   help="changed share of votes that changes a segment")
+    p.add_argument("--min-votes", type=_positive_int, default=D.min_segment_votes,
+                   help="votes a segment needs before it can change")
+    p.add_argument("--no-cross-votes", action="store_true",
+                   help="only an image's own keypoints vote in its segments (not the other image's, warped)")
+    p.add_argument("--no-combine", action="store_true",
+                   help="each side's mask from its own segments only (not joined with the other side's, warped)")
+
+
+def _kernel_options(args, **kw):
+    from .detect import DetectOptions
+    excluded = tuple(n.strip() for n in args.exclude.split(",")) if args.exclude else DetectOptions.excluded_classes
+    return DetectOptions(
+        semantics=args.semantics, segments=args.segments, excluded_classes=excluded, match=args.match,
+        guided_quantile=args.guided_quantile, radius_px=args.radius, descriptor_factor=args.descriptor_factor,
+        min_depth_m=getattr(args, "min_depth", 0.0), segment_change_ratio=args.segment_ratio, min_segment_votes=args.min_votes,
+        cross_votes=not args.no_cross_votes, combine_sides=not args.no_combine, **kw)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .aggregate import AggregateOptions
     from .align import MODELS, AlignOptions
+    from .compare import ALIGN_MODES
     from .detect import DetectOptions
     from .localize import LocalizeOptions
     from .pairs import PairOptions
@@ -374,26 +476,42 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("detect", parents=[common], help="QMCHANGE: change masks of aligned pairs")
     _add_workspace_args(p)
-    p.add_argument("--semantics", default=D.semantics, help="none, labels:DIR or torchscript:PATH")
-    p.add_argument("--segments", default=D.segments, help="felzenszwalb, slic, none or torchscript:PATH")
-    p.add_argument("--exclude", help="comma-separated ADE20K class names never counted as change "
-                                     f"(default: {', '.join(D.excluded_classes)})")
-    p.add_argument("--radius", type=float, default=D.radius_px, help="keypoint search radius, pixels")
-    p.add_argument("--descriptor-factor", type=float, default=D.descriptor_factor,
-                   help="unchanged when the descriptor distance < this x the pair's median NN distance")
-    p.add_argument("--min-depth", type=float, default=D.min_depth_m,
-                   help="ignore map points closer than this (m); 0: off")
-    p.add_argument("--segment-ratio", type=float, default=D.segment_change_ratio,
-                   help="changed share of votes that changes a segment")
-    p.add_argument("--min-votes", type=_positive_int, default=D.min_segment_votes,
-                   help="votes a segment needs before it can change")
-    p.add_argument("--no-cross-votes", action="store_true",
-                   help="only an image's own keypoints vote in its segments (not the other image's, warped)")
-    p.add_argument("--no-combine", action="store_true",
-                   help="each side's mask from its own segments only (not joined with the other side's, warped)")
+    _add_kernel_args(p)
     p.add_argument("--batch-size", type=_positive_int, default=D.batch_size, help="images per TorchScript forward pass")
     _add_workers_arg(p)
     p.set_defaults(func=cmd_detect)
+
+    p = sub.add_parser("demo", parents=[common], help="the whole mission on the sample street, with its report")
+    p.add_argument("output", type=Path, nargs="?", default=Path("sample_reconstructions/street_small"),
+                   help="the sample street's folder, built when missing (default %(default)s)")
+    _add_workers_arg(p)
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("report", parents=[common], help="a static HTML report of the workspace")
+    _add_workspace_args(p)
+    p.add_argument("--out", type=Path, required=True, help="report folder (index.html and its images)")
+    p.add_argument("--gt", type=Path, help="ground truth: a folder with change_masks/ and/or points3D_state.txt")
+    p.add_argument("--localization", action="append", metavar="LABEL=RESULTS",
+                   help="a 'colmap-cd localize' results file to tabulate (repeatable)")
+    p.add_argument("--localization-gt", type=Path, help="true poses of the localised images")
+    p.add_argument("--per-page", type=_positive_int, default=25, help="pairs or master masks per page")
+    p.add_argument("--thumb-width", type=_positive_int, default=240, help="thumbnail width, pixels")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing report folder")
+    _add_workers_arg(p)
+    p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("compare", parents=[common],
+                       help="change mask of one photo against another of the same place (no workspace)")
+    p.add_argument("image_a", type=Path, help="the image whose change mask is written")
+    p.add_argument("image_b", type=Path, help="the other image")
+    p.add_argument("--out", type=Path, required=True, help="change mask of IMAGE_A (.png, 255 = changed)")
+    p.add_argument("--align", choices=ALIGN_MODES, default="auto",
+                   help="homography between the images (QMALIGN's 5-DOF/8-DOF), or identity for aligned pairs")
+    p.add_argument("--min-inliers", type=int, default=A.min_inliers, help="alignment inliers needed")
+    p.add_argument("--overlay", type=Path, help="also write IMAGE_A blended with IMAGE_B warped, changes in red")
+    p.add_argument("--gt", type=Path, help="a ground-truth mask of IMAGE_A: print F1, precision, recall")
+    _add_kernel_args(p, with_3d=False)
+    p.set_defaults(func=cmd_compare)
 
     G = AggregateOptions
     p = sub.add_parser("aggregate", parents=[common], help="QMPOST: master change masks and direct marking")

@@ -45,6 +45,7 @@ from .store import Store
 from .workspace import ImageReader, Workspace
 
 CHANGED, UNCHANGED, IGNORED = "changed", "unchanged", "ignored"
+MATCH_TESTS = ("guided", "detected", "both")
 
 
 @dataclass
@@ -62,6 +63,10 @@ class DetectOptions(StageOptions):
     min_blob_px: int = 400
     max_hole_px: int = 2000
     disk_radius_px: int = 20
+    match: str = "guided"  # guided | detected | both: how a keypoint is found unchanged (see _classify)
+    guided_quantile: float = 0.1
+    guided_search_px: float = 4.0
+    guided_min_size_px: float = 8.0
     superpixels: SuperpixelOptions = field(default_factory=SuperpixelOptions)
     write_batch: int = field(default=32, metadata=RUNTIME)
     batch_size: int = field(default=8, metadata=RUNTIME)  # images per TorchScript forward pass
@@ -74,6 +79,9 @@ class DetectOptions(StageOptions):
         self.require("min_segment_votes", self.min_segment_votes >= 1, "must be at least 1")
         self.require("segment_change_ratio", 0 <= self.segment_change_ratio < 1, "must be in [0, 1)")
         self.require("batch_size", self.batch_size >= 1, "must be at least 1")
+        self.require("match", self.match in MATCH_TESTS, f"must be one of {', '.join(MATCH_TESTS)}")
+        self.require("guided_quantile", 0 < self.guided_quantile < 1, "must be in (0, 1)")
+        self.require("guided_search_px", self.guided_search_px >= 0, "must be at least 0")
 
 
 @dataclass
@@ -119,6 +127,67 @@ def classify_keypoints(kp: np.ndarray, desc: np.ndarray, other_kp_warped: np.nda
     return unchanged
 
 
+_OPENCV_SIFT = None
+
+
+def _sift_at(gray: np.ndarray, points: np.ndarray, scales: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """(N, 128) float32 OpenCV SIFT descriptors of gray at the given frames (points (N, 2) px,
+    scales (N,) px, angles (N,) rad), computed in one pass over the image pyramid."""
+    global _OPENCV_SIFT
+    if _OPENCV_SIFT is None:
+        _OPENCV_SIFT = cv2.SIFT_create()
+    keypoints = [cv2.KeyPoint(float(x), float(y), float(s), float(np.degrees(a)) % 360.0, 0, 0, i)
+                 for i, ((x, y), s, a) in enumerate(zip(points, scales, angles))]
+    out = np.zeros((len(points), 128), np.float32)
+    if keypoints:
+        kept, desc = _OPENCV_SIFT.compute(gray, keypoints)
+        if desc is not None:
+            out[[k.class_id for k in kept]] = desc
+    return out
+
+
+def guided_unchanged(this: SideInputs, other: SideInputs, other_from_this: np.ndarray, candidate: np.ndarray,
+                     options: "DetectOptions") -> np.ndarray:
+    """(N,) bool: candidate keypoints whose patch is still there in the other image.
+
+    Detectors do not fire again on the same structure under other light or season, so the nearest
+    detected keypoint test misses much of what is unchanged. Here this image's SIFT descriptor at
+    each keypoint is compared with the other image's descriptor at the transferred frame
+    (position, scale and orientation through the homography; the best of a 3 x 3 search of step
+    ``guided_search_px`` for residual misalignment). The threshold is calibrated per pair: the
+    ``guided_quantile`` quantile of the same distance to unrelated positions (another
+    keypoint's transferred frame), so a pair with harsher changes in light is judged as fairly.
+    """
+    unchanged = np.zeros(len(this.kp), bool)
+    idx = np.nonzero(candidate)[0]
+    if this.gray is None or other.gray is None or this.frames is None or len(idx) < 2:
+        return unchanged
+    kp, scale, angle = this.kp[idx], this.frames[idx, 0], this.frames[idx, 1]
+    size = np.maximum(2.0 * scale, options.guided_min_size_px)
+    tip = kp + np.stack([np.cos(angle), np.sin(angle)], axis=1) * size[:, None] / 2
+    there, tip_there = transfer(other_from_this, kp), transfer(other_from_this, tip)
+    axis = tip_there - there
+    size_there = 2 * np.linalg.norm(axis, axis=1)
+    angle_there = np.arctan2(axis[:, 1], axis[:, 0])
+    ok = np.all(np.isfinite(there), axis=1) & np.isfinite(size_there) & (size_there > 0)
+    if ok.sum() < 2:
+        return unchanged
+    idx, kp, size, angle = idx[ok], kp[ok], size[ok], angle[ok]
+    there, size_there, angle_there = there[ok], size_there[ok], angle_there[ok]
+    step = options.guided_search_px
+    offsets = np.array([(dx, dy) for dx in (-step, 0, step) for dy in (-step, 0, step)], np.float64)
+    n = len(idx)
+    here_desc = _sift_at(this.gray, kp, size, angle)
+    there_desc = _sift_at(other.gray, (there[None] + offsets[:, None]).reshape(-1, 2), np.tile(size_there, 9),
+                          np.tile(angle_there, 9)).reshape(9, n, 128)
+    same = np.linalg.norm(there_desc - here_desc[None], axis=2).min(0)
+    unrelated = np.random.default_rng(0).permutation(n)
+    unrelated = np.where(unrelated == np.arange(n), (unrelated + 1) % n, unrelated)
+    null = np.linalg.norm(there_desc[:, unrelated] - here_desc[None], axis=2).min(0)
+    unchanged[idx] = same <= np.quantile(null, options.guided_quantile)
+    return unchanged
+
+
 def median_nn_distance(desc_a: np.ndarray, desc_b: np.ndarray) -> float:
     """Median over desc_a of the L2 distance to the nearest descriptor of desc_b (KNN, k=1)."""
     if len(desc_a) == 0 or len(desc_b) == 0:
@@ -144,6 +213,20 @@ class SideInputs:
     labels: np.ndarray | None  # (h, w) ADE20K ids, or None without semantics
     segments: np.ndarray | None  # (h, w) int32 segment ids, or None
     size: tuple  # (w, h)
+    gray: np.ndarray | None = None  # (h, w) uint8 grey image for the guided test, or None (test off)
+    frames: np.ndarray | None = None  # (N, 2) keypoint scale (px) and orientation (rad), or None
+
+
+def keypoint_frames(keypoints: np.ndarray) -> np.ndarray:
+    """(N, 2) scale (px) and orientation (rad) of keypoints in COLMAP's layouts: (x, y, a11, a12,
+    a21, a22) affine frames, (x, y, scale, orientation), or (x, y) (scale 1, orientation 0)."""
+    k = np.asarray(keypoints, np.float64)
+    if k.shape[1] >= 6:
+        a11, a12, a21, a22 = k[:, 2], k[:, 3], k[:, 4], k[:, 5]
+        return np.stack([np.sqrt(np.abs(a11 * a22 - a12 * a21)), np.arctan2(a21, a11)], axis=1)
+    if k.shape[1] == 4:
+        return k[:, 2:4].copy()
+    return np.stack([np.ones(len(k)), np.zeros(len(k))], axis=1)
 
 
 @dataclass
@@ -179,8 +262,12 @@ def _classify(this: SideInputs, other: SideInputs, this_from_other: np.ndarray, 
     reasons[too_close] = "too close"
     reasons[~this.has_3d] = "no 3D point"
     candidate = this.has_3d & ~too_close & ~excluded_kp & ~outside
-    unchanged = classify_keypoints(this.kp, this.desc, other_kp_here, other.desc, candidate,
-                                   options.radius_px, options.descriptor_factor * median_distance)
+    unchanged = np.zeros(n, bool)
+    if options.match in ("detected", "both"):
+        unchanged |= classify_keypoints(this.kp, this.desc, other_kp_here, other.desc, candidate,
+                                        options.radius_px, options.descriptor_factor * median_distance)
+    if options.match in ("guided", "both"):
+        unchanged |= guided_unchanged(this, other, np.linalg.inv(this_from_other), candidate, options)
     states[candidate] = CHANGED
     states[candidate & unchanged] = UNCHANGED
     return _Classified(states, reasons, valid)
@@ -353,7 +440,8 @@ class DetectWorker(WorkerState):
 
     def _read(self, image_id: int) -> SideInputs:
         image, name = self.reader.read(image_id)
-        kp = self.store.keypoints(image_id)[:, :2].astype(np.float64)
+        keypoints = self.store.keypoints(image_id)
+        kp = keypoints[:, :2].astype(np.float64)
         desc = self.store.descriptors(image_id)
         has_3d = np.ones(len(kp), bool)
         depth = np.full(len(kp), np.inf)
@@ -368,7 +456,9 @@ class DetectWorker(WorkerState):
                 depth[has_3d] = cam[:, 2]
         labels = self.semantic_cache.get(image_id, lambda: self.semantics.predict(name, image))
         segments = self.segment_cache.get(image_id, lambda: self.segments.predict(image))
-        return SideInputs(kp, desc, has_3d, depth, labels, segments, (image.shape[1], image.shape[0]))
+        gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+        return SideInputs(kp, desc, has_3d, depth, labels, segments, (image.shape[1], image.shape[0]), gray,
+                          keypoint_frames(keypoints))
 
 
 def detect_pair_unit(worker: DetectWorker, pair):

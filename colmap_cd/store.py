@@ -363,6 +363,17 @@ class Store:
             " WHERE m.side = ? ORDER BY p.pair_id", (side,)).fetchall()
         return [(r[0], r[1], r[2], np.frombuffer(r[3], dtype=np.float64).reshape(3, 3), _decode(r[4])) for r in rows]
 
+    def pair_mask(self, pair_id: int, side: str) -> np.ndarray | None:
+        """(h, w) uint8 0/255 mask of one side of a detected pair, or None."""
+        row = self.conn.execute("SELECT mask FROM cd_pair_masks WHERE pair_id = ? AND side = ?",
+                                (int(pair_id), side)).fetchone()
+        return None if row is None else _decode(row[0])
+
+    def feature_votes(self, pair_id: int) -> list[tuple]:
+        """(point2D_idx, state, reason) of the map image's keypoints in one detected pair."""
+        return self.conn.execute("SELECT point2D_idx, state, reason FROM cd_feature_votes WHERE pair_id = ?"
+                                 " ORDER BY point2D_idx", (int(pair_id),)).fetchall()
+
     def count_invalidation(self) -> None:
         """cd_meta.invalidations counts how often results were cleared (stage.invalidate)."""
         self.conn.execute("INSERT INTO cd_meta (key, value) VALUES ('invalidations', '1') "

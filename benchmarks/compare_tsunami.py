@@ -1,0 +1,81 @@
+"""`compare` on real street photo pairs against image differencing and marking every pixel changed.
+
+    python benchmarks/compare_tsunami.py [DATA_DIR]
+
+DATA_DIR (default ../shared/data/tsunami_dev) holds t0/NAME.jpg, t1/NAME.jpg and mask/NAME.png
+(255 = changed), the layout of the TSUNAMI subset of the Panoramic Change Detection dataset
+(Sakurada and Okatani, BMVC 2015). The pairs are aligned already, so every method runs with
+``--align identity`` and without semantics. Prints pooled and per-pair F1 of:
+  - compare with the default options (guided descriptor test), and with the paper's detected-
+    keypoint test instead (``--match detected``) and with both;
+  - normalised image differencing (each grey image standardised, absolute difference, Gaussian
+    blur), its threshold tuned on these same pairs (an upper bound for the baseline);
+  - every pixel marked changed.
+"""
+
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from colmap_cd.compare import compare_images, image_difference, read_image
+from colmap_cd.detect import DetectOptions
+from colmap_cd.metrics import confusion, scores
+
+DIFF_THRESHOLDS = np.round(np.arange(0.0, 2.01, 0.1), 2)
+
+
+def load_pairs(root: Path):
+    names = sorted(p.stem for p in (root / "t0").glob("*.jpg"))
+    if not names:
+        sys.exit(f"{root}: no t0/*.jpg")
+    for name in names:
+        gt = cv2.imread(str(root / "mask" / f"{name}.png"), cv2.IMREAD_GRAYSCALE)
+        yield name, read_image(root / "t0" / f"{name}.jpg"), read_image(root / "t1" / f"{name}.jpg"), gt
+
+
+def main(root: Path):
+    pairs = list(load_pairs(root))
+    methods = {
+        "compare (default: guided descriptor test)": DetectOptions(),
+        "compare --match detected (the paper's nearest detected keypoint test)": DetectOptions(match="detected"),
+        "compare --match both": DetectOptions(match="both"),
+    }
+    rows = []
+    for label, options in methods.items():
+        total, per_pair, seconds = np.zeros((2, 2), np.int64), [], 0.0
+        for name, a, b, gt in pairs:
+            t0 = time.perf_counter()
+            mask = compare_images(a, b, options, align="identity").mask
+            seconds += time.perf_counter() - t0
+            c = confusion(gt, mask)
+            total += c
+            per_pair.append(scores(c)["F1"])
+        rows.append((label, scores(total), per_pair, seconds / len(pairs)))
+    diffs = [image_difference(a, b) for _, a, b, _ in pairs]
+    best = None
+    for t in DIFF_THRESHOLDS:
+        cs = [confusion(gt, np.where(d > t, 255, 0).astype(np.uint8)) for d, (_, _, _, gt) in zip(diffs, pairs)]
+        s = scores(sum(cs))
+        if best is None or s["F1"] > best[1]["F1"]:
+            best = (t, s, [scores(c)["F1"] for c in cs])
+    t, s, per_pair = best
+    rows.append((f"image differencing, threshold {t:g} tuned on these pairs", s, per_pair, None))
+    cs = [confusion(gt, np.full_like(gt, 255)) for _, _, _, gt in pairs]
+    rows.append(("every pixel changed", scores(sum(cs)), [scores(c)["F1"] for c in cs], None))
+
+    print(f"{len(pairs)} pairs from {root}, pooled over pairs\n")
+    print("| method | F1 | precision | recall | F1 per pair | s/pair |")
+    print("|---|---|---|---|---|---|")
+    for label, s, per_pair, sec in rows:
+        print(f"| {label} | {s['F1']:.3f} | {s['precision']:.3f} | {s['recall']:.3f} | "
+              f"{' / '.join(f'{f:.3f}' for f in per_pair)} | {'' if sec is None else f'{sec:.2f}'} |")
+
+
+if __name__ == "__main__":
+    import pycolmap
+    pycolmap.logging.minloglevel = pycolmap.logging.ERROR
+    default = Path(__file__).resolve().parents[2] / "shared" / "data" / "tsunami_dev"
+    main(Path(sys.argv[1]) if len(sys.argv) > 1 else default)

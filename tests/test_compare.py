@@ -1,0 +1,98 @@
+"""colmap-cd compare: the QMCHANGE kernel on two photos, without a workspace."""
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from colmap_cd.cli import main
+from colmap_cd.compare import compare_images, image_difference
+from colmap_cd.detect import DetectOptions
+from colmap_cd.metrics import confusion, scores
+from colmap_cd.store import Store
+
+TSUNAMI = Path(__file__).resolve().parents[2] / "shared" / "data" / "tsunami_dev"
+
+
+def _run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _changed_pair(street, aligned_street):
+    """(map image path, query image path, GT mask of the map image) of the aligned pair with
+    first aligned pair whose map image has at least 10 % changed pixels."""
+    with Store(aligned_street.database, readonly=True) as store:
+        names = {i: n for n, i in store.image_ids_by_name().items()}
+        aligned = store.aligned_pairs_with_H()
+    for _, query_id, map_id, _ in aligned:
+        gt = cv2.imread(str(street / "gt" / "change_masks" / Path(names[map_id]).with_suffix(".png")), 0)
+        if (gt > 127).mean() > 0.10:
+            return (street / "map" / "images" / names[map_id], street / "queries" / "images" / names[query_id], gt)
+    raise AssertionError("no aligned pair looks at a change")
+
+
+def test_compare_finds_the_change_between_a_map_image_and_a_query(street, aligned_street, tmp_path, capsys):
+    map_image, query_image, gt = _changed_pair(street, aligned_street)
+    out, overlay = tmp_path / "mask.png", tmp_path / "overlay.jpg"
+    code, text, err = _run(capsys, "compare", map_image, query_image, "--out", out, "--overlay", overlay,
+                           "--semantics", f"labels:{street / 'gt' / 'semantics'}", "--quiet")
+    assert code == 0, err
+    assert "inliers" in text and "identity" not in text  # aligned by QMALIGN, not assumed
+    mask = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)
+    assert mask.shape == gt.shape and set(np.unique(mask)) <= {0, 255}
+    assert cv2.imread(str(overlay)).shape[:2] == gt.shape
+    f1 = scores(confusion(gt, mask))["F1"]
+    every_pixel = scores(confusion(gt, np.full_like(gt, 255)))["F1"]
+    assert f1 > 0.6 and f1 > every_pixel + 0.2, (f1, every_pixel)
+
+
+def test_an_image_against_itself_has_no_change(street):
+    image = cv2.imread(str(sorted((street / "map" / "images").iterdir())[0]))
+    for match in ("guided", "detected"):
+        result = compare_images(image, image, DetectOptions(match=match), align="identity")
+        assert result.num_changed == (0, 0) and not result.mask.any(), match
+
+
+@pytest.mark.skipif(not TSUNAMI.is_dir(), reason="the TSUNAMI dev pairs are not beside the repository")
+def test_real_street_pairs_beat_image_differencing_and_all_changed():
+    """On the real TSUNAMI pairs the guided test gives better masks than the detected-keypoint test,
+    than every pixel changed, and than image differencing at its best threshold on these pairs."""
+    totals = {"guided": np.zeros((2, 2), np.int64), "detected": np.zeros((2, 2), np.int64)}
+    gts, diffs = [], []
+    for path in sorted((TSUNAMI / "t0").glob("*.jpg")):
+        a, b = cv2.imread(str(path)), cv2.imread(str(TSUNAMI / "t1" / path.name))
+        gt = cv2.imread(str(TSUNAMI / "mask" / path.with_suffix(".png").name), 0)
+        for match in totals:
+            totals[match] += confusion(gt, compare_images(a, b, DetectOptions(match=match), align="identity").mask)
+        gts.append(gt)
+        diffs.append(image_difference(a, b))
+    guided, detected = (scores(totals[m])["F1"] for m in ("guided", "detected"))
+    every_pixel = scores(sum(confusion(gt, np.full_like(gt, 255)) for gt in gts))["F1"]
+    differencing = max(scores(sum(confusion(gt, np.where(d > t, 255, 0).astype(np.uint8)) for gt, d in zip(gts, diffs)))["F1"]
+                       for t in np.arange(0.0, 2.01, 0.1))
+    assert guided > max(every_pixel, differencing) + 0.05, (guided, every_pixel, differencing)
+    assert guided > detected + 0.1, (guided, detected)
+
+
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(street, tmp_path, capsys):
+    images = sorted((street / "map" / "images").iterdir())
+    corrupt = tmp_path / "corrupt.jpg"
+    corrupt.write_bytes(b"\xff\xd8 not a jpeg")
+    out = tmp_path / "mask.png"
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), np.zeros((480, 640, 3), np.uint8))
+    cases = {
+        "missing image": ([tmp_path / "nope.jpg", images[0], "--out", out], "no such image"),
+        "corrupt image": ([corrupt, images[0], "--out", out], "not a readable image"),
+        "no such output folder": ([images[0], images[1], "--out", tmp_path / "no" / "m.png"], "no such output folder"),
+        "does not align": ([images[0], blank, "--out", out], "--align identity"),
+        "unknown class": ([images[0], images[1], "--out", out, "--exclude", "skyy"], "unknown ADE20K"),
+    }
+    for case, (argv, message) in cases.items():
+        code, _, err = _run(capsys, "compare", *argv, "--quiet")
+        assert code == 2 and message in err and len(err.strip().splitlines()) == 1, (case, err)
+        assert not out.exists(), case
+    assert not any(p.name.startswith(".") for p in tmp_path.iterdir())

@@ -1,0 +1,93 @@
+"""The docs hold: the schema reference matches sql/schema.sql, and the examples run."""
+
+import re
+import shutil
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+
+from colmap_cd.retrieval import TorchScriptGlobal
+from colmap_cd.segmentation.semantic import semantic_backend
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = ROOT / "docs" / "examples"
+
+
+def _schema() -> dict[str, list[tuple]]:
+    """{table: [(column, type, place in the primary key)]} of sql/schema.sql, as SQLite reads it."""
+    conn = sqlite3.connect(":memory:")
+    conn.executescript((ROOT / "sql" / "schema.sql").read_text())
+    tables = [r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table' AND name LIKE 'cd_%'")]
+    return {t: [(r[1], r[2], r[5]) for r in conn.execute(f"PRAGMA table_info({t})")] for t in tables}
+
+
+def _documented() -> dict[str, list[tuple]]:
+    """The same, from the column tables of docs/tables.md."""
+    out, table = {}, None
+    for line in (ROOT / "docs" / "tables.md").read_text().splitlines():
+        heading = re.match(r"^### (cd_\w+)\s*$", line)
+        if heading:
+            table = heading.group(1)
+            out[table] = []
+            continue
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if table and line.startswith("|") and len(cells) == 4 and cells[0] not in ("column", "---"):
+            out[table].append((cells[0], cells[1], int(cells[2]) if cells[2] else 0))
+    return out
+
+
+def test_schema_reference_matches_schema_sql():
+    schema, documented = _schema(), _documented()
+    assert sorted(documented) == sorted(schema)
+    for table, columns in schema.items():
+        assert documented[table] == columns, table
+
+
+def _run_example(*argv, timeout=900):
+    proc = subprocess.run([sys.executable, *map(str, argv)], capture_output=True, text=True, timeout=timeout,
+                          cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc.stdout
+
+
+def test_torchscript_export_examples_give_models_colmap_cd_runs(street, tmp_path):
+    segmentation, netvlad = tmp_path / "segmentation.pt", tmp_path / "netvlad.pt"
+    _run_example(EXAMPLES / "export_segmentation.py", "--out", segmentation)
+    _run_example(EXAMPLES / "export_netvlad.py", "--out", netvlad, "--clusters", 8)
+    image = cv2.imread(str(sorted((street / "map" / "images").iterdir())[0]))
+    labels = semantic_backend(f"torchscript:{segmentation}").predict("x.jpg", image)
+    assert labels.shape == image.shape[:2] and labels.dtype == np.uint8 and labels.max() < 150
+    descriptors = TorchScriptGlobal(netvlad, 160).describe_batch([image, image[:, ::-1].copy()])
+    assert [d.shape for d in descriptors] == [(8 * 64,)] * 2
+    assert np.allclose([np.linalg.norm(d) for d in descriptors], 1.0)
+
+
+def test_process_batch_example_runs_a_batch_and_remaps(street, tmp_path):
+    """The Python API example on a private copy of the street's map, with half of its queries."""
+    ws = tmp_path / "ws"
+    shutil.copytree(street / "map", ws)
+    batch = tmp_path / "batch"
+    (batch / "images").mkdir(parents=True)
+    poses = (street / "queries" / "poses.txt").read_text().splitlines()[::2]
+    names = {line.split()[0] for line in poses}
+    intrinsics = [line for line in (street / "queries" / "intrinsics.txt").read_text().splitlines()
+                  if line.split()[0] in names]
+    (batch / "poses.txt").write_text("\n".join(poses) + "\n")
+    (batch / "intrinsics.txt").write_text("\n".join(intrinsics) + "\n")
+    for name in names:
+        shutil.copy(street / "queries" / "images" / name, batch / "images" / name)
+    out = _run_example(EXAMPLES / "process_batch.py", ws, "--images", batch / "images", "--poses",
+                       batch / "poses.txt", "--intrinsics", batch / "intrinsics.txt", "--min-pairs", 10,
+                       "--semantics", f"labels:{street / 'gt' / 'semantics'}")
+    assert f"{len(names)} queries added" in out
+    masters = int(re.search(r"(\d+) master masks", out).group(1))
+    changed = int(re.search(r"(\d+) changed 3D points", out).group(1))
+    assert masters > 0 and changed > 0, out
+    filtered = pycolmap.Reconstruction(ws / "filtered")
+    assert filtered.num_points3D() < pycolmap.Reconstruction(ws / "sparse" / "0").num_points3D()
+    assert "re-mapped" in out or "nothing re-mapped" in out
