@@ -5,10 +5,13 @@ For each side of a pair (map image with H = map_from_query; query image with H^-
      excluded semantic classes;
   2. each keypoint of this image is *ignored* when it has no 3D point (map side), its point is
      closer than ``min_depth_m`` to the camera, it lies on an excluded class or outside the
-     common area; otherwise it is *unchanged* when a keypoint of the other image, warped into
-     this one, lies within ``radius_px`` with a descriptor distance below
-     ``descriptor_factor`` x the median nearest-neighbour distance of the pair, and *changed*
-     if not;
+     common area; otherwise it is *unchanged* when its patch is found in the other image and
+     *changed* if not. ``match="guided"`` (default) compares its SIFT descriptor with the other
+     image's descriptor at the frame H transfers it to, against a threshold calibrated on the
+     pair (``guided_unchanged``); ``match="detected"`` (the paper's test) looks for a keypoint
+     of the other image, warped into this one, within ``radius_px`` with a descriptor distance
+     below ``descriptor_factor`` x the median nearest-neighbour distance of the pair;
+     ``match="both"`` takes either;
   3. votes: this image's keypoints and, with ``cross_votes``, the other image's voting
      keypoints warped into this image (a change seen only in the other image, such as new
      texture on what was a blank wall, has no keypoints here to vote for it);
@@ -63,10 +66,14 @@ class DetectOptions(StageOptions):
     min_blob_px: int = 400
     max_hole_px: int = 2000
     disk_radius_px: int = 20
-    match: str = "guided"  # guided | detected | both: how a keypoint is found unchanged (see _classify)
+    match: str = "guided"  # guided | detected | both: how a keypoint is found unchanged (step 2)
+    # Guided test (guided_unchanged): unchanged below this quantile of the distances to unrelated
+    # positions; a 3 x 3 search of this step (px) absorbs residual misalignment; a keypoint's
+    # frame is at least this diameter (px). Chosen on the TSUNAMI dev pairs and sample seed 0
+    # (F1 0.554 / 0.829 at 4 px against 0.493 / 0.736 at 8 px); seeds 1 and 2 agree.
     guided_quantile: float = 0.1
     guided_search_px: float = 4.0
-    guided_min_size_px: float = 8.0
+    guided_min_size_px: float = 4.0
     superpixels: SuperpixelOptions = field(default_factory=SuperpixelOptions)
     write_batch: int = field(default=32, metadata=RUNTIME)
     batch_size: int = field(default=8, metadata=RUNTIME)  # images per TorchScript forward pass
@@ -130,14 +137,23 @@ def classify_keypoints(kp: np.ndarray, desc: np.ndarray, other_kp_warped: np.nda
 _OPENCV_SIFT = None
 
 
-def _sift_at(gray: np.ndarray, points: np.ndarray, scales: np.ndarray, angles: np.ndarray) -> np.ndarray:
+def _sift_at(gray: np.ndarray, points: np.ndarray, sizes: np.ndarray, angles: np.ndarray) -> np.ndarray:
     """(N, 128) float32 OpenCV SIFT descriptors of gray at the given frames (points (N, 2) px,
-    scales (N,) px, angles (N,) rad), computed in one pass over the image pyramid."""
+    sizes (N,) px diameters, angles (N,) rad), computed in one pass over the image pyramid.
+
+    Each frame is put in the pyramid octave and layer its scale belongs to, as SIFT's detector
+    would (sigma = size / 2 in [1.6, 3.2) x 2^octave), so a descriptor is sampled from an image
+    blurred and subsampled to its scale: anti-aliased, and a fixed number of pixels per
+    descriptor whatever its size.
+    """
     global _OPENCV_SIFT
     if _OPENCV_SIFT is None:
         _OPENCV_SIFT = cv2.SIFT_create()
-    keypoints = [cv2.KeyPoint(float(x), float(y), float(s), float(np.degrees(a)) % 360.0, 0, 0, i)
-                 for i, ((x, y), s, a) in enumerate(zip(points, scales, angles))]
+    sigma = np.maximum(np.asarray(sizes, np.float64) / 2, 1e-3)
+    octave = np.clip(np.floor(np.log2(sigma / 1.6)), 0, 7).astype(int)
+    layer = np.clip(np.round(3 * np.log2(sigma / (1.6 * 2.0 ** octave))), 0, 3).astype(int)
+    keypoints = [cv2.KeyPoint(float(x), float(y), float(s), float(np.degrees(a)) % 360.0, 0, int(o | (lay << 8)), i)
+                 for i, ((x, y), s, a, o, lay) in enumerate(zip(points, sizes, angles, octave, layer))]
     out = np.zeros((len(points), 128), np.float32)
     if keypoints:
         kept, desc = _OPENCV_SIFT.compute(gray, keypoints)

@@ -20,8 +20,8 @@ import os
 import shutil
 import time
 from dataclasses import dataclass
-from functools import partial
 from datetime import datetime
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -36,8 +36,8 @@ from .localize import evaluate_localization
 from .matching import mutual_ratio_matches
 from .metrics import confusion, scores
 from .propagate import summarise_changes
-from .store import Store
 from .stage import WorkerState, parallel_map
+from .store import Store
 from .workspace import ImageReader, Workspace, open_workspace
 
 STATE_COLOURS = {"changed": (0, 0, 255), "unchanged": (0, 200, 0), "no 3D point": (255, 80, 0),
@@ -251,10 +251,13 @@ def top_view(model, changed_ids: set, query_centres: np.ndarray, significant: se
 # --- HTML -------------------------------------------------------------------------------------
 
 STYLE = """body{font:14px/1.4 system-ui,sans-serif;margin:1.5em;color:#222}
-table{border-collapse:collapse;margin:.5em 0 1.5em}td,th{border:1px solid #ccc;padding:3px 8px;text-align:left}
-th{background:#f0f0f0}.pair,.master{border-top:1px solid #ccc;padding:.6em 0}.row{display:flex;flex-wrap:wrap;gap:8px;margin-bottom:6px}
+table{border-collapse:collapse;margin:.5em 0 1.5em}
+td,th{border:1px solid #ccc;padding:3px 8px;text-align:left}th{background:#f0f0f0}
+.pair,.master{border-top:1px solid #ccc;padding:.6em 0}
+.row{display:flex;flex-wrap:wrap;gap:8px;margin-bottom:6px}
 figure{margin:0}figcaption{font-size:12px;color:#555}img{display:block;background:#eee}
-.broken{outline:3px solid red}nav a{margin-right:.6em}.key span{display:inline-block;width:10px;height:10px;margin:0 3px}"""
+.broken{outline:3px solid red}nav a{margin-right:.6em}
+.key span{display:inline-block;width:10px;height:10px;margin:0 3px}"""
 # Each page records whether its images loaded (data-images-loaded / -total on <body>, broken
 # ones outlined in red), so a reader, or a test in a real browser, sees a missing file at once.
 CHECK_IMAGES = """<script>window.addEventListener('load',function(){var all=document.images,ok=0;

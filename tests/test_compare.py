@@ -71,8 +71,9 @@ def test_real_street_pairs_beat_image_differencing_and_all_changed():
         diffs.append(image_difference(a, b))
     guided, detected = (scores(totals[m])["F1"] for m in ("guided", "detected"))
     every_pixel = scores(sum(confusion(gt, np.full_like(gt, 255)) for gt in gts))["F1"]
-    differencing = max(scores(sum(confusion(gt, np.where(d > t, 255, 0).astype(np.uint8)) for gt, d in zip(gts, diffs)))["F1"]
-                       for t in np.arange(0.0, 2.01, 0.1))
+    differencing = max(
+        scores(sum(confusion(gt, np.where(d > t, 255, 0).astype(np.uint8)) for gt, d in zip(gts, diffs)))["F1"]
+        for t in np.arange(0.0, 2.01, 0.1))
     assert guided > max(every_pixel, differencing) + 0.05, (guided, every_pixel, differencing)
     assert guided > detected + 0.1, (guided, detected)
 

@@ -1,0 +1,85 @@
+"""How fast the HTML report is written and how fast its pages open in a real browser, for 300 pairs.
+
+    python benchmarks/report_sample.py [STREET_DIR] [--num-workers N]
+
+Builds (or takes) the small sample street and ingests its 186 queries twice (the second batch
+as renamed copies of the same images with the same poses), so pairing, alignment and detection
+give a workspace with about 300 detected pairs. Writes the report with 25 pairs a page (the
+default) and, as the baseline, with every pair on one page, and prints the time to write each
+and the time each page takes to open in headless Chromium: the page's own load event
+(``performance.now()``, recorded in ``data-load-ms``) and the whole browser run.
+"""
+
+import re
+import shutil
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+from sample_workspace import ingested_workspace, run_from_command_line, sample_street
+
+from colmap_cd import aggregate, align, detect, pairs, queries
+from colmap_cd.report import ReportOptions, write_report
+
+
+def second_batch(street: Path, folder: Path) -> tuple[Path, Path, Path]:
+    """The street's queries again, renamed ``<stem>_again.jpg``: (images, poses, intrinsics)."""
+    images = folder / "images"
+    images.mkdir(parents=True)
+    out = {}
+    for kind in ("poses.txt", "intrinsics.txt"):
+        lines = []
+        for line in (street / "queries" / kind).read_text().splitlines():
+            name, rest = line.split(None, 1)
+            renamed = f"{Path(name).stem}_again{Path(name).suffix}"
+            lines.append(f"{renamed} {rest}")
+            if kind == "poses.txt":
+                shutil.copy(street / "queries" / "images" / name, images / renamed)
+        out[kind] = folder / kind
+        out[kind].write_text("\n".join(lines) + "\n")
+    return images, out["poses.txt"], out["intrinsics.txt"]
+
+
+def open_in_chromium(page: Path) -> tuple[float, float, int, int]:
+    """(load event ms, browser wall-clock s, images loaded, images total) of one page."""
+    started = time.perf_counter()
+    proc = subprocess.run(["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--dump-dom", page.as_uri()],
+                          capture_output=True, text=True, timeout=300, check=True)
+    wall = time.perf_counter() - started
+    body = re.search(r"<body[^>]*>", proc.stdout).group(0)
+    value = {k: int(re.search(rf'data-{k}="(\d+)"', body).group(1)) for k in ("load-ms", "images-loaded",
+                                                                            "images-total")}
+    return value["load-ms"], wall, value["images-loaded"], value["images-total"]
+
+
+def run(street: Path | None, num_workers: int):
+    tmp = Path(tempfile.mkdtemp(prefix="colmap_cd_report_"))
+    try:
+        street = sample_street(street, tmp)
+        ws = ingested_workspace(street, tmp / "ws")
+        images, poses, intrinsics = second_batch(street, tmp / "again")
+        queries.add_queries(ws, queries.QueryBatchOptions(images, poses, intrinsics, batch="again", progress=False))
+        pairs.main(ws, pairs.PairOptions())
+        align.main(ws, align.AlignOptions(num_workers=num_workers, progress=False))
+        detect.main(ws, detect.DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}",
+                                             num_workers=num_workers, progress=False))
+        aggregate.main(ws, aggregate.AggregateOptions(num_workers=num_workers, progress=False))
+        print("| report | pairs | pages | write s | s/pair | page | images | load event ms | browser s |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for label, per_page in (("25 pairs a page (default)", 25), ("every pair on one page (baseline)", 10000)):
+            out = tmp / f"report_{per_page}"
+            started = time.perf_counter()
+            result = write_report(ws, ReportOptions(out=out, gt=street / "gt", per_page=per_page,
+                                                    num_workers=num_workers, progress=False))
+            seconds = time.perf_counter() - started
+            for page in ("index.html", "pairs-001.html", "masters-001.html"):
+                load_ms, wall, loaded, total = open_in_chromium(out / page)
+                print(f"| {label} | {result['pairs']} | {result['pages']} | {seconds:.1f} | "
+                      f"{seconds / result['pairs']:.3f} | {page} | {loaded}/{total} | {load_ms} | {wall:.2f} |")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    run_from_command_line(run, __doc__)
