@@ -39,14 +39,14 @@ def run(street: Path | None, num_workers: int):
         base = prepare(street, tmp / "base")
         labels = f"labels:{street / 'gt' / 'semantics'}"
         configs = [
-            ("default (label-map semantics, Felzenszwalb segments, depth filter)", dict(semantics=labels)),
+            ("default (label-map semantics, Felzenszwalb segments, depth filter, guided test)", dict(semantics=labels)),
+            ("the paper's nearest detected keypoint test (--match detected)", dict(semantics=labels, match="detected")),
+            ("either test (--match both)", dict(semantics=labels, match="both")),
             ("without semantics", dict(semantics="none")),
             ("without visual segmentation (keypoint disks)", dict(semantics=labels, segments="none")),
             ("without the depth filter", dict(semantics=labels, min_depth_m=0.0)),
             ("one-way: own keypoints only, masks not combined", dict(semantics=labels, cross_votes=False,
                                                                      combine_sides=False)),
-            ("one-way as before, with its tuning (4 votes)", dict(semantics=labels, cross_votes=False,
-                                                                 combine_sides=False, min_segment_votes=4)),
         ]
         print("| configuration | map fwIOU | map mIOU | map F1 | query fwIOU | query mIOU | query F1 | s/pair uncached | s/pair cached |")
         print("|---|---|---|---|---|---|---|---|---|")

@@ -12,6 +12,7 @@ Seed 0 is the one the defaults were chosen on; the others are held out.
 """
 
 import argparse
+import json
 import shutil
 import tempfile
 import time
@@ -23,22 +24,28 @@ import pycolmap
 
 from colmap_cd import aggregate, align, detect, pairs, propagate, retrieval
 from colmap_cd.evaluate import evaluate_masks, evaluate_points
+from colmap_cd.stage import invalidate
 from colmap_cd.store import Store
 from colmap_cd.synth.build import SynthOptions, build_dataset
 from colmap_cd.workspace import Workspace
 from sample_workspace import ingested_workspace
 
+# (label, detect, aggregate, describe, propagate options changed from the defaults)
+DEFAULTS = ("defaults (min-pairs 20, rho 0.25, radius 1 m, nearest verdict)", {}, {}, {}, {})
+PAPER_MATCH = ("detect with the paper's nearest detected keypoint test (--match detected)",
+               dict(match="detected"), {}, {}, {})
 ABLATIONS = [
-    ("defaults (min-pairs 20, rho 0.25, radius 1 m, nearest verdict)", {}, {}, {}),
-    ("without indirect change", {}, {}, dict(indirect=False)),
-    ("rho 0.15", {}, {}, dict(min_similarity=0.15)),
-    ("rho 0.35", {}, {}, dict(min_similarity=0.35)),
-    ("radius 0.5 m", {}, {}, dict(radius_m=0.5)),
-    ("radius 2.0 m", {}, {}, dict(radius_m=2.0)),
-    ("the paper's radius rule (any changed point within 1 m)", {}, {}, dict(rule="radius")),
-    ("min-pairs 10", dict(min_pairs=10), {}, {}),
-    ("min-pairs 5", dict(min_pairs=5), {}, {}),
-    ("VLAD without whitening", {}, dict(whitening_power=0.0), {}),
+    DEFAULTS,
+    PAPER_MATCH,
+    ("without indirect change", {}, {}, {}, dict(indirect=False)),
+    ("rho 0.15", {}, {}, {}, dict(min_similarity=0.15)),
+    ("rho 0.35", {}, {}, {}, dict(min_similarity=0.35)),
+    ("radius 0.5 m", {}, {}, {}, dict(radius_m=0.5)),
+    ("radius 2.0 m", {}, {}, {}, dict(radius_m=2.0)),
+    ("the paper's radius rule (any changed point within 1 m)", {}, {}, {}, dict(rule="radius")),
+    ("min-pairs 10", {}, dict(min_pairs=10), {}, {}),
+    ("min-pairs 5", {}, dict(min_pairs=5), {}, {}),
+    ("VLAD without whitening", {}, {}, dict(whitening_power=0.0), {}),
 ]
 
 
@@ -48,7 +55,10 @@ def detected_workspace(seed: int, work: Path, num_workers: int) -> tuple[Path, W
     times = {}
     if not (street / "summary.json").is_file():
         build_dataset(street, SynthOptions(seed=seed, size="small", progress=False, overwrite=True))
-    if not (ws.root / "done").is_file():
+    # The cache is kept while detect's defaults are the ones it was made with.
+    made_with = json.dumps(detect.DetectOptions().result_options(), sort_keys=True)
+    done = ws.root / "done"
+    if not done.is_file() or done.read_text() != made_with:
         if ws.root.exists():
             shutil.rmtree(ws.root)
         ws = ingested_workspace(street, ws.root)
@@ -58,7 +68,7 @@ def detected_workspace(seed: int, work: Path, num_workers: int) -> tuple[Path, W
         detect.main(ws, detect.DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}",
                                              num_workers=num_workers, progress=False))
         times["detect"] = time.perf_counter() - t0
-        (ws.root / "done").write_text("")
+        done.write_text(made_with)
     return street, ws, times
 
 
@@ -113,12 +123,17 @@ def main():
     calibrations = {}
     for seed in args.seeds:
         street, base, _ = detected_workspace(seed, work, args.num_workers)
-        configs = ABLATIONS if (seed == args.seeds[0] or args.ablations) else ABLATIONS[:1]
-        for name, agg, desc, prop in configs:
+        configs = ABLATIONS if (seed == args.seeds[0] or args.ablations) else [DEFAULTS, PAPER_MATCH]
+        for name, det, agg, desc, prop in configs:
             ws = Workspace.at(work / f"qmpost_{seed}")
             if ws.root.exists():
                 shutil.rmtree(ws.root)
-            shutil.copytree(base.root, ws.root)
+            shutil.copytree(base.root, ws.root, ignore=shutil.ignore_patterns("done"))
+            if det:
+                with Store(ws.database) as s, s.transaction():
+                    invalidate(s, "detect")
+                detect.main(ws, detect.DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}",
+                                                     num_workers=args.num_workers, progress=False, **det))
             result = run_qmpost(ws, args.num_workers, agg, desc, prop)
             gt = street / "gt"
             full = evaluate_masks(ws, gt / "change_masks", masks="master", region="full").pooled
@@ -132,7 +147,7 @@ def main():
                   f"{pts['direct']['precision']:.3f} / {pts['direct']['recall']:.3f} | "
                   f"{pts['indirect']['precision']:.3f} / {pts['indirect']['recall']:.3f} | "
                   f"{t['aggregate']:.1f} | {t['describe']:.1f} | {t['propagate']:.1f} |", flush=True)
-            if not (agg or desc or prop):
+            if not (det or agg or desc or prop):
                 calibrations[seed] = rho_calibration(ws)
     print("\nrho calibration for vlad: share of facing map-image pairs (axes within 0.4 rad) with similarity >= rho")
     print("| seed | rho | co-visible pairs | unrelated pairs |\n|---|---|---|---|")

@@ -174,9 +174,11 @@ def guided_unchanged(this: SideInputs, other: SideInputs, other_from_this: np.nd
     ``guided_quantile`` quantile of the same distance to unrelated positions (another
     keypoint's transferred frame), so a pair with harsher changes in light is judged as fairly.
     """
+    if this.gray is None or other.gray is None or this.frames is None:
+        raise ValueError("the guided test needs both images and the keypoints' frames (SideInputs.gray, .frames)")
     unchanged = np.zeros(len(this.kp), bool)
     idx = np.nonzero(candidate)[0]
-    if this.gray is None or other.gray is None or this.frames is None or len(idx) < 2:
+    if len(idx) < 2:
         return unchanged
     kp, scale, angle = this.kp[idx], this.frames[idx, 0], this.frames[idx, 1]
     size = np.maximum(2.0 * scale, options.guided_min_size_px)
@@ -346,7 +348,8 @@ def detect_pair(map_image: SideInputs, query_image: SideInputs, map_from_query: 
                 excluded: np.ndarray, options: DetectOptions) -> tuple[SideResult, SideResult]:
     """Both sides of one aligned pair: (map SideResult, query SideResult)."""
     query_from_map = np.linalg.inv(map_from_query)
-    median = median_nn_distance(map_image.desc, query_image.desc)
+    # Only the detected test's threshold uses the pair's median nearest-neighbour distance.
+    median = median_nn_distance(map_image.desc, query_image.desc) if options.match != "guided" else 0.0
     query_kp_in_map = transfer(map_from_query, query_image.kp)
     map_kp_in_query = transfer(query_from_map, map_image.kp)
     m = _classify(map_image, query_image, map_from_query, query_kp_in_map, excluded, options, median)

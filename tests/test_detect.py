@@ -1,6 +1,7 @@
 """QMCHANGE on the sample street: masks and votes stored, idempotent, measured against the
 ground truth."""
 
+import cv2
 import numpy as np
 import pytest
 
@@ -16,6 +17,11 @@ from helpers import cd_rows
 
 SIZE = (200, 100)  # (w, h)
 HALVES = np.repeat((np.arange(SIZE[0]) >= 100)[None].astype(np.int32), SIZE[1], axis=0)  # 0 left, 1 right
+
+
+def Detected(**kw) -> DetectOptions:
+    """The voting tests below give keypoints and descriptors without images: the detected test."""
+    return DetectOptions(match="detected", **kw)
 
 
 def _grid(x0, x1, step=12):
@@ -48,17 +54,17 @@ def test_cross_votes_mark_change_seen_only_in_the_query():
     map_image, query_image = _blank_right_half_pair(np.random.default_rng(0))
     H = np.eye(3)
     right_half = HALVES == 1
-    m, q = detect_pair(map_image, query_image, H, np.array([], int), DetectOptions(min_blob_px=0, max_hole_px=0))
+    m, q = detect_pair(map_image, query_image, H, np.array([], int), Detected(min_blob_px=0, max_hole_px=0))
     assert (m.mask[right_half] == 255).all() and not m.mask[~right_half].any()
     assert (q.mask[right_half] == 255).all() and not q.mask[~right_half].any()
     assert set(m.states) == {"unchanged"}  # the map's own keypoints all found their partners
-    one_way = DetectOptions(min_blob_px=0, max_hole_px=0, cross_votes=False, combine_sides=False)
+    one_way = Detected(min_blob_px=0, max_hole_px=0, cross_votes=False, combine_sides=False)
     m, q = detect_pair(map_image, query_image, H, np.array([], int), one_way)
     assert not m.mask.any()  # no map keypoint says anything about the blank half
     assert (q.mask[right_half] == 255).all()
     # Combining alone brings the query side's changed half into the map image.
     m, _ = detect_pair(map_image, query_image, H, np.array([], int),
-                       DetectOptions(min_blob_px=0, max_hole_px=0, cross_votes=False))
+                       Detected(min_blob_px=0, max_hole_px=0, cross_votes=False))
     assert (m.mask[right_half] == 255).all() and not m.mask[~right_half].any()
 
 
@@ -67,7 +73,7 @@ def test_cross_votes_skip_excluded_pixels_of_this_image():
     car = 20  # ADE20K "car": a car parked over the map image's right half
     map_image.labels = np.where(HALVES == 1, car, 1).astype(np.uint8)
     m, q = detect_pair(map_image, query_image, np.eye(3), np.array([car]),
-                       DetectOptions(min_blob_px=0, max_hole_px=0))
+                       Detected(min_blob_px=0, max_hole_px=0))
     assert not m.mask.any()
     assert (q.mask[HALVES == 1] == 255).all()  # the query's view of that half is not excluded
 
@@ -75,11 +81,43 @@ def test_cross_votes_skip_excluded_pixels_of_this_image():
 def test_depth_filter_ignores_close_map_points():
     map_image, query_image = _blank_right_half_pair(np.random.default_rng(2))
     map_image.depth[::2] = 2.0  # e.g. a bollard right in front of the map camera
-    m, _ = detect_pair(map_image, query_image, np.eye(3), np.array([], int), DetectOptions())
+    m, _ = detect_pair(map_image, query_image, np.eye(3), np.array([], int), Detected())
     assert list(m.states[::2]) == ["ignored"] * len(m.states[::2])
     assert set(m.reasons[::2]) == {"too close"} and set(m.states[1::2]) == {"unchanged"}
-    m, _ = detect_pair(map_image, query_image, np.eye(3), np.array([], int), DetectOptions(min_depth_m=0.0))
+    m, _ = detect_pair(map_image, query_image, np.eye(3), np.array([], int), Detected(min_depth_m=0.0))
     assert set(m.states) == {"unchanged"}
+
+
+def _texture(rng, shape):
+    return cv2.GaussianBlur(rng.integers(0, 256, shape).astype(np.uint8), (0, 0), 1.5)
+
+
+def test_guided_test_finds_unchanged_texture_under_new_light_and_new_texture_changed():
+    """Map image: texture everywhere. Query: the left half the same texture under other light
+    (darker, less contrast), the right half new texture. The guided test compares descriptors at
+    the same frames, so it needs no keypoint to be detected again."""
+    rng = np.random.default_rng(0)
+    h, w = SIZE[1], SIZE[0]
+    map_gray = _texture(rng, (h, w))
+    query_gray = (0.6 * map_gray + 20).astype(np.uint8)
+    query_gray[:, 100:] = _texture(rng, (h, 100))
+    kp = _grid(0, 200, step=8)
+    frames = np.tile([2.0, 0.0], (len(kp), 1))
+    desc = np.zeros((len(kp), 128), np.uint8)  # unused by the guided test
+    map_image, query_image = _side(kp, desc), _side(kp.copy(), desc, is_map=False)
+    map_image.gray, map_image.frames = map_gray, frames
+    query_image.gray, query_image.frames = query_gray, frames
+    m, q = detect_pair(map_image, query_image, np.eye(3), np.array([], int), DetectOptions(min_blob_px=0,
+                                                                                          max_hole_px=0))
+    left = kp[:, 0] < 100 - 8  # away from the seam, where a patch sees both halves
+    right = kp[:, 0] > 100 + 8
+    for side in (m, q):
+        assert (side.states[left] == "unchanged").mean() > 0.9
+        assert (side.states[right] == "changed").mean() > 0.7  # ~10 % of unrelated patches pass (quantile 0.1)
+    assert (m.mask[HALVES == 1] == 255).all() and not m.mask[:, :90].any()
+    with pytest.raises(ValueError, match="needs both images"):
+        map_image.gray = None
+        detect_pair(map_image, query_image, np.eye(3), np.array([], int), DetectOptions())
 
 
 def test_warp_area_follows_the_homography():
