@@ -48,7 +48,11 @@ def cmd_init(args) -> int:
             raise InputError(f"{args.extraction_options}: no such file") from None
         except json.JSONDecodeError as e:
             raise InputError(f"{args.extraction_options}: not valid JSON ({e})") from None
-    summary = init_workspace(_workspace(args), options)
+    summary = init_workspace(_workspace(args), options, upgrade=args.upgrade)
+    if summary["upgraded"]:
+        u = summary["upgraded"]
+        print(f"{args.workspace}: upgraded the pre-3.12 database as COLMAP 3.12+ does ({u['rigs']} trivial rigs, "
+              f"{u['frames']} trivial frames); the original is kept as {u['backup']}")
     verb = {"created": "created", "migrated": "migrated", "current": "already initialised:"}[summary["schema"]]
     print(f"{args.workspace}: {verb} cd_ schema version {summary['schema_version']}; "
           f"{summary['map_images']} map images, {summary['points3D']} 3D points")
@@ -439,6 +443,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_workspace_args(p)
     p.add_argument("--extraction-options", type=Path,
                    help="JSON file of the SIFT options the map was extracted with (default COLMAP's)")
+    p.add_argument("--upgrade", action="store_true",
+                   help="upgrade a database from before COLMAP 3.12 (rigs and frames) first, keeping a backup")
     p.set_defaults(func=cmd_init)
 
     p = sub.add_parser("queries", help="manage query batches")

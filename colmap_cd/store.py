@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime
+import hashlib
 import json
 import sqlite3
 from dataclasses import dataclass
@@ -123,6 +124,19 @@ class Store:
 
     def user_version(self) -> int:
         return int(self.conn.execute("PRAGMA user_version").fetchone()[0])
+
+    def columns(self, table: str) -> list[str]:
+        return [r[1] for r in self.conn.execute(f"PRAGMA table_info({table})")]  # noqa: S608
+
+    def count_rows(self, table: str) -> int:
+        return int(self.conn.execute(f"SELECT count(*) FROM {table}").fetchone()[0])  # noqa: S608
+
+    def rows_digest(self, table: str, columns: list[str]) -> str:
+        """SHA-256 over the table's rows (those columns, in rowid order): whether rows changed."""
+        digest = hashlib.sha256()
+        for row in self.conn.execute(f"SELECT {', '.join(columns)} FROM {table} ORDER BY rowid"):  # noqa: S608
+            digest.update(repr(row).encode())
+        return digest.hexdigest()
 
     def images(self) -> dict[int, DbImage]:
         rows = self.conn.execute("SELECT image_id, name, camera_id FROM images")
@@ -289,8 +303,11 @@ class Store:
                     ("frames", f"frame_id IN ({frames})"), ("frame_data", f"frame_id IN ({frames})"),
                     ("images", f"image_id IN ({marks})"), ("keypoints", f"image_id IN ({marks})"),
                     ("descriptors", f"image_id IN ({marks})")):
-                self.conn.execute(f"INSERT INTO scratch.{table} SELECT * FROM main.{table} WHERE {where}",  # noqa: S608
-                                  ids * (where.count("?") // len(ids)))
+                # Named columns: a database upgraded from before COLMAP 3.12 keeps its old column
+                # order and extra columns (images.prior_qw, ...), the scratch database has 3.12's.
+                cols = ", ".join(r[1] for r in self.conn.execute(f"PRAGMA scratch.table_info({table})"))
+                self.conn.execute(f"INSERT INTO scratch.{table} ({cols}) SELECT {cols} FROM main.{table}"  # noqa: S608
+                                  f" WHERE {where}", ids * (where.count("?") // len(ids)))
             self.conn.execute("COMMIT")
         except BaseException:
             self.conn.execute("ROLLBACK")

@@ -22,6 +22,7 @@ from .errors import InputError
 from .features import extraction_options_from_dict, extraction_options_to_dict
 from .formats import SUPPORTED_CAMERA_MODELS, validate_image_name
 from .store import COLMAP_TABLES, SCHEMA_VERSION, Store
+from .upgrade import legacy_summary, upgrade_database
 
 log = logging.getLogger(__name__)
 
@@ -65,8 +66,14 @@ def read_model(path: Path) -> pycolmap.Reconstruction:
         raise InputError(f"{path}: cannot read the COLMAP model ({first_line})") from None
 
 
-def check_colmap_database(store: Store):
+def check_colmap_database(store: Store, root: Path | None = None):
     missing = COLMAP_TABLES - store.tables()
+    legacy = legacy_summary(store) if missing else None
+    if legacy is not None:
+        raise InputError(
+            f"{store.path}: a COLMAP database from before 3.12 ({legacy['images']} images, {legacy['cameras']} "
+            f"cameras, no rigs or frames); run 'colmap-cd init {root or store.path.parent} --upgrade' to upgrade "
+            "it as COLMAP 3.12+ does (a backup copy is kept)")
     if missing:
         raise InputError(f"{store.path}: not a COLMAP (>= 3.12) database: missing tables "
                          f"{', '.join(sorted(missing))}")
@@ -77,7 +84,7 @@ def check_colmap_database(store: Store):
 def validate(ws: Workspace, store: Store, model: pycolmap.Reconstruction) -> dict:
     """Check that the database, the model and the image folder describe the same map.
     Raises InputError on the first inconsistency; returns a summary."""
-    check_colmap_database(store)
+    check_colmap_database(store, ws.root)
     db_images = store.images()
     counts = store.keypoint_counts()
     cameras = store.cameras()
@@ -114,7 +121,7 @@ def open_workspace(ws: Workspace, require_init: bool = True):
     """Open, validate and return (store, model). The caller closes the store."""
     store = ws.open_store()
     try:
-        check_colmap_database(store)
+        check_colmap_database(store, ws.root)
         model = read_model(ws.sparse)
         validate(ws, store, model)
         version = store.schema_version()
@@ -132,16 +139,26 @@ def open_workspace(ws: Workspace, require_init: bool = True):
     return store, model
 
 
-def init_workspace(ws: Workspace, extraction_options: dict | None = None) -> dict:
+def init_workspace(ws: Workspace, extraction_options: dict | None = None, upgrade: bool = False) -> dict:
     """Validate the workspace and create (or migrate) its cd_ tables. Re-running is a no-op.
 
     ``extraction_options``: the SIFT options the map's features were extracted with (as in
     features.extraction_options_to_dict); default COLMAP's. Recorded in cd_meta so that
-    queries are extracted the same way.
+    queries are extracted the same way. ``upgrade``: upgrade a database from before COLMAP 3.12
+    first (colmap_cd.upgrade, a backup copy kept); without it such a database is an InputError
+    that says so.
     """
+    upgraded = None
+    if upgrade:
+        with ws.open_store() as store:
+            is_legacy = legacy_summary(store) is not None
+        if is_legacy:
+            # Validate what can be validated before touching the database.
+            read_model(ws.sparse)
+            upgraded = upgrade_database(ws.database)
     store = ws.open_store()
     try:
-        check_colmap_database(store)
+        check_colmap_database(store, ws.root)
         model = read_model(ws.sparse)
         summary = validate(ws, store, model)
         options = extraction_options_to_dict(extraction_options_from_dict(extraction_options or {}))
@@ -156,6 +173,7 @@ def init_workspace(ws: Workspace, extraction_options: dict | None = None) -> dic
         })
         summary["schema"] = state
         summary["schema_version"] = store.schema_version()
+        summary["upgraded"] = upgraded
         return summary
     finally:
         store.close()

@@ -1,0 +1,132 @@
+"""A map built by COLMAP 3.8 (Debian's `colmap`, its model as text files): init refuses its pre-3.12
+database, init --upgrade upgrades it as COLMAP 3.12+ does, and the pipeline runs on it."""
+
+import os
+import shutil
+import subprocess
+
+import numpy as np
+import pycolmap
+import pytest
+
+from colmap_cd import align, detect, pairs
+from colmap_cd.cli import main
+from colmap_cd.queries import QueryBatchOptions, add_queries
+from colmap_cd.store import Store
+from colmap_cd.workspace import Workspace
+
+from helpers import assert_only_appended, colmap_rows
+
+MAP_IMAGES = [f"map_{i:04d}_L.jpg" for i in range(8)]  # one facade, seen from 8 positions along the street
+
+
+def _colmap(*args):
+    proc = subprocess.run(["colmap", *map(str, args)], capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "QT_QPA_PLATFORM": "offscreen"})
+    assert proc.returncode == 0, (args[0], proc.stdout[-2000:], proc.stderr[-2000:])
+    return proc.stdout + proc.stderr
+
+
+@pytest.fixture(scope="module")
+def colmap38_workspace(street, tmp_path_factory):
+    """A workspace as a COLMAP 3.8 user makes it: feature_extractor (one SIMPLE_RADIAL camera),
+    sequential_matcher, mapper, then model_aligner to the street's metric camera positions."""
+    root = tmp_path_factory.mktemp("colmap38") / "ws"
+    (root / "images").mkdir(parents=True)
+    for name in MAP_IMAGES:
+        shutil.copy(street / "map" / "images" / name, root / "images" / name)
+    db = root / "database.db"
+    _colmap("feature_extractor", "--database_path", db, "--image_path", root / "images",
+            "--ImageReader.single_camera", 1, "--SiftExtraction.use_gpu", 0, "--SiftExtraction.num_threads", 2)
+    _colmap("sequential_matcher", "--database_path", db, "--SiftMatching.use_gpu", 0,
+            "--SiftMatching.num_threads", 2)
+    (root / "unaligned").mkdir()
+    _colmap("mapper", "--database_path", db, "--image_path", root / "images", "--output_path", root / "unaligned",
+            "--Mapper.num_threads", 2)
+    truth = pycolmap.Reconstruction(street / "map" / "sparse" / "0")
+    centres = {im.name: im.projection_center() for im in truth.images.values()}
+    ref = root / "ref_positions.txt"
+    ref.write_text("".join(f"{n} {c[0]} {c[1]} {c[2]}\n" for n, c in centres.items() if n in MAP_IMAGES))
+    (root / "aligned").mkdir()
+    out = _colmap("model_aligner", "--input_path", root / "unaligned" / "0", "--output_path", root / "aligned",
+                  "--ref_images_path", ref, "--ref_is_gps", 0, "--robust_alignment", 1,
+                  "--robust_alignment_max_error", 0.2)
+    assert "Alignment succeeded" in out
+    # The map as a text model (cameras.txt, images.txt, points3D.txt), written by COLMAP 3.8.
+    (root / "sparse" / "0").mkdir(parents=True)
+    _colmap("model_converter", "--input_path", root / "aligned", "--output_path", root / "sparse" / "0",
+            "--output_type", "TXT")
+    assert sorted(p.name for p in (root / "sparse" / "0").iterdir()) == ["cameras.txt", "images.txt", "points3D.txt"]
+    return Workspace.at(root)
+
+
+def _run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_colmap38_map_upgrades_and_runs_the_pipeline(colmap38_workspace, street, tmp_path, capsys):
+    root = tmp_path / "ws"
+    shutil.copytree(colmap38_workspace.root, root)
+    ws = Workspace.at(root)
+    with Store(ws.database, readonly=True) as s:
+        assert "rigs" not in s.tables()  # a pre-3.12 database
+    original = ws.database.read_bytes()
+
+    code, _, err = _run(capsys, "init", root)
+    assert code == 2 and "from before 3.12" in err and "--upgrade" in err and len(err.strip().splitlines()) == 1
+    assert ws.database.read_bytes() == original  # refused: nothing written
+
+    code, out, err = _run(capsys, "init", root, "--upgrade", "--quiet")
+    assert code == 0, err
+    assert "8 trivial frames" in out and "created cd_ schema version 2; 8 map images" in out
+    backup = root / "database.db.pre-3.12.bak"
+    assert backup.read_bytes() == original
+    with Store(ws.database, readonly=True) as s:
+        assert {"rigs", "rig_sensors", "frames", "frame_data"} <= s.tables()
+        assert s.count_rows("frames") == 8 and s.count_rows("rigs") == 1
+    # Every value the 3.8 database had is still there (COLMAP's rows, compared column by column).
+    with Store(backup, readonly=True) as old, Store(ws.database, readonly=True) as new:
+        for table in ("cameras", "images", "keypoints", "descriptors", "matches"):
+            cols = old.columns(table)
+            assert old.rows_digest(table, cols) == new.rows_digest(table, cols), table
+    # COLMAP 3.12+ (pycolmap) reads the upgraded database with its frames.
+    db = pycolmap.Database.open(str(ws.database))
+    try:
+        assert db.num_frames() == 8 and all(im.has_frame_id() for im in db.read_all_images())
+    finally:
+        db.close()
+
+    # The queries of the street near these 8 map images, then pairs, align and detect.
+    map_model = pycolmap.Reconstruction(ws.sparse)
+    map_centres = np.array([im.projection_center() for im in map_model.images.values()])
+    lines = (street / "queries" / "poses.txt").read_text().splitlines()
+    near = []
+    for line in lines:
+        name, *values = line.split()
+        q = np.array(values[:4], float)
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([q[1], q[2], q[3], q[0]])), np.array(values[4:], float))
+        if np.linalg.norm(map_centres - pose.inverse().translation, axis=1).min() < 0.8:
+            near.append(line)
+    near = near[:12]
+    assert len(near) >= 6
+    names = {line.split()[0] for line in near}
+    batch = tmp_path / "batch"
+    (batch / "images").mkdir(parents=True)
+    for name in names:
+        shutil.copy(street / "queries" / "images" / name, batch / "images" / name)
+    (batch / "poses.txt").write_text("\n".join(near) + "\n")
+    (batch / "intrinsics.txt").write_text("\n".join(
+        line for line in (street / "queries" / "intrinsics.txt").read_text().splitlines()
+        if line.split()[0] in names) + "\n")
+    before = colmap_rows(ws.database)
+    add_queries(ws, QueryBatchOptions(batch / "images", batch / "poses.txt", batch / "intrinsics.txt", batch="b",
+                                      progress=False))
+    assert_only_appended(before, colmap_rows(ws.database))
+    found = pairs.main(ws, pairs.PairOptions())
+    aligned = align.main(ws, align.AlignOptions(progress=False, num_workers=1))
+    detected = detect.main(ws, detect.DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}",
+                                                    progress=False, num_workers=1))
+    assert found["pairs_added"] > 0 and aligned["aligned"] > 0 and detected["detected"] == aligned["aligned"]
+    assert_only_appended(before, colmap_rows(ws.database))
