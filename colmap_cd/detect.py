@@ -162,24 +162,17 @@ def _sift_at(gray: np.ndarray, points: np.ndarray, sizes: np.ndarray, angles: np
     return out
 
 
-def guided_unchanged(this: SideInputs, other: SideInputs, other_from_this: np.ndarray, candidate: np.ndarray,
-                     options: "DetectOptions") -> np.ndarray:
-    """(N,) bool: candidate keypoints whose patch is still there in the other image.
+@dataclass
+class _GuidedFrames:
+    """Frames of one image's candidate keypoints, here and transferred into the other image."""
+    idx: np.ndarray  # (n,) keypoint indices (candidates whose frame transfers)
+    here: np.ndarray  # (n, 4) x, y, size (diameter, px), angle (rad) in this image
+    there: np.ndarray  # (9 n, 4) the same in the other image, at the 3 x 3 search offsets (offset-major)
 
-    Detectors do not fire again on the same structure under other light or season, so the nearest
-    detected keypoint test misses much of what is unchanged. Here this image's SIFT descriptor at
-    each keypoint is compared with the other image's descriptor at the transferred frame
-    (position, scale and orientation through the homography; the best of a 3 x 3 search of step
-    ``guided_search_px`` for residual misalignment). The threshold is calibrated per pair: the
-    ``guided_quantile`` quantile of the same distance to unrelated positions (another
-    keypoint's transferred frame), so a pair with harsher changes in light is judged as fairly.
-    """
-    if this.gray is None or other.gray is None or this.frames is None:
-        raise ValueError("the guided test needs both images and the keypoints' frames (SideInputs.gray, .frames)")
-    unchanged = np.zeros(len(this.kp), bool)
+
+def _guided_frames(this: SideInputs, other_from_this: np.ndarray, candidate: np.ndarray,
+                   options: "DetectOptions") -> _GuidedFrames:
     idx = np.nonzero(candidate)[0]
-    if len(idx) < 2:
-        return unchanged
     kp, scale, angle = this.kp[idx], this.frames[idx, 0], this.frames[idx, 1]
     size = np.maximum(2.0 * scale, options.guided_min_size_px)
     tip = kp + np.stack([np.cos(angle), np.sin(angle)], axis=1) * size[:, None] / 2
@@ -188,22 +181,55 @@ def guided_unchanged(this: SideInputs, other: SideInputs, other_from_this: np.nd
     size_there = 2 * np.linalg.norm(axis, axis=1)
     angle_there = np.arctan2(axis[:, 1], axis[:, 0])
     ok = np.all(np.isfinite(there), axis=1) & np.isfinite(size_there) & (size_there > 0)
-    if ok.sum() < 2:
-        return unchanged
-    idx, kp, size, angle = idx[ok], kp[ok], size[ok], angle[ok]
-    there, size_there, angle_there = there[ok], size_there[ok], angle_there[ok]
     step = options.guided_search_px
     offsets = np.array([(dx, dy) for dx in (-step, 0, step) for dy in (-step, 0, step)], np.float64)
-    n = len(idx)
-    here_desc = _sift_at(this.gray, kp, size, angle)
-    there_desc = _sift_at(other.gray, (there[None] + offsets[:, None]).reshape(-1, 2), np.tile(size_there, 9),
-                          np.tile(angle_there, 9)).reshape(9, n, 128)
+    here = np.column_stack([kp[ok], size[ok], angle[ok]])
+    shifted = (there[ok][None] + offsets[:, None]).reshape(-1, 2)
+    there = np.column_stack([shifted, np.tile(size_there[ok], 9), np.tile(angle_there[ok], 9)])
+    return _GuidedFrames(idx[ok], here, there)
+
+
+def _guided_decision(num_keypoints: int, frames: _GuidedFrames, here_desc: np.ndarray, there_desc: np.ndarray,
+                     quantile: float) -> np.ndarray:
+    """(N,) bool unchanged: the best of the 9 distances below the pair's null quantile."""
+    unchanged = np.zeros(num_keypoints, bool)
+    n = len(frames.idx)
+    if n < 2:
+        return unchanged
+    there_desc = there_desc.reshape(9, n, 128)
     same = np.linalg.norm(there_desc - here_desc[None], axis=2).min(0)
     unrelated = np.random.default_rng(0).permutation(n)
     unrelated = np.where(unrelated == np.arange(n), (unrelated + 1) % n, unrelated)
     null = np.linalg.norm(there_desc[:, unrelated] - here_desc[None], axis=2).min(0)
-    unchanged[idx] = same <= np.quantile(null, options.guided_quantile)
+    unchanged[frames.idx] = same <= np.quantile(null, quantile)
     return unchanged
+
+
+def guided_unchanged(a: SideInputs, b: SideInputs, b_from_a: np.ndarray, candidate_a: np.ndarray,
+                     candidate_b: np.ndarray, options: "DetectOptions") -> tuple[np.ndarray, np.ndarray]:
+    """(N_a,), (N_b,) bool: candidate keypoints of each image whose patch is still there in the other.
+
+    Detectors do not fire again on the same structure under other light or season, so the nearest
+    detected keypoint test misses much of what is unchanged. Here each image's SIFT descriptor at
+    a keypoint is compared with the other image's descriptor at the transferred frame (position,
+    scale and orientation through the homography; the best of a 3 x 3 search of step
+    ``guided_search_px`` for residual misalignment). The threshold is calibrated per pair: the
+    ``guided_quantile`` quantile of the same distance to unrelated positions (another keypoint's
+    transferred frame), so a pair with harsher changes in light is judged as fairly. Each image's
+    descriptors, its own frames and those transferred into it, come from one pass over its
+    pyramid.
+    """
+    if a.gray is None or b.gray is None or a.frames is None or b.frames is None:
+        raise ValueError("the guided test needs both images and the keypoints' frames (SideInputs.gray, .frames)")
+    fa = _guided_frames(a, b_from_a, candidate_a, options)
+    fb = _guided_frames(b, np.linalg.inv(b_from_a), candidate_b, options)
+    in_a = np.vstack([fa.here, fb.there])
+    in_b = np.vstack([fb.here, fa.there])
+    desc_a = _sift_at(a.gray, in_a[:, :2], in_a[:, 2], in_a[:, 3])
+    desc_b = _sift_at(b.gray, in_b[:, :2], in_b[:, 2], in_b[:, 3])
+    na, nb = len(fa.idx), len(fb.idx)
+    return (_guided_decision(len(a.kp), fa, desc_a[:na], desc_b[nb:], options.guided_quantile),
+            _guided_decision(len(b.kp), fb, desc_b[:nb], desc_a[na:], options.guided_quantile))
 
 
 def median_nn_distance(desc_a: np.ndarray, desc_b: np.ndarray) -> float:
@@ -252,6 +278,7 @@ class _Classified:
     states: np.ndarray  # (N,) object: changed / unchanged / ignored
     reasons: np.ndarray  # (N,) object: why ignored (None otherwise)
     valid: np.ndarray  # (h, w) bool common area minus excluded classes
+    candidate: np.ndarray  # (N,) bool keypoints judged (not ignored)
 
 
 def _pixel_index(points: np.ndarray, size) -> tuple[np.ndarray, np.ndarray]:
@@ -261,8 +288,9 @@ def _pixel_index(points: np.ndarray, size) -> tuple[np.ndarray, np.ndarray]:
 
 def _classify(this: SideInputs, other: SideInputs, this_from_other: np.ndarray, other_kp_here: np.ndarray,
               excluded: np.ndarray, options: DetectOptions, median_distance: float) -> _Classified:
-    """Steps 1-2 for this image's keypoints against the other image's; other_kp_here (M, 2) are
-    the other image's keypoints warped into this image."""
+    """Steps 1-2 for this image's keypoints against the other image's, with the detected test
+    (the guided test runs on both images at once, in detect_pair); other_kp_here (M, 2) are the
+    other image's keypoints warped into this image."""
     common = footprint(this_from_other, other.size, this.size)
     valid = common.copy()
     if this.labels is not None:
@@ -280,15 +308,12 @@ def _classify(this: SideInputs, other: SideInputs, this_from_other: np.ndarray, 
     reasons[too_close] = "too close"
     reasons[~this.has_3d] = "no 3D point"
     candidate = this.has_3d & ~too_close & ~excluded_kp & ~outside
-    unchanged = np.zeros(n, bool)
-    if options.match in ("detected", "both"):
-        unchanged |= classify_keypoints(this.kp, this.desc, other_kp_here, other.desc, candidate,
-                                        options.radius_px, options.descriptor_factor * median_distance)
-    if options.match in ("guided", "both"):
-        unchanged |= guided_unchanged(this, other, np.linalg.inv(this_from_other), candidate, options)
     states[candidate] = CHANGED
-    states[candidate & unchanged] = UNCHANGED
-    return _Classified(states, reasons, valid)
+    if options.match in ("detected", "both"):
+        unchanged = classify_keypoints(this.kp, this.desc, other_kp_here, other.desc, candidate,
+                                       options.radius_px, options.descriptor_factor * median_distance)
+        states[candidate & unchanged] = UNCHANGED
+    return _Classified(states, reasons, valid, candidate)
 
 
 def _votes(this: SideInputs, own: _Classified, warped: np.ndarray, other_states: np.ndarray,
@@ -354,6 +379,11 @@ def detect_pair(map_image: SideInputs, query_image: SideInputs, map_from_query: 
     map_kp_in_query = transfer(query_from_map, map_image.kp)
     m = _classify(map_image, query_image, map_from_query, query_kp_in_map, excluded, options, median)
     q = _classify(query_image, map_image, query_from_map, map_kp_in_query, excluded, options, median)
+    if options.match in ("guided", "both"):
+        guided_m, guided_q = guided_unchanged(map_image, query_image, query_from_map, m.candidate, q.candidate,
+                                              options)
+        m.states[m.candidate & guided_m] = UNCHANGED
+        q.states[q.candidate & guided_q] = UNCHANGED
     map_area = changed_area(map_image.size, *_votes(map_image, m, query_kp_in_map, q.states, options.cross_votes),
                             map_image.segments, options)
     query_area = changed_area(query_image.size, *_votes(query_image, q, map_kp_in_query, m.states,
