@@ -23,10 +23,13 @@ from colmap_cd import aggregate, align, detect, pairs, queries
 from colmap_cd.report import ReportOptions, write_report
 
 
-def second_batch(street: Path, folder: Path) -> tuple[Path, Path, Path]:
-    """The street's queries again, renamed ``<stem>_again.jpg``: (images, poses, intrinsics)."""
+def second_batch(street: Path, folder: Path) -> tuple[Path, Path, Path, Path]:
+    """The street's queries again, renamed ``<stem>_again.jpg``: (images, poses, intrinsics, a
+    ground-truth folder as the street's, its label maps and change masks for both batches)."""
     images = folder / "images"
     images.mkdir(parents=True)
+    gt = folder / "gt"
+    shutil.copytree(street / "gt", gt)
     out = {}
     for kind in ("poses.txt", "intrinsics.txt"):
         lines = []
@@ -36,9 +39,11 @@ def second_batch(street: Path, folder: Path) -> tuple[Path, Path, Path]:
             lines.append(f"{renamed} {rest}")
             if kind == "poses.txt":
                 shutil.copy(street / "queries" / "images" / name, images / renamed)
+                for kind_dir in (gt / "semantics", gt / "change_masks"):
+                    shutil.copy(kind_dir / Path(name).with_suffix(".png"), kind_dir / Path(renamed).with_suffix(".png"))
         out[kind] = folder / kind
         out[kind].write_text("\n".join(lines) + "\n")
-    return images, out["poses.txt"], out["intrinsics.txt"]
+    return images, out["poses.txt"], out["intrinsics.txt"], gt
 
 
 def open_in_chromium(page: Path) -> tuple[float, float, int, int]:
@@ -58,11 +63,11 @@ def run(street: Path | None, num_workers: int):
     try:
         street = sample_street(street, tmp)
         ws = ingested_workspace(street, tmp / "ws")
-        images, poses, intrinsics = second_batch(street, tmp / "again")
+        images, poses, intrinsics, gt = second_batch(street, tmp / "again")
         queries.add_queries(ws, queries.QueryBatchOptions(images, poses, intrinsics, batch="again", progress=False))
         pairs.main(ws, pairs.PairOptions())
         align.main(ws, align.AlignOptions(num_workers=num_workers, progress=False))
-        detect.main(ws, detect.DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}",
+        detect.main(ws, detect.DetectOptions(semantics=f"labels:{gt / 'semantics'}",
                                              num_workers=num_workers, progress=False))
         aggregate.main(ws, aggregate.AggregateOptions(num_workers=num_workers, progress=False))
         print("| report | pairs | pages | write s | s/pair | page | images | load event ms | browser s |")
@@ -70,7 +75,7 @@ def run(street: Path | None, num_workers: int):
         for label, per_page in (("25 pairs a page (default)", 25), ("every pair on one page (baseline)", 10000)):
             out = tmp / f"report_{per_page}"
             started = time.perf_counter()
-            result = write_report(ws, ReportOptions(out=out, gt=street / "gt", per_page=per_page,
+            result = write_report(ws, ReportOptions(out=out, gt=gt, per_page=per_page,
                                                     num_workers=num_workers, progress=False))
             seconds = time.perf_counter() - started
             for page in ("index.html", "pairs-001.html", "masters-001.html"):
