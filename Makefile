@@ -36,6 +36,7 @@ benchmark: $(STAMP)
 	$(BIN)/python benchmarks/bench_propagate.py
 	$(BIN)/python benchmarks/map_update_sample.py
 	$(BIN)/python benchmarks/compare_tsunami.py
+	$(BIN)/python benchmarks/report_sample.py
 
 clean-sample:
 	rm -rf $(SAMPLE)
