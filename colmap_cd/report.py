@@ -322,11 +322,11 @@ def _stage_rows(runs: list[dict]) -> list[list[str]]:
     for stage in order:
         run = latest[stage]
         counts = run["counts"] or {}
-        did = ", ".join(f"{k} {v}" for k, v in counts.items()
+        did = ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in counts.items()
                         if isinstance(v, (int, float)) and not isinstance(v, bool))
-        sec = _seconds(run)
+        sec = _seconds(run)  # cd_runs records whole seconds
         rows.append([html.escape(stage), html.escape(run["status"]), html.escape(did or ("skipped" if counts.get(
-            "skipped") else "")), "" if sec is None else f"{sec:.1f}"])
+            "skipped") else "")), "" if sec is None else f"{sec:.0f}"])
     return rows
 
 
