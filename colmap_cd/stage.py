@@ -19,6 +19,7 @@ import json
 import logging
 import multiprocessing
 import os
+import signal
 from dataclasses import asdict, dataclass, field, fields
 from typing import Callable
 
@@ -124,6 +125,13 @@ def _start_worker(task: Callable, make_state: Callable[[], WorkerState], single_
     _ACTIVE = (task, state, limiter)
 
 
+def _start_pool_worker(task: Callable, make_state: Callable[[], WorkerState]):
+    # pycolmap installs glog's failure handler, which prints a stack trace on SIGTERM; the pool
+    # terminates its workers with SIGTERM after an error, and the user should see only the error.
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    _start_worker(task, make_state, True)
+
+
 def _run_unit(item):
     task, state, _ = _ACTIVE
     if isinstance(state, Exception):
@@ -185,7 +193,7 @@ def parallel_map(items: list, task: Callable, make_state: Callable[[], WorkerSta
     try:
         if use_pool:
             pool = multiprocessing.get_context("fork").Pool(
-                num_workers, initializer=_start_worker, initargs=(task, make_state, True))
+                num_workers, initializer=_start_pool_worker, initargs=(task, make_state))
             results = pool.imap_unordered(_run_unit, items, chunksize=chunksize)
         else:
             _start_worker(task, make_state, False)

@@ -187,3 +187,18 @@ def test_evaluate_errors(detected_street, tmp_path):
         evaluate_masks(detected_street, tmp_path / "none")
     with pytest.raises(InputError, match="missing or unreadable ground-truth mask"):
         evaluate_masks(detected_street, tmp_path)
+
+
+def test_a_missing_label_map_is_one_line_even_from_worker_processes(aligned_street, copy_workspace, tmp_path):
+    """Workers stopped after an error print nothing of their own (no stack dumps on SIGTERM)."""
+    import subprocess
+    import sys
+    ws = copy_workspace(aligned_street)
+    empty = tmp_path / "labels"
+    empty.mkdir()
+    proc = subprocess.run([sys.executable, "-m", "colmap_cd.cli", "detect", str(ws.root), "--semantics",
+                           f"labels:{empty}", "--num-workers", "2", "--quiet"],
+                          capture_output=True, text=True, timeout=600)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr[-2000:]
+    assert lines[0].startswith(f"colmap-cd: error: {empty}/") and lines[0].endswith("missing or unreadable label map")

@@ -51,7 +51,8 @@ class LabelMaps:
 
     def predict(self, name: str, image: np.ndarray) -> np.ndarray:
         path = self.folder / Path(validate_image_name(name, str(self.folder))).with_suffix(".png")
-        labels = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        # Checked first: OpenCV logs its own warning line for a file that is not there.
+        labels = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
         if labels is None:
             raise InputError(f"{path}: missing or unreadable label map")
         if labels.ndim != 2 or labels.dtype != np.uint8:
