@@ -383,8 +383,8 @@ def write_report(ws: Workspace, options: ReportOptions) -> dict:
 def _write(ws, store, model, w: _Writer, options: ReportOptions, gt_masks, gt_points, localization) -> dict:
     started = time.perf_counter()
     width = options.thumb_width
-    names = {i: im.name for i, im in store.images().items()}
     reader = ImageReader(ws, store)
+    names = {i: im.name for i, im in reader.images.items()}
     runs = store.runs()
     align_run = store.last_finished_run_options("align", {}) or {}
     align_options = AlignOptions(ratio=align_run.get("ratio", AlignOptions.ratio),
@@ -422,7 +422,8 @@ def _write(ws, store, model, w: _Writer, options: ReportOptions, gt_masks, gt_po
             tag = f"m{image_id}"
             heat = _thumb(cv2.applyColorMap(m["mean"], cv2.COLORMAP_INFERNO), width)
             binary = _thumb(_tint(map_image, m["binary"]), width)
-            parts = [_img(w.image(f"{tag}_image.jpg", _thumb(map_image, width)), _thumb(map_image, width), "map image"),
+            thumb = _thumb(map_image, width)
+            parts = [_img(w.image(f"{tag}_image.jpg", thumb), thumb, "map image"),
                      _img(w.image(f"{tag}_mean.jpg", heat), heat, "mean of the pair masks"),
                      _img(w.image(f"{tag}_binary.jpg", binary), binary, f"master mask (mean >= {m['threshold']:.2f})")]
             if m["mean_query"] is not None:
