@@ -26,7 +26,7 @@ from functools import partial
 import numpy as np
 import pycolmap
 
-from .homography import footprint, warp_image
+from .lens import ImageTransfer, lenses_by_image
 from .stage import StageOptions, WorkerState, run_stage
 from .store import Store
 from .workspace import ImageReader, Workspace
@@ -104,6 +104,7 @@ class AggregateWorker(WorkerState):
         self.reader = ImageReader(ws, self.store)
         self.cameras = self.store.cameras()
         self.images = self.store.images()
+        self.lens = lenses_by_image(self.images, self.cameras)
         self.options = options
 
 
@@ -117,12 +118,13 @@ def aggregate_image(worker: AggregateWorker, map_image_id: int) -> MasterMask:
     query_count = np.zeros((size[1], size[0]), np.float32)
     for _, query_id, map_from_query, mask in pairs:
         camera = worker.cameras[worker.images[query_id].camera_id]
-        cover = footprint(map_from_query, (camera.width, camera.height), size)
+        to_map = ImageTransfer(map_from_query, worker.lens[query_id], worker.lens[map_image_id])
+        cover = to_map.footprint((camera.width, camera.height), size)
         coverages.append(cover)
         masks.append(mask)
         if o.mean_queries:
             image, _ = worker.reader.read(query_id)
-            query_sum += warp_image(image, map_from_query, size).astype(np.float32) * cover[..., None]
+            query_sum += to_map.warp(image, size).astype(np.float32) * cover[..., None]
             query_count += cover
     mean, binary, support = aggregate_masks(masks, coverages, o.threshold, o.min_coverage)
     mean_query = None

@@ -1,5 +1,9 @@
 """QMALIGN: align each selected query-map pair by a homography (query pixels -> map pixels).
 
+The homography holds between pinhole cameras: for a camera with distortion, keypoints are first
+undistorted into its pinhole pixels (lens.py), and H takes the query's pinhole pixels to the
+map's. For pinhole cameras these are the images' pixels.
+
 Per pair, from the SIFT features already in the database: mutual k=2 matching with the ratio
 test, an epipolar filter, then the 5-DOF homography RANSAC (with refinement) and OpenCV's
 8-DOF one; ``auto`` keeps whichever has more inliers. Pairs with fewer than ``min_inliers``
@@ -13,9 +17,9 @@ from dataclasses import dataclass, field
 from functools import partial
 
 import numpy as np
-import pycolmap
 
 from .homography import RansacResult, ransac_5dof, ransac_8dof, transfer
+from .lens import lenses_by_image
 from .matching import epipolar_inliers, mutual_ratio_matches
 from .stage import StageOptions, WorkerState, run_stage
 from .store import Store
@@ -50,7 +54,7 @@ class AlignOptions(StageOptions):
 
 @dataclass
 class PairAlignment:
-    """The outcome of one pair. H maps query pixels to map pixels."""
+    """The outcome of one pair. H maps query (pinhole) pixels to map (pinhole) pixels."""
 
     status: str  # aligned / rejected
     reason: str | None = None
@@ -129,33 +133,25 @@ def _rmse(H, query, target) -> float:
 
 
 class AlignWorker(WorkerState):
-    """A worker's read-only connection, the cameras' principal points and sizes, and the
-    features of recent images (map images recur across pairs)."""
+    """A worker's read-only connection, the cameras' lenses and sizes, and the features of
+    recent images in pinhole pixels (map images recur across pairs)."""
 
     CACHE_IMAGES = 256
 
     def __init__(self, database: str, options: AlignOptions):
         self.store = Store(database, readonly=True)
         self.options = options
-        cameras = self.store.cameras()
-        images = self.store.images().values()
-        self.principal_point = {i.image_id: principal_point(cameras[i.camera_id]) for i in images}
-        self.size = {i.image_id: (cameras[i.camera_id].width, cameras[i.camera_id].height) for i in images}
-        self.features = {}  # image_id -> (keypoints (N, 2), descriptors (N, 128))
+        images = self.store.images()
+        self.lens = lenses_by_image(images, self.store.cameras())
+        self.features = {}  # image_id -> (keypoints (N, 2) pinhole pixels, descriptors (N, 128))
 
     def image_features(self, image_id: int):
         if image_id not in self.features:
             if len(self.features) >= self.CACHE_IMAGES:
                 self.features.pop(next(iter(self.features)))
-            self.features[image_id] = (self.store.keypoints(image_id)[:, :2], self.store.descriptors(image_id))
+            keypoints = self.lens[image_id].to_pinhole(self.store.keypoints(image_id)[:, :2])
+            self.features[image_id] = (keypoints, self.store.descriptors(image_id))
         return self.features[image_id]
-
-
-def principal_point(camera) -> tuple[float, float]:
-    """(cx, cy) of a database camera (store.DbCamera)."""
-    cam = pycolmap.Camera.create_from_model_name(camera.camera_id, camera.model, 1.0, camera.width, camera.height)
-    cam.params = camera.params
-    return float(cam.principal_point_x), float(cam.principal_point_y)
 
 
 def align_pair(worker: AlignWorker, pair):
@@ -163,9 +159,8 @@ def align_pair(worker: AlignWorker, pair):
     pair_id, query_id, map_id = pair
     kq, dq = worker.image_features(query_id)
     km, dm = worker.image_features(map_id)
-    centres = worker.principal_point
-    return pair_id, align_features(kq, dq, km, dm, worker.options, centres[query_id], centres[map_id],
-                                   worker.size[map_id])
+    lq, lm = worker.lens[query_id], worker.lens[map_id]
+    return pair_id, align_features(kq, dq, km, dm, worker.options, lq.K[:2, 2], lm.K[:2, 2], lm.size)
 
 
 def main(ws: Workspace, options: AlignOptions) -> dict:

@@ -53,6 +53,15 @@ def cmd_init(args) -> int:
         u = summary["upgraded"]
         print(f"{args.workspace}: upgraded the pre-3.12 database as COLMAP 3.12+ does ({u['rigs']} trivial rigs, "
               f"{u['frames']} trivial frames); the original is kept as {u['backup']}")
+    agreement = summary["feature_agreement"]
+    if agreement is not None:
+        print(f"{args.workspace}: {agreement['images']} map images re-extracted as queries will be: "
+              f"{100 * agreement['keypoints_within']:.1f} % of their {agreement['keypoints']} keypoints within "
+              f"0.5 px, {100 * agreement['descriptors_agree']:.1f} % of those with the same descriptor")
+        if not agreement["agree"]:
+            log.warning("the queries' features will differ from the map's (other extraction options or another "
+                        "SIFT): pass the options the map was extracted with (--extraction-options FILE), or expect "
+                        "fewer query-map matches")
     verb = {"created": "created", "migrated": "migrated", "current": "already initialised:"}[summary["schema"]]
     print(f"{args.workspace}: {verb} cd_ schema version {summary['schema_version']}; "
           f"{summary['map_images']} map images, {summary['points3D']} 3D points")
@@ -372,8 +381,8 @@ def cmd_synth(args) -> int:
     from .synth.build import SynthOptions, build_dataset
     started = time.time()
     summary = build_dataset(args.output, SynthOptions(
-        seed=args.seed, size=args.size, num_workers=args.num_workers, overwrite=args.overwrite,
-        progress=not args.quiet))
+        seed=args.seed, size=args.size, map_k1=args.map_k1, num_workers=args.num_workers,
+        overwrite=args.overwrite, progress=not args.quiet))
     print(f"{args.output}: {summary['num_map_images']} map images, {summary['num_queries']} queries, "
           f"{summary['num_points3D']} 3D points ({summary['points3D_state_counts']['changed']} changed), "
           f"median {summary['median_verified_matches_per_map_pair']:.0f} verified matches per map pair, "
@@ -647,6 +656,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("output", type=Path)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--size", choices=["small", "medium"], default="small")
+    p.add_argument("--map-k1", type=float, default=0.0,
+                   help="radial distortion of the map camera: SIMPLE_RADIAL with this k1 (e.g. -0.12, "
+                        "barrel); 0, the default, keeps SIMPLE_PINHOLE. Queries stay pinhole")
     p.add_argument("--num-workers", type=int, default=0, help="render processes (default: all cores)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     p.set_defaults(func=cmd_synth)

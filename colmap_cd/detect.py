@@ -22,6 +22,11 @@ For each side of a pair (map image with H = map_from_query; query image with H^-
      this side's (the paper's combined change mask); then blobs smaller than ``min_blob_px`` are
      removed and holes smaller than ``max_hole_px`` filled, within the common area.
 Query keypoints have no 3D points, so on the query side every keypoint votes (no depth filter).
+
+Cameras with distortion: H holds between the two cameras' pinhole pixels (see lens.py), so every
+transfer between the images (common areas, warped keypoints, guided frames, warped masks) goes
+through each image's lens; keypoints, segments, votes and masks stay in each image's own pixels,
+where the ``radius_px`` comparison and the votes are made.
 """
 
 from __future__ import annotations
@@ -40,7 +45,7 @@ from skimage.morphology import remove_small_holes, remove_small_objects
 from tqdm import tqdm
 
 from .errors import InputError
-from .homography import footprint, transfer, warp_image
+from .lens import ImageTransfer, Lens, lenses_by_image
 from .segmentation.semantic import DEFAULT_EXCLUDED, excluded_ids, semantic_backend
 from .segmentation.visual import SuperpixelOptions, segment_backend
 from .stage import RUNTIME, StageOptions, WorkerState, run_stage
@@ -170,13 +175,13 @@ class _GuidedFrames:
     there: np.ndarray  # (9 n, 4) the same in the other image, at the 3 x 3 search offsets (offset-major)
 
 
-def _guided_frames(this: SideInputs, other_from_this: np.ndarray, candidate: np.ndarray,
+def _guided_frames(this: SideInputs, other_from_this: ImageTransfer, candidate: np.ndarray,
                    options: "DetectOptions") -> _GuidedFrames:
     idx = np.nonzero(candidate)[0]
     kp, scale, angle = this.kp[idx], this.frames[idx, 0], this.frames[idx, 1]
     size = np.maximum(2.0 * scale, options.guided_min_size_px)
     tip = kp + np.stack([np.cos(angle), np.sin(angle)], axis=1) * size[:, None] / 2
-    there, tip_there = transfer(other_from_this, kp), transfer(other_from_this, tip)
+    there, tip_there = other_from_this.points(kp), other_from_this.points(tip)
     axis = tip_there - there
     size_there = 2 * np.linalg.norm(axis, axis=1)
     angle_there = np.arctan2(axis[:, 1], axis[:, 0])
@@ -205,14 +210,14 @@ def _guided_decision(num_keypoints: int, frames: _GuidedFrames, here_desc: np.nd
     return unchanged
 
 
-def guided_unchanged(a: SideInputs, b: SideInputs, b_from_a: np.ndarray, candidate_a: np.ndarray,
+def guided_unchanged(a: SideInputs, b: SideInputs, b_from_a: ImageTransfer, candidate_a: np.ndarray,
                      candidate_b: np.ndarray, options: "DetectOptions") -> tuple[np.ndarray, np.ndarray]:
     """(N_a,), (N_b,) bool: candidate keypoints of each image whose patch is still there in the other.
 
     Detectors do not fire again on the same structure under other light or season, so the nearest
     detected keypoint test misses much of what is unchanged. Here each image's SIFT descriptor at
     a keypoint is compared with the other image's descriptor at the transferred frame (position,
-    scale and orientation through the homography; the best of a 3 x 3 search of step
+    scale and orientation through the homography and the lenses; the best of a 3 x 3 search of step
     ``guided_search_px`` for residual misalignment). The threshold is calibrated per pair: the
     ``guided_quantile`` quantile of the same distance to unrelated positions (another keypoint's
     transferred frame), so a pair with harsher changes in light is judged as fairly. Each image's
@@ -222,7 +227,7 @@ def guided_unchanged(a: SideInputs, b: SideInputs, b_from_a: np.ndarray, candida
     if a.gray is None or b.gray is None or a.frames is None or b.frames is None:
         raise ValueError("the guided test needs both images and the keypoints' frames (SideInputs.gray, .frames)")
     fa = _guided_frames(a, b_from_a, candidate_a, options)
-    fb = _guided_frames(b, np.linalg.inv(b_from_a), candidate_b, options)
+    fb = _guided_frames(b, b_from_a.inverse(), candidate_b, options)
     in_a = np.vstack([fa.here, fb.there])
     in_b = np.vstack([fb.here, fa.there])
     desc_a = _sift_at(a.gray, in_a[:, :2], in_a[:, 2], in_a[:, 3])
@@ -259,6 +264,7 @@ class SideInputs:
     size: tuple  # (w, h)
     gray: np.ndarray | None = None  # (h, w) uint8 grey image for the guided test, or None (test off)
     frames: np.ndarray | None = None  # (N, 2) keypoint scale (px) and orientation (rad), or None
+    lens: Lens | None = None  # the camera's distortion, or None for a pinhole camera
 
 
 def keypoint_frames(keypoints: np.ndarray) -> np.ndarray:
@@ -286,12 +292,12 @@ def _pixel_index(points: np.ndarray, size) -> tuple[np.ndarray, np.ndarray]:
     return np.clip(points[:, 1].astype(int), 0, h - 1), np.clip(points[:, 0].astype(int), 0, w - 1)
 
 
-def _classify(this: SideInputs, other: SideInputs, this_from_other: np.ndarray, other_kp_here: np.ndarray,
+def _classify(this: SideInputs, other: SideInputs, this_from_other: ImageTransfer, other_kp_here: np.ndarray,
               excluded: np.ndarray, options: DetectOptions, median_distance: float) -> _Classified:
     """Steps 1-2 for this image's keypoints against the other image's, with the detected test
     (the guided test runs on both images at once, in detect_pair); other_kp_here (M, 2) are the
     other image's keypoints warped into this image."""
-    common = footprint(this_from_other, other.size, this.size)
+    common = this_from_other.footprint(other.size, this.size)
     valid = common.copy()
     if this.labels is not None:
         valid &= ~np.isin(this.labels, excluded)
@@ -353,9 +359,9 @@ def changed_area(size, points: np.ndarray, changed: np.ndarray, segments: np.nda
     return is_changed[segments]
 
 
-def warp_area(area: np.ndarray, this_from_other: np.ndarray, size) -> np.ndarray:
+def warp_area(area: np.ndarray, this_from_other: ImageTransfer, size) -> np.ndarray:
     """The other image's (h', w') bool area warped into this image of size (w, h)."""
-    return warp_image(area.astype(np.uint8), this_from_other, size, nearest=True) > 0
+    return this_from_other.warp(area.astype(np.uint8), size, nearest=True) > 0
 
 
 def clean_mask(area: np.ndarray, valid: np.ndarray, options: DetectOptions) -> np.ndarray:
@@ -371,12 +377,14 @@ def clean_mask(area: np.ndarray, valid: np.ndarray, options: DetectOptions) -> n
 
 def detect_pair(map_image: SideInputs, query_image: SideInputs, map_from_query: np.ndarray,
                 excluded: np.ndarray, options: DetectOptions) -> tuple[SideResult, SideResult]:
-    """Both sides of one aligned pair: (map SideResult, query SideResult)."""
-    query_from_map = np.linalg.inv(map_from_query)
+    """Both sides of one aligned pair: (map SideResult, query SideResult). map_from_query (3, 3)
+    takes the query's pinhole pixels to the map's (the images' pixels for pinhole cameras)."""
+    map_from_query = ImageTransfer(map_from_query, query_image.lens, map_image.lens)
+    query_from_map = map_from_query.inverse()
     # Only the detected test's threshold uses the pair's median nearest-neighbour distance.
     median = median_nn_distance(map_image.desc, query_image.desc) if options.match != "guided" else 0.0
-    query_kp_in_map = transfer(map_from_query, query_image.kp)
-    map_kp_in_query = transfer(query_from_map, map_image.kp)
+    query_kp_in_map = map_from_query.points(query_image.kp)
+    map_kp_in_query = query_from_map.points(map_image.kp)
     m = _classify(map_image, query_image, map_from_query, query_kp_in_map, excluded, options, median)
     q = _classify(query_image, map_image, query_from_map, map_kp_in_query, excluded, options, median)
     if options.match in ("guided", "both"):
@@ -476,6 +484,7 @@ class DetectWorker(WorkerState):
         self.semantic_cache = SegmentationCache(ws.root, "semantics", semantics.spec)
         self.segment_cache = SegmentationCache(ws.root, "segments", segments.spec)
         self.map_inputs: dict[int, SideInputs] = {}
+        self.lens = lenses_by_image(self.store.images(), self.store.cameras())
 
     def side_inputs(self, image_id: int) -> SideInputs:
         if image_id in self.map_inputs:
@@ -507,7 +516,7 @@ class DetectWorker(WorkerState):
         segments = self.segment_cache.get(image_id, lambda: self.segments.predict(image))
         gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
         return SideInputs(kp, desc, has_3d, depth, labels, segments, (image.shape[1], image.shape[0]), gray,
-                          keypoint_frames(keypoints))
+                          keypoint_frames(keypoints), self.lens[image_id])
 
 
 def detect_pair_unit(worker: DetectWorker, pair):

@@ -25,7 +25,7 @@ import numpy as np
 
 from .errors import InputError
 from .formats import validate_image_name
-from .homography import footprint
+from .lens import ImageTransfer, lenses_by_image
 from .metrics import confusion, scores
 from .workspace import Workspace, open_workspace
 
@@ -80,9 +80,11 @@ def evaluate_masks(ws: Workspace, gt_dir: Path, side: str = "map", masks: str = 
     finally:
         store.close()
 
+    lens = lenses_by_image(images, cameras)
+
     def common_area(this, other, H, shape):
         oc = cameras[images[other].camera_id]
-        return footprint(H, (oc.width, oc.height), (shape[1], shape[0]))
+        return ImageTransfer(H, lens[other], lens[this]).footprint((oc.width, oc.height), (shape[1], shape[0]))
 
     units = []  # (image id, prediction, valid pixels or None)
     if masks == "pair":

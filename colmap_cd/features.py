@@ -10,7 +10,9 @@ from __future__ import annotations
 import tempfile
 from pathlib import Path
 
+import numpy as np
 import pycolmap
+from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from .errors import InputError
@@ -87,3 +89,48 @@ def extract_sift(image_dir: Path, names: list[str], options: pycolmap.FeatureExt
                     raise InputError(f"{image_dir / name}: COLMAP extracted no features")
                 out[name] = (keypoints, descriptors)
     return out
+
+
+# Below these shares the queries' features are not the map's: init says so.
+MIN_KEYPOINT_AGREEMENT = 0.9
+MIN_DESCRIPTOR_AGREEMENT = 0.9
+KEYPOINT_TOLERANCE_PX = 0.5
+# Descriptors of one keypoint agree when their L2 distance is below this share of a SIFT
+# descriptor's norm (512 for COLMAP's uint8 descriptors, whatever the normalisation's scale).
+DESCRIPTOR_TOLERANCE = 0.1
+
+
+def feature_agreement(image_dir: Path, images: list[tuple[str, np.ndarray, np.ndarray]],
+                      options: pycolmap.FeatureExtractionOptions, num_threads: int = -1) -> dict:
+    """Re-extract some map images with this toolkit's extractor and compare with the features
+    stored in the map's database, as queries will be compared with them.
+
+    images: (name, stored keypoints (N, >=2) pixels, stored descriptors (N, 128) uint8).
+    Returns {"images", "keypoints" (stored, over all images), "keypoints_within" (the share of
+    stored keypoints with a re-extracted one within KEYPOINT_TOLERANCE_PX), "descriptors_agree"
+    (the share of those whose nearest re-extracted descriptor there is within
+    DESCRIPTOR_TOLERANCE of the stored one), "agree" (both shares above their minimum)}.
+    """
+    extracted = extract_sift(image_dir, [name for name, _, _ in images], options, num_threads, progress=False)
+    total = within = same = 0
+    for name, stored_kp, stored_desc in images:
+        (_, cols, kp_blob), (_, _, _, desc_blob) = extracted[name]
+        kp = np.frombuffer(kp_blob, np.float32).reshape(-1, cols)[:, :2]
+        desc = np.frombuffer(desc_blob, np.uint8).reshape(-1, 128).astype(np.float32)
+        total += len(stored_kp)
+        if len(stored_kp) == 0 or len(kp) == 0:
+            continue
+        tree = cKDTree(kp)
+        near = tree.query_ball_point(np.asarray(stored_kp[:, :2], np.float64), KEYPOINT_TOLERANCE_PX)
+        for i, candidates in enumerate(near):
+            if not candidates:
+                continue
+            within += 1
+            a = stored_desc[i].astype(np.float32)
+            best = np.linalg.norm(desc[candidates] - a, axis=1).min()
+            same += int(best <= DESCRIPTOR_TOLERANCE * max(float(np.linalg.norm(a)), 1.0))
+    keypoints_within = within / total if total else 0.0
+    descriptors_agree = same / within if within else 0.0
+    return {"images": len(images), "keypoints": total, "keypoints_within": round(keypoints_within, 4),
+            "descriptors_agree": round(descriptors_agree, 4),
+            "agree": bool(keypoints_within >= MIN_KEYPOINT_AGREEMENT and descriptors_agree >= MIN_DESCRIPTOR_AGREEMENT)}

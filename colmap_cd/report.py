@@ -31,7 +31,8 @@ from tqdm import tqdm
 from .align import AlignOptions
 from .errors import InputError
 from .evaluate import evaluate_masks, evaluate_points
-from .homography import transfer, warp_image
+from .homography import transfer
+from .lens import ImageTransfer, lenses_by_image
 from .localize import evaluate_localization
 from .matching import mutual_ratio_matches
 from .metrics import confusion, scores
@@ -101,16 +102,20 @@ def _side_by_side(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, floa
     return np.hstack([a, b]), sl, sr
 
 
-def inlier_matches(store: Store, query_id: int, map_id: int, map_from_query: np.ndarray,
+def inlier_matches(store: Store, query_id: int, map_id: int, map_from_query: ImageTransfer,
                    options: AlignOptions) -> tuple[np.ndarray, np.ndarray]:
     """(K, 2) query and (K, 2) map pixels of the mutual ratio-test matches that agree with the
-    stored homography within ``max_error_px`` (the alignment's inliers, recomputed)."""
+    stored homography within ``max_error_px`` in pinhole pixels (the alignment's inliers,
+    recomputed)."""
     kq, km = store.keypoints(query_id)[:, :2], store.keypoints(map_id)[:, :2]
     matches, _ = mutual_ratio_matches(store.descriptors(query_id), store.descriptors(map_id), options.ratio)
     if len(matches) == 0:
         return np.zeros((0, 2)), np.zeros((0, 2))
     pq, pm = kq[matches[:, 0]].astype(np.float64), km[matches[:, 1]].astype(np.float64)
-    ok = np.linalg.norm(transfer(map_from_query, pq) - pm, axis=1) <= options.max_error_px
+    source, target = map_from_query.source, map_from_query.target
+    pinhole_q = source.to_pinhole(pq) if source is not None else pq
+    pinhole_m = target.to_pinhole(pm) if target is not None else pm
+    ok = np.linalg.norm(transfer(map_from_query.H, pinhole_q) - pinhole_m, axis=1) <= options.max_error_px
     return pq[ok], pm[ok]
 
 
@@ -143,6 +148,7 @@ class PairPanels(WorkerState):
         self.reader = ImageReader(ws, self.store)
         self.names = {i: im.name for i, im in self.reader.images.items()}
         self.alignments = {a["pair_id"]: a for a in self.store.alignments()}
+        self.lens = lenses_by_image(self.store.images(), self.store.cameras())
         self.writer = _Writer(folder, create=False)
         self.width, self.align_options, self.gt_masks = width, align_options, gt_masks
 
@@ -152,16 +158,16 @@ def render_pair(worker: PairPanels, item) -> tuple[int, tuple[str, list]]:
     (pair_id, query_id, map_id, distance, angle, _, _), page = item
     store, names, width, w = worker.store, worker.names, worker.width, worker.writer
     a = worker.alignments[pair_id]
-    H = a["H"]
+    to_map = ImageTransfer(a["H"], worker.lens[query_id], worker.lens[map_id])
     query, _ = worker.reader.read(query_id)
     map_image, _ = worker.reader.read(map_id)
     map_size = (map_image.shape[1], map_image.shape[0])
     map_mask, query_mask = store.pair_mask(pair_id, "map"), store.pair_mask(pair_id, "query")
-    warped = warp_image(query, H, map_size)
-    covered = warp_image(np.full(query.shape[:2], 255, np.uint8), H, map_size, nearest=True) > 0
+    warped = to_map.warp(query, map_size)
+    covered = to_map.footprint((query.shape[1], query.shape[0]), map_size)
     blend = map_image.copy()
     blend[covered] = (0.5 * map_image[covered] + 0.5 * warped[covered]).astype(np.uint8)
-    pq, pm = inlier_matches(store, query_id, map_id, H, worker.align_options)
+    pq, pm = inlier_matches(store, query_id, map_id, to_map, worker.align_options)
     tag = f"p{pair_id}"
     images_pair = _thumb(_side_by_side(query, map_image)[0], 2 * width)
     matches = _matches_image(query, map_image, pq, pm, width)

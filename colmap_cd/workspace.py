@@ -2,7 +2,8 @@
 
 A workspace is COLMAP's usual layout: ``WS/database.db``, ``WS/images/``, ``WS/sparse/0/``
 (binary or text model), each overridable. Validation reads everything and writes nothing;
-``init_workspace`` then creates the cd_ tables. Existing rows of COLMAP's tables and the model
+``init_workspace`` then creates the cd_ tables, after re-extracting a few map images to check
+that queries will be described as the map was. Existing rows of COLMAP's tables and the model
 files are never modified.
 """
 
@@ -19,7 +20,7 @@ import pycolmap
 
 from . import __version__
 from .errors import InputError
-from .features import extraction_options_from_dict, extraction_options_to_dict
+from .features import extraction_options_from_dict, extraction_options_to_dict, feature_agreement
 from .formats import SUPPORTED_CAMERA_MODELS, validate_image_name
 from .store import COLMAP_TABLES, SCHEMA_VERSION, Store
 from .upgrade import legacy_summary, upgrade_database
@@ -27,6 +28,7 @@ from .upgrade import legacy_summary, upgrade_database
 log = logging.getLogger(__name__)
 
 MODEL_FILES = ("cameras", "images", "points3D")
+AGREEMENT_IMAGES = 2  # map images re-extracted at init to check the queries' features will match
 
 
 @dataclass(frozen=True)
@@ -162,21 +164,35 @@ def init_workspace(ws: Workspace, extraction_options: dict | None = None, upgrad
         model = read_model(ws.sparse)
         summary = validate(ws, store, model)
         options = extraction_options_to_dict(extraction_options_from_dict(extraction_options or {}))
+        agreement = None
+        if store.schema_version() is None:
+            agreement = map_feature_agreement(ws, store, model, extraction_options_from_dict(options))
         if store.schema_version() is not None and extraction_options is not None:
             recorded = json.loads(store.meta().get("feature_extraction", "{}"))
             if recorded != options:
                 raise InputError(f"{ws.database}: already initialised with other feature "
                                  f"extraction options ({json.dumps(recorded, sort_keys=True)})")
-        state = store.create_or_migrate_schema({
-            "feature_extraction": json.dumps(options, sort_keys=True),
-            "created_by": f"colmap_cd {__version__}",
-        })
+        meta = {"feature_extraction": json.dumps(options, sort_keys=True), "created_by": f"colmap_cd {__version__}"}
+        if agreement is not None:
+            meta["feature_agreement"] = json.dumps(agreement, sort_keys=True)
+        state = store.create_or_migrate_schema(meta)
         summary["schema"] = state
         summary["schema_version"] = store.schema_version()
         summary["upgraded"] = upgraded
+        summary["feature_agreement"] = agreement
         return summary
     finally:
         store.close()
+
+
+def map_feature_agreement(ws: Workspace, store: Store, model: pycolmap.Reconstruction,
+                          options: pycolmap.FeatureExtractionOptions, num_images: int = AGREEMENT_IMAGES) -> dict:
+    """features.feature_agreement on ``num_images`` registered map images spread over the map:
+    whether queries extracted with ``options`` will be described as the map was."""
+    ids = sorted(model.reg_image_ids())
+    picked = [ids[i] for i in np.unique(np.linspace(0, len(ids) - 1, min(num_images, len(ids))).round().astype(int))]
+    images = [(model.images[i].name, store.keypoints(i), store.descriptors(i)) for i in picked]
+    return feature_agreement(ws.images, images, options)
 
 
 class ImageReader:

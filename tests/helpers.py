@@ -1,8 +1,12 @@
-"""Test helpers: fingerprints of what colmap_cd must never modify."""
+"""Test helpers: fingerprints of what colmap_cd must never modify, and query batches."""
 
 import hashlib
+import shutil
 import sqlite3
 from pathlib import Path
+
+import numpy as np
+import pycolmap
 
 COLMAP_TABLES = ("cameras", "images", "keypoints", "descriptors", "matches", "two_view_geometries",
                  "rigs", "rig_sensors", "frames", "frame_data", "pose_priors")
@@ -41,3 +45,27 @@ def cd_rows(db_path: Path) -> dict[str, list]:
         return {t: sorted(map(repr, conn.execute(f"SELECT * FROM {t}"))) for t in tables}
     finally:
         conn.close()
+
+
+def query_batch_near(street: Path, map_names, out: Path, max_distance_m: float = 0.8, limit: int = 12) -> Path:
+    """A batch folder ``out`` (images/, poses.txt, intrinsics.txt) of the first ``limit`` street
+    queries whose VPS camera centre lies within max_distance_m of one of the map images named."""
+    truth = pycolmap.Reconstruction(street / "map" / "sparse" / "0")
+    centres = np.array([im.projection_center() for im in truth.images.values() if im.name in set(map_names)])
+    near = []
+    for line in (street / "queries" / "poses.txt").read_text().splitlines():
+        name, *values = line.split()
+        q = np.array(values[:4], float)
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([q[1], q[2], q[3], q[0]])), np.array(values[4:], float))
+        if np.linalg.norm(centres - pose.inverse().translation, axis=1).min() < max_distance_m:
+            near.append(line)
+    near = near[:limit]
+    names = {line.split()[0] for line in near}
+    (out / "images").mkdir(parents=True)
+    for name in names:
+        shutil.copy(street / "queries" / "images" / name, out / "images" / name)
+    (out / "poses.txt").write_text("\n".join(near) + "\n")
+    (out / "intrinsics.txt").write_text("\n".join(
+        line for line in (street / "queries" / "intrinsics.txt").read_text().splitlines()
+        if line.split()[0] in names) + "\n")
+    return out

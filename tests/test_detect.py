@@ -3,11 +3,13 @@ ground truth."""
 
 import cv2
 import numpy as np
+import pycolmap
 import pytest
 
 from colmap_cd import detect
 from colmap_cd.detect import DetectOptions, SideInputs, detect_pair, warp_area
 from colmap_cd.homography import footprint
+from colmap_cd.lens import ImageTransfer, Lens
 from colmap_cd.errors import InputError
 from colmap_cd.evaluate import evaluate_masks
 from colmap_cd.store import Store
@@ -124,10 +126,19 @@ def test_warp_area_follows_the_homography():
     area = np.zeros((100, 200), bool)
     area[20:40, 30:50] = True
     shift = np.array([[1.0, 0, 25], [0, 1, 10], [0, 0, 1]])
-    warped = warp_area(area, shift, SIZE)
+    warped = warp_area(area, ImageTransfer(shift), SIZE)
     expected = np.zeros_like(area)
     expected[30:50, 55:75] = True
     assert (warped == expected).all()
+    # From an image with distortion: each warped pixel comes from the area where the inverse
+    # transfer of its centre lands.
+    cam = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", 1.0, 200, 100)
+    cam.params = [150.0, 100.0, 50.0, -0.1]
+    transfer = ImageTransfer(shift, Lens(cam), None)
+    warped = warp_area(area, transfer, SIZE)
+    rows, cols = np.nonzero(warped)
+    back = transfer.inverse().points(np.column_stack([cols + 0.5, rows + 0.5]))
+    assert len(rows) > 300 and area[back[:, 1].astype(int), back[:, 0].astype(int)].mean() > 0.97
 
 
 def test_every_aligned_pair_gets_two_masks_and_votes(detected_street):

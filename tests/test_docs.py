@@ -1,5 +1,6 @@
 """The docs hold: the schema reference matches sql/schema.sql, and the examples run."""
 
+import os
 import re
 import shutil
 import sqlite3
@@ -91,3 +92,42 @@ def test_process_batch_example_runs_a_batch_and_remaps(street, tmp_path):
     filtered = pycolmap.Reconstruction(ws / "filtered")
     assert filtered.num_points3D() < pycolmap.Reconstruction(ws / "sparse" / "0").num_points3D()
     assert "re-mapped" in out or "nothing re-mapped" in out
+
+
+def _walkthrough() -> str:
+    """The command block of docs/your-own-map.md, as written."""
+    text = (ROOT / "docs" / "your-own-map.md").read_text()
+    section = text[text.index("## The commands"):]
+    return re.search(r"```sh\n(.*?)```", section, re.S).group(1)
+
+
+def test_your_own_map_walkthrough_runs_as_written(street, tmp_path):
+    from helpers import query_batch_near
+
+    map_names = [f"map_{i:04d}_L.jpg" for i in range(8)]
+    (tmp_path / "WS" / "images").mkdir(parents=True)
+    for name in map_names:
+        shutil.copy(street / "map" / "images" / name, tmp_path / "WS" / "images" / name)
+    truth = pycolmap.Reconstruction(street / "map" / "sparse" / "0")
+    (tmp_path / "positions.txt").write_text("".join(
+        f"{im.name} {' '.join(f'{c:.4f}' for c in im.projection_center())}\n"
+        for im in truth.images.values() if im.name in map_names))
+    query_batch_near(street, map_names, tmp_path / "QUERIES")
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
+    proc = subprocess.run(["bash", "-e", "-c", _walkthrough()], cwd=tmp_path, env=env, capture_output=True,
+                          text=True, timeout=1800)
+    assert proc.returncode == 0, (proc.stdout[-3000:], proc.stderr[-3000:])
+    output = proc.stdout + proc.stderr
+    assert "Alignment succeeded" in output and "trivial frames" in output
+    assert "re-extracted as queries will be" in output
+    # The map is metric: its cameras sit where positions.txt says.
+    model = pycolmap.Reconstruction(tmp_path / "WS" / "sparse" / "0")
+    assert model.num_reg_images() == 8
+    for im in model.images.values():
+        assert np.linalg.norm(im.projection_center() - truth.find_image_with_name(im.name).projection_center()) < 0.2
+    # The batch went through: pairs aligned, masks detected, a filtered map COLMAP reads.
+    from colmap_cd.store import Store
+    with Store(tmp_path / "WS" / "database.db", readonly=True) as s:
+        assert len(s.alignments()) > 0 and len(s.pair_masks("map")) == len(s.alignments())
+        assert len(s.master_mask_pair_counts()) >= 1
+    assert pycolmap.Reconstruction(tmp_path / "WS" / "filtered").num_reg_images() == 8

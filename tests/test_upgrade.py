@@ -1,11 +1,11 @@
 """A map built by COLMAP 3.8 (Debian's `colmap`, its model as text files): init refuses its pre-3.12
 database, init --upgrade upgrades it as COLMAP 3.12+ does, and the pipeline runs on it."""
 
+import json
 import os
 import shutil
 import subprocess
 
-import numpy as np
 import pycolmap
 import pytest
 
@@ -15,7 +15,7 @@ from colmap_cd.queries import QueryBatchOptions, add_queries
 from colmap_cd.store import Store
 from colmap_cd.workspace import Workspace
 
-from helpers import assert_only_appended, colmap_rows
+from helpers import assert_only_appended, colmap_rows, query_batch_near
 
 MAP_IMAGES = [f"map_{i:04d}_L.jpg" for i in range(8)]  # one facade, seen from 8 positions along the street
 
@@ -81,6 +81,13 @@ def test_colmap38_map_upgrades_and_runs_the_pipeline(colmap38_workspace, street,
     code, out, err = _run(capsys, "init", root, "--upgrade", "--quiet")
     assert code == 0, err
     assert "8 trivial frames" in out and "created cd_ schema version 2; 8 map images" in out
+    # init compares the map's COLMAP 3.8 features with this toolkit's re-extraction of two map
+    # images, prints the shares and keeps them in cd_meta.
+    with Store(ws.database, readonly=True) as s:
+        agreement = json.loads(s.meta()["feature_agreement"])
+    assert agreement["images"] == 2 and agreement["keypoints"] > 500
+    assert (f"{100 * agreement['keypoints_within']:.1f} % of their {agreement['keypoints']} keypoints within 0.5 px"
+            in out)
     backup = root / "database.db.pre-3.12.bak"
     assert backup.read_bytes() == original
     with Store(ws.database, readonly=True) as s:
@@ -99,27 +106,8 @@ def test_colmap38_map_upgrades_and_runs_the_pipeline(colmap38_workspace, street,
         db.close()
 
     # The queries of the street near these 8 map images, then pairs, align and detect.
-    map_model = pycolmap.Reconstruction(ws.sparse)
-    map_centres = np.array([im.projection_center() for im in map_model.images.values()])
-    lines = (street / "queries" / "poses.txt").read_text().splitlines()
-    near = []
-    for line in lines:
-        name, *values = line.split()
-        q = np.array(values[:4], float)
-        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([q[1], q[2], q[3], q[0]])), np.array(values[4:], float))
-        if np.linalg.norm(map_centres - pose.inverse().translation, axis=1).min() < 0.8:
-            near.append(line)
-    near = near[:12]
-    assert len(near) >= 6
-    names = {line.split()[0] for line in near}
-    batch = tmp_path / "batch"
-    (batch / "images").mkdir(parents=True)
-    for name in names:
-        shutil.copy(street / "queries" / "images" / name, batch / "images" / name)
-    (batch / "poses.txt").write_text("\n".join(near) + "\n")
-    (batch / "intrinsics.txt").write_text("\n".join(
-        line for line in (street / "queries" / "intrinsics.txt").read_text().splitlines()
-        if line.split()[0] in names) + "\n")
+    batch = query_batch_near(street, MAP_IMAGES, tmp_path / "batch")
+    assert len((batch / "poses.txt").read_text().splitlines()) >= 6
     before = colmap_rows(ws.database)
     add_queries(ws, QueryBatchOptions(batch / "images", batch / "poses.txt", batch / "intrinsics.txt", batch="b",
                                       progress=False))

@@ -1,6 +1,7 @@
 """Workspace validation and the cd_ schema: creation, idempotency, migration, refusal."""
 
 import json
+import re
 import shutil
 import sqlite3
 from pathlib import Path
@@ -38,6 +39,31 @@ def test_init_creates_every_cd_table_and_records_options(map_copy):
     assert sparse_checksums(map_copy.sparse) == sparse_before
     after = colmap_rows(map_copy.database)
     assert after == rows_before  # init appends nothing to COLMAP's tables
+
+
+def test_init_checks_that_queries_will_be_described_as_the_map_was(map_copy, street, tmp_path, capsys, caplog):
+    from colmap_cd.cli import main
+    # The street's map was extracted by pycolmap with COLMAP's defaults, as queries will be.
+    summary = init_workspace(map_copy)
+    agreement = summary["feature_agreement"]
+    assert agreement["images"] == 2 and agreement["keypoints"] > 1000
+    assert agreement["keypoints_within"] == 1.0 and agreement["descriptors_agree"] == 1.0 and agreement["agree"]
+    with Store(map_copy.database) as s:
+        assert json.loads(s.meta()["feature_agreement"]) == agreement
+    # Declaring other options than the map's (half the octaves' resolution, a higher peak
+    # threshold) makes the queries' features differ: init says so, and still initialises.
+    other = tmp_path / "other"
+    shutil.copytree(street / "map", other)
+    options = tmp_path / "options.json"
+    options.write_text(json.dumps({"sift": {"octave_resolution": 2, "peak_threshold": 0.02}}))
+    capsys.readouterr()
+    with caplog.at_level("WARNING"):
+        assert main(["init", str(other), "--extraction-options", str(options), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    line = next(x for x in out.splitlines() if "re-extracted as queries will be" in x)
+    share = float(re.search(r"will be: ([\d.]+) % of their", line).group(1))
+    assert share < 90
+    assert any("features will differ from the map's" in r.getMessage() for r in caplog.records)
 
 
 def test_init_twice_is_a_no_op(map_copy):

@@ -42,6 +42,7 @@ PATCH_CONTENT_STEP = 100_000
 class SynthOptions:
     seed: int = 0
     size: str = "small"
+    map_k1: float = 0.0  # radial distortion of the map camera (SIMPLE_RADIAL); 0: SIMPLE_PINHOLE
     num_workers: int = 0  # 0 = all cores
     overwrite: bool = False
     progress: bool = True
@@ -77,12 +78,12 @@ def render_view(view: cams.View, scene: Scene, noise_seed: int):
     """Render one view. Returns (BGR uint8 image, ADE20K label map uint8, GT change mask
     uint8 0/255): change is where the static structure seen at t0 and at t1 differs, except
     where the view's own render shows a nuisance class (sky, cars, trees, road, pavement)."""
-    K = cams.intrinsics_matrix(view.camera)
+    K, lens = cams.intrinsics_matrix(view.camera), cams.camera_lens(view.camera)
     w, h = view.camera["width"], view.camera["height"]
-    rays = pixel_rays(K, w, h)
+    rays = pixel_rays(K, w, h, lens)
     full, static0, static1 = ray_cast(
         scene.quads, [scene.members(view.time, False), scene.members(0, True), scene.members(1, True)],
-        scene.alphas, K, view.R, view.t, w, h, rays)
+        scene.alphas, K, view.R, view.t, w, h, rays, lens)
     sky = _sky(rays @ view.R.astype(np.float32), view.time)
     linear = shade(full, scene.quads, scene.textures_at(view.time), scene.shading(view.time), sky)
     ill = ILLUMINATION[view.time]
@@ -264,7 +265,9 @@ def build_dataset(out: Path, options: SynthOptions) -> dict:
     num_workers = options.num_workers or os.cpu_count() or 1
     scene = build_scene(options.seed, options.size)
     rng = np.random.default_rng([options.seed, 1])
-    maps = cams.map_views(scene, rng)
+    if not -0.5 <= options.map_k1 <= 0.5:
+        raise InputError(f"--map-k1 {options.map_k1:g}: choose a mild distortion in [-0.5, 0.5]")
+    maps = cams.map_views(scene, rng, cams.map_camera(options.map_k1))
     hot = _hot_indices(maps, scene.num_blocks)
     queries = cams.query_views(scene, maps, hot, QUERIES_PER_HOT_SPOT, rng)
     vps = [cams.vps_pose(q, rng) for q in queries]
@@ -303,6 +306,7 @@ def build_dataset(out: Path, options: SynthOptions) -> dict:
         verified = colmap["verified_matches"]
         summary = {
             "seed": options.seed, "size": options.size,
+            "map_camera": {"model": maps[0].camera["model"], "params": list(maps[0].camera["params"])},
             "num_map_images": len(maps), "num_queries": len(queries),
             "num_localization_images": len(locs),
             "num_hot_map_images": len(hot),

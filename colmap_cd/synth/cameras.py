@@ -9,7 +9,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import pycolmap
 
+from ..lens import Lens
 from .scene import CAMERA_SPACING_M, MAP_CAMERA, QUERY_CAMERA, Scene
 
 CAMERA_HEIGHT_M = 1.6
@@ -23,7 +25,7 @@ class View:
     name: str
     R: np.ndarray  # (3, 3) cam_from_world rotation
     t: np.ndarray  # (3,) cam_from_world translation
-    camera: dict  # MAP_CAMERA or QUERY_CAMERA
+    camera: dict  # map_camera(k1) or QUERY_CAMERA
     time: int
     source: str = ""  # how it was generated (for the dataset README / debugging)
 
@@ -37,8 +39,24 @@ class View:
 
 
 def intrinsics_matrix(camera: dict) -> np.ndarray:
-    f, cx, cy = camera["params"]
+    """(3, 3) K of a SIMPLE_PINHOLE or SIMPLE_RADIAL camera dict (params f, cx, cy[, k])."""
+    f, cx, cy = camera["params"][:3]
     return np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
+
+
+def camera_lens(camera: dict) -> Lens:
+    """The Lens of a camera dict (identity for pinholes)."""
+    cam = pycolmap.Camera.create_from_model_name(0, camera["model"], 1.0, camera["width"], camera["height"])
+    cam.params = list(camera["params"])
+    return Lens(cam)
+
+
+def map_camera(k1: float = 0.0) -> dict:
+    """The map traversal's camera: MAP_CAMERA, or with radial distortion k1 a SIMPLE_RADIAL
+    camera of the same focal length and principal point (k1 < 0: barrel distortion)."""
+    if k1 == 0:
+        return MAP_CAMERA
+    return dict(MAP_CAMERA, model="SIMPLE_RADIAL", params=tuple(MAP_CAMERA["params"]) + (float(k1),))
 
 
 def look(centre, yaw: float, pitch: float = 0.0, roll: float = 0.0):
@@ -71,7 +89,7 @@ def axis_angle_rotation(vec) -> np.ndarray:
     return np.eye(3) + np.sin(theta) * Kx + (1 - np.cos(theta)) * Kx @ Kx
 
 
-def map_views(scene: Scene, rng: np.random.Generator) -> list[View]:
+def map_views(scene: Scene, rng: np.random.Generator, camera: dict = MAP_CAMERA) -> list[View]:
     """The t0 mapping traversal: every 2 m along the street, one view of each side."""
     views = []
     xs = np.arange(0.0, scene.length_m - 1e-6, CAMERA_SPACING_M)
@@ -82,7 +100,7 @@ def map_views(scene: Scene, rng: np.random.Generator) -> list[View]:
             # Nearly level and upright, as the paper's 5-DOF alignment assumes.
             R, t = look(centre, side * np.pi / 2 + rng.normal(0, 0.08),
                         MAP_PITCH_RAD + rng.normal(0, 0.01), rng.normal(0, 0.005))
-            views.append(View(f"map_{i:04d}_{tag}.jpg", R, t, MAP_CAMERA, 0, f"x={x:.0f} side={tag}"))
+            views.append(View(f"map_{i:04d}_{tag}.jpg", R, t, camera, 0, f"x={x:.0f} side={tag}"))
     return views
 
 

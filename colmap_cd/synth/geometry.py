@@ -10,10 +10,10 @@ import numpy as np
 import pycolmap
 
 from ..formats import read_intrinsics, read_poses
-from ..homography import transfer
+from ..lens import ImageTransfer, lenses_by_image
 from ..segmentation.ade20k import ADE20K_ID
 from ..store import Store
-from .cameras import View, intrinsics_matrix
+from .cameras import View, camera_lens, intrinsics_matrix
 from .render import pixel_rays, ray_cast
 from .scene import Scene, build_scene
 
@@ -28,26 +28,28 @@ def facade_correspondences(scene: Scene, view_a: View, view_b: View, step: int =
     COLMAP's pixel convention.
     """
     Ka, Kb = intrinsics_matrix(view_a.camera), intrinsics_matrix(view_b.camera)
+    lens_a, lens_b = camera_lens(view_a.camera), camera_lens(view_b.camera)
     wa, ha = view_a.camera["width"], view_a.camera["height"]
     wb, hb = view_b.camera["width"], view_b.camera["height"]
+    rays_a = pixel_rays(Ka, wa, ha, lens_a)
     (layer_a,) = ray_cast(scene.quads, [scene.members(view_a.time, False)], scene.alphas, Ka,
-                          view_a.R, view_a.t, wa, ha)
+                          view_a.R, view_a.t, wa, ha, rays_a, lens_a)
     (layer_b,) = ray_cast(scene.quads, [scene.members(view_b.time, False)], scene.alphas, Kb,
-                          view_b.R, view_b.t, wb, hb)
+                          view_b.R, view_b.t, wb, hb, lens=lens_b)
     building = np.array([q.label == ADE20K_ID["building"] for q in scene.quads] + [False])
     rows, cols = np.mgrid[step // 2:ha:step, step // 2:wa:step]
     rows, cols = rows.ravel(), cols.ravel()
     quad = layer_a.quad_index[rows, cols]
     keep = building[quad]
     rows, cols, quad = rows[keep], cols[keep], quad[keep]
-    rays = pixel_rays(Ka, wa, ha)[rows, cols].astype(np.float64)
+    rays = rays_a[rows, cols].astype(np.float64)
     points_cam_a = rays * layer_a.depth[rows, cols, None]
     world = (points_cam_a - view_a.t) @ view_a.R  # R^T (p - t)
     cam_b = world @ view_b.R.T + view_b.t
     in_front = cam_b[:, 2] > 0.1
     proj = cam_b @ Kb.T
     with np.errstate(divide="ignore", invalid="ignore"):
-        xy_b = proj[:, :2] / proj[:, 2:3]
+        xy_b = lens_b.to_image(proj[:, :2] / proj[:, 2:3])
     inside = in_front & (xy_b[:, 0] >= 0) & (xy_b[:, 0] < wb) & (xy_b[:, 1] >= 0) & (xy_b[:, 1] < hb)
     xy_b, cam_b, quad = xy_b[inside], cam_b[inside], quad[inside]
     pa = np.column_stack([cols[inside] + 0.5, rows[inside] + 0.5])
@@ -68,7 +70,9 @@ def pair_transfer_errors(street: Path, ws) -> dict[int, float]:
     intr = {e.name: e for e in read_intrinsics(street / "queries" / "intrinsics.txt")}
     model = pycolmap.Reconstruction(ws.sparse)
     with Store(ws.database) as s:
-        names = {i.image_id: i.name for i in s.images().values()}
+        images = s.images()
+        names = {i.image_id: i.name for i in images.values()}
+        lens = lenses_by_image(images, s.cameras())
         rows = s.alignments()
     out = {}
     for row in rows:
@@ -82,5 +86,6 @@ def pair_transfer_errors(street: Path, ws) -> dict[int, float]:
                   dict(model=cam.model.name, width=cam.width, height=cam.height, params=tuple(cam.params)), 0)
         pq, pm = facade_correspondences(scene, vq, vm)
         if len(pq):
-            out[row["pair_id"]] = float(np.median(np.linalg.norm(transfer(row["H"], pq) - pm, axis=1)))
+            to_map = ImageTransfer(row["H"], lens[row["query_image_id"]], lens[row["map_image_id"]])
+            out[row["pair_id"]] = float(np.median(np.linalg.norm(to_map.points(pq) - pm, axis=1)))
     return out

@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from ..lens import Lens
+
 NEAR_M = 0.05
 
 
@@ -65,12 +67,16 @@ class ChangePatch:
     patch_id: int
 
 
-def pixel_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Camera-frame ray directions, (H, W, 3) float32, for COLMAP pixel centres."""
-    u = np.arange(width, dtype=np.float64) + 0.5
-    v = np.arange(height, dtype=np.float64) + 0.5
-    uu, vv = np.meshgrid(u, v)
-    pix = np.stack([uu, vv, np.ones_like(uu)], axis=-1)
+def pixel_rays(K: np.ndarray, width: int, height: int, lens: Lens | None = None) -> np.ndarray:
+    """Camera-frame ray directions (z = 1), (H, W, 3) float32, for COLMAP pixel centres; with
+    a lens (a camera with distortion, K its calibration matrix), through its distortion."""
+    if lens is not None and lens.distorted:
+        pix = lens.pinhole_grid()
+    else:
+        u = np.arange(width, dtype=np.float64) + 0.5
+        v = np.arange(height, dtype=np.float64) + 0.5
+        pix = np.stack(np.meshgrid(u, v), axis=-1)
+    pix = np.concatenate([pix, np.ones(pix.shape[:2] + (1,))], axis=-1)
     return (pix @ np.linalg.inv(K).T).astype(np.float32)
 
 
@@ -89,14 +95,27 @@ def _clip_polygon_near(points_cam: np.ndarray) -> np.ndarray:
     return np.array(out)
 
 
-def quad_pixel_box(quad: Quad, K, R, t, width, height):
-    """Pixel bounding box (x0, y0, x1, y1), exclusive ends, of a quad's image, or None."""
+def quad_pixel_box(quad: Quad, K, R, t, width, height, lens: Lens | None = None):
+    """Pixel bounding box (x0, y0, x1, y1), exclusive ends, of a quad's image, or None. With a
+    lens, the box of the distorted image of the quad's pinhole box (within the lens's domain)."""
     cam = quad.corners() @ R.T + t
     clipped = _clip_polygon_near(cam)
     if len(clipped) < 3:
         return None
     proj = clipped @ K.T
     xy = proj[:, :2] / proj[:, 2:3]
+    if lens is not None and lens.distorted:
+        lo, hi = np.maximum(xy.min(0), lens.domain[0]), np.minimum(xy.max(0), lens.domain[1])
+        if np.any(lo >= hi):
+            return None
+        # The image of a box's border bounds the image of the box.
+        s = np.linspace(0, 1, 33)[:, None]
+        border = np.concatenate([lo + s * [hi[0] - lo[0], 0], lo + s * [0, hi[1] - lo[1]],
+                                 hi - s * [hi[0] - lo[0], 0], hi - s * [0, hi[1] - lo[1]]])
+        xy = lens.to_image(border)
+        xy = xy[np.all(np.isfinite(xy), axis=1)]
+        if len(xy) == 0:
+            return None
     x0 = int(np.clip(np.floor(xy[:, 0].min()) - 1, 0, width))
     x1 = int(np.clip(np.ceil(xy[:, 0].max()) + 1, 0, width))
     y0 = int(np.clip(np.floor(xy[:, 1].min()) - 1, 0, height))
@@ -118,7 +137,8 @@ class Layer:
 
 def ray_cast(quads: list[Quad], layer_members: list[np.ndarray], alpha_textures: dict,
              K: np.ndarray, cam_from_world_R: np.ndarray, cam_from_world_t: np.ndarray,
-             width: int, height: int, rays_cam: np.ndarray | None = None) -> list[Layer]:
+             width: int, height: int, rays_cam: np.ndarray | None = None,
+             lens: Lens | None = None) -> list[Layer]:
     """Intersect every pixel ray with the quads and keep the nearest hit per layer.
 
     Args:
@@ -126,12 +146,14 @@ def ray_cast(quads: list[Quad], layer_members: list[np.ndarray], alpha_textures:
       layer_members: one bool array (len(quads),) per layer: which quads the layer contains.
       alpha_textures: texture_key -> (h, w) float32 alpha in [0, 1] for quads with alpha.
       K: (3, 3) intrinsics; cam_from_world_R (3, 3), cam_from_world_t (3,).
+      rays_cam: pixel_rays(K, width, height, lens), when the caller has them already.
+      lens: the camera's distortion (colmap_cd.lens.Lens), or None for a pinhole.
     Returns one Layer per entry of layer_members.
     """
     R = np.asarray(cam_from_world_R, dtype=np.float64)
     t = np.asarray(cam_from_world_t, dtype=np.float64)
     if rays_cam is None:
-        rays_cam = pixel_rays(K, width, height)
+        rays_cam = pixel_rays(K, width, height, lens)
     # Camera rays scaled so that the ray parameter equals camera-frame depth.
     rays_world = rays_cam @ R.astype(np.float32)  # (H, W, 3): R^T applied per ray
     centre = (-R.T @ t).astype(np.float32)
@@ -143,7 +165,7 @@ def ray_cast(quads: list[Quad], layer_members: list[np.ndarray], alpha_textures:
     for qi, quad in enumerate(quads):
         if not members[qi].any():
             continue
-        box = quad_pixel_box(quad, K, R, t, width, height)
+        box = quad_pixel_box(quad, K, R, t, width, height, lens)
         if box is None:
             continue
         x0, y0, x1, y1 = box

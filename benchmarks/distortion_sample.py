@@ -1,0 +1,109 @@
+"""A map camera with distortion: alignment and change masks on the sample street rendered through
+a SIMPLE_RADIAL map camera, against the same street with a pinhole map camera and against the
+same distorted map with its distortion ignored, in one run.
+
+    python benchmarks/distortion_sample.py [--seeds 0 1 2] [--k1 -0.12] [--work DIR] [--num-workers N]
+
+For each seed, builds (or reuses, under --work) the small street twice, once with the pinhole
+map camera and once with ``synth --map-k1 K1`` (queries are pinhole in both), ingests the
+queries, runs pairs, align and detect (label-map semantics) and prints per configuration: the
+aligned pairs, the median over pairs of the true transfer error of facade points (pixels), the
+map-side pair-mask F1 over the common area and over the full image, the query-side F1 and the
+seconds per pair of align + detect. "distortion ignored" is the distorted map whose database
+camera is declared SIMPLE_PINHOLE (f, cx, cy), as a tool that ignores distortion sees it.
+"""
+
+import argparse
+import shutil
+import sqlite3
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2  # noqa: F401  (before pycolmap)
+import numpy as np
+import pycolmap
+
+from colmap_cd import align, detect, pairs
+from colmap_cd.evaluate import evaluate_masks
+from colmap_cd.synth.build import SynthOptions, build_dataset
+from colmap_cd.synth.geometry import pair_transfer_errors
+from sample_workspace import ingested_workspace
+
+
+def street(work: Path, seed: int, k1: float) -> Path:
+    out = work / f"street_s{seed}_k{k1:g}"
+    if not (out / "summary.json").is_file():
+        build_dataset(out, SynthOptions(seed=seed, size="small", map_k1=k1, progress=False, overwrite=True))
+    return out
+
+
+def declare_pinhole(database: Path) -> None:
+    """Rewrite the map cameras of a database as SIMPLE_PINHOLE with their f, cx, cy."""
+    conn = sqlite3.connect(database)
+    with conn:
+        for camera_id, params in conn.execute("SELECT camera_id, params FROM cameras").fetchall():
+            f, cx, cy = np.frombuffer(params, np.float64)[:3]
+            conn.execute("UPDATE cameras SET model = ?, params = ? WHERE camera_id = ?",
+                         (int(pycolmap.CameraModelId.SIMPLE_PINHOLE.value), np.array([f, cx, cy]).tobytes(), camera_id))
+    conn.close()
+
+
+def measure(street_dir: Path, root: Path, num_workers: int, ignore_distortion: bool = False) -> dict:
+    if root.exists():
+        shutil.rmtree(root)
+    if ignore_distortion:
+        copy = root.parent / f"{root.name}_map"
+        shutil.rmtree(copy, ignore_errors=True)
+        shutil.copytree(street_dir, copy, ignore=shutil.ignore_patterns("report"))
+        declare_pinhole(copy / "map" / "database.db")
+        street_dir = copy
+    ws = ingested_workspace(street_dir, root)
+    pairs.main(ws, pairs.PairOptions())
+    t0 = time.perf_counter()
+    aligned = align.main(ws, align.AlignOptions(num_workers=num_workers, progress=False))["aligned"]
+    detect.main(ws, detect.DetectOptions(semantics=f"labels:{street_dir / 'gt' / 'semantics'}",
+                                         num_workers=num_workers, progress=False))
+    seconds = (time.perf_counter() - t0) / max(aligned, 1)
+    errors = list(pair_transfer_errors(street_dir, ws).values())
+    gt = street_dir / "gt" / "change_masks"
+    return {"aligned": aligned, "error": float(np.median(errors)) if errors else float("nan"),
+            "map_common": evaluate_masks(ws, gt, region="common").pooled["F1"],
+            "map_full": evaluate_masks(ws, gt, region="full").pooled["F1"],
+            "query_full": evaluate_masks(ws, gt, side="query", region="full").pooled["F1"],
+            "seconds": seconds}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--k1", type=float, default=-0.12)
+    parser.add_argument("--work", type=Path, help="keep the streets here (default: a temporary folder)")
+    parser.add_argument("--num-workers", type=int, default=0)
+    args = parser.parse_args()
+    pycolmap.logging.minloglevel = pycolmap.logging.ERROR
+    work = args.work or Path(tempfile.mkdtemp(prefix="colmap_cd_distortion_"))
+    work.mkdir(parents=True, exist_ok=True)
+    print(f"small street, map camera SIMPLE_RADIAL k1 = {args.k1:g} against SIMPLE_PINHOLE (f = 520), "
+          f"queries pinhole; label-map semantics; {args.num_workers or 'all'} workers")
+    print("| seed | map camera | aligned pairs | median true transfer error (px) | map F1 common | map F1 full "
+          "| query F1 full | align + detect s/pair |")
+    print("|---|---|---|---|---|---|---|---|")
+    try:
+        for seed in args.seeds:
+            pinhole, distorted = street(work, seed, 0.0), street(work, seed, args.k1)
+            for label, street_dir, ignore in (("pinhole", pinhole, False),
+                                              ("SIMPLE_RADIAL, distortion ignored", distorted, True),
+                                              ("SIMPLE_RADIAL (colmap_cd)", distorted, False)):
+                r = measure(street_dir, work / f"ws_s{seed}_{len(label)}", args.num_workers, ignore)
+                print(f"| {seed} | {label} | {r['aligned']} | {r['error']:.2f} | {r['map_common']:.3f} | "
+                      f"{r['map_full']:.3f} | {r['query_full']:.3f} | {r['seconds']:.2f} |", flush=True)
+    finally:
+        if args.work is None:
+            shutil.rmtree(work, ignore_errors=True)
+    sys.exit(0)
+
+
+if __name__ == "__main__":
+    main()
