@@ -37,6 +37,7 @@ benchmark: $(STAMP)
 	$(BIN)/python benchmarks/map_update_sample.py
 	$(BIN)/python benchmarks/compare_tsunami.py
 	$(BIN)/python benchmarks/report_sample.py
+	$(BIN)/python benchmarks/distortion_sample.py
 
 clean-sample:
 	rm -rf $(SAMPLE)

@@ -381,7 +381,7 @@ def cmd_synth(args) -> int:
     from .synth.build import SynthOptions, build_dataset
     started = time.time()
     summary = build_dataset(args.output, SynthOptions(
-        seed=args.seed, size=args.size, map_k1=args.map_k1, num_workers=args.num_workers,
+        seed=args.seed, size=args.size, preset=args.preset, map_k1=args.map_k1, num_workers=args.num_workers,
         overwrite=args.overwrite, progress=not args.quiet))
     print(f"{args.output}: {summary['num_map_images']} map images, {summary['num_queries']} queries, "
           f"{summary['num_points3D']} 3D points ({summary['points3D_state_counts']['changed']} changed), "
@@ -656,9 +656,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("output", type=Path)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--size", choices=["small", "medium"], default="small")
-    p.add_argument("--map-k1", type=float, default=0.0,
+    p.add_argument("--preset", choices=["default", "hard"], default="default",
+                   help="hard: cast shadows that move between t0 and t1, a harsher light, each query's own "
+                        "phone camera, exposure, white balance, motion blur and JPEG quality, and a "
+                        "SIMPLE_RADIAL map camera (k1 -0.08)")
+    p.add_argument("--map-k1", type=float,
                    help="radial distortion of the map camera: SIMPLE_RADIAL with this k1 (e.g. -0.12, "
-                        "barrel); 0, the default, keeps SIMPLE_PINHOLE. Queries stay pinhole")
+                        "barrel); 0 keeps SIMPLE_PINHOLE (default: 0, or -0.08 with --preset hard). "
+                        "Queries stay pinhole")
     p.add_argument("--num-workers", type=int, default=0, help="render processes (default: all cores)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     p.set_defaults(func=cmd_synth)

@@ -79,6 +79,13 @@ class DetectOptions(StageOptions):
     guided_quantile: float = 0.1
     guided_search_px: float = 4.0
     guided_min_size_px: float = 4.0
+    # Same-structure test (same_structure): a changed segment whose pixels correlate with the
+    # other image's warped pixels at least this much (zero-mean NCC of blurred grey levels) is
+    # unchanged after all: a shadow, an exposure or a colour cast changes brightness, not
+    # structure. 0 disables it.
+    structure_ncc: float = 0.0
+    structure_blur_px: float = 2.0  # sigma of the blur before the correlation (misalignment, noise)
+    structure_min_std: float = 4.0  # grey levels: flatter segments are not judged by it
     superpixels: SuperpixelOptions = field(default_factory=SuperpixelOptions)
     write_batch: int = field(default=32, metadata=RUNTIME)
     batch_size: int = field(default=8, metadata=RUNTIME)  # images per TorchScript forward pass
@@ -94,6 +101,7 @@ class DetectOptions(StageOptions):
         self.require("match", self.match in MATCH_TESTS, f"must be one of {', '.join(MATCH_TESTS)}")
         self.require("guided_quantile", 0 < self.guided_quantile < 1, "must be in (0, 1)")
         self.require("guided_search_px", self.guided_search_px >= 0, "must be at least 0")
+        self.require("structure_ncc", 0 <= self.structure_ncc < 1, "must be in [0, 1)")
 
 
 @dataclass
@@ -359,6 +367,33 @@ def changed_area(size, points: np.ndarray, changed: np.ndarray, segments: np.nda
     return is_changed[segments]
 
 
+def same_structure(gray: np.ndarray, other_here: np.ndarray, covered: np.ndarray, area: np.ndarray,
+                   segments: np.ndarray, options: DetectOptions) -> np.ndarray:
+    """(h, w) bool: the segments of ``area`` whose grey levels (gray (h, w) uint8) correlate
+    with the other image's warped into this one (other_here (h, w) uint8, valid where covered)
+    at least ``structure_ncc``: zero-mean NCC over the segment's covered pixels, after a blur of
+    ``structure_blur_px``. NCC ignores a gain and an offset per segment, which is what a shadow,
+    an exposure change or a colour cast does to a surface, but not a new texture or object.
+    Segments flatter than ``structure_min_std`` in either image are left out."""
+    sigma = options.structure_blur_px
+    a = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), sigma) if sigma > 0 else gray.astype(np.float32)
+    b = cv2.GaussianBlur(other_here.astype(np.float32), (0, 0), sigma) if sigma > 0 else other_here.astype(np.float32)
+    inside = area & covered
+    ids = segments[inside]
+    n = int(segments.max()) + 1
+    a, b = a[inside].astype(np.float64), b[inside].astype(np.float64)
+    count = np.bincount(ids, minlength=n)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mean_a = np.bincount(ids, a, n) / count
+        mean_b = np.bincount(ids, b, n) / count
+        var_a = np.bincount(ids, a * a, n) / count - mean_a ** 2
+        var_b = np.bincount(ids, b * b, n) / count - mean_b ** 2
+        ncc = (np.bincount(ids, a * b, n) / count - mean_a * mean_b) / np.sqrt(var_a * var_b)
+    textured = (var_a >= options.structure_min_std ** 2) & (var_b >= options.structure_min_std ** 2)
+    same = (count >= 20) & textured & (ncc >= options.structure_ncc)
+    return same[segments] & area
+
+
 def warp_area(area: np.ndarray, this_from_other: ImageTransfer, size) -> np.ndarray:
     """The other image's (h', w') bool area warped into this image of size (w, h)."""
     return this_from_other.warp(area.astype(np.uint8), size, nearest=True) > 0
@@ -396,11 +431,23 @@ def detect_pair(map_image: SideInputs, query_image: SideInputs, map_from_query: 
                             map_image.segments, options)
     query_area = changed_area(query_image.size, *_votes(query_image, q, map_kp_in_query, m.states,
                                                         options.cross_votes), query_image.segments, options)
+    if options.structure_ncc > 0:
+        map_area &= ~_same_structure_here(map_image, query_image, map_from_query, map_area, options)
+        query_area &= ~_same_structure_here(query_image, map_image, query_from_map, query_area, options)
     if options.combine_sides:
         map_area, query_area = (map_area | warp_area(query_area, map_from_query, map_image.size),
                                 query_area | warp_area(map_area, query_from_map, query_image.size))
     return (SideResult(clean_mask(map_area, m.valid, options), m.states, m.reasons),
             SideResult(clean_mask(query_area, q.valid, options), q.states, q.reasons))
+
+
+def _same_structure_here(this: SideInputs, other: SideInputs, this_from_other: ImageTransfer, area: np.ndarray,
+                         options: DetectOptions) -> np.ndarray:
+    if this.segments is None or this.gray is None or other.gray is None or not area.any():
+        return np.zeros_like(area)
+    covered = this_from_other.footprint(other.size, this.size)
+    return same_structure(this.gray, this_from_other.warp(other.gray, this.size), covered, area, this.segments,
+                          options)
 
 
 class SegmentationCache:

@@ -135,3 +135,34 @@ def test_medium_is_four_times_larger():
 def test_refuses_to_overwrite(street):
     with pytest.raises(InputError, match="exists and is not empty"):
         build_dataset(street, SynthOptions(seed=0, size="small", progress=False))
+
+
+def test_a_quad_between_a_point_and_the_sun_shadows_it():
+    from colmap_cd.synth.render import Quad, sun_visibility
+    ground = Quad(np.array([-10.0, -10, 0]), np.array([20.0, 0, 0]), np.array([0, 20.0, 0]), "g", 0, 1)
+    roof = Quad(np.array([-1.0, -1, 3]), np.array([2.0, 0, 0]), np.array([0, 2.0, 0]), "r", 0, 2)
+    sun = np.array([1.0, 0, 1]) / np.sqrt(2)  # 45 degrees: the roof's shadow is shifted 3 m in -x
+    points = np.array([[-3.0, 0, 0], [-2.5, 0.5, 0], [0.0, 0, 0], [-3.0, 3, 0], [-3.0, 0, 3]])
+    lit = sun_visibility(points, np.array([0, 0, 0, 0, -1]), [ground, roof], np.array([True, True]), {}, sun)
+    np.testing.assert_array_equal(lit, [0, 0, 1, 1, 1])  # the last point lies on no quad
+    assert sun_visibility(points[:1], np.array([0]), [ground, roof], np.array([True, False]), {}, sun)[0] == 1
+
+
+def test_the_hard_preset_keeps_the_street_and_its_ground_truth():
+    default, hard = build_scene(0, "small"), build_scene(0, "small", "hard")
+    assert len(default.quads) == len(hard.quads) and hard.shadows and not default.shadows
+    rng = np.random.default_rng([0, 1])
+    maps = cams.map_views(default, rng)
+    query = cams.query_views(default, maps, [4], 1, rng)[0]
+    phone = cams.with_phone_nuisances(query, np.random.default_rng([0, 2]))
+    assert phone.R is query.R and phone.camera != query.camera
+    img_default, labels_default, mask_default = render_view(query, default, 0)
+    img_hard, labels_hard, mask_hard = render_view(query, hard, 0)
+    # Shadows and light change the pixels, not what is there or what changed.
+    np.testing.assert_array_equal(labels_hard, labels_default)
+    np.testing.assert_array_equal(mask_hard, mask_default)
+    assert np.abs(img_hard.astype(int) - img_default.astype(int)).mean() > 10
+    # Facades in the low t1 sun are partly in shadow: darker than the same facade lit.
+    facade = labels_hard == 1  # ADE20K building
+    ratio = (img_hard.astype(float).mean(2) + 1) / (img_default.astype(float).mean(2) + 1)
+    assert facade.mean() > 0.2 and np.percentile(ratio[facade], 10) < 0.6 * np.percentile(ratio[facade], 90)

@@ -25,8 +25,8 @@ from ..errors import InputError
 from ..formats import write_intrinsics, write_poses
 from ..segmentation.ade20k import ADE20K_ID
 from . import cameras as cams
-from .render import pixel_rays, ray_cast, shade
-from .scene import BLOCK_M, ILLUMINATION, NUISANCE_LABELS, SIZES, Scene, build_scene
+from .render import pixel_rays, ray_cast, shade, sun_visibility
+from .scene import BLOCK_M, NUISANCE_LABELS, PRESETS, SIZES, Scene, build_scene
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +42,8 @@ PATCH_CONTENT_STEP = 100_000
 class SynthOptions:
     seed: int = 0
     size: str = "small"
-    map_k1: float = 0.0  # radial distortion of the map camera (SIMPLE_RADIAL); 0: SIMPLE_PINHOLE
+    preset: str = "default"  # default | hard (shadows, phones' cameras and photometry, distortion)
+    map_k1: float | None = None  # radial distortion of the map camera (SIMPLE_RADIAL); None: the preset's
     num_workers: int = 0  # 0 = all cores
     overwrite: bool = False
     progress: bool = True
@@ -67,8 +68,10 @@ def _content(layer, quads, time: int) -> np.ndarray:
     return content
 
 
-def _sky(rays_world: np.ndarray, time: int) -> np.ndarray:
-    ill = ILLUMINATION[time]
+HARD_MAP_K1 = -0.08  # the hard preset's map camera: SIMPLE_RADIAL, mild barrel distortion
+
+
+def _sky(rays_world: np.ndarray, ill) -> np.ndarray:
     elevation = rays_world[..., 2] / np.linalg.norm(rays_world, axis=-1)
     w = np.clip(elevation * 2.5, 0, 1)[..., None]
     return (1 - w) * ill.sky_horizon_bgr + w * ill.sky_top_bgr
@@ -84,10 +87,22 @@ def render_view(view: cams.View, scene: Scene, noise_seed: int):
     full, static0, static1 = ray_cast(
         scene.quads, [scene.members(view.time, False), scene.members(0, True), scene.members(1, True)],
         scene.alphas, K, view.R, view.t, w, h, rays, lens)
-    sky = _sky(rays @ view.R.astype(np.float32), view.time)
-    linear = shade(full, scene.quads, scene.textures_at(view.time), scene.shading(view.time), sky)
-    ill = ILLUMINATION[view.time]
-    img = 255.0 * np.power(np.clip(linear / 255.0, 0, 1), ill.gamma) * ill.exposure
+    ill = scene.illumination[view.time]
+    sky = _sky(rays @ view.R.astype(np.float32), ill)
+    lit = shadow_shading = None
+    if scene.shadows:
+        depth = np.where(full.quad_index >= 0, full.depth, 0.0)
+        world = ((rays * depth[..., None]).reshape(-1, 3) - view.t) @ view.R  # R^T (p_cam - t)
+        lit = sun_visibility(world, full.quad_index.ravel(), scene.quads, scene.members(view.time, False),
+                             scene.alphas, ill.sun).reshape(h, w)
+        lit = cv2.GaussianBlur(lit, (0, 0), 0.8)  # a soft penumbra, and no aliased shadow edges
+        shadow_shading = scene.shading(view.time, in_shadow=True)
+    linear = shade(full, scene.quads, scene.textures_at(view.time), scene.shading(view.time), sky, lit,
+                   shadow_shading)
+    img = 255.0 * np.power(np.clip(linear / 255.0, 0, 1), ill.gamma) * ill.exposure * view.exposure
+    img = img * np.asarray(view.white_balance, np.float32)
+    if view.blur_px > 0:
+        img = _motion_blur(img.astype(np.float32), view.blur_px, view.blur_angle_rad)
     rng = np.random.default_rng(noise_seed)
     img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.5) + rng.normal(0, 2.0, img.shape)
     img = np.clip(img, 0, 255).astype(np.uint8)
@@ -100,12 +115,22 @@ def render_view(view: cams.View, scene: Scene, noise_seed: int):
     return img, labels, mask
 
 
+def _motion_blur(img: np.ndarray, length_px: float, angle_rad: float) -> np.ndarray:
+    """A linear motion blur of ``length_px`` along ``angle_rad`` (a hand moving during exposure)."""
+    size = int(np.ceil(length_px)) | 1
+    kernel = np.zeros((size, size), np.float32)
+    c = size // 2
+    d = np.array([np.cos(angle_rad), np.sin(angle_rad)]) * length_px / 2
+    cv2.line(kernel, (round(c - d[0]), round(c - d[1])), (round(c + d[0]), round(c + d[1])), 1.0, 1, cv2.LINE_AA)
+    return cv2.filter2D(img, -1, kernel / kernel.sum(), borderType=cv2.BORDER_REFLECT)
+
+
 def _render_task(args):
     view, out_image, out_label, out_mask, noise_seed = args
     img, labels, mask = render_view(view, _SCENE, noise_seed)
     for path, data in ((out_image, img), (out_label, labels), (out_mask, mask)):
         Path(path).parent.mkdir(parents=True, exist_ok=True)
-        params = [cv2.IMWRITE_JPEG_QUALITY, 95] if str(path).endswith(".jpg") else []
+        params = [cv2.IMWRITE_JPEG_QUALITY, view.jpeg_quality] if str(path).endswith(".jpg") else []
         if not cv2.imwrite(str(path), data, params):
             raise OSError(f"could not write {path}")
     return view.name
@@ -258,20 +283,28 @@ def build_dataset(out: Path, options: SynthOptions) -> dict:
     out = Path(out)
     if options.size not in SIZES:
         raise InputError(f"unknown size {options.size!r}; choose from {', '.join(SIZES)}")
+    if options.preset not in PRESETS:
+        raise InputError(f"unknown preset {options.preset!r}; choose from {', '.join(PRESETS)}")
     if out.exists() and any(out.iterdir()):
         if not options.overwrite:
             raise InputError(f"{out} exists and is not empty (use --overwrite to replace it)")
     started = time.time()
     num_workers = options.num_workers or os.cpu_count() or 1
-    scene = build_scene(options.seed, options.size)
+    map_k1 = options.map_k1 if options.map_k1 is not None else (HARD_MAP_K1 if options.preset == "hard" else 0.0)
+    if not -0.5 <= map_k1 <= 0.5:
+        raise InputError(f"--map-k1 {map_k1:g}: choose a mild distortion in [-0.5, 0.5]")
+    scene = build_scene(options.seed, options.size, options.preset)
     rng = np.random.default_rng([options.seed, 1])
-    if not -0.5 <= options.map_k1 <= 0.5:
-        raise InputError(f"--map-k1 {options.map_k1:g}: choose a mild distortion in [-0.5, 0.5]")
-    maps = cams.map_views(scene, rng, cams.map_camera(options.map_k1))
+    maps = cams.map_views(scene, rng, cams.map_camera(map_k1))
     hot = _hot_indices(maps, scene.num_blocks)
     queries = cams.query_views(scene, maps, hot, QUERIES_PER_HOT_SPOT, rng)
     vps = [cams.vps_pose(q, rng) for q in queries]
     locs = cams.localization_views(scene, LOCALIZATION_PER_BLOCK * scene.num_blocks, rng)
+    if options.preset == "hard":
+        # Their own stream: the poses stay those of the default preset with the same seed.
+        phones = np.random.default_rng([options.seed, 2])
+        queries = [cams.with_phone_nuisances(q, phones) for q in queries]
+        locs = [cams.with_phone_nuisances(v, phones) for v in locs]
 
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
@@ -305,7 +338,7 @@ def build_dataset(out: Path, options: SynthOptions) -> dict:
                   for k in ("changed", "unchanged", "nuisance")}
         verified = colmap["verified_matches"]
         summary = {
-            "seed": options.seed, "size": options.size,
+            "seed": options.seed, "size": options.size, "preset": options.preset,
             "map_camera": {"model": maps[0].camera["model"], "params": list(maps[0].camera["params"])},
             "num_map_images": len(maps), "num_queries": len(queries),
             "num_localization_images": len(locs),

@@ -6,6 +6,7 @@ A pose is stored as ``cam_from_world`` (R (3, 3), t (3,)) with COLMAP's camera a
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,9 +26,15 @@ class View:
     name: str
     R: np.ndarray  # (3, 3) cam_from_world rotation
     t: np.ndarray  # (3,) cam_from_world translation
-    camera: dict  # map_camera(k1) or QUERY_CAMERA
+    camera: dict  # map_camera(k1), QUERY_CAMERA or a phone_camera()
     time: int
     source: str = ""  # how it was generated (for the dataset README / debugging)
+    # Photometric nuisances of this image (the hard preset draws them per query).
+    exposure: float = 1.0  # gain on top of the time's exposure
+    white_balance: tuple = (1.0, 1.0, 1.0)  # BGR gains
+    blur_px: float = 0.0  # length of a linear motion blur, pixels (0: none)
+    blur_angle_rad: float = 0.0
+    jpeg_quality: int = 95
 
     @property
     def centre(self) -> np.ndarray:
@@ -39,15 +46,19 @@ class View:
 
 
 def intrinsics_matrix(camera: dict) -> np.ndarray:
-    """(3, 3) K of a SIMPLE_PINHOLE or SIMPLE_RADIAL camera dict (params f, cx, cy[, k])."""
-    f, cx, cy = camera["params"][:3]
-    return np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
+    """(3, 3) K of a camera dict (any COLMAP model)."""
+    return camera_lens(camera).K
 
 
 def camera_lens(camera: dict) -> Lens:
-    """The Lens of a camera dict (identity for pinholes)."""
-    cam = pycolmap.Camera.create_from_model_name(0, camera["model"], 1.0, camera["width"], camera["height"])
-    cam.params = list(camera["params"])
+    """The Lens of a camera dict (identity for pinholes), made once per camera and process."""
+    return _lens(camera["model"], camera["width"], camera["height"], tuple(camera["params"]))
+
+
+@functools.lru_cache(maxsize=512)
+def _lens(model: str, width: int, height: int, params: tuple) -> Lens:
+    cam = pycolmap.Camera.create_from_model_name(0, model, 1.0, width, height)
+    cam.params = list(params)
     return Lens(cam)
 
 
@@ -102,6 +113,29 @@ def map_views(scene: Scene, rng: np.random.Generator, camera: dict = MAP_CAMERA)
                         MAP_PITCH_RAD + rng.normal(0, 0.01), rng.normal(0, 0.005))
             views.append(View(f"map_{i:04d}_{tag}.jpg", R, t, camera, 0, f"x={x:.0f} side={tag}"))
     return views
+
+
+def phone_camera(rng: np.random.Generator) -> dict:
+    """A phone's camera as the hard preset draws one per query: focal length 500 px +- 20 %,
+    the principal point up to 16 px off the centre, and one phone in three PINHOLE with fy
+    within 3 % of fx."""
+    f = QUERY_CAMERA["params"][0] * rng.uniform(0.8, 1.2)
+    cx, cy = (np.array(QUERY_CAMERA["params"][1:3]) + rng.uniform(-16, 16, 2)).tolist()
+    if rng.uniform() < 1 / 3:
+        return dict(QUERY_CAMERA, model="PINHOLE", params=(f, f * rng.uniform(0.97, 1.03), cx, cy))
+    return dict(QUERY_CAMERA, params=(f, cx, cy))
+
+
+def with_phone_nuisances(view: View, rng: np.random.Generator) -> View:
+    """``view`` as a phone takes it in the hard preset: its own camera (phone_camera), exposure
+    x 0.6-1.6 (log-normal, sigma 0.25), white balance x 0.88-1.12 per channel, a linear motion
+    blur of 3-9 px for three images in ten, JPEG quality 70-95."""
+    blur = rng.uniform() < 0.3
+    return View(view.name, view.R, view.t, phone_camera(rng), view.time, view.source,
+                exposure=float(np.clip(np.exp(rng.normal(0, 0.25)), 0.6, 1.6)),
+                white_balance=tuple(rng.uniform(0.88, 1.12, 3).tolist()),
+                blur_px=float(rng.uniform(3, 9)) if blur else 0.0, blur_angle_rad=float(rng.uniform(0, np.pi)),
+                jpeg_quality=int(rng.integers(70, 96)))
 
 
 def perturbed(view: View, rng, max_offset_m: float, max_angle_rad: float):

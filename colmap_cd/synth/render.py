@@ -200,14 +200,70 @@ def ray_cast(quads: list[Quad], layer_members: list[np.ndarray], alpha_textures:
     return layers
 
 
+SHADOW_BIAS_M = 0.02  # a surface does not shadow itself: shadow rays start this far along
+
+
+def sun_visibility(points: np.ndarray, own_quad: np.ndarray, quads: list[Quad], members: np.ndarray,
+                   alpha_textures: dict, sun: np.ndarray) -> np.ndarray:
+    """(N,) float32: 1 where the sun reaches world points (N, 3), 0 where a quad of ``members``
+    (bool, len(quads)) lies between them and the sun (unit vector towards it); alpha-textured
+    quads (foliage) shadow where their alpha is set. own_quad (N,) is the quad each point lies
+    on (-1 for none: no point), which never shadows its own points.
+
+    Each quad is tested only against the points whose shadow rays can cross it: those inside
+    its bounding box in a plane orthogonal to the sun (points sorted along one axis of it).
+    """
+    lit = np.ones(len(points), np.float32)
+    e1 = np.cross(sun, [0.0, 0.0, 1.0] if abs(sun[2]) < 0.9 else [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    basis = np.stack([e1, np.cross(sun, e1)], axis=1)
+    order = np.nonzero(own_quad >= 0)[0]
+    flat = points[order] @ basis  # (M, 2) coordinates across the sun's rays
+    sort = np.argsort(flat[:, 0], kind="stable")
+    order, flat = order[sort], flat[sort]
+    along = points[order] @ sun
+    for qi, quad in enumerate(quads):
+        if not members[qi]:
+            continue
+        corners = quad.corners()
+        c2 = corners @ basis
+        lo, hi = c2.min(0), c2.max(0)
+        a, b = np.searchsorted(flat[:, 0], lo[0], "left"), np.searchsorted(flat[:, 0], hi[0], "right")
+        sel = (flat[a:b, 1] >= lo[1]) & (flat[a:b, 1] <= hi[1]) & (along[a:b] < (corners @ sun).max())
+        idx = order[a:b][sel]
+        idx = idx[(own_quad[idx] != qi) & (lit[idx] > 0)]
+        if len(idx) == 0:
+            continue
+        n = quad.normal
+        denom = float(sun @ n)
+        if abs(denom) < 1e-9:
+            continue
+        p = points[idx]
+        t = ((quad.origin - p) @ n) / denom
+        hit_point = p + t[:, None] * sun - quad.origin
+        s_coord = (hit_point @ quad.u_axis) / float(quad.u_axis @ quad.u_axis)
+        q_coord = (hit_point @ quad.v_axis) / float(quad.v_axis @ quad.v_axis)
+        blocked = (t > SHADOW_BIAS_M) & (s_coord >= 0) & (s_coord <= 1) & (q_coord >= 0) & (q_coord <= 1)
+        if quad.alpha and blocked.any():
+            alpha = alpha_textures[quad.texture_key]
+            ah, aw = alpha.shape
+            cols = np.clip((s_coord * aw).astype(int), 0, aw - 1)
+            rows = np.clip(((1 - q_coord) * ah).astype(int), 0, ah - 1)
+            blocked &= alpha[rows, cols] > 0.5
+        lit[idx[blocked]] = 0.0
+    return lit
+
+
 def shade(layer: Layer, quads: list[Quad], textures: dict, shading: np.ndarray,
-          sky: np.ndarray) -> np.ndarray:
+          sky: np.ndarray, lit: np.ndarray | None = None, shadow_shading: np.ndarray | None = None) -> np.ndarray:
     """Colour a layer: texture lookup per hit pixel times the quad's shading, sky elsewhere.
 
     Args:
       textures: texture_key -> (h, w, 3) uint8 BGR texture for the layer's time.
       shading: (len(quads), 3) float32 per-quad colour gain (illumination at that time).
       sky: (H, W, 3) float32 BGR sky image.
+      lit: (H, W) float32 in [0, 1], the sun's visibility per pixel (sun_visibility), with
+        shadow_shading (len(quads), 3) the gain where the sun does not reach; None: all lit.
     Returns (H, W, 3) float32 BGR in [0, 255] (before exposure and noise).
     """
     out = sky.copy()
@@ -233,5 +289,9 @@ def shade(layer: Layer, quads: list[Quad], textures: dict, shading: np.ndarray,
         colour = cv2.remap(tex, (mx - 0.5).astype(np.float32), (my - 0.5).astype(np.float32),
                            cv2.INTER_LINEAR, borderMode=border).astype(np.float32)
         region = out[y0:y1, x0:x1]
-        region[sel] = colour[sel] * shading[qi]
+        if lit is None:
+            region[sel] = colour[sel] * shading[qi]
+        else:
+            light = lit[y0:y1, x0:x1][sel][:, None]
+            region[sel] = colour[sel] * (shadow_shading[qi] + light * (shading[qi] - shadow_shading[qi]))
     return out

@@ -73,6 +73,25 @@ ILLUMINATION = {
 }
 
 
+def _unit(v) -> np.ndarray:
+    return np.asarray(v, np.float64) / np.linalg.norm(v)
+
+
+#: The hard preset's light: a high sun from the left side at t0 (elevation 52 deg: its shadows
+#: fall on the ground and on facades behind trees and kiosks), a low sun from the right side at
+#: t1 (elevation 26 deg: the right-hand buildings shade the left facades up to 7 m high), and
+#: a weak ambient term, so shadows are 0.35-0.45 of the lit brightness.
+HARD_ILLUMINATION = {
+    0: Illumination(sun=_unit([0.3, 0.55, 0.8]), ambient=0.45, diffuse=0.7, tint_bgr=np.array([0.95, 1.0, 1.06]),
+                    exposure=1.0, gamma=1.0, sky_top_bgr=np.array([210, 150, 90.0]),
+                    sky_horizon_bgr=np.array([240, 220, 200.0])),
+    1: Illumination(sun=_unit([-0.4, -0.85, 0.46]), ambient=0.38, diffuse=0.8, tint_bgr=np.array([1.1, 1.0, 0.86]),
+                    exposure=0.85, gamma=1.15, sky_top_bgr=np.array([170, 130, 110.0]),
+                    sky_horizon_bgr=np.array([200, 200, 205.0])),
+}
+PRESETS = ("default", "hard")
+
+
 @dataclass
 class Scene:
     quads: list[Quad] = field(default_factory=list)
@@ -81,6 +100,8 @@ class Scene:
     changes: list[Change] = field(default_factory=list)
     objects: dict = field(default_factory=dict)  # object_id -> description
     num_blocks: int = 1
+    illumination: dict = field(default_factory=lambda: ILLUMINATION)  # time -> Illumination
+    shadows: bool = False  # cast shadows (the hard preset)
 
     @property
     def length_m(self) -> float:
@@ -107,12 +128,13 @@ class Scene:
     def textures_at(self, time: int) -> dict:
         return {key: tex for (key, t), tex in self.textures.items() if t == time}
 
-    def shading(self, time: int) -> np.ndarray:
-        """(num_quads, 3) colour gain per quad for the sun and tint at ``time``."""
-        ill = ILLUMINATION[time]
+    def shading(self, time: int, in_shadow: bool = False) -> np.ndarray:
+        """(num_quads, 3) colour gain per quad for the sun and tint at ``time``; in_shadow:
+        the ambient light only."""
+        ill = self.illumination[time]
         normals = np.array([q.normal for q in self.quads])
         lambert = np.abs(normals @ ill.sun)  # quads are two-sided
-        gain = ill.ambient + ill.diffuse * lambert
+        gain = ill.ambient + (0.0 if in_shadow else ill.diffuse) * lambert
         return (gain[:, None] * ill.tint_bgr[None, :]).astype(np.float32)
 
 
@@ -160,12 +182,17 @@ def _paste(texture: np.ndarray, patch_tex: np.ndarray, s0: float, q0: float):
     return x0 / w, (x0 + pw) / w, (h - y1) / h, (h - y1 + ph) / h
 
 
-def build_scene(seed: int, size: str) -> Scene:
-    """Build the street deterministically from ``seed``."""
+def build_scene(seed: int, size: str, preset: str = "default") -> Scene:
+    """Build the street deterministically from ``seed``; the hard preset has the same
+    geometry and textures, with HARD_ILLUMINATION and cast shadows."""
     if size not in SIZES:
         raise ValueError(f"unknown scene size {size!r}; choose from {sorted(SIZES)}")
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
     rng = np.random.default_rng(seed)
     scene = Scene(num_blocks=SIZES[size])
+    if preset == "hard":
+        scene.illumination, scene.shadows = HARD_ILLUMINATION, True
     length = scene.length_m
     margin = 14.0
     ground = scene.new_object("ground")
