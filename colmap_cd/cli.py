@@ -420,6 +420,13 @@ def _add_kernel_args(p: argparse.ArgumentParser, with_3d: bool = True):
                    help="only an image's own keypoints vote in its segments (not the other image's, warped)")
     p.add_argument("--no-combine", action="store_true",
                    help="each side's mask from its own segments only (not joined with the other side's, warped)")
+    p.add_argument("--structure-ncc", type=float, default=D.structure_ncc,
+                   help="a changed segment that correlates this much with the other image (NCC) is unchanged: "
+                        "light changed, not structure; 0: off")
+    if with_3d:
+        p.add_argument("--no-parallax", action="store_true",
+                       help="place map keypoints in the query by H only, not by projecting their 3D points "
+                            "with the query's VPS pose")
 
 
 def _kernel_options(args, **kw):
@@ -429,7 +436,8 @@ def _kernel_options(args, **kw):
         semantics=args.semantics, segments=args.segments, excluded_classes=excluded, match=args.match,
         guided_quantile=args.guided_quantile, radius_px=args.radius, descriptor_factor=args.descriptor_factor,
         min_depth_m=getattr(args, "min_depth", 0.0), segment_change_ratio=args.segment_ratio, min_segment_votes=args.min_votes,
-        cross_votes=not args.no_cross_votes, combine_sides=not args.no_combine, **kw)
+        cross_votes=not args.no_cross_votes, combine_sides=not args.no_combine, structure_ncc=args.structure_ncc,
+        parallax=not getattr(args, "no_parallax", False), **kw)
 
 
 def build_parser() -> argparse.ArgumentParser:

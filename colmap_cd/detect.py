@@ -17,11 +17,15 @@ For each side of a pair (map image with H = map_from_query; query image with H^-
      texture on what was a blank wall, has no keypoints here to vote for it);
   4. each visual segment with at least ``min_segment_votes`` votes is changed when the changed
      share of its votes exceeds ``segment_change_ratio``. Without visual segments, disks of
-     ``disk_radius_px`` around the changed votes are used;
+     ``disk_radius_px`` around the changed votes are used. With ``structure_ncc`` a changed
+     segment whose grey levels still correlate with the other image's is unchanged after all
+     (``same_structure``: the light changed, not the surface);
   5. with ``combine_sides`` the other side's changed segments, warped into this image, join
      this side's (the paper's combined change mask); then blobs smaller than ``min_blob_px`` are
      removed and holes smaller than ``max_hole_px`` filled, within the common area.
 Query keypoints have no 3D points, so on the query side every keypoint votes (no depth filter).
+With ``parallax`` map keypoints with a 3D point are placed in the query by projecting the point
+with the query's VPS pose (``projected_into``) instead of by H, which holds for one plane only.
 
 Cameras with distortion: H holds between the two cameras' pinhole pixels (see lens.py), so every
 transfer between the images (common areas, warped keypoints, guided frames, warped masks) goes
@@ -82,10 +86,14 @@ class DetectOptions(StageOptions):
     # Same-structure test (same_structure): a changed segment whose pixels correlate with the
     # other image's warped pixels at least this much (zero-mean NCC of blurred grey levels) is
     # unchanged after all: a shadow, an exposure or a colour cast changes brightness, not
-    # structure. 0 disables it.
-    structure_ncc: float = 0.0
+    # structure. 0 disables it. 0.4 was chosen on the hard sample's seed 0 among 0.3-0.6.
+    structure_ncc: float = 0.4
     structure_blur_px: float = 2.0  # sigma of the blur before the correlation (misalignment, noise)
     structure_min_std: float = 4.0  # grey levels: flatter segments are not judged by it
+    # Map keypoints with a 3D point go to the query where the query's VPS pose projects the
+    # point (shifted by the pair's median offset from H, which absorbs the pose's error), not
+    # where H takes them: H is one plane, and kiosks, signs and poles stand in front of it.
+    parallax: bool = True
     superpixels: SuperpixelOptions = field(default_factory=SuperpixelOptions)
     write_batch: int = field(default=32, metadata=RUNTIME)
     batch_size: int = field(default=8, metadata=RUNTIME)  # images per TorchScript forward pass
@@ -184,13 +192,17 @@ class _GuidedFrames:
 
 
 def _guided_frames(this: SideInputs, other_from_this: ImageTransfer, candidate: np.ndarray,
-                   options: "DetectOptions") -> _GuidedFrames:
+                   options: "DetectOptions", kp_there: np.ndarray | None = None) -> _GuidedFrames:
+    """kp_there (N, 2): where this image's keypoints are in the other image, when known better
+    than by the transfer (parallax); scale and orientation still come from the transfer."""
     idx = np.nonzero(candidate)[0]
     kp, scale, angle = this.kp[idx], this.frames[idx, 0], this.frames[idx, 1]
     size = np.maximum(2.0 * scale, options.guided_min_size_px)
     tip = kp + np.stack([np.cos(angle), np.sin(angle)], axis=1) * size[:, None] / 2
     there, tip_there = other_from_this.points(kp), other_from_this.points(tip)
     axis = tip_there - there
+    if kp_there is not None:
+        there = kp_there[idx]
     size_there = 2 * np.linalg.norm(axis, axis=1)
     angle_there = np.arctan2(axis[:, 1], axis[:, 0])
     ok = np.all(np.isfinite(there), axis=1) & np.isfinite(size_there) & (size_there > 0)
@@ -219,7 +231,8 @@ def _guided_decision(num_keypoints: int, frames: _GuidedFrames, here_desc: np.nd
 
 
 def guided_unchanged(a: SideInputs, b: SideInputs, b_from_a: ImageTransfer, candidate_a: np.ndarray,
-                     candidate_b: np.ndarray, options: "DetectOptions") -> tuple[np.ndarray, np.ndarray]:
+                     candidate_b: np.ndarray, options: "DetectOptions",
+                     a_in_b: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(N_a,), (N_b,) bool: candidate keypoints of each image whose patch is still there in the other.
 
     Detectors do not fire again on the same structure under other light or season, so the nearest
@@ -234,7 +247,7 @@ def guided_unchanged(a: SideInputs, b: SideInputs, b_from_a: ImageTransfer, cand
     """
     if a.gray is None or b.gray is None or a.frames is None or b.frames is None:
         raise ValueError("the guided test needs both images and the keypoints' frames (SideInputs.gray, .frames)")
-    fa = _guided_frames(a, b_from_a, candidate_a, options)
+    fa = _guided_frames(a, b_from_a, candidate_a, options, a_in_b)
     fb = _guided_frames(b, b_from_a.inverse(), candidate_b, options)
     in_a = np.vstack([fa.here, fb.there])
     in_b = np.vstack([fb.here, fa.there])
@@ -273,6 +286,8 @@ class SideInputs:
     gray: np.ndarray | None = None  # (h, w) uint8 grey image for the guided test, or None (test off)
     frames: np.ndarray | None = None  # (N, 2) keypoint scale (px) and orientation (rad), or None
     lens: Lens | None = None  # the camera's distortion, or None for a pinhole camera
+    xyz: np.ndarray | None = None  # (N, 3) world points of the keypoints (NaN where none), map images
+    project: object = None  # world points (K, 3) -> (K, 2) pixels (inf behind) by the VPS pose, queries
 
 
 def keypoint_frames(keypoints: np.ndarray) -> np.ndarray:
@@ -420,11 +435,13 @@ def detect_pair(map_image: SideInputs, query_image: SideInputs, map_from_query: 
     median = median_nn_distance(map_image.desc, query_image.desc) if options.match != "guided" else 0.0
     query_kp_in_map = map_from_query.points(query_image.kp)
     map_kp_in_query = query_from_map.points(map_image.kp)
+    if options.parallax:
+        map_kp_in_query = projected_into(map_image, query_image, map_kp_in_query)
     m = _classify(map_image, query_image, map_from_query, query_kp_in_map, excluded, options, median)
     q = _classify(query_image, map_image, query_from_map, map_kp_in_query, excluded, options, median)
     if options.match in ("guided", "both"):
         guided_m, guided_q = guided_unchanged(map_image, query_image, query_from_map, m.candidate, q.candidate,
-                                              options)
+                                              options, map_kp_in_query if options.parallax else None)
         m.states[m.candidate & guided_m] = UNCHANGED
         q.states[q.candidate & guided_q] = UNCHANGED
     map_area = changed_area(map_image.size, *_votes(map_image, m, query_kp_in_map, q.states, options.cross_votes),
@@ -439,6 +456,28 @@ def detect_pair(map_image: SideInputs, query_image: SideInputs, map_from_query: 
                                 query_area | warp_area(map_area, query_from_map, query_image.size))
     return (SideResult(clean_mask(map_area, m.valid, options), m.states, m.reasons),
             SideResult(clean_mask(query_area, q.valid, options), q.states, q.reasons))
+
+
+def projected_into(map_image: SideInputs, query_image: SideInputs, transferred: np.ndarray) -> np.ndarray:
+    """(N, 2) map keypoints in the query: their 3D points projected by the query's VPS pose and
+    shifted by the median of (transferred - projected) over the keypoints both place (the pose's
+    error, mostly a shift at these distances), where they have a point; ``transferred`` (H's
+    placement) elsewhere."""
+    if map_image.xyz is None or query_image.project is None:
+        return transferred
+    has = np.all(np.isfinite(map_image.xyz), axis=1)
+    if not has.any():
+        return transferred
+    projected = np.full_like(transferred, np.inf)
+    projected[has] = query_image.project(map_image.xyz[has])
+    both = np.all(np.isfinite(projected), axis=1) & np.all(np.isfinite(transferred), axis=1)
+    if both.sum() < 10:
+        return transferred
+    shifted = projected + np.median(transferred[both] - projected[both], axis=0)
+    out = transferred.copy()
+    ok = np.all(np.isfinite(shifted), axis=1)
+    out[ok] = shifted[ok]
+    return out
 
 
 def _same_structure_here(this: SideInputs, other: SideInputs, this_from_other: ImageTransfer, area: np.ndarray,
@@ -531,7 +570,11 @@ class DetectWorker(WorkerState):
         self.semantic_cache = SegmentationCache(ws.root, "semantics", semantics.spec)
         self.segment_cache = SegmentationCache(ws.root, "segments", segments.spec)
         self.map_inputs: dict[int, SideInputs] = {}
-        self.lens = lenses_by_image(self.store.images(), self.store.cameras())
+        images, cameras = self.store.images(), self.store.cameras()
+        self.lens = lenses_by_image(images, cameras)
+        self.cameras = {i: self.lens[i].camera for i in images}
+        ids, rotations, translations = self.store.query_poses()
+        self.query_poses = {int(i): (R, t) for i, R, t in zip(ids, rotations, translations)}
 
     def side_inputs(self, image_id: int) -> SideInputs:
         if image_id in self.map_inputs:
@@ -550,20 +593,38 @@ class DetectWorker(WorkerState):
         desc = self.store.descriptors(image_id)
         has_3d = np.ones(len(kp), bool)
         depth = np.full(len(kp), np.inf)
+        world, project = None, None
         if image_id in self.model.images and self.model.images[image_id].has_pose:
             im = self.model.images[image_id]
             points2D = im.points2D
             has_3d = np.array([p.has_point3D() for p in points2D], bool)
+            world = np.full((len(kp), 3), np.nan)
             if has_3d.any():
                 xyz = np.array([self.model.points3D[points2D[i].point3D_id].xyz for i in np.nonzero(has_3d)[0]])
                 pose = im.cam_from_world()
                 cam = xyz @ pose.rotation.matrix().T + np.asarray(pose.translation).reshape(3)
                 depth[has_3d] = cam[:, 2]
+                world[has_3d] = xyz
+        elif image_id in self.query_poses:
+            project = partial(_project, self.query_poses[image_id], self.cameras[image_id])
         labels = self.semantic_cache.get(image_id, lambda: self.semantics.predict(name, image))
         segments = self.segment_cache.get(image_id, lambda: self.segments.predict(image))
         gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
         return SideInputs(kp, desc, has_3d, depth, labels, segments, (image.shape[1], image.shape[0]), gray,
-                          keypoint_frames(keypoints), self.lens[image_id])
+                          keypoint_frames(keypoints), self.lens[image_id], world, project)
+
+
+def _project(cam_from_world: tuple, camera: pycolmap.Camera, xyz: np.ndarray) -> np.ndarray:
+    """(K, 2) pixels of world points (K, 3) in a camera at cam_from_world (R (3, 3), t (3,)); inf
+    behind it."""
+    R, t = cam_from_world
+    cam = xyz @ R.T + t
+    out = np.full((len(xyz), 2), np.inf)
+    front = cam[:, 2] > 1e-6
+    if front.any():
+        out[front] = np.asarray(camera.img_from_cam(cam[front]), np.float64)
+    out[~np.all(np.isfinite(out), axis=1)] = np.inf
+    return out
 
 
 def detect_pair_unit(worker: DetectWorker, pair):

@@ -314,8 +314,11 @@ def ransac_8dof(query: np.ndarray, target: np.ndarray, max_error_px: float = 3.0
     n = len(query)
     if n < 4:
         return RansacResult(None, np.zeros(n, bool), 0, 0)
-    H, mask = cv2.findHomography(np.asarray(query, np.float64), np.asarray(target, np.float64), method,
-                                 max_error_px, maxIters=max_iterations, confidence=confidence)
+    try:
+        H, mask = cv2.findHomography(np.asarray(query, np.float64), np.asarray(target, np.float64), method,
+                                     max_error_px, maxIters=max_iterations, confidence=confidence)
+    except cv2.error:  # OpenCV 5's USAC asserts on some degenerate sets instead of finding no model
+        H = mask = None
     if H is None or mask is None:
         return RansacResult(None, np.zeros(n, bool), 0, max_iterations)
     H = H / H[2, 2]

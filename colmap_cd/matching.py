@@ -76,8 +76,13 @@ def epipolar_inliers(points_query: np.ndarray, points_map: np.ndarray, max_error
     n = len(points_query)
     if n < 8:
         return np.zeros(n, bool)
-    F, mask = cv2.findFundamentalMat(np.asarray(points_query, np.float64), np.asarray(points_map, np.float64),
-                                     cv2.USAC_MAGSAC, max_error_px, confidence, max_iterations)
+    try:
+        F, mask = cv2.findFundamentalMat(np.asarray(points_query, np.float64), np.asarray(points_map, np.float64),
+                                         cv2.USAC_MAGSAC, max_error_px, confidence, max_iterations)
+    except cv2.error:
+        # OpenCV 5's USAC asserts instead of returning no model on some degenerate sets (a
+        # dozen matches with repeated points: SIFT keypoints with two orientations).
+        return np.zeros(n, bool)
     if F is None or mask is None:
         return np.zeros(n, bool)
     return mask.ravel().astype(bool)

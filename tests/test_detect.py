@@ -213,3 +213,40 @@ def test_a_missing_label_map_is_one_line_even_from_worker_processes(aligned_stre
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(lines) == 1, proc.stderr[-2000:]
     assert lines[0].startswith(f"colmap-cd: error: {empty}/") and lines[0].endswith("missing or unreadable label map")
+
+
+def test_same_structure_passes_a_shadowed_segment_and_keeps_a_new_texture():
+    from colmap_cd.detect import same_structure
+    rng = np.random.default_rng(0)
+    texture = cv2.GaussianBlur(rng.uniform(0, 255, (100, 200)).astype(np.float32), (0, 0), 3)
+    texture = cv2.normalize(texture, None, 20, 230, cv2.NORM_MINMAX).astype(np.uint8)
+    other = texture.copy()
+    segments = np.zeros((100, 200), np.int32)
+    segments[:, 50:100], segments[:, 100:150], segments[:, 150:] = 1, 2, 3
+    other[:, 0:50] = (0.4 * texture[:, 0:50] + 10).astype(np.uint8)  # in shadow at the other time
+    other[:, 50:100] = rng.permutation(texture[:, 50:100].ravel()).reshape(100, 50)  # a new texture
+    texture[:, 150:] = other[:, 150:] = 128  # a flat wall: not judged
+    area = np.ones((100, 200), bool)
+    same = same_structure(texture, other, np.ones_like(area), area, segments, DetectOptions(structure_ncc=0.4))
+    assert same[:, :50].all() and not same[:, 50:100].any() and same[:, 100:150].all() and not same[:, 150:].any()
+    # Only segments of the area, and only where the other image covers this one.
+    half = np.zeros_like(area)
+    half[:, :100] = True
+    assert not same_structure(texture, other, np.ones_like(area), half, segments,
+                              DetectOptions(structure_ncc=0.4))[:, 100:].any()
+
+
+def test_map_keypoints_in_front_of_the_plane_go_where_the_pose_projects_them():
+    from colmap_cd.detect import projected_into
+    kp = np.array([[10.0, 10], [20, 20], [30, 30]] * 5)
+    xyz = np.column_stack([kp, np.ones(len(kp))])
+    xyz[-1] = np.nan  # no 3D point: H's placement stays
+    transferred = kp + [2.0, -1.0]  # H agrees with the pose up to a constant shift (the VPS error)
+    transferred[0] += [15.0, 0]  # but this point stands in front of H's plane
+    m = SideInputs(kp, np.zeros((15, 128), np.uint8), np.ones(15, bool), np.ones(15), None, None, SIZE, xyz=xyz)
+    q = SideInputs(kp, np.zeros((15, 128), np.uint8), np.ones(15, bool), np.ones(15), None, None, SIZE,
+                   project=lambda p: p[:, :2].copy())
+    out = projected_into(m, q, transferred)
+    np.testing.assert_allclose(out[:-1], kp[:-1] + [2.0, -1.0])
+    np.testing.assert_array_equal(out[-1], transferred[-1])
+    assert projected_into(m, SideInputs(kp, m.desc, m.has_3d, m.depth, None, None, SIZE), transferred) is transferred

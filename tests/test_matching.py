@@ -52,3 +52,21 @@ def test_epipolar_filter_keeps_consistent_matches():
     keep = epipolar_inliers(p1, p2)
     assert keep[60:].mean() > 0.97 and keep[:60].mean() < 0.2
     assert not epipolar_inliers(p1[:7], p2[:7]).any()
+
+
+# Eleven matches of a pair of the hard sample street (seed 0) with one keypoint repeated (SIFT
+# gives a keypoint two orientations): OpenCV 5's USAC asserted on them instead of finding no model.
+DEGENERATE_QUERY = np.array([[167.47, 212.22], [424.58, 85.64], [418.64, 100.2], [440.9, 71.03], [441.96, 88.51],
+                             [122.86, 201.31], [417.1, 88.01], [417.1, 88.01], [452.63, 93.49], [419.32, 153.3],
+                             [429.27, 89.44]])
+DEGENERATE_MAP = np.array([[410.94, 222.89], [470.78, 69.16], [463.54, 82.12], [489.56, 48.19], [491.71, 66.92],
+                           [246.58, 429.62], [462.69, 68.85], [462.69, 68.85], [502.98, 74.92], [464.68, 142.38],
+                           [476.53, 71.48]])
+
+
+def test_degenerate_matches_give_no_model_not_an_error():
+    from colmap_cd.homography import ransac_8dof
+    inliers = epipolar_inliers(DEGENERATE_QUERY, DEGENERATE_MAP)
+    assert inliers.shape == (11,) and inliers.dtype == bool
+    result = ransac_8dof(DEGENERATE_QUERY, DEGENERATE_MAP)
+    assert result.inliers.shape == (11,)
