@@ -38,6 +38,7 @@ benchmark: $(STAMP)
 	$(BIN)/python benchmarks/compare_tsunami.py
 	$(BIN)/python benchmarks/report_sample.py
 	$(BIN)/python benchmarks/distortion_sample.py
+	$(BIN)/python benchmarks/hard_sample.py
 
 clean-sample:
 	rm -rf $(SAMPLE)
