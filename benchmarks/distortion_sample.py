@@ -13,11 +13,9 @@ seconds per pair of align + detect. "distortion ignored" is the distorted map wh
 camera is declared SIMPLE_PINHOLE (f, cx, cy), as a tool that ignores distortion sees it.
 """
 
-import argparse
 import shutil
 import sqlite3
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -27,16 +25,8 @@ import pycolmap
 
 from colmap_cd import align, detect, pairs
 from colmap_cd.evaluate import evaluate_masks
-from colmap_cd.synth.build import SynthOptions, build_dataset
 from colmap_cd.synth.geometry import pair_transfer_errors
-from sample_workspace import ingested_workspace
-
-
-def street(work: Path, seed: int, k1: float) -> Path:
-    out = work / f"street_s{seed}_k{k1:g}"
-    if not (out / "summary.json").is_file():
-        build_dataset(out, SynthOptions(seed=seed, size="small", map_k1=k1, progress=False, overwrite=True))
-    return out
+from sample_workspace import built_street, ingested_workspace, seeds_parser, work_folder
 
 
 def declare_pinhole(database: Path) -> None:
@@ -76,32 +66,25 @@ def measure(street_dir: Path, root: Path, num_workers: int, ignore_distortion: b
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser = seeds_parser(__doc__)
     parser.add_argument("--k1", type=float, default=-0.12)
-    parser.add_argument("--work", type=Path, help="keep the streets here (default: a temporary folder)")
-    parser.add_argument("--num-workers", type=int, default=0)
     args = parser.parse_args()
     pycolmap.logging.minloglevel = pycolmap.logging.ERROR
-    work = args.work or Path(tempfile.mkdtemp(prefix="colmap_cd_distortion_"))
-    work.mkdir(parents=True, exist_ok=True)
     print(f"small street, map camera SIMPLE_RADIAL k1 = {args.k1:g} against SIMPLE_PINHOLE (f = 520), "
           f"queries pinhole; label-map semantics; {args.num_workers or 'all'} workers")
     print("| seed | map camera | aligned pairs | median true transfer error (px) | map F1 common | map F1 full "
           "| query F1 full | align + detect s/pair |")
     print("|---|---|---|---|---|---|---|---|")
-    try:
+    with work_folder(args.work, "colmap_cd_distortion_") as work:
         for seed in args.seeds:
-            pinhole, distorted = street(work, seed, 0.0), street(work, seed, args.k1)
+            pinhole = built_street(work, f"street_s{seed}_k0", seed=seed, map_k1=0.0)
+            distorted = built_street(work, f"street_s{seed}_k{args.k1:g}", seed=seed, map_k1=args.k1)
             for label, street_dir, ignore in (("pinhole", pinhole, False),
                                               ("SIMPLE_RADIAL, distortion ignored", distorted, True),
                                               ("SIMPLE_RADIAL (colmap_cd)", distorted, False)):
                 r = measure(street_dir, work / f"ws_s{seed}_{len(label)}", args.num_workers, ignore)
                 print(f"| {seed} | {label} | {r['aligned']} | {r['error']:.2f} | {r['map_common']:.3f} | "
                       f"{r['map_full']:.3f} | {r['query_full']:.3f} | {r['seconds']:.2f} |", flush=True)
-    finally:
-        if args.work is None:
-            shutil.rmtree(work, ignore_errors=True)
     sys.exit(0)
 
 

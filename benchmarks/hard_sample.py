@@ -10,20 +10,16 @@ pooled over the full image (CSNet's scoring: binarised at > 127, every pixel) an
 common area, map-side precision and recall, and query-side F1. Seed 0 is the tuning seed.
 """
 
-import argparse
 import shutil
 import sys
-import tempfile
-from pathlib import Path
 
 import cv2  # noqa: F401  (before pycolmap)
 import pycolmap
 
 from colmap_cd import align, detect, pairs
 from colmap_cd.evaluate import evaluate_masks
-from colmap_cd.synth.build import SynthOptions, build_dataset
 from colmap_cd.workspace import Workspace
-from sample_workspace import ingested_workspace
+from sample_workspace import built_street, ingested_workspace, seeds_parser, work_folder
 
 CONFIGS = [
     ("before (no parallax, no same-structure test)", dict(parallax=False, structure_ncc=0.0)),
@@ -33,28 +29,15 @@ CONFIGS = [
 ]
 
 
-def hard_street(work: Path, seed: int) -> Path:
-    out = work / f"street_hard_s{seed}"
-    if not (out / "summary.json").is_file():
-        build_dataset(out, SynthOptions(seed=seed, size="small", preset="hard", progress=False, overwrite=True))
-    return out
-
-
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--work", type=Path, help="keep the streets here (default: a temporary folder)")
-    parser.add_argument("--num-workers", type=int, default=0)
-    args = parser.parse_args()
+    args = seeds_parser(__doc__).parse_args()
     pycolmap.logging.minloglevel = pycolmap.logging.ERROR
-    work = args.work or Path(tempfile.mkdtemp(prefix="colmap_cd_hard_"))
-    work.mkdir(parents=True, exist_ok=True)
     print(f"small street, --preset hard, label-map semantics, {args.num_workers or 'all'} workers")
     print("| seed | aligned pairs | detector | map F1 full | map F1 common | map P / R full | query F1 full |")
     print("|---|---|---|---|---|---|---|")
-    try:
+    with work_folder(args.work, "colmap_cd_hard_") as work:
         for seed in args.seeds:
-            street = hard_street(work, seed)
+            street = built_street(work, f"street_hard_s{seed}", seed=seed, preset="hard")
             base = ingested_workspace(street, work / f"ws_hard_s{seed}")
             pairs.main(base, pairs.PairOptions())
             aligned = align.main(base, align.AlignOptions(num_workers=args.num_workers, progress=False))["aligned"]
@@ -76,9 +59,6 @@ def main():
                 shutil.copytree(ws.root / "cd_cache", base.root / "cd_cache")
             shutil.rmtree(base.root, ignore_errors=True)
             shutil.rmtree(work / f"ws_hard_s{seed}_detect", ignore_errors=True)
-    finally:
-        if args.work is None:
-            shutil.rmtree(work, ignore_errors=True)
     sys.exit(0)
 
 

@@ -4,6 +4,8 @@ queries ingested."""
 import argparse
 import shutil
 import sys
+import tempfile
+from contextlib import contextmanager
 from pathlib import Path
 
 import cv2  # noqa: F401  (before pycolmap)
@@ -49,3 +51,32 @@ def run_from_command_line(run, doc: str) -> None:
     pycolmap.logging.minloglevel = pycolmap.logging.ERROR
     run(args.street, args.num_workers)
     sys.exit(0)
+
+
+def built_street(work: Path, name: str, **synth_options) -> Path:
+    """The small street ``work/name`` built with SynthOptions(**synth_options), or reused."""
+    out = work / name
+    if not (out / "summary.json").is_file():
+        build_dataset(out, SynthOptions(size="small", progress=False, overwrite=True, **synth_options))
+    return out
+
+
+def seeds_parser(doc: str) -> argparse.ArgumentParser:
+    """The arguments of the multi-seed benchmarks: --seeds, --work, --num-workers."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--work", type=Path, help="keep the streets here (default: a temporary folder)")
+    parser.add_argument("--num-workers", type=int, default=0)
+    return parser
+
+
+@contextmanager
+def work_folder(work: Path | None, prefix: str):
+    """``work`` (kept), or a temporary folder removed afterwards."""
+    folder = work or Path(tempfile.mkdtemp(prefix=prefix))
+    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        yield folder
+    finally:
+        if work is None:
+            shutil.rmtree(folder, ignore_errors=True)

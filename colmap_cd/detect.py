@@ -306,6 +306,7 @@ def keypoint_frames(keypoints: np.ndarray) -> np.ndarray:
 class _Classified:
     states: np.ndarray  # (N,) object: changed / unchanged / ignored
     reasons: np.ndarray  # (N,) object: why ignored (None otherwise)
+    common: np.ndarray  # (h, w) bool where the other image lands in this one
     valid: np.ndarray  # (h, w) bool common area minus excluded classes
     candidate: np.ndarray  # (N,) bool keypoints judged (not ignored)
 
@@ -342,7 +343,7 @@ def _classify(this: SideInputs, other: SideInputs, this_from_other: ImageTransfe
         unchanged = classify_keypoints(this.kp, this.desc, other_kp_here, other.desc, candidate,
                                        options.radius_px, options.descriptor_factor * median_distance)
         states[candidate & unchanged] = UNCHANGED
-    return _Classified(states, reasons, valid, candidate)
+    return _Classified(states, reasons, common, valid, candidate)
 
 
 def _votes(this: SideInputs, own: _Classified, warped: np.ndarray, other_states: np.ndarray,
@@ -390,9 +391,11 @@ def same_structure(gray: np.ndarray, other_here: np.ndarray, covered: np.ndarray
     ``structure_blur_px``. NCC ignores a gain and an offset per segment, which is what a shadow,
     an exposure change or a colour cast does to a surface, but not a new texture or object.
     Segments flatter than ``structure_min_std`` in either image are left out."""
-    sigma = options.structure_blur_px
-    a = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), sigma) if sigma > 0 else gray.astype(np.float32)
-    b = cv2.GaussianBlur(other_here.astype(np.float32), (0, 0), sigma) if sigma > 0 else other_here.astype(np.float32)
+    def blurred(image):
+        image = image.astype(np.float32)
+        return cv2.GaussianBlur(image, (0, 0), options.structure_blur_px) if options.structure_blur_px > 0 else image
+
+    a, b = blurred(gray), blurred(other_here)
     inside = area & covered
     ids = segments[inside]
     n = int(segments.max()) + 1
@@ -449,8 +452,8 @@ def detect_pair(map_image: SideInputs, query_image: SideInputs, map_from_query: 
     query_area = changed_area(query_image.size, *_votes(query_image, q, map_kp_in_query, m.states,
                                                         options.cross_votes), query_image.segments, options)
     if options.structure_ncc > 0:
-        map_area &= ~_same_structure_here(map_image, query_image, map_from_query, map_area, options)
-        query_area &= ~_same_structure_here(query_image, map_image, query_from_map, query_area, options)
+        map_area &= ~_same_structure_here(map_image, query_image, map_from_query, m.common, map_area, options)
+        query_area &= ~_same_structure_here(query_image, map_image, query_from_map, q.common, query_area, options)
     if options.combine_sides:
         map_area, query_area = (map_area | warp_area(query_area, map_from_query, map_image.size),
                                 query_area | warp_area(map_area, query_from_map, query_image.size))
@@ -480,11 +483,10 @@ def projected_into(map_image: SideInputs, query_image: SideInputs, transferred: 
     return out
 
 
-def _same_structure_here(this: SideInputs, other: SideInputs, this_from_other: ImageTransfer, area: np.ndarray,
-                         options: DetectOptions) -> np.ndarray:
+def _same_structure_here(this: SideInputs, other: SideInputs, this_from_other: ImageTransfer, covered: np.ndarray,
+                         area: np.ndarray, options: DetectOptions) -> np.ndarray:
     if this.segments is None or this.gray is None or other.gray is None or not area.any():
         return np.zeros_like(area)
-    covered = this_from_other.footprint(other.size, this.size)
     return same_structure(this.gray, this_from_other.warp(other.gray, this.size), covered, area, this.segments,
                           options)
 
@@ -570,9 +572,7 @@ class DetectWorker(WorkerState):
         self.semantic_cache = SegmentationCache(ws.root, "semantics", semantics.spec)
         self.segment_cache = SegmentationCache(ws.root, "segments", segments.spec)
         self.map_inputs: dict[int, SideInputs] = {}
-        images, cameras = self.store.images(), self.store.cameras()
-        self.lens = lenses_by_image(images, cameras)
-        self.cameras = {i: self.lens[i].camera for i in images}
+        self.lens = lenses_by_image(self.store.images(), self.store.cameras())
         ids, rotations, translations = self.store.query_poses()
         self.query_poses = {int(i): (R, t) for i, R, t in zip(ids, rotations, translations)}
 
@@ -606,7 +606,7 @@ class DetectWorker(WorkerState):
                 depth[has_3d] = cam[:, 2]
                 world[has_3d] = xyz
         elif image_id in self.query_poses:
-            project = partial(_project, self.query_poses[image_id], self.cameras[image_id])
+            project = partial(_project, self.query_poses[image_id], self.lens[image_id].camera)
         labels = self.semantic_cache.get(image_id, lambda: self.semantics.predict(name, image))
         segments = self.segment_cache.get(image_id, lambda: self.segments.predict(image))
         gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image

@@ -145,12 +145,19 @@ class ImageTransfer:
     def inverse(self) -> "ImageTransfer":
         return ImageTransfer(np.linalg.inv(self.H), self.target, self.source)
 
+    def source_pinhole(self, points: np.ndarray) -> np.ndarray:
+        """(N, 2) source image pixels -> the source's pinhole pixels, where H applies."""
+        return self.source.to_pinhole(points) if self.source is not None else np.asarray(points, np.float64)
+
+    def target_pinhole(self, points: np.ndarray) -> np.ndarray:
+        """(N, 2) target image pixels -> the target's pinhole pixels, where H lands."""
+        return self.target.to_pinhole(points) if self.target is not None else np.asarray(points, np.float64)
+
     def points(self, points: np.ndarray) -> np.ndarray:
         """(N, 2) source image pixels -> (N, 2) target image pixels (inf where none)."""
         if self.plain:
             return transfer(self.H, points)
-        p = self.source.to_pinhole(points) if self.source is not None else np.asarray(points, np.float64)
-        p = _transfer_in_front(self.H, p)
+        p = _transfer_in_front(self.H, self.source_pinhole(points))
         return self.target.to_image(p) if self.target is not None else p
 
     def source_coords(self, target_size) -> np.ndarray:

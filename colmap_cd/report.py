@@ -112,10 +112,8 @@ def inlier_matches(store: Store, query_id: int, map_id: int, map_from_query: Ima
     if len(matches) == 0:
         return np.zeros((0, 2)), np.zeros((0, 2))
     pq, pm = kq[matches[:, 0]].astype(np.float64), km[matches[:, 1]].astype(np.float64)
-    source, target = map_from_query.source, map_from_query.target
-    pinhole_q = source.to_pinhole(pq) if source is not None else pq
-    pinhole_m = target.to_pinhole(pm) if target is not None else pm
-    ok = np.linalg.norm(transfer(map_from_query.H, pinhole_q) - pinhole_m, axis=1) <= options.max_error_px
+    error = transfer(map_from_query.H, map_from_query.source_pinhole(pq)) - map_from_query.target_pinhole(pm)
+    ok = np.linalg.norm(error, axis=1) <= options.max_error_px
     return pq[ok], pm[ok]
 
 

@@ -163,10 +163,11 @@ def init_workspace(ws: Workspace, extraction_options: dict | None = None, upgrad
         check_colmap_database(store, ws.root)
         model = read_model(ws.sparse)
         summary = validate(ws, store, model)
-        options = extraction_options_to_dict(extraction_options_from_dict(extraction_options or {}))
+        extraction = extraction_options_from_dict(extraction_options or {})
+        options = extraction_options_to_dict(extraction)
         agreement = None
         if store.schema_version() is None:
-            agreement = map_feature_agreement(ws, store, model, extraction_options_from_dict(options))
+            agreement = map_feature_agreement(ws, store, model, extraction)
         if store.schema_version() is not None and extraction_options is not None:
             recorded = json.loads(store.meta().get("feature_extraction", "{}"))
             if recorded != options:
