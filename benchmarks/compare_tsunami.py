@@ -20,8 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from colmap_cd.compare import compare_images, image_difference, read_image
-from colmap_cd.detect import DetectOptions
+from colmap_cd.compare import compare_images, compare_options, image_difference, read_image
 from colmap_cd.metrics import confusion, scores
 
 DIFF_THRESHOLDS = np.round(np.arange(0.0, 2.01, 0.1), 2)
@@ -39,9 +38,10 @@ def load_pairs(root: Path):
 def main(root: Path):
     pairs = list(load_pairs(root))
     methods = {
-        "compare (default: guided descriptor test)": DetectOptions(),
-        "compare --match detected (the paper's nearest detected keypoint test)": DetectOptions(match="detected"),
-        "compare --match both": DetectOptions(match="both"),
+        "compare (default: guided descriptor test)": compare_options(),
+        "compare --guided-search 0 (detect's default)": compare_options(guided_search_px=0),
+        "compare --match detected (the paper's nearest detected keypoint test)": compare_options(match="detected"),
+        "compare --match both": compare_options(match="both"),
     }
     rows = []
     for label, options in methods.items():

@@ -396,8 +396,9 @@ def _add_workers_arg(p: argparse.ArgumentParser):
 
 def _add_kernel_args(p: argparse.ArgumentParser, with_3d: bool = True):
     """The QMCHANGE kernel's options, shared by detect and compare (no 3D points: no depth filter)."""
+    from .compare import COMPARE_SEARCH_PX
     from .detect import MATCH_TESTS, DetectOptions as D
-    p.add_argument("--semantics", default=D.semantics, help="none, labels:DIR or torchscript:PATH")
+    p.add_argument("--semantics", default=D.semantics, help="none, geometry, labels:DIR or torchscript:PATH")
     p.add_argument("--segments", default=D.segments, help="felzenszwalb, slic, none or torchscript:PATH")
     p.add_argument("--exclude", help="comma-separated ADE20K class names never counted as change "
                                      f"(default: {', '.join(D.excluded_classes)})")
@@ -407,6 +408,8 @@ def _add_kernel_args(p: argparse.ArgumentParser, with_3d: bool = True):
                         "other image (guided), the nearest detected keypoints (detected, the paper's), or either")
     p.add_argument("--guided-quantile", type=float, default=D.guided_quantile,
                    help="guided test: unchanged when closer than this quantile of distances to unrelated positions")
+    p.add_argument("--guided-search", type=float, default=D.guided_search_px if with_3d else COMPARE_SEARCH_PX,
+                   help="guided test: also try 8 positions this far (px) around the transferred one; 0: off")
     p.add_argument("--descriptor-factor", type=float, default=D.descriptor_factor,
                    help="unchanged when the descriptor distance < this x the pair's median NN distance")
     if with_3d:
@@ -434,7 +437,7 @@ def _kernel_options(args, **kw):
     excluded = tuple(n.strip() for n in args.exclude.split(",")) if args.exclude else DetectOptions.excluded_classes
     return DetectOptions(
         semantics=args.semantics, segments=args.segments, excluded_classes=excluded, match=args.match,
-        guided_quantile=args.guided_quantile, radius_px=args.radius, descriptor_factor=args.descriptor_factor,
+        guided_quantile=args.guided_quantile, guided_search_px=args.guided_search, radius_px=args.radius, descriptor_factor=args.descriptor_factor,
         min_depth_m=getattr(args, "min_depth", 0.0), segment_change_ratio=args.segment_ratio, min_segment_votes=args.min_votes,
         cross_votes=not args.no_cross_votes, combine_sides=not args.no_combine, structure_ncc=args.structure_ncc,
         parallax=not getattr(args, "no_parallax", False), **kw)
@@ -623,7 +626,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--poses", type=Path, required=True, help="VPS poses (hloc format) or a COLMAP model folder")
     p.add_argument("--intrinsics", type=Path, help="queries_with_intrinsics.txt")
     p.add_argument("--batch", help="batch name (default: a UTC timestamp)")
-    p.add_argument("--semantics", help="detect's semantic backend: none, labels:DIR or torchscript:PATH")
+    p.add_argument("--semantics", help="detect's semantic backend: none, geometry, labels:DIR or torchscript:PATH")
     p.add_argument("--config", type=Path, help="TOML file of stage options: [align] min_inliers = 80, ...")
     p.add_argument("--export", type=Path, help="also export the filtered model here")
     p.add_argument("--remap", type=Path, help="also re-map the changed areas into this model folder")

@@ -5,6 +5,11 @@ both, an alignment (``auto``/``5dof``/``8dof`` as QMALIGN finds it, or ``identit
 that are aligned already), and the QMCHANGE kernel (``detect.detect_pair``) with image A in the
 map's role and every keypoint treated as 3D-backed (no depth filter: there is no 3D). The result
 is A's combined change mask.
+
+One default differs from detect's: the guided test searches 3 x 3 positions ``COMPARE_SEARCH_PX``
+apart, because one homography (or none) leaves off-plane structure a few pixels off, while
+detect places map keypoints by their 3D points. On the TSUNAMI dev pairs (aligned already):
+pooled F1 0.574 with the search, 0.547 without.
 """
 
 from __future__ import annotations
@@ -25,6 +30,12 @@ from .segmentation.semantic import excluded_ids, semantic_backend
 from .segmentation.visual import segment_backend
 
 ALIGN_MODES = ("auto", "5dof", "8dof", "identity")
+COMPARE_SEARCH_PX = 4.0
+
+
+def compare_options(**kw) -> DetectOptions:
+    """compare's kernel options: detect's defaults but the guided search (COMPARE_SEARCH_PX)."""
+    return DetectOptions(**{"guided_search_px": COMPARE_SEARCH_PX, **kw})
 
 
 @dataclass
@@ -80,7 +91,7 @@ def compare_images(image_a: np.ndarray, image_b: np.ndarray, options: DetectOpti
     (default: none / the options' segments); names: the images' names for a label-map backend.
     Raises InputError when ``align`` is not ``identity`` and the pair does not align.
     """
-    options = options or DetectOptions()
+    options = options or compare_options()
     if align not in ALIGN_MODES:
         raise InputError(f"--align must be one of {', '.join(ALIGN_MODES)}, got {align!r}")
     semantics = semantics or semantic_backend("none")

@@ -62,7 +62,7 @@ MATCH_TESTS = ("guided", "detected", "both")
 
 @dataclass
 class DetectOptions(StageOptions):
-    semantics: str = "none"  # none | labels:DIR | torchscript:PATH
+    semantics: str = "none"  # none | geometry | labels:DIR | torchscript:PATH
     segments: str = "felzenszwalb"  # felzenszwalb | slic | none | torchscript:PATH
     excluded_classes: tuple = field(default=DEFAULT_EXCLUDED, metadata={"flag": "--exclude"})
     radius_px: float = field(default=50.0, metadata={"flag": "--radius"})
@@ -77,11 +77,14 @@ class DetectOptions(StageOptions):
     disk_radius_px: int = 20
     match: str = "guided"  # guided | detected | both: how a keypoint is found unchanged (step 2)
     # Guided test (guided_unchanged): unchanged below this quantile of the distances to unrelated
-    # positions; a 3 x 3 search of this step (px) absorbs residual misalignment; a keypoint's
-    # frame is at least this diameter (px). Chosen on the TSUNAMI dev pairs and sample seed 0
-    # (F1 0.554 / 0.829 at 4 px against 0.493 / 0.736 at 8 px); seeds 1 and 2 agree.
+    # positions; a keypoint's frame is at least guided_min_size_px across. A 3 x 3 search of step
+    # guided_search_px (0: none) absorbs residual misalignment. detect needs none: its pairs are
+    # aligned by QMALIGN and map keypoints placed by their 3D points (parallax), and a search only
+    # gives a changed patch 9 chances to look like the old one. Map F1 (full image) on the hard
+    # sample, seeds 0 / 1 / 2: 0.797 / 0.780 / 0.707 without, 0.781 / 0.757 / 0.688 at 4 px.
+    # compare aligns two photos by one homography, or not at all, and searches (COMPARE_SEARCH_PX).
     guided_quantile: float = 0.1
-    guided_search_px: float = 4.0
+    guided_search_px: float = 0.0
     guided_min_size_px: float = 4.0
     # Same-structure test (same_structure): a changed segment whose pixels correlate with the
     # other image's warped pixels at least this much (zero-mean NCC of blurred grey levels) is
@@ -108,7 +111,7 @@ class DetectOptions(StageOptions):
         self.require("batch_size", self.batch_size >= 1, "must be at least 1")
         self.require("match", self.match in MATCH_TESTS, f"must be one of {', '.join(MATCH_TESTS)}")
         self.require("guided_quantile", 0 < self.guided_quantile < 1, "must be in (0, 1)")
-        self.require("guided_search_px", self.guided_search_px >= 0, "must be at least 0")
+        self.require("guided_search_px", self.guided_search_px >= 0, "must be at least 0 (0: no search)")
         self.require("structure_ncc", 0 <= self.structure_ncc < 1, "must be in [0, 1)")
 
 
@@ -158,9 +161,9 @@ def classify_keypoints(kp: np.ndarray, desc: np.ndarray, other_kp_warped: np.nda
 _OPENCV_SIFT = None
 
 
-def _sift_at(gray: np.ndarray, points: np.ndarray, sizes: np.ndarray, angles: np.ndarray) -> np.ndarray:
-    """(N, 128) float32 OpenCV SIFT descriptors of gray at the given frames (points (N, 2) px,
-    sizes (N,) px diameters, angles (N,) rad), computed in one pass over the image pyramid.
+def _sift_at(gray: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """(N, 128) float32 OpenCV SIFT descriptors of gray at frames (N, 4): x, y (px), size (px
+    diameter), angle (rad); computed in one pass over the image pyramid.
 
     Each frame is put in the pyramid octave and layer its scale belongs to, as SIFT's detector
     would (sigma = size / 2 in [1.6, 3.2) x 2^octave), so a descriptor is sampled from an image
@@ -170,17 +173,25 @@ def _sift_at(gray: np.ndarray, points: np.ndarray, sizes: np.ndarray, angles: np
     global _OPENCV_SIFT
     if _OPENCV_SIFT is None:
         _OPENCV_SIFT = cv2.SIFT_create()
+    out = np.zeros((len(frames), 128), np.float32)
+    if len(frames) == 0:
+        return out
+    points, sizes, angles = frames[:, :2], frames[:, 2], frames[:, 3]
     sigma = np.maximum(np.asarray(sizes, np.float64) / 2, 1e-3)
     octave = np.clip(np.floor(np.log2(sigma / 1.6)), 0, 7).astype(int)
     layer = np.clip(np.round(3 * np.log2(sigma / (1.6 * 2.0 ** octave))), 0, 3).astype(int)
     keypoints = [cv2.KeyPoint(float(x), float(y), float(s), float(np.degrees(a)) % 360.0, 0, int(o | (lay << 8)), i)
                  for i, ((x, y), s, a, o, lay) in enumerate(zip(points, sizes, angles, octave, layer))]
-    out = np.zeros((len(points), 128), np.float32)
-    if keypoints:
-        kept, desc = _OPENCV_SIFT.compute(gray, keypoints)
-        if desc is not None:
-            out[[k.class_id for k in kept]] = desc
+    kept, desc = _OPENCV_SIFT.compute(gray, keypoints)
+    if desc is not None:
+        out[[k.class_id for k in kept]] = desc
     return out
+
+
+# The 3 x 3 search of the guided test in steps, offset-major; the middle one is no offset.
+SEARCH_OFFSETS = np.array([(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)], np.float64)
+# The guided test's null distribution is estimated on at most this many keypoints per side.
+NULL_SAMPLES = 200
 
 
 @dataclass
@@ -188,7 +199,12 @@ class _GuidedFrames:
     """Frames of one image's candidate keypoints, here and transferred into the other image."""
     idx: np.ndarray  # (n,) keypoint indices (candidates whose frame transfers)
     here: np.ndarray  # (n, 4) x, y, size (diameter, px), angle (rad) in this image
-    there: np.ndarray  # (9 n, 4) the same in the other image, at the 3 x 3 search offsets (offset-major)
+    there: np.ndarray  # (k, n, 4) the same in the other image at the k search offsets (9, or 1 without search)
+
+    @property
+    def centre(self) -> int:
+        """Index of the offset (0, 0) in ``there``."""
+        return len(self.there) // 2
 
 
 def _guided_frames(this: SideInputs, other_from_this: ImageTransfer, candidate: np.ndarray,
@@ -206,28 +222,73 @@ def _guided_frames(this: SideInputs, other_from_this: ImageTransfer, candidate: 
     size_there = 2 * np.linalg.norm(axis, axis=1)
     angle_there = np.arctan2(axis[:, 1], axis[:, 0])
     ok = np.all(np.isfinite(there), axis=1) & np.isfinite(size_there) & (size_there > 0)
-    step = options.guided_search_px
-    offsets = np.array([(dx, dy) for dx in (-step, 0, step) for dy in (-step, 0, step)], np.float64)
+    n = int(ok.sum())
     here = np.column_stack([kp[ok], size[ok], angle[ok]])
-    shifted = (there[ok][None] + offsets[:, None]).reshape(-1, 2)
-    there = np.column_stack([shifted, np.tile(size_there[ok], 9), np.tile(angle_there[ok], 9)])
+    offsets = options.guided_search_px * SEARCH_OFFSETS if options.guided_search_px > 0 else np.zeros((1, 2))
+    shifted = there[ok][None] + offsets[:, None]
+    there = np.concatenate([shifted, np.broadcast_to(np.column_stack([size_there[ok], angle_there[ok]]),
+                                                     (len(offsets), n, 2))], axis=2)
     return _GuidedFrames(idx[ok], here, there)
 
 
-def _guided_decision(num_keypoints: int, frames: _GuidedFrames, here_desc: np.ndarray, there_desc: np.ndarray,
-                     quantile: float) -> np.ndarray:
-    """(N,) bool unchanged: the best of the 9 distances below the pair's null quantile."""
-    unchanged = np.zeros(num_keypoints, bool)
-    n = len(frames.idx)
-    if n < 2:
-        return unchanged
-    there_desc = there_desc.reshape(9, n, 128)
-    same = np.linalg.norm(there_desc - here_desc[None], axis=2).min(0)
-    unrelated = np.random.default_rng(0).permutation(n)
-    unrelated = np.where(unrelated == np.arange(n), (unrelated + 1) % n, unrelated)
-    null = np.linalg.norm(there_desc[:, unrelated] - here_desc[None], axis=2).min(0)
-    unchanged[frames.idx] = same <= np.quantile(null, quantile)
-    return unchanged
+class _GuidedTest:
+    """The guided test of one image's keypoints, in two rounds of descriptors.
+
+    Round 1: the keypoints' own descriptors, the other image's at the transferred frames with
+    no offset, and, for the null, at every offset of an unrelated keypoint's transferred frame
+    (a derangement of at most NULL_SAMPLES keypoints). A keypoint is unchanged when the best of
+    its distances over the search is below the null's quantile, so one whose centre distance
+    already is needs no search; round 2 computes the other offsets for the rest only (most
+    keypoints of a pair are unchanged, and most of those are found at the centre).
+    """
+
+    def __init__(self, frames: _GuidedFrames, quantile: float):
+        self.frames, self.quantile = frames, quantile
+        n = len(frames.idx)
+        rng = np.random.default_rng(0)
+        unrelated = rng.permutation(n)
+        unrelated = np.where(unrelated == np.arange(n), (unrelated + 1) % n, unrelated)
+        self.sample = np.sort(rng.choice(n, NULL_SAMPLES, replace=False)) if n > NULL_SAMPLES else np.arange(n)
+        self.partners = unrelated[self.sample]
+        self.found = np.zeros(n, bool)
+        self.rest = np.zeros(0, int)
+        self.threshold = -np.inf  # below 2 keypoints there is no null: nothing is found
+
+    def first_there(self) -> np.ndarray:
+        """(n + 9 k, 4) frames in the other image for round 1: the centres, then the null's."""
+        there = self.frames.there
+        return np.vstack([there[self.frames.centre], there[:, self.partners].reshape(-1, 4)])
+
+    def first(self, here_desc: np.ndarray, there_desc: np.ndarray) -> None:
+        """here_desc (n, 128) at this image's frames, there_desc (n + k s, 128) at first_there()."""
+        n = len(self.frames.idx)
+        self.here_desc = here_desc
+        if n < 2:
+            return
+        null_desc = there_desc[n:].reshape(len(self.frames.there), len(self.sample), 128)
+        null = np.linalg.norm(null_desc - here_desc[self.sample][None], axis=2).min(0)
+        self.threshold = np.quantile(null, self.quantile)
+        self.found = np.linalg.norm(there_desc[:n] - here_desc, axis=1) <= self.threshold
+        if len(self.frames.there) > 1:
+            self.rest = np.nonzero(~self.found)[0]
+
+    def second_there(self) -> np.ndarray:
+        """((k - 1) r, 4) frames in the other image for round 2: the other offsets of the rest."""
+        offsets = np.delete(np.arange(len(self.frames.there)), self.frames.centre)
+        return self.frames.there[offsets][:, self.rest].reshape(-1, 4)
+
+    def second(self, there_desc: np.ndarray) -> None:
+        if len(self.rest) == 0:
+            return
+        there_desc = there_desc.reshape(len(self.frames.there) - 1, len(self.rest), 128)
+        best = np.linalg.norm(there_desc - self.here_desc[self.rest][None], axis=2).min(0)
+        self.found[self.rest] = best <= self.threshold
+
+    def unchanged(self, num_keypoints: int) -> np.ndarray:
+        """(num_keypoints,) bool: the candidates found in the other image."""
+        out = np.zeros(num_keypoints, bool)
+        out[self.frames.idx] = self.found
+        return out
 
 
 def guided_unchanged(a: SideInputs, b: SideInputs, b_from_a: ImageTransfer, candidate_a: np.ndarray,
@@ -238,24 +299,26 @@ def guided_unchanged(a: SideInputs, b: SideInputs, b_from_a: ImageTransfer, cand
     Detectors do not fire again on the same structure under other light or season, so the nearest
     detected keypoint test misses much of what is unchanged. Here each image's SIFT descriptor at
     a keypoint is compared with the other image's descriptor at the transferred frame (position,
-    scale and orientation through the homography and the lenses; the best of a 3 x 3 search of step
-    ``guided_search_px`` for residual misalignment). The threshold is calibrated per pair: the
+    scale and orientation through the homography and the lenses; with ``guided_search_px`` the best
+    of a 3 x 3 search of that step, for residual misalignment). The threshold is calibrated per pair: the
     ``guided_quantile`` quantile of the same distance to unrelated positions (another keypoint's
     transferred frame), so a pair with harsher changes in light is judged as fairly. Each image's
-    descriptors, its own frames and those transferred into it, come from one pass over its
-    pyramid.
+    descriptors of one round, its own frames and those transferred into it, come from one pass
+    over its pyramid (``_GuidedTest`` has the two rounds).
     """
     if a.gray is None or b.gray is None or a.frames is None or b.frames is None:
         raise ValueError("the guided test needs both images and the keypoints' frames (SideInputs.gray, .frames)")
     fa = _guided_frames(a, b_from_a, candidate_a, options, a_in_b)
     fb = _guided_frames(b, b_from_a.inverse(), candidate_b, options)
-    in_a = np.vstack([fa.here, fb.there])
-    in_b = np.vstack([fb.here, fa.there])
-    desc_a = _sift_at(a.gray, in_a[:, :2], in_a[:, 2], in_a[:, 3])
-    desc_b = _sift_at(b.gray, in_b[:, :2], in_b[:, 2], in_b[:, 3])
+    test_a, test_b = _GuidedTest(fa, options.guided_quantile), _GuidedTest(fb, options.guided_quantile)
     na, nb = len(fa.idx), len(fb.idx)
-    return (_guided_decision(len(a.kp), fa, desc_a[:na], desc_b[nb:], options.guided_quantile),
-            _guided_decision(len(b.kp), fb, desc_b[:nb], desc_a[na:], options.guided_quantile))
+    desc_a = _sift_at(a.gray, np.vstack([fa.here, test_b.first_there()]))
+    desc_b = _sift_at(b.gray, np.vstack([fb.here, test_a.first_there()]))
+    test_a.first(desc_a[:na], desc_b[nb:])
+    test_b.first(desc_b[:nb], desc_a[na:])
+    test_a.second(_sift_at(b.gray, test_a.second_there()))
+    test_b.second(_sift_at(a.gray, test_b.second_there()))
+    return test_a.unchanged(len(a.kp)), test_b.unchanged(len(b.kp))
 
 
 def median_nn_distance(desc_a: np.ndarray, desc_b: np.ndarray) -> float:
@@ -638,7 +701,7 @@ def detect_pair_unit(worker: DetectWorker, pair):
 def main(ws: Workspace, options: DetectOptions) -> dict:
     """Detect changes in every aligned pair without masks; returns counts of this run."""
     # Backends are built (and validated) before any work and before workers are forked.
-    semantics = semantic_backend(options.semantics)
+    semantics = semantic_backend(options.semantics, ws)
     segments = segment_backend(options.segments, options.superpixels)
 
     def body(ctx):

@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 
 from colmap_cd.cli import main
-from colmap_cd.compare import compare_images, image_difference
-from colmap_cd.detect import DetectOptions
+from colmap_cd.compare import compare_images, compare_options, image_difference
 from colmap_cd.metrics import confusion, scores
 from colmap_cd.store import Store
 
@@ -52,7 +51,7 @@ def test_compare_finds_the_change_between_a_map_image_and_a_query(street, aligne
 def test_an_image_against_itself_has_no_change(street):
     image = cv2.imread(str(sorted((street / "map" / "images").iterdir())[0]))
     for match in ("guided", "detected"):
-        result = compare_images(image, image, DetectOptions(match=match), align="identity")
+        result = compare_images(image, image, compare_options(match=match), align="identity")
         assert result.num_changed == (0, 0) and not result.mask.any(), match
 
 
@@ -66,7 +65,7 @@ def test_real_street_pairs_beat_image_differencing_and_all_changed():
         a, b = cv2.imread(str(path)), cv2.imread(str(TSUNAMI / "t1" / path.name))
         gt = cv2.imread(str(TSUNAMI / "mask" / path.with_suffix(".png").name), 0)
         for match in totals:
-            totals[match] += confusion(gt, compare_images(a, b, DetectOptions(match=match), align="identity").mask)
+            totals[match] += confusion(gt, compare_images(a, b, compare_options(match=match), align="identity").mask)
         gts.append(gt)
         diffs.append(image_difference(a, b))
     guided, detected = (scores(totals[m])["F1"] for m in ("guided", "detected"))

@@ -122,6 +122,34 @@ def test_guided_test_finds_unchanged_texture_under_new_light_and_new_texture_cha
         detect_pair(map_image, query_image, np.eye(3), np.array([], int), DetectOptions())
 
 
+@pytest.mark.parametrize("search_px", [0.0, 4.0])
+def test_guided_rounds_decide_as_the_full_search(search_px):
+    """_GuidedTest computes the search's other offsets only for keypoints not found at the centre;
+    its decisions equal those of every offset computed for every keypoint, with its threshold."""
+    rng = np.random.default_rng(3)
+    gray = _texture(rng, (240, 320))
+    other = np.roll(gray, 3, axis=1)  # the texture, 3 px to the right: found within the search or not
+    other[:, 200:] = _texture(rng, (240, 120))
+    kp = np.stack(np.meshgrid(np.arange(20, 300, 9.0), np.arange(20, 220, 9.0)), -1).reshape(-1, 2)
+    side = _side(kp, np.zeros((len(kp), 128), np.uint8))
+    side.gray, side.frames = gray, np.tile([2.0, 0.0], (len(kp), 1))
+    assert len(kp) > detect.NULL_SAMPLES  # the null is a sample
+    options = DetectOptions(guided_search_px=search_px)
+    frames = detect._guided_frames(side, ImageTransfer(np.eye(3)), np.ones(len(kp), bool), options)
+    test = detect._GuidedTest(frames, options.guided_quantile)
+    here = detect._sift_at(gray, frames.here)
+    test.first(here, detect._sift_at(other, test.first_there()))
+    test.second(detect._sift_at(other, test.second_there()))
+    every = detect._sift_at(other, frames.there.reshape(-1, 4)).reshape(len(frames.there), len(kp), 128)
+    best = np.linalg.norm(every - here[None], axis=2).min(0)
+    np.testing.assert_array_equal(test.unchanged(len(kp)), best <= test.threshold)
+    assert len(test.rest) < len(kp) / 2 if search_px else len(test.rest) == 0
+    found = test.unchanged(len(kp))
+    if search_px:  # the 3 px shift is within the 4 px search: the old texture is found
+        assert found[kp[:, 0] < 180].mean() > 0.8
+    assert found[kp[:, 0] > 220].mean() < 0.3
+
+
 def test_warp_area_follows_the_homography():
     area = np.zeros((100, 200), bool)
     area[20:40, 30:50] = True

@@ -97,7 +97,8 @@ def test_warp_and_footprint_through_the_lenses():
     assert interior.mean() > 0.95
     np.testing.assert_allclose(sampled[interior], expected[interior], atol=1e-3)
     centre = a_from_b.inverse().points(np.column_stack([cols + 0.5, rows + 0.5]))
-    np.testing.assert_allclose(expected, centre, atol=1e-6)
+    # source_coords is exact on a lattice and bilinear between its nodes (LATTICE_PX).
+    np.testing.assert_allclose(expected, centre, atol=0.01)
     area = a_from_b.footprint((640, 480), (640, 480))
     assert area[rows, cols].all()
     assert 0.5 < area.mean() < 1.0

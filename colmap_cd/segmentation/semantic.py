@@ -4,6 +4,8 @@ Backends, chosen by a spec string:
   ``none``              no semantics: every pixel counts
   ``labels:DIR``        label maps given with the images, ``DIR/<image name>.png`` (the name's
                         extension replaced by .png), the image's size
+  ``geometry``          ground and sky from the map's 3D points and the images' poses, no
+                        model (geometry.py); needs a workspace (detect, run)
   ``torchscript:PATH``  a TorchScript model: input (B, 3, h, w) float32 RGB in [0, 1], output
                         (B, 150, h', w') ADE20K-150 logits; images are resized so their longer
                         side is ``input_size``, logits are resized back (bilinear) before argmax
@@ -91,12 +93,18 @@ class TorchScriptSemantics:
         return out
 
 
-def semantic_backend(spec: str):
+def semantic_backend(spec: str, ws=None):
+    """The backend of a spec; ``ws``: the workspace, for ``geometry``."""
     if spec == "none":
         return NoSemantics()
+    if spec == "geometry":
+        if ws is None:
+            raise InputError("--semantics geometry needs a workspace's map and query poses (detect, run)")
+        from .geometry import GeometrySemantics
+        return GeometrySemantics.from_workspace(ws)
     kind, _, arg = spec.partition(":")
     if kind == "labels" and arg:
         return LabelMaps(Path(arg))
     if kind == "torchscript" and arg:
         return TorchScriptSemantics(Path(arg))
-    raise InputError(f"unknown semantic backend {spec!r} (none, labels:DIR or torchscript:PATH)")
+    raise InputError(f"unknown semantic backend {spec!r} (none, geometry, labels:DIR or torchscript:PATH)")

@@ -26,8 +26,16 @@ class SuperpixelOptions:
     felzenszwalb_scale: float = 400.0
     felzenszwalb_sigma: float = 0.8
     felzenszwalb_min_size: int = 400
+    # Segment an image this many times smaller (sigma and min size scaled along), labels resized
+    # back: 0.06 s instead of 0.33 s per 640 x 480 image, but coarser boundaries. On the hard
+    # sample's seed 0 map F1 fell from 0.797 to 0.760 at 2 (scale 800; 0.742 at 400), so it is off.
+    felzenszwalb_downscale: int = 1
     slic_segments: int = 300
     slic_compactness: float = 10.0
+
+    def __post_init__(self):
+        if int(self.felzenszwalb_downscale) != self.felzenszwalb_downscale or self.felzenszwalb_downscale < 1:
+            raise InputError(f"felzenszwalb_downscale must be a whole number >= 1, got {self.felzenszwalb_downscale}")
 
 
 class NoSegments:
@@ -43,6 +51,8 @@ class Superpixels:
         o = options
         params = (f"{o.felzenszwalb_scale:g},{o.felzenszwalb_sigma:g},{o.felzenszwalb_min_size}"
                   if method == "felzenszwalb" else f"{o.slic_segments},{o.slic_compactness:g}")
+        if method == "felzenszwalb" and o.felzenszwalb_downscale > 1:
+            params += f",/{o.felzenszwalb_downscale}"
         self.spec = f"{method}:{params}"
 
     def predict(self, image: np.ndarray) -> np.ndarray:
@@ -50,8 +60,16 @@ class Superpixels:
         rgb = image[..., ::-1]
         o = self.options
         if self.method == "felzenszwalb":
-            seg = felzenszwalb(rgb, scale=o.felzenszwalb_scale, sigma=o.felzenszwalb_sigma,
-                               min_size=o.felzenszwalb_min_size)
+            d = o.felzenszwalb_downscale
+            if d > 1:
+                h, w = rgb.shape[:2]
+                small = cv2.resize(rgb, (max(1, w // d), max(1, h // d)), interpolation=cv2.INTER_AREA)
+                seg = felzenszwalb(small, scale=o.felzenszwalb_scale, sigma=o.felzenszwalb_sigma / d,
+                                   min_size=max(1, o.felzenszwalb_min_size // (d * d)))
+                seg = cv2.resize(seg.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST)
+            else:
+                seg = felzenszwalb(rgb, scale=o.felzenszwalb_scale, sigma=o.felzenszwalb_sigma,
+                                   min_size=o.felzenszwalb_min_size)
         else:
             seg = slic(rgb, n_segments=o.slic_segments, compactness=o.slic_compactness, start_label=0)
         return seg.astype(np.int32)

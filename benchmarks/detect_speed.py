@@ -1,0 +1,141 @@
+"""How long QMCHANGE takes per pair, segmentations included, against one OpenCV SIFT extraction
+on an image of the same scene, and where the time goes.
+
+    python benchmarks/detect_speed.py [--seed 0] [--work DIR] [--num-workers 2] [--profile-pairs 40]
+
+Builds (or reuses, under --work) the small street with ``--preset hard`` (640 x 480 images, a
+distorted map camera), ingests its queries, runs pairs and align once, then times, in this run:
+  - OpenCV SIFT (``cv2.SIFT_create().detectAndCompute``, default threads) on 20 of its images;
+  - the detect stage (label-map semantics) with --num-workers workers: from scratch, again with
+    every segmentation cached, and with Felzenszwalb on images downscaled 2x; wall time per
+    aligned pair, its ratio to one SIFT extraction, and map-side F1 over the full image;
+  - a profile of --profile-pairs pairs in one process (OpenCV single-threaded, nothing cached):
+    the share of each part of the stage.
+"""
+
+import argparse
+import cProfile
+import pstats
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import pycolmap
+
+from colmap_cd import align, detect, pairs
+from colmap_cd.evaluate import evaluate_masks
+from colmap_cd.segmentation.semantic import semantic_backend
+from colmap_cd.segmentation.visual import SuperpixelOptions, segment_backend
+from colmap_cd.store import Store
+from colmap_cd.workspace import Workspace
+from sample_workspace import built_street, ingested_workspace, work_folder
+
+# Profile rows: (label, functions whose cumulative time the row is). Rows are disjoint.
+PARTS = [
+    ("segmentation (Felzenszwalb)", [("visual.py", "predict")]),
+    ("guided test: SIFT descriptors at frames", [("detect.py", "_sift_at")]),
+    ("transfers through the lenses (footprints, warps)", [("lens.py", "footprint"), ("lens.py", "warp")]),
+    ("same-structure test", [("detect.py", "same_structure")]),
+    ("clean_mask (blobs, holes)", [("detect.py", "clean_mask")]),
+]
+
+
+def sift_seconds(ws: Workspace, count: int = 20) -> float:
+    names = sorted(p for p in ws.images.iterdir() if p.suffix == ".jpg")[:count]
+    images = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in names]
+    sift = cv2.SIFT_create()
+    sift.detectAndCompute(images[0], None)  # warm-up
+    start = time.perf_counter()
+    for image in images:
+        sift.detectAndCompute(image, None)
+    return (time.perf_counter() - start) / len(images)
+
+
+def timed_detect(base: Workspace, work: Path, street: Path, keep_cache: bool, **kw) -> tuple[float, float]:
+    """(seconds, map F1 full) of detect on a copy of base (its segmentation cache kept or not)."""
+    ws = Workspace.at(work)
+    if ws.root.exists():
+        shutil.rmtree(ws.root)
+    shutil.copytree(base.root, ws.root, ignore=None if keep_cache else shutil.ignore_patterns("cd_cache"))
+    start = time.perf_counter()
+    detect.main(ws, detect.DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}", progress=False, **kw))
+    seconds = time.perf_counter() - start
+    f1 = evaluate_masks(ws, street / "gt" / "change_masks", region="full").pooled["F1"]
+    if keep_cache is False:  # later runs reuse this one's segmentations
+        shutil.rmtree(base.root / "cd_cache", ignore_errors=True)
+        shutil.copytree(ws.root / "cd_cache", base.root / "cd_cache")
+    shutil.rmtree(ws.root)
+    return seconds, f1
+
+
+def profile(base: Workspace, street: Path, count: int, tmp: Path) -> tuple[float, list]:
+    """(seconds per pair, [(part, seconds per pair)]) of ``count`` pairs in this process."""
+    cv2.setNumThreads(1)
+    options = detect.DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}", progress=False)
+    worker = detect.DetectWorker(base, options, semantic_backend(options.semantics),
+                                 segment_backend(options.segments, options.superpixels))
+    worker.semantic_cache.folder, worker.segment_cache.folder = tmp / "semantics", tmp / "segments"
+    with Store(base.database, readonly=True) as store:
+        todo = sorted(store.aligned_pairs_with_H(), key=lambda p: (p[2], p[0]))[:count]
+    profiler = cProfile.Profile()
+    start = time.perf_counter()
+    profiler.enable()
+    for pair in todo:
+        detect.detect_pair_unit(worker, pair)
+    profiler.disable()
+    total = time.perf_counter() - start
+    worker.close()
+    cv2.setNumThreads(-1)
+    stats = pstats.Stats(profiler).stats
+    rows = []
+    for label, functions in PARTS:
+        seconds = sum(v[3] for (path, _, name), v in stats.items()
+                      if any(path.endswith(f) and name == n for f, n in functions))
+        rows.append((label, seconds / len(todo)))
+    rows.append(("the rest (reading inputs, votes, keypoint tests)", total / len(todo) - sum(s for _, s in rows)))
+    return total / len(todo), rows
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--work", type=Path, help="keep the street here (default: a temporary folder)")
+    parser.add_argument("--num-workers", type=int, default=2)
+    parser.add_argument("--profile-pairs", type=int, default=40)
+    args = parser.parse_args()
+    pycolmap.logging.minloglevel = pycolmap.logging.ERROR
+    with work_folder(args.work, "colmap_cd_speed_") as work:
+        street = built_street(work, f"street_hard_s{args.seed}", seed=args.seed, preset="hard")
+        base = ingested_workspace(street, work / "ws_speed_base") if not (work / "ws_speed_base").exists() \
+            else Workspace.at(work / "ws_speed_base")
+        pairs.main(base, pairs.PairOptions())
+        align.main(base, align.AlignOptions(num_workers=args.num_workers, progress=False))
+        with Store(base.database, readonly=True) as store:
+            num_pairs = len(store.aligned_pairs_with_H())
+            num_images = len({i for _, q, m, _ in store.aligned_pairs_with_H() for i in (q, m)})
+        sift = sift_seconds(base)
+        runs = [("detect, from scratch", False, {}),
+                ("detect, segmentations cached", True, {}),
+                ("detect, Felzenszwalb on 2x downscaled images, from scratch", False,
+                 dict(superpixels=SuperpixelOptions(felzenszwalb_downscale=2, felzenszwalb_scale=800)))]
+        print(f"hard street seed {args.seed}: {num_pairs} aligned pairs, {num_images} images, "
+              f"{args.num_workers} workers; one OpenCV SIFT extraction: {sift:.3f} s")
+        print("| run | s per pair | x one SIFT extraction | map F1 full |")
+        print("|---|---|---|---|")
+        for label, keep, kw in runs:
+            seconds, f1 = timed_detect(base, work / "ws_speed_run", street, keep, num_workers=args.num_workers, **kw)
+            print(f"| {label} | {seconds / num_pairs:.3f} | {seconds / num_pairs / sift:.1f} | {f1:.3f} |", flush=True)
+        per_pair, rows = profile(base, street, args.profile_pairs, work / "profile_cache")
+        print(f"\nprofile, one process, {args.profile_pairs} pairs: {per_pair:.3f} s per pair")
+        print("| part | s per pair | share |")
+        print("|---|---|---|")
+        for label, seconds in rows:
+            print(f"| {label} | {seconds:.3f} | {100 * seconds / per_pair:.0f} % |")
+        shutil.rmtree(work / "profile_cache", ignore_errors=True)
+    sys.exit(0)
+
+
+if __name__ == "__main__":
+    main()
