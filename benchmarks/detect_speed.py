@@ -7,8 +7,8 @@ Builds (or reuses, under --work) the small street with ``--preset hard`` (640 x 
 distorted map camera), ingests its queries, runs pairs and align once, then times, in this run:
   - OpenCV SIFT (``cv2.SIFT_create().detectAndCompute``, default threads) on 20 of its images;
   - the detect stage (label-map semantics) with --num-workers workers: from scratch, again with
-    every segmentation cached, and with Felzenszwalb on images downscaled 2x; wall time per
-    aligned pair, its ratio to one SIFT extraction, and map-side F1 over the full image;
+    every segmentation cached, and from scratch with OpenCV's Felzenszwalb; wall time per aligned
+    pair, its ratio to one SIFT extraction, and map-side F1 over the full image;
   - a profile of --profile-pairs pairs in one process (OpenCV single-threaded, nothing cached):
     the share of each part of the stage.
 """
@@ -27,14 +27,14 @@ import pycolmap
 from colmap_cd import align, detect, pairs
 from colmap_cd.evaluate import evaluate_masks
 from colmap_cd.segmentation.semantic import semantic_backend
-from colmap_cd.segmentation.visual import SuperpixelOptions, segment_backend
+from colmap_cd.segmentation.visual import segment_backend
 from colmap_cd.store import Store
 from colmap_cd.workspace import Workspace
 from sample_workspace import built_street, ingested_workspace, work_folder
 
 # Profile rows: (label, functions whose cumulative time the row is). Rows are disjoint.
 PARTS = [
-    ("segmentation (Felzenszwalb)", [("visual.py", "predict")]),
+    ("segmentation (Felzenszwalb, scikit-image)", [("visual.py", "predict")]),
     ("guided test: SIFT descriptors at frames", [("detect.py", "_sift_at")]),
     ("transfers through the lenses (footprints, warps)", [("lens.py", "footprint"), ("lens.py", "warp")]),
     ("same-structure test", [("detect.py", "same_structure")]),
@@ -118,8 +118,7 @@ def main():
         sift = sift_seconds(base)
         runs = [("detect, from scratch", False, {}),
                 ("detect, segmentations cached", True, {}),
-                ("detect, Felzenszwalb on 2x downscaled images, from scratch", False,
-                 dict(superpixels=SuperpixelOptions(felzenszwalb_downscale=2, felzenszwalb_scale=800)))]
+                ("detect --segments felzenszwalb-opencv, from scratch", False, dict(segments="felzenszwalb-opencv"))]
         print(f"hard street seed {args.seed}: {num_pairs} aligned pairs, {num_images} images, "
               f"{args.num_workers} workers; one OpenCV SIFT extraction: {sift:.3f} s")
         print("| run | s per pair | x one SIFT extraction | map F1 full |")

@@ -1,12 +1,13 @@
-"""QMCHANGE on the hard sample preset: the detector's parallax placement and same-structure test,
-each on and off, on streets with shadows and phones' cameras, against the default preset.
+"""QMCHANGE on the hard sample preset: the detector's parallax placement, same-structure test and
+guided search, each on and off, and the geometric semantics against label maps and none, on
+streets with shadows and phones' cameras.
 
     python benchmarks/hard_sample.py [--seeds 0 1 2] [--work DIR] [--num-workers N]
 
 For each seed, builds (or reuses, under --work) the small street with ``--preset hard``, ingests
-its queries, runs pairs and align once, then detect (label-map semantics) with each detector
-configuration on a copy (the segmentations are cached once), and prints map-side pair-mask F1
-pooled over the full image (CSNet's scoring: binarised at > 127, every pixel) and over the
+its queries, runs pairs and align once, then detect (label-map semantics unless the row says
+otherwise) with each detector configuration on a copy (the segmentations are cached once), and
+prints map-side pair-mask F1 pooled over the full image (CSNet's scoring: binarised at > 127, every pixel) and over the
 common area, map-side precision and recall, and query-side F1. Seed 0 is the tuning seed.
 """
 
@@ -22,10 +23,14 @@ from colmap_cd.workspace import Workspace
 from sample_workspace import built_street, ingested_workspace, seeds_parser, work_folder
 
 CONFIGS = [
-    ("before (no parallax, no same-structure test)", dict(parallax=False, structure_ncc=0.0)),
-    ("same-structure test only (NCC >= 0.4)", dict(parallax=False)),
-    ("parallax placement only", dict(structure_ncc=0.0)),
-    ("both (default)", dict()),
+    ("before (no parallax, no same-structure test, 4 px guided search)",
+     dict(parallax=False, structure_ncc=0.0, guided_search_px=4.0)),
+    ("same-structure test only (NCC >= 0.4), 4 px search", dict(parallax=False, guided_search_px=4.0)),
+    ("parallax placement only, 4 px search", dict(structure_ncc=0.0, guided_search_px=4.0)),
+    ("both, 4 px search", dict(guided_search_px=4.0)),
+    ("both, no search (default)", dict()),
+    ("default, --semantics geometry", dict(semantics="geometry")),
+    ("default, --semantics none", dict(semantics="none")),
 ]
 
 
@@ -47,8 +52,8 @@ def main():
                 if ws.root.exists():
                     shutil.rmtree(ws.root)
                 shutil.copytree(base.root, ws.root)
-                detect.main(ws, detect.DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}",
-                                                     num_workers=args.num_workers, progress=False, **kw))
+                detect.main(ws, detect.DetectOptions(**{"semantics": f"labels:{street / 'gt' / 'semantics'}",
+                                                        "num_workers": args.num_workers, "progress": False, **kw}))
                 full = evaluate_masks(ws, gt, region="full").pooled
                 common = evaluate_masks(ws, gt, region="common").pooled
                 query = evaluate_masks(ws, gt, side="query", region="full").pooled

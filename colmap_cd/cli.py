@@ -399,7 +399,7 @@ def _add_kernel_args(p: argparse.ArgumentParser, with_3d: bool = True):
     from .compare import COMPARE_SEARCH_PX
     from .detect import MATCH_TESTS, DetectOptions as D
     p.add_argument("--semantics", default=D.semantics, help="none, geometry, labels:DIR or torchscript:PATH")
-    p.add_argument("--segments", default=D.segments, help="felzenszwalb, slic, none or torchscript:PATH")
+    p.add_argument("--segments", default=D.segments, help="felzenszwalb, felzenszwalb-opencv, slic, none or torchscript:PATH")
     p.add_argument("--exclude", help="comma-separated ADE20K class names never counted as change "
                                      f"(default: {', '.join(D.excluded_classes)})")
     p.add_argument("--radius", type=float, default=D.radius_px, help="keypoint search radius, pixels")

@@ -63,7 +63,7 @@ MATCH_TESTS = ("guided", "detected", "both")
 @dataclass
 class DetectOptions(StageOptions):
     semantics: str = "none"  # none | geometry | labels:DIR | torchscript:PATH
-    segments: str = "felzenszwalb"  # felzenszwalb | slic | none | torchscript:PATH
+    segments: str = "felzenszwalb"  # felzenszwalb | felzenszwalb-opencv | slic | none | torchscript:PATH
     excluded_classes: tuple = field(default=DEFAULT_EXCLUDED, metadata={"flag": "--exclude"})
     radius_px: float = field(default=50.0, metadata={"flag": "--radius"})
     descriptor_factor: float = 1.2

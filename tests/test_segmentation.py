@@ -186,6 +186,21 @@ def test_superpixels_and_cache(tmp_path):
     assert len(np.unique(stored)) == 2 and ((stored == stored[0, 0]) == (wide == wide[0, 0])).all()
 
 
+def test_felzenszwalb_in_opencv_and_in_scikit_image(monkeypatch):
+    from colmap_cd.segmentation import visual
+    image = _image()
+    skimage, opencv = segment_backend("felzenszwalb"), segment_backend("felzenszwalb-opencv")
+    assert skimage.spec == "felzenszwalb:400,0.8,400" and opencv.spec == "felzenszwalb-opencv:400,0.8,400"
+    # The same algorithm: the regions of the top half, the bottom half and the rectangle agree.
+    a, b = opencv.predict(image), skimage.predict(image)
+    assert a.shape == b.shape == (120, 160) and a.dtype == b.dtype == np.int32
+    for probe in [(10, 10), (100, 150), (95, 40)]:
+        assert ((a == a[probe]) == (b == b[probe])).mean() > 0.95
+    monkeypatch.setattr(visual, "_opencv_graph_segmentation", lambda: None)
+    with pytest.raises(InputError, match="no contrib modules"):
+        segment_backend("felzenszwalb-opencv")
+
+
 def test_excluded_class_names():
     ids = excluded_ids(DEFAULT_EXCLUDED)
     assert ADE20K_ID["sky"] in ids and ADE20K_ID["car"] in ids and ADE20K_ID["building"] not in ids

@@ -1,6 +1,7 @@
 """Visual segmentation backends: fine, visually coherent regions (int32 segment ids, H x W).
 
-  ``felzenszwalb``       scikit-image's graph-based superpixels (default)
+  ``felzenszwalb``       scikit-image's Felzenszwalb-Huttenlocher graph-based superpixels (default)
+  ``felzenszwalb-opencv`` OpenCV's implementation of the same (contrib's ximgproc), 2.5x faster
   ``slic``               scikit-image's SLIC superpixels
   ``torchscript:PATH``   a TorchScript model: input (B, 3, h, w) float32 RGB in [0, 1], output
                          (B, h', w') integer segment ids or (B, K, h', w') scores (argmax);
@@ -26,16 +27,8 @@ class SuperpixelOptions:
     felzenszwalb_scale: float = 400.0
     felzenszwalb_sigma: float = 0.8
     felzenszwalb_min_size: int = 400
-    # Segment an image this many times smaller (sigma and min size scaled along), labels resized
-    # back: 0.06 s instead of 0.33 s per 640 x 480 image, but coarser boundaries. On the hard
-    # sample's seed 0 map F1 fell from 0.797 to 0.760 at 2 (scale 800; 0.742 at 400), so it is off.
-    felzenszwalb_downscale: int = 1
     slic_segments: int = 300
     slic_compactness: float = 10.0
-
-    def __post_init__(self):
-        if int(self.felzenszwalb_downscale) != self.felzenszwalb_downscale or self.felzenszwalb_downscale < 1:
-            raise InputError(f"felzenszwalb_downscale must be a whole number >= 1, got {self.felzenszwalb_downscale}")
 
 
 class NoSegments:
@@ -45,31 +38,49 @@ class NoSegments:
         return None
 
 
+def _opencv_graph_segmentation():
+    """OpenCV's Felzenszwalb-Huttenlocher graph segmentation (contrib's ximgproc), or None when
+    the installed OpenCV has no contrib modules (another package installed opencv-python over
+    opencv-contrib-python-headless)."""
+    ximgproc = getattr(cv2, "ximgproc", None)
+    return getattr(getattr(ximgproc, "segmentation", None), "createGraphSegmentation", None)
+
+
 class Superpixels:
+    """Felzenszwalb-Huttenlocher graph segmentation (scikit-image's, or OpenCV's) or SLIC.
+
+    OpenCV's Felzenszwalb (``felzenszwalb-opencv``, C++) takes 0.13 s per 640 x 480 image
+    against 0.33 s for scikit-image's with the same parameters, and the two differ in rounding
+    and ties, not in kind. Map F1 on the hard sample's seeds 0 / 1 / 2 and the small street's
+    0 / 1: 0.774 / 0.792 / 0.699 / 0.821 / 0.847 with OpenCV's, 0.797 / 0.780 / 0.707 / 0.828 /
+    0.840 with scikit-image's; but on the real TSUNAMI pairs 0.531 against 0.574, so the default
+    stays scikit-image's.
+    """
+
     def __init__(self, method: str, options: SuperpixelOptions):
         self.method, self.options = method, options
         o = options
-        params = (f"{o.felzenszwalb_scale:g},{o.felzenszwalb_sigma:g},{o.felzenszwalb_min_size}"
-                  if method == "felzenszwalb" else f"{o.slic_segments},{o.slic_compactness:g}")
-        if method == "felzenszwalb" and o.felzenszwalb_downscale > 1:
-            params += f",/{o.felzenszwalb_downscale}"
-        self.spec = f"{method}:{params}"
+        if method == "felzenszwalb-opencv":
+            self.graph_segmentation = _opencv_graph_segmentation()
+            if self.graph_segmentation is None:
+                raise InputError("--segments felzenszwalb-opencv: this OpenCV has no contrib modules (cv2.ximgproc); "
+                                 "pip install opencv-contrib-python-headless, or use --segments felzenszwalb")
+        if method.startswith("felzenszwalb"):
+            self.spec = f"{method}:{o.felzenszwalb_scale:g},{o.felzenszwalb_sigma:g},{o.felzenszwalb_min_size}"
+        else:
+            self.spec = f"{method}:{o.slic_segments},{o.slic_compactness:g}"
 
     def predict(self, image: np.ndarray) -> np.ndarray:
+        """(h, w) int32 segment ids of a BGR image."""
+        o = self.options
+        if self.method == "felzenszwalb-opencv":
+            segmenter = self.graph_segmentation(o.felzenszwalb_sigma, o.felzenszwalb_scale, o.felzenszwalb_min_size)
+            return segmenter.processImage(np.ascontiguousarray(image)).astype(np.int32)
         from skimage.segmentation import felzenszwalb, slic
         rgb = image[..., ::-1]
-        o = self.options
         if self.method == "felzenszwalb":
-            d = o.felzenszwalb_downscale
-            if d > 1:
-                h, w = rgb.shape[:2]
-                small = cv2.resize(rgb, (max(1, w // d), max(1, h // d)), interpolation=cv2.INTER_AREA)
-                seg = felzenszwalb(small, scale=o.felzenszwalb_scale, sigma=o.felzenszwalb_sigma / d,
-                                   min_size=max(1, o.felzenszwalb_min_size // (d * d)))
-                seg = cv2.resize(seg.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST)
-            else:
-                seg = felzenszwalb(rgb, scale=o.felzenszwalb_scale, sigma=o.felzenszwalb_sigma,
-                                   min_size=o.felzenszwalb_min_size)
+            seg = felzenszwalb(rgb, scale=o.felzenszwalb_scale, sigma=o.felzenszwalb_sigma,
+                               min_size=o.felzenszwalb_min_size)
         else:
             seg = slic(rgb, n_segments=o.slic_segments, compactness=o.slic_compactness, start_label=0)
         return seg.astype(np.int32)
@@ -107,9 +118,9 @@ def segment_backend(spec: str, options: SuperpixelOptions | None = None):
     options = options or SuperpixelOptions()
     if spec == "none":
         return NoSegments()
-    if spec in ("felzenszwalb", "slic"):
+    if spec in ("felzenszwalb", "felzenszwalb-opencv", "slic"):
         return Superpixels(spec, options)
     kind, _, arg = spec.partition(":")
     if kind == "torchscript" and arg:
         return TorchScriptSegments(Path(arg))
-    raise InputError(f"unknown segmentation backend {spec!r} (felzenszwalb, slic, none or torchscript:PATH)")
+    raise InputError(f"unknown segmentation backend {spec!r} (felzenszwalb, felzenszwalb-opencv, slic, none or torchscript:PATH)")
