@@ -39,6 +39,8 @@ benchmark: $(STAMP)
 	$(BIN)/python benchmarks/report_sample.py
 	$(BIN)/python benchmarks/distortion_sample.py
 	$(BIN)/python benchmarks/hard_sample.py
+	$(BIN)/python benchmarks/detect_speed.py
+	$(BIN)/python benchmarks/bench_matching.py
 
 clean-sample:
 	rm -rf $(SAMPLE)
