@@ -1,5 +1,5 @@
-"""QMCHANGE on the hard sample preset: the detector's parallax placement, same-structure test and
-guided search, each on and off, and the geometric semantics against label maps and none, on
+"""QMCHANGE on the hard sample preset: the detector's parallax placement (map keypoints, then
+query keypoints), same-structure test and guided search, each on and off, and the geometric semantics against label maps and none, on
 streets with shadows and phones' cameras.
 
     python benchmarks/hard_sample.py [--seeds 0 1 2] [--work DIR] [--num-workers N]
@@ -28,7 +28,8 @@ CONFIGS = [
     ("same-structure test only (NCC >= 0.4), 4 px search", dict(parallax=False, guided_search_px=4.0)),
     ("parallax placement only, 4 px search", dict(structure_ncc=0.0, guided_search_px=4.0)),
     ("both, 4 px search", dict(guided_search_px=4.0)),
-    ("both, no search (default)", dict()),
+    ("both, no search, query keypoints placed by H", dict(query_parallax=False)),
+    ("both, no search, query keypoints moved by their map neighbours' parallax (default)", dict()),
     ("default, --semantics geometry", dict(semantics="geometry")),
     ("default, --semantics none", dict(semantics="none")),
 ]

@@ -25,7 +25,9 @@ For each side of a pair (map image with H = map_from_query; query image with H^-
      removed and holes smaller than ``max_hole_px`` filled, within the common area.
 Query keypoints have no 3D points, so on the query side every keypoint votes (no depth filter).
 With ``parallax`` map keypoints with a 3D point are placed in the query by projecting the point
-with the query's VPS pose (``projected_into``) instead of by H, which holds for one plane only.
+with the query's VPS pose (``projected_into``) instead of by H, which holds for one plane only,
+and query keypoints (no 3D points) are moved by the parallax error of H that the map keypoints
+around them show (``query_placed_by_neighbours``).
 
 Cameras with distortion: H holds between the two cameras' pinhole pixels (see lens.py), so every
 transfer between the images (common areas, warped keypoints, guided frames, warped masks) goes
@@ -97,6 +99,10 @@ class DetectOptions(StageOptions):
     # point (shifted by the pair's median offset from H, which absorbs the pose's error), not
     # where H takes them: H is one plane, and kiosks, signs and poles stand in front of it.
     parallax: bool = True
+    # With parallax, query keypoints (no 3D points) are moved by the median parallax error of H
+    # over the map keypoints within this radius in the query (query_placed_by_neighbours).
+    query_parallax: bool = True
+    query_parallax_px: float = 20.0
     superpixels: SuperpixelOptions = field(default_factory=SuperpixelOptions)
     write_batch: int = field(default=32, metadata=RUNTIME)
     batch_size: int = field(default=8, metadata=RUNTIME)  # images per TorchScript forward pass
@@ -293,7 +299,8 @@ class _GuidedTest:
 
 def guided_unchanged(a: SideInputs, b: SideInputs, b_from_a: ImageTransfer, candidate_a: np.ndarray,
                      candidate_b: np.ndarray, options: "DetectOptions",
-                     a_in_b: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                     a_in_b: np.ndarray | None = None, b_in_a: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
     """(N_a,), (N_b,) bool: candidate keypoints of each image whose patch is still there in the other.
 
     Detectors do not fire again on the same structure under other light or season, so the nearest
@@ -309,7 +316,7 @@ def guided_unchanged(a: SideInputs, b: SideInputs, b_from_a: ImageTransfer, cand
     if a.gray is None or b.gray is None or a.frames is None or b.frames is None:
         raise ValueError("the guided test needs both images and the keypoints' frames (SideInputs.gray, .frames)")
     fa = _guided_frames(a, b_from_a, candidate_a, options, a_in_b)
-    fb = _guided_frames(b, b_from_a.inverse(), candidate_b, options)
+    fb = _guided_frames(b, b_from_a.inverse(), candidate_b, options, b_in_a)
     test_a, test_b = _GuidedTest(fa, options.guided_quantile), _GuidedTest(fb, options.guided_quantile)
     na, nb = len(fa.idx), len(fb.idx)
     desc_a = _sift_at(a.gray, np.vstack([fa.here, test_b.first_there()]))
@@ -502,12 +509,17 @@ def detect_pair(map_image: SideInputs, query_image: SideInputs, map_from_query: 
     query_kp_in_map = map_from_query.points(query_image.kp)
     map_kp_in_query = query_from_map.points(map_image.kp)
     if options.parallax:
+        by_H = map_kp_in_query
         map_kp_in_query = projected_into(map_image, query_image, map_kp_in_query)
+        if options.query_parallax:
+            query_kp_in_map = query_placed_by_neighbours(query_image.kp, query_kp_in_map, map_image.kp,
+                                                         map_kp_in_query, by_H, map_from_query, options)
     m = _classify(map_image, query_image, map_from_query, query_kp_in_map, excluded, options, median)
     q = _classify(query_image, map_image, query_from_map, map_kp_in_query, excluded, options, median)
     if options.match in ("guided", "both"):
         guided_m, guided_q = guided_unchanged(map_image, query_image, query_from_map, m.candidate, q.candidate,
-                                              options, map_kp_in_query if options.parallax else None)
+                                              options, map_kp_in_query if options.parallax else None,
+                                              query_kp_in_map if options.parallax else None)
         m.states[m.candidate & guided_m] = UNCHANGED
         q.states[q.candidate & guided_q] = UNCHANGED
     map_area = changed_area(map_image.size, *_votes(map_image, m, query_kp_in_map, q.states, options.cross_votes),
@@ -543,6 +555,31 @@ def projected_into(map_image: SideInputs, query_image: SideInputs, transferred: 
     out = transferred.copy()
     ok = np.all(np.isfinite(shifted), axis=1)
     out[ok] = shifted[ok]
+    return out
+
+
+def query_placed_by_neighbours(query_kp: np.ndarray, transferred: np.ndarray, map_kp: np.ndarray,
+                               map_kp_in_query: np.ndarray, map_kp_by_H: np.ndarray, map_from_query: ImageTransfer,
+                               options: DetectOptions) -> np.ndarray:
+    """(N, 2) query keypoints in the map image: H's placement (``transferred``) corrected by the
+    parallax of the map keypoints around them. A map keypoint placed in the query by its 3D point
+    (map_kp_in_query) and by H (map_kp_by_H) tells how far off H is there: H takes its projected
+    position to ``map_from_query.points(map_kp_in_query)``, not to where it is (map_kp). Each query
+    keypoint gets the median of that error over the map keypoints within ``query_parallax_px`` of
+    it in the query (at least 3), where they are placed by their points; H's placement elsewhere."""
+    moved = np.any(map_kp_in_query != map_kp_by_H, axis=1) & np.all(np.isfinite(map_kp_in_query), axis=1)
+    if moved.sum() < 3 or len(query_kp) == 0:
+        return transferred
+    error = map_kp[moved] - map_from_query.points(map_kp_in_query[moved])
+    ok = np.all(np.isfinite(error), axis=1)
+    if ok.sum() < 3:
+        return transferred
+    tree = cKDTree(map_kp_in_query[moved][ok])
+    error = error[ok]
+    out = transferred.copy()
+    for i, near in enumerate(tree.query_ball_point(query_kp, options.query_parallax_px)):
+        if len(near) >= 3 and np.all(np.isfinite(out[i])):
+            out[i] = out[i] + np.median(error[near], axis=0)
     return out
 
 

@@ -278,3 +278,22 @@ def test_map_keypoints_in_front_of_the_plane_go_where_the_pose_projects_them():
     np.testing.assert_allclose(out[:-1], kp[:-1] + [2.0, -1.0])
     np.testing.assert_array_equal(out[-1], transferred[-1])
     assert projected_into(m, SideInputs(kp, m.desc, m.has_3d, m.depth, None, None, SIZE), transferred) is transferred
+
+
+def test_query_keypoints_move_with_the_parallax_of_the_map_keypoints_around_them():
+    """A kiosk 15 px off H's plane: the map keypoints on it, placed in the query by their 3D points,
+    show H's error there, and the query keypoints among them move by it; elsewhere H stays."""
+    from colmap_cd.detect import query_placed_by_neighbours
+    H = ImageTransfer(np.eye(3))  # map_from_query
+    kiosk = np.stack(np.meshgrid(np.arange(20.0, 60, 8), np.arange(20.0, 60, 8)), -1).reshape(-1, 2)
+    wall = kiosk + [100.0, 0]
+    map_kp = np.vstack([kiosk, wall])
+    by_H = map_kp.copy()  # H puts every map keypoint at the same position in the query
+    in_query = map_kp.copy()
+    in_query[: len(kiosk)] -= [15.0, 0]  # but the kiosk's points project 15 px to the left
+    query_kp = np.array([[30.0, 30], [130.0, 30], [190.0, 90]])  # among the kiosk's, the wall's, none
+    transferred = H.points(query_kp)
+    out = query_placed_by_neighbours(query_kp, transferred, map_kp, in_query, by_H, H, DetectOptions())
+    np.testing.assert_allclose(out, [[45.0, 30], [130.0, 30], [190.0, 90]])
+    # Without map keypoints placed by their points nothing moves.
+    assert query_placed_by_neighbours(query_kp, transferred, map_kp, by_H, by_H, H, DetectOptions()) is transferred
