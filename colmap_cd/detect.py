@@ -38,6 +38,7 @@ where the ``radius_px`` comparison and the votes are made.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import os
 from dataclasses import dataclass, field
 from functools import partial
@@ -574,12 +575,26 @@ def query_placed_by_neighbours(query_kp: np.ndarray, transferred: np.ndarray, ma
     ok = np.all(np.isfinite(error), axis=1)
     if ok.sum() < 3:
         return transferred
-    tree = cKDTree(map_kp_in_query[moved][ok])
-    error = error[ok]
+    neighbours = cKDTree(map_kp_in_query[moved][ok]).query_ball_point(query_kp, options.query_parallax_px)
+    counts = np.fromiter(map(len, neighbours), np.int64, len(neighbours))
+    flat = np.fromiter(itertools.chain.from_iterable(neighbours), np.int64, int(counts.sum()))
+    enough = (counts >= 3) & np.all(np.isfinite(transferred), axis=1)
     out = transferred.copy()
-    for i, near in enumerate(tree.query_ball_point(query_kp, options.query_parallax_px)):
-        if len(near) >= 3 and np.all(np.isfinite(out[i])):
-            out[i] = out[i] + np.median(error[near], axis=0)
+    out[enough] += _grouped_median(error[ok][flat], counts)[enough]
+    return out
+
+
+def _grouped_median(values: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """(G, 2) medians (as np.median) of consecutive groups of (sum counts, 2) values; NaN for
+    empty groups."""
+    out = np.full((len(counts), values.shape[1]), np.nan)
+    groups = np.repeat(np.arange(len(counts)), counts)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    has = counts > 0
+    low, high = (start + (counts - 1) // 2)[has], (start + counts // 2)[has]
+    for d in range(values.shape[1]):
+        ordered = values[np.lexsort((values[:, d], groups)), d]
+        out[has, d] = (ordered[low] + ordered[high]) / 2
     return out
 
 

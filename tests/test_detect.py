@@ -295,5 +295,10 @@ def test_query_keypoints_move_with_the_parallax_of_the_map_keypoints_around_them
     transferred = H.points(query_kp)
     out = query_placed_by_neighbours(query_kp, transferred, map_kp, in_query, by_H, H, DetectOptions())
     np.testing.assert_allclose(out, [[45.0, 30], [130.0, 30], [190.0, 90]])
+    from colmap_cd.detect import _grouped_median
+    counts = np.array([3, 0, 4, 1])
+    values = np.random.default_rng(0).normal(size=(8, 2))
+    expected = [np.median(values[a:b], axis=0) if b > a else [np.nan] * 2 for a, b in [(0, 3), (3, 3), (3, 7), (7, 8)]]
+    np.testing.assert_allclose(_grouped_median(values, counts), expected)
     # Without map keypoints placed by their points nothing moves.
     assert query_placed_by_neighbours(query_kp, transferred, map_kp, by_H, by_H, H, DetectOptions()) is transferred
