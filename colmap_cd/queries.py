@@ -23,7 +23,7 @@ from .features import extract_sift, extraction_options_from_dict
 from .formats import (SUPPORTED_CAMERA_MODELS, IntrinsicsEntry, PoseEntry, read_intrinsics,
                       read_poses, rotation_to_qvec, validate_image_name)
 from .store import QueryRecord, utc_now
-from .workspace import Workspace, open_workspace, read_model
+from .workspace import Workspace, open_workspace, read_model, workspace_lock
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +78,11 @@ def _image_size(path: Path) -> tuple[int, int]:
 def add_queries(ws: Workspace, options: QueryBatchOptions) -> QueryBatchResult:
     """Validate and ingest one batch of queries. Raises InputError, having written nothing,
     on any bad input."""
+    with workspace_lock(ws):
+        return _add_queries(ws, options)
+
+
+def _add_queries(ws: Workspace, options: QueryBatchOptions) -> QueryBatchResult:
     images_dir = Path(options.images)
     if not images_dir.is_dir():
         raise InputError(f"{images_dir}: no such image folder")

@@ -20,7 +20,7 @@ from . import aggregate, align, detect, pairs, propagate, remap, retrieval, upda
 from .errors import InputError
 from .queries import QueryBatchOptions, add_queries
 from .store import Store
-from .workspace import Workspace
+from .workspace import Workspace, workspace_lock
 
 log = logging.getLogger(__name__)
 
@@ -100,6 +100,11 @@ def _has_master_masks(ws: Workspace) -> bool:
 def run_batch(ws: Workspace, options: BatchOptions) -> dict:
     """Ingest the batch and run every stage; returns {"batch", "stages": {stage: (counts,
     seconds)}, "summary": {...}}. Options are all built (and checked) before any work."""
+    with workspace_lock(ws):
+        return _run_batch(ws, options)
+
+
+def _run_batch(ws: Workspace, options: BatchOptions) -> dict:
     config = read_config(options.config) if options.config else {}
     common = {"num_workers": options.num_workers, "progress": options.progress}
     overrides = {stage: dict(common) for stage in STAGES}

@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from .errors import InputError
 from .store import Store, utc_now
-from .workspace import Workspace, open_workspace
+from .workspace import Workspace, open_workspace, workspace_lock
 
 log = logging.getLogger(__name__)
 
@@ -225,6 +225,11 @@ def run_stage(ws: Workspace, stage: str, options: StageOptions, body: Callable[[
     stages that redo everything each time, do nothing when the last finished run recorded
     the same options and identity (counts ``{"skipped": True}``).
     """
+    with workspace_lock(ws):
+        return _run_stage(ws, stage, options, body, identity, invalidates, skip_unchanged)
+
+
+def _run_stage(ws, stage, options, body, identity, invalidates, skip_unchanged) -> dict:
     store, model = open_workspace(ws)
     try:
         def record():

@@ -9,8 +9,11 @@ files are never modified.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import logging
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -51,6 +54,45 @@ class Workspace:
     def image_file(self, name: str) -> Path:
         """Path of a map image; names from the database never leave the image folder."""
         return self.images / validate_image_name(name, str(self.database))
+
+
+# Databases this process holds the workspace lock of: resolved path -> (fd, depth).
+_LOCKS: dict[str, list] = {}
+
+
+@contextlib.contextmanager
+def workspace_lock(ws: Workspace):
+    """Hold the workspace's write lock for the block: an exclusive flock on its database file.
+
+    Two colmap-cd processes never write one workspace at once; the second gets an InputError
+    (exit 2) before it reads or writes anything. Re-entrant within a process (``run`` holds it
+    over its stages), inherited by forked workers, and released by the kernel when the process
+    exits, even killed. SQLite's own locks are fcntl locks, which flock does not touch.
+    """
+    if not Path(ws.database).is_file():
+        yield  # the store's own check says what is wrong
+        return
+    key = str(Path(ws.database).resolve())
+    if key in _LOCKS:
+        _LOCKS[key][1] += 1
+        try:
+            yield
+        finally:
+            _LOCKS[key][1] -= 1
+        return
+    fd = os.open(key, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise InputError(f"{ws.database}: another colmap-cd process is working on this workspace; run again "
+                         "when it has finished") from None
+    _LOCKS[key] = [fd, 1]
+    try:
+        yield
+    finally:
+        del _LOCKS[key]
+        os.close(fd)
 
 
 def read_model(path: Path) -> pycolmap.Reconstruction:
@@ -150,6 +192,11 @@ def init_workspace(ws: Workspace, extraction_options: dict | None = None, upgrad
     first (colmap_cd.upgrade, a backup copy kept); without it such a database is an InputError
     that says so.
     """
+    with workspace_lock(ws):
+        return _init_workspace(ws, extraction_options, upgrade)
+
+
+def _init_workspace(ws: Workspace, extraction_options: dict | None, upgrade: bool) -> dict:
     upgraded = None
     if upgrade:
         with ws.open_store() as store:

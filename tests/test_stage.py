@@ -122,3 +122,41 @@ def test_a_worker_that_cannot_start_fails_the_run(propagated_street, copy_worksp
 
     with pytest.raises(InputError, match="worker could not open its inputs"):
         run_stage(ws, "test_stage", _Options(num_workers=num_workers, progress=False), body)
+
+
+def test_a_second_process_on_one_workspace_is_refused_until_the_first_is_gone(aligned_street, copy_workspace,
+                                                                             capsys):
+    """Another colmap-cd process holds the workspace (here: stopped in the middle, then killed):
+    a stage and init are refused with one line, exit 2, and nothing written; once
+    the holder is gone, even killed with SIGKILL, the same command runs."""
+    import signal
+    import subprocess
+    import sys
+
+    from colmap_cd.cli import main
+    from colmap_cd.workspace import workspace_lock
+
+    from helpers import cd_rows
+
+    ws = copy_workspace(aligned_street)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time\nfrom colmap_cd.workspace import Workspace, workspace_lock\n"
+         "with workspace_lock(Workspace.at(sys.argv[1])):\n    print('held', flush=True)\n    time.sleep(120)\n",
+         str(ws.root)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        before = cd_rows(ws.database)
+        for argv in (["detect", str(ws.root), "--quiet"], ["init", str(ws.root), "--quiet"]):
+            assert main(argv) == 2
+            err = capsys.readouterr().err.strip().splitlines()
+            assert len(err) == 1 and "another colmap-cd process is working on this workspace" in err[0], err
+        assert cd_rows(ws.database) == before
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.wait()
+    assert main(["detect", str(ws.root), "--quiet"]) == 0
+    with Store(ws.database, readonly=True) as s:
+        assert s.pairs("detected") and s.conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    # Within one process the lock is re-entrant (run holds it over its stages).
+    with workspace_lock(ws), workspace_lock(ws):
+        pass
