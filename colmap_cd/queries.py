@@ -11,10 +11,12 @@ from __future__ import annotations
 import datetime
 import json
 import logging
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
+import PIL.Image
 import numpy as np
 import pycolmap
 
@@ -64,10 +66,27 @@ def _poses_from_model(path: Path) -> tuple[list[PoseEntry], dict[str, Intrinsics
     return poses, intrinsics
 
 
+MAX_IMAGE_PIXELS = 100_000_000  # a phone photo has 12-50 million
+
+
 def _image_size(path: Path) -> tuple[int, int]:
-    """(width, height) of an image file; InputError when it is missing or cannot be decoded."""
+    """(width, height) of an image file; InputError when it is missing, cannot be decoded, or
+    is larger than MAX_IMAGE_PIXELS. The size is read from the header before anything is
+    decoded, so a 20,000 x 20,000 image is refused without allocating it."""
     if not path.is_file():
         raise InputError(f"{path}: no such image")
+    try:
+        with warnings.catch_warnings():  # PIL warns above 89 M pixels; the limit here is ours
+            warnings.simplefilter("ignore", PIL.Image.DecompressionBombWarning)
+            with PIL.Image.open(path) as header:
+                width, height = header.size
+    except PIL.Image.DecompressionBombError:
+        width = height = None  # above PIL's own limit, which is above ours
+    except (PIL.UnidentifiedImageError, OSError, ValueError, SyntaxError):
+        raise InputError(f"{path}: cannot decode image (corrupt or not an image)") from None
+    if width is None or width * height > MAX_IMAGE_PIXELS:
+        size = "" if width is None else f" ({width}x{height})"
+        raise InputError(f"{path}: the image{size} has more than {MAX_IMAGE_PIXELS:,} pixels; downscale it first")
     data = np.fromfile(path, dtype=np.uint8)
     image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if image is None:

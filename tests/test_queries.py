@@ -148,6 +148,24 @@ def test_corrupt_image_fails_the_whole_batch(workspace, query_subset):
     _expect_failure_and_nothing_written(workspace, images, poses, intrinsics, "cannot decode image")
 
 
+@pytest.mark.parametrize("size,message", [((0, 0), "cannot decode image"),
+                                          ((20000, 20000), "has more than 100,000,000 pixels"),
+                                          ((12000, 10000), r"\(12000x10000\) has more than")])
+def test_empty_and_huge_images_are_refused_from_their_header(workspace, query_subset, size, message):
+    """PNG headers that claim the size (the data is a 1 x 1 image's): refused before decoding."""
+    import struct
+    import zlib
+
+    import cv2
+    images, poses, intrinsics = query_subset(5)
+    victim = images / poses.read_text().splitlines()[1].split()[0]
+    png = bytearray(cv2.imencode(".png", np.zeros((1, 1), np.uint8))[1].tobytes())
+    png[16:24] = struct.pack(">II", *size)
+    png[29:33] = struct.pack(">I", zlib.crc32(bytes(png[12:29])))
+    victim.write_bytes(bytes(png))
+    _expect_failure_and_nothing_written(workspace, images, poses, intrinsics, message)
+
+
 def test_malformed_pose_line_fails_with_its_line_number(workspace, query_subset):
     images, poses, intrinsics = query_subset(5)
     lines = poses.read_text().splitlines()
