@@ -56,9 +56,12 @@ class IntrinsicsEntry:
 
 
 def validate_image_name(name: str, where: str) -> str:
-    """Image names are relative POSIX paths inside an image folder: no '..', not absolute."""
+    """Image names are relative POSIX paths inside an image folder: no '..', not absolute, no
+    control characters."""
     if not name:
         raise InputError(f"{where}: empty image name")
+    if any(ord(c) < 32 or ord(c) == 127 for c in name):  # a NUL byte ends the name for C code
+        raise InputError(f"{where}: image name {name!r} contains a control character (NUL, tab, ...)")
     posix, windows = PurePosixPath(name), PureWindowsPath(name)
     if posix.is_absolute() or windows.is_absolute() or windows.drive or "\\" in name:
         raise InputError(f"{where}: image name {name!r} is an absolute path")

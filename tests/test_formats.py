@@ -40,6 +40,7 @@ def test_good_poses_with_comments_and_blank_lines(tmp_path):
     ("a/../../q2.jpg 1 0 0 0 0.5 -1 2", "escapes the image folder"),
     ("/abs/q2.jpg 1 0 0 0 0.5 -1 2", "absolute path"),
     ("C:\\q2.jpg 1 0 0 0 0.5 -1 2", "absolute path"),
+    ("q\x002.jpg 1 0 0 0 0.5 -1 2", "contains a control character"),
 ])
 def test_bad_pose_line_is_reported_with_its_number(tmp_path, bad_line, message):
     path = _write(tmp_path, GOOD_POSE + "\n# comment\n" + bad_line + "\n")
