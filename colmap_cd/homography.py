@@ -164,18 +164,20 @@ def _inlier_masks(params, xq, yq, xt, yt, thr2):
     w = e * xq[None]
     w += 1.0
     front = w > 0  # points sent behind the camera are never inliers
-    np.reciprocal(w, out=w)
-    du = a * xq[None]
-    du += b
-    du *= w
-    du -= xt[None]
-    dv = c * yq[None]
-    dv += d
-    dv *= w
-    dv -= yt[None]
-    du *= du
-    dv *= dv
-    du += dv
+    # w = 0 (a point on the horizon of a hypothesis) gives inf and NaN below, masked by front.
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        np.reciprocal(w, out=w)
+        du = a * xq[None]
+        du += b
+        du *= w
+        du -= xt[None]
+        dv = c * yq[None]
+        dv += d
+        dv *= w
+        dv -= yt[None]
+        du *= du
+        dv *= dv
+        du += dv
     return (du < np.float32(thr2)) & front
 
 
