@@ -110,14 +110,14 @@ def cmd_align(args) -> int:
     from .align import AlignOptions, main as align
     counts = align(_workspace(args), AlignOptions(
         model=args.model, min_inliers=args.min_inliers, ratio=args.ratio, max_error_px=args.max_error,
-        num_workers=args.num_workers, progress=not args.quiet))
+        **_executor(args), progress=not args.quiet))
     print(f"aligned {counts['aligned']}, rejected {counts['rejected']} of {counts['pairs']} pairs to do")
     return 0
 
 
 def cmd_detect(args) -> int:
     from .detect import main as detect
-    counts = detect(_workspace(args), _kernel_options(args, batch_size=args.batch_size, num_workers=args.num_workers,
+    counts = detect(_workspace(args), _kernel_options(args, batch_size=args.batch_size, **_executor(args),
                                                       progress=not args.quiet))
     print(f"detected changes in {counts['detected']} of {counts['pairs']} aligned pairs to do")
     return 0
@@ -178,7 +178,7 @@ def cmd_aggregate(args) -> int:
     from .aggregate import AggregateOptions, main as aggregate
     counts = aggregate(_workspace(args), AggregateOptions(
         min_pairs=args.min_pairs, threshold=args.threshold, min_coverage=args.min_coverage,
-        mean_queries=not args.no_mean_queries, num_workers=args.num_workers, progress=not args.quiet))
+        mean_queries=not args.no_mean_queries, **_executor(args), progress=not args.quiet))
     print(f"{counts['master_masks']} master masks ({counts['map_images']} map images to do, "
           f"{counts['images_below_min_pairs']} with fewer than {args.min_pairs} detected pairs), "
           f"{counts['observations_changed']} observations marked changed")
@@ -189,7 +189,7 @@ def cmd_describe(args) -> int:
     from .retrieval import DescribeOptions, main as describe
     counts = describe(_workspace(args), DescribeOptions(
         backend=args.global_backend, clusters=args.clusters, pca_dim=args.pca_dim, batch_size=args.batch_size,
-        num_workers=args.num_workers, progress=not args.quiet))
+        **_executor(args), progress=not args.quiet))
     print(f"described {counts['described']} of {counts['map_images']} map images ({counts['backend']})")
     return 0
 
@@ -298,7 +298,7 @@ def cmd_run(args) -> int:
     from .run import BatchOptions, run_batch
     result = run_batch(_workspace(args), BatchOptions(
         images=args.images, poses=args.poses, intrinsics=args.intrinsics, batch=args.batch, config=args.config,
-        semantics=args.semantics, export=args.export, remap=args.remap, num_workers=args.num_workers,
+        semantics=args.semantics, export=args.export, remap=args.remap, **_executor(args),
         progress=not args.quiet))
     s = result["summary"]
     print(f"batch {result['batch']}: {s['queries']} queries, {s['pairs']} pairs, {s['aligned']} aligned, "
@@ -390,8 +390,19 @@ def cmd_synth(args) -> int:
     return 0
 
 
-def _add_workers_arg(p: argparse.ArgumentParser):
-    p.add_argument("--num-workers", type=int, default=0, help="processes (default: every core)")
+def _add_workers_arg(p: argparse.ArgumentParser, executors: bool = False):
+    p.add_argument("--workers", "--num-workers", dest="num_workers", type=int, default=0,
+                   help="local processes (default: every core)")
+    if executors:
+        p.add_argument("--executor", choices=("local", "dask"), default="local",
+                       help="local: a process pool here; dask: the workers of a dask.distributed cluster")
+        p.add_argument("--scheduler", default="", metavar="ADDRESS",
+                       help="with --executor dask: the scheduler's address (tcp://host:8786)")
+
+
+def _executor(args) -> dict:
+    """The executor options of a stage command."""
+    return {"num_workers": args.num_workers, "executor": args.executor, "scheduler": args.scheduler}
 
 
 def _add_kernel_args(p: argparse.ArgumentParser, with_3d: bool = True):
@@ -497,14 +508,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--min-inliers", type=int, default=A.min_inliers)
     p.add_argument("--ratio", type=float, default=A.ratio, help="Lowe's ratio test")
     p.add_argument("--max-error", type=float, default=A.max_error_px, help="homography inlier threshold, pixels")
-    _add_workers_arg(p)
+    _add_workers_arg(p, executors=True)
     p.set_defaults(func=cmd_align)
 
     p = sub.add_parser("detect", parents=[common], help="QMCHANGE: change masks of aligned pairs")
     _add_workspace_args(p)
     _add_kernel_args(p)
     p.add_argument("--batch-size", type=_positive_int, default=D.batch_size, help="images per TorchScript forward pass")
-    _add_workers_arg(p)
+    _add_workers_arg(p, executors=True)
     p.set_defaults(func=cmd_detect)
 
     p = sub.add_parser("demo", parents=[common], help="the whole mission on the sample street, with its report")
@@ -549,7 +560,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="share of the pairs that must cover a pixel for their mean to count")
     p.add_argument("--no-mean-queries", action="store_true",
                    help="do not store the mean of the aligned queries (it is for the report)")
-    _add_workers_arg(p)
+    _add_workers_arg(p, executors=True)
     p.set_defaults(func=cmd_aggregate)
 
     R, Q = DescribeOptions, PropagateOptions
@@ -560,7 +571,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pca-dim", type=_positive_int, default=R.pca_dim,
                    help="VLAD dimensions kept by the PCA-whitening (at most the map images - 1)")
     p.add_argument("--batch-size", type=_positive_int, default=R.batch_size, help="images per TorchScript forward pass")
-    _add_workers_arg(p)
+    _add_workers_arg(p, executors=True)
     p.set_defaults(func=cmd_describe)
 
     p = sub.add_parser("propagate", parents=[common], help="QMPOST: indirect change and 3D point states")
@@ -630,7 +641,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, help="TOML file of stage options: [align] min_inliers = 80, ...")
     p.add_argument("--export", type=Path, help="also export the filtered model here")
     p.add_argument("--remap", type=Path, help="also re-map the changed areas into this model folder")
-    _add_workers_arg(p)
+    _add_workers_arg(p, executors=True)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("runs", parents=[common], help="the recorded runs and the options each ran with")

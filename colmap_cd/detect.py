@@ -672,8 +672,8 @@ def precompute_batched(ws: Workspace, store: Store, backends: dict, image_ids, b
 
 class DetectWorker(WorkerState):
     """A worker's read-only connection, the map model, its backends (built once by main() and
-    inherited through fork, so a TorchScript model is loaded once) and the inputs of recent map
-    images, which recur across pairs."""
+    inherited through fork, so a TorchScript model is loaded once; a dask worker loads it from
+    its file) and the inputs of recent map images, which recur across pairs."""
 
     CACHE_MAP_IMAGES = 64
 

@@ -40,7 +40,8 @@ STAGES = {
     "export": (update.main, update.ExportOptions),
     "remap": (remap.main, remap.RemapOptions),
 }
-RUNTIME_KEYS = {"num_workers", "progress"}  # set by the command for every stage
+RUNTIME_KEYS = {"num_workers", "executor", "scheduler", "progress"}  # set by the command
+PARALLEL_STAGES = ("align", "detect", "aggregate", "describe")  # the stages whose work units run on workers
 
 
 @dataclass
@@ -54,6 +55,8 @@ class BatchOptions:
     export: Path | None = None
     remap: Path | None = None
     num_workers: int = 0
+    executor: str = "local"  # or "dask", with scheduler: the executor of PARALLEL_STAGES
+    scheduler: str = ""
     progress: bool = True
     stage_options: dict = field(default_factory=dict)  # filled from the config
 
@@ -106,10 +109,9 @@ def run_batch(ws: Workspace, options: BatchOptions) -> dict:
 
 def _run_batch(ws: Workspace, options: BatchOptions) -> dict:
     config = read_config(options.config) if options.config else {}
-    common = {"num_workers": options.num_workers, "progress": options.progress}
-    overrides = {stage: dict(common) for stage in STAGES}
-    overrides["pairs"].pop("num_workers")
-    overrides["propagate"].pop("num_workers")
+    executor = {"num_workers": options.num_workers, "executor": options.executor, "scheduler": options.scheduler}
+    overrides = {stage: {"progress": options.progress, **(executor if stage in PARALLEL_STAGES else {})}
+                 for stage in STAGES}
     if options.semantics:
         overrides["detect"]["semantics"] = options.semantics
     order = ["pairs", "align", "detect", "aggregate", "describe", "propagate"]

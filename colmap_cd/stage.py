@@ -7,6 +7,11 @@ cd_runs whether the run finishes or fails) and ``ctx.map`` to run work units (pa
 in parallel, results written by this process in batches, one transaction each, so an
 interrupted run keeps what it wrote and the next run does the rest.
 
+Two executors run the work units: ``local``, a pool of forked processes on this machine, and
+``dask``, the workers of a dask.distributed cluster (``--executor dask --scheduler ADDRESS``).
+Either way only this process writes to the database; workers open the workspace read-only
+(on a dask cluster of several machines, at the same path on a shared filesystem).
+
 Results depend on the stages before them (``DEPENDS_ON``). When a stage runs with other
 result options than its last run, its results and those of every stage downstream are
 cleared first, in one transaction (``invalidate``).
@@ -20,6 +25,8 @@ import logging
 import multiprocessing
 import os
 import signal
+import threading
+import uuid
 from dataclasses import asdict, dataclass, field, fields
 from typing import Callable
 
@@ -43,6 +50,9 @@ DEPENDS_ON = {
 
 RUNTIME = {"runtime": True}
 MIN_ITEMS_FOR_POOL = 4
+EXECUTORS = ("local", "dask")
+DASK_CONNECT_TIMEOUT = "10s"
+DASK_UNITS_IN_FLIGHT_PER_THREAD = 4  # submitted ahead of the results: bounds the driver's memory
 
 
 def downstream(stage: str) -> list[str]:
@@ -70,10 +80,15 @@ class StageOptions:
     num_workers: int = field(default=0, metadata=RUNTIME)  # processes; 0: every core
     write_batch: int = field(default=64, metadata=RUNTIME)  # results per transaction
     progress: bool = field(default=True, metadata=RUNTIME)
+    executor: str = field(default="local", metadata=RUNTIME)  # one of EXECUTORS
+    scheduler: str = field(default="", metadata=RUNTIME)  # the dask scheduler's address, tcp://host:8786
 
     def __post_init__(self):
         self.require("num_workers", self.num_workers >= 0, "must be at least 0 (0: every core)")
         self.require("write_batch", self.write_batch >= 1, "must be at least 1")
+        self.require("executor", self.executor in EXECUTORS, f"must be one of {', '.join(EXECUTORS)}")
+        self.require("scheduler", self.executor != "dask" or bool(self.scheduler),
+                     "is needed with --executor dask (the address dask-scheduler prints, tcp://host:8786)")
         self.check()
 
     def check(self) -> None:
@@ -168,8 +183,11 @@ class StageContext:
             buffer.clear()
 
         # closing(): a write that raises stops the workers at once, not when collected.
-        with contextlib.closing(parallel_map(items, task, make_state, o.num_workers, o.progress, unit, desc,
-                                             chunksize)) as results:
+        if o.executor == "dask":
+            mapped = dask_map(items, task, make_state, o.scheduler, o.progress, unit, desc, chunksize)
+        else:
+            mapped = parallel_map(items, task, make_state, o.num_workers, o.progress, unit, desc, chunksize)
+        with contextlib.closing(mapped) as results:
             for result in results:
                 buffer.append(result)
                 if len(buffer) >= o.write_batch:
@@ -210,6 +228,82 @@ def parallel_map(items: list, task: Callable, make_state: Callable[[], WorkerSta
         if pool is not None:  # an error or an interrupt: stop the workers
             pool.terminate()
         _stop_worker()
+
+
+# --- the dask executor -----------------------------------------------------------------------
+# A worker thread keeps one state per stage run, built on its first work unit: dask runs
+# several units at once in one worker process, one per thread.
+_DASK_STATES: dict[tuple[str, int], WorkerState] = {}  # (stage run key, thread id) -> state
+_DASK_STATES_LOCK = threading.Lock()
+
+
+@dataclass
+class _DaskStage:
+    """What every work unit of one stage run shares, sent to each worker once."""
+
+    key: str
+    task: Callable
+    make_state: Callable[[], WorkerState]
+
+
+def _dask_chunk(stage: _DaskStage, chunk: list) -> list:
+    slot = (stage.key, threading.get_ident())
+    state = _DASK_STATES.get(slot)
+    if state is None:
+        state = stage.make_state()
+        with _DASK_STATES_LOCK:
+            _DASK_STATES[slot] = state
+    return [stage.task(state, item) for item in chunk]
+
+
+def _close_dask_states(key: str) -> int:
+    with _DASK_STATES_LOCK:
+        slots = [slot for slot in _DASK_STATES if slot[0] == key]
+        states = [_DASK_STATES.pop(slot) for slot in slots]
+    for state in states:
+        state.close()
+    return len(states)
+
+
+def dask_map(items: list, task: Callable, make_state: Callable[[], WorkerState], scheduler: str,
+             progress: bool = True, unit: str = "item", desc: str = "", chunksize: int = 2):
+    """Yield ``task(state, item)`` for every item, in any order, computed by the workers of the
+    dask.distributed cluster at ``scheduler``. Each worker thread builds its state with
+    ``make_state()`` on its first unit; at most DASK_UNITS_IN_FLIGHT_PER_THREAD chunks per
+    worker thread are submitted ahead of the results."""
+    from distributed import Client, as_completed
+
+    if not items:
+        return
+    try:
+        client = Client(scheduler, timeout=DASK_CONNECT_TIMEOUT, set_as_default=False)
+    except (OSError, TimeoutError, ValueError) as e:
+        raise InputError(f"--scheduler {scheduler}: no dask scheduler answers there ({e})") from None
+    stage = _DaskStage(uuid.uuid4().hex, task, make_state)
+    chunks = iter([items[i:i + chunksize] for i in range(0, len(items), chunksize)])
+    bar = tqdm(total=len(items), desc=desc, unit=unit, disable=not progress)
+    try:
+        threads = sum(client.nthreads().values())
+        if not threads:
+            raise InputError(f"--scheduler {scheduler}: the cluster has no workers")
+        shared = client.scatter(stage, broadcast=True)
+        running = as_completed([client.submit(_dask_chunk, shared, chunk, pure=False)
+                                for _, chunk in zip(range(DASK_UNITS_IN_FLIGHT_PER_THREAD * threads), chunks)],
+                               loop=client.loop)
+        for future in running:
+            results = future.result()
+            future.release()
+            chunk = next(chunks, None)
+            if chunk is not None:
+                running.add(client.submit(_dask_chunk, shared, chunk, pure=False))
+            for result in results:
+                bar.update(1)
+                yield result
+    finally:
+        bar.close()
+        with contextlib.suppress(Exception):  # the cluster may be what failed
+            client.run(_close_dask_states, stage.key)
+        client.close()
 
 
 def run_stage(ws: Workspace, stage: str, options: StageOptions, body: Callable[[StageContext], None],

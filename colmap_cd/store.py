@@ -83,8 +83,10 @@ class Store:
         mode = "ro" if readonly else "rw"
         try:
             # isolation_level=None: transactions are explicit (BEGIN/COMMIT in transaction()).
+            # A read-only connection may be closed by another thread than its user (a dask
+            # worker's states are closed from its event loop once the stage is done).
             self.conn = sqlite3.connect(f"file:{self.path}?mode={mode}", uri=True, isolation_level=None,
-                                        timeout=60)
+                                        timeout=60, check_same_thread=not readonly)
             self.conn.execute("SELECT count(*) FROM sqlite_master").fetchone()
         except sqlite3.DatabaseError as e:
             raise InputError(f"{self.path}: not an SQLite database ({e})") from None

@@ -94,6 +94,10 @@ class TorchScriptSegments:
         self.input_size = input_size
         self.spec = model_spec(self.path)
 
+    def __reduce__(self):
+        # A TorchScript module does not pickle: a dask worker loads the file itself.
+        return type(self), (self.path, self.input_size)
+
     def predict(self, image: np.ndarray) -> np.ndarray:
         return self.predict_batch([image])[0]
 

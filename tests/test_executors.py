@@ -1,0 +1,98 @@
+"""The dask executor: the stages run on the workers of a dask.distributed LocalCluster on
+loopback and write exactly what the local process pool writes."""
+
+import shutil
+import sqlite3
+
+import pytest
+
+from colmap_cd import aggregate, align, detect, pairs, propagate, retrieval
+from colmap_cd.cli import main
+from colmap_cd.errors import InputError
+from colmap_cd.queries import QueryBatchOptions, add_queries
+from colmap_cd.stage import StageOptions
+from colmap_cd.workspace import Workspace, init_workspace
+
+# What the stages compute (cd_runs and cd_meta hold times and run ids).
+RESULT_TABLES = ("cd_pairs", "cd_alignments", "cd_pair_masks", "cd_feature_votes", "cd_master_masks",
+                 "cd_global_descriptors", "cd_observation_changes", "cd_point_changes")
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """Two worker processes of two threads each (so one process runs two work units at once)."""
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=2, processes=True, host="127.0.0.1",
+                                  dashboard_address=None) as c:
+        yield c
+
+
+def _result_rows(db_path) -> dict[str, list]:
+    conn = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
+    try:
+        return {t: sorted(map(repr, conn.execute(f"SELECT * FROM {t}"))) for t in RESULT_TABLES}
+    finally:
+        conn.close()
+
+
+def test_executor_options_are_checked():
+    with pytest.raises(InputError, match=r"^--scheduler is needed with --executor dask"):
+        StageOptions(executor="dask")
+    with pytest.raises(InputError, match=r"^--executor must be one of local, dask, got 'spark'$"):
+        StageOptions(executor="spark")
+
+
+def test_every_parallel_stage_on_dask_writes_what_the_local_pool_writes(cluster, street, propagated_street,
+                                                                         tmp_path):
+    root = tmp_path / "ws"
+    shutil.copytree(street / "map", root)
+    ws = Workspace.at(root)
+    init_workspace(ws)
+    add_queries(ws, QueryBatchOptions(street / "queries" / "images", street / "queries" / "poses.txt",
+                                      street / "queries" / "intrinsics.txt", batch="all", progress=False))
+    on_dask = {"executor": "dask", "scheduler": cluster.scheduler_address, "progress": False}
+    pairs.main(ws, pairs.PairOptions(progress=False))
+    counts = align.main(ws, align.AlignOptions(**on_dask))
+    assert counts["aligned"] > 50
+    detect.main(ws, detect.DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}", **on_dask))
+    aggregate.main(ws, aggregate.AggregateOptions(**on_dask))
+    retrieval.main(ws, retrieval.DescribeOptions(**on_dask))
+    propagate.main(ws, propagate.PropagateOptions(progress=False))
+
+    on_dask_rows, local_rows = _result_rows(ws.database), _result_rows(propagated_street.database)
+    for table in RESULT_TABLES:
+        assert on_dask_rows[table], table
+        assert on_dask_rows[table] == local_rows[table], f"{table} differs between the dask and local executors"
+    # The workers' states (read-only connections) were closed when each stage ended.
+    from distributed import Client
+    with Client(cluster.scheduler_address) as client:
+        left = client.run(_states_left)
+    assert len(left) == 2 and set(left.values()) == {0}
+
+
+def _states_left() -> int:
+    from colmap_cd.stage import _DASK_STATES
+    return len(_DASK_STATES)
+
+
+def test_a_work_unit_error_on_a_worker_reaches_the_command_line(cluster, aligned_street, copy_workspace, capsys,
+                                                                tmp_path):
+    """Bad input found on a worker (label maps missing from their folder): the one-line error
+    and exit 2, as with the local pool, and no masks written."""
+    ws = copy_workspace(aligned_street)
+    (tmp_path / "labels_empty").mkdir()
+    argv = ["detect", str(ws.root), "--executor", "dask", "--scheduler", cluster.scheduler_address, "--quiet",
+            "--semantics", f"labels:{tmp_path / 'labels_empty'}"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("colmap-cd: error:") and "missing or unreadable label map" in err[0]
+    assert not _result_rows(ws.database)["cd_pair_masks"]
+
+
+def test_a_scheduler_that_does_not_answer_is_one_line(aligned_street, copy_workspace, capsys):
+    ws = copy_workspace(aligned_street)
+    assert main(["align", str(ws.root), "--executor", "dask", "--quiet"]) == 2
+    assert "--scheduler is needed with --executor dask" in capsys.readouterr().err
+    assert main(["align", str(ws.root), "--executor", "dask", "--scheduler", "tcp://127.0.0.1:9", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--scheduler tcp://127.0.0.1:9: no dask scheduler answers there" in err[0], err
