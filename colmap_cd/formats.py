@@ -20,6 +20,7 @@ import pycolmap
 from .errors import InputError
 
 QUATERNION_NORM_TOLERANCE = 1e-3
+MAX_IMAGE_PIXELS = 100_000_000  # a phone photo has 12-50 million
 
 #: Models the pipeline can use: perspective projections, with or without lens distortion.
 #: Homography alignment assumes a perspective image, so fisheye and panoramic models are out.
@@ -152,6 +153,8 @@ def read_intrinsics(path: Path) -> list[IntrinsicsEntry]:
                              f"{fields[2]!r} {fields[3]!r}") from None
         if width <= 0 or height <= 0:
             raise InputError(f"{where}: width and height must be positive, got {width} {height}")
+        if width * height > MAX_IMAGE_PIXELS:
+            raise InputError(f"{where}: a {width}x{height} camera has more than {MAX_IMAGE_PIXELS:,} pixels")
         params = _numbers(fields[4:], where, "camera parameters")
         expected = len(pycolmap.Camera.create_from_model_name(0, model, 1.0, width, height).params)
         if len(params) != expected:

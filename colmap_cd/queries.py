@@ -22,7 +22,7 @@ import pycolmap
 
 from .errors import InputError
 from .features import extract_sift, extraction_options_from_dict
-from .formats import (SUPPORTED_CAMERA_MODELS, IntrinsicsEntry, PoseEntry, read_intrinsics,
+from .formats import (MAX_IMAGE_PIXELS, SUPPORTED_CAMERA_MODELS, IntrinsicsEntry, PoseEntry, read_intrinsics,
                       read_poses, rotation_to_qvec, validate_image_name)
 from .store import QueryRecord, utc_now
 from .workspace import Workspace, open_workspace, read_model, workspace_lock
@@ -66,7 +66,6 @@ def _poses_from_model(path: Path) -> tuple[list[PoseEntry], dict[str, Intrinsics
     return poses, intrinsics
 
 
-MAX_IMAGE_PIXELS = 100_000_000  # a phone photo has 12-50 million
 
 
 def _image_size(path: Path) -> tuple[int, int]:

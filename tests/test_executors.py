@@ -84,15 +84,25 @@ def test_a_work_unit_error_on_a_worker_reaches_the_command_line(cluster, aligned
     argv = ["detect", str(ws.root), "--executor", "dask", "--scheduler", cluster.scheduler_address, "--quiet",
             "--semantics", f"labels:{tmp_path / 'labels_empty'}"]
     assert main(argv) == 2
-    err = capsys.readouterr().err.strip().splitlines()
+    err = _our_lines(capsys.readouterr().err)
     assert len(err) == 1 and err[0].startswith("colmap-cd: error:") and "missing or unreadable label map" in err[0]
     assert not _result_rows(ws.database)["cd_pair_masks"]
 
 
 def test_a_scheduler_that_does_not_answer_is_one_line(aligned_street, copy_workspace, capsys):
+    from colmap_cd.stage import invalidate
+    from colmap_cd.store import Store
+
     ws = copy_workspace(aligned_street)
+    with Store(ws.database) as s, s.transaction():
+        invalidate(s, "align")  # pairs to align again
     assert main(["align", str(ws.root), "--executor", "dask", "--quiet"]) == 2
     assert "--scheduler is needed with --executor dask" in capsys.readouterr().err
     assert main(["align", str(ws.root), "--executor", "dask", "--scheduler", "tcp://127.0.0.1:9", "--quiet"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
+    err = _our_lines(capsys.readouterr().err)
     assert len(err) == 1 and "--scheduler tcp://127.0.0.1:9: no dask scheduler answers there" in err[0], err
+
+
+def _our_lines(stderr: str) -> list[str]:
+    # The LocalCluster's workers share this process's stderr and log their own view of a failed task.
+    return [line for line in stderr.splitlines() if line.startswith("colmap-cd")]

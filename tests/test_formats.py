@@ -84,6 +84,8 @@ def test_good_intrinsics(tmp_path):
     ("q.jpg PINHOLE 640 480 500 500 320", "takes 4 parameters, got 3"),
     ("q.jpg PINHOLE 640.5 480 500 500 320 240", "must be integers"),
     ("q.jpg PINHOLE 0 480 500 500 320 240", "must be positive"),
+    ("q.jpg PINHOLE 20000 20000 500 500 320 240", "a 20000x20000 camera has more than 100,000,000 pixels"),
+    ("q.jpg PINHOLE 100000000000000000000000000000 480 500 500 320 240", "more than 100,000,000 pixels"),
     ("q.jpg PINHOLE 640 480 500 nan 320 240", "non-finite"),
     ("../q.jpg PINHOLE 640 480 500 500 320 240", "escapes the image folder"),
     ("ok.jpg PINHOLE 640 480 500 500 320 240", "duplicate image name 'ok.jpg' (first on line 1)"),
