@@ -7,8 +7,10 @@ argparse's own usage errors.
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import logging
+import sqlite3
 import sys
 import time
 from pathlib import Path
@@ -82,7 +84,7 @@ def cmd_queries_add(args) -> int:
 
 def cmd_status(args) -> int:
     from .workspace import open_workspace
-    store, model = open_workspace(_workspace(args))
+    store, model = open_workspace(_workspace(args), readonly=True)
     try:
         counts = store.table_counts()
         num_queries = len(store.query_image_ids())
@@ -314,7 +316,7 @@ def cmd_run(args) -> int:
 
 def cmd_runs(args) -> int:
     from .workspace import open_workspace
-    store, _ = open_workspace(_workspace(args))
+    store, _ = open_workspace(_workspace(args), readonly=True)
     try:
         runs = store.runs()
     finally:
@@ -692,6 +694,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# The errors of a workspace that cannot take more writes: a full disk or quota, a read-only
+# filesystem, no permission.
+STORAGE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EPERM}
+SQLITE_STORAGE_ERRORS = ("database or disk is full", "attempt to write a readonly database", "disk I/O error")
+
+
+def _storage_error(e: Exception, args) -> str | None:
+    """The one-line message of a storage error, None for other errors."""
+    if isinstance(e, OSError) and e.errno in STORAGE_ERRNOS:
+        where = e.filename or getattr(args, "workspace", "")
+        reason = e.strerror
+    elif isinstance(e, sqlite3.OperationalError) and any(m in str(e) for m in SQLITE_STORAGE_ERRORS):
+        where = getattr(args, "database", None) or Path(getattr(args, "workspace", "")) / "database.db"
+        reason = str(e)
+    else:
+        return None
+    return (f"{where}: {reason}; the database keeps what was committed before (each batch of results is "
+            "one transaction): free space or make the workspace writable, and run again")
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -705,6 +727,12 @@ def main(argv=None) -> int:
     except InputError as e:
         print(f"colmap-cd: error: {e}", file=sys.stderr)
         return 2
+    except (OSError, sqlite3.OperationalError) as e:
+        message = _storage_error(e, args)
+        if message is None:
+            raise
+        print(f"colmap-cd: error: {message}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("colmap-cd: interrupted", file=sys.stderr)
         return 130

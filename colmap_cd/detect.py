@@ -40,6 +40,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import os
+import tempfile
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -638,11 +639,19 @@ class SegmentationCache:
                 value = np.unique(value, return_inverse=True)[1].reshape(value.shape)
             if value.max() > 65535:
                 raise InputError(f"{self.spec}: more than 65,536 segments in image {image_id}")
+        ok, png = cv2.imencode(".png", value if value.dtype == np.uint8 else value.astype(np.uint16))
+        if not ok:
+            raise RuntimeError(f"{self.spec}: image {image_id}'s segmentation could not be encoded as PNG")
         self.folder.mkdir(parents=True, exist_ok=True)
-        tmp = self._path(image_id).with_suffix(f".{os.getpid()}.tmp.png")
-        if not cv2.imwrite(str(tmp), value if value.dtype == np.uint8 else value.astype(np.uint16)):
-            raise OSError(f"could not write {tmp}")
-        os.replace(tmp, self._path(image_id))
+        # A temporary file of its own: processes and a dask worker's threads may store one image at once.
+        fd, name = tempfile.mkstemp(dir=self.folder, prefix=f"{image_id}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(png.tobytes())
+            os.replace(name, self._path(image_id))
+        except BaseException:  # a full disk: the error names the file, and nothing is left behind
+            Path(name).unlink(missing_ok=True)
+            raise
         return value if value.dtype == np.uint8 else value.astype(np.int32)
 
 

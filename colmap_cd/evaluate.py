@@ -72,7 +72,7 @@ def evaluate_masks(ws: Workspace, gt_dir: Path, side: str = "map", masks: str = 
     gt_dir = Path(gt_dir)
     if not gt_dir.is_dir():
         raise InputError(f"{gt_dir}: no such ground-truth folder")
-    store, _ = open_workspace(ws)
+    store, _ = open_workspace(ws, readonly=True)
     try:
         images, cameras = store.images(), store.cameras()
         pair_rows = store.pair_masks("map" if masks == "master" else side)
@@ -157,7 +157,7 @@ def evaluate_points(ws: Workspace, gt_file: Path) -> dict:
     with a direct vote; ``indirect``: points changed by indirect votes only). A source's
     recall is its share of all truly changed points."""
     truth = read_point_states(gt_file)
-    store, model = open_workspace(ws)
+    store, model = open_workspace(ws, readonly=True)
     try:
         rows = store.point_changes()
     finally:

@@ -261,7 +261,7 @@ def main(ws: Workspace, options: PropagateOptions) -> dict:
 def summarise_changes(ws: Workspace, significant_fraction: float = SIGNIFICANT_FRACTION) -> dict:
     """What propagate found: the changed 3D points, and per map image the share of its
     3D-backed features marked changed (``significant`` at or above the fraction)."""
-    store, model = open_workspace(ws)
+    store, model = open_workspace(ws, readonly=True)
     try:
         if store.last_run("propagate") is None:
             raise InputError(f"{ws.database}: no change propagation yet; run 'colmap-cd propagate' first")

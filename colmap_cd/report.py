@@ -362,7 +362,7 @@ def write_report(ws: Workspace, options: ReportOptions) -> dict:
     localization = [(label, evaluate_localization(path, options.localization_gt))
                     for label, path in options.localization]
 
-    store, model = open_workspace(ws)
+    store, model = open_workspace(ws, readonly=True)
     tmp = out.parent / f".{out.name}.{os.getpid()}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     try:

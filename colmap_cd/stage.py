@@ -20,11 +20,14 @@ cleared first, in one transaction (``invalidate``).
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import json
 import logging
 import multiprocessing
 import os
 import signal
+import sqlite3
+import sys
 import threading
 import uuid
 from dataclasses import asdict, dataclass, field, fields
@@ -35,7 +38,7 @@ from tqdm import tqdm
 
 from .errors import InputError
 from .store import Store, utc_now
-from .workspace import Workspace, open_workspace, workspace_lock
+from .workspace import Workspace, forget_inherited_locks, open_workspace, workspace_lock
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +53,7 @@ DEPENDS_ON = {
 
 RUNTIME = {"runtime": True}
 MIN_ITEMS_FOR_POOL = 4
+PR_SET_PDEATHSIG = 1  # prctl(2)
 EXECUTORS = ("local", "dask")
 DASK_CONNECT_TIMEOUT = "10s"
 DASK_UNITS_IN_FLIGHT_PER_THREAD = 4  # submitted ahead of the results: bounds the driver's memory
@@ -140,11 +144,23 @@ def _start_worker(task: Callable, make_state: Callable[[], WorkerState], single_
     _ACTIVE = (task, state, limiter)
 
 
-def _start_pool_worker(task: Callable, make_state: Callable[[], WorkerState]):
+def _start_pool_worker(task: Callable, make_state: Callable[[], WorkerState], parent_pid: int):
     # pycolmap installs glog's failure handler, which prints a stack trace on SIGTERM; the pool
     # terminates its workers with SIGTERM after an error, and the user should see only the error.
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    forget_inherited_locks()
+    _die_with(parent_pid)
     _start_worker(task, make_state, True)
+
+
+def _die_with(parent_pid: int) -> None:
+    """Have the kernel kill this worker when its parent dies (Linux): a pool's workers would
+    otherwise go on with their queue after the driver was killed."""
+    if sys.platform.startswith("linux"):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() != parent_pid:  # the parent died before prctl
+        os._exit(1)
 
 
 def _run_unit(item):
@@ -211,7 +227,7 @@ def parallel_map(items: list, task: Callable, make_state: Callable[[], WorkerSta
     try:
         if use_pool:
             pool = multiprocessing.get_context("fork").Pool(
-                num_workers, initializer=_start_pool_worker, initargs=(task, make_state))
+                num_workers, initializer=_start_pool_worker, initargs=(task, make_state, os.getpid()))
             results = pool.imap_unordered(_run_unit, items, chunksize=chunksize)
         else:
             _start_worker(task, make_state, False)
@@ -326,6 +342,12 @@ def run_stage(ws: Workspace, stage: str, options: StageOptions, body: Callable[[
 def _run_stage(ws, stage, options, body, identity, invalidates, skip_unchanged) -> dict:
     store, model = open_workspace(ws)
     try:
+        with store.transaction():
+            cut_off = store.fail_cut_off_runs(utc_now())
+        if cut_off:
+            log.warning("%d earlier stage %s cut off (killed, or the machine stopped): recorded as failed; "
+                        "this run does the rest", cut_off, "runs were" if cut_off > 1 else "run was")
+
         def record():
             return {**options.result_options(), **((identity(store) if callable(identity) else identity) or {})}
 
@@ -354,8 +376,11 @@ def _run_stage(ws, stage, options, body, identity, invalidates, skip_unchanged) 
                     store.finish_run(run_id, utc_now(), ctx.counts, status="failed")
             raise
         except BaseException:
-            with store.transaction():
-                store.finish_run(run_id, utc_now(), ctx.counts, status="failed")
+            try:
+                with store.transaction():
+                    store.finish_run(run_id, utc_now(), ctx.counts, status="failed")
+            except sqlite3.OperationalError as e:  # a full disk: the next run records it cut off
+                log.info("%s: the failed run could not be recorded (%s)", stage, e)
             raise
         with store.transaction():
             store.finish_run(run_id, utc_now(), ctx.counts)

@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import contextlib
 import datetime
+import errno
 import hashlib
 import json
+import os
 import sqlite3
 from dataclasses import dataclass
 from pathlib import Path
@@ -80,13 +82,19 @@ class Store:
         self.path = Path(path)
         if not self.path.is_file():
             raise InputError(f"{self.path}: no such database")
-        mode = "ro" if readonly else "rw"
+        uri = f"file:{self.path}?mode={'ro' if readonly else 'rw'}"
+        if os.statvfs(self.path).f_flag & os.ST_RDONLY:
+            if not readonly:
+                raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(self.path))
+            # A WAL database (COLMAP's are) cannot be opened there without its -shm file, and
+            # nothing can write it there: it is read as immutable.
+            uri += "&immutable=1"
         try:
             # isolation_level=None: transactions are explicit (BEGIN/COMMIT in transaction()).
             # A read-only connection may be closed by another thread than its user (a dask
             # worker's states are closed from its event loop once the stage is done).
-            self.conn = sqlite3.connect(f"file:{self.path}?mode={mode}", uri=True, isolation_level=None,
-                                        timeout=60, check_same_thread=not readonly)
+            self.conn = sqlite3.connect(uri, uri=True, isolation_level=None, timeout=60,
+                                        check_same_thread=not readonly)
             self.conn.execute("SELECT count(*) FROM sqlite_master").fetchone()
         except sqlite3.DatabaseError as e:
             raise InputError(f"{self.path}: not an SQLite database ({e})") from None
@@ -112,7 +120,8 @@ class Store:
         try:
             yield
         except BaseException:
-            self.conn.execute("ROLLBACK")
+            if self.conn.in_transaction:  # SQLite itself rolls back on some errors (a full disk)
+                self.conn.execute("ROLLBACK")
             raise
         else:
             self.conn.execute("COMMIT")
@@ -312,7 +321,8 @@ class Store:
                                   f" WHERE {where}", ids * (where.count("?") // len(ids)))
             self.conn.execute("COMMIT")
         except BaseException:
-            self.conn.execute("ROLLBACK")
+            if self.conn.in_transaction:  # SQLite itself rolls back on some errors (a full disk)
+                self.conn.execute("ROLLBACK")
             raise
         finally:
             self.conn.execute("DETACH DATABASE scratch")
@@ -580,6 +590,13 @@ class Store:
 
     def delete_run(self, run_id: int) -> None:
         self.conn.execute("DELETE FROM cd_runs WHERE run_id = ?", (run_id,))
+
+    def fail_cut_off_runs(self, ended_at: str) -> int:
+        """Record the runs still ``running`` as failed, ``{"interrupted": true}``: called by the
+        holder of the workspace lock, so their processes were killed or their machine stopped."""
+        return self.conn.execute("UPDATE cd_runs SET finished_at = ?, status = 'failed', counts = ?"
+                                 " WHERE status = 'running'",
+                                 (ended_at, json.dumps({"interrupted": True}))).rowcount
 
     def finish_run(self, run_id: int, finished_at: str, counts: dict, status: str = "finished"):
         self.conn.execute("UPDATE cd_runs SET finished_at = ?, status = ?, counts = ? WHERE run_id = ?",

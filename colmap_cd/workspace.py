@@ -48,8 +48,8 @@ class Workspace:
                    Path(image_path) if image_path else root / "images",
                    Path(sparse) if sparse else root / "sparse" / "0")
 
-    def open_store(self) -> Store:
-        return Store(self.database)
+    def open_store(self, readonly: bool = False) -> Store:
+        return Store(self.database, readonly=readonly)
 
     def image_file(self, name: str) -> Path:
         """Path of a map image; names from the database never leave the image folder."""
@@ -66,8 +66,10 @@ def workspace_lock(ws: Workspace):
 
     Two colmap-cd processes never write one workspace at once; the second gets an InputError
     (exit 2) before it reads or writes anything. Re-entrant within a process (``run`` holds it
-    over its stages), inherited by forked workers, and released by the kernel when the process
-    exits, even killed. SQLite's own locks are fcntl locks, which flock does not touch.
+    over its stages) and released by the kernel when the process exits, even killed; forked
+    workers let go of their inherited copy (``forget_inherited_locks``) so that a worker that
+    outlives a killed driver does not hold it. SQLite's own locks are fcntl locks, which flock
+    does not touch.
     """
     if not Path(ws.database).is_file():
         yield  # the store's own check says what is wrong
@@ -93,6 +95,14 @@ def workspace_lock(ws: Workspace):
     finally:
         del _LOCKS[key]
         os.close(fd)
+
+
+def forget_inherited_locks() -> None:
+    """In a forked worker: close the inherited descriptors of the parent's workspace locks.
+    The parent still holds each lock (a flock lasts while any descriptor of it is open)."""
+    for fd, _ in _LOCKS.values():
+        os.close(fd)
+    _LOCKS.clear()
 
 
 def read_model(path: Path) -> pycolmap.Reconstruction:
@@ -161,9 +171,10 @@ def validate(ws: Workspace, store: Store, model: pycolmap.Reconstruction) -> dic
             "cameras": len({img.camera_id for img in registered})}
 
 
-def open_workspace(ws: Workspace, require_init: bool = True):
-    """Open, validate and return (store, model). The caller closes the store."""
-    store = ws.open_store()
+def open_workspace(ws: Workspace, require_init: bool = True, readonly: bool = False):
+    """Open, validate and return (store, model). The caller closes the store. ``readonly``:
+    for commands that only read (they work on a read-only workspace too)."""
+    store = ws.open_store(readonly)
     try:
         check_colmap_database(store, ws.root)
         model = read_model(ws.sparse)

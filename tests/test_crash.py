@@ -1,0 +1,123 @@
+"""Crash safety: a stage killed with SIGKILL in the middle of its work leaves a consistent
+database, and the next run finishes the rest with the results of an uninterrupted run."""
+
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+
+import pytest
+
+from colmap_cd.store import Store
+
+# Runs one stage on the workspace argv[2] with 2 worker processes and small write batches (so a
+# kill lands between many commits); the options decide nothing else than the defaults.
+RUN_STAGE = """
+import sys
+from colmap_cd import aggregate, align, detect, propagate
+from colmap_cd.workspace import Workspace
+stage, root, labels = sys.argv[1:4]
+ws = Workspace.at(root)
+run = dict(num_workers=2, progress=False)
+if stage == "align":
+    align.main(ws, align.AlignOptions(write_batch=8, **run))
+elif stage == "detect":
+    detect.main(ws, detect.DetectOptions(semantics="labels:" + labels, write_batch=4, **run))
+elif stage == "aggregate":
+    aggregate.main(ws, aggregate.AggregateOptions(write_batch=2, **run))
+else:
+    propagate.main(ws, propagate.PropagateOptions(progress=False))
+"""
+
+RESULTS = {"align": "cd_alignments", "detect": "cd_pair_masks", "aggregate": "cd_master_masks",
+           "propagate": "cd_point_changes"}
+# What each stage's results are compared on after the resumed run (what it and the stages
+# before it wrote; the reference also holds what later stages wrote).
+COMPARED = {"align": ("SELECT * FROM cd_pairs", "SELECT * FROM cd_alignments"),
+            "detect": ("SELECT * FROM cd_pairs", "SELECT * FROM cd_pair_masks"),
+            "aggregate": ("SELECT * FROM cd_master_masks", "SELECT * FROM cd_feature_votes",
+                          "SELECT * FROM cd_observation_changes WHERE source = 'direct'"),
+            "propagate": ("SELECT * FROM cd_observation_changes", "SELECT * FROM cd_point_changes")}
+
+def _count(db, sql) -> int:
+    conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=30)
+    try:
+        return int(conn.execute(sql).fetchone()[0])
+    finally:
+        conn.close()
+
+
+def _rows(db, queries) -> dict:
+    conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    try:
+        return {q: sorted(map(repr, conn.execute(q))) for q in queries}
+    finally:
+        conn.close()
+
+
+def _kill_when(cmd, until, limit_s=300.0) -> bool:
+    """Start cmd and SIGKILL it once until() holds; False when it finished first."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    started = time.monotonic()
+    try:
+        while proc.poll() is None and time.monotonic() - started < limit_s:
+            if until():
+                proc.send_signal(signal.SIGKILL)
+                proc.wait()
+                return True
+            time.sleep(0.02)
+        return False
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.fixture
+def before_stage(aligned_street, detected_street, propagated_street, copy_workspace):
+    """A copy of the workspace as it is before ``stage`` ran, and the finished reference."""
+    from colmap_cd.stage import invalidate
+
+    def make(stage):
+        reference = {"align": aligned_street, "detect": detected_street}.get(stage, propagated_street)
+        ws = copy_workspace(reference)
+        with Store(ws.database) as s, s.transaction():
+            invalidate(s, stage)
+        return ws, reference
+    return make
+
+
+# Kill points: as soon as the stage's run is recorded (before or while the first units
+# run), after its first committed batch, and when about half its results are in.
+@pytest.mark.parametrize("stage,when", [("align", "first"), ("align", "half"), ("detect", "started"),
+                                        ("detect", "first"), ("detect", "half"), ("aggregate", "first"),
+                                        ("propagate", "started")])
+def test_a_stage_killed_midway_resumes_to_the_uninterrupted_result(stage, when, before_stage, street):
+    ws, reference = before_stage(stage)
+    db = ws.database
+    total = _count(reference.database, f"SELECT count(*) FROM {RESULTS[stage]}")
+    assert total > 4
+    target = {"started": None, "first": 1, "half": total // 2}[when]
+
+    def until():
+        if target is None:
+            return _count(db, f"SELECT count(*) FROM cd_runs WHERE stage = '{stage}' AND status = 'running'") > 0
+        return _count(db, f"SELECT count(*) FROM {RESULTS[stage]}") >= target
+
+    cmd = [sys.executable, "-c", RUN_STAGE, stage, str(ws.root), str(street / "gt" / "semantics")]
+    assert _kill_when(cmd, until), f"{stage} finished before the kill point {when!r}"
+    written = _count(db, f"SELECT count(*) FROM {RESULTS[stage]}")
+    assert written < total
+    with Store(db, readonly=True) as s:
+        assert s.conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+
+    # The next run (the killed run's worker processes died with it: the lock is free).
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert _rows(db, COMPARED[stage]) == _rows(reference.database, COMPARED[stage])
+    with Store(db, readonly=True) as s:
+        runs = [r for r in s.runs() if r["stage"] == stage]
+        # The killed run is recorded failed (interrupted) by the next one.
+        assert [r["status"] for r in runs[-2:]] == ["failed", "finished"]
+        assert runs[-2]["counts"].get("interrupted") is True
