@@ -144,6 +144,18 @@ def test_not_a_database(tmp_path, map_copy):
         init_workspace(map_copy)
 
 
+def test_truncated_database_is_one_line_and_left_as_it_was(map_copy, capsys):
+    from colmap_cd.cli import main
+
+    data = map_copy.database.read_bytes()
+    map_copy.database.write_bytes(data[: len(data) // 2])  # a copy cut off half-way
+    before = map_copy.database.read_bytes()
+    assert main(["init", str(map_copy.root), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"colmap-cd: error: {map_copy.database}"), err
+    assert map_copy.database.read_bytes() == before
+
+
 def test_sqlite_database_that_is_not_colmaps(tmp_path, map_copy):
     map_copy.database.unlink()
     conn = sqlite3.connect(map_copy.database)
