@@ -41,6 +41,7 @@ benchmark: $(STAMP)
 	$(BIN)/python benchmarks/hard_sample.py
 	$(BIN)/python benchmarks/detect_speed.py
 	$(BIN)/python benchmarks/bench_matching.py
+	$(BIN)/python benchmarks/executors.py
 
 clean-sample:
 	rm -rf $(SAMPLE)

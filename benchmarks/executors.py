@@ -1,14 +1,14 @@
 """The executors side by side: align + detect on the sample street with the local process pool
 and with a dask.distributed LocalCluster, 1 and 2 workers, in one run.
 
-    python benchmarks/executors.py [--work DIR] [--size small]
+    python benchmarks/executors.py [--work DIR] [--size small|medium] [--run-only]
 
 Builds (or reuses, under --work) the street (seed 0), ingests its queries and selects pairs once,
 then for each executor and worker count runs align and detect (label-map semantics, nothing
 cached) on a fresh copy and prints wall time per pair, the speed-up over one local worker,
 whether the results equal the local pool's bit for bit, and the peak memory of the whole
 process tree (driver, pool or dask workers; sampled every 50 ms). A last row runs the
-whole `colmap-cd run` of the batch (2 local workers) for its peak memory.
+whole `colmap-cd run` of the batch (2 local workers) for its peak memory (--run-only: just that).
 """
 
 import argparse
@@ -88,6 +88,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--work", type=Path, help="keep the street here (default: a temporary folder)")
     parser.add_argument("--size", default="small", choices=("small", "medium"))
+    parser.add_argument("--run-only", action="store_true", help="only the peak memory of `run`")
     args = parser.parse_args()
     pycolmap.logging.minloglevel = pycolmap.logging.ERROR
     from distributed import LocalCluster
@@ -100,11 +101,12 @@ def main():
         with sqlite3.connect(base.database) as conn:
             num_pairs = conn.execute("SELECT count(*) FROM cd_pairs").fetchone()[0]
         print(f"{args.size} street seed 0: {num_pairs} pairs selected; {psutil.cpu_count()} cores")
-        print("| executor | workers | align s/pair | detect s/pair | align + detect s | speed-up | "
-              "same results | peak RSS, process tree |")
-        print("|---|---|---|---|---|---|---|---|")
+        if not args.run_only:
+            print("| executor | workers | align s/pair | detect s/pair | align + detect s | speed-up | "
+                  "same results | peak RSS, process tree |")
+            print("|---|---|---|---|---|---|---|---|")
         reference, baseline = None, None
-        for executor, workers in (("local", 1), ("local", 2), ("dask", 1), ("dask", 2)):
+        for executor, workers in () if args.run_only else (("local", 1), ("local", 2), ("dask", 1), ("dask", 2)):
             if executor == "local":
                 options, cluster = {"num_workers": workers}, None
             else:
