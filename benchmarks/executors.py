@@ -7,7 +7,7 @@ Builds (or reuses, under --work) the street (seed 0), ingests its queries and se
 then for each executor and worker count runs align and detect (label-map semantics, nothing
 cached) on a fresh copy and prints wall time per pair, the speed-up over one local worker,
 whether the results equal the local pool's bit for bit, and the peak memory of the whole
-process tree (driver, pool or dask workers; sampled every 50 ms). A last row runs the
+process tree (driver, pool or dask workers; RSS and PSS, sampled every 50 ms). A last row runs the
 whole `colmap-cd run` of the batch (2 local workers) for its peak memory (--run-only: just that).
 """
 
@@ -32,22 +32,24 @@ RESULTS = ("cd_alignments", "cd_pair_masks", "cd_feature_votes")
 
 
 @contextmanager
-def peak_tree_rss():
-    """Yields a dict whose "bytes" is, afterwards, the peak summed RSS of this process and all
-    its descendants."""
-    out = {"bytes": 0}
+def peak_tree_memory():
+    """Yields a dict whose "rss" and "pss" are, afterwards, the peak sums over this process and
+    all its descendants of their resident and proportional set sizes (bytes). Forked workers
+    share the driver's pages, which RSS counts in each process and PSS splits between them."""
+    out = {"rss": 0, "pss": 0}
     stop = threading.Event()
     me = psutil.Process()
 
     def sample():
         while not stop.is_set():
-            total = 0
+            rss = pss = 0
             for p in [me, *me.children(recursive=True)]:
                 try:
-                    total += p.memory_info().rss
+                    info = p.memory_full_info()
                 except psutil.Error:
-                    pass
-            out["bytes"] = max(out["bytes"], total)
+                    continue
+                rss, pss = rss + info.rss, pss + info.pss
+            out["rss"], out["pss"] = max(out["rss"], rss), max(out["pss"], pss)
             stop.wait(0.05)
     thread = threading.Thread(target=sample, daemon=True)
     thread.start()
@@ -66,13 +68,13 @@ def rows(db: Path) -> dict:
         conn.close()
 
 
-def timed_stages(base: Workspace, root: Path, street: Path, executor: dict) -> tuple[float, float, int, dict]:
-    """(align s, detect s, peak tree RSS bytes, result rows) on a copy of base."""
+def timed_stages(base: Workspace, root: Path, street: Path, executor: dict) -> tuple[float, float, dict, dict]:
+    """(align s, detect s, peak tree memory {"rss", "pss"} bytes, result rows) on a copy of base."""
     if root.exists():
         shutil.rmtree(root)
     shutil.copytree(base.root, root)
     ws = Workspace.at(root)
-    with peak_tree_rss() as peak:
+    with peak_tree_memory() as peak:
         start = time.perf_counter()
         align.main(ws, align.AlignOptions(progress=False, **executor))
         aligned = time.perf_counter()
@@ -81,7 +83,7 @@ def timed_stages(base: Workspace, root: Path, street: Path, executor: dict) -> t
         done = time.perf_counter()
     result = rows(ws.database)
     shutil.rmtree(root)
-    return aligned - start, done - aligned, peak["bytes"], result
+    return aligned - start, done - aligned, peak, result
 
 
 def main():
@@ -103,7 +105,7 @@ def main():
         print(f"{args.size} street seed 0: {num_pairs} pairs selected; {psutil.cpu_count()} cores")
         if not args.run_only:
             print("| executor | workers | align s/pair | detect s/pair | align + detect s | speed-up | "
-                  "same results | peak RSS, process tree |")
+                  "same results | peak memory, process tree: RSS / PSS |")
             print("|---|---|---|---|---|---|---|---|")
         reference, baseline = None, None
         for executor, workers in () if args.run_only else (("local", 1), ("local", 2), ("dask", 1), ("dask", 2)):
@@ -122,21 +124,21 @@ def main():
             baseline = baseline or a + d
             print(f"| {executor} | {workers} | {a / num_pairs:.3f} | {d / num_pairs:.3f} | {a + d:.1f} | "
                   f"{baseline / (a + d):.2f}x | {'yes' if result == reference else 'NO'} | "
-                  f"{peak / 2**30:.2f} GiB |", flush=True)
+                  f"{peak['rss'] / 2**30:.2f} / {peak['pss'] / 2**30:.2f} GiB |", flush=True)
 
         run_root = work / "ws_executors_run"
         shutil.rmtree(run_root, ignore_errors=True)
         shutil.copytree(street / "map", run_root)
         from colmap_cd.workspace import init_workspace
         init_workspace(Workspace.at(run_root))
-        with peak_tree_rss() as peak:
+        with peak_tree_memory() as peak:
             start = time.perf_counter()
             run_batch(Workspace.at(run_root), BatchOptions(
                 street / "queries" / "images", street / "queries" / "poses.txt", street / "queries" / "intrinsics.txt",
                 batch="bench", semantics=f"labels:{street / 'gt' / 'semantics'}", num_workers=2, progress=False))
             seconds = time.perf_counter() - start
-        print(f"\n`colmap-cd run` of the batch, 2 local workers: {seconds:.1f} s, peak RSS of the process tree "
-              f"{peak['bytes'] / 2**30:.2f} GiB")
+        print(f"\n`colmap-cd run` of the batch, 2 local workers: {seconds:.1f} s, peak memory of the process tree "
+              f"RSS {peak['rss'] / 2**30:.2f} GiB, PSS {peak['pss'] / 2**30:.2f} GiB")
         shutil.rmtree(run_root)
     sys.exit(0)
 

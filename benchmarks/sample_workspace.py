@@ -54,10 +54,11 @@ def run_from_command_line(run, doc: str) -> None:
 
 
 def built_street(work: Path, name: str, **synth_options) -> Path:
-    """The small street ``work/name`` built with SynthOptions(**synth_options), or reused."""
+    """The street ``work/name`` (small unless synth_options say) built with
+    SynthOptions(**synth_options), or reused."""
     out = work / name
     if not (out / "summary.json").is_file():
-        build_dataset(out, SynthOptions(size="small", progress=False, overwrite=True, **synth_options))
+        build_dataset(out, SynthOptions(**{"size": "small", "progress": False, "overwrite": True, **synth_options}))
     return out
 
 
