@@ -66,8 +66,6 @@ def _poses_from_model(path: Path) -> tuple[list[PoseEntry], dict[str, Intrinsics
     return poses, intrinsics
 
 
-
-
 def _image_size(path: Path) -> tuple[int, int]:
     """(width, height) of an image file; InputError when it is missing, cannot be decoded, or
     is larger than MAX_IMAGE_PIXELS. The size is read from the header before anything is

@@ -272,13 +272,11 @@ def _dask_chunk(stage: _DaskStage, chunk: list) -> list:
     return [stage.task(state, item) for item in chunk]
 
 
-def _close_dask_states(key: str) -> int:
+def _close_dask_states(key: str) -> None:
     with _DASK_STATES_LOCK:
-        slots = [slot for slot in _DASK_STATES if slot[0] == key]
-        states = [_DASK_STATES.pop(slot) for slot in slots]
+        states = [_DASK_STATES.pop(slot) for slot in [s for s in _DASK_STATES if s[0] == key]]
     for state in states:
         state.close()
-    return len(states)
 
 
 def dask_map(items: list, task: Callable, make_state: Callable[[], WorkerState], scheduler: str,

@@ -109,6 +109,10 @@ class Store:
     def __exit__(self, *exc):
         self.close()
 
+    def _rollback(self) -> None:
+        if self.conn.in_transaction:  # SQLite itself rolls back on some errors (a full disk)
+            self.conn.execute("ROLLBACK")
+
     @contextlib.contextmanager
     def transaction(self):
         """BEGIN IMMEDIATE ... COMMIT, or ROLLBACK on any exception."""
@@ -120,8 +124,7 @@ class Store:
         try:
             yield
         except BaseException:
-            if self.conn.in_transaction:  # SQLite itself rolls back on some errors (a full disk)
-                self.conn.execute("ROLLBACK")
+            self._rollback()
             raise
         else:
             self.conn.execute("COMMIT")
@@ -321,8 +324,7 @@ class Store:
                                   f" WHERE {where}", ids * (where.count("?") // len(ids)))
             self.conn.execute("COMMIT")
         except BaseException:
-            if self.conn.in_transaction:  # SQLite itself rolls back on some errors (a full disk)
-                self.conn.execute("ROLLBACK")
+            self._rollback()
             raise
         finally:
             self.conn.execute("DETACH DATABASE scratch")

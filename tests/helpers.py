@@ -47,6 +47,15 @@ def cd_rows(db_path: Path) -> dict[str, list]:
         conn.close()
 
 
+def query_rows(db_path: Path, queries) -> dict[str, list]:
+    """{query: its rows, sorted as reprs} of each SQL query, for comparing two databases."""
+    conn = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
+    try:
+        return {q: sorted(map(repr, conn.execute(q))) for q in queries}
+    finally:
+        conn.close()
+
+
 def query_batch_near(street: Path, map_names, out: Path, max_distance_m: float = 0.8, limit: int = 12) -> Path:
     """A batch folder ``out`` (images/, poses.txt, intrinsics.txt) of the first ``limit`` street
     queries whose VPS camera centre lies within max_distance_m of one of the map images named."""

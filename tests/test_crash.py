@@ -11,6 +11,8 @@ import pytest
 
 from colmap_cd.store import Store
 
+from helpers import query_rows
+
 # Runs one stage on the workspace argv[2] with 2 worker processes and small write batches (so a
 # kill lands between many commits); the options decide nothing else than the defaults.
 RUN_STAGE = """
@@ -44,14 +46,6 @@ def _count(db, sql) -> int:
     conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=30)
     try:
         return int(conn.execute(sql).fetchone()[0])
-    finally:
-        conn.close()
-
-
-def _rows(db, queries) -> dict:
-    conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
-    try:
-        return {q: sorted(map(repr, conn.execute(q))) for q in queries}
     finally:
         conn.close()
 
@@ -115,7 +109,7 @@ def test_a_stage_killed_midway_resumes_to_the_uninterrupted_result(stage, when, 
     # The next run (the killed run's worker processes died with it: the lock is free).
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
-    assert _rows(db, COMPARED[stage]) == _rows(reference.database, COMPARED[stage])
+    assert query_rows(db, COMPARED[stage]) == query_rows(reference.database, COMPARED[stage])
     with Store(db, readonly=True) as s:
         runs = [r for r in s.runs() if r["stage"] == stage]
         # The killed run is recorded failed (interrupted) by the next one.

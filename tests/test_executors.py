@@ -2,7 +2,6 @@
 loopback and write exactly what the local process pool writes."""
 
 import shutil
-import sqlite3
 
 import pytest
 
@@ -12,6 +11,8 @@ from colmap_cd.errors import InputError
 from colmap_cd.queries import QueryBatchOptions, add_queries
 from colmap_cd.stage import StageOptions
 from colmap_cd.workspace import Workspace, init_workspace
+
+from helpers import query_rows
 
 # What the stages compute (cd_runs and cd_meta hold times and run ids).
 RESULT_TABLES = ("cd_pairs", "cd_alignments", "cd_pair_masks", "cd_feature_votes", "cd_master_masks",
@@ -28,11 +29,8 @@ def cluster():
 
 
 def _result_rows(db_path) -> dict[str, list]:
-    conn = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
-    try:
-        return {t: sorted(map(repr, conn.execute(f"SELECT * FROM {t}"))) for t in RESULT_TABLES}
-    finally:
-        conn.close()
+    rows = query_rows(db_path, [f"SELECT * FROM {t}" for t in RESULT_TABLES])
+    return {t: rows[f"SELECT * FROM {t}"] for t in RESULT_TABLES}
 
 
 def test_executor_options_are_checked():

@@ -45,14 +45,20 @@ def _write(tmp_path, name, lines) -> object:
     return path
 
 
+def _parsed(read, path):
+    """read(path)'s entries, or None when it raised the one-line InputError naming the file."""
+    try:
+        return read(path)
+    except InputError as e:
+        assert str(e).startswith(str(path)) and "\n" not in str(e)
+        return None
+
+
 @FUZZ
 @given(lines=st.one_of(LINES, POSE_LINES))
 def test_any_poses_text_parses_or_names_the_file(tmp_path, lines):
-    path = _write(tmp_path, "poses.txt", lines)
-    try:
-        entries = read_poses(path)
-    except InputError as e:
-        assert str(e).startswith(str(path)) and "\n" not in str(e)
+    entries = _parsed(read_poses, _write(tmp_path, "poses.txt", lines))
+    if entries is None:
         return
     assert entries and len({e.name for e in entries}) == len(entries)
     for e in entries:
@@ -65,13 +71,7 @@ def test_any_poses_text_parses_or_names_the_file(tmp_path, lines):
 @FUZZ
 @given(lines=st.one_of(LINES, INTRINSICS_LINES))
 def test_any_intrinsics_text_parses_or_names_the_file(tmp_path, lines):
-    path = _write(tmp_path, "intrinsics.txt", lines)
-    try:
-        entries = read_intrinsics(path)
-    except InputError as e:
-        assert str(e).startswith(str(path)) and "\n" not in str(e)
-        return
-    for e in entries:
+    for e in _parsed(read_intrinsics, _write(tmp_path, "intrinsics.txt", lines)) or []:
         assert e.model in SUPPORTED_CAMERA_MODELS and e.width > 0 and e.height > 0
         assert np.all(np.isfinite(e.params))
         assert len(e.camera().params) == len(e.params)
