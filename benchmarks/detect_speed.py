@@ -26,6 +26,7 @@ import pycolmap
 
 from colmap_cd import align, detect, pairs
 from colmap_cd.evaluate import evaluate_masks
+from colmap_cd.map_geometry import map_geometry
 from colmap_cd.segmentation.semantic import semantic_backend
 from colmap_cd.segmentation.visual import segment_backend
 from colmap_cd.store import Store
@@ -74,8 +75,9 @@ def profile(base: Workspace, street: Path, count: int, tmp: Path) -> tuple[float
     """(seconds per pair, [(part, seconds per pair)]) of ``count`` pairs in this process."""
     cv2.setNumThreads(1)
     options = detect.DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}", progress=False)
+    geometry = map_geometry(tmp / "cd_cache", base.sparse, pycolmap.Reconstruction(base.sparse)).folder
     worker = detect.DetectWorker(base, options, semantic_backend(options.semantics),
-                                 segment_backend(options.segments, options.superpixels))
+                                 segment_backend(options.segments, options.superpixels), geometry)
     worker.semantic_cache.folder, worker.segment_cache.folder = tmp / "semantics", tmp / "segments"
     with Store(base.database, readonly=True) as store:
         todo = sorted(store.aligned_pairs_with_H(), key=lambda p: (p[2], p[0]))[:count]

@@ -22,11 +22,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import partial
+from pathlib import Path
 
 import numpy as np
-import pycolmap
 
 from .lens import ImageTransfer, lenses_by_image
+from .map_geometry import MapGeometry, map_geometry
 from .stage import StageOptions, WorkerState, run_stage
 from .store import Store
 from .workspace import ImageReader, Workspace
@@ -98,9 +99,9 @@ def direct_marks(keypoints: np.ndarray, point3D_ids: np.ndarray, mean: np.ndarra
 
 
 class AggregateWorker(WorkerState):
-    def __init__(self, ws: Workspace, options: AggregateOptions):
+    def __init__(self, ws: Workspace, options: AggregateOptions, geometry: Path):
         self.store = Store(ws.database, readonly=True)
-        self.model = pycolmap.Reconstruction(ws.sparse)
+        self.geometry = MapGeometry(geometry)
         self.reader = ImageReader(ws, self.store)
         self.cameras = self.store.cameras()
         self.images = self.store.images()
@@ -130,9 +131,7 @@ def aggregate_image(worker: AggregateWorker, map_image_id: int) -> MasterMask:
     mean_query = None
     if o.mean_queries:
         mean_query = np.clip(query_sum / np.maximum(query_count, 1)[..., None] + 0.5, 0, 255).astype(np.uint8)
-    image = worker.model.images[map_image_id]
-    keypoints = np.array([p.xy for p in image.points2D], np.float64).reshape(-1, 2)
-    point_ids = np.array([p.point3D_id if p.has_point3D() else -1 for p in image.points2D], np.int64)
+    _, keypoints, point_ids, _ = worker.geometry.image(map_image_id)
     return MasterMask(map_image_id, len(pairs), mean, binary, support, mean_query,
                       *direct_marks(keypoints, point_ids, mean, binary))
 
@@ -153,7 +152,8 @@ def main(ws: Workspace, options: AggregateOptions) -> dict:
             ctx.counts["master_masks"] += len(results)
             ctx.counts["observations_changed"] += sum(len(r.point2D_idx) for r in results)
 
-        ctx.map(todo, aggregate_image, partial(AggregateWorker, ws, options), write, unit="image",
+        geometry = map_geometry(ws.root / "cd_cache", ws.sparse, ctx.model).folder
+        ctx.map(todo, aggregate_image, partial(AggregateWorker, ws, options, geometry), write, unit="image",
                 desc="aggregate", chunksize=1)
 
     return run_stage(ws, "aggregate", options, body)

@@ -54,6 +54,7 @@ from tqdm import tqdm
 
 from .errors import InputError
 from .lens import ImageTransfer, Lens, lenses_by_image
+from .map_geometry import MapGeometry, map_geometry
 from .segmentation.semantic import DEFAULT_EXCLUDED, excluded_ids, semantic_backend
 from .segmentation.visual import SuperpixelOptions, segment_backend
 from .stage import RUNTIME, StageOptions, WorkerState, run_stage
@@ -680,15 +681,15 @@ def precompute_batched(ws: Workspace, store: Store, backends: dict, image_ids, b
 # --- the stage --------------------------------------------------------------------------------
 
 class DetectWorker(WorkerState):
-    """A worker's read-only connection, the map model, its backends (built once by main() and
+    """A worker's read-only connection, the map model's arrays (MapGeometry), its backends (built once by main() and
     inherited through fork, so a TorchScript model is loaded once; a dask worker loads it from
     its file) and the inputs of recent map images, which recur across pairs."""
 
     CACHE_MAP_IMAGES = 64
 
-    def __init__(self, ws: Workspace, options: DetectOptions, semantics, segments):
+    def __init__(self, ws: Workspace, options: DetectOptions, semantics, segments, geometry: Path):
         self.store = Store(ws.database, readonly=True)
-        self.model = pycolmap.Reconstruction(ws.sparse)
+        self.geometry = MapGeometry(geometry)
         self.reader = ImageReader(ws, self.store)
         self.options = options
         self.excluded = excluded_ids(options.excluded_classes)
@@ -704,7 +705,7 @@ class DetectWorker(WorkerState):
         if image_id in self.map_inputs:
             return self.map_inputs[image_id]
         inputs = self._read(image_id)
-        if image_id in self.model.images:
+        if image_id in self.geometry:
             if len(self.map_inputs) >= self.CACHE_MAP_IMAGES:
                 self.map_inputs.pop(next(iter(self.map_inputs)))
             self.map_inputs[image_id] = inputs
@@ -718,17 +719,10 @@ class DetectWorker(WorkerState):
         has_3d = np.ones(len(kp), bool)
         depth = np.full(len(kp), np.inf)
         world, project = None, None
-        if image_id in self.model.images and self.model.images[image_id].has_pose:
-            im = self.model.images[image_id]
-            points2D = im.points2D
-            has_3d = np.array([p.has_point3D() for p in points2D], bool)
-            world = np.full((len(kp), 3), np.nan)
-            if has_3d.any():
-                xyz = np.array([self.model.points3D[points2D[i].point3D_id].xyz for i in np.nonzero(has_3d)[0]])
-                pose = im.cam_from_world()
-                cam = xyz @ pose.rotation.matrix().T + np.asarray(pose.translation).reshape(3)
-                depth[has_3d] = cam[:, 2]
-                world[has_3d] = xyz
+        if image_id in self.geometry:
+            cam_from_world, _, point3D_ids, world = self.geometry.image(image_id)
+            has_3d = point3D_ids >= 0
+            depth[has_3d] = (world[has_3d] @ cam_from_world[:, :3].T + cam_from_world[:, 3])[:, 2]
         elif image_id in self.query_poses:
             project = partial(_project, self.query_poses[image_id], self.lens[image_id].camera)
         labels = self.semantic_cache.get(image_id, lambda: self.semantics.predict(name, image))
@@ -778,7 +772,8 @@ def main(ws: Workspace, options: DetectOptions) -> dict:
             store.write_detections(results)
             ctx.counts["detected"] += len(results)
 
-        ctx.map(todo, detect_pair_unit, partial(DetectWorker, ws, options, semantics, segments), write,
+        geometry = map_geometry(ws.root / "cd_cache", ws.sparse, ctx.model).folder
+        ctx.map(todo, detect_pair_unit, partial(DetectWorker, ws, options, semantics, segments, geometry), write,
                 unit="pair", desc="detect", chunksize=2)
 
     return run_stage(ws, "detect", options, body,
