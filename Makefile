@@ -42,6 +42,8 @@ benchmark: $(STAMP)
 	$(BIN)/python benchmarks/detect_speed.py
 	$(BIN)/python benchmarks/bench_matching.py
 	$(BIN)/python benchmarks/executors.py
+	$(BIN)/python benchmarks/new_cloud.py
+	$(BIN)/python benchmarks/city_scale.py
 
 clean-sample:
 	rm -rf $(SAMPLE)

@@ -32,10 +32,11 @@ RESULTS = ("cd_alignments", "cd_pair_masks", "cd_feature_votes")
 
 
 @contextmanager
-def peak_tree_memory():
-    """Yields a dict whose "rss" and "pss" are, afterwards, the peak sums over this process and
-    all its descendants of their resident and proportional set sizes (bytes). Forked workers
-    share the driver's pages, which RSS counts in each process and PSS splits between them."""
+def peak_tree_memory(include_self: bool = True):
+    """Yields a dict whose "rss" and "pss" are, afterwards, the peak sums over this process
+    (unless not include_self) and all its descendants of their resident and proportional set
+    sizes (bytes). Forked workers share the driver's pages, which RSS counts in each process
+    and PSS splits between them."""
     out = {"rss": 0, "pss": 0}
     stop = threading.Event()
     me = psutil.Process()
@@ -43,7 +44,7 @@ def peak_tree_memory():
     def sample():
         while not stop.is_set():
             rss = pss = 0
-            for p in [me, *me.children(recursive=True)]:
+            for p in [me] * include_self + me.children(recursive=True):
                 try:
                     info = p.memory_full_info()
                 except psutil.Error:

@@ -1,0 +1,212 @@
+"""The paper's claim against the alternative it rejects: detecting changes in the sample batch
+against building a new point cloud from the same queries and comparing point clouds, same
+machine, one run.
+
+    python benchmarks/new_cloud.py [STREET_DIR] [--num-workers N]
+
+Both start from the queries' SIFT features, extracted once by `queries add` (neither time
+includes them). colmap_cd: pairs, align, detect, aggregate, describe and propagate
+(`colmap-cd run`'s stages, label-map semantics), changed points from cd_point_changes. The
+alternative, as a new user with VPS poses would run it with COLMAP (Debian's 3.8): a database
+of the queries (their cameras, keypoints and descriptors, and their VPS camera centres as location priors), `colmap spatial_matcher` (its
+defaults: 50 nearest neighbours within 100 m), `colmap point_triangulator` with the queries' VPS
+poses fixed, then a map point counts as changed when a query sees it (it projects inside a
+query image, 0-50 m in front) and the new cloud has no point within r of it. r is chosen on the
+ground truth among 0.1-1 m (the alternative's best case). Changed-point precision, recall and
+F1 against the street's ground truth, nuisance points left out, as `colmap-cd evaluate` scores.
+"""
+
+import os
+import shutil
+import sqlite3
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+from scipy.spatial import cKDTree
+
+from colmap_cd import aggregate, align, detect, pairs, propagate, retrieval
+from colmap_cd.evaluate import evaluate_points, read_point_states
+from colmap_cd.store import Store
+from colmap_cd.workspace import Workspace
+from sample_workspace import ingested_workspace, run_from_command_line, sample_street
+
+RADII_M = (0.1, 0.2, 0.3, 0.5, 0.75, 1.0)
+MAX_DEPTH_M = 50.0
+
+
+def colmap(*args) -> float:
+    """Run Debian's colmap (3.8) headless; returns its wall time."""
+    start = time.perf_counter()
+    subprocess.run(["colmap", *args], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                   env={**os.environ, "QT_QPA_PLATFORM": "offscreen"})
+    return time.perf_counter() - start
+
+
+def query_database(ws: Workspace, db: Path) -> dict[int, tuple]:
+    """A COLMAP 3.8 database of ws's queries (their own ids, cameras, keypoints, descriptors, and
+    camera centres as location priors); returns query id -> (name, camera_id, R, t)."""
+    colmap("database_creator", "--database_path", str(db))
+    with Store(ws.database, readonly=True) as store:
+        ids, rotations, translations = store.query_poses()
+        images = store.images()
+        queries = {int(i): (images[int(i)].name, images[int(i)].camera_id, R, t)
+                   for i, R, t in zip(ids, rotations, translations)}
+    src = sqlite3.connect(f"file:{ws.database}?mode=ro", uri=True)
+    dst = sqlite3.connect(db)
+    try:
+        camera_ids = sorted({c for _, c, _, _ in queries.values()})
+        for row in src.execute(f"SELECT camera_id, model, width, height, params, prior_focal_length FROM cameras "
+                               f"WHERE camera_id IN ({','.join(map(str, camera_ids))})"):
+            dst.execute("INSERT INTO cameras VALUES (?, ?, ?, ?, ?, ?)", row)
+        for image_id, (name, camera_id, R, t) in queries.items():
+            centre = -R.T @ t
+            dst.execute("INSERT INTO images (image_id, name, camera_id, prior_tx, prior_ty, prior_tz) "
+                        "VALUES (?, ?, ?, ?, ?, ?)", (image_id, name, camera_id, *map(float, centre)))
+            kp = src.execute("SELECT rows, cols, data FROM keypoints WHERE image_id = ?", (image_id,)).fetchone()
+            desc = src.execute("SELECT rows, cols, data FROM descriptors WHERE image_id = ?", (image_id,)).fetchone()
+            dst.execute("INSERT INTO keypoints VALUES (?, ?, ?, ?)", (image_id, *kp))
+            dst.execute("INSERT INTO descriptors VALUES (?, ?, ?, ?)", (image_id, *desc))
+        dst.commit()
+    finally:
+        src.close()
+        dst.close()
+    return queries
+
+
+def posed_model(queries: dict, cameras: dict, out: Path) -> None:
+    """A COLMAP text model of the queries at their VPS poses, no points (point_triangulator's input)."""
+    out.mkdir(parents=True)
+    with open(out / "cameras.txt", "w") as f:
+        for camera_id in sorted({c for _, c, _, _ in queries.values()}):
+            cam = cameras[camera_id]
+            f.write(f"{camera_id} {cam.model.name} {cam.width} {cam.height} "
+                    f"{' '.join(repr(float(p)) for p in cam.params)}\n")
+    with open(out / "images.txt", "w") as f:
+        for image_id, (name, camera_id, R, t) in sorted(queries.items()):
+            x, y, z, w = map(float, pycolmap.Rotation3d(R).quat)
+            f.write(f"{image_id} {w!r} {x!r} {y!r} {z!r} {' '.join(repr(float(v)) for v in t)} {camera_id} {name}\n\n")
+    (out / "points3D.txt").write_text("")
+
+
+def observed_by_queries(xyz: np.ndarray, queries: dict, cameras: dict) -> np.ndarray:
+    """(P,) bool: the point projects inside at least one query image, 0-50 m in front of it."""
+    seen = np.zeros(len(xyz), bool)
+    for _, camera_id, R, t in queries.values():
+        cam = cameras[camera_id]
+        local = xyz @ R.T + t
+        front = (local[:, 2] > 0) & (local[:, 2] < MAX_DEPTH_M) & ~seen
+        if not front.any():
+            continue
+        uv = np.asarray(cam.img_from_cam(local[front]))
+        inside = np.all(np.isfinite(uv), axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & \
+            (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+        seen[np.nonzero(front)[0][inside]] = True
+    return seen
+
+
+def scores(predicted: set, changed: set) -> tuple[float, float, float]:
+    tp = len(predicted & changed)
+    precision = tp / len(predicted) if predicted else 1.0
+    recall = tp / len(changed) if changed else 1.0
+    return precision, recall, 2 * tp / (len(predicted) + len(changed)) if predicted or changed else 1.0
+
+
+def new_cloud(ws: Workspace, street: Path, work: Path) -> dict:
+    """The alternative's times, cloud and best changed-point scores."""
+    db = work / "queries.db"
+    queries = query_database(ws, db)
+    with Store(ws.database, readonly=True) as store:
+        cameras = {i: pycolmap.Camera(camera_id=i, model=c.model, width=c.width, height=c.height, params=c.params)
+                   for i, c in store.cameras().items()}
+    posed_model(queries, cameras, work / "posed")
+    match_s = colmap("spatial_matcher", "--database_path", str(db), "--SiftMatching.use_gpu", "0",
+                     "--SpatialMatching.is_gps", "0", "--SpatialMatching.ignore_z", "0")
+    with sqlite3.connect(db) as conn:
+        matched_pairs = conn.execute("SELECT count(*) FROM matches WHERE rows > 0").fetchone()[0]
+    (work / "cloud").mkdir()
+    triangulate_s = colmap("point_triangulator", "--database_path", str(db),
+                           "--image_path", str(street / "queries" / "images"), "--input_path", str(work / "posed"),
+                           "--output_path", str(work / "cloud"))
+    start = time.perf_counter()
+    compared = compare_clouds(ws, street, work / "cloud", queries, cameras)
+    compare_s = time.perf_counter() - start
+    return {"match_s": match_s, "triangulate_s": triangulate_s, "compare_s": compare_s, "pairs": matched_pairs,
+            **compared}
+
+
+def compare_clouds(ws: Workspace, street: Path, cloud_dir: Path, queries: dict, cameras: dict) -> dict:
+    """The map's points seen by the queries and their distance to the new cloud; the changed-
+    point scores at the best radius."""
+    new_xyz = np.array([p.xyz for p in pycolmap.Reconstruction(cloud_dir).points3D.values()]).reshape(-1, 3)
+    model = pycolmap.Reconstruction(ws.sparse)
+    point_ids = np.array(sorted(model.point3D_ids()), np.int64)
+    map_xyz = np.array([model.points3D[int(i)].xyz for i in point_ids])
+    seen = observed_by_queries(map_xyz, queries, cameras)
+    distance, _ = cKDTree(new_xyz).query(map_xyz[seen], k=1)
+
+    truth = read_point_states(street / "gt" / "points3D_state.txt")
+    scored = np.array([truth[int(i)] != "nuisance" for i in point_ids])[seen]
+    changed = {int(i) for i in point_ids if truth[int(i)] == "changed"}
+    best = None
+    for radius in RADII_M:
+        predicted = {int(i) for i in point_ids[seen][scored & (distance > radius)]}
+        p, r, f1 = scores(predicted, changed)
+        if best is None or f1 > best["F1"]:
+            best = {"radius": radius, "precision": p, "recall": r, "F1": f1}
+    return {"points": len(new_xyz), "seen": int(seen.sum()), **best}
+
+
+def ours(ws: Workspace, street: Path, num_workers: int) -> dict:
+    workers = {"num_workers": num_workers}
+    times = {}
+    for name, run in (("pairs", lambda: pairs.main(ws, pairs.PairOptions(progress=False))),
+                      ("align", lambda: align.main(ws, align.AlignOptions(progress=False, **workers))),
+                      ("detect", lambda: detect.main(ws, detect.DetectOptions(
+                          semantics=f"labels:{street / 'gt' / 'semantics'}", progress=False, **workers))),
+                      ("aggregate", lambda: aggregate.main(ws, aggregate.AggregateOptions(progress=False, **workers))),
+                      ("describe", lambda: retrieval.main(ws, retrieval.DescribeOptions(progress=False, **workers))),
+                      ("propagate", lambda: propagate.main(ws, propagate.PropagateOptions(progress=False)))):
+        start = time.perf_counter()
+        run()
+        times[name] = time.perf_counter() - start
+    with sqlite3.connect(f"file:{ws.database}?mode=ro", uri=True) as conn:
+        num_pairs = conn.execute("SELECT count(*) FROM cd_alignments").fetchone()[0]
+    return {"times": times, "pairs": num_pairs, **evaluate_points(ws, street / "gt" / "points3D_state.txt")["all"]}
+
+
+def run(street: Path | None, num_workers: int) -> None:
+    with tempfile.TemporaryDirectory(prefix="colmap_cd_new_cloud_") as tmp:
+        tmp = Path(tmp)
+        street = sample_street(street, tmp)
+        ws = ingested_workspace(street, tmp / "ws")
+        with Store(ws.database, readonly=True) as store:
+            num_queries = len(store.query_poses()[0])
+        ours_out = ours(ws, street, num_workers or os.cpu_count())
+        alt_dir = tmp / "alternative"
+        alt_dir.mkdir()
+        alt = new_cloud(ws, street, alt_dir)
+        shutil.rmtree(alt_dir)
+
+    t = ours_out["times"]
+    ours_s = sum(t.values())
+    alt_s = alt["match_s"] + alt["triangulate_s"] + alt["compare_s"]
+    print(f"{num_queries} queries of the sample street; SIFT extracted once for both, not timed; "
+          f"{os.cpu_count()} cores")
+    print("| method | what it runs | pairs | time (s) | vs colmap_cd | changed points P / R | F1 |")
+    print("|---|---|---|---|---|---|---|")
+    print(f"| colmap_cd | pairs {t['pairs']:.1f} + align {t['align']:.1f} + detect {t['detect']:.1f} + aggregate "
+          f"{t['aggregate']:.1f} + describe {t['describe']:.1f} + propagate {t['propagate']:.1f} s | "
+          f"{ours_out['pairs']} query-map | {ours_s:.1f} | "
+          f"1.00x | {ours_out['precision']:.3f} / {ours_out['recall']:.3f} | {ours_out['F1']:.3f} |")
+    print(f"| new cloud (COLMAP 3.8) | spatial_matcher {alt['match_s']:.1f} + point_triangulator "
+          f"{alt['triangulate_s']:.1f} + NN comparison {alt['compare_s']:.1f} s; {alt['points']} new points, "
+          f"r = {alt['radius']} m (best) | {alt['pairs']} query-query | {alt_s:.1f} | {alt_s / ours_s:.2f}x | "
+          f"{alt['precision']:.3f} / {alt['recall']:.3f} | {alt['F1']:.3f} |")
+
+
+if __name__ == "__main__":
+    run_from_command_line(run, __doc__)
