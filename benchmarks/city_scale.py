@@ -69,9 +69,9 @@ def colmap_cd(*args) -> tuple[float, dict]:
     return seconds, peak
 
 
-def count(ws: Path, table: str) -> int:
+def count(ws: Path, table: str, what: str = "*") -> int:
     with sqlite3.connect(f"file:{ws / 'database.db'}?mode=ro", uri=True) as conn:
-        return conn.execute(f"SELECT count(*) FROM {table}").fetchone()[0]  # noqa: S608
+        return conn.execute(f"SELECT count({what}) FROM {table}").fetchone()[0]  # noqa: S608
 
 
 def run_batch(table: Table, where: str, ws: Path, images: Path, poses: Path, intrinsics: Path,
@@ -99,10 +99,10 @@ def run_batch(table: Table, where: str, ws: Path, images: Path, poses: Path, int
         todo = count(ws, "cd_pairs") - pairs_before
         seconds, peak = colmap_cd("align", ws, *options)
         table.row(where, batch, n, before, "align", f"{executor}, {workers}", todo, seconds, peak)
-        masks_before = count(ws, "cd_pair_masks")
+        detected_before = count(ws, "cd_pair_masks", "DISTINCT pair_id")  # a row per side
         seconds, peak = colmap_cd("detect", ws, "--semantics", f"labels:{semantics}", *options)
-        table.row(where, batch, n, before, "detect", f"{executor}, {workers}", count(ws, "cd_pair_masks") - masks_before,
-                  seconds, peak)
+        table.row(where, batch, n, before, "detect", f"{executor}, {workers}",
+                  count(ws, "cd_pair_masks", "DISTINCT pair_id") - detected_before, seconds, peak)
     finally:
         if cluster is not None:
             cluster.close()
@@ -149,7 +149,7 @@ def main():
         poses, intrinsics = batch_files(city, first, args.queries - first, "rest")
         run_batch(table, "city", ws, city / "queries" / "images", poses, intrinsics, city / "semantics",
                   "rest", "local", 2)
-        print(f"\n{count(ws, 'cd_pair_masks')} pairs with masks in the city's database")
+        print(f"\n{count(ws, 'cd_pair_masks', 'DISTINCT pair_id')} pairs with masks in the city's database")
     sys.exit(0)
 
 

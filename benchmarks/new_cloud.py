@@ -2,24 +2,28 @@
 against building a new point cloud from the same queries and comparing point clouds, same
 machine, one run.
 
-    python benchmarks/new_cloud.py [STREET_DIR] [--num-workers N]
+    python benchmarks/new_cloud.py [STREET_DIR] [--num-workers N] [--matchers spatial exhaustive]
 
 Both start from the queries' SIFT features, extracted once by `queries add` (neither time
 includes them). colmap_cd: pairs, align, detect, aggregate, describe and propagate
 (`colmap-cd run`'s stages, label-map semantics), changed points from cd_point_changes. The
-alternative, as a new user with VPS poses would run it with COLMAP (Debian's 3.8): a database
-of the queries (their cameras, keypoints and descriptors, and their VPS camera centres as location priors), `colmap spatial_matcher` (its
-defaults: 50 nearest neighbours within 100 m), `colmap point_triangulator` with the queries' VPS
-poses fixed, then a map point counts as changed when a query sees it (it projects inside a
-query image, 0-50 m in front) and the new cloud has no point within r of it. r is chosen on the
-ground truth among 0.1-1 m (the alternative's best case). Changed-point precision, recall and
-F1 against the street's ground truth, nuisance points left out, as `colmap-cd evaluate` scores.
+alternative, as a new user with VPS poses would run it with COLMAP (Debian's 3.8, on the CPU):
+a database of the queries (their cameras, keypoints and descriptors, their VPS camera centres
+as location priors), `colmap spatial_matcher` (its defaults: each query with its 50 nearest
+within 100 m) or `colmap exhaustive_matcher` (every pair), `colmap point_triangulator` with
+the queries' VPS poses fixed, then a map point counts as changed when a query sees it (it
+projects inside a query image, 0-50 m in front) and the new cloud has no point within r of it.
+r is chosen on the ground truth among 0.1-1 m (the alternative's best case). Changed-point
+precision, recall and F1 against the street's ground truth, nuisance points left out, as
+`colmap-cd evaluate points` scores them.
 """
 
+import argparse
 import os
 import shutil
 import sqlite3
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -32,7 +36,7 @@ from colmap_cd import aggregate, align, detect, pairs, propagate, retrieval
 from colmap_cd.evaluate import evaluate_points, read_point_states
 from colmap_cd.store import Store
 from colmap_cd.workspace import Workspace
-from sample_workspace import ingested_workspace, run_from_command_line, sample_street
+from sample_workspace import ingested_workspace, sample_street
 
 RADII_M = (0.1, 0.2, 0.3, 0.5, 0.75, 1.0)
 MAX_DEPTH_M = 50.0
@@ -115,18 +119,24 @@ def scores(predicted: set, changed: set) -> tuple[float, float, float]:
     return precision, recall, 2 * tp / (len(predicted) + len(changed)) if predicted or changed else 1.0
 
 
-def new_cloud(ws: Workspace, street: Path, work: Path) -> dict:
-    """The alternative's times, cloud and best changed-point scores."""
+MATCHERS = {  # COLMAP 3.8's defaults but the CPU and the VPS centres as metric locations
+    "spatial": ["spatial_matcher", "--SpatialMatching.is_gps", "0", "--SpatialMatching.ignore_z", "0"],
+    "exhaustive": ["exhaustive_matcher"],
+}
+
+
+def new_cloud(ws: Workspace, street: Path, work: Path, matcher: str) -> dict:
+    """The alternative's times, cloud and best changed-point scores, with one COLMAP matcher."""
     db = work / "queries.db"
     queries = query_database(ws, db)
     with Store(ws.database, readonly=True) as store:
         cameras = {i: pycolmap.Camera(camera_id=i, model=c.model, width=c.width, height=c.height, params=c.params)
                    for i, c in store.cameras().items()}
     posed_model(queries, cameras, work / "posed")
-    match_s = colmap("spatial_matcher", "--database_path", str(db), "--SiftMatching.use_gpu", "0",
-                     "--SpatialMatching.is_gps", "0", "--SpatialMatching.ignore_z", "0")
+    match_s = colmap(*MATCHERS[matcher], "--database_path", str(db), "--SiftMatching.use_gpu", "0")
     with sqlite3.connect(db) as conn:
-        matched_pairs = conn.execute("SELECT count(*) FROM matches WHERE rows > 0").fetchone()[0]
+        tried = conn.execute("SELECT count(*) FROM matches").fetchone()[0]
+        verified = conn.execute("SELECT count(*) FROM two_view_geometries WHERE rows > 0").fetchone()[0]
     (work / "cloud").mkdir()
     triangulate_s = colmap("point_triangulator", "--database_path", str(db),
                            "--image_path", str(street / "queries" / "images"), "--input_path", str(work / "posed"),
@@ -134,8 +144,8 @@ def new_cloud(ws: Workspace, street: Path, work: Path) -> dict:
     start = time.perf_counter()
     compared = compare_clouds(ws, street, work / "cloud", queries, cameras)
     compare_s = time.perf_counter() - start
-    return {"match_s": match_s, "triangulate_s": triangulate_s, "compare_s": compare_s, "pairs": matched_pairs,
-            **compared}
+    return {"match_s": match_s, "triangulate_s": triangulate_s, "compare_s": compare_s, "tried": tried,
+            "verified": verified, **compared}
 
 
 def compare_clouds(ws: Workspace, street: Path, cloud_dir: Path, queries: dict, cameras: dict) -> dict:
@@ -178,35 +188,43 @@ def ours(ws: Workspace, street: Path, num_workers: int) -> dict:
     return {"times": times, "pairs": num_pairs, **evaluate_points(ws, street / "gt" / "points3D_state.txt")["all"]}
 
 
-def run(street: Path | None, num_workers: int) -> None:
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("street", type=Path, nargs="?", help="a fresh 'colmap-cd synth' output (default: build one)")
+    parser.add_argument("--num-workers", type=int, default=0)
+    parser.add_argument("--matchers", nargs="+", choices=sorted(MATCHERS), default=["spatial", "exhaustive"])
+    args = parser.parse_args()
+    pycolmap.logging.minloglevel = pycolmap.logging.ERROR
     with tempfile.TemporaryDirectory(prefix="colmap_cd_new_cloud_") as tmp:
         tmp = Path(tmp)
-        street = sample_street(street, tmp)
+        street = sample_street(args.street, tmp)
         ws = ingested_workspace(street, tmp / "ws")
         with Store(ws.database, readonly=True) as store:
             num_queries = len(store.query_poses()[0])
-        ours_out = ours(ws, street, num_workers or os.cpu_count())
-        alt_dir = tmp / "alternative"
-        alt_dir.mkdir()
-        alt = new_cloud(ws, street, alt_dir)
-        shutil.rmtree(alt_dir)
-
-    t = ours_out["times"]
-    ours_s = sum(t.values())
-    alt_s = alt["match_s"] + alt["triangulate_s"] + alt["compare_s"]
-    print(f"{num_queries} queries of the sample street; SIFT extracted once for both, not timed; "
-          f"{os.cpu_count()} cores")
-    print("| method | what it runs | pairs | time (s) | vs colmap_cd | changed points P / R | F1 |")
-    print("|---|---|---|---|---|---|---|")
-    print(f"| colmap_cd | pairs {t['pairs']:.1f} + align {t['align']:.1f} + detect {t['detect']:.1f} + aggregate "
-          f"{t['aggregate']:.1f} + describe {t['describe']:.1f} + propagate {t['propagate']:.1f} s | "
-          f"{ours_out['pairs']} query-map | {ours_s:.1f} | "
-          f"1.00x | {ours_out['precision']:.3f} / {ours_out['recall']:.3f} | {ours_out['F1']:.3f} |")
-    print(f"| new cloud (COLMAP 3.8) | spatial_matcher {alt['match_s']:.1f} + point_triangulator "
-          f"{alt['triangulate_s']:.1f} + NN comparison {alt['compare_s']:.1f} s; {alt['points']} new points, "
-          f"r = {alt['radius']} m (best) | {alt['pairs']} query-query | {alt_s:.1f} | {alt_s / ours_s:.2f}x | "
-          f"{alt['precision']:.3f} / {alt['recall']:.3f} | {alt['F1']:.3f} |")
+        mine = ours(ws, street, args.num_workers or os.cpu_count())
+        t = mine["times"]
+        ours_s = sum(t.values())
+        print(f"{num_queries} queries of the sample street; SIFT extracted once for both, not timed; "
+              f"{os.cpu_count()} cores")
+        print("| method | what it runs | pairs | time (s) | vs colmap_cd | changed points P / R | F1 |")
+        print("|---|---|---|---|---|---|---|")
+        print(f"| colmap_cd | pairs {t['pairs']:.1f} + align {t['align']:.1f} + detect {t['detect']:.1f} + aggregate "
+              f"{t['aggregate']:.1f} + describe {t['describe']:.1f} + propagate {t['propagate']:.1f} s | "
+              f"{mine['pairs']} query-map aligned | {ours_s:.1f} | 1.00x | "
+              f"{mine['precision']:.3f} / {mine['recall']:.3f} | {mine['F1']:.3f} |", flush=True)
+        for matcher in args.matchers:
+            work = tmp / f"alternative_{matcher}"
+            work.mkdir()
+            alt = new_cloud(ws, street, work, matcher)
+            shutil.rmtree(work)
+            alt_s = alt["match_s"] + alt["triangulate_s"] + alt["compare_s"]
+            print(f"| new cloud (COLMAP 3.8 {MATCHERS[matcher][0]}) | matching {alt['match_s']:.1f} + "
+                  f"point_triangulator {alt['triangulate_s']:.1f} + comparison {alt['compare_s']:.1f} s; "
+                  f"{alt['points']} new points, r = {alt['radius']} m (best) | {alt['tried']} query-query "
+                  f"({alt['verified']} verified) | {alt_s:.1f} | {alt_s / ours_s:.2f}x | "
+                  f"{alt['precision']:.3f} / {alt['recall']:.3f} | {alt['F1']:.3f} |", flush=True)
+    sys.exit(0)
 
 
 if __name__ == "__main__":
-    run_from_command_line(run, __doc__)
+    main()
