@@ -2,7 +2,7 @@
 against building a new point cloud from the same queries and comparing point clouds, same
 machine, one run.
 
-    python benchmarks/new_cloud.py [STREET_DIR] [--num-workers N] [--matchers spatial exhaustive]
+    python benchmarks/new_cloud.py [STREET_DIR] [--num-workers N] [--matchers spatial [exhaustive]]
 
 Both start from the queries' SIFT features, extracted once by `queries add` (neither time
 includes them). colmap_cd: pairs, align, detect, aggregate, describe and propagate
@@ -192,7 +192,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("street", type=Path, nargs="?", help="a fresh 'colmap-cd synth' output (default: build one)")
     parser.add_argument("--num-workers", type=int, default=0)
-    parser.add_argument("--matchers", nargs="+", choices=sorted(MATCHERS), default=["spatial", "exhaustive"])
+    parser.add_argument("--matchers", nargs="+", choices=sorted(MATCHERS), default=["spatial"])
     args = parser.parse_args()
     pycolmap.logging.minloglevel = pycolmap.logging.ERROR
     with tempfile.TemporaryDirectory(prefix="colmap_cd_new_cloud_") as tmp:

@@ -89,6 +89,7 @@ def run_qmpost(ws: Workspace, num_workers: int, agg: dict, desc: dict, prop: dic
 def rho_calibration(ws: Workspace) -> list[tuple]:
     """Share of facing map-image pairs (optical axes within 0.4 rad) at or above each rho:
     co-visible ones (sharing > 10 % of their 3D points) and unrelated ones (sharing none)."""
+    from colmap_cd.map_geometry import headers_of
     from colmap_cd.pairs import map_centres_and_axes
     model = pycolmap.Reconstruction(ws.sparse)
     ids = sorted(model.reg_image_ids())
@@ -98,7 +99,7 @@ def rho_calibration(ws: Workspace) -> list[tuple]:
     X = np.stack([d[i] for i in ids])
     points = [{p.point3D_id for p in model.images[i].points2D if p.has_point3D()} for i in ids]
     shared = np.array([[len(a & b) / max(1, min(len(a), len(b))) for b in points] for a in points])
-    _, axes = map_centres_and_axes(model, ids)
+    _, axes = map_centres_and_axes(headers_of(model), ids)
     iu = np.triu_indices(len(ids), 1)
     facing = (axes @ axes.T)[iu] >= np.cos(0.4)
     sim = (X @ X.T)[iu]

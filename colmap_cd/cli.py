@@ -84,14 +84,14 @@ def cmd_queries_add(args) -> int:
 
 def cmd_status(args) -> int:
     from .workspace import open_workspace
-    store, model = open_workspace(_workspace(args), readonly=True)
+    store, headers = open_workspace(_workspace(args), readonly=True, full_model=False)
     try:
         counts = store.table_counts()
         num_queries = len(store.query_image_ids())
         print(f"workspace      {args.workspace}")
-        print(f"map images     {model.num_reg_images()}")
+        print(f"map images     {len(headers.images)}")
         print(f"query images   {num_queries}")
-        print(f"3D points      {model.num_points3D()}")
+        print(f"3D points      {headers.num_points3D}")
         for table, n in counts.items():
             print(f"{table:<22} {n}")
     finally:
@@ -316,7 +316,7 @@ def cmd_run(args) -> int:
 
 def cmd_runs(args) -> int:
     from .workspace import open_workspace
-    store, _ = open_workspace(_workspace(args), readonly=True)
+    store, _ = open_workspace(_workspace(args), readonly=True, full_model=False)
     try:
         runs = store.runs()
     finally:

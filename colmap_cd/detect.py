@@ -772,7 +772,7 @@ def main(ws: Workspace, options: DetectOptions) -> dict:
             store.write_detections(results)
             ctx.counts["detected"] += len(results)
 
-        geometry = map_geometry(ws.root / "cd_cache", ws.sparse, ctx.model).folder
+        geometry = map_geometry(ws.root / "cd_cache", ws.sparse, ctx.headers).folder
         ctx.map(todo, detect_pair_unit, partial(DetectWorker, ws, options, semantics, segments, geometry), write,
                 unit="pair", desc="detect", chunksize=2)
 

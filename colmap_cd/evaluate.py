@@ -72,7 +72,7 @@ def evaluate_masks(ws: Workspace, gt_dir: Path, side: str = "map", masks: str = 
     gt_dir = Path(gt_dir)
     if not gt_dir.is_dir():
         raise InputError(f"{gt_dir}: no such ground-truth folder")
-    store, _ = open_workspace(ws, readonly=True)
+    store, _ = open_workspace(ws, readonly=True, full_model=False)
     try:
         images, cameras = store.images(), store.cameras()
         pair_rows = store.pair_masks("map" if masks == "master" else side)

@@ -1,10 +1,16 @@
-"""The map model as the workers of ``detect`` and ``aggregate`` read it: flat arrays in
-``WS/cd_cache/map_geometry/<model key>/``, memory-mapped, so a worker touches the pages of
-the map images it meets and nothing else.
+"""The map model read from its files without pycolmap's Reconstruction, for what does not
+need the whole of it.
 
-A pycolmap Reconstruction of a city-scale map (17,652 images, 45 M keypoints, 4.8 M points)
-takes 2.2 GB in each process that reads it; the driver reads it once (open_workspace) and
-builds these files when the model changed, and local or dask workers map them. Files:
+A pycolmap Reconstruction of a city-scale map (17,652 images, 45 M points2D, 4.8 M points)
+takes 2.2 GB and 5-10 s in each process that reads it. Two lighter views:
+
+- ``ModelHeaders``: the registered images' ids, names, cameras, points2D counts and poses, the
+  cameras' models and the number of points, read from the binary files' headers (points2D and
+  tracks skipped): what validation, `pairs`, `align`, `detect`, `aggregate`, `describe` and
+  `queries add` need in the driver. A text model is read whole (by pycolmap) instead.
+- ``MapGeometry``: flat arrays in ``WS/cd_cache/map_geometry/<model key>/``, memory-mapped by
+  the workers of detect and aggregate, so a worker touches the pages of the map images it
+  meets and nothing else. The driver writes them once per model:
 
     image_ids (N,) int64, sorted: the model's registered images
     cam_from_world (N, 3, 4) float64: [R | t], world -> camera
@@ -13,8 +19,8 @@ builds these files when the model changed, and local or dask workers map them. F
     point3D_ids (K,) int64: each point2D's 3D point, -1 for none
     point_ids (P,) int64, sorted, and point_xyz (P, 3) float64: the 3D points, world frame
 
-Points2D and points are parsed from the model's binary files (COLMAP's documented layout);
-a text model is written as binary to a temporary folder first.
+Binary files are parsed in COLMAP's documented layout (images.bin holds the registered images
+only); a text model is written as binary to a temporary folder first.
 """
 
 import hashlib
@@ -23,6 +29,7 @@ import shutil
 import struct
 import tempfile
 from array import array
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +41,91 @@ NAMES = ("image_ids", "cam_from_world", "keypoint_offsets", "xy", "point3D_ids",
 _NO_POINT = np.uint64(2**64 - 1)  # COLMAP's invalid point3D_id
 _POINT2D = np.dtype([("x", "<f8"), ("y", "<f8"), ("point3D_id", "<u8")])
 _POINT_HEAD = struct.Struct("<Q3d3BdQ")  # id, xyz, rgb, error, track length (then 8 bytes per element)
+
+
+@dataclass
+class ImageHeader:
+    name: str
+    camera_id: int
+    num_points2D: int
+    cam_from_world: np.ndarray  # (3, 4) [R | t], world -> camera
+    points2D_offset: int | None = None  # byte offset of its points2D in images.bin
+
+
+@dataclass
+class ModelHeaders:
+    """What a model says about its registered images and cameras, without points2D or tracks."""
+    images: dict[int, ImageHeader]  # registered images by id
+    camera_models: dict[int, str]  # camera_id -> model name (pycolmap's)
+    num_points3D: int
+
+    @property
+    def image_ids(self) -> np.ndarray:
+        """(N,) int64, sorted."""
+        return np.array(sorted(self.images), np.int64)
+
+
+def headers_of(model: pycolmap.Reconstruction) -> ModelHeaders:
+    """The ModelHeaders of a model already read."""
+    images = {}
+    for image_id in model.reg_image_ids():
+        image = model.images[image_id]
+        images[int(image_id)] = ImageHeader(image.name, int(image.camera_id), int(image.num_points2D()),
+                                            image.cam_from_world().matrix())
+    return ModelHeaders(images, {int(i): c.model.name for i, c in model.cameras.items()}, int(model.num_points3D()))
+
+
+def read_headers(model_dir: Path) -> ModelHeaders | None:
+    """The ModelHeaders of a binary model folder, or None when it is not binary. Raises
+    ValueError on a file that ends early or holds what the layout does not allow."""
+    model_dir = Path(model_dir)
+    paths = [model_dir / f"{stem}.bin" for stem in ("cameras", "images", "points3D")]
+    if not all(p.is_file() for p in paths):
+        return None
+    try:
+        cameras = _read_camera_models(paths[0])
+        images = _read_image_headers(paths[1])
+        with open(paths[2], "rb") as f:
+            (num_points,) = struct.unpack("<Q", f.read(8))
+    except struct.error as e:
+        raise ValueError(f"a file ends early ({e})") from None
+    return ModelHeaders(images, cameras, int(num_points))
+
+
+def _read_camera_models(path: Path) -> dict[int, str]:
+    names = {m.value: name for name, m in pycolmap.CameraModelId.__members__.items()}
+    out = {}
+    with open(path, "rb") as f:
+        (count,) = struct.unpack("<Q", f.read(8))
+        for _ in range(count):
+            camera_id, model_id, _, _ = struct.unpack("<IiQQ", f.read(24))
+            if model_id not in names or names[model_id] == "INVALID":
+                raise ValueError(f"camera {camera_id} has an unknown model id {model_id}")
+            num_params = len(pycolmap.Camera.create_from_model_name(camera_id, names[model_id], 1.0, 1, 1).params)
+            f.seek(8 * num_params, os.SEEK_CUR)
+            out[camera_id] = names[model_id]
+    return out
+
+
+def _read_image_headers(path: Path) -> dict[int, ImageHeader]:
+    size = path.stat().st_size
+    out = {}
+    with open(path, "rb") as f:
+        (count,) = struct.unpack("<Q", f.read(8))
+        for _ in range(count):
+            image_id, qw, qx, qy, qz, tx, ty, tz, camera_id = struct.unpack("<I7dI", f.read(64))
+            name = bytearray()
+            while (c := f.read(1)) not in (b"\0", b""):
+                name += c
+            (n,) = struct.unpack("<Q", f.read(8))
+            start = f.tell()
+            if start + n * _POINT2D.itemsize > size:
+                raise ValueError(f"image {image_id} has {n} points2D, more than the file holds")
+            rotation = pycolmap.Rotation3d(np.array([qx, qy, qz, qw])).matrix()
+            pose = np.column_stack([rotation, [tx, ty, tz]])
+            out[image_id] = ImageHeader(name.decode("utf-8", "replace"), camera_id, n, pose, start)
+            f.seek(n * _POINT2D.itemsize, os.SEEK_CUR)
+    return out
 
 
 class MapGeometry:
@@ -72,18 +164,21 @@ def model_key(model_dir: Path) -> str:
     return hashlib.sha1("\n".join(parts).encode()).hexdigest()[:16]
 
 
-def map_geometry(cache_root: Path, model_dir: Path, model: pycolmap.Reconstruction) -> MapGeometry:
-    """The MapGeometry of model (read from model_dir), built under cache_root/map_geometry/
-    unless already there; other models' folders there are removed."""
+def map_geometry(cache_root: Path, model_dir: Path, headers: ModelHeaders) -> MapGeometry:
+    """The MapGeometry of the model in model_dir (its headers given), built under
+    cache_root/map_geometry/ unless already there; other models' folders there are removed."""
     parent = Path(cache_root) / "map_geometry"
     folder = parent / model_key(model_dir)
     if not (folder / "point_xyz.npy").is_file():
         parent.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(dir=parent, prefix=".building-"))
         try:
-            _build(staging, Path(model_dir), model)
+            _build(staging, Path(model_dir), headers)
             os.replace(staging, folder)
-        except BaseException:  # a full disk or a broken file: nothing half-built stays
+        except (struct.error, ValueError) as e:  # a file cut short, or not as its headers say
+            shutil.rmtree(staging, ignore_errors=True)
+            raise InputError(f"{model_dir}: cannot read the COLMAP model ({e})") from None
+        except BaseException:  # a full disk: nothing half-built stays
             shutil.rmtree(staging, ignore_errors=True)
             raise
         for other in parent.iterdir():
@@ -92,52 +187,31 @@ def map_geometry(cache_root: Path, model_dir: Path, model: pycolmap.Reconstructi
     return MapGeometry(folder)
 
 
-def _build(out: Path, model_dir: Path, model: pycolmap.Reconstruction) -> None:
+def _build(out: Path, model_dir: Path, headers: ModelHeaders) -> None:
     if (model_dir / "images.bin").is_file() and (model_dir / "points3D.bin").is_file():
-        _write_arrays(out, model_dir, model)
+        _write_arrays(out, model_dir, headers)
         return
     with tempfile.TemporaryDirectory(dir=out) as binary:
-        model.write_binary(binary)
-        _write_arrays(out, Path(binary), model)
+        pycolmap.Reconstruction(model_dir).write_binary(binary)
+        _write_arrays(out, Path(binary), read_headers(Path(binary)))
 
 
-def _image_records(images_bin: Path) -> dict[int, tuple[int, int]]:
-    """image_id -> (byte offset of its points2D, number of points2D) in images.bin."""
-    records = {}
-    with open(images_bin, "rb") as f:
-        (count,) = struct.unpack("<Q", f.read(8))
-        for _ in range(count):
-            head = f.read(4 + 7 * 8 + 4)
-            (image_id,) = struct.unpack_from("<I", head)
-            while f.read(1) not in (b"\0", b""):  # the name, NUL-terminated
-                pass
-            (n,) = struct.unpack("<Q", f.read(8))
-            records[image_id] = (f.tell(), n)
-            f.seek(n * _POINT2D.itemsize, os.SEEK_CUR)
-    return records
-
-
-def _write_arrays(out: Path, model_dir: Path, model: pycolmap.Reconstruction) -> None:
-    image_ids = np.array(sorted(model.reg_image_ids()), np.int64)
-    records = _image_records(model_dir / "images.bin")
-    missing = [int(i) for i in image_ids if int(i) not in records]
-    if missing:
-        raise InputError(f"{model_dir / 'images.bin'}: registered image {missing[0]} is not in the file")
-    counts = np.array([records[int(i)][1] for i in image_ids], np.int64)
-    offsets = np.concatenate([[0], np.cumsum(counts)])
-    poses = np.empty((len(image_ids), 3, 4))
-    for k, image_id in enumerate(image_ids):
-        poses[k] = model.images[int(image_id)].cam_from_world().matrix()
+def _write_arrays(out: Path, model_dir: Path, headers: ModelHeaders) -> None:
+    """The arrays of a binary model whose headers are given (with their points2D offsets)."""
+    image_ids = headers.image_ids
+    images = [headers.images[int(i)] for i in image_ids]
+    if any(im.points2D_offset is None for im in images):
+        images = [read_headers(model_dir).images[int(i)] for i in image_ids]
+    offsets = np.concatenate([[0], np.cumsum([im.num_points2D for im in images])]).astype(np.int64)
     np.save(out / "image_ids.npy", image_ids)
-    np.save(out / "cam_from_world.npy", poses)
+    np.save(out / "cam_from_world.npy", np.array([im.cam_from_world for im in images]).reshape(-1, 3, 4))
     np.save(out / "keypoint_offsets.npy", offsets)
     xy = np.lib.format.open_memmap(out / "xy.npy", "w+", np.float64, (int(offsets[-1]), 2))
     ids = np.lib.format.open_memmap(out / "point3D_ids.npy", "w+", np.int64, (int(offsets[-1]),))
     with open(model_dir / "images.bin", "rb") as f:
-        for k, image_id in enumerate(image_ids):
-            start, n = records[int(image_id)]
-            f.seek(start)
-            points = np.frombuffer(f.read(n * _POINT2D.itemsize), _POINT2D)
+        for k, image in enumerate(images):
+            f.seek(image.points2D_offset)
+            points = np.frombuffer(f.read(image.num_points2D * _POINT2D.itemsize), _POINT2D)
             rows = slice(int(offsets[k]), int(offsets[k + 1]))
             xy[rows, 0], xy[rows, 1] = points["x"], points["y"]
             ids[rows] = np.where(points["point3D_id"] == _NO_POINT, -1, points["point3D_id"].astype(np.int64))

@@ -95,9 +95,9 @@ def main(ws: Workspace, options: PairOptions) -> dict:
     """Select pairs for the workspace's queries and add the new ones to cd_pairs. Pairs are
     only ever added: other thresholds add the pairs they find, and keep those already there."""
     def body(ctx):
-        store, model = ctx.store, ctx.model
-        map_ids = np.array(sorted(model.reg_image_ids()), np.int64)
-        map_c, map_a = map_centres_and_axes(model, map_ids)
+        store = ctx.store
+        map_ids = ctx.headers.image_ids
+        map_c, map_a = map_centres_and_axes(ctx.headers, map_ids)
         query_ids, query_R, query_t = store.query_poses(options.batch)
         query_c, query_a = centres_and_axes(query_R, query_t)
         qi, mi, distance, angle = select_pairs(map_c, map_a, query_c, query_a,
@@ -110,9 +110,8 @@ def main(ws: Workspace, options: PairOptions) -> dict:
     return run_stage(ws, "pairs", options, body, invalidates=False)
 
 
-def map_centres_and_axes(model, image_ids):
-    """Camera centres (N, 3) and optical axes (N, 3), world frame, of the model's images."""
-    poses = [model.images[int(i)].cam_from_world() for i in image_ids]
-    R = np.array([p.rotation.matrix() for p in poses]).reshape(-1, 3, 3)
-    t = np.array([np.asarray(p.translation).reshape(3) for p in poses]).reshape(-1, 3)
-    return centres_and_axes(R, t)
+def map_centres_and_axes(headers, image_ids):
+    """Camera centres (N, 3) and optical axes (N, 3), world frame, of registered images
+    (headers: the model's ModelHeaders)."""
+    poses = np.array([headers.images[int(i)].cam_from_world for i in image_ids]).reshape(-1, 3, 4)
+    return centres_and_axes(poses[:, :, :3], poses[:, :, 3])

@@ -225,7 +225,7 @@ def main(ws: Workspace, options: PropagateOptions) -> dict:
             if missing:
                 raise InputError(f"{ws.database}: {len(missing)} map images have no {spec} descriptor "
                                  f"(first: image {missing[0]}); run 'colmap-cd describe'")
-            _, axes = map_centres_and_axes(model, map_ids)
+            _, axes = map_centres_and_axes(ctx.headers, map_ids)
             axis_of = dict(zip(map_ids, axes))
             master_ids = sorted(masters)
             others = [i for i in map_ids if i not in masters]

@@ -114,9 +114,9 @@ def _add_queries(ws: Workspace, options: QueryBatchOptions) -> QueryBatchResult:
 
     batch = options.batch or datetime.datetime.now(datetime.timezone.utc).strftime("batch-%Y%m%dT%H%M%SZ")
     result = QueryBatchResult(batch)
-    store, model = open_workspace(ws)
+    store, headers = open_workspace(ws, full_model=False)
     try:
-        map_names = {model.images[i].name for i in model.reg_image_ids()}
+        map_names = {image.name for image in headers.images.values()}
         existing = store.image_ids_by_name()
         ingested = store.query_names()
         new = []

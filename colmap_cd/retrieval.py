@@ -225,7 +225,7 @@ def main(ws: Workspace, options: DescribeOptions) -> dict:
 
     def body(ctx):
         store = ctx.store
-        map_ids = sorted(ctx.model.reg_image_ids())
+        map_ids = [int(i) for i in ctx.headers.image_ids]
         have = store.global_descriptor_ids(spec)
         todo = [i for i in map_ids if i not in have]
         ctx.counts.update(map_images=len(map_ids), to_describe=len(todo), described=0, backend=spec)

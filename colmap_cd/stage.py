@@ -2,7 +2,8 @@
 executor that maps work units over processes.
 
 A stage is a module with a ``main(ws, options)`` that calls ``run_stage`` with a body. The body
-gets a ``StageContext``: the open store and model, the options, the run's counts (recorded in
+gets a ``StageContext``: the open store, the model's headers (and the whole model on first
+use), the options, the run's counts (recorded in
 cd_runs whether the run finishes or fails) and ``ctx.map`` to run work units (pairs or images)
 in parallel, results written by this process in batches, one transaction each, so an
 interrupted run keeps what it wrote and the next run does the rest.
@@ -38,7 +39,8 @@ from tqdm import tqdm
 
 from .errors import InputError
 from .store import Store, utc_now
-from .workspace import Workspace, forget_inherited_locks, open_workspace, workspace_lock
+from .map_geometry import ModelHeaders
+from .workspace import Workspace, forget_inherited_locks, open_workspace, read_model, workspace_lock
 
 log = logging.getLogger(__name__)
 
@@ -181,9 +183,18 @@ def _stop_worker():
 class StageContext:
     ws: Workspace
     store: Store
-    model: object  # pycolmap.Reconstruction of the map
+    headers: ModelHeaders  # the map model's registered images, cameras and point count
     options: StageOptions
     counts: dict = field(default_factory=dict)
+    _model: object = None
+
+    @property
+    def model(self):
+        """The map's pycolmap Reconstruction, read on first use: stages that need only the
+        headers never pay for it (2.2 GB on a city's map)."""
+        if self._model is None:
+            self._model = read_model(self.ws.sparse)
+        return self._model
 
     def map(self, items: list, task: Callable, make_state: Callable[[], WorkerState],
             write: Callable[[Store, list], None], unit: str = "pair", desc: str = "",
@@ -338,7 +349,7 @@ def run_stage(ws: Workspace, stage: str, options: StageOptions, body: Callable[[
 
 
 def _run_stage(ws, stage, options, body, identity, invalidates, skip_unchanged) -> dict:
-    store, model = open_workspace(ws)
+    store, headers = open_workspace(ws, full_model=False)
     try:
         with store.transaction():
             cut_off = store.fail_cut_off_runs(utc_now())
@@ -360,7 +371,7 @@ def _run_stage(ws, stage, options, body, identity, invalidates, skip_unchanged) 
             log.info("%s options or inputs changed since the last run: %d %s will be done again "
                      "(and what depends on them)", stage, count, "results" if count != 1 else "result")
             recorded = record()  # an identity may read what was just cleared
-        ctx = StageContext(ws, store, model, options)
+        ctx = StageContext(ws, store, headers, options)
         with store.transaction():
             run_id = store.start_run(stage, recorded, utc_now())
         changes_at_start = store.conn.total_changes

@@ -25,6 +25,7 @@ from . import __version__
 from .errors import InputError
 from .features import extraction_options_from_dict, extraction_options_to_dict, feature_agreement
 from .formats import SUPPORTED_CAMERA_MODELS, validate_image_name
+from .map_geometry import ModelHeaders, headers_of, read_headers
 from .store import COLMAP_TABLES, SCHEMA_VERSION, Store
 from .upgrade import legacy_summary, upgrade_database
 
@@ -105,19 +106,36 @@ def forget_inherited_locks() -> None:
     _LOCKS.clear()
 
 
-def read_model(path: Path) -> pycolmap.Reconstruction:
-    """Read a COLMAP model folder (binary or text); InputError when it is missing or broken."""
-    path = Path(path)
+def _check_model_folder(path: Path) -> None:
     if not path.is_dir():
         raise InputError(f"{path}: no such model folder")
     for stem in MODEL_FILES:
         if not ((path / f"{stem}.bin").is_file() or (path / f"{stem}.txt").is_file()):
             raise InputError(f"{path}: not a COLMAP model ({stem}.bin or {stem}.txt is missing)")
+
+
+def read_model(path: Path) -> pycolmap.Reconstruction:
+    """Read a COLMAP model folder (binary or text); InputError when it is missing or broken."""
+    path = Path(path)
+    _check_model_folder(path)
     try:
         return pycolmap.Reconstruction(path)
     except Exception as e:  # pycolmap raises plain RuntimeError/ValueError on corrupt files
         first_line = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
         raise InputError(f"{path}: cannot read the COLMAP model ({first_line})") from None
+
+
+def read_model_headers(path: Path) -> ModelHeaders:
+    """The ModelHeaders of a COLMAP model folder: from the binary files' headers, without
+    points2D or tracks, or from the whole model when it is text; InputError when it is
+    missing or broken."""
+    path = Path(path)
+    _check_model_folder(path)
+    try:
+        headers = read_headers(path)
+    except (ValueError, OSError) as e:
+        raise InputError(f"{path}: cannot read the COLMAP model ({e})") from None
+    return headers if headers is not None else headers_of(read_model(path))
 
 
 def check_colmap_database(store: Store, root: Path | None = None):
@@ -135,7 +153,7 @@ def check_colmap_database(store: Store, root: Path | None = None):
         raise InputError(f"{store.path}: not a COLMAP database (user_version is 0)")
 
 
-def validate(ws: Workspace, store: Store, model: pycolmap.Reconstruction) -> dict:
+def validate(ws: Workspace, store: Store, model: ModelHeaders) -> dict:
     """Check that the database, the model and the image folder describe the same map.
     Raises InputError on the first inconsistency; returns a summary."""
     check_colmap_database(store, ws.root)
@@ -144,41 +162,47 @@ def validate(ws: Workspace, store: Store, model: pycolmap.Reconstruction) -> dic
     cameras = store.cameras()
     if not ws.images.is_dir():
         raise InputError(f"{ws.images}: no such image folder")
-    registered = [model.images[i] for i in model.reg_image_ids()]
-    if not registered:
+    if not model.images:
         raise InputError(f"{ws.sparse}: the model has no registered images")
-    for image in registered:
-        where = f"{ws.sparse}: image {image.image_id} {image.name!r}"
-        db_image = db_images.get(image.image_id)
+    for image_id, image in sorted(model.images.items()):
+        where = f"{ws.sparse}: image {image_id} {image.name!r}"
+        db_image = db_images.get(image_id)
         if db_image is None:
             raise InputError(f"{where} is not in {ws.database}")
         if db_image.name != image.name:
             raise InputError(f"{where} is named {db_image.name!r} in {ws.database}")
-        n_db = counts.get(image.image_id, 0)
-        if n_db != image.num_points2D():
-            raise InputError(f"{where} has {image.num_points2D()} points2D but {n_db} keypoints in "
+        n_db = counts.get(image_id, 0)
+        if n_db != image.num_points2D:
+            raise InputError(f"{where} has {image.num_points2D} points2D but {n_db} keypoints in "
                              f"{ws.database}")
         if not ws.image_file(image.name).is_file():
             raise InputError(f"{where}: image file {ws.image_file(image.name)} is missing")
-    for camera_id in {img.camera_id for img in registered}:
-        camera = model.cameras[camera_id]
-        if camera.model.name not in SUPPORTED_CAMERA_MODELS:
-            raise InputError(f"{ws.sparse}: camera {camera_id} uses model {camera.model.name}, which "
+    for camera_id in sorted({img.camera_id for img in model.images.values()}):
+        if camera_id not in model.camera_models:
+            raise InputError(f"{ws.sparse}: image of camera {camera_id}, which the model does not have")
+        if model.camera_models[camera_id] not in SUPPORTED_CAMERA_MODELS:
+            raise InputError(f"{ws.sparse}: camera {camera_id} uses model {model.camera_models[camera_id]}, which "
                              f"is not supported (supported: {', '.join(SUPPORTED_CAMERA_MODELS)})")
         if camera_id not in cameras:
             raise InputError(f"{ws.sparse}: camera {camera_id} is not in {ws.database}")
-    return {"map_images": len(registered), "points3D": model.num_points3D(),
-            "cameras": len({img.camera_id for img in registered})}
+    return {"map_images": len(model.images), "points3D": model.num_points3D,
+            "cameras": len({img.camera_id for img in model.images.values()})}
 
 
-def open_workspace(ws: Workspace, require_init: bool = True, readonly: bool = False):
+def open_workspace(ws: Workspace, require_init: bool = True, readonly: bool = False, full_model: bool = True):
     """Open, validate and return (store, model). The caller closes the store. ``readonly``:
-    for commands that only read (they work on a read-only workspace too)."""
+    for commands that only read (they work on a read-only workspace too). ``model`` is the
+    pycolmap Reconstruction, or with ``full_model=False`` the model's ModelHeaders, for
+    commands that need no points2D or tracks (2.2 GB and 5-10 s fewer on a city's map)."""
     store = ws.open_store(readonly)
     try:
         check_colmap_database(store, ws.root)
-        model = read_model(ws.sparse)
-        validate(ws, store, model)
+        if full_model:
+            model = read_model(ws.sparse)
+            validate(ws, store, headers_of(model))
+        else:
+            model = read_model_headers(ws.sparse)
+            validate(ws, store, model)
         version = store.schema_version()
         if require_init and version is None:
             raise InputError(f"{ws.database}: no cd_ tables; run 'colmap-cd init {ws.root}' first")
@@ -214,12 +238,12 @@ def _init_workspace(ws: Workspace, extraction_options: dict | None, upgrade: boo
             is_legacy = legacy_summary(store) is not None
         if is_legacy:
             # Validate what can be validated before touching the database.
-            read_model(ws.sparse)
+            read_model_headers(ws.sparse)
             upgraded = upgrade_database(ws.database)
     store = ws.open_store()
     try:
         check_colmap_database(store, ws.root)
-        model = read_model(ws.sparse)
+        model = read_model_headers(ws.sparse)
         summary = validate(ws, store, model)
         extraction = extraction_options_from_dict(extraction_options or {})
         options = extraction_options_to_dict(extraction)
@@ -244,11 +268,11 @@ def _init_workspace(ws: Workspace, extraction_options: dict | None, upgrade: boo
         store.close()
 
 
-def map_feature_agreement(ws: Workspace, store: Store, model: pycolmap.Reconstruction,
+def map_feature_agreement(ws: Workspace, store: Store, model: ModelHeaders,
                           options: pycolmap.FeatureExtractionOptions, num_images: int = AGREEMENT_IMAGES) -> dict:
     """features.feature_agreement on ``num_images`` registered map images spread over the map:
     whether queries extracted with ``options`` will be described as the map was."""
-    ids = sorted(model.reg_image_ids())
+    ids = sorted(model.images)
     picked = [ids[i] for i in np.unique(np.linspace(0, len(ids) - 1, min(num_images, len(ids))).round().astype(int))]
     images = [(model.images[i].name, store.keypoints(i), store.descriptors(i)) for i in picked]
     return feature_agreement(ws.images, images, options)

@@ -7,6 +7,7 @@ import pytest
 
 from colmap_cd import retrieval
 from colmap_cd.errors import InputError
+from colmap_cd.map_geometry import headers_of
 from colmap_cd.pairs import map_centres_and_axes
 from colmap_cd.retrieval import DescribeOptions, VladModel, rootsift, train_whitening, vlad
 from colmap_cd.store import Store
@@ -57,7 +58,7 @@ def _covisibility(ws):
     ids = sorted(model.reg_image_ids())
     points = [{p.point3D_id for p in model.images[i].points2D if p.has_point3D()} for i in ids]
     shared = np.array([[len(a & b) / max(1, min(len(a), len(b))) for b in points] for a in points])
-    _, axes = map_centres_and_axes(model, ids)
+    _, axes = map_centres_and_axes(headers_of(model), ids)
     return ids, shared, axes
 
 
