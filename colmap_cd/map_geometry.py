@@ -23,6 +23,7 @@ Binary files are parsed in COLMAP's documented layout (images.bin holds the regi
 only); a text model is written as binary to a temporary folder first.
 """
 
+import contextlib
 import hashlib
 import os
 import shutil
@@ -155,12 +156,13 @@ class MapGeometry:
 
 
 def model_key(model_dir: Path) -> str:
-    """Changes when a file of the model does (path, size and modification time of each)."""
+    """Changes when a file of the model does (name, size and modification time of each; not
+    its folder, so a workspace copied with its times keeps its arrays)."""
     parts = []
     for path in sorted(Path(model_dir).iterdir()):
         if path.suffix in (".bin", ".txt"):
             st = path.stat()
-            parts.append(f"{path.resolve()}:{st.st_size}:{st.st_mtime_ns}")
+            parts.append(f"{path.name}:{st.st_size}:{st.st_mtime_ns}")
     return hashlib.sha1("\n".join(parts).encode()).hexdigest()[:16]
 
 
@@ -178,7 +180,12 @@ def map_geometry(cache_root: Path, model_dir: Path, headers: ModelHeaders) -> Ma
         except (struct.error, ValueError) as e:  # a file cut short, or not as its headers say
             shutil.rmtree(staging, ignore_errors=True)
             raise InputError(f"{model_dir}: cannot read the COLMAP model ({e})") from None
-        except BaseException:  # a full disk: nothing half-built stays
+        except OSError as e:  # a full disk: nothing half-built stays, and the error names the folder
+            shutil.rmtree(staging, ignore_errors=True)
+            if e.filename is None:
+                raise OSError(e.errno, e.strerror, str(folder)) from None
+            raise
+        except BaseException:
             shutil.rmtree(staging, ignore_errors=True)
             raise
         for other in parent.iterdir():
@@ -206,22 +213,32 @@ def _write_arrays(out: Path, model_dir: Path, headers: ModelHeaders) -> None:
     np.save(out / "image_ids.npy", image_ids)
     np.save(out / "cam_from_world.npy", np.array([im.cam_from_world for im in images]).reshape(-1, 3, 4))
     np.save(out / "keypoint_offsets.npy", offsets)
-    xy = np.lib.format.open_memmap(out / "xy.npy", "w+", np.float64, (int(offsets[-1]), 2))
-    ids = np.lib.format.open_memmap(out / "point3D_ids.npy", "w+", np.int64, (int(offsets[-1]),))
-    with open(model_dir / "images.bin", "rb") as f:
-        for k, image in enumerate(images):
+    total = int(offsets[-1])
+    # Written image by image with plain writes: a full disk is then an OSError, where a memory
+    # map would die of SIGBUS; and the driver never holds all points2D at once.
+    with open(model_dir / "images.bin", "rb") as f, _npy(out / "xy.npy", np.float64, (total, 2)) as xy, \
+            _npy(out / "point3D_ids.npy", np.int64, (total,)) as ids:
+        for image in images:
             f.seek(image.points2D_offset)
             points = np.frombuffer(f.read(image.num_points2D * _POINT2D.itemsize), _POINT2D)
-            rows = slice(int(offsets[k]), int(offsets[k + 1]))
-            xy[rows, 0], xy[rows, 1] = points["x"], points["y"]
-            ids[rows] = np.where(points["point3D_id"] == _NO_POINT, -1, points["point3D_id"].astype(np.int64))
-    xy.flush()
-    ids.flush()
-    del xy, ids
+            if len(points) != image.num_points2D:
+                raise ValueError(f"image {image.name!r} has fewer points2D than its header says")
+            xy.write(np.column_stack([points["x"], points["y"]]).astype("<f8").tobytes())
+            ids.write(np.where(points["point3D_id"] == _NO_POINT, -1, points["point3D_id"].astype(np.int64))
+                      .astype("<i8").tobytes())
     point_ids, point_xyz = _read_points(model_dir / "points3D.bin")
     order = np.argsort(point_ids, kind="stable")
     np.save(out / "point_ids.npy", point_ids[order])
     np.save(out / "point_xyz.npy", point_xyz[order])
+
+
+@contextlib.contextmanager
+def _npy(path: Path, dtype, shape: tuple):
+    """A .npy file of dtype and shape opened for its data to be written in order, C order."""
+    with open(path, "wb") as f:
+        np.lib.format.write_array_header_1_0(f, {"descr": np.lib.format.dtype_to_descr(np.dtype(dtype).newbyteorder("<")),
+                                                 "fortran_order": False, "shape": shape})
+        yield f
 
 
 def _read_points(points_bin: Path) -> tuple[np.ndarray, np.ndarray]:

@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 
 from colmap_cd.cli import main
-from colmap_cd.workspace import Workspace
+from colmap_cd.map_geometry import map_geometry
+from colmap_cd.workspace import Workspace, read_model_headers
 
 
 def _mount(*args) -> bool:
@@ -70,8 +71,12 @@ def _error_line(capsys) -> str:
     return err[0]
 
 
-def test_a_full_disk_in_the_database_then_a_run_with_space_finishes(aligned_street, mounts, tmp_path, capsys):
-    ws = _disk_nearly_full(mounts, tmp_path, aligned_street, free_kib=300)
+def test_a_full_disk_in_the_database_then_a_run_with_space_finishes(aligned_street, mounts, copy_workspace, tmp_path,
+                                                                    capsys):
+    source = copy_workspace(aligned_street)
+    # The map's arrays are there already (as after any earlier detect): the disk fills in the database.
+    map_geometry(source.root / "cd_cache", source.sparse, read_model_headers(source.sparse))
+    ws = _disk_nearly_full(mounts, tmp_path, source, free_kib=300)
     argv = ["detect", str(ws.root), "--semantics", "none", "--segments", "none", "--workers", "1", "--quiet"]
     assert main(argv) == 1
     line = _error_line(capsys)
@@ -87,12 +92,25 @@ def test_a_full_disk_in_the_database_then_a_run_with_space_finishes(aligned_stre
     assert detected == masks > 50
 
 
-def test_a_full_disk_in_the_segmentation_cache_leaves_no_partial_file(aligned_street, mounts, tmp_path, capsys):
-    ws = _disk_nearly_full(mounts, tmp_path, aligned_street, free_kib=64)
+def test_a_full_disk_in_the_segmentation_cache_leaves_no_partial_file(aligned_street, mounts, copy_workspace,
+                                                                       tmp_path, capsys):
+    source = copy_workspace(aligned_street)
+    map_geometry(source.root / "cd_cache", source.sparse, read_model_headers(source.sparse))
+    ws = _disk_nearly_full(mounts, tmp_path, source, free_kib=64)
     assert main(["detect", str(ws.root), "--semantics", "none", "--workers", "1", "--quiet"]) == 1
     assert "No space left on device" in _error_line(capsys)
     assert _integrity(ws.database) == "ok"
     assert not [p for p in (ws.root / "cd_cache").rglob("*.tmp")]
+
+
+def test_a_full_disk_while_the_map_arrays_are_written_is_one_line_and_leaves_nothing(aligned_street, mounts,
+                                                                                      tmp_path, capsys):
+    ws = _disk_nearly_full(mounts, tmp_path, aligned_street, free_kib=300)  # the arrays take about 3 MB
+    assert main(["detect", str(ws.root), "--semantics", "none", "--workers", "1", "--quiet"]) == 1
+    line = _error_line(capsys)
+    assert f"{ws.root / 'cd_cache' / 'map_geometry'}/" in line and "No space left on device" in line
+    assert _integrity(ws.database) == "ok"
+    assert not list((ws.root / "cd_cache" / "map_geometry").iterdir())
 
 
 def test_a_read_only_workspace_is_refused_for_writes_and_still_read(aligned_street, mounts, copy_workspace, tmp_path,
