@@ -30,7 +30,7 @@ from colmap_cd.map_geometry import map_geometry
 from colmap_cd.segmentation.semantic import semantic_backend
 from colmap_cd.segmentation.visual import segment_backend
 from colmap_cd.store import Store
-from colmap_cd.workspace import Workspace, read_model_headers
+from colmap_cd.workspace import Workspace
 from sample_workspace import built_street, ingested_workspace, work_folder
 
 # Profile rows: (label, functions whose cumulative time the row is). Rows are disjoint.
@@ -75,7 +75,7 @@ def profile(base: Workspace, street: Path, count: int, tmp: Path) -> tuple[float
     """(seconds per pair, [(part, seconds per pair)]) of ``count`` pairs in this process."""
     cv2.setNumThreads(1)
     options = detect.DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}", progress=False)
-    geometry = map_geometry(tmp / "cd_cache", base.sparse, read_model_headers(base.sparse)).folder
+    geometry = map_geometry(tmp / "cd_cache", base.sparse).folder
     worker = detect.DetectWorker(base, options, semantic_backend(options.semantics),
                                  segment_backend(options.segments, options.superpixels), geometry)
     worker.semantic_cache.folder, worker.segment_cache.folder = tmp / "semantics", tmp / "segments"

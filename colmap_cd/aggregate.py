@@ -152,7 +152,7 @@ def main(ws: Workspace, options: AggregateOptions) -> dict:
             ctx.counts["master_masks"] += len(results)
             ctx.counts["observations_changed"] += sum(len(r.point2D_idx) for r in results)
 
-        geometry = map_geometry(ws.root / "cd_cache", ws.sparse, ctx.headers).folder
+        geometry = map_geometry(ws.root / "cd_cache", ws.sparse).folder
         ctx.map(todo, aggregate_image, partial(AggregateWorker, ws, options, geometry), write, unit="image",
                 desc="aggregate", chunksize=1)
 

@@ -681,9 +681,10 @@ def precompute_batched(ws: Workspace, store: Store, backends: dict, image_ids, b
 # --- the stage --------------------------------------------------------------------------------
 
 class DetectWorker(WorkerState):
-    """A worker's read-only connection, the map model's arrays (MapGeometry), its backends (built once by main() and
-    inherited through fork, so a TorchScript model is loaded once; a dask worker loads it from
-    its file) and the inputs of recent map images, which recur across pairs."""
+    """A worker's read-only connection, the map model's arrays (MapGeometry), its backends
+    (built once by main() and inherited through fork, so a TorchScript model is loaded once; a
+    dask worker loads it from its file) and the inputs of recent map images, which recur
+    across pairs."""
 
     CACHE_MAP_IMAGES = 64
 
@@ -772,7 +773,7 @@ def main(ws: Workspace, options: DetectOptions) -> dict:
             store.write_detections(results)
             ctx.counts["detected"] += len(results)
 
-        geometry = map_geometry(ws.root / "cd_cache", ws.sparse, ctx.headers).folder
+        geometry = map_geometry(ws.root / "cd_cache", ws.sparse).folder
         ctx.map(todo, detect_pair_unit, partial(DetectWorker, ws, options, semantics, segments, geometry), write,
                 unit="pair", desc="detect", chunksize=2)
 

@@ -166,16 +166,16 @@ def model_key(model_dir: Path) -> str:
     return hashlib.sha1("\n".join(parts).encode()).hexdigest()[:16]
 
 
-def map_geometry(cache_root: Path, model_dir: Path, headers: ModelHeaders) -> MapGeometry:
-    """The MapGeometry of the model in model_dir (its headers given), built under
-    cache_root/map_geometry/ unless already there; other models' folders there are removed."""
+def map_geometry(cache_root: Path, model_dir: Path) -> MapGeometry:
+    """The MapGeometry of the model in model_dir, built under cache_root/map_geometry/ unless
+    already there; other models' folders there are removed."""
     parent = Path(cache_root) / "map_geometry"
     folder = parent / model_key(model_dir)
     if not (folder / "point_xyz.npy").is_file():
         parent.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(dir=parent, prefix=".building-"))
         try:
-            _build(staging, Path(model_dir), headers)
+            _build(staging, Path(model_dir))
             os.replace(staging, folder)
         except (struct.error, ValueError) as e:  # a file cut short, or not as its headers say
             shutil.rmtree(staging, ignore_errors=True)
@@ -194,21 +194,20 @@ def map_geometry(cache_root: Path, model_dir: Path, headers: ModelHeaders) -> Ma
     return MapGeometry(folder)
 
 
-def _build(out: Path, model_dir: Path, headers: ModelHeaders) -> None:
+def _build(out: Path, model_dir: Path) -> None:
     if (model_dir / "images.bin").is_file() and (model_dir / "points3D.bin").is_file():
-        _write_arrays(out, model_dir, headers)
+        _write_arrays(out, model_dir)
         return
     with tempfile.TemporaryDirectory(dir=out) as binary:
         pycolmap.Reconstruction(model_dir).write_binary(binary)
-        _write_arrays(out, Path(binary), read_headers(Path(binary)))
+        _write_arrays(out, Path(binary))
 
 
-def _write_arrays(out: Path, model_dir: Path, headers: ModelHeaders) -> None:
-    """The arrays of a binary model whose headers are given (with their points2D offsets)."""
+def _write_arrays(out: Path, model_dir: Path) -> None:
+    """The arrays of a binary model."""
+    headers = read_headers(model_dir)
     image_ids = headers.image_ids
     images = [headers.images[int(i)] for i in image_ids]
-    if any(im.points2D_offset is None for im in images):
-        images = [read_headers(model_dir).images[int(i)] for i in image_ids]
     offsets = np.concatenate([[0], np.cumsum([im.num_points2D for im in images])]).astype(np.int64)
     np.save(out / "image_ids.npy", image_ids)
     np.save(out / "cam_from_world.npy", np.array([im.cam_from_world for im in images]).reshape(-1, 3, 4))

@@ -23,7 +23,7 @@ def test_arrays_equal_the_pycolmap_model(street, tmp_path, kind):
     folder = tmp_path / "model"
     folder.mkdir()
     (model.write_binary if kind == "binary" else model.write_text)(str(folder))
-    geometry = map_geometry(tmp_path / "cache", folder, headers_of(model))
+    geometry = map_geometry(tmp_path / "cache", folder)
     assert list(geometry.image_ids) == sorted(model.reg_image_ids())
     for image_id in model.reg_image_ids():
         for got, want in zip(geometry.image(image_id), expected(model, image_id)):
@@ -38,15 +38,15 @@ def test_built_once_and_again_when_the_model_changes(street, tmp_path):
     folder = tmp_path / "model"
     folder.mkdir()
     model.write_binary(str(folder))
-    first = map_geometry(tmp_path / "cache", folder, headers_of(model)).folder
+    first = map_geometry(tmp_path / "cache", folder).folder
     mtime = (first / "point_xyz.npy").stat().st_mtime_ns
-    assert map_geometry(tmp_path / "cache", folder, headers_of(model)).folder == first
+    assert map_geometry(tmp_path / "cache", folder).folder == first
     assert (first / "point_xyz.npy").stat().st_mtime_ns == mtime
 
     point_id = next(iter(model.points3D))
     model.points3D[point_id].xyz = model.points3D[point_id].xyz + 1.0
     model.write_binary(str(folder))
-    second = map_geometry(tmp_path / "cache", folder, headers_of(model))
+    second = map_geometry(tmp_path / "cache", folder)
     assert second.folder != first and not first.exists()  # the stale arrays are gone
     row = int(np.searchsorted(second.point_ids, point_id))
     np.testing.assert_array_equal(second.point_xyz[row], model.points3D[point_id].xyz)
@@ -78,7 +78,7 @@ def test_cut_files_are_one_error_naming_the_model(street, tmp_path):
     points = (folder / "points3D.bin").read_bytes()
     (folder / "points3D.bin").write_bytes(points[:len(points) // 2])  # the header still says every point
     with pytest.raises(InputError, match=r"model: cannot read the COLMAP model \("):
-        map_geometry(tmp_path / "cache", folder, read_model_headers(folder))
+        map_geometry(tmp_path / "cache", folder)
     assert not any((tmp_path / "cache" / "map_geometry").iterdir())  # nothing half-built
     images = (folder / "images.bin").read_bytes()
     (folder / "images.bin").write_bytes(images[:len(images) // 2])

@@ -13,7 +13,7 @@ import pytest
 
 from colmap_cd.cli import main
 from colmap_cd.map_geometry import map_geometry
-from colmap_cd.workspace import Workspace, read_model_headers
+from colmap_cd.workspace import Workspace
 
 
 def _mount(*args) -> bool:
@@ -75,7 +75,7 @@ def test_a_full_disk_in_the_database_then_a_run_with_space_finishes(aligned_stre
                                                                     capsys):
     source = copy_workspace(aligned_street)
     # The map's arrays are there already (as after any earlier detect): the disk fills in the database.
-    map_geometry(source.root / "cd_cache", source.sparse, read_model_headers(source.sparse))
+    map_geometry(source.root / "cd_cache", source.sparse)
     ws = _disk_nearly_full(mounts, tmp_path, source, free_kib=300)
     argv = ["detect", str(ws.root), "--semantics", "none", "--segments", "none", "--workers", "1", "--quiet"]
     assert main(argv) == 1
@@ -95,7 +95,7 @@ def test_a_full_disk_in_the_database_then_a_run_with_space_finishes(aligned_stre
 def test_a_full_disk_in_the_segmentation_cache_leaves_no_partial_file(aligned_street, mounts, copy_workspace,
                                                                        tmp_path, capsys):
     source = copy_workspace(aligned_street)
-    map_geometry(source.root / "cd_cache", source.sparse, read_model_headers(source.sparse))
+    map_geometry(source.root / "cd_cache", source.sparse)
     ws = _disk_nearly_full(mounts, tmp_path, source, free_kib=64)
     assert main(["detect", str(ws.root), "--semantics", "none", "--workers", "1", "--quiet"]) == 1
     assert "No space left on device" in _error_line(capsys)
