@@ -35,7 +35,7 @@ from sample_workspace import built_street, ingested_workspace, work_folder
 
 # Profile rows: (label, functions whose cumulative time the row is). Rows are disjoint.
 PARTS = [
-    ("segmentation (Felzenszwalb, scikit-image)", [("visual.py", "predict")]),
+    ("segmentation (Felzenszwalb)", [("visual.py", "predict")]),
     ("guided test: SIFT descriptors at frames", [("detect.py", "_sift_at")]),
     ("transfers through the lenses (footprints, warps)", [("lens.py", "footprint"), ("lens.py", "warp")]),
     ("same-structure test", [("detect.py", "same_structure")]),

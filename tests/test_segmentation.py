@@ -186,7 +186,27 @@ def test_superpixels_and_cache(tmp_path):
     assert len(np.unique(stored)) == 2 and ((stored == stored[0, 0]) == (wide == wide[0, 0])).all()
 
 
-def test_felzenszwalb_in_opencv_and_in_scikit_image(monkeypatch):
+def test_felzenszwalb_gives_scikit_images_segments(street):
+    """The compiled Felzenszwalb segments the street's map and query images as scikit-image does:
+    the same ids at every pixel, in colour and in grey, at the defaults and finer."""
+    from skimage.segmentation import felzenszwalb as skimage_felzenszwalb
+
+    from colmap_cd.segmentation.felzenszwalb import felzenszwalb
+    paths = sorted((street / "map" / "images").glob("*.jpg"))[:3] + sorted((street / "queries" / "images").glob("*.jpg"))[:3]
+    assert len(paths) == 6
+    for path in paths:
+        rgb = np.ascontiguousarray(cv2.imread(str(path))[..., ::-1])
+        for scale, sigma, min_size in [(400, 0.8, 400), (100, 0.5, 50)]:
+            ours = felzenszwalb(rgb, scale, sigma, min_size)
+            theirs = skimage_felzenszwalb(rgb, scale=scale, sigma=sigma, min_size=min_size)
+            assert ours.dtype == np.int32 and ours.max() > 10
+            np.testing.assert_array_equal(ours, theirs, err_msg=f"{path.name} {scale} {sigma} {min_size}")
+        grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        np.testing.assert_array_equal(felzenszwalb(grey, 400, 0.8, 400),
+                                      skimage_felzenszwalb(grey, scale=400, sigma=0.8, min_size=400, channel_axis=None))
+
+
+def test_felzenszwalb_in_opencv_and_here(monkeypatch):
     from colmap_cd.segmentation import visual
     image = _image()
     skimage, opencv = segment_backend("felzenszwalb"), segment_backend("felzenszwalb-opencv")

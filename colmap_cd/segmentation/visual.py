@@ -1,7 +1,8 @@
 """Visual segmentation backends: fine, visually coherent regions (int32 segment ids, H x W).
 
-  ``felzenszwalb``       scikit-image's Felzenszwalb-Huttenlocher graph-based superpixels (default)
-  ``felzenszwalb-opencv`` OpenCV's implementation of the same (contrib's ximgproc), 2.5x faster
+  ``felzenszwalb``       Felzenszwalb-Huttenlocher graph-based superpixels (default): scikit-image's
+                         algorithm and segments, compiled by numba (segmentation/felzenszwalb.py)
+  ``felzenszwalb-opencv`` OpenCV's implementation of the same (contrib's ximgproc)
   ``slic``               scikit-image's SLIC superpixels
   ``torchscript:PATH``   a TorchScript model: input (B, 3, h, w) float32 RGB in [0, 1], output
                          (B, h', w') integer segment ids or (B, K, h', w') scores (argmax);
@@ -18,6 +19,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
+from .felzenszwalb import felzenszwalb
 
 
 @dataclass
@@ -47,14 +49,14 @@ def _opencv_graph_segmentation():
 
 
 class Superpixels:
-    """Felzenszwalb-Huttenlocher graph segmentation (scikit-image's, or OpenCV's) or SLIC.
+    """Felzenszwalb-Huttenlocher graph segmentation (scikit-image's algorithm compiled by numba,
+    or OpenCV's) or SLIC (scikit-image's).
 
-    OpenCV's Felzenszwalb (``felzenszwalb-opencv``, C++) takes 0.13 s per 640 x 480 image
-    against 0.33 s for scikit-image's with the same parameters, and the two differ in rounding
-    and ties, not in kind. Map F1 on the hard sample's seeds 0 / 1 / 2 and the small street's
-    0 / 1: 0.774 / 0.792 / 0.699 / 0.821 / 0.847 with OpenCV's, 0.797 / 0.780 / 0.707 / 0.828 /
-    0.840 with scikit-image's; but on the real TSUNAMI pairs 0.531 against 0.574, so the default
-    stays scikit-image's.
+    Per 640 x 480 image: 0.07 s for ``felzenszwalb`` (the segments scikit-image's gives, which
+    takes 0.4 s), 0.13 s for OpenCV's (``felzenszwalb-opencv``, C++), whose segments differ in
+    rounding and ties, not in kind: map F1 on the hard sample's seeds 0 / 1 / 2 and the small
+    street's 0 / 1 was 0.774 / 0.792 / 0.699 / 0.821 / 0.847 with OpenCV's against 0.797 / 0.780
+    / 0.707 / 0.828 / 0.840, and 0.531 against 0.574 on the real TSUNAMI pairs.
     """
 
     def __init__(self, method: str, options: SuperpixelOptions):
@@ -76,14 +78,11 @@ class Superpixels:
         if self.method == "felzenszwalb-opencv":
             segmenter = self.graph_segmentation(o.felzenszwalb_sigma, o.felzenszwalb_scale, o.felzenszwalb_min_size)
             return segmenter.processImage(np.ascontiguousarray(image)).astype(np.int32)
-        from skimage.segmentation import felzenszwalb, slic
         rgb = image[..., ::-1]
         if self.method == "felzenszwalb":
-            seg = felzenszwalb(rgb, scale=o.felzenszwalb_scale, sigma=o.felzenszwalb_sigma,
-                               min_size=o.felzenszwalb_min_size)
-        else:
-            seg = slic(rgb, n_segments=o.slic_segments, compactness=o.slic_compactness, start_label=0)
-        return seg.astype(np.int32)
+            return felzenszwalb(rgb, o.felzenszwalb_scale, o.felzenszwalb_sigma, o.felzenszwalb_min_size)
+        from skimage.segmentation import slic
+        return slic(rgb, n_segments=o.slic_segments, compactness=o.slic_compactness, start_label=0).astype(np.int32)
 
 
 class TorchScriptSegments:
