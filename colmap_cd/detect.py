@@ -5,7 +5,10 @@ For each side of a pair (map image with H = map_from_query; query image with H^-
      excluded semantic classes;
   2. each keypoint of this image is *ignored* when it has no 3D point (map side), its point is
      closer than ``min_depth_m`` to the camera, it lies on an excluded class or outside the
-     common area; otherwise it is *unchanged* when its patch is found in the other image and
+     common area, or where the other image shows an excluded class that stands in front of
+     surfaces (OCCLUDING_CLASSES: a parked van hides the facade behind it from that image;
+     the segments' decision still covers those pixels, from the votes around them);
+     otherwise it is *unchanged* when its patch is found in the other image and
      *changed* if not. ``match="guided"`` (default) compares its SIFT descriptor with the other
      image's descriptor at the frame H transfers it to, against a threshold calibrated on the
      pair (``guided_unchanged``); ``match="detected"`` (the paper's test) looks for a keypoint
@@ -55,7 +58,7 @@ from tqdm import tqdm
 from .errors import InputError
 from .lens import ImageTransfer, Lens, lenses_by_image
 from .map_geometry import MapGeometry, map_geometry
-from .segmentation.semantic import DEFAULT_EXCLUDED, excluded_ids, semantic_backend
+from .segmentation.semantic import DEFAULT_EXCLUDED, OCCLUDING_IDS, excluded_ids, semantic_backend
 from .segmentation.visual import SuperpixelOptions, segment_backend
 from .stage import RUNTIME, StageOptions, WorkerState, run_stage
 from .store import Store
@@ -321,14 +324,26 @@ def guided_unchanged(a: SideInputs, b: SideInputs, b_from_a: ImageTransfer, cand
     fa = _guided_frames(a, b_from_a, candidate_a, options, a_in_b)
     fb = _guided_frames(b, b_from_a.inverse(), candidate_b, options, b_in_a)
     test_a, test_b = _GuidedTest(fa, options.guided_quantile), _GuidedTest(fb, options.guided_quantile)
-    na, nb = len(fa.idx), len(fb.idx)
-    desc_a = _sift_at(a.gray, np.vstack([fa.here, test_b.first_there()]))
-    desc_b = _sift_at(b.gray, np.vstack([fb.here, test_a.first_there()]))
-    test_a.first(desc_a[:na], desc_b[nb:])
-    test_b.first(desc_b[:nb], desc_a[na:])
+    own_a, a_at_b_frames = _described(a, fa, test_b.first_there())
+    own_b, b_at_a_frames = _described(b, fb, test_a.first_there())
+    test_a.first(own_a, b_at_a_frames)
+    test_b.first(own_b, a_at_b_frames)
     test_a.second(_sift_at(b.gray, test_a.second_there()))
     test_b.second(_sift_at(a.gray, test_b.second_there()))
     return test_a.unchanged(len(a.kp)), test_b.unchanged(len(b.kp))
+
+
+def _described(side: SideInputs, frames: _GuidedFrames, other_frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """((n, 128), (m, 128)) float32 descriptors of side's image at its own frames (frames.here,
+    remembered in side.own_desc) and at other_frames (m, 4), in one pass over its pyramid."""
+    if side.own_desc is None:
+        side.own_desc = np.zeros((len(side.kp), 128), np.float32)
+        side.described = np.zeros(len(side.kp), bool)
+    new = ~side.described[frames.idx]
+    desc = _sift_at(side.gray, np.vstack([frames.here[new], other_frames]))
+    side.own_desc[frames.idx[new]] = desc[:int(new.sum())]
+    side.described[frames.idx[new]] = True
+    return side.own_desc[frames.idx], desc[int(new.sum()):]
 
 
 def median_nn_distance(desc_a: np.ndarray, desc_b: np.ndarray) -> float:
@@ -361,6 +376,11 @@ class SideInputs:
     lens: Lens | None = None  # the camera's distortion, or None for a pinhole camera
     xyz: np.ndarray | None = None  # (N, 3) world points of the keypoints (NaN where none), map images
     project: object = None  # world points (K, 3) -> (K, 2) pixels (inf behind) by the VPS pose, queries
+    # The guided test's OpenCV SIFT descriptors of this image's keypoints at their own frames
+    # ((N, 128) float32, valid where described): the same in every pair, and a map image's
+    # inputs are kept across its pairs (DetectWorker).
+    own_desc: np.ndarray | None = None
+    described: np.ndarray | None = None
 
 
 def keypoint_frames(keypoints: np.ndarray) -> np.ndarray:
@@ -398,19 +418,26 @@ def _classify(this: SideInputs, other: SideInputs, this_from_other: ImageTransfe
     valid = common.copy()
     if this.labels is not None:
         valid &= ~np.isin(this.labels, excluded)
+    # What the other image shows of an excluded class (a van parked in front of the facade)
+    # hides this image's surface there: nothing to compare it with.
+    occluders = np.intersect1d(excluded, OCCLUDING_IDS)
+    hidden = (warp_area(np.isin(other.labels, occluders), this_from_other, this.size) if other.labels is not None
+              else np.zeros_like(valid))
     n = len(this.kp)
     states = np.full(n, IGNORED, dtype=object)
     reasons = np.full(n, None, dtype=object)
     rows, cols = _pixel_index(this.kp, this.size)
     excluded_kp = np.isin(this.labels[rows, cols], excluded) if this.labels is not None else np.zeros(n, bool)
     outside = ~common[rows, cols]
+    hidden_kp = hidden[rows, cols] & ~outside
     too_close = (this.has_3d & (this.depth < options.min_depth_m) if options.min_depth_m > 0
                  else np.zeros(n, bool))
     reasons[outside] = "outside common area"
+    reasons[hidden_kp] = "excluded class in the other image"
     reasons[excluded_kp] = "excluded class"
     reasons[too_close] = "too close"
     reasons[~this.has_3d] = "no 3D point"
-    candidate = this.has_3d & ~too_close & ~excluded_kp & ~outside
+    candidate = this.has_3d & ~too_close & ~excluded_kp & ~outside & ~hidden_kp
     states[candidate] = CHANGED
     if options.match in ("detected", "both"):
         unchanged = classify_keypoints(this.kp, this.desc, other_kp_here, other.desc, candidate,

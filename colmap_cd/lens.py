@@ -17,6 +17,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pycolmap
+from numba import njit
 
 from .homography import footprint, transfer, warp_image
 
@@ -128,15 +129,26 @@ def _transfer_in_front(H: np.ndarray, points: np.ndarray) -> np.ndarray:
     return out
 
 
+@njit(cache=True)
 def _bilinear(lattice: np.ndarray, step: int, h: int, w: int) -> np.ndarray:
-    """(h, w, c) values at pixel indices (r, c) from (hl, wl, c) values at indices (step i, step j),
-    bilinearly; NaN nodes make their cells NaN."""
-    def along(values, n, axis):
-        t = np.arange(n) / step
-        i0 = np.minimum(np.floor(t).astype(int), values.shape[axis] - 2)
-        f = (t - i0).reshape([-1 if a == axis else 1 for a in range(values.ndim)])
-        return np.take(values, i0, axis) * (1 - f) + np.take(values, i0 + 1, axis) * f
-    return along(along(lattice, h, 0), w, 1)
+    """(h, w, 2) float64 values at pixel indices (r, c) from (hl, wl, 2) values at indices
+    (step i, step j), bilinearly; a cell with a non-finite node is inf."""
+    out = np.empty((h, w, 2))
+    hl, wl = lattice.shape[0], lattice.shape[1]
+    for r in range(h):
+        i = min(r // step, hl - 2)
+        fy = r / step - i
+        for c in range(w):
+            j = min(c // step, wl - 2)
+            fx = c / step - j
+            for d in range(2):
+                v = ((lattice[i, j, d] * (1 - fx) + lattice[i, j + 1, d] * fx) * (1 - fy)
+                     + (lattice[i + 1, j, d] * (1 - fx) + lattice[i + 1, j + 1, d] * fx) * fy)
+                out[r, c, d] = v
+            if not (np.isfinite(out[r, c, 0]) and np.isfinite(out[r, c, 1])):
+                out[r, c, 0] = np.inf
+                out[r, c, 1] = np.inf
+    return out
 
 
 class ImageTransfer:
@@ -149,6 +161,7 @@ class ImageTransfer:
         self.source = source if source is not None and source.distorted else None
         self.target = target if target is not None and target.distorted else None
         self._source_coords = {}
+        self._maps = {}
 
     @property
     def plain(self) -> bool:
@@ -195,10 +208,18 @@ class ImageTransfer:
             if self.source is not None:
                 p = self.source.to_image(p)
             lattice = np.where(np.isfinite(p), p, np.nan).reshape(len(rows), len(cols), 2)
-            coords = _bilinear(lattice, LATTICE_PX, h, w)
-            coords[~np.all(np.isfinite(coords), axis=2)] = np.inf
-            self._source_coords[key] = coords
+            self._source_coords[key] = _bilinear(lattice, LATTICE_PX, h, w)
         return self._source_coords[key]
+
+    def _remap_maps(self, target_size) -> tuple[np.ndarray, np.ndarray]:
+        """cv2.remap's (h, w) float32 x and y maps of source_coords, kept for every warp."""
+        key = tuple(int(v) for v in target_size)
+        if key not in self._maps:
+            coords = self.source_coords(target_size)
+            # OpenCV's raster is COLMAP's pixels - 0.5; pixels without a source sample far outside.
+            maps = np.where(np.isfinite(coords), coords - 0.5, -1e6).astype(np.float32)
+            self._maps[key] = (maps[..., 0], maps[..., 1])
+        return self._maps[key]
 
     def footprint(self, source_size, target_size) -> np.ndarray:
         """(h, w) bool: where the source image of size (w', h') lands in the target image."""
@@ -213,8 +234,6 @@ class ImageTransfer:
         pixels with no source are 0. nearest: nearest-neighbour (masks, labels)."""
         if self.plain:
             return warp_image(image, self.H, target_size, nearest)
-        coords = self.source_coords(target_size)
-        # OpenCV's raster is COLMAP's pixels - 0.5; pixels without a source sample far outside.
-        maps = np.where(np.isfinite(coords), coords - 0.5, -1e6).astype(np.float32)
-        return cv2.remap(image, maps[..., 0], maps[..., 1], cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
+        map_x, map_y = self._remap_maps(target_size)
+        return cv2.remap(image, map_x, map_y, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)

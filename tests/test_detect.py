@@ -12,6 +12,7 @@ from colmap_cd.homography import footprint
 from colmap_cd.lens import ImageTransfer, Lens
 from colmap_cd.errors import InputError
 from colmap_cd.evaluate import evaluate_masks
+from colmap_cd.segmentation.ade20k import ADE20K_ID
 from colmap_cd.store import Store
 
 from helpers import cd_rows
@@ -72,12 +73,35 @@ def test_cross_votes_mark_change_seen_only_in_the_query():
 
 def test_cross_votes_skip_excluded_pixels_of_this_image():
     map_image, query_image = _blank_right_half_pair(np.random.default_rng(1))
-    car = 20  # ADE20K "car": a car parked over the map image's right half
-    map_image.labels = np.where(HALVES == 1, car, 1).astype(np.uint8)
-    m, q = detect_pair(map_image, query_image, np.eye(3), np.array([car]),
-                       Detected(min_blob_px=0, max_hole_px=0))
+    road = ADE20K_ID["road"]  # excluded, but it hides nothing behind it
+    map_image.labels = np.where(HALVES == 1, road, 1).astype(np.uint8)
+    m, q = detect_pair(map_image, query_image, np.eye(3), np.array([road]), Detected(min_blob_px=0, max_hole_px=0))
     assert not m.mask.any()
     assert (q.mask[HALVES == 1] == 255).all()  # the query's view of that half is not excluded
+
+
+def test_what_an_occluder_in_the_other_image_hides_is_not_judged():
+    """A car parked over the map image's right half hides the wall behind it from the map
+    camera: the query's keypoints there have nothing to be compared with, and are ignored."""
+    map_image, query_image = _blank_right_half_pair(np.random.default_rng(1))
+    car = ADE20K_ID["car"]
+    map_image.labels = np.where(HALVES == 1, car, 1).astype(np.uint8)
+    m, q = detect_pair(map_image, query_image, np.eye(3), np.array([car]), Detected(min_blob_px=0, max_hole_px=0))
+    assert not m.mask.any() and not q.mask.any()
+    right = query_image.kp[:, 0] >= 100
+    assert set(q.reasons[right]) == {"excluded class in the other image"} and set(q.states[right]) == {"ignored"}
+    assert set(q.states[~right]) == {"unchanged"}
+    # The same car in the query instead: the map's keypoints behind it are ignored the same way.
+    query_image.labels = np.where(HALVES == 1, car, 1).astype(np.uint8)
+    map_image, _ = _blank_right_half_pair(np.random.default_rng(1))
+    map_image.kp = np.concatenate([map_image.kp, _grid(100, 200)])
+    wall = np.random.default_rng(2).integers(0, 120, (int(right.sum()), 128), dtype=np.uint8)  # the old texture
+    map_image.desc = np.concatenate([map_image.desc, wall])
+    map_image.has_3d, map_image.depth = np.ones(len(map_image.kp), bool), np.full(len(map_image.kp), 10.0)
+    m, _ = detect_pair(map_image, query_image, np.eye(3), np.array([car]), Detected(min_blob_px=0, max_hole_px=0))
+    behind = map_image.kp[:, 0] >= 100
+    assert set(m.reasons[behind]) == {"excluded class in the other image"} and not m.mask.any()
+    assert set(m.states[~behind]) == {"unchanged"}
 
 
 def test_depth_filter_ignores_close_map_points():
