@@ -5,7 +5,8 @@ on an image of the same scene, and where the time goes.
 
 Builds (or reuses, under --work) the small street with ``--preset hard`` (640 x 480 images, a
 distorted map camera), ingests its queries, runs pairs and align once, then times, in this run:
-  - OpenCV SIFT (``cv2.SIFT_create().detectAndCompute``, default threads) on 20 of its images;
+  - OpenCV SIFT (``cv2.SIFT_create().detectAndCompute``, default threads) on 40 of its images,
+    the median of 3 rounds;
   - the detect stage (label-map semantics) with --num-workers workers: from scratch, again with
     every segmentation cached, and from scratch with OpenCV's Felzenszwalb; wall time per aligned
     pair, its ratio to one SIFT extraction, and map-side F1 over the full image;
@@ -43,15 +44,20 @@ PARTS = [
 ]
 
 
-def sift_seconds(ws: Workspace, count: int = 20) -> float:
+def sift_seconds(ws: Workspace, count: int = 40, rounds: int = 3) -> float:
+    """Seconds of one OpenCV SIFT extraction (default threads) on the street's images: the
+    median of ``rounds`` rounds over ``count`` images (one round varied by 30 % between runs)."""
     names = sorted(p for p in ws.images.iterdir() if p.suffix == ".jpg")[:count]
     images = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in names]
     sift = cv2.SIFT_create()
     sift.detectAndCompute(images[0], None)  # warm-up
-    start = time.perf_counter()
-    for image in images:
-        sift.detectAndCompute(image, None)
-    return (time.perf_counter() - start) / len(images)
+    times = []
+    for _ in range(rounds):
+        start = time.perf_counter()
+        for image in images:
+            sift.detectAndCompute(image, None)
+        times.append((time.perf_counter() - start) / len(images))
+    return sorted(times)[len(times) // 2]
 
 
 def timed_detect(base: Workspace, work: Path, street: Path, keep_cache: bool, **kw) -> tuple[float, float]:

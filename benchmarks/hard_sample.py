@@ -1,8 +1,9 @@
-"""QMCHANGE on the hard sample preset: the detector's parallax placement (map keypoints, then
-query keypoints), same-structure test and guided search, each on and off, and the geometric semantics against label maps and none, on
-streets with shadows and phones' cameras.
+"""QMCHANGE on the hard sample preset: the detector before this work, its parallax placement and
+same-structure test, the keypoints hidden by the other image's occluders, the segments' votes,
+and the geometric semantics against label maps and none, on streets with shadows and phones'
+cameras (``--preset default`` runs the same rows on the default street).
 
-    python benchmarks/hard_sample.py [--seeds 0 1 2] [--work DIR] [--num-workers N]
+    python benchmarks/hard_sample.py [--seeds 0 1 2] [--preset hard|default] [--work DIR] [--num-workers N]
 
 For each seed, builds (or reuses, under --work) the small street with ``--preset hard``, ingests
 its queries, runs pairs and align once, then detect (label-map semantics unless the row says
@@ -23,33 +24,35 @@ from colmap_cd.workspace import Workspace
 from sample_workspace import built_street, ingested_workspace, seeds_parser, work_folder
 
 CONFIGS = [
-    ("before (no parallax, no same-structure test, 4 px guided search)",
-     dict(parallax=False, structure_ncc=0.0, guided_search_px=4.0)),
-    ("same-structure test only (NCC >= 0.4), 4 px search", dict(parallax=False, guided_search_px=4.0)),
-    ("parallax placement only, 4 px search", dict(structure_ncc=0.0, guided_search_px=4.0)),
-    ("both, 4 px search", dict(guided_search_px=4.0)),
-    ("both, no search, query keypoints placed by H", dict(query_parallax=False)),
-    ("both, no search, query keypoints moved by their map neighbours' parallax (default)", dict()),
+    ("before (no parallax, no same-structure test, 4 px guided search, occluded keypoints judged, 6 votes)",
+     dict(parallax=False, structure_ncc=0.0, guided_search_px=4.0, skip_occluded=False, min_segment_votes=6)),
+    ("parallax and same-structure test, occluded keypoints judged, 6 votes (the default before this work)",
+     dict(skip_occluded=False, min_segment_votes=6)),
+    ("keypoints the other image's occluders hide ignored, 6 votes", dict(min_segment_votes=6)),
+    ("that, segments changed at 8 votes (default)", dict()),
+    ("default, segments changed above 0.8 of their votes (0.7)", dict(segment_change_ratio=0.8)),
     ("default, --semantics geometry", dict(semantics="geometry")),
     ("default, --semantics none", dict(semantics="none")),
 ]
 
 
 def main():
-    args = seeds_parser(__doc__).parse_args()
+    parser = seeds_parser(__doc__)
+    parser.add_argument("--preset", choices=("hard", "default"), default="hard")
+    args = parser.parse_args()
     pycolmap.logging.minloglevel = pycolmap.logging.ERROR
-    print(f"small street, --preset hard, label-map semantics, {args.num_workers or 'all'} workers")
+    print(f"small street, --preset {args.preset}, label-map semantics, {args.num_workers or 'all'} workers")
     print("| seed | aligned pairs | detector | map F1 full | map F1 common | map P / R full | query F1 full |")
     print("|---|---|---|---|---|---|---|")
     with work_folder(args.work, "colmap_cd_hard_") as work:
         for seed in args.seeds:
-            street = built_street(work, f"street_hard_s{seed}", seed=seed, preset="hard")
-            base = ingested_workspace(street, work / f"ws_hard_s{seed}")
+            street = built_street(work, f"street_{args.preset}_s{seed}", seed=seed, preset=args.preset)
+            base = ingested_workspace(street, work / f"ws_{args.preset}_s{seed}")
             pairs.main(base, pairs.PairOptions())
             aligned = align.main(base, align.AlignOptions(num_workers=args.num_workers, progress=False))["aligned"]
             gt = street / "gt" / "change_masks"
             for label, kw in CONFIGS:
-                ws = Workspace.at(work / f"ws_hard_s{seed}_detect")
+                ws = Workspace.at(work / f"ws_{args.preset}_s{seed}_detect")
                 if ws.root.exists():
                     shutil.rmtree(ws.root)
                 shutil.copytree(base.root, ws.root)
@@ -64,7 +67,7 @@ def main():
                 shutil.rmtree(base.root / "cd_cache", ignore_errors=True)
                 shutil.copytree(ws.root / "cd_cache", base.root / "cd_cache")
             shutil.rmtree(base.root, ignore_errors=True)
-            shutil.rmtree(work / f"ws_hard_s{seed}_detect", ignore_errors=True)
+            shutil.rmtree(work / f"ws_{args.preset}_s{seed}_detect", ignore_errors=True)
     sys.exit(0)
 
 

@@ -78,7 +78,10 @@ class DetectOptions(StageOptions):
     min_depth_m: float = field(default=3.0, metadata={"flag": "--min-depth"})  # 0 disables the depth filter
     cross_votes: bool = True  # the other image's keypoints vote in this image's segments too
     combine_sides: bool = True  # each side's mask also takes the other side's, warped
-    min_segment_votes: int = field(default=6, metadata={"flag": "--min-votes"})
+    # 8 votes before a segment can be changed: on the hard sample, map F1 (full image) 0.803 /
+    # 0.801 / 0.741 with 6 and 0.810 (seed 0, tuned) / 0.806 / 0.750 with 8; on the default
+    # street 0.842 / 0.826 / 0.816 against 0.842 / 0.825 / 0.818, TSUNAMI 0.574 against 0.573.
+    min_segment_votes: int = field(default=8, metadata={"flag": "--min-votes"})
     segment_change_ratio: float = field(default=0.7, metadata={"flag": "--segment-ratio"})
     min_blob_px: int = 400
     max_hole_px: int = 2000
@@ -109,6 +112,9 @@ class DetectOptions(StageOptions):
     # over the map keypoints within this radius in the query (query_placed_by_neighbours).
     query_parallax: bool = True
     query_parallax_px: float = 20.0
+    # Keypoints where the other image shows an OCCLUDING_CLASSES class (a parked van, a tree) are
+    # ignored: that image cannot see the surface there.
+    skip_occluded: bool = True
     superpixels: SuperpixelOptions = field(default_factory=SuperpixelOptions)
     write_batch: int = field(default=32, metadata=RUNTIME)
     batch_size: int = field(default=8, metadata=RUNTIME)  # images per TorchScript forward pass
@@ -421,8 +427,8 @@ def _classify(this: SideInputs, other: SideInputs, this_from_other: ImageTransfe
     # What the other image shows of an excluded class (a van parked in front of the facade)
     # hides this image's surface there: nothing to compare it with.
     occluders = np.intersect1d(excluded, OCCLUDING_IDS)
-    hidden = (warp_area(np.isin(other.labels, occluders), this_from_other, this.size) if other.labels is not None
-              else np.zeros_like(valid))
+    hidden = (warp_area(np.isin(other.labels, occluders), this_from_other, this.size)
+              if other.labels is not None and options.skip_occluded and len(occluders) else np.zeros_like(valid))
     n = len(this.kp)
     states = np.full(n, IGNORED, dtype=object)
     reasons = np.full(n, None, dtype=object)
