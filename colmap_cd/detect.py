@@ -794,7 +794,8 @@ def main(ws: Workspace, options: DetectOptions) -> dict:
     segments = segment_backend(options.segments, options.superpixels)
 
     def body(ctx):
-        # By map image: the pairs of one map image tend to meet in one worker's cache.
+        # By map image, 4 pairs a chunk (a map image has about 3): its pairs meet in one worker, which
+        # reads its inputs and describes its keypoints' own frames once.
         todo = sorted(ctx.store.aligned_pairs_with_H(), key=lambda p: (p[2], p[0]))
         ctx.counts.update(pairs=len(todo), detected=0)
         # Learned backends run here, in batches, so forked workers never run torch.
@@ -808,7 +809,7 @@ def main(ws: Workspace, options: DetectOptions) -> dict:
 
         geometry = map_geometry(ws.root / "cd_cache", ws.sparse).folder
         ctx.map(todo, detect_pair_unit, partial(DetectWorker, ws, options, semantics, segments, geometry), write,
-                unit="pair", desc="detect", chunksize=2)
+                unit="pair", desc="detect", chunksize=4)
 
     return run_stage(ws, "detect", options, body,
                      identity={"semantics_backend": semantics.spec, "segments_backend": segments.spec})

@@ -380,10 +380,12 @@ class Store:
                 self.conn.execute("INSERT OR REPLACE INTO cd_pair_masks (pair_id, side, mask, changed_fraction)"
                                   " VALUES (?, ?, ?, ?)", (int(pair_id), side, _encode(r.mask), r.changed_fraction))
             self.conn.execute("DELETE FROM cd_feature_votes WHERE pair_id = ?", (int(pair_id),))
-            self.conn.executemany(
-                "INSERT INTO cd_feature_votes (pair_id, point2D_idx, state, reason) VALUES (?, ?, ?, ?)",
-                ((int(pair_id), i, state, reason)
-                 for i, (state, reason) in enumerate(zip(map_side.states, map_side.reasons))))
+            # One statement per pair, its rows as a JSON array that SQLite unpacks: half the time
+            # of binding ~3,000 rows one by one (the driver writes while the workers detect).
+            votes = json.dumps(list(zip(map_side.states.tolist(), map_side.reasons.tolist())))
+            self.conn.execute(
+                "INSERT INTO cd_feature_votes (pair_id, point2D_idx, state, reason) SELECT ?, key,"
+                " json_extract(value, '$[0]'), json_extract(value, '$[1]') FROM json_each(?)", (int(pair_id), votes))
             self.conn.execute("UPDATE cd_pairs SET status = 'detected' WHERE pair_id = ?", (int(pair_id),))
 
     def pair_masks(self, side: str) -> list[tuple]:
