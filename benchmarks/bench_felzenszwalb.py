@@ -7,8 +7,8 @@ scikit-image's.
 On N map and query images of the small sample street (built in a temporary folder unless
 STREET is given; 640 x 480) and on the TSUNAMI dev pairs (1024 x 224) when present, at the
 detector's parameters (scale 400, sigma 0.8, min size 400); one thread each (the stages run one
-image per worker). "Same segments" counts images whose segment ids equal scikit-image's at every
-pixel.
+image per worker). "Same segments" counts images segmented into the same regions as by
+scikit-image (whatever their numbering), "same ids" those with scikit-image's ids at every pixel.
 """
 
 import argparse
@@ -38,6 +38,12 @@ def methods():
     ]
 
 
+def same_partition(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two (h, w) segmentations have the same segments, whatever their numbering."""
+    pairs = np.unique(np.stack([a.ravel(), b.ravel()], 1), axis=0)
+    return len(pairs) == len(np.unique(a)) == len(np.unique(b))
+
+
 def rows(label: str, images: list[np.ndarray]):
     reference = None
     for name, segment in methods():
@@ -47,11 +53,12 @@ def rows(label: str, images: list[np.ndarray]):
         seconds = (time.perf_counter() - start) / len(images)
         if reference is None:
             reference, base = segments, seconds
-        same = sum(np.array_equal(a, b) for a, b in zip(reference, segments))
+        same = sum(same_partition(a, b) for a, b in zip(reference, segments))
+        ids = sum(np.array_equal(a, b) for a, b in zip(reference, segments))
         count = np.mean([len(np.unique(s)) for s in segments])
         h, w = images[0].shape[:2]
         print(f"| {label} ({w}x{h}) | {name} | {seconds:.3f} | {base / seconds:.1f}x | {count:.0f} | "
-              f"{same}/{len(images)} |", flush=True)
+              f"{same}/{len(images)} | {ids}/{len(images)} |", flush=True)
 
 
 def main():
@@ -65,8 +72,9 @@ def main():
         street = sample_street(args.street, Path(tmp))
         paths = sorted((street / "map" / "images").glob("*.jpg"))[: args.images // 2]
         paths += sorted((street / "queries" / "images").glob("*.jpg"))[: args.images - len(paths)]
-        print("| images | implementation | s per image | speed-up | segments per image | same segments as scikit-image's |")
-        print("|---|---|---|---|---|---|")
+        print("| images | implementation | s per image | speed-up | segments per image | same segments as scikit-image's "
+              "| same ids |")
+        print("|---|---|---|---|---|---|---|")
         rows("sample street", [np.ascontiguousarray(cv2.imread(str(p))[..., ::-1]) for p in paths])
         tsunami = sorted(args.tsunami.glob("t[01]/*.jpg"))
         if tsunami:
