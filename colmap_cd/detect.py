@@ -78,10 +78,11 @@ class DetectOptions(StageOptions):
     min_depth_m: float = field(default=3.0, metadata={"flag": "--min-depth"})  # 0 disables the depth filter
     cross_votes: bool = True  # the other image's keypoints vote in this image's segments too
     combine_sides: bool = True  # each side's mask also takes the other side's, warped
-    # 8 votes before a segment can be changed: on the hard sample, map F1 (full image) 0.803 /
-    # 0.801 / 0.741 with 6 and 0.810 (seed 0, tuned) / 0.806 / 0.750 with 8; on the default
-    # street 0.842 / 0.826 / 0.816 against 0.842 / 0.825 / 0.818, TSUNAMI 0.574 against 0.573.
-    min_segment_votes: int = field(default=8, metadata={"flag": "--min-votes"})
+    # 10 votes before a segment can be changed, chosen on the hard sample's seed 0 (map F1, full
+    # image: 4 0.792, 6 0.803, 8 0.810, 10 0.814, 12 0.819, 16 0.824) as the largest count within
+    # 0.005 of 8's on every default street seed (10: 0.839 / 0.824 / 0.817, 12: 0.831 / 0.822 /
+    # 0.816, 8: 0.842 / 0.825 / 0.818). Held hard seeds 1 / 2: 0.801 / 0.741 with 6, 0.805 / 0.757.
+    min_segment_votes: int = field(default=10, metadata={"flag": "--min-votes"})
     segment_change_ratio: float = field(default=0.7, metadata={"flag": "--segment-ratio"})
     min_blob_px: int = 400
     max_hole_px: int = 2000

@@ -36,7 +36,7 @@ def test_defaults_config_and_flags_in_that_order(tmp_path):
     config = read_config(_config(tmp_path, '[detect]\nsemantics = "none"\nradius_px = 40.0\n'
                                            '[aggregate]\nmin_pairs = 10\n'))
     detect = stage_options("detect", config, {"semantics": "labels:/x"})
-    assert detect.semantics == "labels:/x" and detect.radius_px == 40.0 and detect.min_segment_votes == 8
+    assert detect.semantics == "labels:/x" and detect.radius_px == 40.0 and detect.min_segment_votes == 10
     assert stage_options("aggregate", config, {}).min_pairs == 10
     assert stage_options("propagate", config, {}).min_similarity == 0.25
 
