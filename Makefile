@@ -39,7 +39,9 @@ benchmark: $(STAMP)
 	$(BIN)/python benchmarks/report_sample.py
 	$(BIN)/python benchmarks/distortion_sample.py
 	$(BIN)/python benchmarks/hard_sample.py
+	$(BIN)/python benchmarks/hard_sample.py --preset default
 	$(BIN)/python benchmarks/detect_speed.py
+	$(BIN)/python benchmarks/bench_felzenszwalb.py
 	$(BIN)/python benchmarks/bench_matching.py
 	$(BIN)/python benchmarks/executors.py
 	$(BIN)/python benchmarks/new_cloud.py
