@@ -347,10 +347,11 @@ def _described(side: SideInputs, frames: _GuidedFrames, other_frames: np.ndarray
         side.own_desc = np.zeros((len(side.kp), 128), np.float32)
         side.described = np.zeros(len(side.kp), bool)
     new = ~side.described[frames.idx]
+    num_new = int(new.sum())
     desc = _sift_at(side.gray, np.vstack([frames.here[new], other_frames]))
-    side.own_desc[frames.idx[new]] = desc[:int(new.sum())]
+    side.own_desc[frames.idx[new]] = desc[:num_new]
     side.described[frames.idx[new]] = True
-    return side.own_desc[frames.idx], desc[int(new.sum()):]
+    return side.own_desc[frames.idx], desc[num_new:]
 
 
 def median_nn_distance(desc_a: np.ndarray, desc_b: np.ndarray) -> float:
@@ -425,18 +426,19 @@ def _classify(this: SideInputs, other: SideInputs, this_from_other: ImageTransfe
     valid = common.copy()
     if this.labels is not None:
         valid &= ~np.isin(this.labels, excluded)
-    # What the other image shows of an excluded class (a van parked in front of the facade)
-    # hides this image's surface there: nothing to compare it with.
-    occluders = np.intersect1d(excluded, OCCLUDING_IDS)
-    hidden = (warp_area(np.isin(other.labels, occluders), this_from_other, this.size)
-              if other.labels is not None and options.skip_occluded and len(occluders) else np.zeros_like(valid))
     n = len(this.kp)
     states = np.full(n, IGNORED, dtype=object)
     reasons = np.full(n, None, dtype=object)
     rows, cols = _pixel_index(this.kp, this.size)
     excluded_kp = np.isin(this.labels[rows, cols], excluded) if this.labels is not None else np.zeros(n, bool)
     outside = ~common[rows, cols]
-    hidden_kp = hidden[rows, cols] & ~outside
+    # What the other image shows of an excluded class (a van parked in front of the facade)
+    # hides this image's surface there: nothing to compare it with.
+    hidden_kp = np.zeros(n, bool)
+    occluders = np.intersect1d(excluded, OCCLUDING_IDS)
+    if other.labels is not None and options.skip_occluded and len(occluders):
+        hidden = warp_area(np.isin(other.labels, occluders), this_from_other, this.size)
+        hidden_kp = hidden[rows, cols] & ~outside
     too_close = (this.has_3d & (this.depth < options.min_depth_m) if options.min_depth_m > 0
                  else np.zeros(n, bool))
     reasons[outside] = "outside common area"

@@ -209,10 +209,10 @@ def test_felzenszwalb_gives_scikit_images_segments(street):
 def test_felzenszwalb_in_opencv_and_here(monkeypatch):
     from colmap_cd.segmentation import visual
     image = _image()
-    skimage, opencv = segment_backend("felzenszwalb"), segment_backend("felzenszwalb-opencv")
-    assert skimage.spec == "felzenszwalb:400,0.8,400" and opencv.spec == "felzenszwalb-opencv:400,0.8,400"
+    ours, opencv = segment_backend("felzenszwalb"), segment_backend("felzenszwalb-opencv")
+    assert ours.spec == "felzenszwalb:400,0.8,400" and opencv.spec == "felzenszwalb-opencv:400,0.8,400"
     # The same algorithm: the regions of the top half, the bottom half and the rectangle agree.
-    a, b = opencv.predict(image), skimage.predict(image)
+    a, b = opencv.predict(image), ours.predict(image)
     assert a.shape == b.shape == (120, 160) and a.dtype == b.dtype == np.int32
     for probe in [(10, 10), (100, 150), (95, 40)]:
         assert ((a == a[probe]) == (b == b[probe])).mean() > 0.95

@@ -27,17 +27,18 @@ DEFAULT_EXCLUDED = ("sky", "tree", "grass", "plant", "flower", "person", "car", 
                     "van", "bicycle", "minibike", "road", "floor", "sidewalk", "earth", "water")
 
 
-# Classes that stand in front of the surfaces the maps are of: where another image shows one,
-# the surface behind it is hidden from that image (the ground and the sky hide nothing).
-OCCLUDING_CLASSES = ("tree", "plant", "person", "car", "bus", "truck", "van", "bicycle", "minibike")
-
-
 def excluded_ids(names) -> np.ndarray:
     """ADE20K names -> sorted id array; InputError for an unknown name."""
     unknown = [n for n in names if n not in ADE20K_ID]
     if unknown:
         raise InputError(f"unknown ADE20K class names: {', '.join(unknown)}")
     return np.array(sorted(ADE20K_ID[n] for n in names), np.uint8)
+
+
+# Classes that stand in front of the surfaces the maps are of: where another image shows one,
+# the surface behind it is hidden from that image (the ground and the sky hide nothing).
+OCCLUDING_CLASSES = ("tree", "plant", "person", "car", "bus", "truck", "van", "bicycle", "minibike")
+OCCLUDING_IDS = excluded_ids(OCCLUDING_CLASSES)
 
 
 class NoSemantics:
@@ -117,6 +118,3 @@ def semantic_backend(spec: str, ws=None):
     if kind == "torchscript" and arg:
         return TorchScriptSemantics(Path(arg))
     raise InputError(f"unknown semantic backend {spec!r} (none, geometry, labels:DIR or torchscript:PATH)")
-
-
-OCCLUDING_IDS = excluded_ids(OCCLUDING_CLASSES)
