@@ -52,7 +52,6 @@ import cv2
 import numpy as np
 import pycolmap
 from scipy.spatial import cKDTree
-from skimage.morphology import remove_small_holes, remove_small_objects
 from tqdm import tqdm
 
 from .errors import InputError
@@ -199,8 +198,10 @@ def _sift_at(gray: np.ndarray, frames: np.ndarray) -> np.ndarray:
     sigma = np.maximum(np.asarray(sizes, np.float64) / 2, 1e-3)
     octave = np.clip(np.floor(np.log2(sigma / 1.6)), 0, 7).astype(int)
     layer = np.clip(np.round(3 * np.log2(sigma / (1.6 * 2.0 ** octave))), 0, 3).astype(int)
-    keypoints = [cv2.KeyPoint(float(x), float(y), float(s), float(np.degrees(a)) % 360.0, 0, int(o | (lay << 8)), i)
-                 for i, ((x, y), s, a, o, lay) in enumerate(zip(points, sizes, angles, octave, layer))]
+    # Python floats and ints (tolist): cv2.KeyPoint converts numpy scalars slowly.
+    keypoints = list(map(cv2.KeyPoint, points[:, 0].tolist(), points[:, 1].tolist(), sizes.tolist(),
+                         (np.degrees(angles) % 360.0).tolist(), [0.0] * len(frames),
+                         (octave | (layer << 8)).tolist(), range(len(frames))))
     kept, desc = _OPENCV_SIFT.compute(gray, keypoints)
     if desc is not None:
         out[[k.class_id for k in kept]] = desc
@@ -425,7 +426,7 @@ def _classify(this: SideInputs, other: SideInputs, this_from_other: ImageTransfe
     common = this_from_other.footprint(other.size, this.size)
     valid = common.copy()
     if this.labels is not None:
-        valid &= ~np.isin(this.labels, excluded)
+        valid &= ~in_classes(this.labels, excluded)
     n = len(this.kp)
     states = np.full(n, IGNORED, dtype=object)
     reasons = np.full(n, None, dtype=object)
@@ -437,7 +438,7 @@ def _classify(this: SideInputs, other: SideInputs, this_from_other: ImageTransfe
     hidden_kp = np.zeros(n, bool)
     occluders = np.intersect1d(excluded, OCCLUDING_IDS)
     if other.labels is not None and options.skip_occluded and len(occluders):
-        hidden = warp_area(np.isin(other.labels, occluders), this_from_other, this.size)
+        hidden = warp_area(in_classes(other.labels, occluders), this_from_other, this.size)
         hidden_kp = hidden[rows, cols] & ~outside
     too_close = (this.has_3d & (this.depth < options.min_depth_m) if options.min_depth_m > 0
                  else np.zeros(n, bool))
@@ -526,13 +527,33 @@ def warp_area(area: np.ndarray, this_from_other: ImageTransfer, size) -> np.ndar
     return this_from_other.warp(area.astype(np.uint8), size, nearest=True) > 0
 
 
+def in_classes(labels: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """(h, w) bool: pixels of a label map whose class is one of ids (np.isin, by table for uint8)."""
+    if labels.dtype != np.uint8:
+        return np.isin(labels, ids)
+    table = np.zeros(256, bool)
+    table[np.asarray(ids, np.int64)[(ids >= 0) & (ids < 256)]] = True
+    return table[labels]
+
+
+def without_components(mask: np.ndarray, max_size: int) -> np.ndarray:
+    """(h, w) bool mask without its 4-connected components of at most max_size pixels
+    (skimage.morphology.remove_small_objects's rule, in OpenCV)."""
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask.view(np.uint8), connectivity=4)
+    keep = stats[:, cv2.CC_STAT_AREA] > max_size
+    keep[0] = False  # OpenCV's label 0 is the background
+    return keep[labels]
+
+
 def clean_mask(area: np.ndarray, valid: np.ndarray, options: DetectOptions) -> np.ndarray:
-    """(h, w) uint8 0/255: area within valid, small blobs removed and small holes filled."""
+    """(h, w) uint8 0/255: area within valid, blobs of at most ``min_blob_px`` removed and holes
+    of at most ``max_hole_px`` filled (4-connected, as scikit-image's remove_small_objects and
+    remove_small_holes count them)."""
     mask = area & valid
     if options.min_blob_px > 0:
-        mask = remove_small_objects(mask, max_size=options.min_blob_px)
+        mask = without_components(mask, options.min_blob_px)
     if options.max_hole_px > 0:
-        mask = remove_small_holes(mask, max_size=options.max_hole_px)
+        mask = ~without_components(~mask, options.max_hole_px)
     mask &= valid
     return np.where(mask, 255, 0).astype(np.uint8)
 

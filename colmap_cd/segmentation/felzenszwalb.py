@@ -73,32 +73,27 @@ def _find(parent: np.ndarray, n: int) -> int:
 
 
 @njit(cache=True)
+def _edge_ends(index: np.int64, w: int) -> tuple:
+    """The two pixels of the edge p * 4 + direction (branch-free: directions are in random order)."""
+    p, d = index >> 2, index & 3
+    return p + (d == 3), p + 1 + (d > 0) * (w - 1) + (d == 2)
+
+
+@njit(cache=True)
 def _merge(keys: np.ndarray, weights: np.ndarray, index_bits: int, h: int, w: int, k: float,
            min_size: int) -> np.ndarray:
     """(h * w,) int32 segment ids, numbered in raster order of their first pixels, from the
     sorted edge keys and their weights."""
     n = keys.size
     low = np.uint64((1 << index_bits) - 1)
-    ends = np.empty(2 * n, np.int32)
-    for i in range(n):
-        index = np.int64(keys[i] & low)
-        p, d = index // _DIRECTIONS, index % _DIRECTIONS
-        if d == 0:
-            a, b = p, p + 1
-        elif d == 1:
-            a, b = p, p + w
-        elif d == 2:
-            a, b = p, p + w + 1
-        else:
-            a, b = p + 1, p + w
-        ends[2 * i], ends[2 * i + 1] = a, b
     num_pixels = h * w
     # A segment's root is its first pixel (scikit-image's too), which numbers the segments alike.
     parent = np.arange(num_pixels).astype(np.int32)
     internal_size = np.zeros((num_pixels, 2))  # per root: Int(C), |C|; side by side, one cache line
     internal_size[:, 1] = 1.0
     for i in range(n):
-        a, b = _find(parent, ends[2 * i]), _find(parent, ends[2 * i + 1])
+        a, b = _edge_ends(np.int64(keys[i] & low), w)
+        a, b = _find(parent, a), _find(parent, b)
         if a == b:
             continue
         weight = weights[i]
@@ -109,10 +104,17 @@ def _merge(keys: np.ndarray, weights: np.ndarray, index_bits: int, h: int, w: in
             parent[b] = a
             internal_size[a, 1] += internal_size[b, 1]
             internal_size[a, 0] = weight
+    small = np.empty(num_pixels, np.bool_)
     for p in range(num_pixels):  # every parent precedes its child: one pass flattens the forest
         parent[p] = parent[parent[p]]
+        small[p] = internal_size[parent[p], 1] < min_size
+    # Segments only grow, so an edge between two pixels of segments already min_size large can
+    # merge nothing: only edges touching a small segment need their roots found.
     for i in range(n):
-        a, b = _find(parent, ends[2 * i]), _find(parent, ends[2 * i + 1])
+        a, b = _edge_ends(np.int64(keys[i] & low), w)
+        if not (small[a] or small[b]):
+            continue
+        a, b = _find(parent, a), _find(parent, b)
         if a != b and (internal_size[a, 1] < min_size or internal_size[b, 1] < min_size):
             if a > b:
                 a, b = b, a
