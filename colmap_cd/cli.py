@@ -409,7 +409,7 @@ def _executor(args) -> dict:
 
 def _add_kernel_args(p: argparse.ArgumentParser, with_3d: bool = True):
     """The QMCHANGE kernel's options, shared by detect and compare (no 3D points: no depth filter)."""
-    from .compare import COMPARE_SEARCH_PX
+    from .compare import COMPARE_OCTAVE_SHIFT, COMPARE_SEARCH_PX
     from .detect import MATCH_TESTS, DetectOptions as D
     p.add_argument("--semantics", default=D.semantics, help="none, geometry, labels:DIR or torchscript:PATH")
     p.add_argument("--segments", default=D.segments, help="felzenszwalb, felzenszwalb-opencv, slic, none or torchscript:PATH")
@@ -423,6 +423,10 @@ def _add_kernel_args(p: argparse.ArgumentParser, with_3d: bool = True):
                    help="guided test: unchanged when closer than this quantile of distances to unrelated positions")
     p.add_argument("--guided-search", type=float, default=D.guided_search_px if with_3d else COMPARE_SEARCH_PX,
                    help="guided test: also try 8 positions this far (px) around the transferred one; 0: off")
+    p.add_argument("--guided-octave-shift", type=float,
+                   default=D.guided_octave_shift if with_3d else COMPARE_OCTAVE_SHIFT,
+                   help="guided test: sample descriptors in the pyramid octave of a scale this many octaves larger "
+                        "than the keypoint's (0-1; larger is faster and coarser)")
     p.add_argument("--descriptor-factor", type=float, default=D.descriptor_factor,
                    help="unchanged when the descriptor distance < this x the pair's median NN distance")
     if with_3d:
@@ -450,7 +454,8 @@ def _kernel_options(args, **kw):
     excluded = tuple(n.strip() for n in args.exclude.split(",")) if args.exclude else DetectOptions.excluded_classes
     return DetectOptions(
         semantics=args.semantics, segments=args.segments, excluded_classes=excluded, match=args.match,
-        guided_quantile=args.guided_quantile, guided_search_px=args.guided_search, radius_px=args.radius, descriptor_factor=args.descriptor_factor,
+        guided_quantile=args.guided_quantile, guided_search_px=args.guided_search,
+        guided_octave_shift=args.guided_octave_shift, radius_px=args.radius, descriptor_factor=args.descriptor_factor,
         min_depth_m=getattr(args, "min_depth", 0.0), segment_change_ratio=args.segment_ratio, min_segment_votes=args.min_votes,
         cross_votes=not args.no_cross_votes, combine_sides=not args.no_combine, structure_ncc=args.structure_ncc,
         parallax=not getattr(args, "no_parallax", False), **kw)

@@ -6,8 +6,8 @@ that are aligned already), and the QMCHANGE kernel (``detect.detect_pair``) with
 map's role and every keypoint treated as 3D-backed (no depth filter: there is no 3D). The result
 is A's combined change mask.
 
-One default differs from detect's: the guided test searches 3 x 3 positions ``COMPARE_SEARCH_PX``
-apart, because one homography (or none) leaves off-plane structure a few pixels off, while
+Two defaults differ from detect's: the guided test searches 3 x 3 positions ``COMPARE_SEARCH_PX``
+apart (and samples descriptors at the frames' own octaves, COMPARE_OCTAVE_SHIFT), because one homography (or none) leaves off-plane structure a few pixels off, while
 detect places map keypoints by their 3D points. On the TSUNAMI dev pairs (aligned already):
 pooled F1 0.574 with the search, 0.547 without.
 """
@@ -31,11 +31,15 @@ from .segmentation.visual import segment_backend
 
 ALIGN_MODES = ("auto", "5dof", "8dof", "identity")
 COMPARE_SEARCH_PX = 4.0
+# Descriptors at the frames' own octaves: with the search, TSUNAMI's F1 is 0.573 at 0 and 0.562 at
+# detect's 0.5 (DetectOptions.guided_octave_shift).
+COMPARE_OCTAVE_SHIFT = 0.0
 
 
 def compare_options(**kw) -> DetectOptions:
-    """compare's kernel options: detect's defaults but the guided search (COMPARE_SEARCH_PX)."""
-    return DetectOptions(**{"guided_search_px": COMPARE_SEARCH_PX, **kw})
+    """compare's kernel options: detect's defaults but the guided search (COMPARE_SEARCH_PX)
+    and the descriptors' octaves (COMPARE_OCTAVE_SHIFT)."""
+    return DetectOptions(**{"guided_search_px": COMPARE_SEARCH_PX, "guided_octave_shift": COMPARE_OCTAVE_SHIFT, **kw})
 
 
 @dataclass

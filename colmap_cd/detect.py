@@ -41,7 +41,6 @@ where the ``radius_px`` comparison and the votes are made.
 from __future__ import annotations
 
 import hashlib
-import itertools
 import os
 import tempfile
 from dataclasses import dataclass, field
@@ -97,6 +96,15 @@ class DetectOptions(StageOptions):
     guided_quantile: float = 0.1
     guided_search_px: float = 0.0
     guided_min_size_px: float = 4.0
+    # The guided descriptors are sampled in the pyramid octave of a scale this many octaves
+    # larger than the frame's (_sift_at): 0.5 takes 25 % less time than 0 (15.5 against 20.6
+    # us a descriptor) and 0.75 half. Map F1 (full image) on the hard sample's seeds 0 (tuned) /
+    # 1 / 2 and the default street's 0 / 1 / 2: 0 0.814 / 0.805 / 0.757 and 0.839 / 0.824 /
+    # 0.817; 0.25 0.814 / 0.807 / 0.762; 0.5 0.813 / 0.806 / 0.763 and 0.845 / 0.823 / 0.817;
+    # 0.75 0.810 / 0.795 / 0.763 and 0.837 / 0.840 / 0.815; 1 0.804 / 0.782 / 0.759. On the
+    # real TSUNAMI pairs without search (compare --guided-search 0) 0.547 at 0 and 0.5, 0.511 at
+    # 0.75; with compare's search 0.573 at 0, 0.562 at 0.5, so compare keeps 0.
+    guided_octave_shift: float = 0.5
     # Same-structure test (same_structure): a changed segment whose pixels correlate with the
     # other image's warped pixels at least this much (zero-mean NCC of blurred grey levels) is
     # unchanged after all: a shadow, an exposure or a colour cast changes brightness, not
@@ -130,6 +138,7 @@ class DetectOptions(StageOptions):
         self.require("match", self.match in MATCH_TESTS, f"must be one of {', '.join(MATCH_TESTS)}")
         self.require("guided_quantile", 0 < self.guided_quantile < 1, "must be in (0, 1)")
         self.require("guided_search_px", self.guided_search_px >= 0, "must be at least 0 (0: no search)")
+        self.require("guided_octave_shift", 0 <= self.guided_octave_shift <= 1, "must be in [0, 1]")
         self.require("structure_ncc", 0 <= self.structure_ncc < 1, "must be in [0, 1)")
 
 
@@ -179,14 +188,17 @@ def classify_keypoints(kp: np.ndarray, desc: np.ndarray, other_kp_warped: np.nda
 _OPENCV_SIFT = None
 
 
-def _sift_at(gray: np.ndarray, frames: np.ndarray) -> np.ndarray:
+def _sift_at(gray: np.ndarray, frames: np.ndarray, octave_shift: float = 0.0) -> np.ndarray:
     """(N, 128) float32 OpenCV SIFT descriptors of gray at frames (N, 4): x, y (px), size (px
     diameter), angle (rad); computed in one pass over the image pyramid.
 
-    Each frame is put in the pyramid octave and layer its scale belongs to, as SIFT's detector
-    would (sigma = size / 2 in [1.6, 3.2) x 2^octave), so a descriptor is sampled from an image
-    blurred and subsampled to its scale: anti-aliased, and a fixed number of pixels per
-    descriptor whatever its size.
+    Each frame is put in a pyramid octave and layer by its scale (sigma = size / 2), so a
+    descriptor is sampled from an image blurred and subsampled to its scale: anti-aliased, and
+    a fixed number of pixels per descriptor whatever its size. The octave is the one SIFT's
+    detector would take (sigma in [1.6, 3.2) x 2^octave) for a scale octave_shift octaves
+    larger: frames in the upper part of an octave go to the next, coarser one, at its first
+    layer (blurred up to 2^octave_shift times more than the frame's scale), where the
+    descriptor's window has a quarter of the pixels (its cost grows with sigma^2 in an octave).
     """
     global _OPENCV_SIFT
     if _OPENCV_SIFT is None:
@@ -196,7 +208,7 @@ def _sift_at(gray: np.ndarray, frames: np.ndarray) -> np.ndarray:
         return out
     points, sizes, angles = frames[:, :2], frames[:, 2], frames[:, 3]
     sigma = np.maximum(np.asarray(sizes, np.float64) / 2, 1e-3)
-    octave = np.clip(np.floor(np.log2(sigma / 1.6)), 0, 7).astype(int)
+    octave = np.clip(np.floor(np.log2(sigma / 1.6) + octave_shift), 0, 7).astype(int)
     layer = np.clip(np.round(3 * np.log2(sigma / (1.6 * 2.0 ** octave))), 0, 3).astype(int)
     # Python floats and ints (tolist): cv2.KeyPoint converts numpy scalars slowly.
     keypoints = list(map(cv2.KeyPoint, points[:, 0].tolist(), points[:, 1].tolist(), sizes.tolist(),
@@ -332,16 +344,18 @@ def guided_unchanged(a: SideInputs, b: SideInputs, b_from_a: ImageTransfer, cand
     fa = _guided_frames(a, b_from_a, candidate_a, options, a_in_b)
     fb = _guided_frames(b, b_from_a.inverse(), candidate_b, options, b_in_a)
     test_a, test_b = _GuidedTest(fa, options.guided_quantile), _GuidedTest(fb, options.guided_quantile)
-    own_a, a_at_b_frames = _described(a, fa, test_b.first_there())
-    own_b, b_at_a_frames = _described(b, fb, test_a.first_there())
+    shift = options.guided_octave_shift
+    own_a, a_at_b_frames = _described(a, fa, test_b.first_there(), shift)
+    own_b, b_at_a_frames = _described(b, fb, test_a.first_there(), shift)
     test_a.first(own_a, b_at_a_frames)
     test_b.first(own_b, a_at_b_frames)
-    test_a.second(_sift_at(b.gray, test_a.second_there()))
-    test_b.second(_sift_at(a.gray, test_b.second_there()))
+    test_a.second(_sift_at(b.gray, test_a.second_there(), shift))
+    test_b.second(_sift_at(a.gray, test_b.second_there(), shift))
     return test_a.unchanged(len(a.kp)), test_b.unchanged(len(b.kp))
 
 
-def _described(side: SideInputs, frames: _GuidedFrames, other_frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _described(side: SideInputs, frames: _GuidedFrames, other_frames: np.ndarray,
+               octave_shift: float) -> tuple[np.ndarray, np.ndarray]:
     """((n, 128), (m, 128)) float32 descriptors of side's image at its own frames (frames.here,
     remembered in side.own_desc) and at other_frames (m, 4), in one pass over its pyramid."""
     if side.own_desc is None:
@@ -349,7 +363,7 @@ def _described(side: SideInputs, frames: _GuidedFrames, other_frames: np.ndarray
         side.described = np.zeros(len(side.kp), bool)
     new = ~side.described[frames.idx]
     num_new = int(new.sum())
-    desc = _sift_at(side.gray, np.vstack([frames.here[new], other_frames]))
+    desc = _sift_at(side.gray, np.vstack([frames.here[new], other_frames]), octave_shift)
     side.own_desc[frames.idx[new]] = desc[:num_new]
     side.described[frames.idx[new]] = True
     return side.own_desc[frames.idx], desc[num_new:]
@@ -634,12 +648,14 @@ def query_placed_by_neighbours(query_kp: np.ndarray, transferred: np.ndarray, ma
     ok = np.all(np.isfinite(error), axis=1)
     if ok.sum() < 3:
         return transferred
-    neighbours = cKDTree(map_kp_in_query[moved][ok]).query_ball_point(query_kp, options.query_parallax_px)
-    counts = np.fromiter(map(len, neighbours), np.int64, len(neighbours))
-    flat = np.fromiter(itertools.chain.from_iterable(neighbours), np.int64, int(counts.sum()))
+    # Every (query keypoint, map keypoint) pair within the radius, as arrays (no Python lists).
+    near = cKDTree(query_kp).sparse_distance_matrix(cKDTree(map_kp_in_query[moved][ok]), options.query_parallax_px,
+                                                    output_type="ndarray")
+    near = near[np.argsort(near["i"], kind="stable")]
+    counts = np.bincount(near["i"], minlength=len(query_kp))
     enough = (counts >= 3) & np.all(np.isfinite(transferred), axis=1)
     out = transferred.copy()
-    out[enough] += _grouped_median(error[ok][flat], counts)[enough]
+    out[enough] += _grouped_median(error[ok][near["j"]], counts)[enough]
     return out
 
 

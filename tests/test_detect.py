@@ -146,6 +146,21 @@ def test_guided_test_finds_unchanged_texture_under_new_light_and_new_texture_cha
         detect_pair(map_image, query_image, np.eye(3), np.array([], int), DetectOptions())
 
 
+def test_octave_shift_moves_only_the_upper_part_of_an_octave():
+    """With octave_shift 0.5 a frame in the lower half of an octave (sigma 1.8) is described as
+    before and one in the upper half (sigma 3.0) in the next octave: another descriptor of the
+    same patch, still closer to it than to an unrelated patch."""
+    rng = np.random.default_rng(5)
+    gray = _texture(rng, (200, 200))
+    frames = np.array([[100.0, 100.0, 3.6, 0.3], [100.0, 100.0, 6.0, 0.3], [40.0, 150.0, 6.0, 0.3]])
+    before, after = detect._sift_at(gray, frames), detect._sift_at(gray, frames, octave_shift=0.5)
+    np.testing.assert_array_equal(after[0], before[0])
+    assert np.linalg.norm(after[1] - before[1]) > 1
+    assert np.linalg.norm(after[1] - before[1]) < np.linalg.norm(after[1] - before[2])
+    with pytest.raises(InputError, match="--guided-octave-shift must be in"):
+        DetectOptions(guided_octave_shift=1.5)
+
+
 @pytest.mark.parametrize("search_px", [0.0, 4.0])
 def test_guided_rounds_decide_as_the_full_search(search_px):
     """_GuidedTest computes the search's other offsets only for keypoints not found at the centre;
