@@ -151,6 +151,31 @@ def _bilinear(lattice: np.ndarray, step: int, h: int, w: int) -> np.ndarray:
     return out
 
 
+@njit(cache=True)
+def _remap_of(coords: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """cv2.remap's (h, w) float32 x and y maps of (h, w, 2) source pixels: OpenCV's raster is
+    COLMAP's pixels - 0.5, and pixels without a source (inf) sample far outside."""
+    h, w = coords.shape[0], coords.shape[1]
+    map_x, map_y = np.empty((h, w), np.float32), np.empty((h, w), np.float32)
+    for r in range(h):
+        for c in range(w):
+            x, y = coords[r, c, 0], coords[r, c, 1]
+            map_x[r, c] = x - 0.5 if np.isfinite(x) else -1e6
+            map_y[r, c] = y - 0.5 if np.isfinite(y) else -1e6
+    return map_x, map_y
+
+
+@njit(cache=True)
+def _inside(coords: np.ndarray, w: float, h: float) -> np.ndarray:
+    """(h', w') bool: the (h', w', 2) source pixels that fall in a w x h source image."""
+    out = np.empty((coords.shape[0], coords.shape[1]), np.bool_)
+    for r in range(coords.shape[0]):
+        for c in range(coords.shape[1]):
+            x, y = coords[r, c, 0], coords[r, c, 1]
+            out[r, c] = x >= 0 and x < w and y >= 0 and y < h
+    return out
+
+
 class ImageTransfer:
     """target_from_source between two images' own pixels: the source lens undistorts, H (3, 3)
     takes source pinhole pixels to target pinhole pixels, the target lens distorts. A lens of
@@ -215,19 +240,14 @@ class ImageTransfer:
         """cv2.remap's (h, w) float32 x and y maps of source_coords, kept for every warp."""
         key = tuple(int(v) for v in target_size)
         if key not in self._maps:
-            coords = self.source_coords(target_size)
-            # OpenCV's raster is COLMAP's pixels - 0.5; pixels without a source sample far outside.
-            maps = np.where(np.isfinite(coords), coords - 0.5, -1e6).astype(np.float32)
-            self._maps[key] = (maps[..., 0], maps[..., 1])
+            self._maps[key] = _remap_of(self.source_coords(target_size))
         return self._maps[key]
 
     def footprint(self, source_size, target_size) -> np.ndarray:
         """(h, w) bool: where the source image of size (w', h') lands in the target image."""
         if self.plain:
             return footprint(self.H, source_size, target_size)
-        coords = self.source_coords(target_size)
-        w, h = source_size
-        return (coords[..., 0] >= 0) & (coords[..., 0] < w) & (coords[..., 1] >= 0) & (coords[..., 1] < h)
+        return _inside(self.source_coords(target_size), float(source_size[0]), float(source_size[1]))
 
     def warp(self, image: np.ndarray, target_size, nearest: bool = False) -> np.ndarray:
         """The source image (h', w'[, c]) resampled into the target's raster of size (w, h);
