@@ -3,7 +3,7 @@ same-structure test, the keypoints hidden by the other image's occluders, the se
 and the geometric semantics against label maps and none, on streets with shadows and phones'
 cameras (``--preset default`` runs the same rows on the default street).
 
-    python benchmarks/hard_sample.py [--seeds 0 1 2] [--preset hard|default] [--work DIR] [--num-workers N]
+    python benchmarks/hard_sample.py [--seeds 0 1 2] [--preset hard|default] [--rows 6,8] [--work DIR] [--num-workers N]
 
 For each seed, builds (or reuses, under --work) the small street with ``--preset hard``, ingests
 its queries, runs pairs and align once, then detect (label-map semantics unless the row says
@@ -23,14 +23,17 @@ from colmap_cd.evaluate import evaluate_masks
 from colmap_cd.workspace import Workspace
 from sample_workspace import built_street, ingested_workspace, seeds_parser, work_folder
 
+# Rows before the half-octave guided descriptors pin guided_octave_shift=0 (their default then).
 CONFIGS = [
     ("before (no parallax, no same-structure test, 4 px guided search, occluded keypoints judged, 6 votes)",
-     dict(parallax=False, structure_ncc=0.0, guided_search_px=4.0, skip_occluded=False, min_segment_votes=6)),
+     dict(parallax=False, structure_ncc=0.0, guided_search_px=4.0, skip_occluded=False, min_segment_votes=6,
+          guided_octave_shift=0.0)),
     ("parallax and same-structure test, occluded keypoints judged, 6 votes (the default before this work)",
-     dict(skip_occluded=False, min_segment_votes=6)),
-    ("keypoints the other image's occluders hide ignored, 6 votes", dict(min_segment_votes=6)),
-    ("that, segments changed at 8 votes", dict(min_segment_votes=8)),
-    ("that, segments changed at 10 votes (default)", dict()),
+     dict(skip_occluded=False, min_segment_votes=6, guided_octave_shift=0.0)),
+    ("keypoints the other image's occluders hide ignored, 6 votes", dict(min_segment_votes=6, guided_octave_shift=0.0)),
+    ("that, segments changed at 8 votes", dict(min_segment_votes=8, guided_octave_shift=0.0)),
+    ("that, segments changed at 10 votes", dict(guided_octave_shift=0.0)),
+    ("that, guided descriptors half an octave coarser (default)", dict()),
     ("default, segments changed above 0.8 of their votes (0.7)", dict(segment_change_ratio=0.8)),
     ("default, --semantics geometry", dict(semantics="geometry")),
     ("default, --semantics none", dict(semantics="none")),
@@ -40,7 +43,12 @@ CONFIGS = [
 def main():
     parser = seeds_parser(__doc__)
     parser.add_argument("--preset", choices=("hard", "default"), default="hard")
+    parser.add_argument("--rows", help="only these rows of the table, 1-based, e.g. 6,8,9 (default: all)")
     args = parser.parse_args()
+    try:
+        configs = [CONFIGS[int(i) - 1] for i in args.rows.split(",")] if args.rows else CONFIGS
+    except (ValueError, IndexError):
+        parser.error(f"--rows: comma-separated numbers from 1 to {len(CONFIGS)}, got {args.rows!r}")
     pycolmap.logging.minloglevel = pycolmap.logging.ERROR
     print(f"small street, --preset {args.preset}, label-map semantics, {args.num_workers or 'all'} workers")
     print("| seed | aligned pairs | detector | map F1 full | map F1 common | map P / R full | query F1 full |")
@@ -52,7 +60,7 @@ def main():
             pairs.main(base, pairs.PairOptions())
             aligned = align.main(base, align.AlignOptions(num_workers=args.num_workers, progress=False))["aligned"]
             gt = street / "gt" / "change_masks"
-            for label, kw in CONFIGS:
+            for label, kw in configs:
                 ws = Workspace.at(work / f"ws_{args.preset}_s{seed}_detect")
                 if ws.root.exists():
                     shutil.rmtree(ws.root)

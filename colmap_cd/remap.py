@@ -17,7 +17,9 @@ Alignment").
 3. Alignment of each sub-model to the map: the scale is the median, over pairs of registered queries, of the
    distance between their VPS camera centres over the distance between their sub-model
    centres; then 3D-3D LO-RANSAC between the scaled sub-model centres and the VPS centres
-   (``pycolmap.estimate_sim3d_robust``, ``map_from_sub``); then ICP (Open3D) from the
+   (``pycolmap.estimate_sim3d_robust``, ``map_from_sub``); its rotation replaced by the mean of
+   what the inliers' VPS orientations say (``align_rotation``; centres along one facade leave
+   the rotation about that line free), scale and translation refitted; then ICP (Open3D) from the
    sub-model's points to the map's unchanged points of the area, kept only when it lowers
    the inlier RMSE without lowering the fitness and moves no camera by more than
    ``icp_max_distance_m``. Point-to-plane ICP (the issue's first choice) slides along the
@@ -30,7 +32,8 @@ Alignment").
    keypoint matched (mutual ratio test) to a keypoint of its paired map images whose 3D point
    is still in the map and reprojects within ``tie_max_error_px`` joins that point's track.
    Bundle adjustment then refines the new images and points with the map's points constant
-   (the map's images are not in the problem), so the new part settles onto the map.
+   (the map's images are not in the problem), so the new part settles onto the map; a
+   sub-model tied by fewer than ``MIN_TIES`` map points keeps two of its poses fixed instead.
 The merged model is written to a temporary folder and renamed.
 """
 
@@ -69,6 +72,12 @@ class RemapOptions(StageOptions):
     site_max_angle_rad: float = 0.5
     sim3_max_error_m: float = 0.5  # RANSAC threshold between camera centres
     min_inlier_share: float = 0.7  # of a sub-model's cameras within sim3_max_error_m, or it is dropped
+    # The rotation of map_from_sub: "orientations" averages what the VPS orientations of the
+    # Sim3's inlier cameras say (align_rotation), "centres" keeps the Sim3's own, which camera
+    # centres along one line (a stretch of one facade) leave free about that line: on the
+    # sample's seed 1 it was 0.8 degrees off, the map's points reprojected 7-15 px off in the
+    # new cameras and one tied the sub-models to the map.
+    rotation_from: str = "orientations"
     icp: str = "point"  # point | plane | none
     icp_max_distance_m: float = 0.1
     tie_max_error_px: float = 4.0
@@ -84,6 +93,7 @@ class RemapOptions(StageOptions):
         self.require("sim3_max_error_m", self.sim3_max_error_m > 0, "must be positive")
         self.require("icp_max_distance_m", self.icp_max_distance_m > 0, "must be positive")
         self.require("icp", self.icp in ("point", "plane", "none"), "must be point, plane or none")
+        self.require("rotation_from", self.rotation_from in ("orientations", "centres"), "must be orientations or centres")
 
 
 # --- alignment ------------------------------------------------------------------------------------
@@ -124,6 +134,21 @@ def align_centres(sub_centres: np.ndarray, map_centres: np.ndarray, max_error_m:
     map_from_sub = sim3_from(found.scale * scale, found.rotation.matrix(), np.asarray(found.translation).reshape(3))
     residuals = np.linalg.norm(apply_sim3(map_from_sub, sub_centres) - map_centres, axis=1)
     return map_from_sub, residuals <= max_error_m, scale
+
+
+def align_rotation(cam_from_sub: np.ndarray, cam_from_map: np.ndarray, sub_centres: np.ndarray,
+                   map_centres: np.ndarray) -> pycolmap.Sim3d:
+    """map_from_sub whose rotation is the chordal mean of what each camera's rotations say
+    (cam_from_map = cam_from_sub sub_from_map, so map_from_sub = cam_from_map^T cam_from_sub),
+    then scale and translation by least squares on the centres (N, 3) under that rotation.
+    cam_from_sub, cam_from_map: (N, 3, 3) rotations of the same cameras."""
+    U, _, Vt = np.linalg.svd(np.einsum("nji,njk->ik", cam_from_map, cam_from_sub))
+    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    a = sub_centres @ R.T
+    a_mean, b_mean = a.mean(0), map_centres.mean(0)
+    spread = float(((a - a_mean) ** 2).sum())
+    scale = float(((a - a_mean) * (map_centres - b_mean)).sum()) / spread if spread > 0 else 1.0
+    return sim3_from(scale, R, b_mean - scale * a_mean)
 
 
 @dataclass
@@ -228,11 +253,13 @@ class AlignedSubModel:
     centre_error_m: np.ndarray  # (N,) distance of each camera centre to its VPS position
 
 
-def align_sub_model(sub: pycolmap.Reconstruction, vps_centres: dict[int, np.ndarray], map_points: np.ndarray,
+def align_sub_model(sub: pycolmap.Reconstruction, vps_centres: dict[int, np.ndarray],
+                    vps_rotations: dict[int, np.ndarray], map_points: np.ndarray,
                     options: RemapOptions) -> AlignedSubModel | None:
-    """Align one sub-model to the map (median scale, Sim3 RANSAC on camera centres, ICP onto
-    the map's unchanged points of the area, (P, 3)); None when too few of its cameras agree
-    with their VPS positions (``min_inlier_share``)."""
+    """Align one sub-model to the map (median scale, Sim3 RANSAC on camera centres, the
+    rotation from the inliers' VPS orientations (``rotation_from``; vps_rotations: (3, 3)
+    cam_from_world), ICP onto the map's unchanged points of the area, (P, 3)); None when too few
+    of its cameras agree with their VPS positions (``min_inlier_share``)."""
     registered = sorted(sub.reg_image_ids())
     sub_centres = np.array([sub.images[i].projection_center() for i in registered])
     target = np.array([vps_centres[i] for i in registered])
@@ -241,6 +268,10 @@ def align_sub_model(sub: pycolmap.Reconstruction, vps_centres: dict[int, np.ndar
         log.info("sub-model of %d cameras dropped: %d agree with their VPS positions within %g m",
                  len(registered), int(inliers.sum()), options.sim3_max_error_m)
         return None
+    if options.rotation_from == "orientations":
+        kept = [i for i, ok in zip(registered, inliers) if ok]
+        map_from_sub = align_rotation(np.array([sub.images[i].cam_from_world().rotation.matrix() for i in kept]),
+                                      np.array([vps_rotations[i] for i in kept]), sub_centres[inliers], target[inliers])
     sub.transform(map_from_sub)
     source = np.array([p.xyz for p in sub.points3D.values()]).reshape(-1, 3)
     icp = None
@@ -254,6 +285,8 @@ def align_sub_model(sub: pycolmap.Reconstruction, vps_centres: dict[int, np.ndar
 
 
 # --- merge -----------------------------------------------------------------------------------------
+
+MIN_TIES = 3  # map points a sub-model needs tied before bundle adjustment may move it
 
 def merge(filtered: pycolmap.Reconstruction, subs: list[pycolmap.Reconstruction], store: Store,
           paired_map_images: dict[int, list[int]], tie_max_error_px: float, tie_max_distance_m: float) -> dict:
@@ -284,12 +317,19 @@ def merge(filtered: pycolmap.Reconstruction, subs: list[pycolmap.Reconstruction]
         config.set_constant_cam_intrinsics(filtered.images[image_id].camera_id)
     for point_id in tied_points:
         config.add_constant_point(point_id)
-    if not tied_points:  # nothing holds the new part in place: keep two poses fixed
-        for image_id in new_ids[:2]:
-            config.set_constant_rig_from_world_pose(filtered.images[image_id].frame_id)
+    # Each sub-model is its own part of the problem: one held by fewer than MIN_TIES map points
+    # keeps two of its aligned poses fixed instead (a single point leaves it free to turn).
+    held = 0
+    for sub in subs:
+        ids = sorted(sub.reg_image_ids())
+        ties = sum(any(el.image_id in ids for el in filtered.points3D[p].track.elements) for p in tied_points)
+        if ties < MIN_TIES:
+            held += 1
+            for image_id in ids[:2]:
+                config.set_constant_rig_from_world_pose(filtered.images[image_id].frame_id)
     summary = pycolmap.create_default_bundle_adjuster(pycolmap.BundleAdjustmentOptions(), config, filtered).solve()
     return {"new_images": len(new_ids), "new_points3D": new_points, "map_points_tied": len(tied_points),
-            "bundle_adjustment": str(summary.termination_type).split(".")[-1]}
+            "sub_models_held_by_poses": held, "bundle_adjustment": str(summary.termination_type).split(".")[-1]}
 
 
 def _tie_to_map(rec, store: Store, new_ids, paired_map_images: dict[int, list[int]], max_error_px: float,
@@ -360,6 +400,7 @@ def main(ws: Workspace, options: RemapOptions) -> dict:
         vps_ids, vps_R, vps_t = store.query_poses()
         vps_c, vps_a = centres_and_axes(vps_R, vps_t)
         vps = dict(zip(vps_ids.tolist(), vps_c))
+        vps_rotation = dict(zip(vps_ids.tolist(), vps_R))
         axis = dict(zip(vps_ids.tolist(), vps_a))
         q = np.array(queries)
         sites = [q[idx].tolist() for idx in split_sites(np.array([vps[i] for i in queries]),
@@ -377,7 +418,7 @@ def main(ws: Workspace, options: RemapOptions) -> dict:
             scratch = Path(tempfile.mkdtemp(prefix="colmap_cd_remap_"))
             try:
                 for sub in sub_models(store, site, paths, options, scratch):
-                    result = align_sub_model(sub, vps, map_points, options)
+                    result = align_sub_model(sub, vps, vps_rotation, map_points, options)
                     dropped += result is None
                     if result is not None:
                         aligned.append(result)

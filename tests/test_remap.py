@@ -8,7 +8,8 @@ import pytest
 from colmap_cd import remap
 from colmap_cd.errors import InputError
 from colmap_cd.formats import read_poses
-from colmap_cd.remap import RemapOptions, align_centres, apply_sim3, median_scale, sim3_from, split_sites
+from colmap_cd.remap import (RemapOptions, align_centres, align_rotation, apply_sim3, median_scale, sim3_from,
+                             split_sites)
 from colmap_cd.store import quaternions_to_rotations
 
 from conftest import colmap_model_analyzer
@@ -31,6 +32,28 @@ def test_alignment_recovers_a_known_sim3_with_30_percent_outliers():
     assert abs(found.scale - 3.7) < 0.02 and 3.0 < scale < 4.5
     clean = np.setdiff1d(np.arange(40), outliers)
     assert np.abs(apply_sim3(found, sub[clean]) - apply_sim3(truth, sub[clean])).max() < 0.1
+
+
+def _angle_deg(R):
+    return np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+
+
+def test_rotation_from_orientations_holds_where_centres_on_a_line_do_not():
+    """Cameras along one line (a stretch of facade): the centres leave the rotation about the line
+    free, the VPS orientations (noise 0.003 rad, the sample's) fix it."""
+    rng = np.random.default_rng(6)
+    truth_R, n = _rotation(rng), 25
+    truth = sim3_from(3.0, truth_R, np.array([5.0, -2.0, 1.0]))
+    sub = np.column_stack([np.linspace(0, 4, n), rng.normal(0, 0.02, n), rng.normal(0, 0.02, n)])
+    target = apply_sim3(truth, sub) + rng.normal(0, 0.03, (n, 3))
+    cam_from_sub = np.array([_rotation(rng) for _ in range(n)])
+    noise = [pycolmap.Rotation3d(np.array(rng.normal(0, 0.003, 3))).matrix() for _ in range(n)]
+    cam_from_map = np.array([e @ R @ truth_R.T for e, R in zip(noise, cam_from_sub)])
+    found = align_rotation(cam_from_sub, cam_from_map, sub, target)
+    assert _angle_deg(found.rotation.matrix() @ truth_R.T) < 0.2
+    assert abs(found.scale - 3.0) < 0.05
+    by_centres, _, _ = align_centres(sub, target, max_error_m=0.5)
+    assert _angle_deg(by_centres.rotation.matrix() @ truth_R.T) > 1.0
 
 
 def test_median_scale_ignores_outlier_pairs():
