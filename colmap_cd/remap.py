@@ -288,6 +288,7 @@ def align_sub_model(sub: pycolmap.Reconstruction, vps_centres: dict[int, np.ndar
 
 MIN_TIES = 3  # map points a sub-model needs tied before bundle adjustment may move it
 
+
 def merge(filtered: pycolmap.Reconstruction, subs: list[pycolmap.Reconstruction], store: Store,
           paired_map_images: dict[int, list[int]], tie_max_error_px: float, tie_max_distance_m: float) -> dict:
     """Add the aligned sub-models' cameras, images and points to ``filtered`` in place, tie
@@ -321,11 +322,11 @@ def merge(filtered: pycolmap.Reconstruction, subs: list[pycolmap.Reconstruction]
     # keeps two of its aligned poses fixed instead (a single point leaves it free to turn).
     held = 0
     for sub in subs:
-        ids = sorted(sub.reg_image_ids())
+        ids = set(sub.reg_image_ids())
         ties = sum(any(el.image_id in ids for el in filtered.points3D[p].track.elements) for p in tied_points)
         if ties < MIN_TIES:
             held += 1
-            for image_id in ids[:2]:
+            for image_id in sorted(ids)[:2]:
                 config.set_constant_rig_from_world_pose(filtered.images[image_id].frame_id)
     summary = pycolmap.create_default_bundle_adjuster(pycolmap.BundleAdjustmentOptions(), config, filtered).solve()
     return {"new_images": len(new_ids), "new_points3D": new_points, "map_points_tied": len(tied_points),
