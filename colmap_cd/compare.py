@@ -7,9 +7,10 @@ map's role and every keypoint treated as 3D-backed (no depth filter: there is no
 is A's combined change mask.
 
 Two defaults differ from detect's: the guided test searches 3 x 3 positions ``COMPARE_SEARCH_PX``
-apart (and samples descriptors at the frames' own octaves, COMPARE_OCTAVE_SHIFT), because one homography (or none) leaves off-plane structure a few pixels off, while
-detect places map keypoints by their 3D points. On the TSUNAMI dev pairs (aligned already):
-pooled F1 0.574 with the search, 0.547 without.
+apart, because one homography (or none) leaves off-plane structure a few pixels off, while
+detect places map keypoints by their 3D points; and it samples descriptors at the frames' own
+octaves (``COMPARE_OCTAVE_SHIFT``). On the TSUNAMI dev pairs (aligned already): pooled F1 0.573
+with the search, 0.547 without.
 """
 
 from __future__ import annotations

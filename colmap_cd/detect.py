@@ -445,7 +445,7 @@ def _classify(this: SideInputs, other: SideInputs, this_from_other: ImageTransfe
     states = np.full(n, IGNORED, dtype=object)
     reasons = np.full(n, None, dtype=object)
     rows, cols = _pixel_index(this.kp, this.size)
-    excluded_kp = np.isin(this.labels[rows, cols], excluded) if this.labels is not None else np.zeros(n, bool)
+    excluded_kp = in_classes(this.labels[rows, cols], excluded) if this.labels is not None else np.zeros(n, bool)
     outside = ~common[rows, cols]
     # What the other image shows of an excluded class (a van parked in front of the facade)
     # hides this image's surface there: nothing to compare it with.
@@ -546,14 +546,14 @@ def in_classes(labels: np.ndarray, ids: np.ndarray) -> np.ndarray:
     if labels.dtype != np.uint8:
         return np.isin(labels, ids)
     table = np.zeros(256, bool)
-    table[np.asarray(ids, np.int64)[(ids >= 0) & (ids < 256)]] = True
+    table[ids] = True  # ids are ADE20K ids, uint8 (excluded_ids)
     return table[labels]
 
 
 def without_components(mask: np.ndarray, max_size: int) -> np.ndarray:
     """(h, w) bool mask without its 4-connected components of at most max_size pixels
     (skimage.morphology.remove_small_objects's rule, in OpenCV)."""
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask.view(np.uint8), connectivity=4)
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(mask.view(np.uint8), connectivity=4)
     keep = stats[:, cv2.CC_STAT_AREA] > max_size
     keep[0] = False  # OpenCV's label 0 is the background
     return keep[labels]
