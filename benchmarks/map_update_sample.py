@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 import pycolmap
 
-from colmap_cd import remap, update
+from colmap_cd import remap, export
 from colmap_cd.formats import read_poses
 from colmap_cd.localize import LocalizeOptions, evaluate_localization, localize
 from colmap_cd.store import quaternions_to_rotations
@@ -58,7 +58,7 @@ def main():
         shutil.copytree(base.root, ws.root)
         run_qmpost(ws, args.num_workers, {}, {}, {})
         t0 = time.perf_counter()
-        exported = update.main(ws, update.ExportOptions(output=str(ws.root / "filtered"), progress=False))
+        exported = export.main(ws, export.ExportOptions(output=str(ws.root / "filtered"), progress=False))
         t_export = time.perf_counter() - t0
         t0 = time.perf_counter()
         merged = remap.main(ws, remap.RemapOptions(output=str(ws.root / "merged"), progress=False))

@@ -32,7 +32,7 @@ import numpy as np
 import pycolmap
 from scipy.spatial import cKDTree
 
-from colmap_cd import aggregate, align, detect, pairs, propagate, retrieval
+from colmap_cd import aggregate, align, detect, pairs, propagate, describe
 from colmap_cd.evaluate import evaluate_points, read_point_states
 from colmap_cd.store import Store
 from colmap_cd.workspace import Workspace
@@ -178,7 +178,7 @@ def ours(ws: Workspace, street: Path, num_workers: int) -> dict:
                       ("detect", lambda: detect.main(ws, detect.DetectOptions(
                           semantics=f"labels:{street / 'gt' / 'semantics'}", progress=False, **workers))),
                       ("aggregate", lambda: aggregate.main(ws, aggregate.AggregateOptions(progress=False, **workers))),
-                      ("describe", lambda: retrieval.main(ws, retrieval.DescribeOptions(progress=False, **workers))),
+                      ("describe", lambda: describe.main(ws, describe.DescribeOptions(progress=False, **workers))),
                       ("propagate", lambda: propagate.main(ws, propagate.PropagateOptions(progress=False)))):
         start = time.perf_counter()
         run()

@@ -22,7 +22,7 @@ import cv2  # noqa: F401  (before pycolmap)
 import numpy as np
 import pycolmap
 
-from colmap_cd import aggregate, align, detect, pairs, propagate, retrieval
+from colmap_cd import aggregate, align, detect, pairs, propagate, describe
 from colmap_cd.evaluate import evaluate_masks, evaluate_points
 from colmap_cd.stage import invalidate
 from colmap_cd.store import Store
@@ -78,7 +78,7 @@ def run_qmpost(ws: Workspace, num_workers: int, agg: dict, desc: dict, prop: dic
     aggregate.main(ws, aggregate.AggregateOptions(num_workers=num_workers, progress=False, **agg))
     times["aggregate"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    retrieval.main(ws, retrieval.DescribeOptions(num_workers=num_workers, progress=False, **desc))
+    describe.main(ws, describe.DescribeOptions(num_workers=num_workers, progress=False, **desc))
     times["describe"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     counts = propagate.main(ws, propagate.PropagateOptions(progress=False, **prop))

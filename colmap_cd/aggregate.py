@@ -20,7 +20,7 @@ master mask was made of (a new batch of queries adds to the evidence).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
@@ -28,6 +28,7 @@ import numpy as np
 
 from .lens import ImageTransfer, lenses_by_image
 from .map_geometry import MapGeometry, map_geometry
+from .options import option
 from .stage import StageOptions, WorkerState, run_stage
 from .store import Store
 from .workspace import ImageReader, Workspace
@@ -35,13 +36,13 @@ from .workspace import ImageReader, Workspace
 
 @dataclass
 class AggregateOptions(StageOptions):
-    min_pairs: int = 20
-    threshold: float = 0.5
-    # A pixel needs this share of the image's pairs to cover it before their mean counts:
-    # near the image border only a few queries overlap, and their mean is as noisy as one mask.
-    min_coverage: float = 0.25
-    mean_queries: bool = field(default=True, metadata={"flag": "--no-mean-queries"})
-    write_batch: int = field(default=8, metadata={"runtime": True})
+    min_pairs: int = option(20, "detected pairs a map image needs for a master mask (the paper's 20 fits a street "
+                            "with many queries per image)")
+    threshold: float = option(0.5, "share of the pairs' masks a pixel needs to be changed")
+    # Near the image border only a few queries overlap, and their mean is as noisy as one mask.
+    min_coverage: float = option(0.25, "share of the image's pairs that must cover a pixel before their mean counts")
+    mean_queries: bool = option(True, "store the mean of the aligned queries (the report shows it)")
+    write_batch: int = option(8, "results written per transaction", runtime=True)
 
     def check(self):
         self.require("min_pairs", self.min_pairs >= 1, "must be at least 1")

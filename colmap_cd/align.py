@@ -13,7 +13,7 @@ one transaction each, so an interrupted run resumes with the pairs still ``selec
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import partial
 
 import numpy as np
@@ -21,6 +21,7 @@ import numpy as np
 from .homography import RansacResult, ransac_5dof, ransac_8dof, transfer
 from .lens import lenses_by_image
 from .matching import epipolar_inliers, mutual_ratio_matches
+from .options import option
 from .stage import StageOptions, WorkerState, run_stage
 from .store import Store
 from .workspace import Workspace
@@ -30,18 +31,18 @@ MODELS = ("auto", "5dof", "8dof")
 
 @dataclass
 class AlignOptions(StageOptions):
-    model: str = "auto"
-    min_inliers: int = 80
-    ratio: float = 0.8
-    max_error_px: float = field(default=3.0, metadata={"flag": "--max-error"})  # homography inlier threshold (map px)
-    epipolar_max_error_px: float = 3.0
-    max_iterations: int = 10000
-    confidence: float = 0.999
-    refine: bool = True
-    # Inliers must spread over this fraction of the map image's width and height (their
-    # standard deviations sigma_x, sigma_y): a homography fitted on a small patch extrapolates
-    # poorly over the rest of the common area. 0 disables the check.
-    min_inlier_spread: float = 0.12
+    model: str = option("auto", "homography model: 5dof (the paper's), 8dof (OpenCV's), or auto, the one with "
+                        "more inliers", choices=MODELS)
+    min_inliers: int = option(80, "inliers a pair needs to be aligned; fewer: rejected")
+    ratio: float = option(0.8, "Lowe's ratio test of the mutual SIFT matches")
+    max_error_px: float = option(3.0, "homography inlier threshold", unit="px")
+    epipolar_max_error_px: float = option(3.0, "epipolar filter's threshold before the homography", unit="px")
+    max_iterations: int = option(10000, "RANSAC iterations at most")
+    confidence: float = option(0.999, "RANSAC confidence")
+    refine: bool = option(True, "refine the 5-DOF homography on its inliers")
+    # A homography fitted on a small patch extrapolates poorly over the rest of the common area.
+    min_inlier_spread: float = option(0.12, "the inliers' standard deviation must reach this share of the map "
+                                      "image's width and height; 0: no check")
 
     def check(self):
         self.require("model", self.model in MODELS, f"must be one of {', '.join(MODELS)}")
@@ -167,7 +168,8 @@ def main(ws: Workspace, options: AlignOptions) -> dict:
     """Align every pair still ``selected``; returns counts of this run."""
     def body(ctx):
         # By map image: the pairs of one map image tend to meet in one worker's cache.
-        todo = sorted(((p[0], p[1], p[2]) for p in ctx.store.pairs("selected")), key=lambda p: (p[2], p[0]))
+        todo = sorted(((p.pair_id, p.query_image_id, p.map_image_id) for p in ctx.store.pairs("selected")),
+                      key=lambda p: (p[2], p[0]))
         ctx.counts.update(pairs=len(todo), aligned=0, rejected=0)
 
         def write(store, results):

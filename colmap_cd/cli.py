@@ -1,24 +1,61 @@
-"""``colmap-cd``: the command-line tools, a thin layer over the stage functions.
+"""``colmap-cd``: keep a COLMAP map up to date from the localisation queries a VPS receives.
 
-Bad input ends with one line ``colmap-cd: error: ...`` on stderr and exit status 2, like
-argparse's own usage errors.
+The stage commands (pairs, align, detect, aggregate, describe, propagate, export, remap) and their
+flags are generated from the stage declarations (``registry.STAGES``) and their options
+classes: each option's help, unit, default and choices come from its field (``options.option``).
+
+Exit status: 0 done; 1 the workspace cannot be written (a full disk, a read-only folder) or an
+unexpected failure; 2 bad input or usage, or an earlier stage missing; 130 interrupted (Ctrl-C);
+141 the reader of the output closed it (``colmap-cd runs WS | head``).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import errno
 import json
 import logging
+import os
+import signal
 import sqlite3
 import sys
 import time
 from pathlib import Path
 
-from . import __version__
+from . import __version__, registry
 from .errors import InputError
+from .options import field_flag
 
 log = logging.getLogger("colmap_cd")
+
+EXIT_STORAGE, EXIT_INPUT, EXIT_INTERRUPTED, EXIT_CLOSED_PIPE = 1, 2, 130, 141
+
+#: Flags renamed since 0.1: what to use instead (so a script's old flag gets a precise error).
+RENAMED_FLAGS = {
+    "--max-distance": "--max-distance-m (metres, as before)",
+    "--max-angle": "--max-angle-deg (degrees; it was radians)",
+    "--max-error": "--max-error-px (pixels, as before)",
+    "--radius": "--radius-px in detect, --radius-m in propagate (as before)",
+    "--min-depth": "--min-depth-m (metres, as before)",
+    "--guided-search": "--guided-search-px (pixels, as before)",
+    "--no-combine": "--no-combine-sides",
+    "--num-workers": "--workers",
+}
+#: Fields of the detect kernel that need a workspace's 3D points: compare has no such flags.
+NEEDS_MAP = ("min_depth_m", "parallax", "query_parallax", "query_parallax_px")
+EXECUTOR_FIELDS = ("num_workers", "executor", "scheduler", "write_batch")
+OPTION = "option:"  # the prefix of generated options' dests
+METAVARS = {"px": "PX", "m": "METRES", "degrees": "DEGREES"}
+
+
+class Parser(argparse.ArgumentParser):
+    """No abbreviated flags; every error names the command it belongs to and its usage."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("allow_abbrev", False)
+        kwargs.setdefault("formatter_class", argparse.RawDescriptionHelpFormatter)
+        super().__init__(*args, **kwargs)
 
 
 def _workspace(args):
@@ -34,10 +71,174 @@ def _positive_int(text: str) -> int:
 
 
 def _add_workspace_args(p: argparse.ArgumentParser):
-    p.add_argument("workspace", type=Path, help="COLMAP workspace folder")
-    p.add_argument("--database", type=Path, help="database path (default WS/database.db)")
-    p.add_argument("--image-path", type=Path, help="map image folder (default WS/images)")
-    p.add_argument("--sparse", type=Path, help="map model folder (default WS/sparse/0)")
+    p.add_argument("workspace", type=Path, metavar="WS", help="COLMAP workspace folder")
+    p.add_argument("--database", type=Path, help="database path (default: WS/database.db)")
+    p.add_argument("--image-path", type=Path, help="map image folder (default: WS/images)")
+    p.add_argument("--sparse", type=Path, help="map model folder (default: WS/sparse/0)")
+
+
+def _shown(value) -> str:
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    if isinstance(value, tuple):
+        return ",".join(map(str, value)) or "none"
+    return "none" if value in (None, "") else str(value)
+
+
+def _option_help(f, default) -> str:
+    md = f.metadata
+    if "(default:" in md.get("help", ""):
+        return md["help"]
+    unit = f" {md['unit']}" if md.get("unit") and default not in (None, "") else ""
+    return f"{md.get('help', '')} (default: {_shown(default)}{unit})"
+
+
+def _comma_list(text: str) -> tuple:
+    return tuple(t.strip() for t in text.split(",") if t.strip())
+
+
+def _field_type(f):
+    kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", "str")
+    return {"int": int, "float": float, "tuple": _comma_list}.get(kind.split(" |")[0], str)
+
+
+def add_options(p: argparse.ArgumentParser, cls, skip=(), defaults: dict | None = None, prefix: str = "",
+                title: str | None = None) -> None:
+    """A flag for every field of the options class ``cls`` (nested options classes get their
+    fields' flags prefixed with the field's name); values land in ``option:NAME`` only when
+    given, so that a config file's value stands otherwise. ``defaults``: shown instead of the
+    class's (compare's)."""
+    group = p.add_argument_group(title) if title else p
+    defaults = defaults or {}
+    for f in dataclasses.fields(cls):
+        if f.name in skip or not f.metadata.get("cli", True):
+            continue
+        default = defaults.get(f.name, f.default if f.default is not dataclasses.MISSING else None)
+        if f.default_factory is not dataclasses.MISSING:
+            nested = f.default_factory()
+            if dataclasses.is_dataclass(nested):
+                add_options(p, type(nested), prefix=f"{prefix}{f.name}.", title=f"{f.name} options")
+                continue
+        flag = "--" + f"{prefix}{field_flag(f).lstrip('-')}".replace(".", "-").replace("_", "-")
+        kwargs = dict(dest=OPTION + prefix + f.name, default=argparse.SUPPRESS, help=_option_help(f, default))
+        if f.type in ("bool", bool):
+            group.add_argument(flag, action=argparse.BooleanOptionalAction, **kwargs)
+            continue
+        if f.metadata.get("choices"):
+            kwargs["choices"] = f.metadata["choices"]
+        if not f.metadata.get("choices"):
+            kwargs["metavar"] = f.metadata.get("metavar") or METAVARS.get(f.metadata.get("unit"), _field_type(f).__name__
+                                                                           .replace("_comma_list", "LIST").upper())
+        group.add_argument(flag, type=_field_type(f), **kwargs)
+
+
+def given_options(args) -> dict:
+    """The generated options given on the command line: {field: value}, nested options as
+    {field: {field: value}}."""
+    out = {}
+    for key, value in vars(args).items():
+        if key.startswith(OPTION):
+            *outer, name = key[len(OPTION):].split(".")
+            target = out
+            for part in outer:
+                target = target.setdefault(part, {})
+            target[name] = value
+    return out
+
+
+def _merge(config: dict, given: dict) -> dict:
+    """given over config, nested tables merged."""
+    out = dict(config)
+    for key, value in given.items():
+        out[key] = {**out.get(key, {}), **value} if isinstance(value, dict) else value
+    return out
+
+
+def stage_options_from_args(name: str, args):
+    """A stage's options: its defaults < its table in --config < the flags given."""
+    from .run import read_config, stage_options
+    config = read_config(args.config) if getattr(args, "config", None) else {}
+    given = given_options(args)
+    values = _merge(config.get(name, {}), given)
+    return stage_options(name, {name: values}, {"progress": not args.quiet})
+
+
+def cmd_stage(args) -> int:
+    """Any stage command: its options from the flags, its run, its one-line summary."""
+    spec = registry.spec(args.stage)
+    options = stage_options_from_args(args.stage, args)
+    counts = spec.main(_workspace(args), options)
+    if counts.get("skipped"):
+        print(f"{args.stage}: nothing changed since its last run")
+        return 0
+    for line in SUMMARIES[args.stage](counts, options):
+        print(line)
+    return 0
+
+
+def _pairs_summary(c, o):
+    yield (f"{c['pairs_found']} pairs within {o.max_distance_m:g} m and {o.max_angle_deg:.4g} degrees "
+           f"({c['queries_with_pairs']} of {c['queries']} queries), {c['pairs_added']} new")
+
+
+def _align_summary(c, o):
+    yield f"aligned {c['aligned']}, rejected {c['rejected']} of {c['pairs']} pairs to do"
+
+
+def _detect_summary(c, o):
+    if not c["pairs"]:
+        yield "every aligned pair has its change masks already: nothing to do"
+        return
+    yield f"detected changes in {c['detected']} of {c['pairs']} aligned pairs to do"
+
+
+def _aggregate_summary(c, o):
+    yield (f"{c['master_masks']} master masks ({c['map_images']} map images to do, "
+           f"{c['images_below_min_pairs']} with fewer than {o.min_pairs} detected pairs), "
+           f"{c['observations_changed']} observations marked changed")
+
+
+def _describe_summary(c, o):
+    yield f"described {c['described']} of {c['map_images']} map images ({c['backend']})"
+
+
+def _propagate_summary(c, o):
+    yield (f"{c['points_changed']} changed 3D points ({c['points_changed_direct']} direct, "
+           f"{c['points_changed_indirect']} indirect) of {c['points_with_votes']} with votes; "
+           f"{c['observations_direct']} direct and {c['observations_indirect']} indirect observations "
+           f"from {c['master_images']} master images")
+
+
+def _export_summary(c, o):
+    yield (f"{o.output}: {c['points3D_after']} 3D points ({c['points3D_removed']} removed), "
+           f"{c['observations_after']} observations ({c['observations_removed']} removed: "
+           f"{c['observations_marked']} marked {c['include']}, the rest on deleted points)")
+
+
+def _remap_summary(c, o):
+    if not c["remapped"]:
+        yield f"nothing to re-map: {c['nothing_to_remap']}; {o.output} not written"
+        return
+    yield (f"{o.output}: {c['new_images']} query images of {c['sites']} sites ({c['area_queries']} in the changed "
+           f"area of {c['changed_map_images']} map images) merged with {c['new_points3D']} new 3D points, "
+           f"{c['map_points_tied']} map points tied; camera centres {c['median_centre_error_to_vps_after_ba_m']:.3f} m "
+           f"from their VPS positions (median); {c['sub_models_dropped']} sub-models dropped")
+
+
+SUMMARIES = {"pairs": _pairs_summary, "align": _align_summary, "detect": _detect_summary,
+             "aggregate": _aggregate_summary, "describe": _describe_summary, "propagate": _propagate_summary,
+             "export": _export_summary, "remap": _remap_summary}
+
+
+def _add_stage_parser(sub, spec: registry.StageSpec, common) -> None:
+    p = sub.add_parser(spec.name, parents=[common], help=spec.summary, description=spec.summary)
+    _add_workspace_args(p)
+    p.add_argument("--config", type=Path, metavar="FILE.toml",
+                   help=f"options from the [{spec.name}] table of a TOML file (keys as the flags); flags win")
+    add_options(p, spec.options_class, skip=() if spec.parallel else EXECUTOR_FIELDS)
+    p.set_defaults(func=cmd_stage, stage=spec.name, parser=p)
 
 
 def cmd_init(args) -> int:
@@ -99,32 +300,6 @@ def cmd_status(args) -> int:
     return 0
 
 
-def cmd_pairs(args) -> int:
-    from .pairs import PairOptions, main as select
-    counts = select(_workspace(args), PairOptions(max_distance_m=args.max_distance, max_angle_rad=args.max_angle,
-                                                  batch=args.batch, progress=not args.quiet))
-    print(f"{counts['pairs_found']} pairs within {args.max_distance:g} m and {args.max_angle:g} rad "
-          f"({counts['queries_with_pairs']} of {counts['queries']} queries), {counts['pairs_added']} new")
-    return 0
-
-
-def cmd_align(args) -> int:
-    from .align import AlignOptions, main as align
-    counts = align(_workspace(args), AlignOptions(
-        model=args.model, min_inliers=args.min_inliers, ratio=args.ratio, max_error_px=args.max_error,
-        **_executor(args), progress=not args.quiet))
-    print(f"aligned {counts['aligned']}, rejected {counts['rejected']} of {counts['pairs']} pairs to do")
-    return 0
-
-
-def cmd_detect(args) -> int:
-    from .detect import main as detect
-    counts = detect(_workspace(args), _kernel_options(args, batch_size=args.batch_size, **_executor(args),
-                                                      progress=not args.quiet))
-    print(f"detected changes in {counts['detected']} of {counts['pairs']} aligned pairs to do")
-    return 0
-
-
 def cmd_compare(args) -> int:
     import cv2
 
@@ -176,42 +351,6 @@ def cmd_report(args) -> int:
     return 0
 
 
-def cmd_aggregate(args) -> int:
-    from .aggregate import AggregateOptions, main as aggregate
-    counts = aggregate(_workspace(args), AggregateOptions(
-        min_pairs=args.min_pairs, threshold=args.threshold, min_coverage=args.min_coverage,
-        mean_queries=not args.no_mean_queries, **_executor(args), progress=not args.quiet))
-    print(f"{counts['master_masks']} master masks ({counts['map_images']} map images to do, "
-          f"{counts['images_below_min_pairs']} with fewer than {args.min_pairs} detected pairs), "
-          f"{counts['observations_changed']} observations marked changed")
-    return 0
-
-
-def cmd_describe(args) -> int:
-    from .retrieval import DescribeOptions, main as describe
-    counts = describe(_workspace(args), DescribeOptions(
-        backend=args.global_backend, clusters=args.clusters, pca_dim=args.pca_dim, batch_size=args.batch_size,
-        **_executor(args), progress=not args.quiet))
-    print(f"described {counts['described']} of {counts['map_images']} map images ({counts['backend']})")
-    return 0
-
-
-def cmd_propagate(args) -> int:
-    from .propagate import PropagateOptions, main as propagate
-    counts = propagate(_workspace(args), PropagateOptions(
-        min_similarity=args.min_similarity, max_angle_rad=args.max_angle, radius_m=args.radius,
-        min_changed_fraction=args.min_changed_fraction, indirect=not args.no_indirect, rule=args.rule,
-        progress=not args.quiet))
-    if counts.get("skipped"):
-        print("nothing changed since the last propagation")
-        return 0
-    print(f"{counts['points_changed']} changed 3D points ({counts['points_changed_direct']} direct, "
-          f"{counts['points_changed_indirect']} indirect) of {counts['points_with_votes']} with votes; "
-          f"{counts['observations_direct']} direct and {counts['observations_indirect']} indirect observations "
-          f"from {counts['master_images']} master images")
-    return 0
-
-
 def cmd_changes(args) -> int:
     import csv
     from .propagate import summarise_changes
@@ -245,21 +384,10 @@ def cmd_changes(args) -> int:
     return 0
 
 
-def cmd_export(args) -> int:
-    from .update import ExportOptions, main as export
-    c = export(_workspace(args), ExportOptions(output=str(args.output), include=args.include,
-                                               overwrite=args.overwrite, text=args.text, progress=not args.quiet))
-    print(f"{args.output}: {c['points3D_after']} 3D points ({c['points3D_removed']} removed), "
-          f"{c['observations_after']} observations ({c['observations_removed']} removed: "
-          f"{c['observations_marked']} marked {c['include']}, the rest on deleted points)")
-    return 0
-
-
 def cmd_localize(args) -> int:
     from .localize import LocalizeOptions, localize
-    c = localize(args.model, args.database, args.images, args.intrinsics, args.out, LocalizeOptions(
-        top_k=args.top_k, ratio=args.ratio, max_error_px=args.max_error, min_inliers=args.min_inliers,
-        global_backend=args.global_backend, num_workers=args.num_workers, progress=not args.quiet))
+    c = localize(args.model, args.database, args.images, args.intrinsics, args.out,
+                 LocalizeOptions(**given_options(args), progress=not args.quiet))
     print(f"localized {c['localized']} of {c['queries']} queries ({c['failed']} failed), median "
           f"{c['median_inliers']:.0f} inliers; poses {c['poses']}, log {c['log']}")
     return 0
@@ -284,24 +412,12 @@ def cmd_evaluate_localization(args) -> int:
     return 0
 
 
-def cmd_remap(args) -> int:
-    from .remap import RemapOptions, main as remap
-    c = remap(_workspace(args), RemapOptions(
-        output=str(args.out), images=str(args.images) if args.images else None, icp=args.icp,
-        overwrite=args.overwrite, progress=not args.quiet))
-    print(f"{args.out}: {c['new_images']} query images of {c['sites']} sites ({c['area_queries']} in the changed area of "
-          f"{c['changed_map_images']} map images) merged with {c['new_points3D']} new 3D points, "
-          f"{c['map_points_tied']} map points tied; camera centres {c['median_centre_error_to_vps_after_ba_m']:.3f} m "
-          f"from their VPS positions (median); {c['sub_models_dropped']} sub-models dropped")
-    return 0
-
-
 def cmd_run(args) -> int:
     from .run import BatchOptions, run_batch
     result = run_batch(_workspace(args), BatchOptions(
         images=args.images, poses=args.poses, intrinsics=args.intrinsics, batch=args.batch, config=args.config,
-        semantics=args.semantics, export=args.export, remap=args.remap, **_executor(args),
-        progress=not args.quiet))
+        semantics=args.semantics, export=args.export, remap=args.remap, overwrite=args.overwrite,
+        num_workers=args.num_workers, executor=args.executor, scheduler=args.scheduler, progress=not args.quiet))
     s = result["summary"]
     print(f"batch {result['batch']}: {s['queries']} queries, {s['pairs']} pairs, {s['aligned']} aligned, "
           f"{s['masks']} with masks, {s['master_masks']} master masks, changed points {s['points_changed_direct']} "
@@ -333,7 +449,8 @@ def cmd_runs(args) -> int:
 
 def cmd_evaluate_masks(args) -> int:
     from .evaluate import evaluate_masks
-    result = evaluate_masks(_workspace(args), args.gt, args.side, args.masks, args.region, args.per)
+    gt = args.gt / "change_masks" if (args.gt / "change_masks").is_dir() else args.gt
+    result = evaluate_masks(_workspace(args), gt, args.side, args.masks, args.region, args.per)
     if args.json:
         print(json.dumps(result.as_dict(), indent=1))
         return 0
@@ -349,7 +466,8 @@ def cmd_evaluate_masks(args) -> int:
 
 def cmd_evaluate_points(args) -> int:
     from .evaluate import evaluate_points
-    result = evaluate_points(_workspace(args), args.gt)
+    gt = args.gt / "points3D_state.txt" if args.gt.is_dir() else args.gt
+    result = evaluate_points(_workspace(args), gt)
     if args.json:
         print(json.dumps(result, indent=1))
         return 0
@@ -392,310 +510,191 @@ def cmd_synth(args) -> int:
     return 0
 
 
-def _add_workers_arg(p: argparse.ArgumentParser, executors: bool = False):
-    p.add_argument("--workers", "--num-workers", dest="num_workers", type=int, default=0,
-                   help="local processes (default: every core)")
-    if executors:
-        p.add_argument("--executor", choices=("local", "dask"), default="local",
-                       help="local: a process pool here; dask: the workers of a dask.distributed cluster")
-        p.add_argument("--scheduler", default="", metavar="ADDRESS",
-                       help="with --executor dask: the scheduler's address (tcp://host:8786)")
+def _add_workers_arg(p: argparse.ArgumentParser):
+    p.add_argument("--workers", dest="num_workers", type=int, default=0,
+                   help="worker processes on this machine (default: 0, every core)")
 
 
-def _executor(args) -> dict:
-    """The executor options of a stage command."""
-    return {"num_workers": args.num_workers, "executor": args.executor, "scheduler": args.scheduler}
-
-
-def _add_kernel_args(p: argparse.ArgumentParser, with_3d: bool = True):
-    """The QMCHANGE kernel's options, shared by detect and compare (no 3D points: no depth filter)."""
+def _kernel_options(args):
+    """compare's options of the detect kernel: compare's defaults < the flags given."""
     from .compare import COMPARE_OCTAVE_SHIFT, COMPARE_SEARCH_PX
-    from .detect import MATCH_TESTS, DetectOptions as D
-    p.add_argument("--semantics", default=D.semantics, help="none, geometry, labels:DIR or torchscript:PATH")
-    p.add_argument("--segments", default=D.segments, help="felzenszwalb, felzenszwalb-opencv, slic, none or torchscript:PATH")
-    p.add_argument("--exclude", help="comma-separated ADE20K class names never counted as change "
-                                     f"(default: {', '.join(D.excluded_classes)})")
-    p.add_argument("--radius", type=float, default=D.radius_px, help="keypoint search radius, pixels")
-    p.add_argument("--match", choices=MATCH_TESTS, default=D.match,
-                   help="how a keypoint is found unchanged: its descriptor at the transferred frame in the "
-                        "other image (guided), the nearest detected keypoints (detected, the paper's), or either")
-    p.add_argument("--guided-quantile", type=float, default=D.guided_quantile,
-                   help="guided test: unchanged when closer than this quantile of distances to unrelated positions")
-    p.add_argument("--guided-search", type=float, default=D.guided_search_px if with_3d else COMPARE_SEARCH_PX,
-                   help="guided test: also try 8 positions this far (px) around the transferred one; 0: off")
-    p.add_argument("--guided-octave-shift", type=float,
-                   default=D.guided_octave_shift if with_3d else COMPARE_OCTAVE_SHIFT,
-                   help="guided test: sample descriptors in the pyramid octave of a scale this many octaves larger "
-                        "than the keypoint's (0-1; larger is faster and coarser)")
-    p.add_argument("--descriptor-factor", type=float, default=D.descriptor_factor,
-                   help="unchanged when the descriptor distance < this x the pair's median NN distance")
-    if with_3d:
-        p.add_argument("--min-depth", type=float, default=D.min_depth_m,
-                       help="ignore map points closer than this (m); 0: off")
-    p.add_argument("--segment-ratio", type=float, default=D.segment_change_ratio,
-                   help="changed share of votes that changes a segment")
-    p.add_argument("--min-votes", type=_positive_int, default=D.min_segment_votes,
-                   help="votes a segment needs before it can change")
-    p.add_argument("--no-cross-votes", action="store_true",
-                   help="only an image's own keypoints vote in its segments (not the other image's, warped)")
-    p.add_argument("--no-combine", action="store_true",
-                   help="each side's mask from its own segments only (not joined with the other side's, warped)")
-    p.add_argument("--structure-ncc", type=float, default=D.structure_ncc,
-                   help="a changed segment that correlates this much with the other image (NCC) is unchanged: "
-                        "light changed, not structure; 0: off")
-    if with_3d:
-        p.add_argument("--no-parallax", action="store_true",
-                       help="place map keypoints in the query by H only, not by projecting their 3D points "
-                            "with the query's VPS pose")
-
-
-def _kernel_options(args, **kw):
     from .detect import DetectOptions
-    excluded = tuple(n.strip() for n in args.exclude.split(",")) if args.exclude else DetectOptions.excluded_classes
-    return DetectOptions(
-        semantics=args.semantics, segments=args.segments, excluded_classes=excluded, match=args.match,
-        guided_quantile=args.guided_quantile, guided_search_px=args.guided_search,
-        guided_octave_shift=args.guided_octave_shift, radius_px=args.radius, descriptor_factor=args.descriptor_factor,
-        min_depth_m=getattr(args, "min_depth", 0.0), segment_change_ratio=args.segment_ratio, min_segment_votes=args.min_votes,
-        cross_votes=not args.no_cross_votes, combine_sides=not args.no_combine, structure_ncc=args.structure_ncc,
-        parallax=not getattr(args, "no_parallax", False), **kw)
+    values = {"guided_search_px": COMPARE_SEARCH_PX, "guided_octave_shift": COMPARE_OCTAVE_SHIFT,
+              **given_options(args)}
+    if "excluded_classes" in values:
+        values["excluded_classes"] = tuple(values["excluded_classes"])
+    return DetectOptions(**values, progress=not args.quiet)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .aggregate import AggregateOptions
-    from .align import MODELS, AlignOptions
-    from .compare import ALIGN_MODES
+    from .compare import ALIGN_MODES, COMPARE_OCTAVE_SHIFT, COMPARE_SEARCH_PX
     from .detect import DetectOptions
     from .localize import LocalizeOptions
-    from .pairs import PairOptions
-    from .remap import RemapOptions
-    from .propagate import RULES, SIGNIFICANT_FRACTION, PropagateOptions
-    from .retrieval import DescribeOptions
-    parser = argparse.ArgumentParser(prog="colmap-cd", description=__doc__.splitlines()[0])
+    from .propagate import SIGNIFICANT_FRACTION
+    from .align import AlignOptions
+    parser = Parser(prog="colmap-cd", description=__doc__.split("\n\n")[0].split(": ", 1)[1],
+                    epilog="Each command's own flags: colmap-cd COMMAND --help. Exit status: 0 done, 1 the "
+                           "workspace cannot be written, 2 bad input or a missing earlier stage, 130 interrupted.")
     parser.add_argument("--version", action="version", version=f"colmap_cd {__version__}")
-    common = argparse.ArgumentParser(add_help=False)
+    common = Parser(add_help=False)
     common.add_argument("--quiet", action="store_true", help="no progress bars or info messages")
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=Parser)
 
+    # In the order a user meets them: set up, the pipeline (registry order), results, tools.
     p = sub.add_parser("init", parents=[common], help="validate a COLMAP workspace and create the cd_ tables")
     _add_workspace_args(p)
-    p.add_argument("--extraction-options", type=Path,
-                   help="JSON file of the SIFT options the map was extracted with (default COLMAP's)")
+    p.add_argument("--extraction-options", type=Path, metavar="FILE.json",
+                   help="the SIFT options the map was extracted with, as JSON (default: COLMAP's defaults)")
     p.add_argument("--upgrade", action="store_true",
                    help="upgrade a database from before COLMAP 3.12 (rigs and frames) first, keeping a backup")
-    p.set_defaults(func=cmd_init)
+    p.set_defaults(func=cmd_init, parser=p)
 
-    p = sub.add_parser("queries", help="manage query batches")
-    qsub = p.add_subparsers(dest="queries_command", required=True)
-    p = qsub.add_parser("add", parents=[common], help="ingest a batch of query images with VPS poses")
+    p = sub.add_parser("queries", help="manage query batches (queries add)")
+    qsub = p.add_subparsers(dest="queries_command", required=True, metavar="add", parser_class=Parser)
+    p = qsub.add_parser("add", parents=[common], help="ingest a batch of query images with their VPS poses")
     _add_workspace_args(p)
-    p.add_argument("--images", type=Path, required=True, help="folder the query names are relative to")
+    p.add_argument("--images", type=Path, required=True, metavar="DIR", help="folder the query names are relative to")
     p.add_argument("--poses", type=Path, required=True,
-                   help="poses file 'name qw qx qy qz tx ty tz' (cam_from_world) or a COLMAP model folder")
+                   help="poses file 'name qw qx qy qz tx ty tz' (cam_from_world, hloc's format) or a COLMAP "
+                        "model folder")
     p.add_argument("--intrinsics", type=Path, help="queries_with_intrinsics.txt (name MODEL W H params...)")
     p.add_argument("--batch", help="batch name (default: a UTC timestamp)")
-    p.add_argument("--num-threads", type=int, default=-1)
-    p.set_defaults(func=cmd_queries_add)
+    p.add_argument("--num-threads", type=int, default=-1,
+                   help="SIFT extraction threads (default: -1, every core)")
+    p.set_defaults(func=cmd_queries_add, parser=p)
 
-    p = sub.add_parser("status", parents=[common], help="counts of map and query images and cd_ tables")
+    p = sub.add_parser("run", parents=[common], help="initialise if needed, ingest a batch and run every stage on it")
     _add_workspace_args(p)
-    p.set_defaults(func=cmd_status)
-
-    P, A, D = PairOptions, AlignOptions, DetectOptions
-    p = sub.add_parser("pairs", parents=[common], help="QMGIPS: select query-map pairs by pose")
-    _add_workspace_args(p)
-    p.add_argument("--max-distance", type=float, default=P.max_distance_m, help="camera centre distance, metres")
-    p.add_argument("--max-angle", type=float, default=P.max_angle_rad, help="optical axis angle, radians")
-    p.add_argument("--batch", help="only queries of this batch")
-    p.set_defaults(func=cmd_pairs)
-
-    p = sub.add_parser("align", parents=[common], help="QMALIGN: homography alignment of selected pairs")
-    _add_workspace_args(p)
-    p.add_argument("--model", choices=MODELS, default=A.model)
-    p.add_argument("--min-inliers", type=int, default=A.min_inliers)
-    p.add_argument("--ratio", type=float, default=A.ratio, help="Lowe's ratio test")
-    p.add_argument("--max-error", type=float, default=A.max_error_px, help="homography inlier threshold, pixels")
-    _add_workers_arg(p, executors=True)
-    p.set_defaults(func=cmd_align)
-
-    p = sub.add_parser("detect", parents=[common], help="QMCHANGE: change masks of aligned pairs")
-    _add_workspace_args(p)
-    _add_kernel_args(p)
-    p.add_argument("--batch-size", type=_positive_int, default=D.batch_size, help="images per TorchScript forward pass")
-    _add_workers_arg(p, executors=True)
-    p.set_defaults(func=cmd_detect)
-
-    p = sub.add_parser("demo", parents=[common], help="the whole mission on the sample street, with its report")
-    p.add_argument("output", type=Path, nargs="?", default=Path("sample_reconstructions/street_small"),
-                   help="the sample street's folder, built when missing (default %(default)s)")
+    p.add_argument("--images", type=Path, required=True, metavar="DIR", help="folder the query names are relative to")
+    p.add_argument("--poses", type=Path, required=True, help="VPS poses (hloc's format) or a COLMAP model folder")
+    p.add_argument("--intrinsics", type=Path, help="queries_with_intrinsics.txt")
+    p.add_argument("--batch", help="batch name (default: a UTC timestamp)")
+    p.add_argument("--semantics", metavar="BACKEND",
+                   help="detect's semantic backend: none, geometry, labels:DIR or torchscript:PATH (default: none)")
+    p.add_argument("--config", type=Path, metavar="FILE.toml",
+                   help="stage options, a table per stage with the flags as keys: [align] min-inliers = 80")
+    p.add_argument("--export", type=Path, metavar="OUT", help="also export the filtered model to this folder")
+    p.add_argument("--remap", type=Path, metavar="OUT", help="also re-map the changed areas into this model folder")
+    p.add_argument("--overwrite", action="store_true", help="replace existing --export and --remap folders")
     _add_workers_arg(p)
-    p.set_defaults(func=cmd_demo)
+    p.add_argument("--executor", choices=("local", "dask"), default="local",
+                   help="where the parallel stages' work units run (default: local)")
+    p.add_argument("--scheduler", default="", metavar="tcp://HOST:8786",
+                   help="with --executor dask: the scheduler's address")
+    p.set_defaults(func=cmd_run, parser=p)
+
+    for spec in registry.STAGES:
+        _add_stage_parser(sub, spec, common)
+
+    p = sub.add_parser("changes", parents=[common], help="changed 3D points and significantly changed map images")
+    _add_workspace_args(p)
+    p.add_argument("--format", choices=["text", "csv", "json"], default="text",
+                   help="text (a table), csv (one row per image or point) or json (both lists) (default: text)")
+    p.add_argument("--list", choices=["images", "points"], default="images",
+                   help="what text and csv list (default: images)")
+    p.add_argument("--significant", type=float, default=SIGNIFICANT_FRACTION,
+                   help="share of an image's 3D-backed features that makes it significantly changed "
+                        f"(default: {SIGNIFICANT_FRACTION:g})")
+    p.set_defaults(func=cmd_changes, parser=p)
+
+    p = sub.add_parser("status", parents=[common], help="counts of map and query images and of the cd_ tables")
+    _add_workspace_args(p)
+    p.set_defaults(func=cmd_status, parser=p)
+
+    p = sub.add_parser("runs", parents=[common], help="the recorded runs and the options each ran with")
+    _add_workspace_args(p)
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(func=cmd_runs, parser=p)
 
     p = sub.add_parser("report", parents=[common], help="a static HTML report of the workspace")
     _add_workspace_args(p)
     p.add_argument("--out", type=Path, required=True, help="report folder (index.html and its images)")
-    p.add_argument("--gt", type=Path, help="ground truth: a folder with change_masks/ and/or points3D_state.txt")
+    p.add_argument("--gt", type=Path, metavar="DIR",
+                   help="ground truth: a folder with change_masks/ and/or points3D_state.txt (synth's gt/)")
     p.add_argument("--localization", action="append", metavar="LABEL=RESULTS",
                    help="a 'colmap-cd localize' results file to tabulate (repeatable)")
     p.add_argument("--localization-gt", type=Path, help="true poses of the localised images")
-    p.add_argument("--per-page", type=_positive_int, default=25, help="pairs or master masks per page")
-    p.add_argument("--thumb-width", type=_positive_int, default=240, help="thumbnail width, pixels")
+    p.add_argument("--per-page", type=_positive_int, default=25, help="pairs or master masks per page (default: 25)")
+    p.add_argument("--thumb-width", type=_positive_int, default=240, help="thumbnail width, px (default: 240)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing report folder")
     _add_workers_arg(p)
-    p.set_defaults(func=cmd_report)
+    p.set_defaults(func=cmd_report, parser=p)
 
-    p = sub.add_parser("compare", parents=[common],
-                       help="change mask of one photo against another of the same place (no workspace)")
-    p.add_argument("image_a", type=Path, help="the image whose change mask is written")
-    p.add_argument("image_b", type=Path, help="the other image")
-    p.add_argument("--out", type=Path, required=True, help="change mask of IMAGE_A (.png, 255 = changed)")
-    p.add_argument("--align", choices=ALIGN_MODES, default="auto",
-                   help="homography between the images (QMALIGN's 5-DOF/8-DOF), or identity for aligned pairs")
-    p.add_argument("--min-inliers", type=int, default=A.min_inliers, help="alignment inliers needed")
-    p.add_argument("--overlay", type=Path, help="also write IMAGE_A blended with IMAGE_B warped, changes in red")
-    p.add_argument("--gt", type=Path, help="a ground-truth mask of IMAGE_A: print F1, precision, recall")
-    _add_kernel_args(p, with_3d=False)
-    p.set_defaults(func=cmd_compare)
-
-    G = AggregateOptions
-    p = sub.add_parser("aggregate", parents=[common], help="QMPOST: master change masks and direct marking")
+    p = sub.add_parser("evaluate", help="evaluate results against ground truth (masks, points, localization)")
+    esub = p.add_subparsers(dest="evaluate_command", required=True, metavar="WHAT", parser_class=Parser)
+    p = esub.add_parser("masks", parents=[common], help="fwIOU, mIOU, F1 of pair or master change masks")
     _add_workspace_args(p)
-    p.add_argument("--min-pairs", type=_positive_int, default=G.min_pairs,
-                   help="detected pairs a map image needs for a master mask")
-    p.add_argument("--threshold", type=float, default=G.threshold, help="share of the pairs' masks a pixel needs")
-    p.add_argument("--min-coverage", type=float, default=G.min_coverage,
-                   help="share of the pairs that must cover a pixel for their mean to count")
-    p.add_argument("--no-mean-queries", action="store_true",
-                   help="do not store the mean of the aligned queries (it is for the report)")
-    _add_workers_arg(p, executors=True)
-    p.set_defaults(func=cmd_aggregate)
-
-    R, Q = DescribeOptions, PropagateOptions
-    p = sub.add_parser("describe", parents=[common], help="global descriptors of the map images")
+    p.add_argument("--gt", type=Path, required=True, metavar="DIR",
+                   help="ground-truth masks: DIR/change_masks/<image name>.png (synth's gt/), or that folder itself")
+    p.add_argument("--side", choices=["map", "query"], default="map",
+                   help="which image of each pair is scored (default: map)")
+    p.add_argument("--masks", choices=["pair", "master"], default="pair", help="which masks (default: pair)")
+    p.add_argument("--region", choices=["common", "full"], default="common",
+                   help="pixels scored: the pairs' common area, or every pixel (default: common)")
+    p.add_argument("--per", choices=["pair", "image"], default="pair",
+                   help="pool every mask (pair) or weigh every image once (image) (default: pair)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(func=cmd_evaluate_masks, parser=p)
+    p = esub.add_parser("points", parents=[common], help="precision, recall, F1 of the changed 3D points")
     _add_workspace_args(p)
-    p.add_argument("--global", dest="global_backend", default=R.backend, help="vlad or torchscript:PATH")
-    p.add_argument("--clusters", type=_positive_int, default=R.clusters, help="VLAD codebook size")
-    p.add_argument("--pca-dim", type=_positive_int, default=R.pca_dim,
-                   help="VLAD dimensions kept by the PCA-whitening (at most the map images - 1)")
-    p.add_argument("--batch-size", type=_positive_int, default=R.batch_size, help="images per TorchScript forward pass")
-    _add_workers_arg(p, executors=True)
-    p.set_defaults(func=cmd_describe)
+    p.add_argument("--gt", type=Path, required=True, metavar="PATH",
+                   help="points3D_state.txt (point3D_id state ...), or the folder holding it (synth's gt/)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(func=cmd_evaluate_points, parser=p)
+    p = esub.add_parser("localization", parents=[common], help="the paper's localisation table")
+    p.add_argument("--poses", type=Path, required=True, help="poses written by 'colmap-cd localize'")
+    p.add_argument("--gt", type=Path, required=True, help="true poses, hloc's format (cam_from_world)")
+    p.add_argument("--names", type=Path, help="only these queries (one name per line)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(func=cmd_evaluate_localization, parser=p)
 
-    p = sub.add_parser("propagate", parents=[common], help="QMPOST: indirect change and 3D point states")
-    _add_workspace_args(p)
-    p.add_argument("--min-similarity", type=float, default=Q.min_similarity,
-                   help="global descriptor similarity (rho) a master image needs")
-    p.add_argument("--max-angle", type=float, default=Q.max_angle_rad, help="optical axis angle to the master, radians")
-    p.add_argument("--radius", type=float, default=Q.radius_m, help="search radius around changed points, metres")
-    p.add_argument("--min-changed-fraction", type=float, default=Q.min_changed_fraction,
-                   help="share of a point's observations that must be changed")
-    p.add_argument("--rule", choices=RULES, default=Q.rule,
-                   help="nearest: a point takes the verdict of the master's nearest judged point; "
-                        "radius: changed when any changed point of the master is within the radius (the paper)")
-    p.add_argument("--no-indirect", action="store_true", help="point states from the master masks' marks only")
-    p.set_defaults(func=cmd_propagate)
-
-    p = sub.add_parser("changes", parents=[common], help="changed 3D points and significantly changed map images")
-    _add_workspace_args(p)
-    p.add_argument("--format", choices=["text", "csv", "json"], default="text")
-    p.add_argument("--list", choices=["images", "points"], default="images",
-                   help="what text and csv list (json has both)")
-    p.add_argument("--significant", type=float, default=SIGNIFICANT_FRACTION,
-                   help="share of an image's 3D-backed features that makes it significantly changed")
-    p.set_defaults(func=cmd_changes)
-
-    p = sub.add_parser("export", parents=[common], help="a filtered COLMAP model without the changed observations")
-    _add_workspace_args(p)
-    p.add_argument("output", type=Path, metavar="OUT", help="model folder to write")
-    p.add_argument("--include", choices=["direct", "all"], default="all",
-                   help="which marked observations to remove: direct only, or direct and indirect")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
-    p.add_argument("--text", action="store_true", help="write a text model (.txt) instead of binary")
-    p.set_defaults(func=cmd_export)
-
-    L = LocalizeOptions
     p = sub.add_parser("localize", parents=[common], help="localise query images against a COLMAP model")
     p.add_argument("--model", type=Path, required=True, help="COLMAP model to localise against (e.g. a filtered one)")
     p.add_argument("--database", type=Path, required=True, help="the workspace's database.db (features, descriptors)")
-    p.add_argument("--images", type=Path, required=True, help="folder the query names are relative to")
+    p.add_argument("--images", type=Path, required=True, metavar="DIR", help="folder the query names are relative to")
     p.add_argument("--intrinsics", type=Path, required=True, help="queries_with_intrinsics.txt")
-    p.add_argument("--out", type=Path, required=True, help="poses file to write (hloc format); the log goes beside it")
-    p.add_argument("--top-k", type=_positive_int, default=L.top_k, help="map images retrieved per query")
-    p.add_argument("--ratio", type=float, default=L.ratio, help="Lowe's ratio test")
-    p.add_argument("--max-error", type=float, default=L.max_error_px, help="PnP RANSAC threshold, pixels")
-    p.add_argument("--min-inliers", type=int, default=L.min_inliers, help="fewer PnP inliers: the query failed")
-    p.add_argument("--global", dest="global_backend", help="torchscript:PATH when the map was described with one")
+    p.add_argument("--out", type=Path, required=True, help="poses file to write (hloc's format); the log goes beside it")
+    add_options(p, LocalizeOptions, skip=EXECUTOR_FIELDS[1:])
+    p.set_defaults(func=cmd_localize, parser=p)
+
+    p = sub.add_parser("compare", parents=[common],
+                       help="change mask of one photo against another of the same place (no workspace)")
+    p.add_argument("image_a", type=Path, metavar="A", help="the image whose change mask is written")
+    p.add_argument("image_b", type=Path, metavar="B", help="the other image")
+    p.add_argument("--out", type=Path, required=True, help="change mask of A (.png, 255 = changed)")
+    p.add_argument("--align", choices=ALIGN_MODES, default="auto",
+                   help="homography between the images (QMALIGN's 5-DOF/8-DOF, auto: the better), or identity for "
+                        "pairs aligned already (default: auto)")
+    p.add_argument("--min-inliers", type=int, default=AlignOptions.min_inliers,
+                   help=f"alignment inliers needed (default: {AlignOptions.min_inliers})")
+    p.add_argument("--overlay", type=Path, help="also write A blended with B warped, changes in red")
+    p.add_argument("--gt", type=Path, metavar="MASK.png", help="a ground-truth mask of A: print F1, precision, recall")
+    add_options(p, DetectOptions, skip=NEEDS_MAP + EXECUTOR_FIELDS + ("batch_size",),
+                defaults={"guided_search_px": COMPARE_SEARCH_PX, "guided_octave_shift": COMPARE_OCTAVE_SHIFT},
+                title="change detection (the detect kernel)")
+    p.set_defaults(func=cmd_compare, parser=p)
+
+    p = sub.add_parser("demo", parents=[common], help="the whole mission on the sample street, with its report")
+    p.add_argument("output", type=Path, nargs="?", default=Path("sample_reconstructions/street_small"), metavar="DIR",
+                   help="the sample street's folder, built when missing (default: %(default)s)")
     _add_workers_arg(p)
-    p.set_defaults(func=cmd_localize)
+    p.set_defaults(func=cmd_demo, parser=p)
 
-    M = RemapOptions
-    p = sub.add_parser("remap", parents=[common], help="re-map the changed areas by SfM and merge them into the filtered map")
-    _add_workspace_args(p)
-    p.add_argument("--out", type=Path, required=True, help="model folder to write")
-    p.add_argument("--images", type=Path, help="folder of the query images (default: as recorded at ingestion)")
-    p.add_argument("--icp", choices=["point", "plane", "none"], default=M.icp,
-                   help="ICP after the Sim3 alignment (kept only when it improves the fit)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
-    p.set_defaults(func=cmd_remap)
-
-    p = sub.add_parser("run", parents=[common], help="ingest a batch and run every stage on it")
-    _add_workspace_args(p)
-    p.add_argument("--images", type=Path, required=True, help="folder the query names are relative to")
-    p.add_argument("--poses", type=Path, required=True, help="VPS poses (hloc format) or a COLMAP model folder")
-    p.add_argument("--intrinsics", type=Path, help="queries_with_intrinsics.txt")
-    p.add_argument("--batch", help="batch name (default: a UTC timestamp)")
-    p.add_argument("--semantics", help="detect's semantic backend: none, geometry, labels:DIR or torchscript:PATH")
-    p.add_argument("--config", type=Path, help="TOML file of stage options: [align] min_inliers = 80, ...")
-    p.add_argument("--export", type=Path, help="also export the filtered model here")
-    p.add_argument("--remap", type=Path, help="also re-map the changed areas into this model folder")
-    _add_workers_arg(p, executors=True)
-    p.set_defaults(func=cmd_run)
-
-    p = sub.add_parser("runs", parents=[common], help="the recorded runs and the options each ran with")
-    _add_workspace_args(p)
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_runs)
-
-    p = sub.add_parser("evaluate", help="evaluate results against ground truth")
-    esub = p.add_subparsers(dest="evaluate_command", required=True)
-    p = esub.add_parser("masks", parents=[common], help="fwIOU, mIOU, F1 of pair or master change masks")
-    _add_workspace_args(p)
-    p.add_argument("--gt", type=Path, required=True, help="ground-truth masks DIR/<image name>.png")
-    p.add_argument("--side", choices=["map", "query"], default="map")
-    p.add_argument("--masks", choices=["pair", "master"], default="pair")
-    p.add_argument("--region", choices=["common", "full"], default="common",
-                   help="pixels scored: the pairs' common area, or every pixel")
-    p.add_argument("--per", choices=["pair", "image"], default="pair",
-                   help="pool every mask (pair) or weigh every image once (image)")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_evaluate_masks)
-    p = esub.add_parser("points", parents=[common], help="precision, recall, F1 of the changed 3D points")
-    _add_workspace_args(p)
-    p.add_argument("--gt", type=Path, required=True, help="points3D_state.txt: point3D_id state ...")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_evaluate_points)
-    p = esub.add_parser("localization", parents=[common], help="the paper's localisation table")
-    p.add_argument("--poses", type=Path, required=True, help="poses written by 'colmap-cd localize'")
-    p.add_argument("--gt", type=Path, required=True, help="true poses, hloc format (cam_from_world)")
-    p.add_argument("--names", type=Path, help="only these queries (one name per line)")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_evaluate_localization)
-
-    p = sub.add_parser("synth", parents=[common], help="build the synthetic street sample")
-    p.add_argument("output", type=Path)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--size", choices=["small", "medium"], default="small")
+    p = sub.add_parser("synth", parents=[common], help="build the synthetic street sample with its ground truth")
+    p.add_argument("output", type=Path, metavar="DIR", help="folder to build it in")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the scene, its changes and queries (default: 0)")
+    p.add_argument("--size", choices=["small", "medium"], default="small", help="street length (default: small)")
     p.add_argument("--preset", choices=["default", "hard"], default="default",
                    help="hard: cast shadows that move between t0 and t1, a harsher light, each query's own "
                         "phone camera, exposure, white balance, motion blur and JPEG quality, and a "
-                        "SIMPLE_RADIAL map camera (k1 -0.08)")
+                        "SIMPLE_RADIAL map camera (k1 -0.08) (default: default)")
     p.add_argument("--map-k1", type=float,
                    help="radial distortion of the map camera: SIMPLE_RADIAL with this k1 (e.g. -0.12, "
                         "barrel); 0 keeps SIMPLE_PINHOLE (default: 0, or -0.08 with --preset hard). "
                         "Queries stay pinhole")
-    p.add_argument("--num-workers", type=int, default=0, help="render processes (default: all cores)")
+    _add_workers_arg(p)
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
-    p.set_defaults(func=cmd_synth)
+    p.set_defaults(func=cmd_synth, parser=p)
     return parser
 
 
@@ -719,9 +718,29 @@ def _storage_error(e: Exception, args) -> str | None:
             "one transaction): free space or make the workspace writable, and run again")
 
 
+def _parse(parser: argparse.ArgumentParser, argv):
+    """Parse; an unknown flag is reported by the command it was given to, with its usage (and
+    the new name of a renamed flag)."""
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        command = getattr(args, "parser", parser)
+        renamed = [f"{flag} is now {RENAMED_FLAGS[flag]}" for flag in (e.split("=")[0] for e in extra)
+                   if flag in RENAMED_FLAGS]
+        command.error("; ".join(renamed) if renamed else f"unrecognized arguments: {' '.join(extra)}")
+    return args
+
+
+def _quiet_closed_pipe() -> int:
+    """The reader of our output went away (``| head``): no traceback, and no second error when
+    Python flushes stdout at exit."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    return EXIT_CLOSED_PIPE
+
+
 def main(argv=None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = _parse(parser, argv)
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
                         format="%(levelname)s: %(message)s")
     # COLMAP's own INFO/WARNING log lines are progress chatter here; errors still show.
@@ -731,16 +750,19 @@ def main(argv=None) -> int:
         return args.func(args)
     except InputError as e:
         print(f"colmap-cd: error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_INPUT
     except (OSError, sqlite3.OperationalError) as e:
+        if isinstance(e, BrokenPipeError):
+            return _quiet_closed_pipe()
         message = _storage_error(e, args)
         if message is None:
             raise
         print(f"colmap-cd: error: {message}", file=sys.stderr)
-        return 1
+        return EXIT_STORAGE
     except KeyboardInterrupt:
-        print("colmap-cd: interrupted", file=sys.stderr)
-        return 130
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C while we say so
+        print("colmap-cd: interrupted; what was committed stays, the next run goes on from there", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

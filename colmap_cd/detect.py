@@ -43,7 +43,7 @@ from __future__ import annotations
 import hashlib
 import os
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
@@ -58,7 +58,8 @@ from .lens import ImageTransfer, Lens, lenses_by_image
 from .map_geometry import MapGeometry, map_geometry
 from .segmentation.semantic import DEFAULT_EXCLUDED, OCCLUDING_IDS, excluded_ids, semantic_backend
 from .segmentation.visual import SuperpixelOptions, segment_backend
-from .stage import RUNTIME, StageOptions, WorkerState, run_stage
+from .options import option, resolved_spec
+from .stage import StageOptions, WorkerState, run_stage
 from .store import Store
 from .workspace import ImageReader, Workspace
 
@@ -68,66 +69,62 @@ MATCH_TESTS = ("guided", "detected", "both")
 
 @dataclass
 class DetectOptions(StageOptions):
-    semantics: str = "none"  # none | geometry | labels:DIR | torchscript:PATH
-    segments: str = "felzenszwalb"  # felzenszwalb | felzenszwalb-opencv | slic | none | torchscript:PATH
-    excluded_classes: tuple = field(default=DEFAULT_EXCLUDED, metadata={"flag": "--exclude"})
-    radius_px: float = field(default=50.0, metadata={"flag": "--radius"})
-    descriptor_factor: float = 1.2
-    min_depth_m: float = field(default=3.0, metadata={"flag": "--min-depth"})  # 0 disables the depth filter
-    cross_votes: bool = True  # the other image's keypoints vote in this image's segments too
-    combine_sides: bool = True  # each side's mask also takes the other side's, warped
-    # 10 votes before a segment can be changed, chosen on the hard sample's seed 0 (map F1, full
-    # image: 4 0.792, 6 0.803, 8 0.810, 10 0.814, 12 0.819, 16 0.824) as the largest count within
-    # 0.005 of 8's on every default street seed (10: 0.839 / 0.824 / 0.817, 12: 0.831 / 0.822 /
-    # 0.816, 8: 0.842 / 0.825 / 0.818). Held hard seeds 1 / 2: 0.801 / 0.741 with 6, 0.805 / 0.757.
-    min_segment_votes: int = field(default=10, metadata={"flag": "--min-votes"})
-    segment_change_ratio: float = field(default=0.7, metadata={"flag": "--segment-ratio"})
-    min_blob_px: int = 400
-    max_hole_px: int = 2000
-    disk_radius_px: int = 20
-    match: str = "guided"  # guided | detected | both: how a keypoint is found unchanged (step 2)
-    # Guided test (guided_unchanged): unchanged below this quantile of the distances to unrelated
-    # positions; a keypoint's frame is at least guided_min_size_px across. A 3 x 3 search of step
-    # guided_search_px (0: none) absorbs residual misalignment. detect needs none: its pairs are
-    # aligned by QMALIGN and map keypoints placed by their 3D points (parallax), and a search only
-    # gives a changed patch 9 chances to look like the old one. Map F1 (full image) on the hard
-    # sample, seeds 0 / 1 / 2: 0.797 / 0.780 / 0.707 without, 0.781 / 0.757 / 0.688 at 4 px.
-    # compare aligns two photos by one homography, or not at all, and searches (COMPARE_SEARCH_PX).
-    guided_quantile: float = 0.1
-    guided_search_px: float = 0.0
-    guided_min_size_px: float = 4.0
-    # The guided descriptors are sampled in the pyramid octave of a scale this many octaves
-    # larger than the frame's (_sift_at): 0.5 takes 25 % less time than 0 (15.5 against 20.6
-    # us a descriptor) and 0.75 half. Map F1 (full image) on the hard sample's seeds 0 (tuned) /
-    # 1 / 2 and the default street's 0 / 1 / 2: 0 0.814 / 0.805 / 0.757 and 0.839 / 0.824 /
-    # 0.817; 0.25 0.814 / 0.807 / 0.762; 0.5 0.813 / 0.806 / 0.763 and 0.845 / 0.823 / 0.817;
-    # 0.75 0.810 / 0.795 / 0.763 and 0.837 / 0.840 / 0.815; 1 0.804 / 0.782 / 0.759. On the
-    # real TSUNAMI pairs without search (compare --guided-search 0) 0.547 at 0 and 0.5, 0.511 at
-    # 0.75; with compare's search 0.573 at 0, 0.562 at 0.5, so compare keeps 0.
-    guided_octave_shift: float = 0.5
-    # Same-structure test (same_structure): a changed segment whose pixels correlate with the
-    # other image's warped pixels at least this much (zero-mean NCC of blurred grey levels) is
-    # unchanged after all: a shadow, an exposure or a colour cast changes brightness, not
-    # structure. 0 disables it. 0.4 was chosen on the hard sample's seed 0 among 0.3-0.6.
-    structure_ncc: float = 0.4
-    structure_blur_px: float = 2.0  # sigma of the blur before the correlation (misalignment, noise)
-    structure_min_std: float = 4.0  # grey levels: flatter segments are not judged by it
-    # Map keypoints with a 3D point go to the query where the query's VPS pose projects the
-    # point (shifted by the pair's median offset from H, which absorbs the pose's error), not
-    # where H takes them: H is one plane, and kiosks, signs and poles stand in front of it.
-    parallax: bool = True
-    # With parallax, query keypoints (no 3D points) are moved by the median parallax error of H
-    # over the map keypoints within this radius in the query (query_placed_by_neighbours).
-    query_parallax: bool = True
-    query_parallax_px: float = 20.0
-    # Keypoints where the other image shows an OCCLUDING_CLASSES class (a parked van, a tree) are
-    # ignored: that image cannot see the surface there.
-    skip_occluded: bool = True
-    superpixels: SuperpixelOptions = field(default_factory=SuperpixelOptions)
-    write_batch: int = field(default=32, metadata=RUNTIME)
-    batch_size: int = field(default=8, metadata=RUNTIME)  # images per TorchScript forward pass
+    semantics: str = option("none", "semantic classes: none, geometry (ground and sky from the map's own geometry), "
+                            "labels:DIR (label maps, DIR/<image name>.png, ADE20K ids) or torchscript:PATH",
+                            metavar="BACKEND")
+    segments: str = option("felzenszwalb", "visual segments: felzenszwalb, felzenszwalb-opencv, slic, none or "
+                           "torchscript:PATH", metavar="BACKEND")
+    excluded_classes: tuple = option(DEFAULT_EXCLUDED, "ADE20K class names never counted as change", flag="--exclude",
+                                     metavar="NAME,NAME,...")
+    radius_px: float = option(50.0, "detected test: search radius of the other image's keypoints", unit="px")
+    descriptor_factor: float = option(1.2, "detected test: unchanged below this times the pair's median "
+                                      "nearest-neighbour descriptor distance")
+    min_depth_m: float = option(3.0, "map keypoints whose 3D point is closer to the camera are ignored; 0: off",
+                                unit="m")
+    # A change seen only in the other image (new texture on a blank wall) has no keypoints here.
+    cross_votes: bool = option(True, "the other image's keypoints, warped, vote in this image's segments too")
+    combine_sides: bool = option(True, "each side's mask also takes the other side's, warped")
+    # Chosen on the hard preset's seed 0 (benchmarks/README.md, "The hard preset, continued").
+    min_segment_votes: int = option(10, "votes a segment needs before it can change", flag="--min-votes")
+    segment_change_ratio: float = option(0.7, "share of a segment's votes that must be changed",
+                                         flag="--segment-ratio")
+    min_blob_px: int = option(400, "changed regions smaller than this are dropped", unit="px")
+    max_hole_px: int = option(2000, "holes smaller than this in a changed region are filled", unit="px")
+    disk_radius_px: int = option(20, "radius of the disk a changed keypoint marks without segments", unit="px")
+    match: str = option("guided", "how a keypoint is found unchanged: guided (its descriptor at the frame H "
+                        "transfers it to), detected (the paper's: the other image's keypoints nearby) or both",
+                        choices=MATCH_TESTS)
+    guided_quantile: float = option(0.1, "guided test: unchanged below this quantile of the distances to unrelated "
+                                    "positions")
+    # detect needs no search: its pairs are aligned and map keypoints placed by their 3D points;
+    # compare aligns two photos by one homography and searches (COMPARE_SEARCH_PX).
+    guided_search_px: float = option(0.0, "guided test: also try 8 positions this far around the transferred one; "
+                                     "0: off", unit="px")
+    guided_min_size_px: float = option(4.0, "guided test: a keypoint's frame is at least this wide", unit="px")
+    # 0.5 takes a quarter less time than 0 at the same F1 (benchmarks/README.md).
+    guided_octave_shift: float = option(0.5, "guided test: descriptors sampled in the pyramid octave of a scale "
+                                        "this many octaves larger (0-1; larger is faster and coarser)",
+                                        unit="octaves")
+    # A shadow, an exposure or a colour cast changes brightness, not structure.
+    structure_ncc: float = option(0.4, "a changed segment that correlates this much with the other image (NCC of "
+                                  "blurred grey levels) is unchanged; 0: off")
+    structure_blur_px: float = option(2.0, "same-structure test: sigma of the blur", unit="px")
+    structure_min_std: float = option(4.0, "same-structure test: flatter segments are not judged",
+                                      unit="grey levels")
+    # H is one plane; kiosks, signs and poles stand in front of it.
+    parallax: bool = option(True, "map keypoints go where the query's VPS pose projects their 3D points "
+                            "(shifted by the pair's median offset from H), not where H takes them")
+    query_parallax: bool = option(True, "with parallax, query keypoints move by the median parallax error of "
+                                  "the map keypoints around them")
+    query_parallax_px: float = option(20.0, "radius of those map keypoints", unit="px")
+    skip_occluded: bool = option(True, "keypoints where the other image shows an occluder (car, tree, person) "
+                                 "are ignored")
+    superpixels: SuperpixelOptions = option(help="superpixel parameters", factory=SuperpixelOptions)
+    write_batch: int = option(32, "results written per transaction", runtime=True)
+    batch_size: int = option(8, "images per TorchScript forward pass", runtime=True)
 
     def check(self):
+        self.semantics, self.segments = resolved_spec(self.semantics), resolved_spec(self.segments)
         excluded_ids(self.excluded_classes)
         self.require("radius_px", self.radius_px > 0, "must be positive")
         self.require("descriptor_factor", self.descriptor_factor > 0, "must be positive")
@@ -135,6 +132,8 @@ class DetectOptions(StageOptions):
         self.require("min_segment_votes", self.min_segment_votes >= 1, "must be at least 1")
         self.require("segment_change_ratio", 0 <= self.segment_change_ratio < 1, "must be in [0, 1)")
         self.require("batch_size", self.batch_size >= 1, "must be at least 1")
+        if isinstance(self.superpixels, dict):  # from a TOML table
+            self.superpixels = SuperpixelOptions(**self.superpixels)
         self.require("match", self.match in MATCH_TESTS, f"must be one of {', '.join(MATCH_TESTS)}")
         self.require("guided_quantile", 0 < self.guided_quantile < 1, "must be in (0, 1)")
         self.require("guided_search_px", self.guided_search_px >= 0, "must be at least 0 (0: no search)")

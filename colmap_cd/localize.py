@@ -19,7 +19,7 @@ from __future__ import annotations
 import csv
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
@@ -30,7 +30,8 @@ from .errors import InputError
 from .features import extract_sift, extraction_options_from_dict
 from .formats import read_intrinsics, read_poses, rotation_to_qvec
 from .matching import mutual_ratio_matches
-from .retrieval import TorchScriptGlobal, VladModel, load_descriptors
+from .describe import TorchScriptGlobal, VladModel, load_descriptors
+from .options import option
 from .stage import StageOptions, WorkerState, parallel_map
 from .store import Store
 from .workspace import read_model
@@ -40,11 +41,12 @@ LOG_COLUMNS = ("name", "status", "reason", "num_retrieved", "num_matches_2d3d", 
 
 @dataclass
 class LocalizeOptions(StageOptions):
-    top_k: int = 10
-    ratio: float = 0.8
-    max_error_px: float = field(default=12.0, metadata={"flag": "--max-error"})  # PnP RANSAC threshold
-    min_inliers: int = 12  # fewer: the query failed
-    global_backend: str | None = field(default=None, metadata={"flag": "--global"})  # default: the database's
+    top_k: int = option(10, "map images retrieved per query")
+    ratio: float = option(0.8, "Lowe's ratio test")
+    max_error_px: float = option(12.0, "PnP RANSAC threshold", unit="px")
+    min_inliers: int = option(12, "PnP inliers a query needs; fewer: it failed")
+    global_backend: str | None = option(None, "torchscript:PATH when the map was described with one (default: the "
+                                        "database's backend)", flag="--global", metavar="BACKEND")
 
     def check(self):
         self.require("top_k", self.top_k >= 1, "must be at least 1")
@@ -156,7 +158,7 @@ def _query_describer(store: Store, spec: str, options: LocalizeOptions):
         raise InputError(f"{store.path}: map images are described by {spec}; pass --global torchscript:PATH "
                          "with that model")
     import cv2
-    # The spec names the input size the map images were described at (retrieval.TorchScriptGlobal).
+    # The spec names the input size the map images were described at (describe.TorchScriptGlobal).
     input_size = int(spec.rpartition("input_size=")[2]) if "input_size=" in spec else 640
     network = TorchScriptGlobal(Path(options.global_backend.partition(":")[2]), input_size)
     if network.spec != spec:

@@ -10,11 +10,13 @@ included.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .errors import InputError
+from .options import option
 from .stage import StageOptions, run_stage
 from .workspace import Workspace
 
@@ -23,13 +25,18 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class PairOptions(StageOptions):
-    max_distance_m: float = field(default=1.0, metadata={"flag": "--max-distance"})
-    max_angle_rad: float = field(default=0.2, metadata={"flag": "--max-angle"})
-    batch: str | None = None  # only queries of this batch; None: all
+    max_distance_m: float = option(1.0, "camera centres at most this far apart", unit="m")
+    # The paper's 0.2 rad.
+    max_angle_deg: float = option(float(np.degrees(0.2)), "optical axes at most this far apart", unit="degrees")
+    batch: str | None = option(None, "only the queries of this batch (default: all)")
 
     def check(self):
         self.require("max_distance_m", self.max_distance_m >= 0, "must be at least 0")
-        self.require("max_angle_rad", 0 <= self.max_angle_rad <= np.pi, "must be in [0, pi]")
+        self.require("max_angle_deg", 0 <= self.max_angle_deg <= 180, "must be in [0, 180]")
+
+    @property
+    def max_angle_rad(self) -> float:
+        return float(np.radians(self.max_angle_deg))
 
 
 def centres_and_axes(R: np.ndarray, t: np.ndarray):
@@ -98,16 +105,39 @@ def main(ws: Workspace, options: PairOptions) -> dict:
         store = ctx.store
         map_ids = ctx.headers.image_ids
         map_c, map_a = map_centres_and_axes(ctx.headers, map_ids)
+        batches = store.batches()
+        if options.batch is not None and options.batch not in batches:
+            raise InputError(f"--batch {options.batch}: no such batch in {ws.database} "
+                             f"(batches: {', '.join(batches) or 'none; run colmap-cd queries add'})")
         query_ids, query_R, query_t = store.query_poses(options.batch)
+        if not len(query_ids):
+            log.warning("no query images in the workspace yet: run 'colmap-cd queries add' first")
         query_c, query_a = centres_and_axes(query_R, query_t)
         qi, mi, distance, angle = select_pairs(map_c, map_a, query_c, query_a,
                                                options.max_distance_m, options.max_angle_rad)
+        if len(query_ids) and not len(qi):
+            _hint_no_pairs(map_c, map_a, query_R, query_t, options)
         with store.transaction():
             added = store.add_pairs(query_ids[qi], map_ids[mi], distance, angle)
         ctx.counts.update(queries=len(query_ids), map_images=len(map_ids), pairs_found=int(len(qi)),
                           pairs_added=added, queries_with_pairs=int(len(np.unique(qi))))
 
-    return run_stage(ws, "pairs", options, body, invalidates=False)
+    return run_stage(ws, "pairs", options, body)
+
+
+def _hint_no_pairs(map_c, map_a, query_R, query_t, options: PairOptions) -> None:
+    """Say why no query found a pair: poses given as world_from_cam, or gates too tight."""
+    R_inv = np.transpose(query_R, (0, 2, 1))
+    inverted_c, inverted_a = centres_and_axes(R_inv, -np.einsum("nij,nj->ni", R_inv, query_t))
+    if len(select_pairs(map_c, map_a, inverted_c, inverted_a, options.max_distance_m, options.max_angle_rad)[0]):
+        log.warning("no query has a map image within %g m and %g degrees, but the inverted poses would: "
+                    "the poses look like world_from_cam; hloc's format and COLMAP's images.txt hold "
+                    "cam_from_world", options.max_distance_m, options.max_angle_deg)
+        return
+    nearest = cKDTree(map_c).query(centres_and_axes(query_R, query_t)[0])[0]
+    log.warning("no query has a map image within %g m and %g degrees (nearest map camera centres: median %.2f m); "
+                "a sparse capture may need wider gates (--max-distance-m, --max-angle-deg)",
+                options.max_distance_m, options.max_angle_deg, float(np.median(nearest)))
 
 
 def map_centres_and_axes(headers, image_ids):

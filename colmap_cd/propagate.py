@@ -28,15 +28,16 @@ reads changed (master masks, direct marks, descriptors or options) and is skippe
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from .aggregate import at_keypoints
-from .errors import InputError
+from .errors import InputError, MissingStageError
 from .pairs import map_centres_and_axes
-from .retrieval import load_descriptors
+from .describe import load_descriptors
+from .options import option
 from .stage import StageOptions, run_stage
 from .store import Store
 from .workspace import Workspace, open_workspace
@@ -49,17 +50,25 @@ RULES = ("nearest", "radius")
 
 @dataclass
 class PropagateOptions(StageOptions):
-    min_similarity: float = 0.25
-    max_angle_rad: float = field(default=0.4, metadata={"flag": "--max-angle"})
-    radius_m: float = field(default=1.0, metadata={"flag": "--radius"})
-    min_changed_fraction: float = 0.5
-    indirect: bool = field(default=True, metadata={"flag": "--no-indirect"})  # False: point states only
-    rule: str = "nearest"
+    min_similarity: float = option(0.25, "global descriptor similarity (rho) a master image needs")
+    # The paper's 0.4 rad.
+    max_angle_deg: float = option(float(np.degrees(0.4)), "optical axis angle to the master at most",
+                                  unit="degrees")
+    radius_m: float = option(1.0, "search radius around the master's judged points", unit="m")
+    min_changed_fraction: float = option(0.5, "share of a point's observations that must be changed")
+    indirect: bool = option(True, "mark images without a master mask from the most similar master (off: point "
+                            "states from the master masks' marks only)")
+    rule: str = option("nearest", "nearest: a point takes the verdict of the master's nearest judged point; radius: "
+                       "changed when any changed point of the master is within the radius (the paper)", choices=RULES)
+
+    @property
+    def max_angle_rad(self) -> float:
+        return float(np.radians(self.max_angle_deg))
 
     def check(self):
         self.require("rule", self.rule in RULES, f"must be one of {', '.join(RULES)}")
         self.require("min_similarity", -1 <= self.min_similarity <= 1, "must be in [-1, 1]")
-        self.require("max_angle_rad", 0 <= self.max_angle_rad <= np.pi, "must be in [0, pi]")
+        self.require("max_angle_deg", 0 <= self.max_angle_deg <= 180, "must be in [0, 180]")
         self.require("radius_m", self.radius_m > 0, "must be positive")
         self.require("min_changed_fraction", 0 < self.min_changed_fraction <= 1, "must be in (0, 1]")
 
@@ -215,7 +224,12 @@ def main(ws: Workspace, options: PropagateOptions) -> dict:
         store, model = ctx.store, ctx.model
         masters = store.master_mask_pair_counts()
         if not masters:
-            raise InputError(f"{ws.database}: no master masks; run 'colmap-cd aggregate' first")
+            detected = store.detected_pair_counts()
+            most = max(detected.values(), default=0)
+            needed = (store.results_options("aggregate") or {}).get("min_pairs")
+            raise InputError(f"{ws.database}: aggregate formed no master mask: no map image has "
+                             f"{needed or 'the --min-pairs'} detected pairs (the most any has is {most}); add batches, "
+                             "or run 'colmap-cd aggregate WS --min-pairs N' with a lower N")
         direct = store.observation_changes("direct")  # (image_id, point2D_idx, point3D_id)
         map_ids = sorted(model.reg_image_ids())
         marks = []  # (image_id, point2D_idx, point3D_id, distance, master_image_id)
@@ -263,8 +277,8 @@ def summarise_changes(ws: Workspace, significant_fraction: float = SIGNIFICANT_F
     3D-backed features marked changed (``significant`` at or above the fraction)."""
     store, model = open_workspace(ws, readonly=True)
     try:
-        if store.last_run("propagate") is None:
-            raise InputError(f"{ws.database}: no change propagation yet; run 'colmap-cd propagate' first")
+        if store.results_options("propagate") is None:
+            raise MissingStageError(f"{ws.database}: no changed 3D points yet; run 'colmap-cd propagate' first")
         stale = store.last_finished_run_options("propagate", {}).get("inputs") != inputs_digest(store)
         points = store.point_changes()
         per_image = store.observation_change_counts()  # image_id -> (direct, indirect)

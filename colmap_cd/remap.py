@@ -43,20 +43,21 @@ import logging
 import os
 import shutil
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pycolmap
 
-from .errors import InputError
+from .errors import DegenerateError, InputError
 from .formats import validate_image_name
 from .matching import mutual_ratio_matches
 from .pairs import centres_and_axes
 from .propagate import SIGNIFICANT_FRACTION
+from .options import option
 from .stage import StageOptions, run_stage
 from .store import Store
-from .update import check_output_folder, filter_model, write_model_atomically
+from .export import check_output_folder, filter_model, write_model_atomically
 from .workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -64,26 +65,34 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class RemapOptions(StageOptions):
-    output: str = field(default="", metadata={"flag": "--out"})
-    images: str | None = None  # folder of the query images (default: as recorded at ingestion)
-    significant_fraction: float = field(default=SIGNIFICANT_FRACTION, metadata={"flag": "--significant"})
-    min_images: int = 3  # registered queries the sub-model needs
-    site_radius_m: float = 3.0
-    site_max_angle_rad: float = 0.5
-    sim3_max_error_m: float = 0.5  # RANSAC threshold between camera centres
-    min_inlier_share: float = 0.7  # of a sub-model's cameras within sim3_max_error_m, or it is dropped
-    # The rotation of map_from_sub: "orientations" averages what the VPS orientations of the
-    # Sim3's inlier cameras say (align_rotation), "centres" keeps the Sim3's own, which camera
-    # centres along one line (a stretch of one facade) leave free about that line: on the
-    # sample's seed 1 it was 0.8 degrees off, the map's points reprojected 7-15 px off in the
-    # new cameras and one tied the sub-models to the map.
-    rotation_from: str = "orientations"
-    icp: str = "point"  # point | plane | none
-    icp_max_distance_m: float = 0.1
-    tie_max_error_px: float = 4.0
-    tie_max_distance_m: float = 0.1
-    overwrite: bool = False
-    seed: int = 0
+    output: str = option("", "model folder to write", flag="--out", metavar="OUT")
+    images: str | None = option(None, "folder of the query images (default: as recorded at ingestion)",
+                                metavar="DIR")
+    significant_fraction: float = option(SIGNIFICANT_FRACTION, "share of a map image's 3D-backed features that "
+                                         "makes it significantly changed", flag="--significant")
+    min_images: int = option(3, "registered queries a sub-model needs")
+    site_radius_m: float = option(3.0, "queries of one site are within this distance", unit="m")
+    site_max_angle_deg: float = option(float(np.degrees(0.5)), "and within this optical axis angle",
+                                       unit="degrees")
+    sim3_max_error_m: float = option(0.5, "Sim3 RANSAC threshold between camera centres", unit="m")
+    min_inlier_share: float = option(0.7, "share of a sub-model's cameras within that threshold, or it is dropped")
+    # Camera centres along one line (a stretch of one facade) leave the Sim3's rotation free
+    # about that line (docs/design.md).
+    rotation_from: str = option("orientations", "the rotation of map_from_sub: orientations (from the VPS "
+                                "orientations of the Sim3's inlier cameras) or centres (the Sim3's own)",
+                                choices=("orientations", "centres"))
+    icp: str = option("point", "ICP after the Sim3 alignment, kept only when it improves the fit",
+                      choices=("point", "plane", "none"))
+    icp_max_distance_m: float = option(0.1, "ICP's correspondence distance", unit="m")
+    tie_max_error_px: float = option(4.0, "a new point ties to a map point within this reprojection error",
+                                     unit="px")
+    tie_max_distance_m: float = option(0.1, "and within this distance", unit="m")
+    overwrite: bool = option(False, "replace an existing OUT")
+    seed: int = option(0, "random seed of the RANSAC")
+
+    @property
+    def site_max_angle_rad(self) -> float:
+        return float(np.radians(self.site_max_angle_deg))
 
     def check(self):
         self.output = str(self.output)
@@ -105,7 +114,7 @@ def median_scale(sub_centres: np.ndarray, map_centres: np.ndarray, min_baseline:
     d_map = np.linalg.norm(map_centres[i] - map_centres[j], axis=1)
     ok = d_sub > min_baseline * max(d_sub.max(initial=0), 1e-12)
     if not ok.any():
-        raise InputError("the sub-model's cameras all sit at one point: no scale can be estimated")
+        raise DegenerateError("the sub-model's cameras all sit at one point: no scale can be estimated")
     return float(np.median(d_map[ok] / d_sub[ok]))
 
 
@@ -129,7 +138,7 @@ def align_centres(sub_centres: np.ndarray, map_centres: np.ndarray, max_error_m:
     options.random_seed = seed
     result = pycolmap.estimate_sim3d_robust(sub_centres * scale, map_centres, options)
     if result is None:
-        raise InputError("3D-3D RANSAC found no similarity between the sub-model's and the VPS camera centres")
+        raise DegenerateError("3D-3D RANSAC found no similarity between the sub-model's and the VPS camera centres")
     found = result["tgt_from_src"]
     map_from_sub = sim3_from(found.scale * scale, found.rotation.matrix(), np.asarray(found.translation).reshape(3))
     residuals = np.linalg.norm(apply_sim3(map_from_sub, sub_centres) - map_centres, axis=1)
@@ -263,7 +272,11 @@ def align_sub_model(sub: pycolmap.Reconstruction, vps_centres: dict[int, np.ndar
     registered = sorted(sub.reg_image_ids())
     sub_centres = np.array([sub.images[i].projection_center() for i in registered])
     target = np.array([vps_centres[i] for i in registered])
-    map_from_sub, inliers, scale = align_centres(sub_centres, target, options.sim3_max_error_m, options.seed)
+    try:
+        map_from_sub, inliers, scale = align_centres(sub_centres, target, options.sim3_max_error_m, options.seed)
+    except DegenerateError as e:
+        log.info("sub-model of %d cameras dropped: %s", len(registered), e)
+        return None
     if inliers.mean() < options.min_inlier_share:
         log.info("sub-model of %d cameras dropped: %d agree with their VPS positions within %g m",
                  len(registered), int(inliers.sum()), options.sim3_max_error_m)
@@ -390,13 +403,12 @@ def main(ws: Workspace, options: RemapOptions) -> dict:
 
     def body(ctx):
         store, model = ctx.store, ctx.model
-        if store.last_run("propagate") is None:
-            raise InputError(f"{ws.database}: no change propagation yet; run 'colmap-cd propagate' first")
         changed, queries = changed_area(store, model, options.significant_fraction)
-        ctx.counts.update(changed_map_images=len(changed), area_queries=len(queries))
+        ctx.counts.update(changed_map_images=len(changed), area_queries=len(queries), remapped=False)
         if len(queries) < options.min_images:
-            raise InputError(f"the changed area has {len(queries)} query images ({len(changed)} significantly changed "
-                             f"map images), fewer than {options.min_images}: nothing to re-map")
+            ctx.counts["nothing_to_remap"] = (f"the changed area has {len(queries)} query images ({len(changed)} "
+                                              f"significantly changed map images), fewer than {options.min_images}")
+            return
         paths = _query_paths(store, queries, options.images, ws)
         vps_ids, vps_R, vps_t = store.query_poses()
         vps_c, vps_a = centres_and_axes(vps_R, vps_t)
@@ -427,8 +439,10 @@ def main(ws: Workspace, options: RemapOptions) -> dict:
                 shutil.rmtree(scratch, ignore_errors=True)
         ctx.counts.update(sites=len(sites), sub_models=len(aligned), sub_models_dropped=dropped)
         if not aligned:
-            raise InputError(f"no sub-model of the {len(sites)} sites of the changed area ({len(queries)} query "
-                             f"images) registered {options.min_images} cameras that agree with their VPS positions")
+            ctx.counts["nothing_to_remap"] = (f"no sub-model of the {len(sites)} sites of the changed area "
+                                              f"({len(queries)} query images) registered {options.min_images} "
+                                              "cameras that agree with their VPS positions")
+            return
         filtered = pycolmap.Reconstruction(model)
         marked = [(i, j) for source in ("direct", "indirect") for i, j, _ in store.observation_changes(source)]
         filter_counts = filter_model(filtered, marked)
@@ -449,10 +463,10 @@ def main(ws: Workspace, options: RemapOptions) -> dict:
             median_centre_error_to_vps_m=float(np.median(np.concatenate([a.centre_error_m for a in aligned]))),
             median_centre_error_to_vps_after_ba_m=float(np.median(after)),
             points3D_filtered=filter_counts["points3D_after"], points3D_merged=filtered.num_points3D(),
-            images_merged=filtered.num_reg_images(), output=str(out), **merge_counts)
+            images_merged=filtered.num_reg_images(), output=str(out), remapped=True, **merge_counts)
         write_model_atomically(filtered, out, options.overwrite)
 
-    return run_stage(ws, "remap", options, body, invalidates=False)
+    return run_stage(ws, "remap", options, body)
 
 
 def _query_paths(store: Store, queries: list[int], images: str | None, ws: Workspace) -> dict[int, Path]:

@@ -37,13 +37,13 @@ from .localize import evaluate_localization
 from .matching import mutual_ratio_matches
 from .metrics import confusion, scores
 from .propagate import summarise_changes
+from .registry import PIPELINE_ORDER
 from .stage import WorkerState, parallel_map
 from .store import Store
 from .workspace import ImageReader, Workspace, open_workspace
 
 STATE_COLOURS = {"changed": (0, 0, 255), "unchanged": (0, 200, 0), "no 3D point": (255, 80, 0),
                  "ignored": (160, 160, 160)}  # BGR
-STAGE_ORDER = ("queries_add", "pairs", "align", "detect", "aggregate", "describe", "propagate", "export", "remap")
 
 
 @dataclass
@@ -321,7 +321,8 @@ def _stage_rows(runs: list[dict]) -> list[list[str]]:
     latest = {}
     for run in runs:
         latest[run["stage"]] = run
-    order = sorted(latest, key=lambda s: (STAGE_ORDER.index(s) if s in STAGE_ORDER else len(STAGE_ORDER), s))
+    known = PIPELINE_ORDER
+    order = sorted(latest, key=lambda s: (known.index(s) if s in known else len(known), s))
     rows = []
     for stage in order:
         run = latest[stage]
@@ -394,24 +395,24 @@ def _write(ws, store, model, w: _Writer, options: ReportOptions, gt_masks, gt_po
     align_options = AlignOptions(ratio=align_run.get("ratio", AlignOptions.ratio),
                                  max_error_px=align_run.get("max_error_px", AlignOptions.max_error_px))
     all_pairs = store.pairs()
-    detected = [p for p in all_pairs if p[5] == "detected"]
+    detected = [p for p in all_pairs if p.status == "detected"]
     masters = store.master_masks(with_mean_query=True)
-    changes = summarise_changes(ws) if store.last_run("propagate") is not None else None
+    changes = summarise_changes(ws) if store.results_options("propagate") is not None else None
     pair_pages = _pages("pairs", len(detected), options.per_page)
     master_pages = _pages("masters", len(masters), options.per_page)
     nav = _nav(pair_pages, master_pages)
 
     # Pair pages: the panels are drawn in worker processes, the pages assembled here in order.
-    page_of = {p[0]: pair_pages[i // options.per_page] for i, p in enumerate(detected)}
+    page_of = {p.pair_id: pair_pages[i // options.per_page] for i, p in enumerate(detected)}
     make_state = partial(PairPanels, ws, w.folder, width, align_options, gt_masks)
-    panels = dict(parallel_map([(p, page_of[p[0]]) for p in detected], render_pair, make_state,
+    panels = dict(parallel_map([(p, page_of[p.pair_id]) for p in detected], render_pair, make_state,
                                options.num_workers, options.progress, unit="pair", desc="report pairs"))
-    pair_rows = [panels[p[0]][1] for p in detected]
+    pair_rows = [panels[p.pair_id][1] for p in detected]
     key = ("<p class=key>map features: " + "".join(
         f"<span style='background:rgb({c[2]},{c[1]},{c[0]})'></span>{html.escape(k)} "
         for k, c in STATE_COLOURS.items()) + "</p>")
     for page_no, page in enumerate(pair_pages):
-        blocks = [panels[p[0]][0] for p in detected[page_no * options.per_page:(page_no + 1) * options.per_page]]
+        blocks = [panels[p.pair_id][0] for p in detected[page_no * options.per_page:(page_no + 1) * options.per_page]]
         w.page(page, _page(f"Detected pairs, page {page_no + 1} of {len(pair_pages)}", nav, key + "".join(blocks)))
 
     # Master pages.
@@ -451,7 +452,7 @@ def _write(ws, store, model, w: _Writer, options: ReportOptions, gt_masks, gt_po
     bar.close()
 
     # Index.
-    status = [p[5] for p in all_pairs]
+    status = [p.status for p in all_pairs]
     query_ids = store.query_image_ids()
     sections = [f"<p>Workspace <code>{html.escape(str(ws.root))}</code>: {len(model.reg_image_ids())} map images, "
                 f"{model.num_points3D()} 3D points, {len(query_ids)} query images. Report written "

@@ -1,10 +1,11 @@
 """One command for a batch of queries (``colmap-cd run``): ingest, then every stage in order.
 
-queries add → pairs → align → detect → aggregate → describe → propagate [→ export] [→ remap].
-Each stage skips the work already done, so a second batch adds to the evidence of the first
-and a re-run does nothing. Options come from the stages' dataclasses (the paper's values), then
-a TOML file (``--config``: a table per stage, keys as the dataclass fields, e.g.
-``[align] min_inliers = 80``), then the command's own flags. What each stage ran with is
+queries add → pairs → align → detect → aggregate → describe → propagate [→ export] [→ remap]
+(the order of ``registry.STAGES``). A workspace without cd_ tables is initialised first. Each
+stage skips the work already done, so a second batch adds to the evidence of the first and a
+re-run does nothing. Options come from the stages' dataclasses (the paper's values), then a
+TOML file (``--config``: a table per stage, keys as the stage's flags without the dashes, e.g.
+``[align] min-inliers = 80``), then the command's own flags. What each stage ran with is
 recorded in cd_runs (``colmap-cd runs WS``).
 """
 
@@ -16,11 +17,12 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import aggregate, align, detect, pairs, propagate, remap, retrieval, update
+from . import registry
 from .errors import InputError
+from .options import field_flag
 from .queries import QueryBatchOptions, add_queries
 from .store import Store
-from .workspace import Workspace, workspace_lock
+from .workspace import Workspace, init_workspace, workspace_lock
 
 log = logging.getLogger(__name__)
 
@@ -29,19 +31,8 @@ try:
 except ImportError:  # Python 3.10
     import tomli as tomllib
 
-#: The stages ``run`` runs, in order, with their options classes.
-STAGES = {
-    "pairs": (pairs.main, pairs.PairOptions),
-    "align": (align.main, align.AlignOptions),
-    "detect": (detect.main, detect.DetectOptions),
-    "aggregate": (aggregate.main, aggregate.AggregateOptions),
-    "describe": (retrieval.main, retrieval.DescribeOptions),
-    "propagate": (propagate.main, propagate.PropagateOptions),
-    "export": (update.main, update.ExportOptions),
-    "remap": (remap.main, remap.RemapOptions),
-}
-RUNTIME_KEYS = {"num_workers", "executor", "scheduler", "progress"}  # set by the command
-PARALLEL_STAGES = ("align", "detect", "aggregate", "describe")  # the stages whose work units run on workers
+#: Options the commands set themselves, not a config file.
+COMMAND_KEYS = ("progress", "output", "overwrite")
 
 
 @dataclass
@@ -54,11 +45,24 @@ class BatchOptions:
     semantics: str | None = None  # overrides [detect] semantics
     export: Path | None = None
     remap: Path | None = None
+    overwrite: bool = False  # replace existing export and remap folders
     num_workers: int = 0
-    executor: str = "local"  # or "dask", with scheduler: the executor of PARALLEL_STAGES
+    executor: str = "local"  # or "dask", with scheduler: the executor of the parallel stages
     scheduler: str = ""
     progress: bool = True
     stage_options: dict = field(default_factory=dict)  # filled from the config
+
+
+def config_keys(cls) -> dict[str, str]:
+    """{TOML key: field name} of an options class: each field's flag without its dashes,
+    with dashes or underscores (``max-error-px`` or ``max_error_px``)."""
+    out = {}
+    for f in dataclasses.fields(cls):
+        if f.name in COMMAND_KEYS or not f.metadata.get("cli", True):
+            continue
+        key = field_flag(f).lstrip("-")
+        out[key] = out[key.replace("-", "_")] = f.name
+    return out
 
 
 def read_config(path: Path) -> dict[str, dict]:
@@ -71,21 +75,24 @@ def read_config(path: Path) -> dict[str, dict]:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise InputError(f"{path}: not valid TOML ({e})") from None
+    out = {}
     for stage, table in data.items():
-        if stage not in STAGES:
-            raise InputError(f"{path}: unknown table [{stage}] (one of {', '.join(STAGES)})")
+        if stage not in registry.BY_NAME:
+            raise InputError(f"{path}: unknown table [{stage}] (one of {', '.join(registry.BY_NAME)})")
         if not isinstance(table, dict):
             raise InputError(f"{path}: [{stage}] must be a table of options")
-        known = {f.name for f in dataclasses.fields(STAGES[stage][1])} - RUNTIME_KEYS
-        unknown = sorted(set(table) - known)
+        keys = config_keys(registry.spec(stage).options_class)
+        unknown = sorted(set(table) - set(keys))
         if unknown:
-            raise InputError(f"{path}: [{stage}] has unknown option {unknown[0]!r} (known: {', '.join(sorted(known))})")
-    return data
+            known = sorted(k for k in keys if "_" not in k or k.replace("_", "-") not in keys)
+            raise InputError(f"{path}: [{stage}] has unknown option {unknown[0]!r} (known: {', '.join(known)})")
+        out[stage] = {keys[k]: v for k, v in table.items()}
+    return out
 
 
 def stage_options(stage: str, config: dict, overrides: dict) -> object:
     """The options of one stage: dataclass defaults < config table < overrides."""
-    cls = STAGES[stage][1]
+    cls = registry.spec(stage).options_class
     values = {**config.get(stage, {}), **overrides}
     if "excluded_classes" in values:
         values["excluded_classes"] = tuple(values["excluded_classes"])
@@ -110,40 +117,47 @@ def run_batch(ws: Workspace, options: BatchOptions) -> dict:
 def _run_batch(ws: Workspace, options: BatchOptions) -> dict:
     config = read_config(options.config) if options.config else {}
     executor = {"num_workers": options.num_workers, "executor": options.executor, "scheduler": options.scheduler}
-    overrides = {stage: {"progress": options.progress, **(executor if stage in PARALLEL_STAGES else {})}
-                 for stage in STAGES}
+    asked = {"export": options.export, "remap": options.remap}
+    order = [s for s in registry.STAGES if s.in_run == "always" or (s.in_run == "asked" and asked.get(s.name))]
+    overrides = {s.name: {"progress": options.progress, **(executor if s.parallel else {})} for s in order}
     if options.semantics:
         overrides["detect"]["semantics"] = options.semantics
-    order = ["pairs", "align", "detect", "aggregate", "describe", "propagate"]
-    if options.export:
-        order.append("export")
-        overrides["export"].update(output=str(options.export), overwrite=True)
-    if options.remap:
-        order.append("remap")
-        overrides["remap"].update(output=str(options.remap), overwrite=True)
-    built = {stage: stage_options(stage, config, overrides[stage]) for stage in order}
+    for name, out in asked.items():
+        if out:
+            overrides[name].update(output=str(out), overwrite=options.overwrite)
+    built = {s.name: stage_options(s.name, config, overrides[s.name]) for s in order}
 
     stages = {}
+    with Store(ws.database, readonly=True) as s:
+        initialised = s.schema_version() is not None
+    if not initialised:
+        started = time.perf_counter()
+        summary = init_workspace(ws)
+        log.info("%s: no cd_ tables yet: initialised the workspace (%d map images, %d 3D points)",
+                 ws.root, summary["map_images"], summary["points3D"])
+        stages["init"] = ({"map_images": summary["map_images"]}, time.perf_counter() - started)
     started = time.perf_counter()
     result = add_queries(ws, QueryBatchOptions(options.images, options.poses, options.intrinsics, options.batch,
                                                progress=options.progress))
     stages["queries add"] = ({"added": len(result.added), "skipped": len(result.skipped)},
                              time.perf_counter() - started)
-    for stage in order:
-        if stage == "propagate" and not _has_master_masks(ws):
-            log.warning("no map image has %d detected pairs yet, so there are no master masks: propagate%s "
-                        "wait for more batches", built["aggregate"].min_pairs,
-                        ", export and remap" if len(order) > order.index(stage) + 1 else "")
+    for s in order:
+        if s.name == "propagate" and not _has_master_masks(ws):
+            later = [t.name for t in order[order.index(s) + 1:]]
+            waiting = ", ".join(["propagate", *later[:-1]]) + (f" and {later[-1]} wait" if later else " waits")
+            log.warning("no map image has %d detected pairs yet, so there are no master masks: %s for more "
+                        "batches (or a lower [aggregate] min-pairs)", built["aggregate"].min_pairs, waiting)
             break
         started = time.perf_counter()
-        counts = STAGES[stage][0](ws, built[stage])
-        stages[stage] = (counts, time.perf_counter() - started)
+        counts = s.main(ws, built[s.name])
+        stages[s.name] = (counts, time.perf_counter() - started)
     empty = {"points_changed_direct": 0, "points_changed_indirect": 0, "significant_images": 0}
-    changes = propagate.summarise_changes(ws)["summary"] if "propagate" in stages else empty
-    with Store(ws.database, readonly=True) as s:
-        status = [p[5] for p in s.pairs()]
-        masters = len(s.master_mask_pair_counts())
-        num_queries = len(s.query_image_ids())
+    from .propagate import summarise_changes
+    changes = summarise_changes(ws)["summary"] if "propagate" in stages else empty
+    with Store(ws.database, readonly=True) as store:
+        status = [p.status for p in store.pairs()]
+        masters = len(store.master_mask_pair_counts())
+        num_queries = len(store.query_image_ids())
     summary = {"batch": result.batch, "queries": num_queries, "pairs": len(status),
                "aligned": sum(st in ("aligned", "detected") for st in status),
                "masks": sum(st == "detected" for st in status), "master_masks": masters,
@@ -151,4 +165,3 @@ def _run_batch(ws: Workspace, options: BatchOptions) -> dict:
                "points_changed_indirect": changes["points_changed_indirect"],
                "significant_images": changes["significant_images"]}
     return {"batch": result.batch, "stages": stages, "summary": summary}
-

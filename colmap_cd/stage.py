@@ -13,9 +13,13 @@ Two executors run the work units: ``local``, a pool of forked processes on this 
 Either way only this process writes to the database; workers open the workspace read-only
 (on a dask cluster of several machines, at the same path on a shared filesystem).
 
-Results depend on the stages before them (``DEPENDS_ON``). When a stage runs with other
-result options than its last run, its results and those of every stage downstream are
-cleared first, in one transaction (``invalidate``).
+Results depend on the stages before them (``registry.STAGES``). A run with other options or
+inputs than the results in the database were computed with replaces them: it computes beside
+them, in a staging database of its own (``WS/database.db.<stage>-staging``), and swaps its
+results in, clearing what depends on the old ones, in one transaction when it finishes. A run
+that fails, is interrupted or killed leaves the previous results whole; the next run with the
+same options resumes from its staging database. A run with the same options adds to the
+results in place (a new batch's pairs), a batch of work units per transaction.
 """
 
 from __future__ import annotations
@@ -32,26 +36,21 @@ import sys
 import threading
 import uuid
 from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
 from typing import Callable
 
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
-from .errors import InputError
-from .store import Store, utc_now
+from . import registry
+from .errors import InputError, MissingStageError
+from .options import field_flag, option
+from .registry import downstream
+from .store import RESETS, RESULT_SETS, Store, utc_now
 from .map_geometry import ModelHeaders
 from .workspace import Workspace, forget_inherited_locks, open_workspace, read_model, workspace_lock
 
 log = logging.getLogger(__name__)
-
-#: Which stages' results each stage's results are computed from.
-DEPENDS_ON = {
-    "align": ("pairs",),
-    "detect": ("align",),
-    "aggregate": ("detect",),
-    "describe": (),
-    "propagate": ("aggregate", "describe"),
-}
 
 RUNTIME = {"runtime": True}
 MIN_ITEMS_FOR_POOL = 4
@@ -61,33 +60,50 @@ DASK_CONNECT_TIMEOUT = "10s"
 DASK_UNITS_IN_FLIGHT_PER_THREAD = 4  # submitted ahead of the results: bounds the driver's memory
 
 
-def downstream(stage: str) -> list[str]:
-    """The stage and every stage that depends on it, directly or not, upstream first."""
-    out = [stage]
-    for s in out:
-        out.extend(d for d, inputs in DEPENDS_ON.items() if s in inputs and d not in out)
-    return out
-
-
 def invalidate(store: Store, stage: str) -> int:
     """Clear the results of ``stage`` and of everything downstream (inside the caller's
     transaction); returns how many work units of ``stage`` itself were sent back."""
-    chain = downstream(stage)
-    cleared = {s: store.clear_results(s) for s in reversed(chain)}
+    cleared = {}
+    for name in reversed(downstream(stage)):
+        s = registry.spec(name)
+        cleared[name] = store.clear_result_sets(s.results, s.resets)
+        store.set_results_options(name, None)
     store.count_invalidation()  # stages that redo everything see that their results went
     return cleared[stage]
 
 
+def staging_path(ws: Workspace, stage: str) -> Path:
+    return ws.database.with_name(f"{ws.database.name}.{stage}-staging")
+
+
+def _staged_tables(stage: str) -> tuple[dict[str, list], list[str]]:
+    """What a staging database for ``stage`` holds: {table: conditions of the rows the run
+    replaces (its own and downstream results)} and the resets to apply, downstream first."""
+    tables, resets = {}, []
+    for name in reversed(downstream(stage)):
+        s = registry.spec(name)
+        for result in s.results:
+            table, where = RESULT_SETS[result]
+            tables.setdefault(table, []).append(where)
+        for reset in s.resets:
+            tables.setdefault(RESETS[reset][0], [])
+            resets.append(reset)
+    return tables, resets
+
+
 @dataclass
 class StageOptions:
-    """Base of the stages' options. Fields with ``metadata=RUNTIME`` do not change results, so
+    """Base of the stages' options. Fields with ``runtime`` metadata do not change results, so
     they are not compared between runs. Values are checked at construction (``check``)."""
 
-    num_workers: int = field(default=0, metadata=RUNTIME)  # processes; 0: every core
-    write_batch: int = field(default=64, metadata=RUNTIME)  # results per transaction
-    progress: bool = field(default=True, metadata=RUNTIME)
-    executor: str = field(default="local", metadata=RUNTIME)  # one of EXECUTORS
-    scheduler: str = field(default="", metadata=RUNTIME)  # the dask scheduler's address, tcp://host:8786
+    num_workers: int = option(0, "worker processes on this machine; 0: every core", flag="--workers",
+                              runtime=True)
+    write_batch: int = option(64, "results written per transaction", runtime=True)
+    progress: bool = option(True, runtime=True, cli=False)  # --quiet turns it off
+    executor: str = option("local", "where work units run: local, a process pool here; dask, the workers of a "
+                           "dask.distributed cluster", choices=EXECUTORS, runtime=True)
+    scheduler: str = option("", "with --executor dask: the scheduler's address", metavar="tcp://HOST:8786",
+                            runtime=True)
 
     def __post_init__(self):
         self.require("num_workers", self.num_workers >= 0, "must be at least 0 (0: every core)")
@@ -102,9 +118,9 @@ class StageOptions:
 
     @classmethod
     def flag(cls, name: str) -> str:
-        """The command-line flag of a field (``metadata={"flag": ...}`` where it differs)."""
-        spec = cls.__dataclass_fields__[name]
-        return spec.metadata.get("flag", "--" + name.replace("_", "-"))
+        """The command-line flag of a field: ``--`` and its name with dashes, unless its
+        metadata names another."""
+        return field_flag(cls.__dataclass_fields__[name])
 
     def require(self, name: str, ok: bool, rule: str) -> None:
         if not ok:
@@ -150,6 +166,9 @@ def _start_pool_worker(task: Callable, make_state: Callable[[], WorkerState], pa
     # pycolmap installs glog's failure handler, which prints a stack trace on SIGTERM; the pool
     # terminates its workers with SIGTERM after an error, and the user should see only the error.
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    # Ctrl-C reaches the whole process group: the driver stops the pool, and a worker would
+    # only print its own traceback.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     forget_inherited_locks()
     _die_with(parent_pid)
     _start_worker(task, make_state, True)
@@ -332,57 +351,85 @@ def dask_map(items: list, task: Callable, make_state: Callable[[], WorkerState],
 
 
 def run_stage(ws: Workspace, stage: str, options: StageOptions, body: Callable[[StageContext], None],
-              identity: dict | Callable[[Store], dict] | None = None, invalidates: bool = True,
-              skip_unchanged: bool = False) -> dict:
-    """Open the workspace, clear stale results, record the run, run ``body(ctx)`` and record
-    how it ended (``finished``, or ``failed`` when it raised); returns the run's counts.
+              identity: dict | Callable[[Store], dict] | None = None, skip_unchanged: bool = False) -> dict:
+    """Open the workspace, check that the stages it requires have results, record the run, run
+    ``body(ctx)`` and record how it ended (``finished``, or ``failed`` when it raised); returns
+    the run's counts.
 
     identity: what else decides the results besides the options (a model file's content hash,
-    a digest of the inputs), recorded with them; a callable gets the open store. invalidates:
-    when the recorded options differ from the last run's, clear this stage's and downstream
-    results first (stages that only add, like ``pairs``, pass False). skip_unchanged: for
-    stages that redo everything each time, do nothing when the last finished run recorded
-    the same options and identity (counts ``{"skipped": True}``).
+    a digest of the inputs), recorded with them; a callable gets the open store. When the
+    results in the database were computed with other options or identity, and the stage
+    replaces results (``registry``), ``body`` works on a staging database and its results are
+    swapped in when it returns. skip_unchanged: for stages that redo everything each time, do
+    nothing when the last finished run recorded the same options and identity (counts
+    ``{"skipped": True}``).
     """
     with workspace_lock(ws):
-        return _run_stage(ws, stage, options, body, identity, invalidates, skip_unchanged)
+        return _run_stage(ws, stage, options, body, identity, skip_unchanged)
 
 
-def _run_stage(ws, stage, options, body, identity, invalidates, skip_unchanged) -> dict:
+def require_results(store: Store, stage: str) -> None:
+    """A MissingStageError naming the first stage ``stage`` requires that has no results."""
+    for name in registry.spec(stage).requires if stage in registry.BY_NAME else ():
+        if store.results_options(name) is None:
+            cleared = store.last_finished_run_options(name) is not None
+            raise MissingStageError(
+                f"{store.path}: {stage} needs the results of {name}, and there are none"
+                + (" (a later run upstream replaced them)" if cleared else "")
+                + f"; run 'colmap-cd {name}' first")
+
+
+def _run_stage(ws, stage, options, body, identity, skip_unchanged) -> dict:
     store, headers = open_workspace(ws, full_model=False)
+    staged = None
     try:
         with store.transaction():
             cut_off = store.fail_cut_off_runs(utc_now())
         if cut_off:
             log.warning("%d earlier stage %s cut off (killed, or the machine stopped): recorded as failed; "
                         "this run does the rest", cut_off, "runs were" if cut_off > 1 else "run was")
-
-        def record():
-            return {**options.result_options(), **((identity(store) if callable(identity) else identity) or {})}
-
-        recorded = record()
+        require_results(store, stage)
+        recorded = {**options.result_options(), **((identity(store) if callable(identity) else identity) or {})}
         if skip_unchanged and store.last_finished_run_options(stage) == recorded:
             log.info("%s: nothing changed since its last run", stage)
             return {"skipped": True}
-        last = store.last_run_options(stage)
-        if invalidates and last is not None and last != recorded:
-            with store.transaction():
-                count = invalidate(store, stage)
-            log.info("%s options or inputs changed since the last run: %d %s will be done again "
-                     "(and what depends on them)", stage, count, "results" if count != 1 else "result")
-            recorded = record()  # an identity may read what was just cleared
-        ctx = StageContext(ws, store, headers, options)
+        spec = registry.BY_NAME.get(stage)
+        current = store.results_options(stage) if spec is not None else None
+        replacing = spec is not None and spec.replaces and current is not None and current != recorded
+        path = staging_path(ws, stage)
         with store.transaction():
             run_id = store.start_run(stage, recorded, utc_now())
-        changes_at_start = store.conn.total_changes
+            if spec is not None and not replacing and current is None:
+                store.set_results_options(stage, recorded)
+        if replacing:
+            staged = _open_staging(store, ws, stage, recorded, run_id, path)
+        else:
+            path.unlink(missing_ok=True)  # a staged run that committed, or options gone back
+        ctx = StageContext(ws, staged or store, headers, options)
         try:
             body(ctx)
-        except InputError:
+            if staged is not None:
+                staged.close()
+                staged = None
+                with store.staging_attached(path), store.transaction():
+                    for name in reversed(downstream(stage)):
+                        s = registry.spec(name)
+                        store.clear_result_sets(s.results, s.resets)
+                        store.set_results_options(name, None)
+                    store.adopt_staging(spec.results, spec.resets)
+                    store.set_results_options(stage, recorded)
+                    if len(downstream(stage)) > 1:
+                        store.count_invalidation()  # what depends on it sees its inputs went
+                    store.finish_run(run_id, utc_now(), ctx.counts)
+                path.unlink(missing_ok=True)
+                return ctx.counts
+        except InputError as e:
+            if staged is not None:  # bad input: nothing to resume
+                staged.close()
+                staged = None
+                path.unlink(missing_ok=True)
             with store.transaction():
-                if store.conn.total_changes == changes_at_start:
-                    store.delete_run(run_id)  # bad input, found before anything was written
-                else:
-                    store.finish_run(run_id, utc_now(), ctx.counts, status="failed")
+                store.finish_run(run_id, utc_now(), {**ctx.counts, "error": str(e)}, status="failed")
             raise
         except BaseException:
             try:
@@ -395,4 +442,25 @@ def _run_stage(ws, stage, options, body, identity, invalidates, skip_unchanged) 
             store.finish_run(run_id, utc_now(), ctx.counts)
         return ctx.counts
     finally:
+        if staged is not None:
+            staged.close()
         store.close()
+
+
+def _open_staging(store: Store, ws: Workspace, stage: str, recorded: dict, run_id: int, path: Path) -> Store:
+    """The staged store of a run that replaces results: the staging database a cut-off run
+    with the same options left (when nothing ran since), or a new one."""
+    header = Store.staging_header(path)
+    last_other = store.conn.execute("SELECT max(run_id) FROM cd_runs WHERE run_id < ?", (run_id,)).fetchone()[0]
+    if header is not None and header.get("stage") == stage and header.get("options") == recorded \
+            and header.get("run_id") == last_other:
+        log.info("%s: resuming the replacement of its results that an earlier run began", stage)
+    else:
+        log.info("%s options or inputs changed since its results were computed: they are computed again beside "
+                 "the old ones, which stay until this run finishes (and what depends on them)", stage)
+        path.unlink(missing_ok=True)
+        tables, resets = _staged_tables(stage)
+        store.create_staging(path, tables, resets, {"stage": stage, "options": recorded, "run_id": run_id})
+    staged = Store.open_staged(path, ws.database)
+    staged.set_staging_value("run_id", run_id)
+    return staged

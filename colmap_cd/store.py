@@ -13,11 +13,13 @@ import contextlib
 import datetime
 import errno
 import hashlib
+import importlib.resources
 import json
 import os
 import sqlite3
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -26,7 +28,7 @@ import pycolmap
 from . import __version__
 from .errors import InputError
 
-SQL_DIR = Path(__file__).resolve().parent.parent / "sql"
+SQL_DIR = importlib.resources.files("colmap_cd.sql")  # sql/ of the repository (pyproject.toml)
 SCHEMA_VERSION = 2
 
 #: Tables every COLMAP (>= 3.12, pycolmap 4) database has.
@@ -37,10 +39,43 @@ CD_TABLES = ("cd_meta", "cd_queries", "cd_pairs", "cd_alignments", "cd_pair_mask
              "cd_observation_changes", "cd_point_changes", "cd_runs")
 CAMERA_SENSOR = int(pycolmap.SensorType.CAMERA.value)
 
+#: The results a stage writes, by name (registry.StageSpec.results): (table, the condition of
+#: its rows, None for the whole table).
+RESULT_SETS = {
+    "alignments": ("cd_alignments", None),
+    "pair_masks": ("cd_pair_masks", None),
+    "feature_votes": ("cd_feature_votes", None),
+    "master_masks": ("cd_master_masks", None),
+    "direct_marks": ("cd_observation_changes", "source = 'direct'"),
+    "global_descriptors": ("cd_global_descriptors", None),
+    "retrieval_models": ("cd_retrieval_models", None),
+    "indirect_marks": ("cd_observation_changes", "source = 'indirect'"),
+    "point_changes": ("cd_point_changes", None),
+}
+#: Status updates that send a stage's work units back (registry.StageSpec.resets): (table, its
+#: key, the columns the stage writes, the assignment, which rows).
+RESETS = {
+    "pairs_aligned": ("cd_pairs", "pair_id", ("status", "reason"), "status = 'selected', reason = NULL",
+                      "status IN ('aligned', 'rejected')"),
+    "pairs_detected": ("cd_pairs", "pair_id", ("status",), "status = 'aligned'", "status = 'detected'"),
+}
+
 
 def utc_now() -> str:
     """The time stamp format of the cd_ tables: ISO 8601, UTC, seconds."""
     return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+class PairRow(NamedTuple):
+    """A cd_pairs row."""
+
+    pair_id: int
+    query_image_id: int
+    map_image_id: int
+    distance_m: float
+    angle_rad: float
+    status: str  # selected / aligned / rejected / detected
+    reason: str | None
 
 
 @dataclass(frozen=True)
@@ -171,6 +206,9 @@ class Store:
     def keypoint_counts(self) -> dict[int, int]:
         return dict(self.conn.execute("SELECT image_id, rows FROM keypoints"))
 
+    def descriptor_counts(self) -> dict[int, int]:
+        return dict(self.conn.execute("SELECT image_id, rows FROM descriptors"))
+
     def _feature_blob(self, table: str, image_id: int, dtype, empty_cols: int) -> np.ndarray:
         row = self.conn.execute(f"SELECT rows, cols, data FROM {table} WHERE image_id = ?", (image_id,)).fetchone()
         if row is None:
@@ -271,6 +309,10 @@ class Store:
     def meta(self) -> dict[str, str]:
         return dict(self.conn.execute("SELECT key, value FROM cd_meta"))
 
+    def batches(self) -> list[str]:
+        """The query batches, in the order they were added."""
+        return [r[0] for r in self.conn.execute("SELECT batch FROM cd_queries GROUP BY batch ORDER BY min(image_id)")]
+
     def query_image_ids(self) -> set[int]:
         return {r[0] for r in self.conn.execute("SELECT image_id FROM cd_queries")}
 
@@ -329,12 +371,14 @@ class Store:
         finally:
             self.conn.execute("DETACH DATABASE scratch")
 
-    def pairs(self, status: str | None = None) -> list[tuple]:
-        """(pair_id, query_image_id, map_image_id, distance_m, angle_rad, status, reason)."""
+    def pairs(self, status: str | None = None) -> list[PairRow]:
+        """The pairs (of one status, or all), by pair id."""
         sql = "SELECT pair_id, query_image_id, map_image_id, distance_m, angle_rad, status, reason FROM cd_pairs"
         if status is None:
-            return self.conn.execute(sql + " ORDER BY pair_id").fetchall()
-        return self.conn.execute(sql + " WHERE status = ? ORDER BY pair_id", (status,)).fetchall()
+            rows = self.conn.execute(sql + " ORDER BY pair_id")
+        else:
+            rows = self.conn.execute(sql + " WHERE status = ? ORDER BY pair_id", (status,))
+        return [PairRow(*r) for r in rows]
 
     def last_run_options(self, stage: str) -> dict | None:
         """Options of the latest run of a stage (finished or not), or None."""
@@ -342,28 +386,114 @@ class Store:
                                 (stage,)).fetchone()
         return None if row is None else json.loads(row[0])
 
-    def clear_results(self, stage: str) -> int:
-        """Delete what ``stage`` wrote, so it is done again (stage.invalidate calls this in
-        dependency order). Returns how many work units go back: pairs for align and detect,
-        map images for aggregate and describe, observations for propagate."""
-        if stage == "align":
-            self.conn.execute("DELETE FROM cd_alignments")
-            return self.conn.execute("UPDATE cd_pairs SET status = 'selected', reason = NULL "
-                                     "WHERE status IN ('aligned', 'rejected')").rowcount
-        if stage == "detect":
-            self.conn.execute("DELETE FROM cd_pair_masks")
-            self.conn.execute("DELETE FROM cd_feature_votes")
-            return self.conn.execute("UPDATE cd_pairs SET status = 'aligned' WHERE status = 'detected'").rowcount
-        if stage == "aggregate":
-            self.conn.execute("DELETE FROM cd_observation_changes WHERE source = 'direct'")
-            return self.conn.execute("DELETE FROM cd_master_masks").rowcount
-        if stage == "describe":
-            self.conn.execute("DELETE FROM cd_retrieval_models")
-            return self.conn.execute("DELETE FROM cd_global_descriptors").rowcount
-        if stage == "propagate":
-            self.conn.execute("DELETE FROM cd_point_changes")
-            return self.conn.execute("DELETE FROM cd_observation_changes WHERE source = 'indirect'").rowcount
-        raise ValueError(f"no results to clear for stage {stage!r}")
+    def clear_result_sets(self, result_sets, resets=()) -> int:
+        """Delete the rows of ``result_sets`` and apply ``resets`` (names in RESULT_SETS and
+        RESETS), inside the caller's transaction; returns how many rows the first of them
+        (resets first) touched: the work units sent back."""
+        touched = []
+        for name in resets:
+            table, _, _, assign, where = RESETS[name]
+            touched.append(self.conn.execute(f"UPDATE {table} SET {assign} WHERE {where}").rowcount)  # noqa: S608
+        for name in result_sets:
+            table, where = RESULT_SETS[name]
+            touched.append(self.conn.execute(f"DELETE FROM {table}" + (f" WHERE {where}" if where else "")).rowcount)
+        return touched[0] if touched else 0
+
+    def results_options(self, stage: str) -> dict | None:
+        """The options (and identity) the stage's results in the database were computed with;
+        None when it has none (never run, or cleared since). Workspaces from before this was
+        recorded: the options of its last run."""
+        row = self.conn.execute("SELECT value FROM cd_meta WHERE key = ?", (f"results:{stage}",)).fetchone()
+        if row is None:
+            return self.last_run_options(stage)
+        return json.loads(row[0])
+
+    def set_results_options(self, stage: str, options: dict | None) -> None:
+        self.set_meta(f"results:{stage}", json.dumps(options, sort_keys=True))
+
+    # --- staging: a run that replaces results computes them in a file of its own ------------
+
+    def create_staging(self, path: Path, tables: dict[str, list], resets: list[str], header: dict) -> None:
+        """Create the staging database ``path`` for a run that replaces results: a copy of
+        ``tables`` ({table: conditions of the rows it replaces, None for the whole table}) without
+        the rows it replaces, ``resets`` applied, and ``header`` (what the run is) in
+        cd_staging. Written to a temporary name and renamed: a file at ``path`` is whole."""
+        path = Path(path)
+        partial_path = path.with_name(path.name + ".part")
+        partial_path.unlink(missing_ok=True)
+        conn = sqlite3.connect(partial_path, isolation_level=None)
+        try:
+            conn.execute("ATTACH DATABASE ? AS ws", (str(self.path),))
+            conn.execute("BEGIN")
+            conn.execute("CREATE TABLE cd_staging (key TEXT PRIMARY KEY NOT NULL, value TEXT NOT NULL)")
+            conn.executemany("INSERT INTO cd_staging VALUES (?, ?)",
+                             [(k, json.dumps(v, sort_keys=True)) for k, v in header.items()])
+            for table, replaced in tables.items():
+                for (sql,) in self.conn.execute("SELECT sql FROM sqlite_master WHERE tbl_name = ? AND sql IS NOT NULL"
+                                                " ORDER BY type DESC", (table,)):
+                    conn.execute(sql)
+                if None in replaced:
+                    continue
+                keep = " AND ".join(f"NOT ({c})" for c in replaced) or "1"
+                conn.execute(f"INSERT INTO main.{table} SELECT * FROM ws.{table} WHERE {keep}")  # noqa: S608
+            for name in resets:
+                table, _, _, assign, where = RESETS[name]
+                conn.execute(f"UPDATE main.{table} SET {assign} WHERE {where}")  # noqa: S608
+            conn.execute("COMMIT")
+        finally:
+            conn.close()
+        os.replace(partial_path, path)
+
+    @staticmethod
+    def staging_header(path: Path) -> dict | None:
+        """The header of a staging database, None when there is none or it is unreadable."""
+        if not Path(path).is_file():
+            return None
+        try:
+            conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+            try:
+                return {k: json.loads(v) for k, v in conn.execute("SELECT key, value FROM cd_staging")}
+            finally:
+                conn.close()
+        except (sqlite3.DatabaseError, ValueError):
+            return None
+
+    @classmethod
+    def open_staged(cls, path: Path, database: Path) -> "Store":
+        """A store whose own tables are the staging database's, the workspace's database
+        attached behind them: reads of tables the staging database lacks go to the workspace."""
+        store = cls(path)
+        store.conn.execute("ATTACH DATABASE ? AS ws", (str(database),))
+        return store
+
+    def set_staging_value(self, key: str, value) -> None:
+        """In a staged store: update one header value."""
+        with self.transaction():
+            self.conn.execute("UPDATE cd_staging SET value = ? WHERE key = ?", (json.dumps(value, sort_keys=True), key))
+
+    @contextlib.contextmanager
+    def staging_attached(self, path: Path):
+        """The staging database attached as ``staged`` for the block (SQLite attaches and
+        detaches only outside a transaction)."""
+        self.conn.execute("ATTACH DATABASE ? AS staged", (str(path),))
+        try:
+            yield
+        finally:
+            self.conn.execute("DETACH DATABASE staged")
+
+    def adopt_staging(self, result_sets, resets) -> None:
+        """Copy a staged run's results from the attached staging database (``staging_attached``)
+        into this one, inside the caller's transaction and after the replaced rows were
+        cleared: the rows of ``result_sets``, and the columns ``resets`` update, by key."""
+        for name in result_sets:
+            table, where = RESULT_SETS[name]
+            self.conn.execute(f"INSERT INTO main.{table} SELECT * FROM staged.{table}"  # noqa: S608
+                              + (f" WHERE {where}" if where else ""))
+        for name in resets:
+            table, key, columns, _, _ = RESETS[name]
+            assign = ", ".join(f"{c} = s.{c}" for c in columns)
+            self.conn.execute(f"UPDATE main.{table} SET {assign} FROM staged.{table} AS s"  # noqa: S608
+                              f" WHERE s.{key} = main.{table}.{key}")
 
     def aligned_pairs_with_H(self) -> list[tuple]:
         """(pair_id, query_image_id, map_image_id, H (3, 3)) of pairs still ``aligned``."""
@@ -524,7 +654,7 @@ class Store:
         """Replace the indirect observation changes with ``marks`` (image_id, point2D_idx,
         point3D_id, distance, master_image_id) and the point states with ``states``
         (point3D_id, changed, source, votes_changed, votes_total)."""
-        self.clear_results("propagate")
+        self.clear_result_sets(("indirect_marks", "point_changes"))
         self.conn.executemany(
             "INSERT INTO cd_observation_changes (image_id, point2D_idx, point3D_id, source, evidence, master_image_id)"
             " VALUES (?, ?, ?, 'indirect', ?, ?)", marks)

@@ -159,6 +159,7 @@ def validate(ws: Workspace, store: Store, model: ModelHeaders) -> dict:
     check_colmap_database(store, ws.root)
     db_images = store.images()
     counts = store.keypoint_counts()
+    descriptor_counts = store.descriptor_counts()
     cameras = store.cameras()
     if not ws.images.is_dir():
         raise InputError(f"{ws.images}: no such image folder")
@@ -175,6 +176,12 @@ def validate(ws: Workspace, store: Store, model: ModelHeaders) -> dict:
         if n_db != image.num_points2D:
             raise InputError(f"{where} has {image.num_points2D} points2D but {n_db} keypoints in "
                              f"{ws.database}")
+        if descriptor_counts.get(image_id, 0) != n_db:
+            raise InputError(
+                f"{where} has {n_db} keypoints but {descriptor_counts.get(image_id, 0)} descriptors in {ws.database}: "
+                "colmap_cd compares the map's SIFT descriptors, which it reads from the database (hloc keeps its "
+                "descriptors in features.h5 and writes only keypoints); extract the map's features with COLMAP's "
+                "feature_extractor, or write the SIFT descriptors into the database's descriptors table")
         if not ws.image_file(image.name).is_file():
             raise InputError(f"{where}: image file {ws.image_file(image.name)} is missing")
     for camera_id in sorted({img.camera_id for img in model.images.values()}):

@@ -101,13 +101,13 @@ def detected_street(aligned_street, street, tmp_path_factory) -> Workspace:
 def propagated_street(detected_street, tmp_path_factory) -> Workspace:
     """detected_street copied, with aggregate, describe (VLAD) and propagate run with default
     options; read only."""
-    from colmap_cd import aggregate, propagate, retrieval
+    from colmap_cd import aggregate, propagate, describe
 
     root = tmp_path_factory.mktemp("propagated") / "ws"
     shutil.copytree(detected_street.root, root)
     ws = Workspace.at(root)
     aggregate.main(ws, aggregate.AggregateOptions(progress=False))
-    retrieval.main(ws, retrieval.DescribeOptions(progress=False))
+    describe.main(ws, describe.DescribeOptions(progress=False))
     propagate.main(ws, propagate.PropagateOptions(progress=False))
     return ws
 
@@ -116,12 +116,12 @@ def propagated_street(detected_street, tmp_path_factory) -> Workspace:
 def remapped_street(propagated_street, tmp_path_factory) -> Workspace:
     """propagated_street copied, with the filtered map exported to WS/filtered and the changed
     areas re-mapped into WS/merged (default options); read only."""
-    from colmap_cd import remap, update
+    from colmap_cd import remap, export
 
     root = tmp_path_factory.mktemp("remapped") / "ws"
     shutil.copytree(propagated_street.root, root)
     ws = Workspace.at(root)
-    update.main(ws, update.ExportOptions(output=str(root / "filtered"), progress=False))
+    export.main(ws, export.ExportOptions(output=str(root / "filtered"), progress=False))
     remap.main(ws, remap.RemapOptions(output=str(root / "merged"), progress=False))
     return ws
 

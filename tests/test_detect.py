@@ -275,7 +275,7 @@ def test_a_missing_label_map_is_one_line_even_from_worker_processes(aligned_stre
     empty = tmp_path / "labels"
     empty.mkdir()
     proc = subprocess.run([sys.executable, "-m", "colmap_cd.cli", "detect", str(ws.root), "--semantics",
-                           f"labels:{empty}", "--num-workers", "2", "--quiet"],
+                           f"labels:{empty}", "--workers", "2", "--quiet"],
                           capture_output=True, text=True, timeout=600)
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(lines) == 1, proc.stderr[-2000:]

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pycolmap
 
-from colmap_cd.retrieval import TorchScriptGlobal
+from colmap_cd.describe import TorchScriptGlobal
 from colmap_cd.segmentation.semantic import semantic_backend
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -5,7 +5,7 @@ import shutil
 
 import pytest
 
-from colmap_cd import aggregate, align, detect, pairs, propagate, retrieval
+from colmap_cd import aggregate, align, detect, pairs, propagate, describe
 from colmap_cd.cli import main
 from colmap_cd.errors import InputError
 from colmap_cd.queries import QueryBatchOptions, add_queries
@@ -54,7 +54,7 @@ def test_every_parallel_stage_on_dask_writes_what_the_local_pool_writes(cluster,
     assert counts["aligned"] > 50
     detect.main(ws, detect.DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}", **on_dask))
     aggregate.main(ws, aggregate.AggregateOptions(**on_dask))
-    retrieval.main(ws, retrieval.DescribeOptions(**on_dask))
+    describe.main(ws, describe.DescribeOptions(**on_dask))
     propagate.main(ws, propagate.PropagateOptions(progress=False))
 
     on_dask_rows, local_rows = _result_rows(ws.database), _result_rows(propagated_street.database)

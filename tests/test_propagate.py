@@ -62,7 +62,7 @@ def test_fast_path_equals_brute_force(rule):
     observations = [ImageObservations(np.arange(k), np.arange(k), rng.uniform(0, 10, (k, 3)))
                     for k in rng.integers(0, 60, n_images)]
     masters = [MasterVerdicts(rng.uniform(0, 10, (k, 3)), rng.random(k) < 0.3) for k in rng.integers(0, 80, n_masters)]
-    options = PropagateOptions(min_similarity=-0.2, max_angle_rad=1.2, radius_m=1.5, rule=rule)
+    options = PropagateOptions(min_similarity=-0.2, max_angle_deg=float(np.degrees(1.2)), radius_m=1.5, rule=rule)
     chosen, _ = choose_masters(desc, axes, master_desc, master_axes, options.min_similarity, options.max_angle_rad)
     fast = indirect_marks(observations, chosen, masters, options.radius_m, rule)
     slow = brute_force_indirect(desc, axes, master_desc, master_axes, observations, masters, options)
@@ -139,12 +139,12 @@ def test_missing_inputs_are_input_errors(detected_street, propagated_street, cop
 def test_results_cleared_and_rebuilt_with_the_same_inputs_are_propagated_again(propagated_street, copy_workspace):
     """describe with other options and back: the descriptors look as before, but propagation's
     results were cleared on the way, so it must run again, not be skipped."""
-    from colmap_cd import retrieval
+    from colmap_cd import describe
     ws = copy_workspace(propagated_street)
     with Store(ws.database) as s:
         before = s.point_changes()
-    retrieval.main(ws, retrieval.DescribeOptions(clusters=16, progress=False))
-    retrieval.main(ws, retrieval.DescribeOptions(progress=False))
+    describe.main(ws, describe.DescribeOptions(clusters=16, progress=False))
+    describe.main(ws, describe.DescribeOptions(progress=False))
     counts = propagate.main(ws, PropagateOptions(progress=False))
     assert not counts.get("skipped")
     with Store(ws.database) as s:

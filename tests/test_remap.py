@@ -6,7 +6,7 @@ import pycolmap
 import pytest
 
 from colmap_cd import remap
-from colmap_cd.errors import InputError
+from colmap_cd.errors import DegenerateError, InputError
 from colmap_cd.formats import read_poses
 from colmap_cd.remap import (RemapOptions, align_centres, align_rotation, apply_sim3, median_scale, sim3_from,
                              split_sites)
@@ -62,7 +62,7 @@ def test_median_scale_ignores_outlier_pairs():
     target = 2.5 * sub
     target[0] += 100
     assert median_scale(sub, target) == pytest.approx(2.5, rel=0.05)
-    with pytest.raises(InputError, match="all sit at one point"):
+    with pytest.raises(DegenerateError, match="all sit at one point"):
         median_scale(np.zeros((4, 3)), target[:4])
 
 
@@ -89,11 +89,13 @@ def test_merged_map_places_the_new_cameras_at_the_true_query_positions(remapped_
     assert counts["Points"] == merged.num_points3D() and counts["Observations"] == merged.compute_num_observations()
 
 
-def test_too_few_images_fail_with_a_clear_message_and_write_nothing(propagated_street, copy_workspace, tmp_path):
+def test_nothing_to_remap_is_no_error_and_writes_nothing(propagated_street, copy_workspace, tmp_path):
     ws = copy_workspace(propagated_street)
     out = tmp_path / "merged"
-    with pytest.raises(InputError, match="the changed area has 0 query images .* fewer than 3: nothing to re-map"):
-        remap.main(ws, RemapOptions(output=str(out), significant_fraction=1.0, progress=False))
+    counts = remap.main(ws, RemapOptions(output=str(out), significant_fraction=1.0, progress=False))
+    assert counts["remapped"] is False
+    assert counts["nothing_to_remap"] == ("the changed area has 0 query images (0 significantly changed map images), "
+                                          "fewer than 3")
     assert not out.exists() and not list(tmp_path.glob(".merged*"))
     with pytest.raises(InputError, match="--min-images must be at least 3"):
         RemapOptions(output=str(out), min_images=2)

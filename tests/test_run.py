@@ -48,7 +48,7 @@ def test_a_small_first_batch_runs_every_stage(map_copy, query_subset, street, tm
     assert cli(["init", str(ws), "--quiet"]) == 0
     images, poses, intrinsics = query_subset(6)
     argv = ["run", str(ws), "--images", str(images), "--poses", str(poses), "--intrinsics", str(intrinsics),
-            "--semantics", f"labels:{street / 'gt' / 'semantics'}", "--batch", "first", "--num-workers", "1", "--quiet"]
+            "--semantics", f"labels:{street / 'gt' / 'semantics'}", "--batch", "first", "--workers", "1", "--quiet"]
     assert cli(argv) == 0
     out = capsys.readouterr().out
     assert "batch first: 6 queries" in out and "| propagate" not in out and "| describe |" in out

@@ -1,20 +1,22 @@
 """The stage skeleton: options checked at construction, runs recorded (also when they fail),
 the declared invalidation chain, and results that depend on a model file's content."""
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import pytest
 
 from colmap_cd.errors import InputError
-from colmap_cd.stage import RUNTIME, StageOptions, WorkerState, downstream, invalidate, run_stage
+from colmap_cd.options import option
+from colmap_cd.registry import downstream
+from colmap_cd.stage import StageOptions, WorkerState, invalidate, run_stage
 from colmap_cd.store import Store
 
 
 @dataclass
 class _Options(StageOptions):
-    radius_px: float = field(default=50.0, metadata={"flag": "--radius"})
-    min_votes: int = 6
-    batch_size: int = field(default=8, metadata=RUNTIME)
+    radius_px: float = option(50.0, "a radius", flag="--radius")
+    min_votes: int = option(6, "votes")
+    batch_size: int = option(8, "images per batch", runtime=True)
 
     def check(self):
         self.require("radius_px", self.radius_px > 0, "must be positive")
@@ -26,7 +28,7 @@ def test_options_are_checked_at_construction_with_the_flag_in_the_message():
         _Options(radius_px=-1.0)
     with pytest.raises(InputError, match=r"^--min-votes must be at least 1, got 0$"):
         _Options(min_votes=0)
-    with pytest.raises(InputError, match=r"^--num-workers must be at least 0"):
+    with pytest.raises(InputError, match=r"^--workers must be at least 0"):
         _Options(num_workers=-2)
     # Run-time fields do not decide results, so they are not recorded.
     assert _Options(batch_size=2, num_workers=3, progress=False).result_options() == {"radius_px": 50.0, "min_votes": 6}

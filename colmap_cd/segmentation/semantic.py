@@ -55,7 +55,7 @@ class LabelMaps:
         self.folder = Path(folder)
         if not self.folder.is_dir():
             raise InputError(f"{self.folder}: no such label map folder")
-        self.spec = f"labels:{self.folder}"
+        self.spec = f"labels:{self.folder.resolve()}"  # one folder, however it was spelt
 
     def predict(self, name: str, image: np.ndarray) -> np.ndarray:
         path = self.folder / Path(validate_image_name(name, str(self.folder))).with_suffix(".png")

@@ -19,18 +19,18 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
+from ..options import option
 from .felzenszwalb import felzenszwalb
 
 
 @dataclass
 class SuperpixelOptions:
-    # Coarse regions: on the sample street scale 400 / min size 400 gave map-side F1 0.587
-    # against 0.535 at 200 / 200 and 0.467 at 100 / 100 (benchmarks/detect_sample.py).
-    felzenszwalb_scale: float = 400.0
-    felzenszwalb_sigma: float = 0.8
-    felzenszwalb_min_size: int = 400
-    slic_segments: int = 300
-    slic_compactness: float = 10.0
+    # Coarse regions (benchmarks/README.md, detect_sample.py).
+    felzenszwalb_scale: float = option(400.0, "Felzenszwalb's scale: larger, coarser segments")
+    felzenszwalb_sigma: float = option(0.8, "Felzenszwalb's smoothing before segmenting", unit="px")
+    felzenszwalb_min_size: int = option(400, "Felzenszwalb's smallest segment", unit="px")
+    slic_segments: int = option(300, "SLIC's number of segments")
+    slic_compactness: float = option(10.0, "SLIC's compactness")
 
 
 class NoSegments:

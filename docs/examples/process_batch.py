@@ -13,7 +13,7 @@ from pathlib import Path
 
 import cv2  # noqa: F401  (import OpenCV before pycolmap, as colmap_cd does)
 
-from colmap_cd import aggregate, align, detect, pairs, propagate, remap, retrieval, update
+from colmap_cd import aggregate, align, detect, pairs, propagate, remap, describe, export
 from colmap_cd.errors import InputError
 from colmap_cd.queries import QueryBatchOptions, add_queries
 from colmap_cd.workspace import Workspace, init_workspace
@@ -24,17 +24,17 @@ def process_batch(ws: Workspace, images: Path, poses: Path, intrinsics: Path | N
     init_workspace(ws)  # a no-op on a workspace that has its cd_ tables already
     added = add_queries(ws, QueryBatchOptions(images, poses, intrinsics, batch=batch, progress=False))
     print(f"batch {batch}: {len(added.added)} queries added, {len(added.skipped)} known already")
-    pairs.main(ws, pairs.PairOptions(max_distance_m=1.0, max_angle_rad=0.2))
+    pairs.main(ws, pairs.PairOptions(max_distance_m=1.0, max_angle_deg=11.46))
     aligned = align.main(ws, align.AlignOptions(min_inliers=80, progress=False))
     print(f"aligned {aligned['aligned']} pairs")
     detect.main(ws, detect.DetectOptions(semantics=semantics, progress=False))
     masters = aggregate.main(ws, aggregate.AggregateOptions(min_pairs=min_pairs, progress=False))
     print(f"{masters['master_masks']} master masks")
-    retrieval.main(ws, retrieval.DescribeOptions(progress=False))
+    describe.main(ws, describe.DescribeOptions(progress=False))
     changed = propagate.main(ws, propagate.PropagateOptions(progress=False))
     print(f"{changed.get('points_changed', 0)} changed 3D points")
     # The filtered map to localise against now, and the changed areas re-mapped and merged.
-    exported = update.main(ws, update.ExportOptions(output=str(ws.root / "filtered"), overwrite=True,
+    exported = export.main(ws, export.ExportOptions(output=str(ws.root / "filtered"), overwrite=True,
                                                     progress=False))
     print(f"filtered map: {exported['points3D_removed']} of {exported['points3D_before']} 3D points removed")
     try:

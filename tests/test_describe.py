@@ -5,11 +5,11 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmap_cd import retrieval
+from colmap_cd import describe
 from colmap_cd.errors import InputError
 from colmap_cd.map_geometry import headers_of
 from colmap_cd.pairs import map_centres_and_axes
-from colmap_cd.retrieval import DescribeOptions, VladModel, rootsift, train_whitening, vlad
+from colmap_cd.describe import DescribeOptions, VladModel, rootsift, train_whitening, vlad
 from colmap_cd.store import Store
 
 
@@ -82,8 +82,8 @@ def test_describe_separates_covisible_map_images(propagated_street):
 
 def test_describe_rerun_and_changed_options(propagated_street, copy_workspace):
     ws = copy_workspace(propagated_street)
-    assert retrieval.main(ws, DescribeOptions(progress=False))["described"] == 0
-    counts = retrieval.main(ws, DescribeOptions(clusters=16, progress=False))
+    assert describe.main(ws, DescribeOptions(progress=False))["described"] == 0
+    counts = describe.main(ws, DescribeOptions(clusters=16, progress=False))
     assert counts["described"] == 48 and "k=16" in counts["backend"]
     with Store(ws.database) as s:
         assert s.global_descriptor_backends() == [counts["backend"]]
@@ -112,13 +112,13 @@ def test_torchscript_global_descriptors(propagated_street, copy_workspace, tmp_p
     path = tmp_path / "global.pt"
     torch.jit.script(MeanColour()).save(str(path))
     options = DescribeOptions(backend=f"torchscript:{path}", batch_size=5, progress=False)
-    counts = retrieval.main(ws, options)
+    counts = describe.main(ws, options)
     assert counts["described"] == 48 and counts["backend"].startswith("torchscript:sha256=")
     with Store(ws.database) as s:
         descriptors = s.global_descriptors(counts["backend"])
     assert len(descriptors) == 48 and all(d.shape == (12,) for d in descriptors.values())
     # Batched and one-by-one give the same descriptors.
-    network = retrieval.TorchScriptGlobal(path, options.input_size)
+    network = describe.TorchScriptGlobal(path, options.input_size)
     from colmap_cd.workspace import ImageReader
     with Store(ws.database) as s:
         reader = ImageReader(ws, s)
@@ -126,10 +126,10 @@ def test_torchscript_global_descriptors(propagated_street, copy_workspace, tmp_p
         images = [reader.read(i)[0] for i in first]
     for i, single in zip(first, [network.describe_batch([im])[0] for im in images]):
         np.testing.assert_allclose(single, descriptors[i], atol=1e-6)
-    assert retrieval.main(ws, options)["described"] == 0
+    assert describe.main(ws, options)["described"] == 0
     # New weights at the same path: everything is described again.
     torch.jit.script(MeanColour(bias=0.5)).save(str(path))
-    counts = retrieval.main(ws, options)
+    counts = describe.main(ws, options)
     assert counts["described"] == 48
 
 
@@ -143,7 +143,7 @@ def test_torchscript_global_wrong_output_is_an_input_error(propagated_street, co
     path = tmp_path / "wrong.pt"
     torch.jit.script(WrongShape()).save(str(path))
     with pytest.raises(InputError, match=r"expected \(\d+, D\) global descriptors"):
-        retrieval.main(ws, DescribeOptions(backend=f"torchscript:{path}", progress=False))
+        describe.main(ws, DescribeOptions(backend=f"torchscript:{path}", progress=False))
 
 
 def test_bad_backend_spec():

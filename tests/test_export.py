@@ -5,7 +5,7 @@ what was written."""
 import pycolmap
 import pytest
 
-from colmap_cd import update
+from colmap_cd import export
 from colmap_cd.cli import main as cli
 from colmap_cd.errors import InputError
 from colmap_cd.store import Store
@@ -50,7 +50,7 @@ def test_export_leaves_the_workspace_untouched_and_refuses_to_overwrite(propagat
     ws = copy_workspace(propagated_street)
     before = sparse_checksums(ws.sparse)
     out = tmp_path / "direct"
-    assert cli(["export", str(ws.root), str(out), "--include", "direct", "--text", "--quiet"]) == 0
+    assert cli(["export", str(ws.root), "--out", str(out), "--include", "direct", "--text", "--quiet"]) == 0
     assert "removed" in capsys.readouterr().out
     assert sparse_checksums(ws.sparse) == before
     direct = pycolmap.Reconstruction(out)
@@ -60,20 +60,21 @@ def test_export_leaves_the_workspace_untouched_and_refuses_to_overwrite(propagat
     # Indirect marks are kept with --include direct (where their point survived).
     assert any(direct.images[i].points2D[j].has_point3D() for i, j, _ in indirect)
     assert (out / "points3D.txt").is_file()
-    assert cli(["export", str(ws.root), str(out)]) == 2
+    assert cli(["export", str(ws.root), "--out", str(out)]) == 2
     assert "exists and is not empty (use --overwrite" in capsys.readouterr().err
     with pytest.raises(InputError, match="refusing to overwrite the workspace's own model"):
-        update.main(ws, update.ExportOptions(output=str(ws.sparse), overwrite=True))
+        export.main(ws, export.ExportOptions(output=str(ws.sparse), overwrite=True))
     with Store(ws.database) as s:
         assert len(s.runs()) == runs  # refused before anything was recorded
     with pytest.raises(InputError, match="--include must be one of direct, all"):
-        update.ExportOptions(output="x", include="some")
+        export.ExportOptions(output="x", include="some")
 
 
 def test_export_before_change_detection_is_an_input_error(aligned_street, copy_workspace, tmp_path):
     ws = copy_workspace(aligned_street)
     before = cd_rows(ws.database)
-    with pytest.raises(InputError, match="no changes detected yet"):
-        update.main(ws, update.ExportOptions(output=str(tmp_path / "out")))
+    with pytest.raises(InputError, match="export needs the results of aggregate, and there are none; "
+                                         "run 'colmap-cd aggregate' first"):
+        export.main(ws, export.ExportOptions(output=str(tmp_path / "out")))
     assert not (tmp_path / "out").exists()
     assert cd_rows(ws.database) == before  # not even a cd_runs row: nothing was done

@@ -26,7 +26,7 @@ ones; 8 dimensions gave 0.63 against -0.12).
 from __future__ import annotations
 
 import io
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
@@ -35,29 +35,32 @@ import numpy as np
 from tqdm import tqdm
 
 from .errors import InputError
-from .stage import RUNTIME, StageOptions, WorkerState, run_stage
+from .options import option, resolved_spec
+from .stage import StageOptions, WorkerState, run_stage
 from .store import Store, utc_now
 from .workspace import ImageReader, Workspace
 
 
 @dataclass
 class DescribeOptions(StageOptions):
-    backend: str = field(default="vlad", metadata={"flag": "--global"})  # vlad | torchscript:PATH
-    clusters: int = 64  # VLAD codebook size k
-    training_descriptors: int = 100_000  # SIFT descriptors sampled from the map for k-means
-    training_images: int = 2000  # map images sampled to train the PCA-whitening
-    pca_dim: int = 256
-    images_per_dim: int = 6  # training images per kept PCA dimension, at least
-    # Whitening divides each component by eigenvalue ** power (0.5: full whitening); a small
-    # share of the mean eigenvalue is added first so that near-zero components of a small
-    # training set are not blown up.
-    whitening_power: float = 0.5
-    whitening_shrinkage: float = 0.1
-    seed: int = 0
-    input_size: int = 640  # TorchScript input, longer side in pixels
-    batch_size: int = field(default=8, metadata=RUNTIME)  # images per TorchScript forward pass
+    backend: str = option("vlad", "global descriptor: vlad (over the map's own SIFT, trained on the map) or "
+                          "torchscript:PATH", flag="--global", metavar="BACKEND")
+    clusters: int = option(64, "VLAD codebook size")
+    training_descriptors: int = option(100_000, "SIFT descriptors sampled from the map for the codebook's k-means")
+    training_images: int = option(2000, "map images sampled to train the PCA-whitening")
+    pca_dim: int = option(256, "VLAD dimensions kept by the PCA-whitening (at most the map images - 1)")
+    images_per_dim: int = option(6, "training images per kept PCA dimension, at least")
+    # A small share of the mean eigenvalue is added first so that near-zero components of a
+    # small training set are not blown up.
+    whitening_power: float = option(0.5, "whitening divides each component by its eigenvalue to this power "
+                                    "(0.5: full whitening)")
+    whitening_shrinkage: float = option(0.1, "share of the mean eigenvalue added to each before whitening")
+    seed: int = option(0, "random seed of the codebook and the sampling")
+    input_size: int = option(640, "TorchScript input: longer side", unit="px")
+    batch_size: int = option(8, "images per TorchScript forward pass", runtime=True)
 
     def check(self):
+        self.backend = resolved_spec(self.backend)
         if not (self.backend == "vlad" or (self.backend.startswith("torchscript:") and len(self.backend) > 12)):
             raise InputError(f"--global must be vlad or torchscript:PATH, got {self.backend!r}")
         self.require("clusters", self.clusters >= 2, "must be at least 2")

@@ -10,26 +10,31 @@ a temporary folder beside ``out`` and renamed; the workspace's own model is neve
 
 from __future__ import annotations
 
+import logging
 import shutil
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import pycolmap
 
 from .errors import InputError
+from .options import option
 from .stage import StageOptions, run_stage
 from .workspace import Workspace
+
+log = logging.getLogger(__name__)
 
 INCLUDE = ("direct", "all")
 
 
 @dataclass
 class ExportOptions(StageOptions):
-    output: str = field(default="", metadata={"flag": "OUT"})  # the model folder to write
-    include: str = "all"
-    overwrite: bool = False
-    text: bool = False  # write cameras.txt, images.txt, points3D.txt instead of .bin
+    output: str = option("", "model folder to write", flag="--out", metavar="OUT")
+    include: str = option("all", "which marked observations to remove: direct (inside master masks) or all (direct "
+                          "and indirect)", choices=INCLUDE)
+    overwrite: bool = option(False, "replace an existing OUT")
+    text: bool = option(False, "write a text model (cameras.txt, images.txt, points3D.txt) instead of binary")
 
     def check(self):
         self.output = str(self.output)
@@ -89,13 +94,13 @@ def main(ws: Workspace, options: ExportOptions) -> dict:
 
     def body(ctx):
         store = ctx.store
-        if store.last_run("aggregate") is None:
-            raise InputError(f"{ws.database}: no changes detected yet; run 'colmap-cd aggregate' "
-                             "(and 'propagate') first")
         sources = ("direct",) if options.include == "direct" else ("direct", "indirect")
+        if options.include == "all" and store.results_options("propagate") is None:
+            log.warning("no change propagation yet: only the observations inside master masks (direct) are "
+                        "removed; run 'colmap-cd describe' and 'colmap-cd propagate' for the rest")
         marked = [(image_id, idx) for source in sources for image_id, idx, _ in store.observation_changes(source)]
         model = ctx.model
         ctx.counts.update(filter_model(model, marked), include=options.include, output=str(out))
         write_model_atomically(model, out, options.overwrite, options.text)
 
-    return run_stage(ws, "export", options, body, invalidates=False)
+    return run_stage(ws, "export", options, body)

@@ -1,0 +1,90 @@
+"""The stages, each declared once: what ``run``, the command line, the TOML config, invalidation,
+the "run X first" messages and the report's stage order are derived from.
+
+A declaration names its module (``colmap_cd.<module>``, holding ``main(ws, options)`` and the
+options class) instead of importing it, so that the skeleton (``stage.py``) reads the
+dependencies without importing every stage and its libraries.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """One stage of the pipeline.
+
+    results: the result sets it writes (``store.RESULT_SETS``), cleared when its results are
+    invalidated; resets: the status updates that send its work units back (``store.RESETS``);
+    the first result set or reset counts the work units sent back. depends_on: the stages whose
+    results its results are computed from (a new result there clears its results); requires:
+    the stages whose results must exist before it runs. replaces: a run with other options
+    computes beside the results and swaps them in when it commits; stages that only add
+    (``pairs``) or write elsewhere (``export``, ``remap``) do not. in_run: ``always``, ``asked``
+    (``run --export/--remap``) or ``never``.
+    """
+
+    name: str
+    module: str
+    options: str  # the options class's name in the module
+    summary: str  # one line for --help
+    depends_on: tuple[str, ...] = ()
+    requires: tuple[str, ...] = ()
+    results: tuple[str, ...] = ()
+    resets: tuple[str, ...] = ()
+    unit: str = "item"  # what its work units are, for progress and counts
+    parallel: bool = False  # its work units run on the executor (--workers, --executor dask)
+    replaces: bool = True
+    in_run: str = "always"
+
+    def load(self):
+        return importlib.import_module(f"colmap_cd.{self.module}")
+
+    @property
+    def options_class(self):
+        return getattr(self.load(), self.options)
+
+    @property
+    def main(self):
+        return self.load().main
+
+
+STAGES = (
+    StageSpec("pairs", "pairs", "PairOptions", "QMGIPS: select query-map image pairs by their poses",
+              unit="query", replaces=False),
+    StageSpec("align", "align", "AlignOptions", "QMALIGN: homography alignment of the selected pairs",
+              depends_on=("pairs",), requires=("pairs",), results=("alignments",), resets=("pairs_aligned",),
+              unit="pair", parallel=True),
+    StageSpec("detect", "detect", "DetectOptions", "QMCHANGE: change masks and keypoint votes of aligned pairs",
+              depends_on=("align",), requires=("align",), results=("pair_masks", "feature_votes"),
+              resets=("pairs_detected",), unit="pair", parallel=True),
+    StageSpec("aggregate", "aggregate", "AggregateOptions", "QMPOST: master change masks and direct marking",
+              depends_on=("detect",), requires=("detect",), results=("master_masks", "direct_marks"),
+              unit="map image", parallel=True),
+    StageSpec("describe", "describe", "DescribeOptions", "global descriptors of the map images",
+              results=("global_descriptors", "retrieval_models"), unit="map image", parallel=True),
+    StageSpec("propagate", "propagate", "PropagateOptions", "QMPOST: indirect change and 3D point states",
+              depends_on=("aggregate", "describe"), requires=("aggregate", "describe"),
+              results=("indirect_marks", "point_changes")),
+    StageSpec("export", "export", "ExportOptions", "a filtered COLMAP model without the changed observations",
+              requires=("aggregate",), replaces=False, in_run="asked"),
+    StageSpec("remap", "remap", "RemapOptions", "re-map the changed areas by SfM and merge them into the "
+              "filtered map", requires=("propagate",), replaces=False, in_run="asked"),
+)
+BY_NAME = {s.name: s for s in STAGES}
+#: Every recorded stage in pipeline order, ``queries add`` first (the report's order).
+PIPELINE_ORDER = ("queries_add",) + tuple(s.name for s in STAGES)
+
+
+def spec(name: str) -> StageSpec:
+    return BY_NAME[name]
+
+
+def downstream(stage: str) -> list[str]:
+    """The stage and every stage that depends on it, directly or not, upstream first."""
+    out = [stage]
+    for s in out:
+        out.extend(d.name for d in STAGES if s in d.depends_on and d.name not in out)
+    return out
