@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 SAMPLE := sample_reconstructions/street_small
 
-.PHONY: install demo test benchmark clean-sample
+.PHONY: install demo test check benchmark clean-sample
 
 install: $(STAMP)
 
@@ -25,6 +25,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# The inner loop: unit tests and one small end-to-end batch, a few minutes on 2 cores.
+check: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow"
 
 benchmark: $(STAMP)
 	$(BIN)/python benchmarks/bench_pairs.py

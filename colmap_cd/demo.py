@@ -39,7 +39,7 @@ def run_demo(out: Path, num_workers: int = 0, progress: bool = True) -> dict:
     batch = run_batch(ws, BatchOptions(
         images=queries / "images", poses=queries / "poses.txt", intrinsics=queries / "intrinsics.txt",
         batch="demo", semantics=f"labels:{gt / 'semantics'}", export=ws.root / MAPS["filtered"],
-        remap=ws.root / MAPS["re-mapped"], num_workers=num_workers, progress=progress))
+        remap=ws.root / MAPS["re-mapped"], overwrite=True, num_workers=num_workers, progress=progress))
     metrics = {
         "pair_masks_map_F1": evaluate_masks(ws, gt / "change_masks").pooled["F1"],
         "master_masks_F1": evaluate_masks(ws, gt / "change_masks", masks="master", region="full").pooled["F1"],

@@ -137,3 +137,14 @@ def colmap_model_analyzer(path: Path) -> dict:
     text = proc.stdout + proc.stderr
     return {key: int(re.search(rf"^.*\b{key}: (\d+)$", text, re.M).group(1))
             for key in ("Cameras", "Images", "Registered images", "Points", "Observations")}
+
+
+# The fast tier (`make check`): tests that need none of the built street's workspaces, and the
+# ones marked `check` (one small end-to-end batch). Everything else is also marked `slow`.
+STREET_FIXTURES = {"street", "aligned_street", "detected_street", "propagated_street", "remapped_street"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if STREET_FIXTURES & set(item.fixturenames) and not item.get_closest_marker("check"):
+            item.add_marker(pytest.mark.slow)

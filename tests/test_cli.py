@@ -73,7 +73,7 @@ def test_usage_error_exit_status(capsys):
 def test_pairs_and_align_commands(aligned_street, copy_workspace, capsys):
     ws = copy_workspace(aligned_street)
     code, out, _ = _run(capsys, "pairs", ws.root, "--quiet")
-    assert code == 0 and out.strip() == "180 pairs within 1 m and 0.2 rad (180 of 186 queries), 0 new"
+    assert code == 0 and out.strip() == "180 pairs within 1 m and 11.46 degrees (180 of 186 queries), 0 new"
     code, out, _ = _run(capsys, "align", ws.root, "--quiet")
     assert code == 0 and out.strip() == "aligned 0, rejected 0 of 0 pairs to do"
     code, out, err = _run(capsys, "align", ws.root, "--min-inliers", "2", "--quiet")
@@ -88,7 +88,7 @@ def test_detect_and_evaluate_commands(detected_street, street, copy_workspace, c
     labels = f"labels:{street / 'gt' / 'semantics'}"
     # The command's defaults are DetectOptions' defaults: nothing to detect again.
     code, out, _ = _run(capsys, "detect", ws.root, "--semantics", labels, "--quiet")
-    assert code == 0 and out.strip() == "detected changes in 0 of 0 aligned pairs to do"
+    assert code == 0 and out.strip() == "every aligned pair has its change masks already: nothing to do"
     code, out, _ = _run(capsys, "evaluate", "masks", ws.root, "--gt", street / "gt" / "change_masks", "--json")
     result = json.loads(out)
     assert code == 0 and result["side"] == "map" and result["num_masks"] == 152

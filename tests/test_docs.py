@@ -1,4 +1,5 @@
-"""The docs hold: the schema reference matches sql/schema.sql, and the examples run."""
+"""The docs hold: the schema reference matches sql/schema.sql, the command reference the parser,
+and the examples run."""
 
 import os
 import re
@@ -91,7 +92,19 @@ def test_process_batch_example_runs_a_batch_and_remaps(street, tmp_path):
     assert masters > 0 and changed > 0, out
     filtered = pycolmap.Reconstruction(ws / "filtered")
     assert filtered.num_points3D() < pycolmap.Reconstruction(ws / "sparse" / "0").num_points3D()
-    assert "re-mapped" in out or "nothing re-mapped" in out
+    # Half of the queries re-map the changed sites on this street (the full batch re-maps 3).
+    assert re.search(r"^re-mapped [1-9]\d* sites: [1-9]\d* query cameras merged$", out, re.M), out
+
+
+def test_the_command_reference_is_current():
+    """docs/cli-reference.md is what scripts/cli_reference.py writes from today's parser."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        import cli_reference
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    assert (ROOT / "docs" / "cli-reference.md").read_text() == cli_reference.reference(), \
+        "run: .venv/bin/python scripts/cli_reference.py"
 
 
 def _walkthrough() -> str:

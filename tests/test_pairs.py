@@ -2,7 +2,9 @@
 
 import numpy as np
 import pycolmap
+import pytest
 
+from colmap_cd.errors import InputError
 from colmap_cd.pairs import PairOptions, brute_force_pairs, centres_and_axes, main, select_pairs
 from colmap_cd.queries import QueryBatchOptions, add_queries
 from colmap_cd.store import Store
@@ -92,4 +94,5 @@ def test_batch_option_restricts_queries(workspace, query_subset):
     add_queries(workspace, QueryBatchOptions(*b, batch="two", progress=False))
     one = main(workspace, PairOptions(batch="one"))
     assert one["queries"] == 5
-    assert main(workspace, PairOptions(batch="nope"))["queries"] == 0
+    with pytest.raises(InputError, match=r"--batch nope: no such batch in .* \(batches: one, two\)"):
+        main(workspace, PairOptions(batch="nope"))

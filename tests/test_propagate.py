@@ -8,7 +8,7 @@ import pytest
 
 from colmap_cd import propagate
 from colmap_cd.cli import main as cli
-from colmap_cd.errors import InputError
+from colmap_cd.errors import InputError, MissingStageError
 from colmap_cd.evaluate import evaluate_points
 from colmap_cd.propagate import (ImageObservations, MasterVerdicts, PropagateOptions, brute_force_indirect,
                                  choose_masters, indirect_marks, point_states)
@@ -124,7 +124,8 @@ def test_changes_command(propagated_street, capsys):
 
 def test_missing_inputs_are_input_errors(detected_street, propagated_street, copy_workspace):
     ws = copy_workspace(detected_street)
-    with pytest.raises(InputError, match="no master masks; run 'colmap-cd aggregate' first"):
+    with pytest.raises(MissingStageError, match="propagate needs the results of aggregate, and there are none; "
+                                               "run 'colmap-cd aggregate' first"):
         propagate.main(ws, PropagateOptions(progress=False))
     ws = copy_workspace(propagated_street)
     with Store(ws.database) as s:

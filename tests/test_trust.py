@@ -220,6 +220,7 @@ def test_propagate_after_an_aggregate_that_formed_no_master_mask_says_what_to_lo
     assert "aggregate formed no master mask: no map image has 500 detected pairs" in err and "--min-pairs" in err
 
 
+@pytest.mark.check
 def test_run_initialises_a_workspace_without_cd_tables(map_copy, query_subset, caplog, capsys):
     images, poses, intrinsics = query_subset(4)
     caplog.set_level(logging.INFO)

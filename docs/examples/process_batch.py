@@ -13,8 +13,7 @@ from pathlib import Path
 
 import cv2  # noqa: F401  (import OpenCV before pycolmap, as colmap_cd does)
 
-from colmap_cd import aggregate, align, detect, pairs, propagate, remap, describe, export
-from colmap_cd.errors import InputError
+from colmap_cd import aggregate, align, describe, detect, export, pairs, propagate, remap
 from colmap_cd.queries import QueryBatchOptions, add_queries
 from colmap_cd.workspace import Workspace, init_workspace
 
@@ -37,13 +36,11 @@ def process_batch(ws: Workspace, images: Path, poses: Path, intrinsics: Path | N
     exported = export.main(ws, export.ExportOptions(output=str(ws.root / "filtered"), overwrite=True,
                                                     progress=False))
     print(f"filtered map: {exported['points3D_removed']} of {exported['points3D_before']} 3D points removed")
-    try:
-        merged = remap.main(ws, remap.RemapOptions(output=str(ws.root / "merged"), overwrite=True, progress=False))
-    except InputError as e:  # e.g. too few queries look at the changes yet: wait for more batches
-        print(f"nothing re-mapped: {e}")
-        merged = None
-    else:
+    merged = remap.main(ws, remap.RemapOptions(output=str(ws.root / "merged"), overwrite=True, progress=False))
+    if merged["remapped"]:
         print(f"re-mapped {merged['sites']} sites: {merged['registered_queries']} query cameras merged")
+    else:  # e.g. too few queries look at the changes yet: wait for more batches
+        print(f"nothing re-mapped: {merged['nothing_to_remap']}")
     return {"masters": masters, "changed": changed, "exported": exported, "remapped": merged}
 
 
