@@ -10,7 +10,7 @@ for the first --pairs pairs (the database's descriptors, as align reads them):
      distance 0.7) and ``cv2.BFMatcher`` (k = 2 both ways, the same checks in numpy), one thread
      each and all threads: seconds per pair, matches, and matches shared with numpy's;
   2. the median nearest-neighbour distance of detect's ``--match detected`` test
-     (``detect.median_nn_distance``, a dense product) against ``cv2.BFMatcher.knnMatch(k=1)`` and
+     (``change_masks.median_nn_distance``, a dense product) against ``cv2.BFMatcher.knnMatch(k=1)`` and
      ``scipy.spatial.cKDTree``: seconds per pair and the largest difference of the result.
 """
 
@@ -26,7 +26,7 @@ from scipy.spatial import cKDTree
 from threadpoolctl import threadpool_limits
 
 from colmap_cd import pairs
-from colmap_cd.detect import median_nn_distance
+from colmap_cd.change_masks import median_nn_distance
 from colmap_cd.matching import mutual_ratio_matches
 from colmap_cd.store import Store
 from colmap_cd.workspace import Workspace

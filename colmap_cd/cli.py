@@ -518,7 +518,7 @@ def _add_workers_arg(p: argparse.ArgumentParser):
 def _kernel_options(args):
     """compare's options of the detect kernel: compare's defaults < the flags given."""
     from .compare import COMPARE_OCTAVE_SHIFT, COMPARE_SEARCH_PX
-    from .detect import DetectOptions
+    from .change_masks import DetectOptions
     values = {"guided_search_px": COMPARE_SEARCH_PX, "guided_octave_shift": COMPARE_OCTAVE_SHIFT,
               **given_options(args)}
     if "excluded_classes" in values:
@@ -528,7 +528,7 @@ def _kernel_options(args):
 
 def build_parser() -> argparse.ArgumentParser:
     from .compare import ALIGN_MODES, COMPARE_OCTAVE_SHIFT, COMPARE_SEARCH_PX
-    from .detect import DetectOptions
+    from .change_masks import DetectOptions
     from .localize import LocalizeOptions
     from .propagate import SIGNIFICANT_FRACTION
     from .align import AlignOptions

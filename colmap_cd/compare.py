@@ -2,7 +2,7 @@
 
 ``compare_images`` runs what ``detect`` runs on a pair, on two image arrays: pycolmap SIFT on
 both, an alignment (``auto``/``5dof``/``8dof`` as QMALIGN finds it, or ``identity`` for pairs
-that are aligned already), and the QMCHANGE kernel (``detect.detect_pair``) with image A in the
+that are aligned already), and the QMCHANGE kernel (``change_masks.detect_pair``) with image A in the
 map's role and every keypoint treated as 3D-backed (no depth filter: there is no 3D). The result
 is A's combined change mask.
 
@@ -24,7 +24,8 @@ import numpy as np
 import pycolmap
 
 from .align import AlignOptions, align_features
-from .detect import DetectOptions, SideInputs, detect_pair, keypoint_frames
+from .change_masks import DetectOptions, SideInputs, detect_pair, keypoint_frames
+from .keypoint_states import KeypointState
 from .errors import InputError
 from .homography import warp_image
 from .segmentation.semantic import excluded_ids, semantic_backend
@@ -130,8 +131,8 @@ def compare_images(image_a: np.ndarray, image_b: np.ndarray, options: DetectOpti
     return Comparison(
         mask=side_a.mask, a_from_b=a_from_b, alignment=model, num_inliers=num_inliers,
         num_keypoints=(len(a.kp), len(b.kp)),
-        num_changed=tuple(int((s.states == "changed").sum()) for s in (side_a, side_b)),
-        num_unchanged=tuple(int((s.states == "unchanged").sum()) for s in (side_a, side_b)))
+        num_changed=tuple(int((s.states == KeypointState.CHANGED).sum()) for s in (side_a, side_b)),
+        num_unchanged=tuple(int((s.states == KeypointState.UNCHANGED).sum()) for s in (side_a, side_b)))
 
 
 def image_difference(image_a: np.ndarray, image_b: np.ndarray, a_from_b: np.ndarray | None = None) -> np.ndarray:

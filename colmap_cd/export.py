@@ -11,8 +11,6 @@ a temporary folder beside ``out`` and renamed; the workspace's own model is neve
 from __future__ import annotations
 
 import logging
-import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,6 +18,7 @@ import pycolmap
 
 from .errors import InputError
 from .options import option
+from .outputs import check_output_folder, folder_written_atomically
 from .stage import StageOptions, run_stage
 from .workspace import Workspace
 
@@ -60,29 +59,14 @@ def filter_model(model: pycolmap.Reconstruction, observations) -> dict:
             "points3D_removed": before["points3D"] - after["points3D"]}
 
 
-def check_output_folder(out: Path, overwrite: bool) -> None:
-    out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
-        raise InputError(f"{out} exists and is not empty (use --overwrite to replace it)")
-
-
 def write_model_atomically(model: pycolmap.Reconstruction, out: Path, overwrite: bool, text: bool = False) -> None:
-    """Write a COLMAP model folder to a temporary sibling of ``out``, then rename it."""
-    out = Path(out)
-    check_output_folder(out, overwrite)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    """Write a COLMAP model folder whole or not at all (``outputs.folder_written_atomically``)."""
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    with folder_written_atomically(out, overwrite) as tmp:
         if text:
             model.write_text(tmp)
         else:
             model.write_binary(tmp)
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def main(ws: Workspace, options: ExportOptions) -> dict:

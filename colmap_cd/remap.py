@@ -57,7 +57,8 @@ from .propagate import SIGNIFICANT_FRACTION
 from .options import option
 from .stage import StageOptions, run_stage
 from .store import Store
-from .export import check_output_folder, filter_model, write_model_atomically
+from .export import filter_model, write_model_atomically
+from .outputs import check_output_folder
 from .workspace import Workspace
 
 log = logging.getLogger(__name__)

@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import html
 import json
-import os
-import shutil
 import time
 from dataclasses import dataclass
 from datetime import datetime
@@ -36,6 +34,7 @@ from .lens import ImageTransfer, lenses_by_image
 from .localize import evaluate_localization
 from .matching import mutual_ratio_matches
 from .metrics import confusion, scores
+from .outputs import check_output_folder, folder_written_atomically
 from .propagate import summarise_changes
 from .registry import PIPELINE_ORDER
 from .stage import WorkerState, parallel_map
@@ -349,8 +348,7 @@ def _nav(pair_pages, master_pages) -> str:
 def write_report(ws: Workspace, options: ReportOptions) -> dict:
     """Write the report folder; returns {"index": path, "pairs": n, "masters": n, "pages": n}."""
     out = Path(options.out)
-    if out.exists() and not options.overwrite:
-        raise InputError(f"{out}: already exists (pass --overwrite to replace it)")
+    check_output_folder(out, options.overwrite)
     if not out.parent.is_dir():
         raise InputError(f"{out.parent}: no such folder")
     gt = Path(options.gt) if options.gt is not None else None
@@ -364,23 +362,11 @@ def write_report(ws: Workspace, options: ReportOptions) -> dict:
                     for label, path in options.localization]
 
     store, model = open_workspace(ws, readonly=True)
-    tmp = out.parent / f".{out.name}.{os.getpid()}.tmp"
-    shutil.rmtree(tmp, ignore_errors=True)
     try:
-        w = _Writer(tmp)
-        result = _write(ws, store, model, w, options, gt_masks, gt_points, localization)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        with folder_written_atomically(out, options.overwrite) as tmp:
+            result = _write(ws, store, model, _Writer(tmp), options, gt_masks, gt_points, localization)
     finally:
         store.close()
-    if out.exists():
-        old = out.parent / f".{out.name}.{os.getpid()}.old"
-        os.replace(out, old)
-        os.replace(tmp, out)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, out)
     result["index"] = out / "index.html"
     return result
 

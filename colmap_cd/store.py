@@ -27,6 +27,7 @@ import pycolmap
 
 from . import __version__
 from .errors import InputError
+from .keypoint_states import REASON_NAMES, STATE_NAMES
 
 SQL_DIR = importlib.resources.files("colmap_cd.sql")  # sql/ of the repository (pyproject.toml)
 SCHEMA_VERSION = 2
@@ -512,7 +513,7 @@ class Store:
             self.conn.execute("DELETE FROM cd_feature_votes WHERE pair_id = ?", (int(pair_id),))
             # One statement per pair, its rows as a JSON array that SQLite unpacks: half the time
             # of binding ~3,000 rows one by one (the driver writes while the workers detect).
-            votes = json.dumps(list(zip(map_side.states.tolist(), map_side.reasons.tolist())))
+            votes = json.dumps(list(zip(STATE_NAMES[map_side.states].tolist(), REASON_NAMES[map_side.reasons].tolist())))
             self.conn.execute(
                 "INSERT INTO cd_feature_votes (pair_id, point2D_idx, state, reason) SELECT ?, key,"
                 " json_extract(value, '$[0]'), json_extract(value, '$[1]') FROM json_each(?)", (int(pair_id), votes))

@@ -7,7 +7,9 @@ import pycolmap
 import pytest
 
 from colmap_cd import detect
-from colmap_cd.detect import DetectOptions, SideInputs, detect_pair, warp_area
+from colmap_cd import guided
+from colmap_cd.change_masks import DetectOptions, SideInputs, detect_pair, warp_area
+from colmap_cd.keypoint_states import IgnoredBecause, KeypointState
 from colmap_cd.homography import footprint
 from colmap_cd.lens import ImageTransfer, Lens
 from colmap_cd.errors import InputError
@@ -60,7 +62,7 @@ def test_cross_votes_mark_change_seen_only_in_the_query():
     m, q = detect_pair(map_image, query_image, H, np.array([], int), Detected(min_blob_px=0, max_hole_px=0))
     assert (m.mask[right_half] == 255).all() and not m.mask[~right_half].any()
     assert (q.mask[right_half] == 255).all() and not q.mask[~right_half].any()
-    assert set(m.states) == {"unchanged"}  # the map's own keypoints all found their partners
+    assert set(m.states) == {KeypointState.UNCHANGED}  # the map's own keypoints all found their partners
     one_way = Detected(min_blob_px=0, max_hole_px=0, cross_votes=False, combine_sides=False)
     m, q = detect_pair(map_image, query_image, H, np.array([], int), one_way)
     assert not m.mask.any()  # no map keypoint says anything about the blank half
@@ -89,8 +91,8 @@ def test_what_an_occluder_in_the_other_image_hides_is_not_judged():
     m, q = detect_pair(map_image, query_image, np.eye(3), np.array([car]), Detected(min_blob_px=0, max_hole_px=0))
     assert not m.mask.any() and not q.mask.any()
     right = query_image.kp[:, 0] >= 100
-    assert set(q.reasons[right]) == {"excluded class in the other image"} and set(q.states[right]) == {"ignored"}
-    assert set(q.states[~right]) == {"unchanged"}
+    assert set(q.reasons[right]) == {IgnoredBecause.HIDDEN} and set(q.states[right]) == {KeypointState.IGNORED}
+    assert set(q.states[~right]) == {KeypointState.UNCHANGED}
     # The same car in the query instead: the map's keypoints behind it are ignored the same way.
     query_image.labels = np.where(HALVES == 1, car, 1).astype(np.uint8)
     map_image, _ = _blank_right_half_pair(np.random.default_rng(1))
@@ -100,18 +102,18 @@ def test_what_an_occluder_in_the_other_image_hides_is_not_judged():
     map_image.has_3d, map_image.depth = np.ones(len(map_image.kp), bool), np.full(len(map_image.kp), 10.0)
     m, _ = detect_pair(map_image, query_image, np.eye(3), np.array([car]), Detected(min_blob_px=0, max_hole_px=0))
     behind = map_image.kp[:, 0] >= 100
-    assert set(m.reasons[behind]) == {"excluded class in the other image"} and not m.mask.any()
-    assert set(m.states[~behind]) == {"unchanged"}
+    assert set(m.reasons[behind]) == {IgnoredBecause.HIDDEN} and not m.mask.any()
+    assert set(m.states[~behind]) == {KeypointState.UNCHANGED}
 
 
 def test_depth_filter_ignores_close_map_points():
     map_image, query_image = _blank_right_half_pair(np.random.default_rng(2))
     map_image.depth[::2] = 2.0  # e.g. a bollard right in front of the map camera
     m, _ = detect_pair(map_image, query_image, np.eye(3), np.array([], int), Detected())
-    assert list(m.states[::2]) == ["ignored"] * len(m.states[::2])
-    assert set(m.reasons[::2]) == {"too close"} and set(m.states[1::2]) == {"unchanged"}
+    assert list(m.states[::2]) == [KeypointState.IGNORED] * len(m.states[::2])
+    assert set(m.reasons[::2]) == {IgnoredBecause.TOO_CLOSE} and set(m.states[1::2]) == {KeypointState.UNCHANGED}
     m, _ = detect_pair(map_image, query_image, np.eye(3), np.array([], int), Detected(min_depth_m=0.0))
-    assert set(m.states) == {"unchanged"}
+    assert set(m.states) == {KeypointState.UNCHANGED}
 
 
 def _texture(rng, shape):
@@ -138,8 +140,8 @@ def test_guided_test_finds_unchanged_texture_under_new_light_and_new_texture_cha
     left = kp[:, 0] < 100 - 8  # away from the seam, where a patch sees both halves
     right = kp[:, 0] > 100 + 8
     for side in (m, q):
-        assert (side.states[left] == "unchanged").mean() > 0.9
-        assert (side.states[right] == "changed").mean() > 0.7  # ~10 % of unrelated patches pass (quantile 0.1)
+        assert (side.states[left] == KeypointState.UNCHANGED).mean() > 0.9
+        assert (side.states[right] == KeypointState.CHANGED).mean() > 0.7  # ~10 % of unrelated patches pass (quantile 0.1)
     assert (m.mask[HALVES == 1] == 255).all() and not m.mask[:, :90].any()
     with pytest.raises(ValueError, match="needs both images"):
         map_image.gray = None
@@ -153,7 +155,7 @@ def test_octave_shift_moves_only_the_upper_part_of_an_octave():
     rng = np.random.default_rng(5)
     gray = _texture(rng, (200, 200))
     frames = np.array([[100.0, 100.0, 3.6, 0.3], [100.0, 100.0, 6.0, 0.3], [40.0, 150.0, 6.0, 0.3]])
-    before, after = detect._sift_at(gray, frames), detect._sift_at(gray, frames, octave_shift=0.5)
+    before, after = guided._sift_at(gray, frames), guided._sift_at(gray, frames, octave_shift=0.5)
     np.testing.assert_array_equal(after[0], before[0])
     assert np.linalg.norm(after[1] - before[1]) > 1
     assert np.linalg.norm(after[1] - before[1]) < np.linalg.norm(after[1] - before[2])
@@ -172,14 +174,14 @@ def test_guided_rounds_decide_as_the_full_search(search_px):
     kp = np.stack(np.meshgrid(np.arange(20, 300, 9.0), np.arange(20, 220, 9.0)), -1).reshape(-1, 2)
     side = _side(kp, np.zeros((len(kp), 128), np.uint8))
     side.gray, side.frames = gray, np.tile([2.0, 0.0], (len(kp), 1))
-    assert len(kp) > detect.NULL_SAMPLES  # the null is a sample
+    assert len(kp) > guided.NULL_SAMPLES  # the null is a sample
     options = DetectOptions(guided_search_px=search_px)
-    frames = detect._guided_frames(side, ImageTransfer(np.eye(3)), np.ones(len(kp), bool), options)
-    test = detect._GuidedTest(frames, options.guided_quantile)
-    here = detect._sift_at(gray, frames.here)
-    test.first(here, detect._sift_at(other, test.first_there()))
-    test.second(detect._sift_at(other, test.second_there()))
-    every = detect._sift_at(other, frames.there.reshape(-1, 4)).reshape(len(frames.there), len(kp), 128)
+    frames = guided._guided_frames(side, ImageTransfer(np.eye(3)), np.ones(len(kp), bool), options)
+    test = guided._GuidedTest(frames, options.guided_quantile)
+    here = guided._sift_at(gray, frames.here)
+    test.first(here, guided._sift_at(other, test.first_there()))
+    test.second(guided._sift_at(other, test.second_there()))
+    every = guided._sift_at(other, frames.there.reshape(-1, 4)).reshape(len(frames.there), len(kp), 128)
     best = np.linalg.norm(every - here[None], axis=2).min(0)
     np.testing.assert_array_equal(test.unchanged(len(kp)), best <= test.threshold)
     assert len(test.rest) < len(kp) / 2 if search_px else len(test.rest) == 0
@@ -283,7 +285,7 @@ def test_a_missing_label_map_is_one_line_even_from_worker_processes(aligned_stre
 
 
 def test_same_structure_passes_a_shadowed_segment_and_keeps_a_new_texture():
-    from colmap_cd.detect import same_structure
+    from colmap_cd.change_masks import same_structure
     rng = np.random.default_rng(0)
     texture = cv2.GaussianBlur(rng.uniform(0, 255, (100, 200)).astype(np.float32), (0, 0), 3)
     texture = cv2.normalize(texture, None, 20, 230, cv2.NORM_MINMAX).astype(np.uint8)
@@ -304,7 +306,7 @@ def test_same_structure_passes_a_shadowed_segment_and_keeps_a_new_texture():
 
 
 def test_map_keypoints_in_front_of_the_plane_go_where_the_pose_projects_them():
-    from colmap_cd.detect import projected_into
+    from colmap_cd.change_masks import projected_into
     kp = np.array([[10.0, 10], [20, 20], [30, 30]] * 5)
     xyz = np.column_stack([kp, np.ones(len(kp))])
     xyz[-1] = np.nan  # no 3D point: H's placement stays
@@ -322,7 +324,7 @@ def test_map_keypoints_in_front_of_the_plane_go_where_the_pose_projects_them():
 def test_query_keypoints_move_with_the_parallax_of_the_map_keypoints_around_them():
     """A kiosk 15 px off H's plane: the map keypoints on it, placed in the query by their 3D points,
     show H's error there, and the query keypoints among them move by it; elsewhere H stays."""
-    from colmap_cd.detect import query_placed_by_neighbours
+    from colmap_cd.change_masks import query_placed_by_neighbours
     H = ImageTransfer(np.eye(3))  # map_from_query
     kiosk = np.stack(np.meshgrid(np.arange(20.0, 60, 8), np.arange(20.0, 60, 8)), -1).reshape(-1, 2)
     wall = kiosk + [100.0, 0]
@@ -334,7 +336,7 @@ def test_query_keypoints_move_with_the_parallax_of_the_map_keypoints_around_them
     transferred = H.points(query_kp)
     out = query_placed_by_neighbours(query_kp, transferred, map_kp, in_query, by_H, H, DetectOptions())
     np.testing.assert_allclose(out, [[45.0, 30], [130.0, 30], [190.0, 90]])
-    from colmap_cd.detect import _grouped_median
+    from colmap_cd.change_masks import _grouped_median
     counts = np.array([3, 0, 4, 1])
     values = np.random.default_rng(0).normal(size=(8, 2))
     expected = [np.median(values[a:b], axis=0) if b > a else [np.nan] * 2 for a, b in [(0, 3), (3, 3), (3, 7), (7, 8)]]

@@ -61,7 +61,7 @@ def test_export_leaves_the_workspace_untouched_and_refuses_to_overwrite(propagat
     assert any(direct.images[i].points2D[j].has_point3D() for i, j, _ in indirect)
     assert (out / "points3D.txt").is_file()
     assert cli(["export", str(ws.root), "--out", str(out)]) == 2
-    assert "exists and is not empty (use --overwrite" in capsys.readouterr().err
+    assert "exists already (pass --overwrite to replace it)" in capsys.readouterr().err
     with pytest.raises(InputError, match="refusing to overwrite the workspace's own model"):
         export.main(ws, export.ExportOptions(output=str(ws.sparse), overwrite=True))
     with Store(ws.database) as s:

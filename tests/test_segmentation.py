@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from colmap_cd.detect import SegmentationCache, precompute_batched
+from colmap_cd.segmentation.cache import SegmentationCache, precompute_batched
 from colmap_cd.workspace import ImageReader
 from colmap_cd.store import Store
 from colmap_cd.torchscript import model_spec

@@ -133,7 +133,7 @@ def test_medium_is_four_times_larger():
 
 
 def test_refuses_to_overwrite(street):
-    with pytest.raises(InputError, match="exists and is not empty"):
+    with pytest.raises(InputError, match=r"exists already \(pass --overwrite to replace it\)"):
         build_dataset(street, SynthOptions(seed=0, size="small", progress=False))
 
 

@@ -242,7 +242,7 @@ def test_run_refuses_to_overwrite_an_export_folder_without_overwrite(propagated_
     argv = ["run", str(ws.root), "--images", str(q / "images"), "--poses", str(q / "poses.txt"), "--intrinsics",
             str(q / "intrinsics.txt"), "--batch", "all", "--export", str(out), "--quiet"]
     assert cli(argv) == 2
-    assert "exists and is not empty" in capsys.readouterr().err
+    assert "exists already (pass --overwrite to replace it)" in capsys.readouterr().err
     assert (out / "cameras.bin").read_bytes() == b"x"
 
 
@@ -278,3 +278,18 @@ def test_a_wheel_carries_the_schema_and_runs_init_and_a_stage(map_copy, tmp_path
         assert done.returncode == 0, done.stderr
     with Store(map_copy.database) as s:
         assert s.schema_version() is not None and [r["stage"] for r in s.runs()] == ["pairs"]
+
+
+def test_a_folder_replaced_atomically_keeps_the_old_one_when_writing_fails(tmp_path):
+    from colmap_cd.outputs import folder_written_atomically
+    out = tmp_path / "model"
+    out.mkdir()
+    (out / "old.txt").write_text("old")
+    with pytest.raises(RuntimeError):
+        with folder_written_atomically(out, overwrite=True) as tmp:
+            (tmp / "new.txt").write_text("half")
+            raise RuntimeError("killed half way")
+    assert [p.name for p in tmp_path.iterdir()] == ["model"] and (out / "old.txt").read_text() == "old"
+    with folder_written_atomically(out, overwrite=True) as tmp:
+        (tmp / "new.txt").write_text("new")
+    assert [p.name for p in tmp_path.iterdir()] == ["model"] and [p.name for p in out.iterdir()] == ["new.txt"]

@@ -10,8 +10,6 @@ import json
 import logging
 import multiprocessing
 import os
-import shutil
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +21,7 @@ from tqdm import tqdm
 
 from ..errors import InputError
 from ..formats import write_intrinsics, write_poses
+from ..outputs import check_output_folder, folder_written_atomically
 from ..segmentation.ade20k import ADE20K_ID
 from . import cameras as cams
 from .render import pixel_rays, ray_cast, shade, sun_visibility
@@ -279,15 +278,14 @@ def _point_states(rec: pycolmap.Reconstruction, gt_dir: Path) -> dict[int, dict]
 
 
 def build_dataset(out: Path, options: SynthOptions) -> dict:
-    """Build the dataset into ``out`` (written to a temporary folder, then renamed)."""
+    """Build the dataset into ``out`` (written beside it and swapped in whole)."""
     out = Path(out)
     if options.size not in SIZES:
         raise InputError(f"unknown size {options.size!r}; choose from {', '.join(SIZES)}")
     if options.preset not in PRESETS:
         raise InputError(f"unknown preset {options.preset!r}; choose from {', '.join(PRESETS)}")
-    if out.exists() and any(out.iterdir()):
-        if not options.overwrite:
-            raise InputError(f"{out} exists and is not empty (use --overwrite to replace it)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    check_output_folder(out, options.overwrite)
     started = time.time()
     num_workers = options.num_workers or os.cpu_count() or 1
     map_k1 = options.map_k1 if options.map_k1 is not None else (HARD_MAP_K1 if options.preset == "hard" else 0.0)
@@ -306,9 +304,7 @@ def build_dataset(out: Path, options: SynthOptions) -> dict:
         queries = [cams.with_phone_nuisances(q, phones) for q in queries]
         locs = [cams.with_phone_nuisances(v, phones) for v in locs]
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with folder_written_atomically(out, options.overwrite) as tmp:
         gt = tmp / "gt"
         jobs = []
         for folder, views in (("map/images", maps), ("queries/images", queries),
@@ -356,10 +352,4 @@ def build_dataset(out: Path, options: SynthOptions) -> dict:
             "query_sources": {q.name: q.source for q in queries},
         }, indent=1))
         (tmp / "summary.json").write_text(json.dumps(summary, indent=1))
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return summary
