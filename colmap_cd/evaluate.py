@@ -151,13 +151,15 @@ def _point_scores(predicted: set[int], truth: set[int]) -> dict:
             "F1": 2 * tp / (2 * tp + fp + fn) if 2 * tp + fp + fn else 1.0}
 
 
-def evaluate_points(ws: Workspace, gt_file: Path) -> dict:
+def evaluate_points(ws: Workspace, gt_file: Path, model=None) -> dict:
     """Precision, recall and F1 of the changed 3D points (cd_point_changes) against the
     ground truth, nuisance points left out: all together and per source (``direct``: points
     with a direct vote; ``indirect``: points changed by indirect votes only). A source's
-    recall is its share of all truly changed points."""
+    recall is its share of all truly changed points. ``model``: the workspace's pycolmap model
+    when the caller holds it already."""
     truth = read_point_states(gt_file)
-    store, model = open_workspace(ws, readonly=True)
+    store, read = open_workspace(ws, readonly=True, full_model=model is None)
+    model = read if model is None else model
     try:
         rows = store.point_changes()
     finally:

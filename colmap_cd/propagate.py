@@ -28,6 +28,7 @@ reads changed (master masks, direct marks, descriptors or options) and is skippe
 from __future__ import annotations
 
 import hashlib
+from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
@@ -262,7 +263,9 @@ def main(ws: Workspace, options: PropagateOptions) -> dict:
         states = point_states(changed, tracks, options.min_changed_fraction)
         with store.transaction():
             store.write_propagation(marks, states)
-        ctx.counts.update(master_images=len(masters), observations_direct=len(direct),
+        marked_per_image = Counter([i for i, _, _ in direct] + [m[0] for m in marks])
+        significant = sum(n >= SIGNIFICANT_FRACTION * model.images[i].num_points3D for i, n in marked_per_image.items())
+        ctx.counts.update(master_images=len(masters), observations_direct=len(direct), significant_images=significant,
                           observations_indirect=len(marks), points_with_votes=len(states),
                           points_changed=sum(r[1] for r in states),
                           points_changed_direct=sum(r[1] for r in states if r[2] == "direct"),
@@ -272,10 +275,12 @@ def main(ws: Workspace, options: PropagateOptions) -> dict:
                      skip_unchanged=True)
 
 
-def summarise_changes(ws: Workspace, significant_fraction: float = SIGNIFICANT_FRACTION) -> dict:
+def summarise_changes(ws: Workspace, significant_fraction: float = SIGNIFICANT_FRACTION, model=None) -> dict:
     """What propagate found: the changed 3D points, and per map image the share of its
-    3D-backed features marked changed (``significant`` at or above the fraction)."""
-    store, model = open_workspace(ws, readonly=True)
+    3D-backed features marked changed (``significant`` at or above the fraction). ``model``: the
+    workspace's pycolmap model when the caller holds it already (read otherwise)."""
+    store, read = open_workspace(ws, readonly=True, full_model=model is None)
+    model = read if model is None else model
     try:
         if store.results_options("propagate") is None:
             raise MissingStageError(f"{ws.database}: no changed 3D points yet; run 'colmap-cd propagate' first")

@@ -383,7 +383,7 @@ def _write(ws, store, model, w: _Writer, options: ReportOptions, gt_masks, gt_po
     all_pairs = store.pairs()
     detected = [p for p in all_pairs if p.status == "detected"]
     masters = store.master_masks(with_mean_query=True)
-    changes = summarise_changes(ws) if store.results_options("propagate") is not None else None
+    changes = summarise_changes(ws, model=model) if store.results_options("propagate") is not None else None
     pair_pages = _pages("pairs", len(detected), options.per_page)
     master_pages = _pages("masters", len(masters), options.per_page)
     nav = _nav(pair_pages, master_pages)
@@ -470,7 +470,7 @@ def _write(ws, store, model, w: _Writer, options: ReportOptions, gt_masks, gt_po
         sections.append("<h2>Change masks against ground truth</h2>" + _table(
             ["masks", "n", "fwIOU", "mIOU", "F1", "precision", "recall"], metrics))
     if gt_points is not None and changes:
-        r = evaluate_points(ws, gt_points)
+        r = evaluate_points(ws, gt_points, model=model)
         rows = [[html.escape(k)] + [_fmt(v[m]) for m in ("precision", "recall", "F1")]
                 for k, v in r.items() if isinstance(v, dict) and "precision" in v]
         if rows:

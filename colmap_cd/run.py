@@ -151,9 +151,13 @@ def _run_batch(ws: Workspace, options: BatchOptions) -> dict:
         started = time.perf_counter()
         counts = s.main(ws, built[s.name])
         stages[s.name] = (counts, time.perf_counter() - started)
-    empty = {"points_changed_direct": 0, "points_changed_indirect": 0, "significant_images": 0}
-    from .propagate import summarise_changes
-    changes = summarise_changes(ws)["summary"] if "propagate" in stages else empty
+    changes = {"points_changed_direct": 0, "points_changed_indirect": 0, "significant_images": 0}
+    if "propagate" in stages:
+        counts = stages["propagate"][0]
+        if counts.get("skipped"):  # nothing changed: the recorded results hold the figures
+            from .propagate import summarise_changes
+            counts = summarise_changes(ws)["summary"]
+        changes = {k: counts[k] for k in changes}
     with Store(ws.database, readonly=True) as store:
         status = [p.status for p in store.pairs()]
         masters = len(store.master_mask_pair_counts())

@@ -92,7 +92,7 @@ def test_detect_and_evaluate_commands(detected_street, street, copy_workspace, c
     code, out, _ = _run(capsys, "evaluate", "masks", ws.root, "--gt", street / "gt" / "change_masks", "--json")
     result = json.loads(out)
     assert code == 0 and result["side"] == "map" and result["num_masks"] == 152
-    assert result["pooled"]["F1"] >= 0.70
+    assert result["pooled"]["F1"] >= 0.84  # measured on seed 0: 0.849
     with pytest.raises(SystemExit) as e:
         main(["detect", str(ws.root), "--batch-size", "0"])
     assert e.value.code == 2

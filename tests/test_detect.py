@@ -228,11 +228,11 @@ def test_every_aligned_pair_gets_two_masks_and_votes(detected_street):
 
 def test_masks_follow_the_ground_truth(detected_street, street):
     result = evaluate_masks(detected_street, street / "gt" / "change_masks", "map")
-    # The targets for the map side (measured: fwIOU 0.940, mIOU 0.809, F1 0.791).
-    assert result.pooled["fwIOU"] >= 0.75 and result.pooled["mIOU"] >= 0.65 and result.pooled["F1"] >= 0.70
+    # Floors just below the measured values on seed 0 (fwIOU 0.958, mIOU 0.857, F1 0.849).
+    assert result.pooled["fwIOU"] >= 0.95 and result.pooled["mIOU"] >= 0.85 and result.pooled["F1"] >= 0.84
     query = evaluate_masks(detected_street, street / "gt" / "change_masks", "query")
-    # Regression floor below the measured values (fwIOU 0.939, F1 0.761).
-    assert query.pooled["fwIOU"] > 0.85 and query.pooled["F1"] > 0.65
+    # Measured: fwIOU 0.964, F1 0.856.
+    assert query.pooled["fwIOU"] >= 0.955 and query.pooled["F1"] >= 0.845
 
 
 def test_unchanged_map_image_has_little_change(detected_street):

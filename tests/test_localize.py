@@ -23,10 +23,21 @@ def test_localiser_is_accurate_against_the_full_map(localized_full, street):
     counts, out = localized_full
     assert counts["queries"] == counts["localized"] == 12
     r = evaluate_localization(out, street / "localization" / "poses_true.txt")
-    # The target: median error under 0.1 m (measured on seed 0: 0.002 m).
-    assert r["median_error_m"] < 0.1 and r["within_1m"] == 1.0 and r["median_inliers"] > 100
+    # Measured on seed 0: 0.002 m median, 2,310 inliers.
+    assert r["median_error_m"] < 0.01 and r["within_1m"] == 1.0 and r["median_inliers"] > 2000
     lines = log_path(out).read_text().splitlines()
     assert tuple(lines[0].split("\t")) == LOG_COLUMNS and len(lines) == 13
+
+
+def test_evaluate_localization_through_the_command_line(localized_full, street, tmp_path, capsys):
+    _, out = localized_full
+    names = tmp_path / "names.txt"
+    names.write_text("\n".join(line.split()[0] for line in out.read_text().splitlines()[:5]) + "\n")
+    assert cli(["evaluate", "localization", "--poses", str(out), "--gt",
+                str(street / "localization" / "poses_true.txt"), "--names", str(names), "--quiet"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "5 of 5 queries localized" and lines[3].startswith("| 5 | ")
+    assert float(lines[3].split("|")[3]) < 0.01  # median error, metres
 
 
 def test_a_map_without_points_fails_every_query_and_lists_it(propagated_street, street, tmp_path, capsys):
@@ -100,4 +111,5 @@ def test_merged_map_gives_more_inliers_than_the_filtered_map(remapped_street, st
     assert changed
     filtered = evaluate_localization(results["filtered"], loc / "poses_true.txt", changed)
     merged = evaluate_localization(results["merged"], loc / "poses_true.txt", changed)
-    assert merged["median_inliers"] > filtered["median_inliers"] and merged["median_error_m"] < 0.1
+    # Measured on seed 0: 6,255 against 2,309 median inliers (2.7x), 2.8 mm.
+    assert merged["median_inliers"] >= 2 * filtered["median_inliers"] and merged["median_error_m"] < 0.01

@@ -80,9 +80,9 @@ def test_point_states_need_the_changed_share_of_the_track():
 
 def test_changed_points_on_the_sample(propagated_street, street):
     result = evaluate_points(propagated_street, street / "gt" / "points3D_state.txt")
-    # Measured on seed 0: precision 0.938, recall 0.425. Recall is bounded by the rebuilt
+    # Measured on seed 0: precision 0.993, recall 0.455. Recall is bounded by the rebuilt
     # facade: 730 of the 1,507 changed points are on it and none of its pairs aligns.
-    assert result["all"]["precision"] >= 0.9 and result["all"]["recall"] > 0.35
+    assert result["all"]["precision"] >= 0.98 and result["all"]["recall"] >= 0.44
     assert result["direct"]["predicted"] > 500 and result["indirect"]["predicted"] > 0
     assert result["all"]["predicted"] == result["direct"]["predicted"] + result["indirect"]["predicted"]
     assert result["nuisance_left_out"] == 530

@@ -6,6 +6,7 @@ import pycolmap
 import pytest
 
 from colmap_cd import remap
+from colmap_cd.cli import main as cli
 from colmap_cd.errors import DegenerateError, InputError
 from colmap_cd.formats import read_poses
 from colmap_cd.remap import (RemapOptions, align_centres, align_rotation, apply_sim3, median_scale, sim3_from,
@@ -80,13 +81,24 @@ def test_merged_map_places_the_new_cameras_at_the_true_query_positions(remapped_
             for e in read_poses(street / "gt" / "queries_poses_true.txt")}
     new = [im for im in merged.images.values() if im.name in true]
     errors = [np.linalg.norm(im.projection_center() - true[im.name]) for im in new]
-    # The target: within 0.1 m (measured on seed 0: median 0.003 m, max 0.033 m).
-    assert len(new) >= 30 and np.median(errors) < 0.1
+    # Measured on seed 0: median 0.0027 m, max 0.028 m.
+    assert len(new) >= 30 and np.median(errors) < 0.005 and max(errors) < 0.05
     for image_id, image in original.images.items():  # the map's images keep their poses
         assert merged.images[image_id].cam_from_world().matrix() == pytest.approx(image.cam_from_world().matrix())
     counts = colmap_model_analyzer(remapped_street.root / "merged")
     assert counts["Registered images"] == merged.num_reg_images() == 48 + len(new)
     assert counts["Points"] == merged.num_points3D() and counts["Observations"] == merged.compute_num_observations()
+
+
+def test_remap_through_the_command_line(propagated_street, copy_workspace, tmp_path, capsys):
+    ws = copy_workspace(propagated_street)
+    out = tmp_path / "merged"
+    assert cli(["remap", str(ws.root), "--out", str(out), "--quiet"]) == 0
+    line = capsys.readouterr().out.strip()
+    assert line.startswith(f"{out}: ") and "sub-models dropped" in line
+    assert pycolmap.Reconstruction(out).num_reg_images() > 48
+    assert cli(["remap", str(ws.root), "--out", str(out), "--quiet"]) == 2  # no silent overwrite
+    assert "exists already (pass --overwrite" in capsys.readouterr().err
 
 
 def test_nothing_to_remap_is_no_error_and_writes_nothing(propagated_street, copy_workspace, tmp_path):
