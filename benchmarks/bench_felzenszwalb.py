@@ -44,8 +44,10 @@ def same_partition(a: np.ndarray, b: np.ndarray) -> bool:
     return len(pairs) == len(np.unique(a)) == len(np.unique(b))
 
 
-def rows(label: str, images: list[np.ndarray]):
-    reference = None
+def rows(label: str, images: list[np.ndarray]) -> bool:
+    """Print one table row per implementation; whether colmap_cd's gave scikit-image's ids on
+    every image."""
+    reference, exact = None, True
     for name, segment in methods():
         segment(images[0])  # warm-up (numba loads its compiled code once per process)
         start = time.perf_counter()
@@ -59,6 +61,9 @@ def rows(label: str, images: list[np.ndarray]):
         h, w = images[0].shape[:2]
         print(f"| {label} ({w}x{h}) | {name} | {seconds:.3f} | {base / seconds:.1f}x | {count:.0f} | "
               f"{same}/{len(images)} | {ids}/{len(images)} |", flush=True)
+        if name.startswith("colmap_cd"):
+            exact = ids == len(images)
+    return exact
 
 
 def main():
@@ -75,11 +80,11 @@ def main():
         print("| images | implementation | s per image | speed-up | segments per image | same segments as scikit-image's "
               "| same ids |")
         print("|---|---|---|---|---|---|---|")
-        rows("sample street", [np.ascontiguousarray(cv2.imread(str(p))[..., ::-1]) for p in paths])
+        exact = rows("sample street", [np.ascontiguousarray(cv2.imread(str(p))[..., ::-1]) for p in paths])
         tsunami = sorted(args.tsunami.glob("t[01]/*.jpg"))
         if tsunami:
-            rows("TSUNAMI dev", [np.ascontiguousarray(cv2.imread(str(p))[..., ::-1]) for p in tsunami])
-    sys.exit(0)
+            exact &= rows("TSUNAMI dev", [np.ascontiguousarray(cv2.imread(str(p))[..., ::-1]) for p in tsunami])
+    sys.exit(0 if exact else 1)  # colmap_cd's segments must be scikit-image's
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+import sys  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -51,7 +52,8 @@ def main():
     print("|---|---|---|")
     print(f"| brute force numpy (all {NUM_MAP * NUM_QUERY / 1e6:.1f} M pairs) | {t_brute:.3f} | 1.0 |")
     print(f"| k-d tree + exact test (colmap_cd) | {t_tree:.4f} | {t_brute / t_tree:.0f}x |")
+    return 0 if same else 1
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -12,6 +12,7 @@ both mark the same observations, and prints one table.
 """
 
 import argparse
+import sys
 import time
 
 import numpy as np
@@ -86,7 +87,8 @@ def main():
     for name, seconds, choose in rows:
         print(f"| {name} | {seconds:.2f} | {'' if choose is None else f'{choose:.2f}'} | "
               f"{rows[0][1] / seconds:.1f}x |")
+    return 0 if same else 1
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -9,6 +9,7 @@ through colmap_cd's ``torchscript:PATH`` backend, and labels N 640x480 images wi
 """
 
 import argparse
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -50,6 +51,7 @@ def run(num_images: int, threads: int):
         print(f"| mode | images/s | vs one per pass |  ({num_images} images 640x480, input 512 px, {threads} threads)")
         print("|---|---|---|")
         print(f"| one image per forward pass (predict) | {num_images / single:.1f} | 1.00x |")
+        differ = False
         for batch in (2, 4, 8):
             t0 = time.perf_counter()
             labels = []
@@ -57,8 +59,10 @@ def run(num_images: int, threads: int):
                 labels += backend.predict_batch(images[s:s + batch])
             elapsed = time.perf_counter() - t0
             same = all((a == b).mean() > 0.999 for a, b in zip(labels, reference))
+            differ |= not same
             print(f"| batches of {batch} (predict_batch) | {num_images / elapsed:.1f} | {single / elapsed:.2f}x |"
                   + ("" if same else " labels differ from predict!"))
+    return 1 if differ else 0
 
 
 if __name__ == "__main__":
@@ -66,4 +70,4 @@ if __name__ == "__main__":
     parser.add_argument("--images", type=int, default=32)
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
-    run(args.images, args.threads)
+    sys.exit(run(args.images, args.threads))

@@ -108,7 +108,7 @@ def main():
             print("| executor | workers | align s/pair | detect s/pair | align + detect s | speed-up | "
                   "same results | peak memory, process tree: RSS / PSS |")
             print("|---|---|---|---|---|---|---|---|")
-        reference, baseline = None, None
+        reference, baseline, differ = None, None, False
         for executor, workers in () if args.run_only else (("local", 1), ("local", 2), ("dask", 1), ("dask", 2)):
             if executor == "local":
                 options, cluster = {"num_workers": workers}, None
@@ -122,6 +122,7 @@ def main():
                 if cluster is not None:
                     cluster.close()
             reference = reference or result
+            differ |= result != reference
             baseline = baseline or a + d
             print(f"| {executor} | {workers} | {a / num_pairs:.3f} | {d / num_pairs:.3f} | {a + d:.1f} | "
                   f"{baseline / (a + d):.2f}x | {'yes' if result == reference else 'NO'} | "
@@ -141,7 +142,7 @@ def main():
         print(f"\n`colmap-cd run` of the batch, 2 local workers: {seconds:.1f} s, peak memory of the process tree "
               f"RSS {peak['rss'] / 2**30:.2f} GiB, PSS {peak['pss'] / 2**30:.2f} GiB")
         shutil.rmtree(run_root)
-    sys.exit(0)
+    sys.exit(1 if differ else 0)  # a result that differs between the executors fails the benchmark
 
 
 if __name__ == "__main__":
