@@ -25,7 +25,7 @@ import pycolmap
 from colmap_cd import remap, export
 from colmap_cd.formats import read_poses
 from colmap_cd.localize import LocalizeOptions, evaluate_localization, localize
-from colmap_cd.store import quaternions_to_rotations
+from colmap_cd.poses import quaternions_to_rotations
 from colmap_cd.workspace import Workspace
 from propagate_sample import detected_workspace, run_qmpost
 

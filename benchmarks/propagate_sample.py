@@ -90,7 +90,7 @@ def rho_calibration(ws: Workspace) -> list[tuple]:
     """Share of facing map-image pairs (optical axes within 0.4 rad) at or above each rho:
     co-visible ones (sharing > 10 % of their 3D points) and unrelated ones (sharing none)."""
     from colmap_cd.map_geometry import headers_of
-    from colmap_cd.pairs import map_centres_and_axes
+    from colmap_cd.poses import map_centres_and_axes
     model = pycolmap.Reconstruction(ws.sparse)
     ids = sorted(model.reg_image_ids())
     with Store(ws.database) as s:

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from .lens import ImageTransfer, lenses_by_image
+from .change_masks import at_keypoints
 from .map_geometry import MapGeometry, map_geometry
 from .options import option
 from .stage import StageOptions, WorkerState, run_stage
@@ -83,12 +84,6 @@ def aggregate_masks(masks: list[np.ndarray], coverages: list[np.ndarray], thresh
     support = covered >= max(1.0, min_coverage * len(masks))
     mean = np.where(support, changed / np.maximum(covered, 1), 0).astype(np.float32)
     return mean, mean >= threshold, support
-
-
-def at_keypoints(image: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
-    """(N,) values of an (h, w) image at (N, 2) keypoints (COLMAP pixel coordinates)."""
-    h, w = image.shape[:2]
-    return image[np.clip(keypoints[:, 1].astype(int), 0, h - 1), np.clip(keypoints[:, 0].astype(int), 0, w - 1)]
 
 
 def direct_marks(keypoints: np.ndarray, point3D_ids: np.ndarray, mean: np.ndarray, binary: np.ndarray):

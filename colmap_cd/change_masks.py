@@ -234,6 +234,12 @@ class _Classified:
     candidate: np.ndarray  # (N,) bool keypoints judged (not ignored)
 
 
+def at_keypoints(image: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
+    """(N,) values of an (h, w) image at (N, 2) keypoints (COLMAP pixel coordinates)."""
+    h, w = image.shape[:2]
+    return image[np.clip(keypoints[:, 1].astype(int), 0, h - 1), np.clip(keypoints[:, 0].astype(int), 0, w - 1)]
+
+
 def _pixel_index(points: np.ndarray, size) -> tuple[np.ndarray, np.ndarray]:
     w, h = size
     return np.clip(points[:, 1].astype(int), 0, h - 1), np.clip(points[:, 0].astype(int), 0, w - 1)

@@ -14,11 +14,11 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
-import pycolmap
 
 from .errors import InputError
 from .options import option
-from .outputs import check_output_folder, folder_written_atomically
+from .models import filter_model, write_model_atomically
+from .outputs import check_output_folder
 from .stage import StageOptions, run_stage
 from .workspace import Workspace
 
@@ -39,34 +39,6 @@ class ExportOptions(StageOptions):
         self.output = str(self.output)
         self.require("output", bool(self.output), "must name a folder")
         self.require("include", self.include in INCLUDE, f"must be one of {', '.join(INCLUDE)}")
-
-
-def filter_model(model: pycolmap.Reconstruction, observations) -> dict:
-    """Delete ``observations`` ((image_id, point2D_idx) pairs) from the model in place;
-    returns counts of observations and 3D points before and after."""
-    before = {"observations": model.compute_num_observations(), "points3D": model.num_points3D()}
-    removed = 0
-    for image_id, point2D_idx in observations:
-        image = model.images[image_id]
-        if image.points2D[point2D_idx].has_point3D():
-            model.delete_observation(image_id, point2D_idx)
-            removed += 1
-    after = {"observations": model.compute_num_observations(), "points3D": model.num_points3D()}
-    return {"observations_before": before["observations"], "observations_after": after["observations"],
-            "observations_marked": removed,
-            "observations_removed": before["observations"] - after["observations"],
-            "points3D_before": before["points3D"], "points3D_after": after["points3D"],
-            "points3D_removed": before["points3D"] - after["points3D"]}
-
-
-def write_model_atomically(model: pycolmap.Reconstruction, out: Path, overwrite: bool, text: bool = False) -> None:
-    """Write a COLMAP model folder whole or not at all (``outputs.folder_written_atomically``)."""
-    Path(out).parent.mkdir(parents=True, exist_ok=True)
-    with folder_written_atomically(out, overwrite) as tmp:
-        if text:
-            model.write_text(tmp)
-        else:
-            model.write_binary(tmp)
 
 
 def main(ws: Workspace, options: ExportOptions) -> dict:

@@ -260,7 +260,7 @@ def evaluate_localization(poses: Path, gt: Path, names: set[str] | None = None) 
         truth = {n: truth[n] for n in sorted(names)}
     estimated = {e.name: e for e in read_poses(Path(poses))} if Path(poses).stat().st_size else {}
     log = read_log(log_path(poses))
-    from .store import quaternions_to_rotations
+    from .poses import quaternions_to_rotations
     dist, rot, inliers, seconds = [], [], [], []
     for name, e in truth.items():
         if name not in log:

@@ -16,6 +16,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import InputError
+from .poses import centres_and_axes, map_centres_and_axes
 from .options import option
 from .stage import StageOptions, run_stage
 from .workspace import Workspace
@@ -37,13 +38,6 @@ class PairOptions(StageOptions):
     @property
     def max_angle_rad(self) -> float:
         return float(np.radians(self.max_angle_deg))
-
-
-def centres_and_axes(R: np.ndarray, t: np.ndarray):
-    """cam_from_world rotations (N, 3, 3) and translations (N, 3) -> camera centres in world
-    (N, 3) and optical axes (viewing directions, unit, world) (N, 3)."""
-    centres = -np.einsum("nji,nj->ni", R, t)
-    return centres, R[:, 2, :]
 
 
 def _distance_and_angle(map_centres, map_axes, query_centres, query_axes, qi, mi):
@@ -138,10 +132,3 @@ def _hint_no_pairs(map_c, map_a, query_R, query_t, options: PairOptions) -> None
     log.warning("no query has a map image within %g m and %g degrees (nearest map camera centres: median %.2f m); "
                 "a sparse capture may need wider gates (--max-distance-m, --max-angle-deg)",
                 options.max_distance_m, options.max_angle_deg, float(np.median(nearest)))
-
-
-def map_centres_and_axes(headers, image_ids):
-    """Camera centres (N, 3) and optical axes (N, 3), world frame, of registered images
-    (headers: the model's ModelHeaders)."""
-    poses = np.array([headers.images[int(i)].cam_from_world for i in image_ids]).reshape(-1, 3, 4)
-    return centres_and_axes(poses[:, :, :3], poses[:, :, 3])

@@ -34,9 +34,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .aggregate import at_keypoints
+from .change_masks import at_keypoints
 from .errors import InputError, MissingStageError
-from .pairs import map_centres_and_axes
+from .poses import map_centres_and_axes
 from .describe import load_descriptors
 from .options import option
 from .stage import StageOptions, run_stage

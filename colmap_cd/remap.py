@@ -52,12 +52,12 @@ import pycolmap
 from .errors import DegenerateError, InputError
 from .formats import validate_image_name
 from .matching import mutual_ratio_matches
-from .pairs import centres_and_axes
+from .poses import centres_and_axes
 from .propagate import SIGNIFICANT_FRACTION
 from .options import option
 from .stage import StageOptions, run_stage
 from .store import Store
-from .export import filter_model, write_model_atomically
+from .models import filter_model, write_model_atomically
 from .outputs import check_output_folder
 from .workspace import Workspace
 

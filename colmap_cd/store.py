@@ -28,6 +28,7 @@ import pycolmap
 from . import __version__
 from .errors import InputError
 from .keypoint_states import REASON_NAMES, STATE_NAMES
+from .poses import quaternions_to_rotations
 
 SQL_DIR = importlib.resources.files("colmap_cd.sql")  # sql/ of the repository (pyproject.toml)
 SCHEMA_VERSION = 2
@@ -752,18 +753,6 @@ def _encode(image: np.ndarray, ext: str = ".png") -> bytes:
 
 def _decode(blob: bytes, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
     return cv2.imdecode(np.frombuffer(blob, np.uint8), flags)
-
-
-def quaternions_to_rotations(q: np.ndarray) -> np.ndarray:
-    """(N, 4) unit quaternions w, x, y, z -> (N, 3, 3) rotation matrices."""
-    q = np.asarray(q, dtype=np.float64).reshape(-1, 4)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    w, x, y, z = q.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], axis=1)
 
 
 def _execute_script(conn: sqlite3.Connection, script: str):

@@ -93,6 +93,5 @@ def test_detect_and_evaluate_commands(detected_street, street, copy_workspace, c
     result = json.loads(out)
     assert code == 0 and result["side"] == "map" and result["num_masks"] == 152
     assert result["pooled"]["F1"] >= 0.84  # measured on seed 0: 0.849
-    with pytest.raises(SystemExit) as e:
-        main(["detect", str(ws.root), "--batch-size", "0"])
-    assert e.value.code == 2
+    code, _, err = _run(capsys, "detect", ws.root, "--batch-size", "0")
+    assert code == 2 and err.strip() == "colmap-cd: error: --batch-size must be at least 1, got 0"

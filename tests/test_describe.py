@@ -8,7 +8,7 @@ import pytest
 from colmap_cd import describe
 from colmap_cd.errors import InputError
 from colmap_cd.map_geometry import headers_of
-from colmap_cd.pairs import map_centres_and_axes
+from colmap_cd.poses import map_centres_and_axes
 from colmap_cd.describe import DescribeOptions, VladModel, rootsift, train_whitening, vlad
 from colmap_cd.store import Store
 

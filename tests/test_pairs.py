@@ -5,7 +5,8 @@ import pycolmap
 import pytest
 
 from colmap_cd.errors import InputError
-from colmap_cd.pairs import PairOptions, brute_force_pairs, centres_and_axes, main, select_pairs
+from colmap_cd.pairs import PairOptions, brute_force_pairs, main, select_pairs
+from colmap_cd.poses import centres_and_axes
 from colmap_cd.queries import QueryBatchOptions, add_queries
 from colmap_cd.store import Store
 

@@ -11,7 +11,7 @@ from colmap_cd.errors import DegenerateError, InputError
 from colmap_cd.formats import read_poses
 from colmap_cd.remap import (RemapOptions, align_centres, align_rotation, apply_sim3, median_scale, sim3_from,
                              split_sites)
-from colmap_cd.store import quaternions_to_rotations
+from colmap_cd.poses import quaternions_to_rotations
 
 from conftest import colmap_model_analyzer
 

@@ -66,6 +66,7 @@ def test_report_pages_load_every_image_in_chromium(propagated_street, street, lo
 def test_report_bad_input_is_one_line_exit_2(propagated_street, street, tmp_path, capsys):
     out = tmp_path / "report"
     out.mkdir()
+    (out / "index.html").write_text("an earlier report")
     cases = {
         "exists": (["--out", out], "exists already (pass --overwrite"),
         "no gt": (["--out", tmp_path / "r2", "--gt", tmp_path / "nope"], "no such ground-truth folder"),
@@ -76,4 +77,4 @@ def test_report_bad_input_is_one_line_exit_2(propagated_street, street, tmp_path
     for case, (argv, message) in cases.items():
         code, _, err = _run(capsys, "report", propagated_street.root, *argv, "--quiet")
         assert code == 2 and message in err and len(err.strip().splitlines()) == 1, (case, err)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["report"] and not any(out.iterdir())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["report"] and [p.name for p in out.iterdir()] == ["index.html"]

@@ -16,7 +16,8 @@ import pytest
 from colmap_cd import align, detect
 from colmap_cd.align import AlignOptions
 from colmap_cd.cli import main as cli
-from colmap_cd.store import Store, quaternions_to_rotations
+from colmap_cd.poses import quaternions_to_rotations
+from colmap_cd.store import Store
 
 from helpers import cd_rows, query_rows
 

@@ -8,19 +8,19 @@ from __future__ import annotations
 
 import json
 import logging
-import multiprocessing
 import os
 import time
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pycolmap
-from tqdm import tqdm
 
 from ..errors import InputError
 from ..formats import write_intrinsics, write_poses
+from ..stage import WorkerState, parallel_map
 from ..outputs import check_output_folder, folder_written_atomically
 from ..segmentation.ade20k import ADE20K_ID
 from . import cameras as cams
@@ -48,8 +48,6 @@ class SynthOptions:
     progress: bool = True
 
 
-# The scene is shared with the rendering workers through fork, not pickled per task.
-_SCENE: Scene | None = None
 
 
 def _content(layer, quads, time: int) -> np.ndarray:
@@ -124,9 +122,17 @@ def _motion_blur(img: np.ndarray, length_px: float, angle_rad: float) -> np.ndar
     return cv2.filter2D(img, -1, kernel / kernel.sum(), borderType=cv2.BORDER_REFLECT)
 
 
-def _render_task(args):
-    view, out_image, out_label, out_mask, noise_seed = args
-    img, labels, mask = render_view(view, _SCENE, noise_seed)
+class _SceneWorker(WorkerState):
+    """What a render worker keeps: the scene (inherited through fork by the local pool)."""
+
+    def __init__(self, scene: Scene):
+        self.scene = scene
+
+
+def _render_task(worker: _SceneWorker, job):
+    """One work unit: (view, image path, label path, mask path, noise seed) -> the view's name."""
+    view, out_image, out_label, out_mask, noise_seed = job
+    img, labels, mask = render_view(view, worker.scene, noise_seed)
     for path, data in ((out_image, img), (out_label, labels), (out_mask, mask)):
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         params = [cv2.IMWRITE_JPEG_QUALITY, view.jpeg_quality] if str(path).endswith(".jpg") else []
@@ -140,23 +146,10 @@ def _label_name(image_name: str) -> str:
 
 
 def _render_all(scene, jobs, num_workers, progress, desc):
-    global _SCENE
-    _SCENE = scene
-    try:
-        if num_workers <= 1:
-            for job in tqdm(jobs, desc=desc, disable=not progress):
-                _render_task(job)
-        else:
-            with multiprocessing.get_context("fork").Pool(num_workers) as pool:
-                for _ in tqdm(pool.imap_unordered(_render_task, jobs), total=len(jobs), desc=desc,
-                              disable=not progress):
-                    pass
-                # Let the workers exit: the context manager's terminate() sends SIGTERM, and
-                # pycolmap's glog handler prints a stack trace for each worker.
-                pool.close()
-                pool.join()
-    finally:
-        _SCENE = None
+    """Render every job on the stages' local executor (``stage.parallel_map``)."""
+    for _ in parallel_map(jobs, _render_task, partial(_SceneWorker, scene), num_workers, progress, unit="image",
+                          desc=desc, chunksize=1):
+        pass
 
 
 def _hot_indices(maps: list[cams.View], num_blocks: int) -> list[int]:
