@@ -30,7 +30,8 @@ from .lens import ImageTransfer, lenses_by_image
 from .change_masks import at_keypoints
 from .map_geometry import MapGeometry, map_geometry
 from .options import option
-from .stage import StageOptions, WorkerState, run_stage
+from .executors import WorkerState
+from .stage import StageOptions, run_stage
 from .store import Store
 from .workspace import ImageReader, Workspace
 

@@ -22,7 +22,8 @@ from .homography import RansacResult, ransac_5dof, ransac_8dof, transfer
 from .lens import lenses_by_image
 from .matching import epipolar_inliers, mutual_ratio_matches
 from .options import option
-from .stage import StageOptions, WorkerState, run_stage
+from .executors import WorkerState
+from .stage import StageOptions, run_stage
 from .store import Store
 from .workspace import Workspace
 

@@ -36,7 +36,8 @@ from tqdm import tqdm
 
 from .errors import InputError
 from .options import option, resolved_spec
-from .stage import StageOptions, WorkerState, run_stage
+from .executors import WorkerState
+from .stage import StageOptions, run_stage
 from .store import Store, utc_now
 from .workspace import ImageReader, Workspace
 

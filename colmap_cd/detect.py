@@ -21,7 +21,8 @@ from .map_geometry import MapGeometry, map_geometry
 from .segmentation.cache import SegmentationCache, precompute_batched
 from .segmentation.semantic import excluded_ids, semantic_backend
 from .segmentation.visual import segment_backend
-from .stage import WorkerState, run_stage
+from .executors import WorkerState
+from .stage import run_stage
 from .store import Store
 from .workspace import ImageReader, Workspace
 

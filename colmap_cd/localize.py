@@ -32,7 +32,8 @@ from .formats import read_intrinsics, read_poses, rotation_to_qvec
 from .matching import mutual_ratio_matches
 from .describe import TorchScriptGlobal, VladModel, load_descriptors
 from .options import option
-from .stage import StageOptions, WorkerState, parallel_map
+from .executors import LocalExecutor, WorkerState
+from .stage import StageOptions
 from .store import Store
 from .workspace import read_model
 
@@ -197,8 +198,9 @@ def localize(model_dir: Path, database: Path, images: Path, intrinsics: Path, ou
         sift = np.frombuffer(d_blob, np.uint8).reshape(d_rows, d_cols)
         units.append(QueryUnit(e.name, e.camera(), keypoints, sift, describer(sift, images / e.name)))
     log = {}
-    for row in parallel_map(units, localize_query, partial(MapIndex, Path(model_dir), Path(database), spec, options),
-                            options.num_workers, options.progress, unit="query", desc="localize"):
+    index = partial(MapIndex, Path(model_dir), Path(database), spec, options)
+    for row in LocalExecutor(options.num_workers).map(units, localize_query, index, options.progress, unit="query",
+                                                      desc="localize"):
         log[row["name"]] = row
     rows = [log[e.name] for e in entries]
     write_results(out, rows)

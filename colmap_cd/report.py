@@ -37,7 +37,7 @@ from .metrics import confusion, scores
 from .outputs import check_output_folder, folder_written_atomically
 from .propagate import summarise_changes
 from .registry import PIPELINE_ORDER
-from .stage import WorkerState, parallel_map
+from .executors import LocalExecutor, WorkerState
 from .store import Store
 from .workspace import ImageReader, Workspace, open_workspace
 
@@ -391,8 +391,8 @@ def _write(ws, store, model, w: _Writer, options: ReportOptions, gt_masks, gt_po
     # Pair pages: the panels are drawn in worker processes, the pages assembled here in order.
     page_of = {p.pair_id: pair_pages[i // options.per_page] for i, p in enumerate(detected)}
     make_state = partial(PairPanels, ws, w.folder, width, align_options, gt_masks)
-    panels = dict(parallel_map([(p, page_of[p.pair_id]) for p in detected], render_pair, make_state,
-                               options.num_workers, options.progress, unit="pair", desc="report pairs"))
+    panels = dict(LocalExecutor(options.num_workers).map([(p, page_of[p.pair_id]) for p in detected], render_pair,
+                                                         make_state, options.progress, unit="pair", desc="report pairs"))
     pair_rows = [panels[p.pair_id][1] for p in detected]
     key = ("<p class=key>map features: " + "".join(
         f"<span style='background:rgb({c[2]},{c[1]},{c[0]})'></span>{html.escape(k)} "

@@ -1,17 +1,13 @@
-"""The shape every stage shares: typed options, one recorded run, declared invalidation and an
-executor that maps work units over processes.
+"""The shape every stage shares: typed options, one recorded run, declared invalidation and the
+work units mapped over an executor (executors.py).
 
 A stage is a module with a ``main(ws, options)`` that calls ``run_stage`` with a body. The body
 gets a ``StageContext``: the open store, the model's headers (and the whole model on first
-use), the options, the run's counts (recorded in
-cd_runs whether the run finishes or fails) and ``ctx.map`` to run work units (pairs or images)
-in parallel, results written by this process in batches, one transaction each, so an
-interrupted run keeps what it wrote and the next run does the rest.
-
-Two executors run the work units: ``local``, a pool of forked processes on this machine, and
-``dask``, the workers of a dask.distributed cluster (``--executor dask --scheduler ADDRESS``).
-Either way only this process writes to the database; workers open the workspace read-only
-(on a dask cluster of several machines, at the same path on a shared filesystem).
+use), the options, the run's counts (recorded in cd_runs whether the run finishes or fails) and
+``ctx.map`` to run work units (pairs or images) on the options' executor (a local process pool,
+or a dask.distributed cluster), results written by this process in batches, one transaction
+each. Workers open the workspace read-only (on a dask cluster of several machines, at the same
+path on a shared filesystem).
 
 Results depend on the stages before them (``registry.STAGES``). A run with other options or
 inputs than the results in the database were computed with replaces them: it computes beside
@@ -25,39 +21,25 @@ results in place (a new batch's pairs), a batch of work units per transaction.
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import json
 import logging
-import multiprocessing
-import os
-import signal
 import sqlite3
-import sys
-import threading
-import uuid
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Callable
 
-from threadpoolctl import threadpool_limits
-from tqdm import tqdm
 
 from . import registry
 from .errors import InputError, MissingStageError
+from .executors import EXECUTORS, WorkerState, executor_for
 from .options import field_flag, option
 from .registry import downstream
 from .store import RESETS, RESULT_SETS, Store, utc_now
 from .map_geometry import ModelHeaders
-from .workspace import Workspace, forget_inherited_locks, open_workspace, read_model, workspace_lock
+from .workspace import Workspace, open_workspace, read_model, workspace_lock
 
 log = logging.getLogger(__name__)
 
-RUNTIME = {"runtime": True}
-MIN_ITEMS_FOR_POOL = 4
-PR_SET_PDEATHSIG = 1  # prctl(2)
-EXECUTORS = ("local", "dask")
-DASK_CONNECT_TIMEOUT = "10s"
-DASK_UNITS_IN_FLIGHT_PER_THREAD = 4  # submitted ahead of the results: bounds the driver's memory
 
 
 def invalidate(store: Store, stage: str) -> int:
@@ -134,70 +116,6 @@ class StageOptions:
         return json.loads(json.dumps(out))  # tuples become lists, as they read back from cd_runs
 
 
-class WorkerState:
-    """What a worker keeps between work units (a read-only connection, caches). Built by a
-    stage's picklable factory in each worker process; ``close`` releases it."""
-
-    def close(self) -> None:
-        store = getattr(self, "store", None)
-        if store is not None:
-            store.close()
-
-
-# The one worker slot of this process: (task, state, BLAS limiter), set by _start_worker.
-_ACTIVE: tuple | None = None
-
-
-def _start_worker(task: Callable, make_state: Callable[[], WorkerState], single_threaded: bool):
-    global _ACTIVE
-    # One BLAS thread per process when the processes already use every core; kept for the
-    # worker's life (the limiter restores the old limits when collected).
-    limiter = threadpool_limits(1) if single_threaded else None
-    try:
-        state = make_state()
-    except Exception as e:  # noqa: BLE001
-        # Raised from each work unit instead: an initialiser that raises makes a pool start
-        # new workers for ever.
-        state = e
-    _ACTIVE = (task, state, limiter)
-
-
-def _start_pool_worker(task: Callable, make_state: Callable[[], WorkerState], parent_pid: int):
-    # pycolmap installs glog's failure handler, which prints a stack trace on SIGTERM; the pool
-    # terminates its workers with SIGTERM after an error, and the user should see only the error.
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    # Ctrl-C reaches the whole process group: the driver stops the pool, and a worker would
-    # only print its own traceback.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    forget_inherited_locks()
-    _die_with(parent_pid)
-    _start_worker(task, make_state, True)
-
-
-def _die_with(parent_pid: int) -> None:
-    """Have the kernel kill this worker when its parent dies (Linux): a pool's workers would
-    otherwise go on with their queue after the driver was killed."""
-    if sys.platform.startswith("linux"):
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
-    if os.getppid() != parent_pid:  # the parent died before prctl
-        os._exit(1)
-
-
-def _run_unit(item):
-    task, state, _ = _ACTIVE
-    if isinstance(state, Exception):
-        raise state
-    return task(state, item)
-
-
-def _stop_worker():
-    global _ACTIVE
-    if _ACTIVE is not None and isinstance(_ACTIVE[1], WorkerState):
-        _ACTIVE[1].close()
-    _ACTIVE = None
-
-
 @dataclass
 class StageContext:
     ws: Workspace
@@ -218,7 +136,7 @@ class StageContext:
     def map(self, items: list, task: Callable, make_state: Callable[[], WorkerState],
             write: Callable[[Store, list], None], unit: str = "pair", desc: str = "",
             chunksize: int = 2) -> None:
-        """Apply ``task(state, item)`` to every item (``parallel_map``) and hand the results to
+        """Apply ``task(state, item)`` to every item on the options' executor and hand the results to
         ``write(store, results)``, ``write_batch`` at a time, each call one transaction."""
         o = self.options
         buffer = []
@@ -229,10 +147,7 @@ class StageContext:
             buffer.clear()
 
         # closing(): a write that raises stops the workers at once, not when collected.
-        if o.executor == "dask":
-            mapped = dask_map(items, task, make_state, o.scheduler, o.progress, unit, desc, chunksize)
-        else:
-            mapped = parallel_map(items, task, make_state, o.num_workers, o.progress, unit, desc, chunksize)
+        mapped = executor_for(o).map(items, task, make_state, o.progress, unit, desc, chunksize)
         with contextlib.closing(mapped) as results:
             for result in results:
                 buffer.append(result)
@@ -240,114 +155,6 @@ class StageContext:
                     flush()
         if buffer:
             flush()
-
-
-def parallel_map(items: list, task: Callable, make_state: Callable[[], WorkerState], num_workers: int = 0,
-                 progress: bool = True, unit: str = "item", desc: str = "", chunksize: int = 2):
-    """Yield ``task(state, item)`` for every item, in any order, with a progress bar.
-
-    Workers are forked processes (the parent's imports and read-only state come along), each
-    with the state ``make_state()`` builds (0 workers: every core); with one worker, or few
-    items, the work runs in this process.
-    """
-    num_workers = num_workers or os.cpu_count() or 1
-    use_pool = num_workers > 1 and len(items) >= MIN_ITEMS_FOR_POOL
-    pool = None
-    bar = tqdm(total=len(items), desc=desc, unit=unit, disable=not progress)
-    try:
-        if use_pool:
-            pool = multiprocessing.get_context("fork").Pool(
-                num_workers, initializer=_start_pool_worker, initargs=(task, make_state, os.getpid()))
-            results = pool.imap_unordered(_run_unit, items, chunksize=chunksize)
-        else:
-            _start_worker(task, make_state, False)
-            results = map(_run_unit, items)
-        for result in results:
-            bar.update(1)
-            yield result
-        if pool is not None:
-            pool.close()
-            pool.join()
-            pool = None
-    finally:
-        bar.close()
-        if pool is not None:  # an error or an interrupt: stop the workers
-            pool.terminate()
-        _stop_worker()
-
-
-# --- the dask executor -----------------------------------------------------------------------
-# A worker thread keeps one state per stage run, built on its first work unit: dask runs
-# several units at once in one worker process, one per thread.
-_DASK_STATES: dict[tuple[str, int], WorkerState] = {}  # (stage run key, thread id) -> state
-_DASK_STATES_LOCK = threading.Lock()
-
-
-@dataclass
-class _DaskStage:
-    """What every work unit of one stage run shares, sent to each worker once."""
-
-    key: str
-    task: Callable
-    make_state: Callable[[], WorkerState]
-
-
-def _dask_chunk(stage: _DaskStage, chunk: list) -> list:
-    slot = (stage.key, threading.get_ident())
-    state = _DASK_STATES.get(slot)
-    if state is None:
-        state = stage.make_state()
-        with _DASK_STATES_LOCK:
-            _DASK_STATES[slot] = state
-    return [stage.task(state, item) for item in chunk]
-
-
-def _close_dask_states(key: str) -> None:
-    with _DASK_STATES_LOCK:
-        states = [_DASK_STATES.pop(slot) for slot in [s for s in _DASK_STATES if s[0] == key]]
-    for state in states:
-        state.close()
-
-
-def dask_map(items: list, task: Callable, make_state: Callable[[], WorkerState], scheduler: str,
-             progress: bool = True, unit: str = "item", desc: str = "", chunksize: int = 2):
-    """Yield ``task(state, item)`` for every item, in any order, computed by the workers of the
-    dask.distributed cluster at ``scheduler``. Each worker thread builds its state with
-    ``make_state()`` on its first unit; at most DASK_UNITS_IN_FLIGHT_PER_THREAD chunks per
-    worker thread are submitted ahead of the results."""
-    from distributed import Client, as_completed
-
-    if not items:
-        return
-    try:
-        client = Client(scheduler, timeout=DASK_CONNECT_TIMEOUT, set_as_default=False)
-    except (OSError, TimeoutError, ValueError) as e:
-        raise InputError(f"--scheduler {scheduler}: no dask scheduler answers there ({e})") from None
-    stage = _DaskStage(uuid.uuid4().hex, task, make_state)
-    chunks = iter([items[i:i + chunksize] for i in range(0, len(items), chunksize)])
-    bar = tqdm(total=len(items), desc=desc, unit=unit, disable=not progress)
-    try:
-        threads = sum(client.nthreads().values())
-        if not threads:
-            raise InputError(f"--scheduler {scheduler}: the cluster has no workers")
-        shared = client.scatter(stage, broadcast=True)
-        running = as_completed([client.submit(_dask_chunk, shared, chunk, pure=False)
-                                for _, chunk in zip(range(DASK_UNITS_IN_FLIGHT_PER_THREAD * threads), chunks)],
-                               loop=client.loop)
-        for future in running:
-            results = future.result()
-            future.release()
-            chunk = next(chunks, None)
-            if chunk is not None:
-                running.add(client.submit(_dask_chunk, shared, chunk, pure=False))
-            for result in results:
-                bar.update(1)
-                yield result
-    finally:
-        bar.close()
-        with contextlib.suppress(Exception):  # the cluster may be what failed
-            client.run(_close_dask_states, stage.key)
-        client.close()
 
 
 def run_stage(ws: Workspace, stage: str, options: StageOptions, body: Callable[[StageContext], None],

@@ -69,8 +69,8 @@ def test_every_parallel_stage_on_dask_writes_what_the_local_pool_writes(cluster,
 
 
 def _states_left() -> int:
-    from colmap_cd.stage import _DASK_STATES
-    return len(_DASK_STATES)
+    from colmap_cd.executors import DaskExecutor
+    return DaskExecutor.states_left()
 
 
 def test_a_work_unit_error_on_a_worker_reaches_the_command_line(cluster, aligned_street, copy_workspace, capsys,

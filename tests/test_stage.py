@@ -8,7 +8,8 @@ import pytest
 from colmap_cd.errors import InputError
 from colmap_cd.options import option
 from colmap_cd.registry import downstream
-from colmap_cd.stage import StageOptions, WorkerState, invalidate, run_stage
+from colmap_cd.executors import WorkerState
+from colmap_cd.stage import StageOptions, invalidate, run_stage
 from colmap_cd.store import Store
 
 

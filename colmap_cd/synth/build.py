@@ -20,7 +20,7 @@ import pycolmap
 
 from ..errors import InputError
 from ..formats import write_intrinsics, write_poses
-from ..stage import WorkerState, parallel_map
+from ..executors import LocalExecutor, WorkerState
 from ..outputs import check_output_folder, folder_written_atomically
 from ..segmentation.ade20k import ADE20K_ID
 from . import cameras as cams
@@ -146,9 +146,9 @@ def _label_name(image_name: str) -> str:
 
 
 def _render_all(scene, jobs, num_workers, progress, desc):
-    """Render every job on the stages' local executor (``stage.parallel_map``)."""
-    for _ in parallel_map(jobs, _render_task, partial(_SceneWorker, scene), num_workers, progress, unit="image",
-                          desc=desc, chunksize=1):
+    """Render every job on the stages' local executor."""
+    for _ in LocalExecutor(num_workers).map(jobs, _render_task, partial(_SceneWorker, scene), progress, unit="image",
+                                            desc=desc, chunksize=1):
         pass
 
 
