@@ -117,6 +117,10 @@ def test_detect_with_torchscript_semantics_in_worker_processes(detected_street, 
     read its results from the cache."""
     from colmap_cd import detect
     ws = copy_workspace(detected_street)  # its superpixel cache comes along
+    with Store(ws.database) as s, s.transaction():  # 16 pairs are enough to run two workers
+        keep = "SELECT pair_id FROM cd_pairs WHERE status = 'detected' ORDER BY pair_id LIMIT 16"
+        for table in ("cd_feature_votes", "cd_pair_masks", "cd_alignments", "cd_pairs"):
+            s.conn.execute(f"DELETE FROM {table} WHERE pair_id NOT IN ({keep})")
     path = tmp_path / "semantic.pt"
     torch.jit.script(SkyOrBuilding()).save(str(path))
     options = detect.DetectOptions(semantics=f"torchscript:{path}", num_workers=2, progress=False)
@@ -124,7 +128,7 @@ def test_detect_with_torchscript_semantics_in_worker_processes(detected_street, 
     with Store(ws.database, readonly=True) as s:
         image_ids = {i for (_, query_id, map_id, *_) in s.pairs("detected") for i in (query_id, map_id)}
     cache = SegmentationCache(ws.root, "semantics", model_spec(path))
-    assert counts["detected"] == counts["pairs"] > 100
+    assert counts["detected"] == counts["pairs"] == 16
     assert len(list(cache.folder.glob("*.png"))) == len(image_ids)
 
 
