@@ -50,6 +50,7 @@ benchmark: $(STAMP)
 	$(BIN)/python benchmarks/executors.py
 	$(BIN)/python benchmarks/new_cloud.py
 	$(BIN)/python benchmarks/city_scale.py
+	$(BIN)/python benchmarks/staging.py
 
 clean-sample:
 	rm -rf $(SAMPLE)

@@ -49,8 +49,7 @@ def run_from_command_line(run, doc: str) -> None:
     parser.add_argument("--num-workers", type=int, default=0)
     args = parser.parse_args()
     pycolmap.logging.minloglevel = pycolmap.logging.ERROR
-    run(args.street, args.num_workers)
-    sys.exit(0)
+    sys.exit(run(args.street, args.num_workers) or 0)  # a benchmark whose checks fail returns 1
 
 
 def built_street(work: Path, name: str, **synth_options) -> Path:

@@ -9,8 +9,8 @@ is A's combined change mask.
 Two defaults differ from detect's: the guided test searches 3 x 3 positions ``COMPARE_SEARCH_PX``
 apart, because one homography (or none) leaves off-plane structure a few pixels off, while
 detect places map keypoints by their 3D points; and it samples descriptors at the frames' own
-octaves (``COMPARE_OCTAVE_SHIFT``). On the TSUNAMI dev pairs (aligned already): pooled F1 0.573
-with the search, 0.547 without.
+octaves (``COMPARE_OCTAVE_SHIFT``). The figures behind both: benchmarks/README.md
+(``compare_tsunami.py``).
 """
 
 from __future__ import annotations

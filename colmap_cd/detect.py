@@ -112,7 +112,7 @@ def main(ws: Workspace, options: DetectOptions) -> dict:
     def body(ctx):
         # By map image, 4 pairs a chunk (a map image has about 3): its pairs meet in one worker, which
         # reads its inputs and describes its keypoints' own frames once.
-        todo = sorted(ctx.store.aligned_pairs_with_H(), key=lambda p: (p[2], p[0]))
+        todo = sorted(ctx.store.aligned_pairs_with_H(), key=lambda p: (p.map_image_id, p.pair_id))
         ctx.counts.update(pairs=len(todo), detected=0)
         # Learned backends run here, in batches, so forked workers never run torch.
         image_ids = sorted({i for _, query_id, map_id, _ in todo for i in (query_id, map_id)})

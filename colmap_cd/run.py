@@ -20,6 +20,7 @@ from pathlib import Path
 from . import registry
 from .errors import InputError
 from .options import field_flag
+from .outputs import check_output_folder
 from .queries import QueryBatchOptions, add_queries
 from .store import Store
 from .workspace import Workspace, init_workspace, workspace_lock
@@ -126,6 +127,9 @@ def _run_batch(ws: Workspace, options: BatchOptions) -> dict:
         if out:
             overrides[name].update(output=str(out), overwrite=options.overwrite)
     built = {s.name: stage_options(s.name, config, overrides[s.name]) for s in order}
+    for out in asked.values():  # before any work, not after every stage
+        if out:
+            check_output_folder(out, options.overwrite)
 
     stages = {}
     with Store(ws.database, readonly=True) as s:

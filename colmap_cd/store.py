@@ -80,6 +80,41 @@ class PairRow(NamedTuple):
     reason: str | None
 
 
+class AlignedPair(NamedTuple):
+    """A pair with its homography, as the stages after align read it."""
+
+    pair_id: int
+    query_image_id: int
+    map_image_id: int
+    map_from_query: np.ndarray  # (3, 3) H, query pixels -> map pixels
+
+
+class PairMask(NamedTuple):
+    """One side's change mask of a detected pair."""
+
+    pair_id: int
+    query_image_id: int
+    map_image_id: int
+    map_from_query: np.ndarray  # (3, 3)
+    mask: np.ndarray  # (h, w) uint8 0/255
+
+
+class ObservationChange(NamedTuple):
+    image_id: int
+    point2D_idx: int
+    point3D_id: int
+
+
+class PointChange(NamedTuple):
+    """A cd_point_changes row."""
+
+    point3D_id: int
+    changed: int  # 0 / 1
+    source: str | None  # direct / indirect
+    votes_changed: int
+    votes_total: int
+
+
 @dataclass(frozen=True)
 class DbImage:
     image_id: int
@@ -497,12 +532,12 @@ class Store:
             self.conn.execute(f"UPDATE main.{table} SET {assign} FROM staged.{table} AS s"  # noqa: S608
                               f" WHERE s.{key} = main.{table}.{key}")
 
-    def aligned_pairs_with_H(self) -> list[tuple]:
-        """(pair_id, query_image_id, map_image_id, H (3, 3)) of pairs still ``aligned``."""
+    def aligned_pairs_with_H(self) -> list[AlignedPair]:
+        """The pairs still ``aligned``, by pair id."""
         rows = self.conn.execute(
             "SELECT p.pair_id, p.query_image_id, p.map_image_id, a.H FROM cd_pairs p JOIN cd_alignments a"
             " USING (pair_id) WHERE p.status = 'aligned' ORDER BY p.pair_id").fetchall()
-        return [(r[0], r[1], r[2], np.frombuffer(r[3], dtype=np.float64).reshape(3, 3)) for r in rows]
+        return [AlignedPair(r[0], r[1], r[2], np.frombuffer(r[3], dtype=np.float64).reshape(3, 3)) for r in rows]
 
     def write_detections(self, results) -> None:
         """Record ``(pair_id, map SideResult, query SideResult)``: both masks as PNG, the map
@@ -520,13 +555,14 @@ class Store:
                 " json_extract(value, '$[0]'), json_extract(value, '$[1]') FROM json_each(?)", (int(pair_id), votes))
             self.conn.execute("UPDATE cd_pairs SET status = 'detected' WHERE pair_id = ?", (int(pair_id),))
 
-    def pair_masks(self, side: str) -> list[tuple]:
-        """(pair_id, query_image_id, map_image_id, H, mask uint8) of every detected pair."""
+    def pair_masks(self, side: str) -> list[PairMask]:
+        """One side's masks of every detected pair, by pair id."""
         rows = self.conn.execute(
             "SELECT p.pair_id, p.query_image_id, p.map_image_id, a.H, m.mask FROM cd_pair_masks m"
             " JOIN cd_pairs p USING (pair_id) JOIN cd_alignments a USING (pair_id)"
             " WHERE m.side = ? ORDER BY p.pair_id", (side,)).fetchall()
-        return [(r[0], r[1], r[2], np.frombuffer(r[3], dtype=np.float64).reshape(3, 3), _decode(r[4])) for r in rows]
+        return [PairMask(r[0], r[1], r[2], np.frombuffer(r[3], dtype=np.float64).reshape(3, 3), _decode(r[4]))
+                for r in rows]
 
     def pair_mask(self, pair_id: int, side: str) -> np.ndarray | None:
         """(h, w) uint8 0/255 mask of one side of a detected pair, or None."""
@@ -625,10 +661,11 @@ class Store:
 
     # --- observation and point changes -----------------------------------------------------------
 
-    def observation_changes(self, source: str) -> list[tuple]:
-        """(image_id, point2D_idx, point3D_id) of one source, ordered."""
-        return self.conn.execute("SELECT image_id, point2D_idx, point3D_id FROM cd_observation_changes"
-                                 " WHERE source = ? ORDER BY image_id, point2D_idx", (source,)).fetchall()
+    def observation_changes(self, source: str) -> list[ObservationChange]:
+        """The observations one source marked changed, by image and keypoint."""
+        return [ObservationChange(*r) for r in self.conn.execute(
+            "SELECT image_id, point2D_idx, point3D_id FROM cd_observation_changes WHERE source = ?"
+            " ORDER BY image_id, point2D_idx", (source,))]
 
     def observation_change_counts(self) -> dict[int, tuple[int, int]]:
         """image_id -> (direct, indirect) observations marked changed."""
@@ -664,10 +701,10 @@ class Store:
             "INSERT INTO cd_point_changes (point3D_id, changed, source, votes_changed, votes_total)"
             " VALUES (?, ?, ?, ?, ?)", states)
 
-    def point_changes(self) -> list[tuple]:
-        """(point3D_id, changed, source, votes_changed, votes_total) of every point with votes."""
-        return self.conn.execute("SELECT point3D_id, changed, source, votes_changed, votes_total"
-                                 " FROM cd_point_changes ORDER BY point3D_id").fetchall()
+    def point_changes(self) -> list[PointChange]:
+        """Every point with votes, by point id."""
+        return [PointChange(*r) for r in self.conn.execute(
+            "SELECT point3D_id, changed, source, votes_changed, votes_total FROM cd_point_changes ORDER BY point3D_id")]
 
     def query_image_dirs(self) -> dict[int, str]:
         return dict(self.conn.execute("SELECT image_id, image_dir FROM cd_queries"))

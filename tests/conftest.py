@@ -115,15 +115,15 @@ def propagated_street(detected_street, tmp_path_factory) -> Workspace:
 @pytest.fixture(scope="session")
 def remapped_street(propagated_street, tmp_path_factory) -> Workspace:
     """propagated_street copied, with the filtered map exported to WS/filtered and the changed
-    areas re-mapped into WS/merged (default options); read only."""
-    from colmap_cd import remap, export
+    areas re-mapped into WS/merged (default options), both through the command line; read only."""
+    from colmap_cd.cli import main as cli
 
     root = tmp_path_factory.mktemp("remapped") / "ws"
     shutil.copytree(propagated_street.root, root)
-    ws = Workspace.at(root)
-    export.main(ws, export.ExportOptions(output=str(root / "filtered"), progress=False))
-    remap.main(ws, remap.RemapOptions(output=str(root / "merged"), progress=False))
-    return ws
+    for command in ("export", "remap"):
+        out = root / ("filtered" if command == "export" else "merged")
+        assert cli([command, str(root), "--out", str(out), "--quiet"]) == 0, command
+    return Workspace.at(root)
 
 
 def colmap_model_analyzer(path: Path) -> dict:

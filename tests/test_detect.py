@@ -343,3 +343,20 @@ def test_query_keypoints_move_with_the_parallax_of_the_map_keypoints_around_them
     np.testing.assert_allclose(_grouped_median(values, counts), expected)
     # Without map keypoints placed by their points nothing moves.
     assert query_placed_by_neighbours(query_kp, transferred, map_kp, by_H, by_H, H, DetectOptions()) is transferred
+
+
+def test_the_default_test_beats_the_papers_detected_test_on_the_same_pairs(aligned_street, copy_workspace, street):
+    """The guided descriptor test (default) against the paper's detected-keypoint test it
+    replaced, on the same 40 pairs (map side, common area, pooled)."""
+    scores = {}
+    for match in ("guided", "detected"):
+        ws = copy_workspace(aligned_street)
+        with Store(ws.database) as s, s.transaction():
+            keep = "SELECT pair_id FROM cd_pairs WHERE status = 'aligned' ORDER BY pair_id LIMIT 40"
+            for table in ("cd_alignments", "cd_pairs"):
+                s.conn.execute(f"DELETE FROM {table} WHERE pair_id NOT IN ({keep})")
+        detect.main(ws, DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}", match=match,
+                                      num_workers=2, progress=False))
+        scores[match] = evaluate_masks(ws, street / "gt" / "change_masks", "map").pooled["F1"]
+    # Measured: 0.709 against 0.695 on these pairs (0.849 against 0.791 over all of them).
+    assert scores["guided"] >= 0.70 and scores["guided"] >= scores["detected"] + 0.01, scores

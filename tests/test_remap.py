@@ -90,15 +90,12 @@ def test_merged_map_places_the_new_cameras_at_the_true_query_positions(remapped_
     assert counts["Points"] == merged.num_points3D() and counts["Observations"] == merged.compute_num_observations()
 
 
-def test_remap_through_the_command_line(propagated_street, copy_workspace, tmp_path, capsys):
-    ws = copy_workspace(propagated_street)
-    out = tmp_path / "merged"
-    assert cli(["remap", str(ws.root), "--out", str(out), "--quiet"]) == 0
-    line = capsys.readouterr().out.strip()
-    assert line.startswith(f"{out}: ") and "sub-models dropped" in line
-    assert pycolmap.Reconstruction(out).num_reg_images() > 48
-    assert cli(["remap", str(ws.root), "--out", str(out), "--quiet"]) == 2  # no silent overwrite
+def test_remap_refuses_to_overwrite_before_any_work(remapped_street, capsys):
+    """(remapped_street itself is made by the export and remap commands.)"""
+    before = sorted(p.name for p in (remapped_street.root / "merged").iterdir())
+    assert cli(["remap", str(remapped_street.root), "--out", str(remapped_street.root / "merged"), "--quiet"]) == 2
     assert "exists already (pass --overwrite" in capsys.readouterr().err
+    assert sorted(p.name for p in (remapped_street.root / "merged").iterdir()) == before
 
 
 def test_nothing_to_remap_is_no_error_and_writes_nothing(propagated_street, copy_workspace, tmp_path):

@@ -9,6 +9,7 @@ import numpy as np
 import pycolmap
 import pytest
 
+from colmap_cd.cli import main as cli
 from colmap_cd.errors import InputError
 from colmap_cd.formats import read_poses
 from colmap_cd.synth import cameras as cams
@@ -104,9 +105,10 @@ def test_changed_points_lie_at_the_changes(street):
     assert (np.abs(nuisance[:, 1]) < 7.9).mean() > 0.95  # cars, trees, road, pavement: not facades
 
 
-def test_same_seed_same_dataset(street, tmp_path):
+def test_same_seed_same_dataset_through_the_command_line(street, tmp_path, capsys):
     again = tmp_path / "again"
-    build_dataset(again, SynthOptions(seed=0, size="small", progress=False))
+    assert cli(["synth", str(again), "--seed", "0", "--size", "small", "--workers", "2", "--quiet"]) == 0
+    assert capsys.readouterr().out.startswith(f"{again}: 48 map images, 186 queries, 13177 3D points (1507 changed)")
     for sub in ("map/images", "queries/images", "localization/images", "gt/semantics", "gt/change_masks"):
         names = sorted(p.name for p in (street / sub).iterdir())
         assert names == sorted(p.name for p in (again / sub).iterdir())

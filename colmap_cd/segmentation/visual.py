@@ -52,11 +52,9 @@ class Superpixels:
     """Felzenszwalb-Huttenlocher graph segmentation (scikit-image's algorithm compiled by numba,
     or OpenCV's) or SLIC (scikit-image's).
 
-    Per 640 x 480 image: 0.04-0.06 s for ``felzenszwalb`` (the segments scikit-image's gives, which
-    takes 0.3-0.4 s), 0.13 s for OpenCV's (``felzenszwalb-opencv``, C++), whose segments differ in
-    rounding and ties, not in kind: map F1 on the hard sample's seeds 0 / 1 / 2 and the small
-    street's 0 / 1 was 0.774 / 0.792 / 0.699 / 0.821 / 0.847 with OpenCV's against 0.797 / 0.780
-    / 0.707 / 0.828 / 0.840, and 0.531 against 0.574 on the real TSUNAMI pairs.
+    ``felzenszwalb`` gives scikit-image's segments several times faster; OpenCV's
+    (``felzenszwalb-opencv``, C++) differs in rounding and ties, not in kind (times and F1 of
+    each: benchmarks/README.md, ``bench_felzenszwalb.py`` and "The hard preset").
     """
 
     def __init__(self, method: str, options: SuperpixelOptions):
