@@ -1,6 +1,7 @@
 """The colmap-cd command line: outputs, and one-line errors with exit status 2."""
 
 import json
+import re
 import subprocess
 import sys
 
@@ -70,12 +71,30 @@ def test_usage_error_exit_status(capsys):
     assert e.value.code == 2
 
 
-def test_pairs_and_align_commands(aligned_street, copy_workspace, capsys):
+def _first_pairs_to_align(ws, n=16):
+    """Keep the first n pairs of a workspace, sent back to ``selected``."""
+    from colmap_cd.stage import invalidate
+    from colmap_cd.store import Store
+    with Store(ws.database) as s, s.transaction():
+        for table in ("cd_feature_votes", "cd_pair_masks", "cd_alignments", "cd_pairs"):
+            s.conn.execute(f"DELETE FROM {table} WHERE pair_id NOT IN "
+                           f"(SELECT pair_id FROM cd_pairs ORDER BY pair_id LIMIT {n})")
+        invalidate(s, "align")
+
+
+def test_pairs_align_and_detect_commands_do_the_work(aligned_street, copy_workspace, street, capsys):
     ws = copy_workspace(aligned_street)
     code, out, _ = _run(capsys, "pairs", ws.root, "--quiet")
     assert code == 0 and out.strip() == "180 pairs within 1 m and 11.46 degrees (180 of 186 queries), 0 new"
+    _first_pairs_to_align(ws)
+    code, out, _ = _run(capsys, "align", ws.root, "--workers", "2", "--quiet")
+    aligned, rejected = map(int, re.fullmatch(r"aligned (\d+), rejected (\d+) of 16 pairs to do", out.strip()).groups())
+    assert code == 0 and aligned + rejected == 16 and aligned >= 10
     code, out, _ = _run(capsys, "align", ws.root, "--quiet")
     assert code == 0 and out.strip() == "aligned 0, rejected 0 of 0 pairs to do"
+    labels = f"labels:{street / 'gt' / 'semantics'}"
+    code, out, _ = _run(capsys, "detect", ws.root, "--semantics", labels, "--workers", "2", "--quiet")
+    assert code == 0 and out.strip() == f"detected changes in {aligned} of {aligned} aligned pairs to do"
     code, out, err = _run(capsys, "align", ws.root, "--min-inliers", "2", "--quiet")
     assert code == 2 and err.strip() == "colmap-cd: error: --min-inliers must be at least 4, got 2"
     with pytest.raises(SystemExit) as e:
