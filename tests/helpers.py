@@ -78,3 +78,15 @@ def query_batch_near(street: Path, map_names, out: Path, max_distance_m: float =
         line for line in (street / "queries" / "intrinsics.txt").read_text().splitlines()
         if line.split()[0] in names) + "\n")
     return out
+
+
+def interrupted_after(function, calls: int):
+    """``function`` that raises KeyboardInterrupt (Ctrl-C) on its call number ``calls`` + 1."""
+    made = {"n": 0}
+
+    def interrupted(*args, **kwargs):
+        made["n"] += 1
+        if made["n"] > calls:
+            raise KeyboardInterrupt
+        return function(*args, **kwargs)
+    return interrupted

@@ -13,7 +13,7 @@ from colmap_cd.stage import invalidate
 from colmap_cd.store import Store
 from colmap_cd.synth.geometry import pair_transfer_errors
 
-from helpers import cd_rows
+from helpers import cd_rows, interrupted_after
 
 
 def _status(ws):
@@ -74,16 +74,8 @@ def test_interrupted_run_resumes_where_it_stopped(aligned_street, copy_workspace
     with Store(ws.database) as s:
         with s.transaction():
             invalidate(s, "align")
-    calls = {"n": 0}
     real = align.align_features
-
-    def flaky(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] > 70:
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(align, "align_features", flaky)
+    monkeypatch.setattr(align, "align_features", interrupted_after(real, 70))
     with pytest.raises(KeyboardInterrupt):
         align.main(ws, AlignOptions(progress=False, num_workers=1, write_batch=16))
     partial = _status(ws)

@@ -19,7 +19,7 @@ from colmap_cd.cli import main as cli
 from colmap_cd.poses import quaternions_to_rotations
 from colmap_cd.store import Store
 
-from helpers import cd_rows, query_rows
+from helpers import cd_rows, interrupted_after, query_rows
 
 RESULTS = ("SELECT * FROM cd_pairs", "SELECT * FROM cd_alignments", "SELECT * FROM cd_pair_masks",
            "SELECT * FROM cd_feature_votes", "SELECT * FROM cd_master_masks", "SELECT * FROM cd_observation_changes",
@@ -54,16 +54,8 @@ def test_an_interrupted_align_with_other_options_keeps_detect_and_resumes(propag
                                                                           monkeypatch):
     ws = copy_workspace(propagated_street)
     before = query_rows(ws.database, RESULTS)
-    calls = {"n": 0}
     real = align.align_features
-
-    def interrupted(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] > 40:
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(align, "align_features", interrupted)
+    monkeypatch.setattr(align, "align_features", interrupted_after(real, 40))
     with pytest.raises(KeyboardInterrupt):
         align.main(ws, AlignOptions(min_inliers=81, num_workers=1, write_batch=8, progress=False))
     assert query_rows(ws.database, RESULTS) == before  # detect's votes and everything after are whole
