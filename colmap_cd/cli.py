@@ -747,7 +747,9 @@ def main(argv=None) -> int:
     import pycolmap
     pycolmap.logging.minloglevel = pycolmap.logging.ERROR
     try:
-        return args.func(args)
+        status = args.func(args)
+        sys.stdout.flush()  # a closed pipe shows here, not at exit, where it would be a traceback
+        return status
     except InputError as e:
         print(f"colmap-cd: error: {e}", file=sys.stderr)
         return EXIT_INPUT
