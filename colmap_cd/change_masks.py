@@ -117,6 +117,7 @@ class DetectOptions(StageOptions):
 
     def check(self):
         self.semantics, self.segments = resolved_spec(self.semantics), resolved_spec(self.segments)
+        self.excluded_classes = tuple(self.excluded_classes)  # a TOML list, or a comma list's tuple
         excluded_ids(self.excluded_classes)
         self.require("radius_px", self.radius_px > 0, "must be positive")
         self.require("descriptor_factor", self.descriptor_factor > 0, "must be positive")

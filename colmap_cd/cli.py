@@ -521,8 +521,6 @@ def _kernel_options(args):
     from .change_masks import DetectOptions
     values = {"guided_search_px": COMPARE_SEARCH_PX, "guided_octave_shift": COMPARE_OCTAVE_SHIFT,
               **given_options(args)}
-    if "excluded_classes" in values:
-        values["excluded_classes"] = tuple(values["excluded_classes"])
     return DetectOptions(**values, progress=not args.quiet)
 
 

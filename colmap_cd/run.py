@@ -95,8 +95,6 @@ def stage_options(stage: str, config: dict, overrides: dict) -> object:
     """The options of one stage: dataclass defaults < config table < overrides."""
     cls = registry.spec(stage).options_class
     values = {**config.get(stage, {}), **overrides}
-    if "excluded_classes" in values:
-        values["excluded_classes"] = tuple(values["excluded_classes"])
     try:
         return cls(**values)
     except TypeError as e:

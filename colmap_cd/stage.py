@@ -41,16 +41,17 @@ from .workspace import Workspace, open_workspace, read_model, workspace_lock
 log = logging.getLogger(__name__)
 
 
-
-def invalidate(store: Store, stage: str) -> int:
+def invalidate(store: Store, stage: str, count: bool = True) -> int:
     """Clear the results of ``stage`` and of everything downstream (inside the caller's
-    transaction); returns how many work units of ``stage`` itself were sent back."""
+    transaction); returns how many work units of ``stage`` itself were sent back. ``count``:
+    record it in cd_meta.invalidations, which stages that redo everything read as an input."""
     cleared = {}
     for name in reversed(downstream(stage)):
         s = registry.spec(name)
         cleared[name] = store.clear_result_sets(s.results, s.resets)
         store.set_results_options(name, None)
-    store.count_invalidation()  # stages that redo everything see that their results went
+    if count:
+        store.count_invalidation()  # stages that redo everything see that their results went
     return cleared[stage]
 
 
@@ -219,14 +220,10 @@ def _run_stage(ws, stage, options, body, identity, skip_unchanged) -> dict:
                 staged.close()
                 staged = None
                 with store.staging_attached(path), store.transaction():
-                    for name in reversed(downstream(stage)):
-                        s = registry.spec(name)
-                        store.clear_result_sets(s.results, s.resets)
-                        store.set_results_options(name, None)
+                    # Counted only when something depends on it: its own new results are no new input.
+                    invalidate(store, stage, count=len(downstream(stage)) > 1)
                     store.adopt_staging(spec.results, spec.resets)
                     store.set_results_options(stage, recorded)
-                    if len(downstream(stage)) > 1:
-                        store.count_invalidation()  # what depends on it sees its inputs went
                     store.finish_run(run_id, utc_now(), ctx.counts)
                 path.unlink(missing_ok=True)
                 return ctx.counts
