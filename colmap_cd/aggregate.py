@@ -21,7 +21,6 @@ master mask was made of (a new batch of queries adds to the evidence).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -133,6 +132,13 @@ def aggregate_image(worker: AggregateWorker, map_image_id: int) -> MasterMask:
                       *direct_marks(keypoints, point_ids, mean, binary))
 
 
+def write_master_masks(ctx, store: Store, results: list[MasterMask]) -> None:
+    """Write a batch of aggregate_image results."""
+    store.write_master_masks(results, ctx.options.threshold)
+    ctx.counts["master_masks"] += len(results)
+    ctx.counts["observations_changed"] += sum(len(r.point2D_idx) for r in results)
+
+
 def main(ws: Workspace, options: AggregateOptions) -> dict:
     """Master masks of every map image with enough detected pairs that has none yet or got
     new pairs since; returns counts of this run."""
@@ -143,15 +149,8 @@ def main(ws: Workspace, options: AggregateOptions) -> dict:
         todo = sorted(i for i, n in detected.items() if n >= options.min_pairs and done.get(i) != n)
         ctx.counts.update(map_images=len(todo), master_masks=0, observations_changed=0,
                           images_below_min_pairs=sum(1 for n in detected.values() if n < options.min_pairs))
-
-        def write(store, results):
-            store.write_master_masks(results, options.threshold)
-            ctx.counts["master_masks"] += len(results)
-            ctx.counts["observations_changed"] += sum(len(r.point2D_idx) for r in results)
-
         geometry = map_geometry(ws.root / "cd_cache", ws.sparse).folder
-        ctx.map(todo, aggregate_image, partial(AggregateWorker, ws, options, geometry), write, unit="image",
-                desc="aggregate", chunksize=1)
+        ctx.map_units(todo, ws, options, geometry)
 
     return run_stage(ws, "aggregate", options, body)
 

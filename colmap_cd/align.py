@@ -14,7 +14,6 @@ one transaction each, so an interrupted run resumes with the pairs still ``selec
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import partial
 
 import numpy as np
 
@@ -165,6 +164,13 @@ def align_pair(worker: AlignWorker, pair):
     return pair_id, align_features(kq, dq, km, dm, worker.options, lq.K[:2, 2], lm.K[:2, 2], lm.size)
 
 
+def write_alignments(ctx, store: Store, results: list) -> None:
+    """Write a batch of align_pair results and count them by status."""
+    store.write_alignments(results)
+    for _, result in results:
+        ctx.counts[result.status] += 1
+
+
 def main(ws: Workspace, options: AlignOptions) -> dict:
     """Align every pair still ``selected``; returns counts of this run."""
     def body(ctx):
@@ -172,13 +178,6 @@ def main(ws: Workspace, options: AlignOptions) -> dict:
         todo = sorted(((p.pair_id, p.query_image_id, p.map_image_id) for p in ctx.store.pairs("selected")),
                       key=lambda p: (p[2], p[0]))
         ctx.counts.update(pairs=len(todo), aligned=0, rejected=0)
-
-        def write(store, results):
-            store.write_alignments(results)
-            for _, result in results:
-                ctx.counts[result.status] += 1
-
-        ctx.map(todo, align_pair, partial(AlignWorker, str(ws.database), options), write, unit="pair",
-                desc="align", chunksize=4)
+        ctx.map_units(todo, str(ws.database), options)
 
     return run_stage(ws, "align", options, body)

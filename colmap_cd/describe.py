@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import io
 from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
 
 import cv2
@@ -218,6 +217,12 @@ def describe_image(worker: VladWorker, image_id: int):
     return image_id, worker.model.describe(worker.store.descriptors(image_id))
 
 
+def write_descriptors(ctx, store: Store, results: list) -> None:
+    """Write a batch of describe_image results (the VLAD backend's)."""
+    store.write_global_descriptors(vlad_spec(ctx.options), results)
+    ctx.counts["described"] += len(results)
+
+
 def main(ws: Workspace, options: DescribeOptions) -> dict:
     """Global descriptors of every map image that has none for this backend yet."""
     network = None
@@ -233,11 +238,6 @@ def main(ws: Workspace, options: DescribeOptions) -> dict:
         have = store.global_descriptor_ids(spec)
         todo = [i for i in map_ids if i not in have]
         ctx.counts.update(map_images=len(map_ids), to_describe=len(todo), described=0, backend=spec)
-
-        def write(store, results):
-            store.write_global_descriptors(spec, results)
-            ctx.counts["described"] += len(results)
-
         if network is not None:
             reader = ImageReader(ws, store)
             with tqdm(total=len(todo), desc="describe", unit="image", disable=not options.progress) as bar:
@@ -245,7 +245,8 @@ def main(ws: Workspace, options: DescribeOptions) -> dict:
                     ids = todo[start:start + options.batch_size]
                     descriptors = network.describe_batch([reader.read(i)[0] for i in ids])
                     with store.transaction():
-                        write(store, list(zip(ids, descriptors)))
+                        store.write_global_descriptors(spec, list(zip(ids, descriptors)))
+                    ctx.counts["described"] += len(ids)
                     bar.update(len(ids))
             return
         blob = store.retrieval_model(spec)
@@ -255,8 +256,7 @@ def main(ws: Workspace, options: DescribeOptions) -> dict:
                 store.write_retrieval_model(spec, model.to_bytes(), len(map_ids), utc_now())
         else:
             model = VladModel.from_bytes(blob)
-        ctx.map(todo, describe_image, partial(VladWorker, str(ws.database), model), write, unit="image",
-                desc="describe", chunksize=8)
+        ctx.map_units(todo, str(ws.database), model)
 
     return run_stage(ws, "describe", options, body, identity={"backend_identity": spec})
 

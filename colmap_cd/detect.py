@@ -75,7 +75,8 @@ class DetectWorker(WorkerState):
             depth[has_3d] = (world[has_3d] @ cam_from_world[:, :3].T + cam_from_world[:, 3])[:, 2]
         elif image_id in self.query_poses:
             project = partial(_project, self.query_poses[image_id], self.lens[image_id].camera)
-        labels = self.semantic_cache.get(image_id, lambda: self.semantics.predict(name, image))
+        labels = (self.semantic_cache.get(image_id, lambda: self.semantics.predict(name, image))
+                  if getattr(self.semantics, "cached", True) else self.semantics.predict(name, image))
         segments = self.segment_cache.get(image_id, lambda: self.segments.predict(image))
         gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
         return SideInputs(kp, desc, has_3d, depth, labels, segments, (image.shape[1], image.shape[0]), gray,
@@ -103,6 +104,12 @@ def detect_pair_unit(worker: DetectWorker, pair):
     return pair_id, map_side, query_side
 
 
+def write_detections(ctx, store: Store, results: list) -> None:
+    """Write a batch of detect_pair_unit results."""
+    store.write_detections(results)
+    ctx.counts["detected"] += len(results)
+
+
 def main(ws: Workspace, options: DetectOptions) -> dict:
     """Detect changes in every aligned pair without masks; returns counts of this run."""
     # Backends are built (and validated) before any work and before workers are forked.
@@ -118,14 +125,14 @@ def main(ws: Workspace, options: DetectOptions) -> dict:
         image_ids = sorted({i for _, query_id, map_id, _ in todo for i in (query_id, map_id)})
         precompute_batched(ws, ctx.store, {"semantics": semantics, "segments": segments}, image_ids,
                            options.batch_size, options.progress)
-
-        def write(store, results):
-            store.write_detections(results)
-            ctx.counts["detected"] += len(results)
-
         geometry = map_geometry(ws.root / "cd_cache", ws.sparse).folder
-        ctx.map(todo, detect_pair_unit, partial(DetectWorker, ws, options, semantics, segments, geometry), write,
-                unit="pair", desc="detect", chunksize=4)
+        ctx.map_units(todo, ws, options, semantics, segments, geometry)
 
-    return run_stage(ws, "detect", options, body,
-                     identity={"semantics_backend": semantics.spec, "segments_backend": segments.spec})
+    def identity(store: Store) -> dict:
+        out = {"semantics_backend": semantics.spec, "segments_backend": segments.spec}
+        if hasattr(semantics, "digest"):  # the label maps the detected pairs were computed with
+            images = store.images()
+            out["label_maps"] = semantics.digest({images[i].name for i in store.detected_image_ids()})
+        return out
+
+    return run_stage(ws, "detect", options, body, identity=identity)

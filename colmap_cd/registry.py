@@ -24,6 +24,12 @@ class StageSpec:
     computes beside the results and swaps them in when it commits; stages that only add
     (``pairs``) or write elsewhere (``export``, ``remap``) do not. in_run: ``always``, ``asked``
     (``run --export/--remap``) or ``never``.
+
+    Stages whose work units run on the executor declare them: ``task(worker, unit)`` computes
+    one unit in a worker, ``worker`` is the WorkerState class a worker builds once, and
+    ``write(ctx, store, results)`` writes a batch of results (one transaction) in the main
+    process; ``StageContext.map_units`` runs them. Whole-map stages (pairs, propagate, export,
+    remap) compute and write in their body, in one transaction.
     """
 
     name: str
@@ -38,6 +44,13 @@ class StageSpec:
     parallel: bool = False  # its work units run on the executor (--workers, --executor dask)
     replaces: bool = True
     in_run: str = "always"
+    task: str = ""  # the module's function computing one work unit
+    worker: str = ""  # the module's WorkerState class
+    write: str = ""  # the module's function writing a batch of results
+    chunksize: int = 2  # work units sent to a worker at a time
+
+    def __post_init__(self):
+        assert self.parallel == bool(self.task and self.worker and self.write), self.name
 
     def load(self):
         return importlib.import_module(f"colmap_cd.{self.module}")
@@ -56,15 +69,19 @@ STAGES = (
               unit="query", replaces=False),
     StageSpec("align", "align", "AlignOptions", "QMALIGN: homography alignment of the selected pairs",
               depends_on=("pairs",), requires=("pairs",), results=("alignments",), resets=("pairs_aligned",),
-              unit="pair", parallel=True),
+              unit="pair", parallel=True, task="align_pair", worker="AlignWorker", write="write_alignments",
+              chunksize=4),
     StageSpec("detect", "detect", "DetectOptions", "QMCHANGE: change masks and keypoint votes of aligned pairs",
               depends_on=("align",), requires=("align",), results=("pair_masks", "feature_votes"),
-              resets=("pairs_detected",), unit="pair", parallel=True),
+              resets=("pairs_detected",), unit="pair", parallel=True, task="detect_pair_unit", worker="DetectWorker",
+              write="write_detections", chunksize=4),
     StageSpec("aggregate", "aggregate", "AggregateOptions", "QMPOST: master change masks and direct marking",
               depends_on=("detect",), requires=("detect",), results=("master_masks", "direct_marks"),
-              unit="map image", parallel=True),
+              unit="map image", parallel=True, task="aggregate_image", worker="AggregateWorker",
+              write="write_master_masks", chunksize=1),
     StageSpec("describe", "describe", "DescribeOptions", "global descriptors of the map images",
-              results=("global_descriptors", "retrieval_models"), unit="map image", parallel=True),
+              results=("global_descriptors", "retrieval_models"), unit="map image", parallel=True,
+              task="describe_image", worker="VladWorker", write="write_descriptors", chunksize=8),
     StageSpec("propagate", "propagate", "PropagateOptions", "QMPOST: indirect change and 3D point states",
               depends_on=("aggregate", "describe"), requires=("aggregate", "describe"),
               results=("indirect_marks", "point_changes")),

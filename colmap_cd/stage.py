@@ -25,6 +25,7 @@ import json
 import logging
 import sqlite3
 from dataclasses import asdict, dataclass, field, fields
+from functools import partial
 from pathlib import Path
 from typing import Callable
 
@@ -124,6 +125,7 @@ class StageContext:
     headers: ModelHeaders  # the map model's registered images, cameras and point count
     options: StageOptions
     counts: dict = field(default_factory=dict)
+    spec: registry.StageSpec | None = None  # None for a stage outside the registry (tests)
     _model: object = None
 
     @property
@@ -133,6 +135,15 @@ class StageContext:
         if self._model is None:
             self._model = read_model(self.ws.sparse)
         return self._model
+
+    def map_units(self, items: list, *worker_args) -> None:
+        """Run the stage's declared work units (``registry.StageSpec``): ``task(worker, item)``
+        for every item, each worker a ``worker(*worker_args)``, and ``write(ctx, store, results)``
+        for the results."""
+        module, s = self.spec.load(), self.spec
+        write = getattr(module, s.write)
+        self.map(items, getattr(module, s.task), partial(getattr(module, s.worker), *worker_args),
+                 lambda store, results: write(self, store, results), s.unit, s.name, s.chunksize)
 
     def map(self, items: list, task: Callable, make_state: Callable[[], WorkerState],
             write: Callable[[Store, list], None], unit: str = "pair", desc: str = "",
@@ -197,7 +208,11 @@ def _run_stage(ws, stage, options, body, identity, skip_unchanged) -> dict:
             log.warning("%d earlier stage %s cut off (killed, or the machine stopped): recorded as failed; "
                         "this run does the rest", cut_off, "runs were" if cut_off > 1 else "run was")
         require_results(store, stage)
-        recorded = {**options.result_options(), **((identity(store) if callable(identity) else identity) or {})}
+
+        def identity_now() -> dict:
+            return {**options.result_options(), **((identity(store) if callable(identity) else identity) or {})}
+
+        recorded = identity_now()
         if skip_unchanged and store.last_finished_run_options(stage) == recorded:
             log.info("%s: nothing changed since its last run", stage)
             return {"skipped": True}
@@ -213,7 +228,7 @@ def _run_stage(ws, stage, options, body, identity, skip_unchanged) -> dict:
             staged = _open_staging(store, ws, stage, recorded, run_id, path)
         else:
             path.unlink(missing_ok=True)  # a staged run that committed, or options gone back
-        ctx = StageContext(ws, staged or store, headers, options)
+        ctx = StageContext(ws, staged or store, headers, options, spec=spec)
         try:
             body(ctx)
             if staged is not None:
@@ -223,7 +238,7 @@ def _run_stage(ws, stage, options, body, identity, skip_unchanged) -> dict:
                     # Counted only when something depends on it: its own new results are no new input.
                     invalidate(store, stage, count=len(downstream(stage)) > 1)
                     store.adopt_staging(spec.results, spec.resets)
-                    store.set_results_options(stage, recorded)
+                    store.set_results_options(stage, identity_now())
                     store.finish_run(run_id, utc_now(), ctx.counts)
                 path.unlink(missing_ok=True)
                 return ctx.counts
@@ -233,22 +248,33 @@ def _run_stage(ws, stage, options, body, identity, skip_unchanged) -> dict:
                 staged = None
                 path.unlink(missing_ok=True)
             with store.transaction():
+                _record_added_results(store, spec, replacing, identity_now)
                 store.finish_run(run_id, utc_now(), {**ctx.counts, "error": str(e)}, status="failed")
             raise
         except BaseException:
             try:
                 with store.transaction():
+                    _record_added_results(store, spec, replacing, identity_now)
                     store.finish_run(run_id, utc_now(), ctx.counts, status="failed")
             except sqlite3.OperationalError as e:  # a full disk: the next run records it cut off
                 log.info("%s: the failed run could not be recorded (%s)", stage, e)
             raise
         with store.transaction():
+            _record_added_results(store, spec, replacing, identity_now)
             store.finish_run(run_id, utc_now(), ctx.counts)
         return ctx.counts
     finally:
         if staged is not None:
             staged.close()
         store.close()
+
+
+def _record_added_results(store: Store, spec, replacing: bool, identity_now: Callable[[], dict]) -> None:
+    """After a run that added to the results in place (finished or not): record what they are
+    computed with now, for an identity that depends on them (the label maps of the detected
+    pairs' images)."""
+    if spec is not None and spec.replaces and not replacing:
+        store.set_results_options(spec.name, identity_now())
 
 
 def _open_staging(store: Store, ws: Workspace, stage: str, recorded: dict, run_id: int, path: Path) -> Store:

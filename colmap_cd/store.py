@@ -580,6 +580,11 @@ class Store:
         self.conn.execute("INSERT INTO cd_meta (key, value) VALUES ('invalidations', '1') "
                           "ON CONFLICT(key) DO UPDATE SET value = CAST(value AS INTEGER) + 1")
 
+    def detected_image_ids(self) -> set[int]:
+        """The query and map images of the detected pairs."""
+        rows = self.conn.execute("SELECT query_image_id, map_image_id FROM cd_pairs WHERE status = 'detected'")
+        return {int(i) for row in rows for i in row}
+
     def detected_pair_counts(self) -> dict[int, int]:
         """map_image_id -> number of its pairs with a map-side mask."""
         return dict(self.conn.execute(

@@ -90,3 +90,15 @@ def interrupted_after(function, calls: int):
             raise KeyboardInterrupt
         return function(*args, **kwargs)
     return interrupted
+
+
+def keep_first_pairs(ws, n: int = 16, redo: str = "align"):
+    """Keep the first n pairs of a workspace, their results from ``redo`` on cleared (``align``:
+    sent back to ``selected``; ``detect``: aligned pairs back to ``aligned``)."""
+    from colmap_cd.stage import invalidate
+    from colmap_cd.store import Store
+    with Store(ws.database) as s, s.transaction():
+        for table in ("cd_feature_votes", "cd_pair_masks", "cd_alignments", "cd_pairs"):
+            s.conn.execute(f"DELETE FROM {table} WHERE pair_id NOT IN "
+                           f"(SELECT pair_id FROM cd_pairs ORDER BY pair_id LIMIT {n})")
+        invalidate(s, redo)

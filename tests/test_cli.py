@@ -2,6 +2,7 @@
 
 import json
 import re
+import shutil
 import subprocess
 import sys
 
@@ -9,7 +10,7 @@ import pytest
 
 from colmap_cd.cli import main
 
-from helpers import sparse_checksums
+from helpers import keep_first_pairs, sparse_checksums
 
 
 def _run(capsys, *argv):
@@ -71,22 +72,11 @@ def test_usage_error_exit_status(capsys):
     assert e.value.code == 2
 
 
-def _first_pairs_to_align(ws, n=16):
-    """Keep the first n pairs of a workspace, sent back to ``selected``."""
-    from colmap_cd.stage import invalidate
-    from colmap_cd.store import Store
-    with Store(ws.database) as s, s.transaction():
-        for table in ("cd_feature_votes", "cd_pair_masks", "cd_alignments", "cd_pairs"):
-            s.conn.execute(f"DELETE FROM {table} WHERE pair_id NOT IN "
-                           f"(SELECT pair_id FROM cd_pairs ORDER BY pair_id LIMIT {n})")
-        invalidate(s, "align")
-
-
 def test_pairs_align_and_detect_commands_do_the_work(aligned_street, copy_workspace, street, capsys):
     ws = copy_workspace(aligned_street)
     code, out, _ = _run(capsys, "pairs", ws.root, "--quiet")
     assert code == 0 and out.strip() == "180 pairs within 1 m and 11.46 degrees (180 of 186 queries), 0 new"
-    _first_pairs_to_align(ws)
+    keep_first_pairs(ws)
     code, out, _ = _run(capsys, "align", ws.root, "--workers", "2", "--quiet")
     aligned, rejected = map(int, re.fullmatch(r"aligned (\d+), rejected (\d+) of 16 pairs to do", out.strip()).groups())
     assert code == 0 and aligned + rejected == 16 and aligned >= 10
@@ -114,3 +104,24 @@ def test_detect_and_evaluate_commands(detected_street, street, copy_workspace, c
     assert result["pooled"]["F1"] >= 0.84  # measured on seed 0: 0.849
     code, _, err = _run(capsys, "detect", ws.root, "--batch-size", "0")
     assert code == 2 and err.strip() == "colmap-cd: error: --batch-size must be at least 1, got 0"
+
+
+def test_demo_command_runs_the_mission_on_the_sample(street, tmp_path):
+    out = tmp_path / "demo"
+    shutil.copytree(street, out)  # the session's sample street, so the demo does not build it again
+    proc = subprocess.run([sys.executable, "-m", "colmap_cd.cli", "demo", str(out), "--workers", "2", "--quiet"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    pairs_f1, master_f1, precision, recall = map(float, re.search(
+        r"pairs \(map side\) ([\d.]+), master masks ([\d.]+); changed 3D points precision ([\d.]+), recall ([\d.]+)",
+        proc.stdout).groups())
+    # Near the figures in benchmarks/README.md (0.849, 0.887, 0.993 / 0.455).
+    assert pairs_f1 >= 0.83 and master_f1 >= 0.87 and precision >= 0.98 and recall >= 0.44
+    rows = {line.split(" | ")[0].strip("| "): line for line in lines if re.match(r"\| (original|filtered|re-mapped) ", line)}
+    assert sorted(rows) == ["filtered", "original", "re-mapped"]
+    for row in rows.values():
+        localised, _, error = row.strip("| ").split(" | ")[1:]
+        done, total = map(int, localised.split("/"))
+        assert done == total and float(error) < 0.01
+    assert lines[-1].startswith(f"report: {out / 'report' / 'index.html'}") and (out / "report" / "index.html").is_file()

@@ -17,9 +17,10 @@ from colmap_cd import align, detect
 from colmap_cd.align import AlignOptions
 from colmap_cd.cli import main as cli
 from colmap_cd.poses import quaternions_to_rotations
+from colmap_cd.segmentation.semantic import excluded_ids
 from colmap_cd.store import Store
 
-from helpers import cd_rows, interrupted_after, query_rows
+from helpers import cd_rows, interrupted_after, keep_first_pairs, query_rows
 
 RESULTS = ("SELECT * FROM cd_pairs", "SELECT * FROM cd_alignments", "SELECT * FROM cd_pair_masks",
            "SELECT * FROM cd_feature_votes", "SELECT * FROM cd_master_masks", "SELECT * FROM cd_observation_changes",
@@ -87,6 +88,35 @@ def test_a_label_folder_spelt_another_way_redoes_nothing(detected_street, copy_w
     after = cd_rows(ws.database)
     assert {k: v for k, v in after.items() if k not in ("cd_runs", "cd_meta")} == \
         {k: v for k, v in before.items() if k not in ("cd_runs", "cd_meta")}
+
+
+def test_label_maps_are_compared_by_content_not_by_folder(aligned_street, copy_workspace, street, tmp_path):
+    ws = copy_workspace(aligned_street)
+    keep_first_pairs(ws, 16, redo="detect")
+    labels = tmp_path / "semantics"
+    labels.mkdir()
+    with Store(ws.database) as s:
+        images = s.images()
+        detected = [images[i].name for p in s.pairs("aligned") for i in (p.query_image_id, p.map_image_id)]
+    for name in set(detected):
+        shutil.copy(street / "gt" / "semantics" / name.replace(".jpg", ".png"), labels)
+    options = detect.DetectOptions(semantics=f"labels:{labels}", num_workers=1, progress=False)
+    first = detect.main(ws, options)
+    assert first["pairs"] == first["detected"] >= 10
+    before = cd_rows(ws.database)
+    # A new batch's label maps added beside them redo nothing.
+    for path in sorted((street / "gt" / "semantics").glob("query_*.png"))[-5:]:
+        shutil.copy(path, labels)
+    assert detect.main(ws, options)["pairs"] == 0
+    # One detected image's label map edited in place: its folder is the same, its content is not.
+    edited = labels / detected[0].replace(".jpg", ".png")
+    label_map = cv2.imread(str(edited), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(edited), np.full_like(label_map, excluded_ids(("sky",))[0]))  # all of it sky now
+    again = detect.main(ws, options)
+    assert again["pairs"] == first["pairs"]
+    after = cd_rows(ws.database)
+    assert after["cd_pair_masks"] != before["cd_pair_masks"]
+    assert detect.main(ws, options)["pairs"] == 0
 
 
 def test_a_database_with_keypoints_and_no_descriptors_is_one_line(map_copy, capsys):

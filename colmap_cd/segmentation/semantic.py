@@ -13,6 +13,8 @@ Backends, chosen by a spec string:
 
 from __future__ import annotations
 
+import hashlib
+
 from pathlib import Path
 
 import cv2
@@ -49,7 +51,10 @@ class NoSemantics:
 
 
 class LabelMaps:
-    """Label maps from a folder."""
+    """Label maps from a folder. Not cached (``cached``): a label map is read as fast as a
+    cached one, and an edited file is read as it is now."""
+
+    cached = False
 
     def __init__(self, folder: Path):
         self.folder = Path(folder)
@@ -57,8 +62,22 @@ class LabelMaps:
             raise InputError(f"{self.folder}: no such label map folder")
         self.spec = f"labels:{self.folder.resolve()}"  # one folder, however it was spelt
 
+    def path(self, name: str) -> Path:
+        return self.folder / Path(validate_image_name(name, str(self.folder))).with_suffix(".png")
+
+    def digest(self, names) -> str:
+        """A content hash of the label maps of the images ``names`` (absent files count as
+        absent), so results are redone when a file changes, not when its folder is spelt
+        another way or a new batch's files are added beside it."""
+        h = hashlib.blake2b(digest_size=16)
+        for name in sorted(names):
+            path = self.path(name)
+            h.update(name.encode() + b"\0")
+            h.update(hashlib.blake2b(path.read_bytes(), digest_size=16).digest() if path.is_file() else b"-")
+        return h.hexdigest()
+
     def predict(self, name: str, image: np.ndarray) -> np.ndarray:
-        path = self.folder / Path(validate_image_name(name, str(self.folder))).with_suffix(".png")
+        path = self.path(name)
         # Checked first: OpenCV logs its own warning line for a file that is not there.
         labels = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
         if labels is None:
