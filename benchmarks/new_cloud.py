@@ -32,7 +32,7 @@ import numpy as np
 import pycolmap
 from scipy.spatial import cKDTree
 
-from colmap_cd import aggregate, align, detect, pairs, propagate, describe
+from colmap_cd import aggregate, align, describe, detect, evidence, pairs, propagate
 from colmap_cd.evaluate import evaluate_points, read_point_states
 from colmap_cd.store import Store
 from colmap_cd.workspace import Workspace
@@ -179,7 +179,8 @@ def ours(ws: Workspace, street: Path, num_workers: int) -> dict:
                           semantics=f"labels:{street / 'gt' / 'semantics'}", progress=False, **workers))),
                       ("aggregate", lambda: aggregate.main(ws, aggregate.AggregateOptions(progress=False, **workers))),
                       ("describe", lambda: describe.main(ws, describe.DescribeOptions(progress=False, **workers))),
-                      ("propagate", lambda: propagate.main(ws, propagate.PropagateOptions(progress=False)))):
+                      ("propagate", lambda: propagate.main(ws, propagate.PropagateOptions(progress=False))),
+                      ("evidence", lambda: evidence.main(ws, evidence.EvidenceOptions(progress=False)))):
         start = time.perf_counter()
         run()
         times[name] = time.perf_counter() - start

@@ -22,7 +22,7 @@ import cv2  # noqa: F401  (before pycolmap)
 import numpy as np
 import pycolmap
 
-from colmap_cd import aggregate, align, detect, pairs, propagate, describe
+from colmap_cd import aggregate, align, describe, detect, evidence, pairs, propagate
 from colmap_cd.evaluate import evaluate_masks, evaluate_points
 from colmap_cd.stage import invalidate
 from colmap_cd.store import Store
@@ -83,6 +83,7 @@ def run_qmpost(ws: Workspace, num_workers: int, agg: dict, desc: dict, prop: dic
     t0 = time.perf_counter()
     counts = propagate.main(ws, propagate.PropagateOptions(progress=False, **prop))
     times["propagate"] = time.perf_counter() - t0
+    evidence.main(ws, evidence.EvidenceOptions(progress=False))  # the point states scored
     return {"times": times, "counts": counts}
 
 

@@ -111,6 +111,17 @@ class DetectOptions(StageOptions):
     query_parallax_px: float = option(20.0, "radius of those map keypoints", unit="px")
     skip_occluded: bool = option(True, "keypoints where the other image shows an occluder (car, tree, person) "
                                  "are ignored")
+    # A pair the change broke is the strongest evidence of all (pose_probe.py).
+    probe_rejected: bool = option(True, "pairs align rejected vote too: map keypoints projected by the query's VPS "
+                                  "pose and tested there")
+    probe_search_px: float = option(24.0, "rejected pairs: descriptor matches within this of the projections "
+                                    "correct the pose", unit="px")
+    probe_min_matches: int = option(10, "rejected pairs: matches needed for that correction")
+    probe_guided_search_px: float = option(4.0, "rejected pairs: the guided test's search step", unit="px")
+    probe_segment_ratio: float = option(0.3, "rejected pairs: share of a segment's votes that must be changed for "
+                                        "the segment to be")
+    probe_margin_px: float = option(16.0, "rejected pairs: projections this close to the query's border are not "
+                                    "judged", unit="px")
     superpixels: SuperpixelOptions = option(help="superpixel parameters", factory=SuperpixelOptions)
     write_batch: int = option(32, "results written per transaction", runtime=True)
     batch_size: int = option(8, "images per TorchScript forward pass", runtime=True)
@@ -125,6 +136,11 @@ class DetectOptions(StageOptions):
         self.require("min_segment_votes", self.min_segment_votes >= 1, "must be at least 1")
         self.require("segment_change_ratio", 0 <= self.segment_change_ratio < 1, "must be in [0, 1)")
         self.require("batch_size", self.batch_size >= 1, "must be at least 1")
+        self.require("probe_search_px", self.probe_search_px > 0, "must be positive")
+        self.require("probe_min_matches", self.probe_min_matches >= 1, "must be at least 1")
+        self.require("probe_guided_search_px", self.probe_guided_search_px >= 0, "must be at least 0")
+        self.require("probe_margin_px", self.probe_margin_px >= 0, "must be at least 0")
+        self.require("probe_segment_ratio", 0 <= self.probe_segment_ratio < 1, "must be in [0, 1)")
         if isinstance(self.superpixels, dict):  # from a TOML table
             self.superpixels = SuperpixelOptions(**self.superpixels)
         self.require("match", self.match in MATCH_TESTS, f"must be one of {', '.join(MATCH_TESTS)}")
@@ -139,6 +155,7 @@ class SideResult:
     mask: np.ndarray  # (H, W) uint8 0/255
     states: np.ndarray  # (N,) uint8 KeypointState per keypoint
     reasons: np.ndarray  # (N,) uint8 IgnoredBecause per keypoint
+    in_mask: np.ndarray  # (N,) bool: the mask covers the keypoint
 
     @property
     def changed_fraction(self) -> float:
@@ -420,8 +437,9 @@ def detect_pair(map_image: SideInputs, query_image: SideInputs, map_from_query: 
     if options.combine_sides:
         map_area, query_area = (map_area | warp_area(query_area, map_from_query, map_image.size),
                                 query_area | warp_area(map_area, query_from_map, query_image.size))
-    return (SideResult(clean_mask(map_area, m.valid, options), m.states, m.reasons),
-            SideResult(clean_mask(query_area, q.valid, options), q.states, q.reasons))
+    map_mask, query_mask = clean_mask(map_area, m.valid, options), clean_mask(query_area, q.valid, options)
+    return (SideResult(map_mask, m.states, m.reasons, at_keypoints(map_mask, map_image.kp) > 0),
+            SideResult(query_mask, q.states, q.reasons, at_keypoints(query_mask, query_image.kp) > 0))
 
 
 def projected_into(map_image: SideInputs, query_image: SideInputs, transferred: np.ndarray) -> np.ndarray:

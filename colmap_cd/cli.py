@@ -41,9 +41,11 @@ RENAMED_FLAGS = {
     "--guided-search": "--guided-search-px (pixels, as before)",
     "--no-combine": "--no-combine-sides",
     "--num-workers": "--workers",
+    "--min-changed-fraction": "evidence --min-confidence (3D point states are fused from every pair's votes)",
 }
 #: Fields of the detect kernel that need a workspace's 3D points: compare has no such flags.
-NEEDS_MAP = ("min_depth_m", "parallax", "query_parallax", "query_parallax_px")
+NEEDS_MAP = ("min_depth_m", "parallax", "query_parallax", "query_parallax_px", "probe_rejected", "probe_search_px",
+             "probe_min_matches", "probe_guided_search_px", "probe_margin_px")
 EXECUTOR_FIELDS = ("num_workers", "executor", "scheduler", "write_batch")
 OPTION = "option:"  # the prefix of generated options' dests
 METAVARS = {"px": "PX", "m": "METRES", "degrees": "DEGREES"}
@@ -188,10 +190,11 @@ def _align_summary(c, o):
 
 
 def _detect_summary(c, o):
-    if not c["pairs"]:
+    if not c["pairs"] and not c.get("rejected_pairs"):
         yield "every aligned pair has its change masks already: nothing to do"
         return
-    yield f"detected changes in {c['detected']} of {c['pairs']} aligned pairs to do"
+    probed = f"; {c['probed']} rejected pairs probed by their VPS poses" if c.get("rejected_pairs") else ""
+    yield f"detected changes in {c['detected']} of {c['pairs']} aligned pairs to do{probed}"
 
 
 def _aggregate_summary(c, o):
@@ -205,10 +208,18 @@ def _describe_summary(c, o):
 
 
 def _propagate_summary(c, o):
-    yield (f"{c['points_changed']} changed 3D points ({c['points_changed_direct']} direct, "
-           f"{c['points_changed_indirect']} indirect) of {c['points_with_votes']} with votes; "
-           f"{c['observations_direct']} direct and {c['observations_indirect']} indirect observations "
-           f"from {c['master_images']} master images")
+    if not c["master_images"]:
+        yield "no master masks: nothing propagated"
+        return
+    yield (f"{c['observations_indirect']} observations marked indirectly in {c.get('images_marked_indirect', 0)} map "
+           f"images from {c['master_images']} master images ({c['observations_direct']} direct)")
+
+
+def _evidence_summary(c, o):
+    dropped = f", batches {', '.join(c['dropped_batches'])} left out" if c["dropped_batches"] else ""
+    yield (f"{c['points_changed']} changed, {c['points_unchanged']} unchanged and {c['points_unknown']} unknown 3D "
+           f"points from {c['votes']} votes ({c['votes_of_probes']} of rejected pairs) of {c['batches']} batches"
+           f"{dropped}; {c['significant_images']} map images significantly changed")
 
 
 def _export_summary(c, o):
@@ -229,7 +240,7 @@ def _remap_summary(c, o):
 
 SUMMARIES = {"pairs": _pairs_summary, "align": _align_summary, "detect": _detect_summary,
              "aggregate": _aggregate_summary, "describe": _describe_summary, "propagate": _propagate_summary,
-             "export": _export_summary, "remap": _remap_summary}
+             "evidence": _evidence_summary, "export": _export_summary, "remap": _remap_summary}
 
 
 def _add_stage_parser(sub, spec: registry.StageSpec, common) -> None:
@@ -353,10 +364,12 @@ def cmd_report(args) -> int:
 
 def cmd_changes(args) -> int:
     import csv
-    from .propagate import summarise_changes
-    result = summarise_changes(_workspace(args), args.significant)
+    from .evidence import STATES, summarise_changes
+    states = STATES if args.state == "all" else (args.state,)
+    result = summarise_changes(_workspace(args), args.significant, states=states)
     if result["stale"]:
-        log.warning("master masks or descriptors changed since the last propagation: run 'colmap-cd propagate'")
+        log.warning("votes, batches or master masks changed since the 3D point states were fused: run "
+                    "'colmap-cd evidence'")
     if args.format == "json":
         print(json.dumps(result, indent=1))
         return 0
@@ -367,20 +380,20 @@ def cmd_changes(args) -> int:
         writer.writerows(rows)
         return 0
     s = result["summary"]
-    print(f"{s['points_changed']} of {s['points3D']} 3D points changed ({s['points_changed_direct']} direct, "
-          f"{s['points_changed_indirect']} indirect); {s['significant_images']} of {s['map_images']} map images "
-          f"significantly changed (>= {100 * result['significant_fraction']:g} % of their 3D-backed features)")
+    print(f"{s['points_changed']} of {s['points3D']} 3D points changed, {s['points_unchanged']} unchanged, "
+          f"{s['points_unknown']} unknown ({s['points_with_votes']} with votes); {s['significant_images']} of "
+          f"{s['map_images']} map images significantly changed (>= {100 * result['significant_fraction']:g} % of "
+          "their 3D-backed features)")
     if args.list == "images":
-        print("| image | 3D features | changed direct | changed indirect | fraction |\n|---|---|---|---|---|")
+        print("| image | 3D features | on changed points | share |\n|---|---|---|---|")
         for r in rows:
             if r["significant"]:
-                print(f"| {r['name']} | {r['features_3d']} | {r['changed_direct']} | {r['changed_indirect']} | "
-                      f"{r['fraction']:.3f} |")
+                print(f"| {r['name']} | {r['features_3d']} | {r['changed']} | {r['fraction']:.3f} |")
     else:
-        print("| point3D_id | x | y | z | source | votes |\n|---|---|---|---|---|---|")
+        print("| point3D_id | x | y | z | state | confidence | source | votes changed |\n|---|---|---|---|---|---|---|---|")
         for r in rows:
-            print(f"| {r['point3D_id']} | {r['x']:.2f} | {r['y']:.2f} | {r['z']:.2f} | {r['source']} | "
-                  f"{r['votes_changed']}/{r['votes_total']} |")
+            print(f"| {r['point3D_id']} | {r['x']:.2f} | {r['y']:.2f} | {r['z']:.2f} | {r['state']} | "
+                  f"{r['confidence']:.3f} | {r['source']} | {r['votes_changed']}/{r['votes_total']} |")
     return 0
 
 
@@ -420,8 +433,9 @@ def cmd_run(args) -> int:
         num_workers=args.num_workers, executor=args.executor, scheduler=args.scheduler, progress=not args.quiet))
     s = result["summary"]
     print(f"batch {result['batch']}: {s['queries']} queries, {s['pairs']} pairs, {s['aligned']} aligned, "
-          f"{s['masks']} with masks, {s['master_masks']} master masks, changed points {s['points_changed_direct']} "
-          f"direct / {s['points_changed_indirect']} indirect, {s['significant_images']} significantly changed images")
+          f"{s['masks']} with masks, {s['master_masks']} master masks, {s['points_changed']} changed 3D points "
+          f"({s['points_changed_direct']} in master masks, {s['points_changed_indirect']} propagated from them), "
+          f"{s['significant_images']} significantly changed images")
     print("| stage | did | seconds |\n|---|---|---|")
     for stage, (counts, seconds) in result["stages"].items():
         did = "skipped (nothing changed)" if counts == {"skipped": True} else ", ".join(
@@ -486,8 +500,8 @@ def cmd_demo(args) -> int:
     m, s = result["metrics"], result["batch"]["summary"]
     points = m["changed_points"]
     print(f"demo: {s['queries']} queries, {s['aligned']} of {s['pairs']} pairs aligned, {s['master_masks']} master "
-          f"masks, {s['points_changed_direct']} + {s['points_changed_indirect']} changed 3D points "
-          f"(direct + indirect), {s['significant_images']} significantly changed map images")
+          f"masks, {s['points_changed']} changed 3D points "
+          f"({s['points_changed_direct']} in master masks), {s['significant_images']} significantly changed map images")
     print(f"change masks F1: pairs (map side) {m['pair_masks_map_F1']:.3f}, master masks {m['master_masks_F1']:.3f}; "
           f"changed 3D points precision {points['precision']:.3f}, recall {points['recall']:.3f}")
     print("| map | localised | median inliers | median error (m) |\n|---|---|---|---|")
@@ -501,7 +515,8 @@ def cmd_synth(args) -> int:
     from .synth.build import SynthOptions, build_dataset
     started = time.time()
     summary = build_dataset(args.output, SynthOptions(
-        seed=args.seed, size=args.size, preset=args.preset, map_k1=args.map_k1, num_workers=args.num_workers,
+        seed=args.seed, size=args.size, preset=args.preset, map_k1=args.map_k1, rebuilt=args.rebuilt,
+        num_workers=args.num_workers,
         overwrite=args.overwrite, progress=not args.quiet))
     print(f"{args.output}: {summary['num_map_images']} map images, {summary['num_queries']} queries, "
           f"{summary['num_points3D']} 3D points ({summary['points3D_state_counts']['changed']} changed), "
@@ -528,7 +543,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .compare import ALIGN_MODES, COMPARE_OCTAVE_SHIFT, COMPARE_SEARCH_PX
     from .change_masks import DetectOptions
     from .localize import LocalizeOptions
-    from .propagate import SIGNIFICANT_FRACTION
+    from .evidence import SIGNIFICANT_FRACTION
     from .align import AlignOptions
     parser = Parser(prog="colmap-cd", description=__doc__.split("\n\n")[0].split(": ", 1)[1],
                     epilog="Each command's own flags: colmap-cd COMMAND --help. Exit status: 0 done, 1 the "
@@ -584,12 +599,14 @@ def build_parser() -> argparse.ArgumentParser:
     for spec in registry.STAGES:
         _add_stage_parser(sub, spec, common)
 
-    p = sub.add_parser("changes", parents=[common], help="changed 3D points and significantly changed map images")
+    p = sub.add_parser("changes", parents=[common], help="3D point states and significantly changed map images")
     _add_workspace_args(p)
     p.add_argument("--format", choices=["text", "csv", "json"], default="text",
                    help="text (a table), csv (one row per image or point) or json (both lists) (default: text)")
     p.add_argument("--list", choices=["images", "points"], default="images",
                    help="what text and csv list (default: images)")
+    p.add_argument("--state", choices=["changed", "unchanged", "unknown", "all"], default="changed",
+                   help="the 3D points listed, by state (default: changed)")
     p.add_argument("--significant", type=float, default=SIGNIFICANT_FRACTION,
                    help="share of an image's 3D-backed features that makes it significantly changed "
                         f"(default: {SIGNIFICANT_FRACTION:g})")
@@ -686,6 +703,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="hard: cast shadows that move between t0 and t1, a harsher light, each query's own "
                         "phone camera, exposure, white balance, motion blur and JPEG quality, and a "
                         "SIMPLE_RADIAL map camera (k1 -0.08) (default: default)")
+    p.add_argument("--rebuilt", choices=["facade", "modern"], default="facade",
+                   help="how the rebuilt facade is rebuilt: facade (a new front of the same kind, floors where "
+                        "they were) or modern (glass and panels, nothing where it was) (default: facade)")
     p.add_argument("--map-k1", type=float,
                    help="radial distortion of the map camera: SIMPLE_RADIAL with this k1 (e.g. -0.12, "
                         "barrel); 0 keeps SIMPLE_PINHOLE (default: 0, or -0.08 with --preset hard). "

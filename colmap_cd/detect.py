@@ -1,5 +1,6 @@
 """QMCHANGE over a workspace (``colmap-cd detect``): every aligned pair's change masks and its map
-keypoints' votes, by the kernel in change_masks.py, on the executor's workers.
+keypoints' votes, by the kernel in change_masks.py, and the map keypoints' votes of every
+rejected pair, placed by the query's VPS pose (pose_probe.py), on the executor's workers.
 
 Map images' inputs (keypoints, 3D points through MapGeometry, segmentations) are read once per
 worker and kept across their pairs; the learned backends run in batches before the workers
@@ -16,6 +17,7 @@ import numpy as np
 import pycolmap
 
 from .change_masks import DetectOptions, SideInputs, detect_pair, keypoint_frames
+from .pose_probe import probe_options, probe_pair
 from .lens import lenses_by_image
 from .map_geometry import MapGeometry, map_geometry
 from .segmentation.cache import SegmentationCache, precompute_batched
@@ -42,6 +44,7 @@ class DetectWorker(WorkerState):
         self.geometry = MapGeometry(geometry)
         self.reader = ImageReader(ws, self.store)
         self.options = options
+        self.probe_options = probe_options(options)
         self.excluded = excluded_ids(options.excluded_classes)
         self.semantics, self.segments = semantics, segments
         self.semantic_cache = SegmentationCache(ws.root, "semantics", semantics.spec)
@@ -97,8 +100,12 @@ def _project(cam_from_world: tuple, camera: pycolmap.Camera, xyz: np.ndarray) ->
 
 
 def detect_pair_unit(worker: DetectWorker, pair):
-    """One work unit: (pair_id, query_image_id, map_image_id, H) -> (pair_id, map, query)."""
+    """One work unit: (pair_id, query_image_id, map_image_id, H) of an aligned pair -> (pair_id,
+    map SideResult, query SideResult); with H None, a rejected pair -> (pair_id, ProbeResult, None)."""
     pair_id, query_id, map_id, map_from_query = pair
+    if map_from_query is None:
+        return pair_id, probe_pair(worker.side_inputs(map_id), worker.side_inputs(query_id),
+                                   worker.query_poses[query_id], worker.excluded, worker.probe_options), None
     map_side, query_side = detect_pair(worker.side_inputs(map_id), worker.side_inputs(query_id), map_from_query,
                                        worker.excluded, worker.options)
     return pair_id, map_side, query_side
@@ -107,7 +114,9 @@ def detect_pair_unit(worker: DetectWorker, pair):
 def write_detections(ctx, store: Store, results: list) -> None:
     """Write a batch of detect_pair_unit results."""
     store.write_detections(results)
-    ctx.counts["detected"] += len(results)
+    probed = sum(r[2] is None for r in results)
+    ctx.counts["detected"] += len(results) - probed
+    ctx.counts["probed"] += probed
 
 
 def main(ws: Workspace, options: DetectOptions) -> dict:
@@ -119,8 +128,10 @@ def main(ws: Workspace, options: DetectOptions) -> dict:
     def body(ctx):
         # By map image, 4 pairs a chunk (a map image has about 3): its pairs meet in one worker, which
         # reads its inputs and describes its keypoints' own frames once.
-        todo = sorted(ctx.store.aligned_pairs_with_H(), key=lambda p: (p.map_image_id, p.pair_id))
-        ctx.counts.update(pairs=len(todo), detected=0)
+        todo = ctx.store.aligned_pairs_with_H()
+        rejected = ctx.store.rejected_pairs_to_probe() if options.probe_rejected else []
+        ctx.counts.update(pairs=len(todo), detected=0, rejected_pairs=len(rejected), probed=0)
+        todo = sorted(todo + rejected, key=lambda p: (p.map_image_id, p.pair_id))
         # Learned backends run here, in batches, so forked workers never run torch.
         image_ids = sorted({i for _, query_id, map_id, _ in todo for i in (query_id, map_id)})
         precompute_batched(ws, ctx.store, {"semantics": semantics, "segments": segments}, image_ids,

@@ -29,6 +29,8 @@ from .lens import ImageTransfer, lenses_by_image
 from .metrics import confusion, scores
 from .workspace import Workspace, open_workspace
 
+POINT_SOURCES = ("direct", "indirect", "pairs")  # cd_point_changes.source
+
 MASK_KINDS = ("pair", "master")
 REGIONS = ("common", "full")
 PER = ("pair", "image")
@@ -153,9 +155,9 @@ def _point_scores(predicted: set[int], truth: set[int]) -> dict:
 
 def evaluate_points(ws: Workspace, gt_file: Path, model=None) -> dict:
     """Precision, recall and F1 of the changed 3D points (cd_point_changes) against the
-    ground truth, nuisance points left out: all together and per source (``direct``: points
-    with a direct vote; ``indirect``: points changed by indirect votes only). A source's
-    recall is its share of all truly changed points. ``model``: the workspace's pycolmap model
+    ground truth, nuisance points left out: all together and per source (``direct``: a master
+    mask marked one of its observations; ``indirect``: propagation did; ``pairs``: only the
+    pairs' votes). A source's recall is its share of all truly changed points. ``model``: the workspace's pycolmap model
     when the caller holds it already."""
     truth = read_point_states(gt_file)
     store, read = open_workspace(ws, readonly=True, full_model=model is None)
@@ -171,12 +173,12 @@ def evaluate_points(ws: Workspace, gt_file: Path, model=None) -> dict:
     scored = {p for p, s in truth.items() if s != "nuisance"}
     changed = {p for p, s in truth.items() if s == "changed"}
     by_source = defaultdict(set)
-    for point_id, is_changed, source, *_ in rows:
-        if is_changed and point_id in scored:
-            by_source[source].add(point_id)
+    for row in rows:
+        if row.changed and row.point3D_id in scored:
+            by_source[row.source].add(row.point3D_id)
     out = {"points_scored": len(scored), "points_changed_truth": len(changed),
            "nuisance_left_out": len(truth) - len(scored),
-           "all": _point_scores(by_source["direct"] | by_source["indirect"], changed)}
-    for source in ("direct", "indirect"):
+           "all": _point_scores(set().union(*by_source.values()), changed)}
+    for source in POINT_SOURCES:
         out[source] = _point_scores(by_source[source], changed)
     return out

@@ -188,6 +188,22 @@ def guided_unchanged(a: SideInputs, b: SideInputs, b_from_a: ImageTransfer, cand
     return test_a.unchanged(len(a.kp)), test_b.unchanged(len(b.kp))
 
 
+def guided_found(a: SideInputs, b: SideInputs, b_from_a: ImageTransfer, candidate_a: np.ndarray,
+                 a_in_b: np.ndarray, options: "DetectOptions") -> np.ndarray:
+    """(N_a,) bool: candidate keypoints of image a whose patch is still at ``a_in_b`` (N_a, 2)
+    in image b: the guided test of one side (``guided_unchanged``), for a pair placed by poses
+    and not aligned (``pose_probe``); ``b_from_a`` gives the frames' scale and orientation."""
+    if a.gray is None or b.gray is None or a.frames is None:
+        raise ValueError("the guided test needs both images and a's keypoints' frames (SideInputs.gray, .frames)")
+    frames = _guided_frames(a, b_from_a, candidate_a, options, a_in_b)
+    test = _GuidedTest(frames, options.guided_quantile)
+    shift = options.guided_octave_shift
+    own, _ = _described(a, frames, np.zeros((0, 4)), shift)
+    test.first(own, _sift_at(b.gray, test.first_there(), shift))
+    test.second(_sift_at(b.gray, test.second_there(), shift))
+    return test.unchanged(len(a.kp))
+
+
 def _described(side: SideInputs, frames: _GuidedFrames, other_frames: np.ndarray,
                octave_shift: float) -> tuple[np.ndarray, np.ndarray]:
     """((n, 128), (m, 128)) float32 descriptors of side's image at its own frames (frames.here,

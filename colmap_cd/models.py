@@ -27,6 +27,12 @@ def filter_model(model: pycolmap.Reconstruction, observations) -> dict:
             "points3D_removed": before["points3D"] - after["points3D"]}
 
 
+def observations_of(model: pycolmap.Reconstruction, point3D_ids) -> list[tuple[int, int]]:
+    """(image_id, point2D_idx) of every observation of the model's points among point3D_ids."""
+    return [(el.image_id, el.point2D_idx) for p in sorted(point3D_ids) if model.exists_point3D(p)
+            for el in model.points3D[p].track.elements]
+
+
 def write_model_atomically(model: pycolmap.Reconstruction, out: Path, overwrite: bool, text: bool = False) -> None:
     """Write a COLMAP model folder whole or not at all (``outputs.folder_written_atomically``)."""
     Path(out).parent.mkdir(parents=True, exist_ok=True)

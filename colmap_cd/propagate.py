@@ -1,4 +1,4 @@
-"""QMPOST, indirect change detection and point states (the ``propagate`` stage).
+"""QMPOST, indirect change detection (the ``propagate`` stage).
 
 Most map images that show a change have no master mask: few queries paired with them. For
 every map image without one, among the master images whose global descriptor similarity is at
@@ -17,9 +17,11 @@ verdict stops at the change's boundary and gives the same answer inside it. Mark
 observations get source ``indirect`` and the distance as evidence; a k-d tree per master
 answers the queries.
 
-Then every 3D point with a changed observation gets a state in cd_point_changes: changed when
-at least ``min_changed_fraction`` of its observations (its track) are marked changed; the
-votes and the source (``direct`` when any of its votes is direct) are stored.
+These marks, and the master masks' direct ones, are the paper's observation-level path
+(``export --include direct|all``); 3D point states come from every pair's votes (evidence.py),
+which name a point's source ``direct`` or ``indirect`` when these marked one of its observations.
+Without master masks (no map image has ``--min-pairs`` detected pairs yet) there is nothing to
+propagate: the stage says so and marks nothing.
 
 The stage reads the whole map at once and is cheap, so it redoes everything whenever what it
 reads changed (master masks, direct marks, descriptors or options) and is skipped otherwise.
@@ -28,22 +30,22 @@ reads changed (master masks, direct marks, descriptors or options) and is skippe
 from __future__ import annotations
 
 import hashlib
-from collections import Counter
+import logging
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from .change_masks import at_keypoints
-from .errors import InputError, MissingStageError
+from .errors import InputError
 from .poses import map_centres_and_axes
 from .describe import load_descriptors
 from .options import option
 from .stage import StageOptions, run_stage
 from .store import Store
-from .workspace import Workspace, open_workspace
+from .workspace import Workspace
 
-SIGNIFICANT_FRACTION = 0.05  # the paper: an image changed in 5 % of its 3D-backed features
+log = logging.getLogger(__name__)
 
 
 RULES = ("nearest", "radius")
@@ -56,9 +58,8 @@ class PropagateOptions(StageOptions):
     max_angle_deg: float = option(float(np.degrees(0.4)), "optical axis angle to the master at most",
                                   unit="degrees")
     radius_m: float = option(1.0, "search radius around the master's judged points", unit="m")
-    min_changed_fraction: float = option(0.5, "share of a point's observations that must be changed")
-    indirect: bool = option(True, "mark images without a master mask from the most similar master (off: point "
-                            "states from the master masks' marks only)")
+    indirect: bool = option(True, "mark images without a master mask from the most similar master (off: only "
+                            "the master masks' own marks)")
     rule: str = option("nearest", "nearest: a point takes the verdict of the master's nearest judged point; radius: "
                        "changed when any changed point of the master is within the radius (the paper)", choices=RULES)
 
@@ -71,7 +72,6 @@ class PropagateOptions(StageOptions):
         self.require("min_similarity", -1 <= self.min_similarity <= 1, "must be in [-1, 1]")
         self.require("max_angle_deg", 0 <= self.max_angle_deg <= 180, "must be in [0, 180]")
         self.require("radius_m", self.radius_m > 0, "must be positive")
-        self.require("min_changed_fraction", 0 < self.min_changed_fraction <= 1, "must be in (0, 1]")
 
 
 @dataclass
@@ -176,23 +176,6 @@ def brute_force_indirect(descriptors, axes, master_descriptors, master_axes, obs
     return out
 
 
-def point_states(changed_observations: list[tuple[int, str]], track_lengths: dict[int, int],
-                 min_changed_fraction: float) -> list[tuple]:
-    """Rows (point3D_id, changed 0/1, source, votes_changed, votes_total) for every point with
-    a changed observation; changed_observations: (point3D_id, source) per marked observation."""
-    votes: dict[int, list[int]] = {}
-    for point_id, source in changed_observations:
-        v = votes.setdefault(point_id, [0, 0])
-        v[0 if source == "direct" else 1] += 1
-    rows = []
-    for point_id in sorted(votes):
-        direct, indirect = votes[point_id]
-        total = track_lengths[point_id]
-        changed = direct + indirect >= min_changed_fraction * total
-        rows.append((point_id, int(changed), "direct" if direct else "indirect", direct + indirect, total))
-    return rows
-
-
 def _observations(model, image_id: int) -> ImageObservations:
     image = model.images[image_id]
     idx = np.asarray(image.get_observation_point2D_idxs(), np.int64)
@@ -220,18 +203,21 @@ def inputs_digest(store: Store) -> str:
 
 
 def main(ws: Workspace, options: PropagateOptions) -> dict:
-    """Mark indirect changes and compute point states; skipped when nothing it reads changed."""
+    """Mark indirect changes; skipped when nothing it reads changed."""
     def body(ctx):
         store, model = ctx.store, ctx.model
         masters = store.master_mask_pair_counts()
+        ctx.counts.update(master_images=len(masters), observations_indirect=0)
         if not masters:
             detected = store.detected_pair_counts()
-            most = max(detected.values(), default=0)
             needed = (store.results_options("aggregate") or {}).get("min_pairs")
-            raise InputError(f"{ws.database}: aggregate formed no master mask: no map image has "
-                             f"{needed or 'the --min-pairs'} detected pairs (the most any has is {most}); add batches, "
-                             "or run 'colmap-cd aggregate WS --min-pairs N' with a lower N")
-        direct = store.observation_changes("direct")  # (image_id, point2D_idx, point3D_id)
+            log.warning("aggregate formed no master mask: no map image has %s detected pairs (the most any has is %d), "
+                        "so nothing is propagated; 3D point states come from every pair's votes ('colmap-cd "
+                        "evidence'). For master masks, add batches or run 'colmap-cd aggregate WS --min-pairs N' with "
+                        "a lower N", needed or "the --min-pairs", max(detected.values(), default=0))
+            with store.transaction():
+                store.write_propagation([])
+            return
         map_ids = sorted(model.reg_image_ids())
         marks = []  # (image_id, point2D_idx, point3D_id, distance, master_image_id)
         if options.indirect:
@@ -258,54 +244,10 @@ def main(ws: Workspace, options: PropagateOptions) -> dict:
                              for j, d in zip(hit, dist))
             ctx.counts.update(images_with_master=int((chosen >= 0).sum()), images_without_master=len(others),
                               descriptor_backend=spec)
-        changed = [(p, "direct") for _, _, p in direct] + [(m[2], "indirect") for m in marks]
-        tracks = {p: model.points3D[p].track.length() for p in {c[0] for c in changed}}
-        states = point_states(changed, tracks, options.min_changed_fraction)
         with store.transaction():
-            store.write_propagation(marks, states)
-        marked_per_image = Counter([i for i, _, _ in direct] + [m[0] for m in marks])
-        significant = sum(n >= SIGNIFICANT_FRACTION * model.images[i].num_points3D for i, n in marked_per_image.items())
-        ctx.counts.update(master_images=len(masters), observations_direct=len(direct), significant_images=significant,
-                          observations_indirect=len(marks), points_with_votes=len(states),
-                          points_changed=sum(r[1] for r in states),
-                          points_changed_direct=sum(r[1] for r in states if r[2] == "direct"),
-                          points_changed_indirect=sum(r[1] for r in states if r[2] == "indirect"))
+            store.write_propagation(marks)
+        ctx.counts.update(observations_direct=len(store.observation_changes("direct")), observations_indirect=len(marks),
+                          images_marked_indirect=len({m[0] for m in marks}))
 
     return run_stage(ws, "propagate", options, body, identity=lambda store: {"inputs": inputs_digest(store)},
                      skip_unchanged=True)
-
-
-def summarise_changes(ws: Workspace, significant_fraction: float = SIGNIFICANT_FRACTION, model=None) -> dict:
-    """What propagate found: the changed 3D points, and per map image the share of its
-    3D-backed features marked changed (``significant`` at or above the fraction). ``model``: the
-    workspace's pycolmap model when the caller holds it already (read otherwise)."""
-    store, read = open_workspace(ws, readonly=True, full_model=model is None)
-    model = read if model is None else model
-    try:
-        if store.results_options("propagate") is None:
-            raise MissingStageError(f"{ws.database}: no changed 3D points yet; run 'colmap-cd propagate' first")
-        stale = store.last_finished_run_options("propagate", {}).get("inputs") != inputs_digest(store)
-        points = store.point_changes()
-        per_image = store.observation_change_counts()  # image_id -> (direct, indirect)
-    finally:
-        store.close()
-    images = []
-    for image_id in sorted(model.reg_image_ids()):
-        image = model.images[image_id]
-        with_3d = image.num_points3D
-        direct, indirect = per_image.get(image_id, (0, 0))
-        fraction = (direct + indirect) / with_3d if with_3d else 0.0
-        images.append({"image_id": image_id, "name": image.name, "features_3d": with_3d,
-                       "changed_direct": direct, "changed_indirect": indirect, "fraction": fraction,
-                       "significant": fraction >= significant_fraction})
-    changed = []
-    for point_id, is_changed, source, votes_changed, votes_total in points:
-        if is_changed:
-            x, y, z = model.points3D[point_id].xyz
-            changed.append({"point3D_id": point_id, "x": float(x), "y": float(y), "z": float(z), "source": source,
-                            "votes_changed": votes_changed, "votes_total": votes_total})
-    return {"stale": stale, "significant_fraction": significant_fraction, "images": images, "points": changed,
-            "summary": {"map_images": len(images), "significant_images": sum(i["significant"] for i in images),
-                        "points3D": model.num_points3D(), "points_changed": len(changed),
-                        "points_changed_direct": sum(p["source"] == "direct" for p in changed),
-                        "points_changed_indirect": sum(p["source"] == "indirect" for p in changed)}}

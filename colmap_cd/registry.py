@@ -72,7 +72,7 @@ STAGES = (
               unit="pair", parallel=True, task="align_pair", worker="AlignWorker", write="write_alignments",
               chunksize=4),
     StageSpec("detect", "detect", "DetectOptions", "QMCHANGE: change masks and keypoint votes of aligned pairs",
-              depends_on=("align",), requires=("align",), results=("pair_masks", "feature_votes"),
+              depends_on=("align",), requires=("align",), results=("pair_masks", "feature_votes", "probes"),
               resets=("pairs_detected",), unit="pair", parallel=True, task="detect_pair_unit", worker="DetectWorker",
               write="write_detections", chunksize=4),
     StageSpec("aggregate", "aggregate", "AggregateOptions", "QMPOST: master change masks and direct marking",
@@ -82,13 +82,16 @@ STAGES = (
     StageSpec("describe", "describe", "DescribeOptions", "global descriptors of the map images",
               results=("global_descriptors", "retrieval_models"), unit="map image", parallel=True,
               task="describe_image", worker="VladWorker", write="write_descriptors", chunksize=8),
-    StageSpec("propagate", "propagate", "PropagateOptions", "QMPOST: indirect change and 3D point states",
+    StageSpec("propagate", "propagate", "PropagateOptions", "QMPOST: indirect change from the master masks",
               depends_on=("aggregate", "describe"), requires=("aggregate", "describe"),
-              results=("indirect_marks", "point_changes")),
-    StageSpec("export", "export", "ExportOptions", "a filtered COLMAP model without the changed observations",
-              requires=("aggregate",), replaces=False, in_run="asked"),
+              results=("indirect_marks",)),
+    StageSpec("evidence", "evidence", "EvidenceOptions", "every pair's votes fused into 3D point states, over "
+              "batches", depends_on=("detect", "propagate"), requires=("detect",),
+              results=("point_changes", "point_evidence"), unit="3D point"),
+    StageSpec("export", "export", "ExportOptions", "a filtered COLMAP model without the changed 3D points",
+              requires=("evidence",), replaces=False, in_run="asked"),
     StageSpec("remap", "remap", "RemapOptions", "re-map the changed areas by SfM and merge them into the "
-              "filtered map", requires=("propagate",), replaces=False, in_run="asked"),
+              "filtered map", requires=("evidence",), replaces=False, in_run="asked"),
 )
 BY_NAME = {s.name: s for s in STAGES}
 #: Every recorded stage in pipeline order, ``queries add`` first (the report's order).
@@ -101,7 +104,7 @@ def spec(name: str) -> StageSpec:
 
 def downstream(stage: str) -> list[str]:
     """The stage and every stage that depends on it, directly or not, upstream first."""
-    out = [stage]
-    for s in out:
-        out.extend(d.name for d in STAGES if s in d.depends_on and d.name not in out)
-    return out
+    found = [stage]
+    for s in found:
+        found.extend(d.name for d in STAGES if s in d.depends_on and d.name not in found)
+    return [s.name for s in STAGES if s.name in found]  # STAGES lists every stage after its dependencies

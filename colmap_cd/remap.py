@@ -3,7 +3,7 @@
 Alignment").
 
 1. The changed area: the map images significantly changed (at least 5 % of their 3D-backed
-   features marked changed) and the query images paired with them by QMGIPS, split into
+   features on changed 3D points, the ``evidence`` stage's states) and the query images paired with them by QMGIPS, split into
    sites: queries linked when their VPS centres are within ``site_radius_m`` and their optical
    axes within ``site_max_angle_rad`` (one stretch of one facade). SfM over a whole street at
    once joins sites that cannot see each other through repeated facades: on the sample street
@@ -53,11 +53,11 @@ from .errors import DegenerateError, InputError
 from .formats import validate_image_name
 from .matching import mutual_ratio_matches
 from .poses import centres_and_axes
-from .propagate import SIGNIFICANT_FRACTION
+from .evidence import SIGNIFICANT_FRACTION
 from .options import option
 from .stage import StageOptions, run_stage
 from .store import Store
-from .models import filter_model, write_model_atomically
+from .models import filter_model, observations_of, write_model_atomically
 from .outputs import check_output_folder
 from .workspace import Workspace
 
@@ -202,9 +202,13 @@ def icp_refine(source: np.ndarray, target: np.ndarray, cameras: np.ndarray, max_
 
 def changed_area(store: Store, model: pycolmap.Reconstruction, fraction: float) -> tuple[list[int], list[int]]:
     """(significantly changed map image ids, query image ids paired with them)."""
-    counts = store.observation_change_counts()
-    changed = sorted(i for i in model.reg_image_ids()
-                     if model.images[i].num_points3D and sum(counts.get(i, (0, 0))) / model.images[i].num_points3D >= fraction)
+    changed_points = {r.point3D_id for r in store.point_changes(changed_only=True)}
+    changed = []
+    for i in sorted(model.reg_image_ids()):
+        image = model.images[i]
+        if image.num_points3D and sum(p.point3D_id in changed_points for p in image.points2D
+                                      if p.has_point3D()) / image.num_points3D >= fraction:
+            changed.append(i)
     changed_set = set(changed)
     queries = sorted({q for q, m in store.pair_image_ids() if m in changed_set})
     return changed, queries
@@ -422,7 +426,7 @@ def main(ws: Workspace, options: RemapOptions) -> dict:
                                                        options.site_radius_m, options.site_max_angle_rad)]
         sites = [site for site in sites if len(site) >= options.min_images]
         # ICP target: the map's points seen by the changed images that are not changed.
-        changed_points = {p for p, is_changed, *_ in store.point_changes() if is_changed}
+        changed_points = {r.point3D_id for r in store.point_changes(changed_only=True)}
         area_points = {model.images[i].points2D[j].point3D_id for i in changed
                        for j in model.images[i].get_observation_point2D_idxs()}
         map_points = np.array([model.points3D[p].xyz for p in sorted(area_points - changed_points)]).reshape(-1, 3)
@@ -445,8 +449,7 @@ def main(ws: Workspace, options: RemapOptions) -> dict:
                                               "cameras that agree with their VPS positions")
             return
         filtered = pycolmap.Reconstruction(model)
-        marked = [(i, j) for source in ("direct", "indirect") for i, j, _ in store.observation_changes(source)]
-        filter_counts = filter_model(filtered, marked)
+        filter_counts = filter_model(filtered, observations_of(filtered, changed_points))
         paired = {}
         for query_id, map_id in store.pair_image_ids():
             paired.setdefault(query_id, []).append(map_id)

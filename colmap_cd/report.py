@@ -35,7 +35,7 @@ from .localize import evaluate_localization
 from .matching import mutual_ratio_matches
 from .metrics import confusion, scores
 from .outputs import check_output_folder, folder_written_atomically
-from .propagate import summarise_changes
+from .evidence import STATES, summarise_changes
 from .registry import PIPELINE_ORDER
 from .executors import LocalExecutor, WorkerState
 from .store import Store
@@ -192,9 +192,13 @@ def render_pair(worker: PairPanels, item) -> tuple[int, tuple[str, list]]:
     return pair_id, (block, row)
 
 
-def top_view(model, changed_ids: set, query_centres: np.ndarray, significant: set, path: Path) -> None:
-    """A matplotlib top view of the map: 3D points (changed in red), map cameras (significantly
-    changed images outlined), query positions. The ground plane is the one orthogonal to the
+POINT_COLOURS = {"unchanged": "tab:green", "unknown": "orange", "changed": "red"}  # drawn in this order
+
+
+def top_view(model, point_states: dict, query_centres: np.ndarray, significant: set, path: Path) -> None:
+    """A matplotlib top view of the map: 3D points coloured by state (point_states: point3D_id
+    -> changed / unchanged / unknown; grey without votes), map cameras (significantly changed
+    images outlined), query positions. The ground plane is the one orthogonal to the
     cameras' mean up direction."""
     import matplotlib
     matplotlib.use("Agg")
@@ -217,14 +221,18 @@ def top_view(model, changed_ids: set, query_centres: np.ndarray, significant: se
 
     ids = np.array(list(model.points3D.keys()))
     xyz = np.array([model.points3D[i].xyz for i in ids]).reshape(-1, 3)
-    changed = np.isin(ids, list(changed_ids))
+    state = np.array([point_states.get(int(i), "") for i in ids], dtype=object)
     p2 = xyz @ plane
     c2, d2 = centres @ plane, forwards @ plane
     span = np.ptp(np.vstack([c2, np.percentile(p2, [1, 99], axis=0)]) if len(p2) else c2, axis=0) + 2.0
     aspect = float(np.clip(span[1] / span[0], 0.4, 2.5))
     fig, ax = plt.subplots(figsize=(8, 1.0 + 6.5 * aspect) if aspect < 1 else (1.5 + 7.5 / aspect, 8), dpi=100)
-    ax.scatter(p2[~changed, 0], p2[~changed, 1], s=0.5, c="0.6", label="3D points", rasterized=True)
-    ax.scatter(p2[changed, 0], p2[changed, 1], s=2, c="red", label="changed 3D points")
+    none = state == ""
+    ax.scatter(p2[none, 0], p2[none, 1], s=0.5, c="0.6", label="3D points without votes", rasterized=True)
+    for name, colour in POINT_COLOURS.items():
+        these = state == name
+        ax.scatter(p2[these, 0], p2[these, 1], s=2 if name == "changed" else 0.8, c=colour,
+                   label=f"{name} 3D points", rasterized=name != "changed")
     arrow = 0.04 * float(span.max())  # viewing directions, drawn this long (m)
     ax.quiver(c2[:, 0], c2[:, 1], d2[:, 0], d2[:, 1], color="tab:blue", angles="xy", scale_units="xy",
               scale=1.0 / arrow, width=0.003)
@@ -383,7 +391,8 @@ def _write(ws, store, model, w: _Writer, options: ReportOptions, gt_masks, gt_po
     all_pairs = store.pairs()
     detected = [p for p in all_pairs if p.status == "detected"]
     masters = store.master_masks(with_mean_query=True)
-    changes = summarise_changes(ws, model=model) if store.results_options("propagate") is not None else None
+    changes = (summarise_changes(ws, model=model, states=STATES) if store.results_options("evidence") is not None
+               else None)
     pair_pages = _pages("pairs", len(detected), options.per_page)
     master_pages = _pages("masters", len(masters), options.per_page)
     nav = _nav(pair_pages, master_pages)
@@ -448,8 +457,11 @@ def _write(ws, store, model, w: _Writer, options: ReportOptions, gt_masks, gt_po
                ["master masks", len(masters)]]
     if changes:
         s = changes["summary"]
-        summary += [["changed 3D points, direct", s["points_changed_direct"]],
-                    ["changed 3D points, indirect", s["points_changed_indirect"]],
+        summary += [["3D points changed", s["points_changed"]],
+                    ["of them marked by master masks (direct, indirect)",
+                     f"{s['points_changed_direct']}, {s['points_changed_indirect']}"],
+                    ["3D points unchanged", s["points_unchanged"]],
+                    ["3D points unknown (too little evidence)", s["points_unknown"]],
                     [f"significantly changed map images (>= {100 * changes['significant_fraction']:.0f} % "
                      "of their 3D-backed features)", s["significant_images"]]]
     sections.append("<h2>Results</h2>" + _table(["", "count"], [[html.escape(k), v] for k, v in summary]))
@@ -487,11 +499,17 @@ def _write(ws, store, model, w: _Writer, options: ReportOptions, gt_masks, gt_po
     _, rotations, translations = store.query_poses()
     query_centres = -np.einsum("qji,qj->qi", rotations, translations)  # -R^T t: the VPS camera centres
     top = w.folder / "img" / "top_view.png"
-    top_view(model, {p["point3D_id"] for p in changes["points"]} if changes else set(), query_centres,
+    top_view(model, {p["point3D_id"]: p["state"] for p in changes["points"]} if changes else {}, query_centres,
              significant, top)
     top_image = cv2.imread(str(top))
     sections.append("<h2>Top view</h2>" + _img("img/top_view.png", top_image,
-                                               "3D points (changed in red), map cameras, queries"))
+                                               "3D points by state (changed red, unknown orange, unchanged green, "
+                                               "no votes grey), map cameras, queries"))
+    if changes and significant:
+        rows = [[html.escape(i["name"]), i["features_3d"], i["changed"], f"{100 * i['fraction']:.1f}"]
+                for i in sorted(changes["images"], key=lambda i: -i["fraction"]) if i["significant"]]
+        sections.append(f"<h2>Significantly changed map images ({len(rows)})</h2>" + _table(
+            ["map image", "3D-backed features", "on changed 3D points", "share %"], rows))
     if pair_rows:
         sections.append(f"<h2>Detected pairs ({len(pair_rows)})</h2>" + _table(
             ["pair", "query", "map image", "model", "inliers", "map side changed %"], pair_rows))

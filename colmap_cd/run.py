@@ -101,11 +101,6 @@ def stage_options(stage: str, config: dict, overrides: dict) -> object:
         raise InputError(f"[{stage}]: {e}") from None
 
 
-def _has_master_masks(ws: Workspace) -> bool:
-    with Store(ws.database, readonly=True) as s:
-        return bool(s.master_mask_pair_counts())
-
-
 def run_batch(ws: Workspace, options: BatchOptions) -> dict:
     """Ingest the batch and run every stage; returns {"batch", "stages": {stage: (counts,
     seconds)}, "summary": {...}}. Options are all built (and checked) before any work."""
@@ -144,20 +139,14 @@ def _run_batch(ws: Workspace, options: BatchOptions) -> dict:
     stages["queries add"] = ({"added": len(result.added), "skipped": len(result.skipped)},
                              time.perf_counter() - started)
     for s in order:
-        if s.name == "propagate" and not _has_master_masks(ws):
-            later = [t.name for t in order[order.index(s) + 1:]]
-            waiting = ", ".join(["propagate", *later[:-1]]) + (f" and {later[-1]} wait" if later else " waits")
-            log.warning("no map image has %d detected pairs yet, so there are no master masks: %s for more "
-                        "batches (or a lower [aggregate] min-pairs)", built["aggregate"].min_pairs, waiting)
-            break
         started = time.perf_counter()
         counts = s.main(ws, built[s.name])
         stages[s.name] = (counts, time.perf_counter() - started)
-    changes = {"points_changed_direct": 0, "points_changed_indirect": 0, "significant_images": 0}
-    if "propagate" in stages:
-        counts = stages["propagate"][0]
+    changes = {"points_changed": 0, "points_changed_direct": 0, "points_changed_indirect": 0, "significant_images": 0}
+    if "evidence" in stages:
+        counts = stages["evidence"][0]
         if counts.get("skipped"):  # nothing changed: the recorded results hold the figures
-            from .propagate import summarise_changes
+            from .evidence import summarise_changes
             counts = summarise_changes(ws)["summary"]
         changes = {k: counts[k] for k in changes}
     with Store(ws.database, readonly=True) as store:
@@ -167,6 +156,7 @@ def _run_batch(ws: Workspace, options: BatchOptions) -> dict:
     summary = {"batch": result.batch, "queries": num_queries, "pairs": len(status),
                "aligned": sum(st in ("aligned", "detected") for st in status),
                "masks": sum(st == "detected" for st in status), "master_masks": masters,
+               "points_changed": changes["points_changed"],
                "points_changed_direct": changes["points_changed_direct"],
                "points_changed_indirect": changes["points_changed_indirect"],
                "significant_images": changes["significant_images"]}

@@ -31,14 +31,14 @@ from .keypoint_states import REASON_NAMES, STATE_NAMES
 from .poses import quaternions_to_rotations
 
 SQL_DIR = importlib.resources.files("colmap_cd.sql")  # sql/ of the repository (pyproject.toml)
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 #: Tables every COLMAP (>= 3.12, pycolmap 4) database has.
 COLMAP_TABLES = frozenset({"cameras", "images", "keypoints", "descriptors", "matches",
                            "two_view_geometries", "rigs", "rig_sensors", "frames", "frame_data"})
 CD_TABLES = ("cd_meta", "cd_queries", "cd_pairs", "cd_alignments", "cd_pair_masks",
              "cd_feature_votes", "cd_master_masks", "cd_global_descriptors", "cd_retrieval_models",
-             "cd_observation_changes", "cd_point_changes", "cd_runs")
+             "cd_observation_changes", "cd_point_changes", "cd_runs", "cd_probes", "cd_point_evidence")
 CAMERA_SENSOR = int(pycolmap.SensorType.CAMERA.value)
 
 #: The results a stage writes, by name (registry.StageSpec.results): (table, the condition of
@@ -53,6 +53,8 @@ RESULT_SETS = {
     "retrieval_models": ("cd_retrieval_models", None),
     "indirect_marks": ("cd_observation_changes", "source = 'indirect'"),
     "point_changes": ("cd_point_changes", None),
+    "probes": ("cd_probes", None),
+    "point_evidence": ("cd_point_evidence", None),
 }
 #: Status updates that send a stage's work units back (registry.StageSpec.resets): (table, its
 #: key, the columns the stage writes, the assignment, which rows).
@@ -110,9 +112,21 @@ class PointChange(NamedTuple):
 
     point3D_id: int
     changed: int  # 0 / 1
-    source: str | None  # direct / indirect
+    source: str | None  # direct / indirect (a master mask marked an observation) / pairs
     votes_changed: int
     votes_total: int
+    state: str  # changed / unchanged / unknown
+    log_odds: float
+    confidence: float  # P(changed)
+
+
+class RejectedPair(NamedTuple):
+    """A rejected pair detect probes by the query's VPS pose (no homography)."""
+
+    pair_id: int
+    query_image_id: int
+    map_image_id: int
+    map_from_query: None = None
 
 
 @dataclass(frozen=True)
@@ -540,20 +554,52 @@ class Store:
         return [AlignedPair(r[0], r[1], r[2], np.frombuffer(r[3], dtype=np.float64).reshape(3, 3)) for r in rows]
 
     def write_detections(self, results) -> None:
-        """Record ``(pair_id, map SideResult, query SideResult)``: both masks as PNG, the map
-        keypoints' votes, and the pair's status ``detected``."""
+        """Record ``(pair_id, map SideResult, query SideResult)`` of aligned pairs (both masks
+        as PNG, the map keypoints' votes with whether the map-side mask covers them, the status
+        ``detected``) and ``(pair_id, ProbeResult, None)`` of rejected pairs (the votes and a
+        cd_probes row; the status stays ``rejected``)."""
         for pair_id, map_side, query_side in results:
-            for side, r in (("map", map_side), ("query", query_side)):
-                self.conn.execute("INSERT OR REPLACE INTO cd_pair_masks (pair_id, side, mask, changed_fraction)"
-                                  " VALUES (?, ?, ?, ?)", (int(pair_id), side, _encode(r.mask), r.changed_fraction))
+            if query_side is not None:
+                for side, r in (("map", map_side), ("query", query_side)):
+                    self.conn.execute("INSERT OR REPLACE INTO cd_pair_masks (pair_id, side, mask, changed_fraction)"
+                                      " VALUES (?, ?, ?, ?)", (int(pair_id), side, _encode(r.mask), r.changed_fraction))
+            else:
+                self.conn.execute("INSERT OR REPLACE INTO cd_probes (pair_id, num_candidates, num_matched, offset_x,"
+                                  " offset_y) VALUES (?, ?, ?, ?, ?)", (int(pair_id), map_side.num_candidates,
+                                                                        map_side.num_matched, *map_side.offset_px))
             self.conn.execute("DELETE FROM cd_feature_votes WHERE pair_id = ?", (int(pair_id),))
             # One statement per pair, its rows as a JSON array that SQLite unpacks: half the time
             # of binding ~3,000 rows one by one (the driver writes while the workers detect).
-            votes = json.dumps(list(zip(STATE_NAMES[map_side.states].tolist(), REASON_NAMES[map_side.reasons].tolist())))
+            votes = json.dumps(list(zip(STATE_NAMES[map_side.states].tolist(), REASON_NAMES[map_side.reasons].tolist(),
+                                        map_side.in_mask.astype(int).tolist())))
             self.conn.execute(
-                "INSERT INTO cd_feature_votes (pair_id, point2D_idx, state, reason) SELECT ?, key,"
-                " json_extract(value, '$[0]'), json_extract(value, '$[1]') FROM json_each(?)", (int(pair_id), votes))
-            self.conn.execute("UPDATE cd_pairs SET status = 'detected' WHERE pair_id = ?", (int(pair_id),))
+                "INSERT INTO cd_feature_votes (pair_id, point2D_idx, state, reason, in_mask) SELECT ?, key,"
+                " json_extract(value, '$[0]'), json_extract(value, '$[1]'), json_extract(value, '$[2]')"
+                " FROM json_each(?)", (int(pair_id), votes))
+            if query_side is not None:
+                self.conn.execute("UPDATE cd_pairs SET status = 'detected' WHERE pair_id = ?", (int(pair_id),))
+
+    def rejected_pairs_to_probe(self) -> list[RejectedPair]:
+        """The rejected pairs without probe results, by pair id."""
+        return [RejectedPair(*r) for r in self.conn.execute(
+            "SELECT pair_id, query_image_id, map_image_id FROM cd_pairs WHERE status = 'rejected'"
+            " AND pair_id NOT IN (SELECT pair_id FROM cd_probes) ORDER BY pair_id")]
+
+    def judged_votes(self) -> dict[str, np.ndarray]:
+        """Every changed or unchanged vote, as arrays of one length V: pair_id, map_image_id,
+        point2D_idx, changed (bool), in_mask (bool), probe (bool: of a rejected pair) and batch
+        (the query's batch's index in ``batches()``), ordered by map image."""
+        batch_index = {b: i for i, b in enumerate(self.batches())}
+        rows = self.conn.execute(
+            "SELECT v.pair_id, p.map_image_id, v.point2D_idx, v.state = 'changed', coalesce(v.in_mask, 0),"
+            " p.status = 'rejected', q.batch"
+            " FROM cd_feature_votes v JOIN cd_pairs p USING (pair_id) JOIN cd_queries q ON q.image_id = p.query_image_id"
+            " WHERE v.state != 'ignored' ORDER BY p.map_image_id, v.pair_id, v.point2D_idx").fetchall()
+        columns = list(zip(*rows)) if rows else [()] * 7
+        return {"pair_id": np.asarray(columns[0], np.int64), "map_image_id": np.asarray(columns[1], np.int64),
+                "point2D_idx": np.asarray(columns[2], np.int64), "changed": np.asarray(columns[3], bool),
+                "in_mask": np.asarray(columns[4], bool), "probe": np.asarray(columns[5], bool),
+                "batch": np.asarray([batch_index[b] for b in columns[6]], np.int64)}
 
     def pair_masks(self, side: str) -> list[PairMask]:
         """One side's masks of every detected pair, by pair id."""
@@ -681,6 +727,19 @@ class Store:
             out[image_id] = (n, i) if source == "direct" else (d, n)
         return out
 
+    def evidence_inputs_summary(self) -> list[tuple]:
+        """Rows that change whenever evidence's inputs do: the judged votes per pair, the
+        batches, the observation marks per image and source, and the count of invalidations."""
+        rows = self.conn.execute(
+            "SELECT 'votes', pair_id, count(*), sum(state = 'changed'), sum(coalesce(in_mask, -1)), sum(point2D_idx)"
+            " FROM cd_feature_votes WHERE state != 'ignored' GROUP BY pair_id ORDER BY pair_id").fetchall()
+        rows += self.conn.execute("SELECT 'batch', batch, count(*), min(image_id) FROM cd_queries GROUP BY batch"
+                                  " ORDER BY batch").fetchall()
+        rows += self.conn.execute("SELECT 'marks', image_id, source, count(*) FROM cd_observation_changes"
+                                  " GROUP BY image_id, source ORDER BY image_id, source").fetchall()
+        rows += self.conn.execute("SELECT key, value FROM cd_meta WHERE key = 'invalidations'").fetchall()
+        return rows
+
     def propagate_inputs_summary(self) -> list[tuple]:
         """Rows that change whenever propagate's inputs do: master masks with their pair
         counts, direct marks per image, descriptors per backend, and the count of
@@ -694,22 +753,41 @@ class Store:
         rows += self.conn.execute("SELECT key, value FROM cd_meta WHERE key = 'invalidations'").fetchall()
         return rows
 
-    def write_propagation(self, marks, states) -> None:
+    def write_propagation(self, marks) -> None:
         """Replace the indirect observation changes with ``marks`` (image_id, point2D_idx,
-        point3D_id, distance, master_image_id) and the point states with ``states``
-        (point3D_id, changed, source, votes_changed, votes_total)."""
-        self.clear_result_sets(("indirect_marks", "point_changes"))
+        point3D_id, distance, master_image_id)."""
+        self.clear_result_sets(("indirect_marks",))
         self.conn.executemany(
             "INSERT INTO cd_observation_changes (image_id, point2D_idx, point3D_id, source, evidence, master_image_id)"
             " VALUES (?, ?, ?, 'indirect', ?, ?)", marks)
-        self.conn.executemany(
-            "INSERT INTO cd_point_changes (point3D_id, changed, source, votes_changed, votes_total)"
-            " VALUES (?, ?, ?, ?, ?)", states)
 
-    def point_changes(self) -> list[PointChange]:
-        """Every point with votes, by point id."""
+    def marked_points(self) -> dict[int, str]:
+        """point3D_id -> the source of its observations marked by master masks: direct when any
+        is direct, else indirect."""
+        return dict(self.conn.execute("SELECT point3D_id, min(source) FROM cd_observation_changes GROUP BY point3D_id"))
+
+    def write_point_states(self, states, evidence) -> None:
+        """Replace the point states with ``states`` (PointChange rows) and the per-batch
+        contributions with ``evidence`` (point3D_id, batch, log_odds, votes_changed, votes_unchanged)."""
+        self.clear_result_sets(("point_changes", "point_evidence"))
+        self.conn.executemany(
+            "INSERT INTO cd_point_changes (point3D_id, changed, source, votes_changed, votes_total, state, log_odds,"
+            " confidence) VALUES (?, ?, ?, ?, ?, ?, ?, ?)", states)
+        self.conn.executemany("INSERT INTO cd_point_evidence (point3D_id, batch, log_odds, votes_changed, "
+                              "votes_unchanged) VALUES (?, ?, ?, ?, ?)", evidence)
+
+    def point_changes(self, changed_only: bool = False) -> list[PointChange]:
+        """Every point with evidence (or only those changed), by point id."""
+        where = " WHERE changed = 1" if changed_only else ""
         return [PointChange(*r) for r in self.conn.execute(
-            "SELECT point3D_id, changed, source, votes_changed, votes_total FROM cd_point_changes ORDER BY point3D_id")]
+            "SELECT point3D_id, changed, source, votes_changed, votes_total, coalesce(state, CASE changed WHEN 1 THEN"
+            " 'changed' ELSE 'unknown' END), log_odds, confidence FROM cd_point_changes" + where +
+            " ORDER BY point3D_id")]
+
+    def point_evidence(self) -> list[tuple]:
+        """(point3D_id, batch, log_odds, votes_changed, votes_unchanged) of every point and batch."""
+        return self.conn.execute("SELECT point3D_id, batch, log_odds, votes_changed, votes_unchanged"
+                                 " FROM cd_point_evidence ORDER BY point3D_id, batch").fetchall()
 
     def query_image_dirs(self) -> dict[int, str]:
         return dict(self.conn.execute("SELECT image_id, image_dir FROM cd_queries"))

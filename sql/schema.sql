@@ -60,7 +60,18 @@ CREATE TABLE IF NOT EXISTS cd_feature_votes (
     point2D_idx  INTEGER NOT NULL,  -- map image keypoint index
     state        TEXT    NOT NULL CHECK (state IN ('changed', 'unchanged', 'ignored')),
     reason       TEXT,
+    in_mask      INTEGER,  -- 1 when the pair's map-side mask (a rejected pair's: its probe's) covers the keypoint
     PRIMARY KEY (pair_id, point2D_idx)
+);
+
+-- Rejected pairs whose map keypoints were tested by the query's VPS pose (detect, pose_probe.py);
+-- their votes are in cd_feature_votes.
+CREATE TABLE IF NOT EXISTS cd_probes (
+    pair_id         INTEGER PRIMARY KEY NOT NULL REFERENCES cd_pairs(pair_id),
+    num_candidates  INTEGER NOT NULL,  -- map keypoints tested
+    num_matched     INTEGER NOT NULL,  -- descriptor matches that corrected the pose (0: not corrected)
+    offset_x        REAL    NOT NULL,  -- the correction, query pixels
+    offset_y        REAL    NOT NULL
 );
 
 CREATE TABLE IF NOT EXISTS cd_master_masks (
@@ -103,10 +114,23 @@ CREATE INDEX IF NOT EXISTS cd_observation_changes_point ON cd_observation_change
 
 CREATE TABLE IF NOT EXISTS cd_point_changes (
     point3D_id     INTEGER PRIMARY KEY NOT NULL,
-    changed        INTEGER NOT NULL CHECK (changed IN (0, 1)),
-    source         TEXT,
+    changed        INTEGER NOT NULL CHECK (changed IN (0, 1)),  -- state = 'changed'
+    source         TEXT,     -- direct, indirect: a master mask marked one of its observations; pairs otherwise
     votes_changed  INTEGER NOT NULL,
-    votes_total    INTEGER NOT NULL
+    votes_total    INTEGER NOT NULL,  -- judged votes (changed or unchanged) of the batches counted
+    state          TEXT,     -- changed, unchanged or unknown (too little evidence)
+    log_odds       REAL,     -- fused log-odds of changed against unchanged, prior included
+    confidence     REAL      -- P(changed) = 1 / (1 + exp(-log_odds))
+);
+
+-- Each batch's fused contribution to a 3D point (evidence), so states can be recomputed without a batch.
+CREATE TABLE IF NOT EXISTS cd_point_evidence (
+    point3D_id       INTEGER NOT NULL,
+    batch            TEXT    NOT NULL,
+    log_odds         REAL    NOT NULL,  -- this batch's votes, capped (before the decay of older batches)
+    votes_changed    INTEGER NOT NULL,
+    votes_unchanged  INTEGER NOT NULL,
+    PRIMARY KEY (point3D_id, batch)
 );
 
 CREATE TABLE IF NOT EXISTS cd_runs (

@@ -99,9 +99,9 @@ def detected_street(aligned_street, street, tmp_path_factory) -> Workspace:
 
 @pytest.fixture(scope="session")
 def propagated_street(detected_street, tmp_path_factory) -> Workspace:
-    """detected_street copied, with aggregate, describe (VLAD) and propagate run with default
-    options; read only."""
-    from colmap_cd import aggregate, propagate, describe
+    """detected_street copied, with aggregate, describe (VLAD), propagate and evidence run with
+    default options: every 3D point's state; read only."""
+    from colmap_cd import aggregate, evidence, propagate, describe
 
     root = tmp_path_factory.mktemp("propagated") / "ws"
     shutil.copytree(detected_street.root, root)
@@ -109,6 +109,7 @@ def propagated_street(detected_street, tmp_path_factory) -> Workspace:
     aggregate.main(ws, aggregate.AggregateOptions(progress=False))
     describe.main(ws, describe.DescribeOptions(progress=False))
     propagate.main(ws, propagate.PropagateOptions(progress=False))
+    evidence.main(ws, evidence.EvidenceOptions(progress=False))
     return ws
 
 

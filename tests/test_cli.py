@@ -9,6 +9,7 @@ import sys
 import pytest
 
 from colmap_cd.cli import main
+from colmap_cd.store import Store
 
 from helpers import keep_first_pairs, sparse_checksums
 
@@ -22,7 +23,7 @@ def _run(capsys, *argv):
 def test_init_queries_status_round_trip(map_copy, query_subset, capsys):
     ws = map_copy.root
     code, out, _ = _run(capsys, "init", ws, "--quiet")
-    assert code == 0 and "created cd_ schema version 2; 48 map images" in out
+    assert code == 0 and "created cd_ schema version 3; 48 map images" in out
     code, out, _ = _run(capsys, "init", ws, "--quiet")
     assert code == 0 and "already initialised" in out
     images, poses, intrinsics = query_subset(3)
@@ -84,7 +85,10 @@ def test_pairs_align_and_detect_commands_do_the_work(aligned_street, copy_worksp
     assert code == 0 and out.strip() == "aligned 0, rejected 0 of 0 pairs to do"
     labels = f"labels:{street / 'gt' / 'semantics'}"
     code, out, _ = _run(capsys, "detect", ws.root, "--semantics", labels, "--workers", "2", "--quiet")
-    assert code == 0 and out.strip() == f"detected changes in {aligned} of {aligned} aligned pairs to do"
+    probed = f"; {rejected} rejected pairs probed by their VPS poses" if rejected else ""
+    assert code == 0 and out.strip() == f"detected changes in {aligned} of {aligned} aligned pairs to do{probed}"
+    with Store(ws.database) as s:
+        assert len(s.conn.execute("SELECT * FROM cd_probes").fetchall()) == rejected
     code, out, err = _run(capsys, "align", ws.root, "--min-inliers", "2", "--quiet")
     assert code == 2 and err.strip() == "colmap-cd: error: --min-inliers must be at least 4, got 2"
     with pytest.raises(SystemExit) as e:
@@ -116,8 +120,8 @@ def test_demo_command_runs_the_mission_on_the_sample(street, tmp_path):
     pairs_f1, master_f1, precision, recall = map(float, re.search(
         r"pairs \(map side\) ([\d.]+), master masks ([\d.]+); changed 3D points precision ([\d.]+), recall ([\d.]+)",
         proc.stdout).groups())
-    # Near the figures in benchmarks/README.md (0.849, 0.887, 0.993 / 0.455).
-    assert pairs_f1 >= 0.83 and master_f1 >= 0.87 and precision >= 0.98 and recall >= 0.44
+    # Near the figures in benchmarks/README.md (0.849, 0.887, 0.949 / 0.884).
+    assert pairs_f1 >= 0.83 and master_f1 >= 0.87 and precision >= 0.93 and recall >= 0.86
     rows = {line.split(" | ")[0].strip("| "): line for line in lines if re.match(r"\| (original|filtered|re-mapped) ", line)}
     assert sorted(rows) == ["filtered", "original", "re-mapped"]
     for row in rows.values():

@@ -33,14 +33,14 @@ else:
 """
 
 RESULTS = {"align": "cd_alignments", "detect": "cd_pair_masks", "aggregate": "cd_master_masks",
-           "propagate": "cd_point_changes"}
+           "propagate": "cd_observation_changes"}
 # What each stage's results are compared on after the resumed run (what it and the stages
 # before it wrote; the reference also holds what later stages wrote).
 COMPARED = {"align": ("SELECT * FROM cd_pairs", "SELECT * FROM cd_alignments"),
             "detect": ("SELECT * FROM cd_pairs", "SELECT * FROM cd_pair_masks"),
             "aggregate": ("SELECT * FROM cd_master_masks", "SELECT * FROM cd_feature_votes",
                           "SELECT * FROM cd_observation_changes WHERE source = 'direct'"),
-            "propagate": ("SELECT * FROM cd_observation_changes", "SELECT * FROM cd_point_changes")}
+            "propagate": ("SELECT * FROM cd_observation_changes",)}
 
 def _count(db, sql) -> int:
     conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=30)

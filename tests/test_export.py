@@ -1,5 +1,5 @@
-"""Filtered export: no changed observation left, the workspace untouched, and COLMAP 3.8 reads
-what was written."""
+"""Filtered export: no changed 3D point left (or, on the paper's path, no marked observation), the
+workspace untouched, and COLMAP 3.8 reads what was written."""
 
 
 import pycolmap
@@ -14,14 +14,16 @@ from conftest import colmap_model_analyzer
 from helpers import cd_rows, sparse_checksums
 
 
-def test_export_removes_exactly_the_changed_observations(remapped_street):
+def test_export_removes_exactly_the_changed_points(remapped_street):
     ws = remapped_street
     original = pycolmap.Reconstruction(ws.sparse)
     exported = pycolmap.Reconstruction(ws.root / "filtered")
     with Store(ws.database) as s:
-        marked = {(i, j) for src in ("direct", "indirect") for i, j, _ in s.observation_changes(src)}
+        changed = {r.point3D_id for r in s.point_changes() if r.confidence >= 0.9}
         run = [r for r in s.runs() if r["stage"] == "export"][-1]
-    assert len(marked) > 1000 and run["status"] == "finished"
+    marked = {(el.image_id, el.point2D_idx) for p in changed for el in original.points3D[p].track.elements}
+    assert len(changed) > 1000 and run["status"] == "finished" and run["counts"]["points_changed"] == len(changed)
+    assert not changed & set(exported.points3D.keys())
     kept = 0
     for image_id, image in original.images.items():
         out = exported.images[image_id]
@@ -66,15 +68,15 @@ def test_export_leaves_the_workspace_untouched_and_refuses_to_overwrite(propagat
         export.main(ws, export.ExportOptions(output=str(ws.sparse), overwrite=True))
     with Store(ws.database) as s:
         assert len(s.runs()) == runs  # refused before anything was recorded
-    with pytest.raises(InputError, match="--include must be one of direct, all"):
+    with pytest.raises(InputError, match="--include must be one of points, direct, all"):
         export.ExportOptions(output="x", include="some")
 
 
 def test_export_before_change_detection_is_an_input_error(aligned_street, copy_workspace, tmp_path):
     ws = copy_workspace(aligned_street)
     before = cd_rows(ws.database)
-    with pytest.raises(InputError, match="export needs the results of aggregate, and there are none; "
-                                         "run 'colmap-cd aggregate' first"):
+    with pytest.raises(InputError, match="export needs the results of evidence, and there are none; "
+                                         "run 'colmap-cd evidence' first"):
         export.main(ws, export.ExportOptions(output=str(tmp_path / "out")))
     assert not (tmp_path / "out").exists()
     assert cd_rows(ws.database) == before  # not even a cd_runs row: nothing was done

@@ -1,17 +1,14 @@
-"""Indirect change and point states: the kernels on constructed data, against the brute-force
-reference, and the stage, `changes` and `evaluate points` on the sample street."""
+"""Indirect change: the kernels on constructed data, against the brute-force reference, and the
+stage on the sample street."""
 
-import json
 
 import numpy as np
 import pytest
 
 from colmap_cd import propagate
-from colmap_cd.cli import main as cli
 from colmap_cd.errors import InputError, MissingStageError
-from colmap_cd.evaluate import evaluate_points
 from colmap_cd.propagate import (ImageObservations, MasterVerdicts, PropagateOptions, brute_force_indirect,
-                                 choose_masters, indirect_marks, point_states)
+                                 choose_masters, indirect_marks)
 from colmap_cd.store import Store
 
 
@@ -72,54 +69,24 @@ def test_fast_path_equals_brute_force(rule):
         np.testing.assert_allclose(d1, d2)
 
 
-def test_point_states_need_the_changed_share_of_the_track():
-    changed = [(1, "direct"), (1, "indirect"), (2, "indirect"), (3, "direct")]
-    rows = point_states(changed, {1: 3, 2: 4, 3: 2}, 0.5)
-    assert rows == [(1, 1, "direct", 2, 3), (2, 0, "indirect", 1, 4), (3, 1, "direct", 1, 2)]
-
-
-def test_changed_points_on_the_sample(propagated_street, street):
-    result = evaluate_points(propagated_street, street / "gt" / "points3D_state.txt")
-    # Measured on seed 0: precision 0.993, recall 0.455. Recall is bounded by the rebuilt
-    # facade: 730 of the 1,507 changed points are on it and none of its pairs aligns.
-    assert result["all"]["precision"] >= 0.98 and result["all"]["recall"] >= 0.44
-    assert result["direct"]["predicted"] > 500 and result["indirect"]["predicted"] > 0
-    assert result["all"]["predicted"] == result["direct"]["predicted"] + result["indirect"]["predicted"]
-    assert result["nuisance_left_out"] == 530
+def _marks(ws):
+    with Store(ws.database) as s:
+        return s.observation_changes("indirect")
 
 
 def test_rerun_is_skipped_until_inputs_change(propagated_street, copy_workspace):
     ws = copy_workspace(propagated_street)
     assert propagate.main(ws, PropagateOptions(progress=False)) == {"skipped": True}
+    before = _marks(ws)
+    assert len(before) > 100
     with Store(ws.database) as s:
-        before = s.point_changes()
         with s.transaction():  # as if aggregate redid one master image
             s.conn.execute("UPDATE cd_master_masks SET num_pairs = num_pairs + 1 WHERE map_image_id ="
                            " (SELECT min(map_image_id) FROM cd_master_masks)")
     counts = propagate.main(ws, PropagateOptions(progress=False))
-    assert counts["points_changed"] > 0
-    with Store(ws.database) as s:
-        assert s.point_changes() == before
+    assert counts["observations_indirect"] == len(before) and _marks(ws) == before
     without = propagate.main(ws, PropagateOptions(indirect=False, progress=False))
-    assert without["observations_indirect"] == 0 and without["points_changed"] < counts["points_changed"]
-
-
-def test_changes_command(propagated_street, capsys):
-    assert cli(["changes", str(propagated_street.root), "--format", "json"]) == 0
-    result = json.loads(capsys.readouterr().out)
-    s = result["summary"]
-    assert not result["stale"] and s["points_changed"] == len(result["points"]) > 500
-    significant = [i for i in result["images"] if i["significant"]]
-    assert s["significant_images"] == len(significant) >= 3
-    assert all(i["fraction"] >= 0.05 for i in significant)
-    for image in result["images"]:
-        assert image["fraction"] == pytest.approx((image["changed_direct"] + image["changed_indirect"])
-                                                  / image["features_3d"])
-    assert cli(["changes", str(propagated_street.root), "--format", "csv", "--list", "points"]) == 0
-    lines = capsys.readouterr().out.splitlines()
-    assert lines[0] == "point3D_id,x,y,z,source,votes_changed,votes_total" and len(lines) == s["points_changed"] + 1
-    assert cli(["evaluate", "points", str(propagated_street.root), "--gt",
-                str(propagated_street.root.parent.parent.parent / "missing.txt")]) == 2
+    assert without["observations_indirect"] == 0 and not _marks(ws)
 
 
 def test_missing_inputs_are_input_errors(detected_street, propagated_street, copy_workspace):
@@ -142,11 +109,9 @@ def test_results_cleared_and_rebuilt_with_the_same_inputs_are_propagated_again(p
     results were cleared on the way, so it must run again, not be skipped."""
     from colmap_cd import describe
     ws = copy_workspace(propagated_street)
-    with Store(ws.database) as s:
-        before = s.point_changes()
+    before = _marks(ws)
     describe.main(ws, describe.DescribeOptions(clusters=16, progress=False))
     describe.main(ws, describe.DescribeOptions(progress=False))
     counts = propagate.main(ws, PropagateOptions(progress=False))
     assert not counts.get("skipped")
-    with Store(ws.database) as s:
-        assert s.point_changes() == before
+    assert _marks(ws) == before

@@ -42,8 +42,9 @@ def test_defaults_config_and_flags_in_that_order(tmp_path):
 
 
 def test_a_small_first_batch_runs_every_stage(map_copy, query_subset, street, tmp_path, capsys):
-    """Six queries: with the default 20 pairs per master mask nothing can be propagated yet;
-    with min_pairs = 1 from the config the whole pipeline runs, export included."""
+    """Six queries: with the default 20 pairs per master mask none forms, and the points still
+    get states from the pairs' votes; with min_pairs = 1 from the config master masks form and
+    the whole pipeline runs again, export included."""
     ws = map_copy.root
     assert cli(["init", str(ws), "--quiet"]) == 0
     images, poses, intrinsics = query_subset(6)
@@ -51,7 +52,7 @@ def test_a_small_first_batch_runs_every_stage(map_copy, query_subset, street, tm
             "--semantics", f"labels:{street / 'gt' / 'semantics'}", "--batch", "first", "--workers", "1", "--quiet"]
     assert cli(argv) == 0
     out = capsys.readouterr().out
-    assert "batch first: 6 queries" in out and "| propagate" not in out and "| describe |" in out
+    assert "batch first: 6 queries" in out and " 0 master masks" in out and "| evidence |" in out
     config = _config(tmp_path, "[aggregate]\nmin_pairs = 1\n")
     assert cli(argv + ["--config", str(config), "--export", str(tmp_path / "filtered")]) == 0
     out = capsys.readouterr().out
@@ -74,9 +75,10 @@ def test_rerunning_a_batch_changes_nothing(propagated_street, copy_workspace, st
     assert stages["queries add"][0] == {"added": 0, "skipped": 186}
     assert stages["align"][0]["pairs"] == stages["detect"][0]["pairs"] == stages["aggregate"][0]["map_images"] == 0
     assert stages["describe"][0]["described"] == 0 and stages["propagate"][0] == {"skipped": True}
+    assert stages["evidence"][0] == {"skipped": True}
     after = cd_rows(ws.database)
     assert {k: v for k, v in after.items() if k != "cd_runs"} == {k: v for k, v in before.items() if k != "cd_runs"}
     s = result["summary"]
     assert (s["pairs"], s["aligned"], s["masks"], s["master_masks"]) == (180, 152, 152, 5)
     with Store(ws.database) as store:
-        assert s["points_changed_direct"] + s["points_changed_indirect"] == sum(r[1] for r in store.point_changes())
+        assert s["points_changed"] == len(store.point_changes(changed_only=True)) > 1000

@@ -36,10 +36,11 @@ def test_options_are_checked_at_construction_with_the_flag_in_the_message():
 
 
 def test_dependency_chain():
-    assert downstream("align") == ["align", "detect", "aggregate", "propagate"]
-    assert downstream("detect") == ["detect", "aggregate", "propagate"]
-    assert downstream("describe") == ["describe", "propagate"]
-    assert downstream("propagate") == ["propagate"]
+    assert downstream("align") == ["align", "detect", "aggregate", "propagate", "evidence"]
+    assert downstream("detect") == ["detect", "aggregate", "propagate", "evidence"]
+    assert downstream("describe") == ["describe", "propagate", "evidence"]
+    assert downstream("propagate") == ["propagate", "evidence"]
+    assert downstream("evidence") == ["evidence"]
 
 
 def _table_counts(ws):

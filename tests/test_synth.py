@@ -168,3 +168,16 @@ def test_the_hard_preset_keeps_the_street_and_its_ground_truth():
     facade = labels_hard == 1  # ADE20K building
     ratio = (img_hard.astype(float).mean(2) + 1) / (img_default.astype(float).mean(2) + 1)
     assert facade.mean() > 0.2 and np.percentile(ratio[facade], 10) < 0.6 * np.percentile(ratio[facade], 90)
+
+
+def test_a_modern_rebuild_changes_only_the_rebuilt_facade():
+    facade, modern = build_scene(0, "small"), build_scene(0, "small", rebuilt="modern")
+    rebuilt = [c for c in modern.changes if c.kind == "rebuilt"]
+    assert len(rebuilt) == 1 and rebuilt[0].x_from_m < rebuilt[0].x_m < rebuilt[0].x_to_m
+    assert [vars(c) for c in facade.changes if c.kind != "rebuilt"] == \
+        [vars(c) for c in modern.changes if c.kind != "rebuilt"]
+    assert facade.textures.keys() == modern.textures.keys()
+    differ = [key for key in facade.textures if not np.array_equal(facade.textures[key], modern.textures[key])]
+    assert len(differ) == 1 and differ[0][1] == 1  # one texture, at t1: the rebuilt front
+    with pytest.raises(ValueError, match="unknown rebuilt facade 'brick'"):
+        build_scene(0, "small", rebuilt="brick")

@@ -2,6 +2,7 @@
 survive a failed or interrupted run, no tracebacks, and a hint where a command did nothing."""
 
 import logging
+import os
 import shutil
 import signal
 import sqlite3
@@ -144,14 +145,13 @@ def test_ctrl_c_is_exit_130_without_worker_tracebacks(aligned_street, copy_works
     proc = subprocess.Popen([sys.executable, "-m", "colmap_cd.cli", "detect", str(ws.root), "--semantics",
                              f"labels:{street / 'gt' / 'semantics'}", "--workers", "2", "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:  # until workers are detecting
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline:  # until the workers have detected a first batch of pairs
         with Store(ws.database, readonly=True) as s:
-            if s.conn.execute("SELECT count(*) FROM cd_runs WHERE stage = 'detect'").fetchone()[0]:
+            if s.conn.execute("SELECT count(*) FROM cd_pair_masks").fetchone()[0]:
                 break
         time.sleep(0.1)
-    time.sleep(3)
-    import os
+    assert proc.poll() is None  # about 120 pairs are left to do
     os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole process group
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130
@@ -227,20 +227,24 @@ def test_silent_no_ops_say_why(workspace, query_subset, tmp_path, capsys, caplog
     assert "the poses look like world_from_cam" in caplog.text
     capsys.readouterr()
     assert cli(["export", root, "--out", str(tmp_path / "out"), "--quiet"]) == 2
-    assert "export needs the results of aggregate" in capsys.readouterr().err
+    assert "export needs the results of evidence" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
 
 
-def test_propagate_after_an_aggregate_that_formed_no_master_mask_says_what_to_lower(detected_street, copy_workspace,
-                                                                                   capsys):
+def test_without_master_masks_propagate_says_what_to_lower_and_points_still_get_states(detected_street,
+                                                                                      copy_workspace, capsys, caplog):
     ws = copy_workspace(detected_street)
     root = str(ws.root)
     assert cli(["aggregate", root, "--min-pairs", "500", "--quiet"]) == 0
     assert cli(["describe", root, "--quiet"]) == 0
     capsys.readouterr()
-    assert cli(["propagate", root, "--quiet"]) == 2
-    err = capsys.readouterr().err
-    assert "aggregate formed no master mask: no map image has 500 detected pairs" in err and "--min-pairs" in err
+    assert cli(["propagate", root, "--quiet"]) == 0
+    assert capsys.readouterr().out.strip() == "no master masks: nothing propagated"
+    assert "aggregate formed no master mask: no map image has 500 detected pairs" in caplog.text
+    assert "--min-pairs N" in caplog.text and "colmap-cd evidence" in caplog.text
+    assert cli(["evidence", root, "--quiet"]) == 0
+    changed = int(capsys.readouterr().out.split()[0])
+    assert changed > 1000  # from the pairs' votes alone
 
 
 @pytest.mark.check

@@ -80,7 +80,7 @@ def test_colmap38_map_upgrades_and_runs_the_pipeline(colmap38_workspace, street,
 
     code, out, err = _run(capsys, "init", root, "--upgrade", "--quiet")
     assert code == 0, err
-    assert "8 trivial frames" in out and "created cd_ schema version 2; 8 map images" in out
+    assert "8 trivial frames" in out and "created cd_ schema version 3; 8 map images" in out
     # init compares the map's COLMAP 3.8 features with this toolkit's re-extraction of two map
     # images, prints the shares and keeps them in cd_meta.
     with Store(ws.database, readonly=True) as s:

@@ -25,7 +25,7 @@ from ..outputs import check_output_folder, folder_written_atomically
 from ..segmentation.ade20k import ADE20K_ID
 from . import cameras as cams
 from .render import pixel_rays, ray_cast, shade, sun_visibility
-from .scene import BLOCK_M, NUISANCE_LABELS, PRESETS, SIZES, Scene, build_scene
+from .scene import BLOCK_M, NUISANCE_LABELS, PRESETS, REBUILT, SIZES, Scene, build_scene
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +43,7 @@ class SynthOptions:
     size: str = "small"
     preset: str = "default"  # default | hard (shadows, phones' cameras and photometry, distortion)
     map_k1: float | None = None  # radial distortion of the map camera (SIMPLE_RADIAL); None: the preset's
+    rebuilt: str = "facade"  # scene.REBUILT: how the rebuilt facade is rebuilt
     num_workers: int = 0  # 0 = all cores
     overwrite: bool = False
     progress: bool = True
@@ -284,7 +285,9 @@ def build_dataset(out: Path, options: SynthOptions) -> dict:
     map_k1 = options.map_k1 if options.map_k1 is not None else (HARD_MAP_K1 if options.preset == "hard" else 0.0)
     if not -0.5 <= map_k1 <= 0.5:
         raise InputError(f"--map-k1 {map_k1:g}: choose a mild distortion in [-0.5, 0.5]")
-    scene = build_scene(options.seed, options.size, options.preset)
+    if options.rebuilt not in REBUILT:
+        raise InputError(f"unknown rebuilt facade {options.rebuilt!r}; choose from {', '.join(REBUILT)}")
+    scene = build_scene(options.seed, options.size, options.preset, options.rebuilt)
     rng = np.random.default_rng([options.seed, 1])
     maps = cams.map_views(scene, rng, cams.map_camera(map_k1))
     hot = _hot_indices(maps, scene.num_blocks)
@@ -327,7 +330,7 @@ def build_dataset(out: Path, options: SynthOptions) -> dict:
                   for k in ("changed", "unchanged", "nuisance")}
         verified = colmap["verified_matches"]
         summary = {
-            "seed": options.seed, "size": options.size, "preset": options.preset,
+            "seed": options.seed, "size": options.size, "preset": options.preset, "rebuilt": options.rebuilt,
             "map_camera": {"model": maps[0].camera["model"], "params": list(maps[0].camera["params"])},
             "num_map_images": len(maps), "num_queries": len(queries),
             "num_localization_images": len(locs),

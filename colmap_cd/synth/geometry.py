@@ -65,7 +65,8 @@ def pair_transfer_errors(street: Path, ws) -> dict[int, float]:
     built on the sample street ``street``: {pair_id: error}. Facade points from the known
     scene and the queries' true poses."""
     summary = json.loads((street / "summary.json").read_text())
-    scene = build_scene(summary["seed"], summary["size"], summary.get("preset", "default"))
+    scene = build_scene(summary["seed"], summary["size"], summary.get("preset", "default"),
+                        summary.get("rebuilt", "facade"))
     true = {e.name: e for e in read_poses(street / "gt" / "queries_poses_true.txt")}
     intr = {e.name: e for e in read_intrinsics(street / "queries" / "intrinsics.txt")}
     model = pycolmap.Reconstruction(ws.sparse)

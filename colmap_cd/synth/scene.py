@@ -47,6 +47,8 @@ class Change:
     description: str
     x_m: float  # position along the street
     side: int  # +1 left, -1 right
+    x_from_m: float | None = None  # the stretch of street a whole facade's change spans (rebuilt)
+    x_to_m: float | None = None
 
 
 @dataclass
@@ -102,6 +104,8 @@ class Scene:
     num_blocks: int = 1
     illumination: dict = field(default_factory=lambda: ILLUMINATION)  # time -> Illumination
     shadows: bool = False  # cast shadows (the hard preset)
+    rebuilt: str = "facade"  # how the rebuilt facade is rebuilt (REBUILT)
+    seed: int = 0
 
     @property
     def length_m(self) -> float:
@@ -182,15 +186,23 @@ def _paste(texture: np.ndarray, patch_tex: np.ndarray, s0: float, q0: float):
     return x0 / w, (x0 + pw) / w, (h - y1) / h, (h - y1 + ph) / h
 
 
-def build_scene(seed: int, size: str, preset: str = "default") -> Scene:
+#: How the rebuilt facade is rebuilt: facade, a new front from the old one's generator (floors and
+#: shop front where they were); modern, a front in another style (pose_probe.py's hardest case).
+REBUILT = ("facade", "modern")
+
+
+def build_scene(seed: int, size: str, preset: str = "default", rebuilt: str = "facade") -> Scene:
     """Build the street deterministically from ``seed``; the hard preset has the same
-    geometry and textures, with HARD_ILLUMINATION and cast shadows."""
+    geometry and textures, with HARD_ILLUMINATION and cast shadows. ``rebuilt``: REBUILT; the
+    rest of the street is the same either way."""
     if size not in SIZES:
         raise ValueError(f"unknown scene size {size!r}; choose from {sorted(SIZES)}")
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
+    if rebuilt not in REBUILT:
+        raise ValueError(f"unknown rebuilt facade {rebuilt!r}; choose from {', '.join(REBUILT)}")
     rng = np.random.default_rng(seed)
-    scene = Scene(num_blocks=SIZES[size])
+    scene = Scene(num_blocks=SIZES[size], rebuilt=rebuilt, seed=seed)
     if preset == "hard":
         scene.illumination, scene.shadows = HARD_ILLUMINATION, True
     length = scene.length_m
@@ -284,7 +296,12 @@ def _build_block(scene: Scene, rng, block: int, first: bool, last: bool):
     # facade rebuilt: the left building at x = 40 gets a wholly new front.
     c = new_change("rebuilt", "facade rebuilt", 40.0, +1)
     quad, x0, width, height = _quad_at(left, c.x_m)
+    c.x_from_m, c.x_to_m = x0, x0 + width
     scene.textures[(quad.texture_key, 1)] = tx.facade(width, height, rng)
+    if scene.rebuilt == "modern":  # its own random stream: the rest of the street stays as it is
+        c.description = "facade rebuilt in another style"
+        front = tx.modern_front(width, height, np.random.default_rng([scene.seed, block, 3]))
+        scene.textures[(quad.texture_key, 1)] = front
     quad.patches.append(ChangePatch(0.0, 1.0, 0.0, 1.0, c.change_id))
 
     # posters changed in a right-side shop window at x = 44.

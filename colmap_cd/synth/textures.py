@@ -175,6 +175,30 @@ def facade(width_m: float, height_m: float, rng: np.random.Generator) -> np.ndar
     return img
 
 
+def modern_front(width_m: float, height_m: float, rng: np.random.Generator) -> np.ndarray:
+    """A rebuilt front in another style: a glass curtain wall (mullions 1.2-1.7 m apart,
+    spandrel bands at 3.6-4.2 m floors, reflections) over a glazed ground floor, so that nothing
+    of an old facade's layout (window grid, shop front) is where it was."""
+    w, h = _size(width_m, height_m)
+    glass = noise(h, w, rng, (6, 24, 96), (0.4, 0.4, 0.2))
+    tint = np.array(_colour(rng, 60, 160), np.float32)
+    img = np.clip(tint[None, None] * (0.55 + 0.5 * glass[..., None]), 0, 255).astype(np.uint8)
+    metal = _colour(rng, 150, 235) if rng.random() < 0.5 else _colour(rng, 25, 60)
+    panel = _colour(rng, 90, 230)
+    floor_px = int(rng.uniform(3.6, 4.2) * PX_PER_M)
+    band_px = int(rng.uniform(0.5, 0.9) * PX_PER_M)
+    for top in range(h - int(4.8 * PX_PER_M), 0, -floor_px):
+        img[max(0, top - band_px):top] = _tinted(min(band_px, top), w, panel, rng, 18)
+    mullion_px = int(rng.uniform(1.2, 1.7) * PX_PER_M)
+    for x in range(int(rng.uniform(0.2, 0.9) * mullion_px), w, mullion_px):
+        cv2.line(img, (x, 0), (x, h), metal, 4)
+    y0 = h - int(4.8 * PX_PER_M)
+    cv2.line(img, (0, y0), (w, y0), metal, 8)
+    if rng.random() < 0.7:  # the new tenant's name across the top of the ground floor
+        _text(img, rng, (int(0.1 * w), y0 + 10, int(0.9 * w), y0 + 10 + int(0.6 * PX_PER_M)), (245, 245, 245))
+    return img
+
+
 def kiosk(width_m: float, height_m: float, rng: np.random.Generator) -> np.ndarray:
     """One side of a street kiosk: a panelled box covered in posters and a name board."""
     w, h = _size(width_m, height_m)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import cv2  # noqa: F401  (import OpenCV before pycolmap, as colmap_cd does)
 
-from colmap_cd import aggregate, align, describe, detect, export, pairs, propagate, remap
+from colmap_cd import aggregate, align, describe, detect, evidence, export, pairs, propagate, remap
 from colmap_cd.queries import QueryBatchOptions, add_queries
 from colmap_cd.workspace import Workspace, init_workspace
 
@@ -30,7 +30,9 @@ def process_batch(ws: Workspace, images: Path, poses: Path, intrinsics: Path | N
     masters = aggregate.main(ws, aggregate.AggregateOptions(min_pairs=min_pairs, progress=False))
     print(f"{masters['master_masks']} master masks")
     describe.main(ws, describe.DescribeOptions(progress=False))
-    changed = propagate.main(ws, propagate.PropagateOptions(progress=False))
+    propagate.main(ws, propagate.PropagateOptions(progress=False))
+    # Every pair's votes (rejected pairs' too) fused into 3D point states.
+    changed = evidence.main(ws, evidence.EvidenceOptions(progress=False))
     print(f"{changed.get('points_changed', 0)} changed 3D points")
     # The filtered map to localise against now, and the changed areas re-mapped and merged.
     exported = export.main(ws, export.ExportOptions(output=str(ws.root / "filtered"), overwrite=True,

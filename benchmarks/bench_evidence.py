@@ -1,0 +1,85 @@
+"""The evidence stage's fusion at city scale, against a brute-force fusion in the same run.
+
+    python benchmarks/bench_evidence.py [--images 20000] [--votes 10000000] [--batches 5]
+
+Synthetic arrays shaped like a city's map: ``--images`` map images of 2,000 keypoints each,
+60 % of them on 3D points (a point seen by 4 images on average), and ``--votes`` judged votes
+(map image, keypoint, changed, in the mask, of a rejected pair, batch), as ``cd_feature_votes``
+holds them. Times, on one core: the votes' 3D points (``vote_points``), their log-likelihood
+ratios, the fusion (``fuse``: per batch capped, older batches decayed) and the states; then the
+same fusion by dictionaries and loops (``brute_force_fuse``). Exits 1 when the two differ.
+"""
+
+import argparse
+import sys
+import time
+from types import SimpleNamespace
+
+import numpy as np
+
+from colmap_cd.evidence import EvidenceOptions, brute_force_fuse, confidence_of, fuse, states_of, vote_kinds, vote_points
+
+KEYPOINTS_PER_IMAGE = 2000
+
+
+def synthetic_map(num_images: int, rng) -> SimpleNamespace:
+    """image_ids, keypoint_offsets and point3D_ids as MapGeometry holds them."""
+    keypoints = num_images * KEYPOINTS_PER_IMAGE
+    num_points = int(0.6 * keypoints / 4)
+    point3D_ids = np.where(rng.random(keypoints) < 0.6, rng.integers(0, num_points, keypoints), -1)
+    return SimpleNamespace(image_ids=np.arange(1, num_images + 1, dtype=np.int64),
+                           keypoint_offsets=np.arange(0, keypoints + 1, KEYPOINTS_PER_IMAGE, dtype=np.int64),
+                           point3D_ids=point3D_ids.astype(np.int64))
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--images", type=int, default=20_000)
+    parser.add_argument("--votes", type=int, default=10_000_000)
+    parser.add_argument("--batches", type=int, default=5)
+    args = parser.parse_args()
+    rng = np.random.default_rng(0)
+    geometry = synthetic_map(args.images, rng)
+    n = args.votes
+    map_image_ids = rng.integers(1, args.images + 1, n)
+    point2D_idx = rng.integers(0, KEYPOINTS_PER_IMAGE, n)
+    changed, in_mask, probe = rng.random(n) < 0.1, rng.random(n) < 0.1, rng.random(n) < 0.15
+    batch = rng.integers(0, args.batches, n)
+    o = EvidenceOptions(progress=False)
+
+    timings = {}
+    t = time.perf_counter()
+    points = vote_points(geometry, map_image_ids, point2D_idx)
+    timings["3D points of the votes"] = time.perf_counter() - t
+    t = time.perf_counter()
+    llr = o.vote_llrs()[vote_kinds(changed, in_mask, probe)]
+    has = points >= 0
+    points, batch, llr, changed = points[has], batch[has], llr[has], changed[has]
+    timings["log-likelihood ratios"] = time.perf_counter() - t
+    t = time.perf_counter()
+    fused = fuse(points, batch, llr, changed, o.prior_log_odds, o.batch_cap, o.batch_decay)
+    timings["fusion"] = time.perf_counter() - t
+    t = time.perf_counter()
+    states = states_of(fused.log_odds, o.min_confidence)
+    confidence_of(fused.log_odds)
+    timings["states and confidence"] = time.perf_counter() - t
+    total = sum(timings.values())
+    t = time.perf_counter()
+    reference = brute_force_fuse(points, batch, llr, changed, o.prior_log_odds, o.batch_cap, o.batch_decay)
+    brute = time.perf_counter() - t
+
+    same = sorted(reference) == fused.point_ids.tolist() and np.allclose(
+        fused.log_odds, [reference[p] for p in fused.point_ids.tolist()], atol=1e-9)
+    print(f"{args.images:,} map images, {n:,} votes ({int(has.sum()):,} on 3D points), {args.batches} batches, "
+          f"{len(fused.point_ids):,} points with votes ({int((states == 0).sum()):,} changed)\n")
+    print("| step | seconds |\n|---|---|")
+    for step, seconds in timings.items():
+        print(f"| {step} | {seconds:.2f} |")
+    print(f"| **evidence, vectorised (total)** | **{total:.2f}** |")
+    print(f"| brute force (dictionaries and loops), fusion only | {brute:.2f} |")
+    print(f"\nsame log-odds as the brute force: {'yes' if same else 'NO'}")
+    return 0 if same else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

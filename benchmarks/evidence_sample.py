@@ -1,0 +1,143 @@
+"""Changed 3D points from every pair's evidence (issue 22) on the sample streets, against the
+paper's path through master masks.
+
+    python benchmarks/evidence_sample.py [--seeds 0 1 2] [--presets default hard]
+        [--rebuilt facade modern] [--work DIR] [--workers N]
+
+For each preset, rebuilt facade (``synth --rebuilt``) and seed, builds the small street (kept
+in --work with its workspace, so a second run only scores), runs ``colmap-cd run`` on its query
+batch with the defaults and label-map semantics, as the demo does, and prints one row: pairs
+aligned and rejected, pair-mask F1 (map side) and master-mask F1 (full image), the changed 3D
+points' precision / recall of the fused states (``evidence``) and of the paper's path (a point
+changed when half its track is marked by a master mask or by propagation), and the recall of
+the rebuilt facade's changed points by each. Seed 0 of the default preset, rebuilt ``facade``,
+is the one the defaults were chosen on; every other row is held out.
+
+Exits 1 when the fused states of a row differ from a brute-force fusion of the same votes.
+"""
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2  # noqa: F401  (before pycolmap)
+import numpy as np
+
+from colmap_cd.evaluate import evaluate_masks, evaluate_points, read_point_states
+from colmap_cd.evidence import EvidenceOptions, brute_force_fuse, vote_kinds, vote_points
+from colmap_cd.map_geometry import MapGeometry, map_geometry
+from colmap_cd.run import BatchOptions, run_batch
+from colmap_cd.store import Store
+from colmap_cd.synth.build import SynthOptions, build_dataset
+from colmap_cd.workspace import Workspace
+
+
+def street_and_workspace(work: Path, preset: str, rebuilt: str, seed: int, workers: int) -> tuple[Path, Workspace, float]:
+    street = work / f"{preset}_{rebuilt}_{seed}"
+    if not (street / "summary.json").is_file():
+        build_dataset(street, SynthOptions(seed=seed, preset=preset, rebuilt=rebuilt, num_workers=workers,
+                                           progress=False, overwrite=True))
+    ws = Workspace.at(work / f"{preset}_{rebuilt}_{seed}_ws")
+    if ws.root.exists():
+        shutil.rmtree(ws.root)
+    shutil.copytree(street / "map", ws.root)
+    q, gt = street / "queries", street / "gt"
+    started = time.perf_counter()
+    run_batch(ws, BatchOptions(images=q / "images", poses=q / "poses.txt", intrinsics=q / "intrinsics.txt",
+                               batch="sample", semantics=f"labels:{gt / 'semantics'}", num_workers=workers,
+                               progress=False))
+    return street, ws, time.perf_counter() - started
+
+
+def paper_path(ws: Workspace, geometry: MapGeometry) -> set[int]:
+    """Points with at least half their track marked by master masks or propagation (the rule
+    propagate used before issue 22)."""
+    ids = np.asarray(geometry.point3D_ids)
+    track = np.bincount(ids[ids >= 0])
+    with Store(ws.database, readonly=True) as s:
+        marked = np.array([o.point3D_id for source in ("direct", "indirect") for o in s.observation_changes(source)],
+                          np.int64)
+    counts = np.bincount(marked, minlength=len(track)) if len(marked) else np.zeros(len(track))
+    return {int(p) for p in np.nonzero((counts > 0) & (counts >= 0.5 * track[:len(counts)]))[0]}
+
+
+def rebuilt_points(street: Path, geometry: MapGeometry, truth: dict) -> set[int]:
+    """The truly changed points on the rebuilt facade (its stretch of street, on its side)."""
+    changes = json.loads((street / "gt" / "changes.json").read_text())["changes"]
+    out = set()
+    for c in changes:
+        if c["kind"] == "rebuilt":
+            xyz = np.asarray(geometry.point_xyz)
+            on = ((xyz[:, 0] >= c["x_from_m"]) & (xyz[:, 0] <= c["x_to_m"]) & (np.abs(xyz[:, 1] - 8.0 * c["side"]) < 0.5))
+            out |= {int(p) for p in np.asarray(geometry.point_ids)[on] if truth.get(int(p)) == "changed"}
+    return out
+
+
+def fused_matches_brute_force(ws: Workspace, geometry: MapGeometry) -> bool:
+    o = EvidenceOptions(progress=False)
+    with Store(ws.database, readonly=True) as s:
+        votes = s.judged_votes()
+        stored = {r.point3D_id: r.log_odds for r in s.point_changes()}
+    points = vote_points(geometry, votes["map_image_id"], votes["point2D_idx"])
+    llr = o.vote_llrs()[vote_kinds(votes["changed"], votes["in_mask"], votes["probe"])]
+    has = points >= 0
+    reference = brute_force_fuse(points[has], votes["batch"][has], llr[has], votes["changed"][has], o.prior_log_odds,
+                                 o.batch_cap, o.batch_decay)
+    return stored.keys() == reference.keys() and all(abs(stored[p] - reference[p]) < 1e-9 for p in stored)
+
+
+def scores(predicted: set, changed: set) -> tuple[float, float]:
+    tp = len(predicted & changed)
+    return (tp / len(predicted) if predicted else 1.0), tp / len(changed)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--presets", nargs="+", default=["default", "hard"])
+    parser.add_argument("--rebuilt", nargs="+", default=["facade", "modern"])
+    parser.add_argument("--work", type=Path)
+    parser.add_argument("--workers", type=int, default=0)
+    args = parser.parse_args()
+    work = args.work or Path(tempfile.mkdtemp(prefix="evidence_sample_"))
+    work.mkdir(parents=True, exist_ok=True)
+    print("| preset | rebuilt | seed | aligned / rejected | pair F1 | master F1 | fused P / R | paper path P / R | "
+          "rebuilt facade R fused / paper | run s |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    ok = True
+    for preset in args.presets:
+        for rebuilt in args.rebuilt:
+            for seed in args.seeds:
+                street, ws, seconds = street_and_workspace(work, preset, rebuilt, seed, args.workers)
+                gt = street / "gt"
+                truth = read_point_states(gt / "points3D_state.txt")
+                scored = {p for p, s in truth.items() if s != "nuisance"}
+                changed = {p for p, s in truth.items() if s == "changed"}
+                geometry = MapGeometry(map_geometry(ws.root / "cd_cache", ws.sparse).folder)
+                points = evaluate_points(ws, gt / "points3D_state.txt")["all"]
+                paper = paper_path(ws, geometry) & scored
+                paper_p, paper_r = scores(paper, changed)
+                rebuilt_changed = rebuilt_points(street, geometry, truth)
+                with Store(ws.database, readonly=True) as s:
+                    status = [p.status for p in s.pairs()]
+                    fused = {r.point3D_id for r in s.point_changes(changed_only=True)}
+                    masters = bool(s.master_mask_pair_counts())
+                pair_f1 = evaluate_masks(ws, gt / "change_masks").pooled["F1"]
+                master_f1 = (evaluate_masks(ws, gt / "change_masks", masks="master", region="full").pooled["F1"]
+                             if masters else float("nan"))
+                same = fused_matches_brute_force(ws, geometry)
+                ok &= same
+                print(f"| {preset} | {rebuilt} | {seed} | {status.count('detected')} / {status.count('rejected')} | "
+                      f"{pair_f1:.3f} | {master_f1:.3f} | {points['precision']:.3f} / {points['recall']:.3f} | "
+                      f"{paper_p:.3f} / {paper_r:.3f} | {scores(fused, rebuilt_changed)[1]:.3f} / "
+                      f"{scores(paper, rebuilt_changed)[1]:.3f} ({len(rebuilt_changed)}) | {seconds:.0f} |"
+                      + ("" if same else " FUSION DIFFERS FROM BRUTE FORCE"), flush=True)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

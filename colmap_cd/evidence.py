@@ -1,0 +1,282 @@
+"""Changed 3D points from every pair's evidence, over batches (the ``evidence`` stage).
+
+Master masks form only where one map image collects many pairs, and the biggest changes break
+alignment; the votes of every pair say more. Each judged vote of a map keypoint with a 3D point
+(``cd_feature_votes``: changed or unchanged; ignored votes say nothing) is evidence about that
+point: a log-likelihood ratio of changed against unchanged, by what kind of vote it is:
+
+  ===============================  =========================  ===============================
+  vote                             of an aligned pair         of a rejected pair
+  ===============================  =========================  ===============================
+  changed, inside the mask         ``llr_changed_in_mask``    ``llr_probe_changed_in_mask``
+  changed, outside the mask        ``llr_changed``            ``llr_probe_changed``
+  unchanged, inside the mask       ``llr_unchanged_in_mask``  ``llr_probe_unchanged_in_mask``
+  unchanged, outside the mask      ``llr_unchanged``          ``llr_probe_unchanged``
+  ===============================  =========================  ===============================
+
+An aligned pair's mask is its map-side change mask; a rejected pair's is its probe's
+(pose_probe.py: the map keypoints projected by the query's VPS pose and tested there, the
+segments whose votes say changed).
+The defaults are the log ratios of each kind's frequency among the votes of truly changed and
+truly unchanged points on the sample's tuning seed (benchmarks/evidence_sample.py), rounded.
+The mask is the pair's decision over the keypoint's segment (votes around it, the same-structure
+test), so a keypoint inside it says more than its own descriptor test; the master masks of the
+paper are means of these masks and need nothing more.
+
+Votes of one batch are summed per point and the sum is capped at ``batch_cap`` (one batch's
+votes of a point are not independent: the same map image, queries of one afternoon). Batches are
+combined in the order they arrived, each older one's sum multiplied by ``batch_decay`` for every
+newer batch that has votes of the point, so the newest evidence wins: a change undone, or an old
+false alarm, follows what the newer queries see. With the prior, the point's log-odds L and its
+confidence P(changed) = 1 / (1 + exp(-L)): ``changed`` when P >= ``min_confidence``,
+``unchanged`` when P <= 1 - ``min_confidence``, ``unknown`` between (too little evidence). Every
+batch's capped sum is kept in ``cd_point_evidence``; ``--drop-batch NAME`` recomputes the states
+without the named batches' votes.
+
+The stage reads the whole map's votes at once and is cheap (10 million votes in seconds,
+benchmarks/bench_evidence.py), so it redoes everything when what it reads changed and is skipped
+otherwise.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import InputError, MissingStageError
+from .map_geometry import MapGeometry, map_geometry
+from .options import option
+from .stage import StageOptions, run_stage
+from .store import Store
+from .workspace import Workspace
+
+log = logging.getLogger(__name__)
+
+SIGNIFICANT_FRACTION = 0.05  # the paper: an image changed in 5 % of its 3D-backed features
+STATES = ("changed", "unchanged", "unknown")
+
+
+@dataclass
+class EvidenceOptions(StageOptions):
+    # Log-likelihood ratios, chosen on the sample's seed 0 (benchmarks/README.md, "Issue 22").
+    llr_changed_in_mask: float = option(7.5, "aligned pair: a changed vote inside the pair's mask")
+    llr_changed: float = option(0.0, "aligned pair: a changed vote outside the pair's mask")
+    llr_unchanged_in_mask: float = option(3.0, "aligned pair: an unchanged vote inside the pair's mask")
+    llr_unchanged: float = option(-2.3, "aligned pair: an unchanged vote outside the pair's mask")
+    llr_probe_changed_in_mask: float = option(4.25, "rejected pair: a changed vote inside the probe's mask")
+    llr_probe_changed: float = option(2.25, "rejected pair: a changed vote outside the probe's mask")
+    llr_probe_unchanged_in_mask: float = option(3.25, "rejected pair: an unchanged vote inside the probe's mask")
+    llr_probe_unchanged: float = option(0.0, "rejected pair: an unchanged vote outside the probe's mask")
+    prior_log_odds: float = option(-1.0, "log-odds of changed before any vote")
+    batch_cap: float = option(8.0, "one batch's summed log-odds of a point is capped at this, both ways")
+    batch_decay: float = option(0.5, "an older batch's sum is multiplied by this for every newer batch with votes "
+                                "of the point")
+    min_confidence: float = option(0.9, "changed when P(changed) is at least this, unchanged when at most 1 minus "
+                                   "it, unknown between")
+    drop_batches: tuple = option((), "batches whose votes are left out", flag="--drop-batch", metavar="NAME,NAME,...")
+
+    def check(self):
+        self.drop_batches = tuple(self.drop_batches)
+        self.require("batch_cap", self.batch_cap > 0, "must be positive")
+        self.require("batch_decay", 0 <= self.batch_decay <= 1, "must be in [0, 1]")
+        self.require("min_confidence", 0.5 <= self.min_confidence < 1, "must be in [0.5, 1)")
+
+    def vote_llrs(self) -> np.ndarray:
+        """(8,) the log-likelihood ratio of each vote kind (vote_kinds' codes)."""
+        return np.array([self.llr_changed_in_mask, self.llr_changed, self.llr_unchanged_in_mask,
+                         self.llr_unchanged, self.llr_probe_changed_in_mask, self.llr_probe_changed,
+                         self.llr_probe_unchanged_in_mask, self.llr_probe_unchanged])
+
+
+def vote_kinds(changed: np.ndarray, in_mask: np.ndarray, probe: np.ndarray) -> np.ndarray:
+    """(V,) int codes 0-7 of votes (EvidenceOptions.vote_llrs' order) from (V,) bools: the
+    vote is changed, the pair's (or probe's) mask covers it, it is a rejected pair's."""
+    return 4 * probe.astype(np.int64) + np.where(changed, np.where(in_mask, 0, 1), np.where(in_mask, 2, 3))
+
+
+@dataclass
+class FusedPoints:
+    """Points with votes and their fused log-odds; rows of every (point, batch)."""
+
+    point_ids: np.ndarray  # (P,) int64, sorted
+    log_odds: np.ndarray  # (P,) float64, prior included
+    votes_changed: np.ndarray  # (P,) int64
+    votes_total: np.ndarray  # (P,) int64
+    batch_point: np.ndarray  # (B,) int64 point of each (point, batch) row
+    batch_index: np.ndarray  # (B,) int64 batch (arrival order) of each row
+    batch_log_odds: np.ndarray  # (B,) float64 the batch's capped sum
+    batch_changed: np.ndarray  # (B,) int64
+    batch_unchanged: np.ndarray  # (B,) int64
+
+
+def fuse(point_ids: np.ndarray, batch: np.ndarray, llr: np.ndarray, changed: np.ndarray, prior: float,
+         cap: float, decay: float) -> FusedPoints:
+    """Fuse V votes: point_ids (V,), batch (V,) arrival index, llr (V,), changed (V,) bool.
+
+    Per (point, batch): the sum of llr, clipped to [-cap, cap]; per point: prior + the sum over
+    its batches of decay ** (its newer batches) x that. One sort of the V votes, then bincounts.
+    """
+    num_batches = int(batch.max()) + 1 if len(batch) else 1
+    keys, inverse = np.unique(point_ids * num_batches + batch, return_inverse=True)
+    sums = np.clip(np.bincount(inverse, weights=llr, minlength=len(keys)), -cap, cap)
+    n_changed = np.bincount(inverse, weights=changed, minlength=len(keys)).astype(np.int64)
+    n_total = np.bincount(inverse, minlength=len(keys)).astype(np.int64)
+    row_point, row_batch = keys // num_batches, keys % num_batches
+    # Rows are sorted by point, then batch: a row's newer batches are the rows after it in its point's run.
+    points, start, count = np.unique(row_point, return_index=True, return_counts=True)
+    run_end = np.repeat(start + count, count)
+    newer = run_end - 1 - np.arange(len(keys))
+    weighted = sums * np.power(decay, newer)
+    group = np.repeat(np.arange(len(points)), count)
+    return FusedPoints(points, prior + np.bincount(group, weights=weighted, minlength=len(points)),
+                       np.bincount(group, weights=n_changed, minlength=len(points)).astype(np.int64),
+                       np.bincount(group, weights=n_total, minlength=len(points)).astype(np.int64),
+                       row_point, row_batch, sums, n_changed, n_total - n_changed)
+
+
+def brute_force_fuse(point_ids, batch, llr, changed, prior: float, cap: float, decay: float) -> dict[int, float]:
+    """point -> log-odds, as fuse() computes them, by dictionaries and loops: the benchmark's
+    and the tests' reference."""
+    per_batch: dict[int, dict[int, float]] = {}
+    for p, b, v in zip(point_ids.tolist(), batch.tolist(), llr.tolist()):
+        per_batch.setdefault(p, {}).setdefault(b, 0.0)
+        per_batch[p][b] += v
+    out = {}
+    for p, sums in per_batch.items():
+        ordered = sorted(sums)
+        total = prior
+        for k, b in enumerate(ordered):
+            total += min(cap, max(-cap, sums[b])) * decay ** (len(ordered) - 1 - k)
+        out[p] = total
+    return out
+
+
+def states_of(log_odds: np.ndarray, min_confidence: float) -> np.ndarray:
+    """(P,) indices into STATES."""
+    threshold = np.log(min_confidence / (1 - min_confidence))
+    return np.where(log_odds >= threshold, 0, np.where(log_odds <= -threshold, 1, 2))
+
+
+def confidence_of(log_odds: np.ndarray) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-log_odds))
+
+
+def vote_points(geometry: MapGeometry, map_image_ids: np.ndarray, point2D_idx: np.ndarray) -> np.ndarray:
+    """(V,) 3D point ids of map keypoints (map_image_ids (V,), point2D_idx (V,)); -1 for none."""
+    k = np.searchsorted(geometry.image_ids, map_image_ids)
+    known = (k < len(geometry.image_ids)) & (geometry.image_ids[np.minimum(k, len(geometry.image_ids) - 1)]
+                                              == map_image_ids)
+    rows = np.asarray(geometry.keypoint_offsets)[np.minimum(k, len(geometry.image_ids) - 1)] + point2D_idx
+    out = np.full(len(map_image_ids), -1, np.int64)
+    out[known] = np.asarray(geometry.point3D_ids)[rows[known]]
+    return out
+
+
+def image_shares(geometry: MapGeometry, changed_points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(image_ids (N,), 3D-backed features (N,), of those on changed points (N,)) per registered image."""
+    ids = np.asarray(geometry.point3D_ids)
+    offsets = np.asarray(geometry.keypoint_offsets)
+    image_of = np.repeat(np.arange(len(geometry.image_ids)), np.diff(offsets))
+    backed = ids >= 0
+    changed = backed & np.isin(ids, changed_points)
+    n = len(geometry.image_ids)
+    return (np.asarray(geometry.image_ids), np.bincount(image_of[backed], minlength=n),
+            np.bincount(image_of[changed], minlength=n))
+
+
+def inputs_digest(store: Store) -> str:
+    """What evidence reads besides the model: the votes, the batches and the observation marks."""
+    h = hashlib.sha1()
+    for row in store.evidence_inputs_summary():
+        h.update(repr(row).encode())
+    return h.hexdigest()[:16]
+
+
+def main(ws: Workspace, options: EvidenceOptions) -> dict:
+    """Fuse every judged vote into 3D point states; skipped when nothing it reads changed."""
+    def body(ctx):
+        store = ctx.store
+        batches = store.batches()
+        unknown = [b for b in options.drop_batches if b not in batches]
+        if unknown:
+            raise InputError(f"--drop-batch: no batch {unknown[0]!r} in {ws.database} (batches: "
+                             f"{', '.join(batches) or 'none'})")
+        geometry = MapGeometry(map_geometry(ws.root / "cd_cache", ws.sparse).folder)
+        votes = store.judged_votes()
+        points = vote_points(geometry, votes["map_image_id"], votes["point2D_idx"])
+        llr = options.vote_llrs()[vote_kinds(votes["changed"], votes["in_mask"], votes["probe"])]
+        has = points >= 0
+        fused_all = fuse(points[has], votes["batch"][has], llr[has], votes["changed"][has], options.prior_log_odds,
+                         options.batch_cap, options.batch_decay)
+        dropped = np.isin(votes["batch"], [batches.index(b) for b in options.drop_batches])
+        kept = has & ~dropped
+        fused = fuse(points[kept], votes["batch"][kept], llr[kept], votes["changed"][kept], options.prior_log_odds,
+                     options.batch_cap, options.batch_decay)
+        state = states_of(fused.log_odds, options.min_confidence)
+        confidence = confidence_of(fused.log_odds)
+        marked = store.marked_points()
+        rows = [(int(p), int(s == 0), marked.get(int(p), "pairs"), int(c), int(t), STATES[s], float(lo), float(cf))
+                for p, s, c, t, lo, cf in zip(fused.point_ids, state, fused.votes_changed, fused.votes_total,
+                                              fused.log_odds, confidence)]
+        evidence = [(int(p), batches[b], float(lo), int(c), int(u)) for p, b, lo, c, u in
+                    zip(fused_all.batch_point, fused_all.batch_index, fused_all.batch_log_odds,
+                        fused_all.batch_changed, fused_all.batch_unchanged)]
+        with store.transaction():
+            store.write_point_states(rows, evidence)
+        _, backed, on_changed = image_shares(geometry, fused.point_ids[state == 0])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            significant = int(((on_changed / backed) >= SIGNIFICANT_FRACTION).sum())
+        ctx.counts.update(votes=int(has.sum()), votes_of_probes=int((has & votes["probe"]).sum()),
+                          votes_dropped=int((has & dropped).sum()), batches=len(batches),
+                          dropped_batches=list(options.drop_batches), points_with_votes=len(fused.point_ids),
+                          points_changed=int((state == 0).sum()), points_unchanged=int((state == 1).sum()),
+                          points_unknown=int((state == 2).sum()), significant_images=significant,
+                          points_changed_direct=sum(r[1] and r[2] == "direct" for r in rows),
+                          points_changed_indirect=sum(r[1] and r[2] == "indirect" for r in rows))
+
+    return run_stage(ws, "evidence", options, body, identity=lambda store: {"inputs": inputs_digest(store)},
+                     skip_unchanged=True)
+
+
+def summarise_changes(ws: Workspace, significant_fraction: float = SIGNIFICANT_FRACTION, model=None,
+                      states: tuple[str, ...] = ("changed",)) -> dict:
+    """What evidence found: the 3D points in ``states`` with their confidence, and per map image
+    the share of its 3D-backed features on changed points (``significant`` at or above the
+    fraction). ``model``: the workspace's pycolmap model when the caller holds it already."""
+    from .workspace import open_workspace
+    store, read = open_workspace(ws, readonly=True, full_model=model is None)
+    model = read if model is None else model
+    try:
+        if store.results_options("evidence") is None:
+            raise MissingStageError(f"{ws.database}: no 3D point states yet; run 'colmap-cd evidence' first")
+        stale = store.last_finished_run_options("evidence", {}).get("inputs") != inputs_digest(store)
+        rows = store.point_changes()
+    finally:
+        store.close()
+    changed_ids = {r.point3D_id for r in rows if r.state == "changed"}
+    images = []
+    for image_id in sorted(model.reg_image_ids()):
+        image = model.images[image_id]
+        with_3d = image.num_points3D
+        on_changed = sum(1 for p in image.points2D if p.has_point3D() and p.point3D_id in changed_ids)
+        fraction = on_changed / with_3d if with_3d else 0.0
+        images.append({"image_id": image_id, "name": image.name, "features_3d": with_3d, "changed": on_changed,
+                       "fraction": fraction, "significant": fraction >= significant_fraction})
+    points = []
+    for r in rows:
+        if r.state in states:
+            x, y, z = model.points3D[r.point3D_id].xyz
+            points.append({"point3D_id": r.point3D_id, "x": float(x), "y": float(y), "z": float(z), "state": r.state,
+                           "confidence": r.confidence, "log_odds": r.log_odds, "source": r.source,
+                           "votes_changed": r.votes_changed, "votes_total": r.votes_total})
+    by_state = {s: sum(r.state == s for r in rows) for s in STATES}
+    return {"stale": stale, "significant_fraction": significant_fraction, "images": images, "points": points,
+            "summary": {"map_images": len(images), "significant_images": sum(i["significant"] for i in images),
+                        "points3D": model.num_points3D(), "points_with_votes": len(rows),
+                        "points_changed": by_state["changed"], "points_unchanged": by_state["unchanged"],
+                        "points_unknown": by_state["unknown"],
+                        "points_changed_direct": sum(r.state == "changed" and r.source == "direct" for r in rows),
+                        "points_changed_indirect": sum(r.state == "changed" and r.source == "indirect" for r in rows)}}

@@ -1,0 +1,175 @@
+"""3D point states from every pair's votes: the fusion on constructed votes and against its
+brute-force reference, batches (newest wins, one dropped and restored), a rejected pair in
+front of a rebuilt wall, and the stage, `changes` and `evaluate points` on the sample street."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from colmap_cd import evidence
+from colmap_cd.cli import main as cli
+from colmap_cd.detect import DetectOptions, DetectWorker
+from colmap_cd.errors import InputError
+from colmap_cd.evaluate import evaluate_points
+from colmap_cd.evidence import EvidenceOptions, brute_force_fuse, fuse, states_of, vote_kinds
+from colmap_cd.keypoint_states import CHANGED, UNCHANGED
+from colmap_cd.map_geometry import map_geometry
+from colmap_cd.pose_probe import probe_options, probe_pair
+from colmap_cd.segmentation.semantic import semantic_backend
+from colmap_cd.segmentation.visual import segment_backend
+from colmap_cd.store import Store
+
+DEFAULTS = EvidenceOptions(progress=False)
+
+
+def _fused_states(points, batches, changed, in_mask, probe=None, options=DEFAULTS):
+    points, batches = np.asarray(points), np.asarray(batches)
+    changed, in_mask = np.asarray(changed, bool), np.asarray(in_mask, bool)
+    probe = np.zeros(len(points), bool) if probe is None else np.asarray(probe, bool)
+    llr = options.vote_llrs()[vote_kinds(changed, in_mask, probe)]
+    f = fuse(points, batches, llr, changed, options.prior_log_odds, options.batch_cap, options.batch_decay)
+    return dict(zip(f.point_ids.tolist(), (evidence.STATES[s] for s in states_of(f.log_odds, options.min_confidence))))
+
+
+def test_two_changed_pairs_against_thirty_unchanged_end_unchanged():
+    # Point 1: 2 pairs see it changed (inside their masks), 30 see it unchanged.
+    # Point 2: only the 2 changed votes. Point 3: one changed vote outside its pair's mask.
+    points = [1] * 32 + [2] * 2 + [3]
+    changed = [True] * 2 + [False] * 30 + [True] * 2 + [True]
+    in_mask = [True] * 2 + [False] * 30 + [True] * 2 + [False]
+    states = _fused_states(points, [0] * len(points), changed, in_mask)
+    assert states == {1: "unchanged", 2: "changed", 3: "unknown"}
+
+
+def test_the_newest_batch_wins():
+    # Ten pairs of the first batch see point 1 changed, ten of the second unchanged (the change
+    # undone, or a false alarm); point 2 the other way round.
+    points = [1] * 20 + [2] * 20
+    batches = [0] * 10 + [1] * 10 + [0] * 10 + [1] * 10
+    changed = [True] * 10 + [False] * 10 + [False] * 10 + [True] * 10
+    in_mask = changed
+    assert _fused_states(points, batches, changed, in_mask) == {1: "unchanged", 2: "changed"}
+    # Without the decay the two batches cancel: too little evidence either way.
+    no_decay = EvidenceOptions(batch_decay=1.0, progress=False)
+    assert set(_fused_states(points, batches, changed, in_mask, options=no_decay).values()) == {"unknown"}
+
+
+def test_fusion_equals_the_brute_force_reference():
+    rng = np.random.default_rng(0)
+    n = 5000
+    points, batches = rng.integers(0, 300, n), rng.integers(0, 4, n)
+    changed, in_mask, probe = rng.random(n) < 0.3, rng.random(n) < 0.3, rng.random(n) < 0.2
+    llr = DEFAULTS.vote_llrs()[vote_kinds(changed, in_mask, probe)]
+    f = fuse(points, batches, llr, changed, -1.0, 6.0, 0.5)
+    reference = brute_force_fuse(points, batches, llr, changed, -1.0, 6.0, 0.5)
+    assert sorted(reference) == f.point_ids.tolist()
+    np.testing.assert_allclose(f.log_odds, [reference[p] for p in f.point_ids.tolist()], atol=1e-9)
+    assert f.votes_total.sum() == n and f.votes_changed.sum() == changed.sum()
+    assert (np.abs(f.batch_log_odds) <= 6.0).all() and f.batch_changed.sum() == changed.sum()
+
+
+def _states(ws):
+    with Store(ws.database) as s:
+        return {r.point3D_id: (r.state, round(r.log_odds, 9)) for r in s.point_changes()}
+
+
+def test_dropping_a_batch_restores_the_states_without_it(propagated_street, copy_workspace, capsys):
+    ws = copy_workspace(propagated_street)
+    with Store(ws.database) as s, s.transaction():  # the second half of the queries as a later batch
+        s.conn.execute("UPDATE cd_queries SET batch = 'later' WHERE image_id >"
+                       " (SELECT image_id FROM cd_queries ORDER BY image_id LIMIT 1 OFFSET 92)")
+    evidence.main(ws, EvidenceOptions(progress=False))
+    both = _states(ws)
+    assert cli(["evidence", str(ws.root), "--drop-batch", "later", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "batches later left out" in out
+    dropped = _states(ws)
+    # The same workspace as if the later batch had never voted.
+    reference = copy_workspace(propagated_street)
+    with Store(reference.database) as s, s.transaction():
+        s.conn.execute("UPDATE cd_queries SET batch = 'later' WHERE image_id >"
+                       " (SELECT image_id FROM cd_queries ORDER BY image_id LIMIT 1 OFFSET 92)")
+        s.conn.execute("DELETE FROM cd_feature_votes WHERE pair_id IN (SELECT p.pair_id FROM cd_pairs p JOIN"
+                       " cd_queries q ON q.image_id = p.query_image_id WHERE q.batch = 'later')")
+    evidence.main(reference, EvidenceOptions(progress=False))
+    assert dropped == _states(reference) != both
+    with Store(ws.database) as s:  # every batch's contribution is kept, the dropped one too
+        assert {b for _, b, *_ in s.point_evidence()} == {"later", s.batches()[0]}
+    evidence.main(ws, EvidenceOptions(progress=False))
+    assert _states(ws) == both
+    with pytest.raises(InputError, match=r"--drop-batch: no batch 'nosuch' in .* \(batches: .*later\)"):
+        evidence.main(ws, EvidenceOptions(drop_batches=("nosuch",), progress=False))
+
+
+def test_a_rejected_pair_in_front_of_a_rebuilt_wall_votes_changed(detected_street, street):
+    """An aligned pair treated as rejected, its query's middle third painted over with a new
+    texture: the map keypoints projected there by the VPS pose vote changed, the rest unchanged."""
+    ws = detected_street
+    options = DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}", progress=False)
+    worker = DetectWorker(ws, options, semantic_backend(options.semantics, ws),
+                          segment_backend(options.segments, options.superpixels),
+                          map_geometry(ws.root / "cd_cache", ws.sparse).folder)
+    with Store(ws.database) as s:
+        pair = s.pairs("detected")[0]
+    map_side, query_side = worker.side_inputs(pair.map_image_id), worker.side_inputs(pair.query_image_id)
+    unchanged = probe_pair(map_side, query_side, worker.query_poses[pair.query_image_id], worker.excluded,
+                           probe_options(options))
+    judged = (unchanged.states == CHANGED) | (unchanged.states == UNCHANGED)
+    assert judged.sum() > 200 and (unchanged.states[judged] == UNCHANGED).mean() >= 0.9
+    w, h = query_side.size
+    rebuilt = np.random.default_rng(1).integers(0, 256, (h // 8, w // 24), np.uint8)
+    gray = query_side.gray.copy()
+    gray[:, w // 3: 2 * w // 3] = cv2.resize(rebuilt, (2 * w // 3 - w // 3, h), interpolation=cv2.INTER_NEAREST)
+    query_side.gray = gray
+    result = probe_pair(map_side, query_side, worker.query_poses[pair.query_image_id], worker.excluded,
+                        probe_options(options))
+    projected = query_side.project(map_side.xyz[judged]) + np.array(result.offset_px)
+    inside = (projected[:, 0] > w // 3 + 8) & (projected[:, 0] < 2 * w // 3 - 8)
+    states = result.states[judged]
+    assert inside.sum() > 50
+    assert (states[inside] == CHANGED).mean() >= 0.8 and (states[~inside] == UNCHANGED).mean() >= 0.85
+    assert result.in_mask[judged][inside].mean() >= 0.8
+
+
+def test_changed_points_on_the_sample(propagated_street, street):
+    result = evaluate_points(propagated_street, street / "gt" / "points3D_state.txt")
+    # Measured on seed 0 (benchmarks/README.md, "Issue 22"): precision 0.949, recall 0.885;
+    # the master masks' path alone gave 0.993 / 0.455.
+    assert result["all"]["precision"] >= 0.93 and result["all"]["recall"] >= 0.86
+    assert result["direct"]["predicted"] > 500 and result["pairs"]["predicted"] > 500
+    assert result["nuisance_left_out"] == 530
+
+
+def test_changes_command_prints_states_and_confidence(propagated_street, capsys):
+    root = str(propagated_street.root)
+    assert cli(["changes", root, "--format", "json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    s = result["summary"]
+    assert not result["stale"] and s["points_changed"] == len(result["points"]) > 1000
+    assert all(p["state"] == "changed" and p["confidence"] >= 0.9 for p in result["points"])
+    significant = [i for i in result["images"] if i["significant"]]
+    assert s["significant_images"] == len(significant) >= 3 and all(i["fraction"] >= 0.05 for i in significant)
+    for image in result["images"]:
+        assert image["fraction"] == pytest.approx(image["changed"] / image["features_3d"])
+    assert cli(["changes", root, "--format", "csv", "--list", "points", "--state", "all"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "point3D_id,x,y,z,state,confidence,log_odds,source,votes_changed,votes_total"
+    assert len(lines) == s["points_with_votes"] + 1
+    assert {line.split(",")[4] for line in lines[1:]} == {"changed", "unchanged", "unknown"}
+    assert cli(["changes", root, "--list", "points", "--state", "unknown"]) == 0
+    table = capsys.readouterr().out.splitlines()
+    assert table[1].startswith("| point3D_id |") and len(table) == s["points_unknown"] + 3
+    assert all(" unknown | 0." in row for row in table[3:])
+
+
+def test_rerun_is_skipped_until_votes_change(propagated_street, copy_workspace):
+    ws = copy_workspace(propagated_street)
+    assert evidence.main(ws, EvidenceOptions(progress=False)) == {"skipped": True}
+    before = _states(ws)
+    with Store(ws.database) as s, s.transaction():
+        s.conn.execute("DELETE FROM cd_feature_votes WHERE pair_id = (SELECT min(pair_id) FROM cd_pairs"
+                       " WHERE status = 'detected')")
+    counts = evidence.main(ws, EvidenceOptions(progress=False))
+    assert not counts.get("skipped") and _states(ws) != before
