@@ -29,7 +29,7 @@ from .lens import ImageTransfer, lenses_by_image
 from .metrics import confusion, scores
 from .workspace import Workspace, open_workspace
 
-POINT_SOURCES = ("direct", "indirect", "pairs")  # cd_point_changes.source
+POINT_SOURCES = ("direct", "indirect", "pairs", "neighbours")  # cd_point_changes.source
 
 MASK_KINDS = ("pair", "master")
 REGIONS = ("common", "full")
@@ -157,7 +157,7 @@ def evaluate_points(ws: Workspace, gt_file: Path, model=None) -> dict:
     """Precision, recall and F1 of the changed 3D points (cd_point_changes) against the
     ground truth, nuisance points left out: all together and per source (``direct``: a master
     mask marked one of its observations; ``indirect``: propagation did; ``pairs``: only the
-    pairs' votes). A source's recall is its share of all truly changed points. ``model``: the workspace's pycolmap model
+    pairs' votes; ``neighbours``: no state of its own, the judged points around it). A source's recall is its share of all truly changed points. ``model``: the workspace's pycolmap model
     when the caller holds it already."""
     truth = read_point_states(gt_file)
     store, read = open_workspace(ws, readonly=True, full_model=model is None)

@@ -33,6 +33,12 @@ confidence P(changed) = 1 / (1 + exp(-L)): ``changed`` when P >= ``min_confidenc
 batch's capped sum is kept in ``cd_point_evidence``; ``--drop-batch NAME`` recomputes the states
 without the named batches' votes.
 
+A point no query judged (hidden behind a parked car in every query, or its votes too weak
+either way) takes the evidence around it: with at least ``min_neighbours`` judged points within
+``neighbour_radius_m`` (the paper's 1 m search radius), its log-odds is the prior plus their mean
+evidence (log-odds minus prior), and its source ``neighbours``. A change is a region of the
+map; a point that has evidence of its own keeps it.
+
 The stage reads the whole map's votes at once and is cheap (10 million votes in seconds,
 benchmarks/bench_evidence.py), so it redoes everything when what it reads changed and is skipped
 otherwise.
@@ -45,6 +51,7 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .errors import InputError, MissingStageError
 from .map_geometry import MapGeometry, map_geometry
@@ -77,12 +84,17 @@ class EvidenceOptions(StageOptions):
     min_confidence: float = option(0.9, "changed when P(changed) is at least this, unchanged when at most 1 minus "
                                    "it, unknown between")
     drop_batches: tuple = option((), "batches whose votes are left out", flag="--drop-batch", metavar="NAME,NAME,...")
+    neighbour_radius_m: float = option(1.0, "a point without a state of its own takes the mean evidence of the judged "
+                                       "points within this; 0: off", unit="m")
+    min_neighbours: int = option(5, "judged points it needs there")
 
     def check(self):
         self.drop_batches = tuple(self.drop_batches)
         self.require("batch_cap", self.batch_cap > 0, "must be positive")
         self.require("batch_decay", 0 <= self.batch_decay <= 1, "must be in [0, 1]")
         self.require("min_confidence", 0.5 <= self.min_confidence < 1, "must be in [0.5, 1)")
+        self.require("neighbour_radius_m", self.neighbour_radius_m >= 0, "must be at least 0")
+        self.require("min_neighbours", self.min_neighbours >= 1, "must be at least 1")
 
     def vote_llrs(self) -> np.ndarray:
         """(8,) the log-likelihood ratio of each vote kind (vote_kinds' codes)."""
@@ -164,6 +176,21 @@ def confidence_of(log_odds: np.ndarray) -> np.ndarray:
     return 1.0 / (1.0 + np.exp(-log_odds))
 
 
+def from_neighbours(xyz: np.ndarray, log_odds: np.ndarray, judged: np.ndarray, prior: float, radius_m: float,
+                    min_neighbours: int) -> tuple[np.ndarray, np.ndarray]:
+    """For the points not judged: (indices into xyz (K,), log-odds (K,)) of those with at least
+    min_neighbours judged points within radius_m: the prior plus those points' mean (log-odds -
+    prior). xyz (N, 3) world positions, log_odds (N,) (read where judged), judged (N,) bool."""
+    inside, outside = np.nonzero(judged)[0], np.nonzero(~judged)[0]
+    if radius_m <= 0 or len(inside) == 0 or len(outside) == 0:
+        return np.zeros(0, np.int64), np.zeros(0)
+    pairs = cKDTree(xyz[outside]).sparse_distance_matrix(cKDTree(xyz[inside]), radius_m, output_type="ndarray")
+    count = np.bincount(pairs["i"], minlength=len(outside))
+    total = np.bincount(pairs["i"], weights=log_odds[inside][pairs["j"]] - prior, minlength=len(outside))
+    enough = count >= min_neighbours
+    return outside[enough], prior + total[enough] / count[enough]
+
+
 def vote_points(geometry: MapGeometry, map_image_ids: np.ndarray, point2D_idx: np.ndarray) -> np.ndarray:
     """(V,) 3D point ids of map keypoints (map_image_ids (V,), point2D_idx (V,)); -1 for none."""
     k = np.searchsorted(geometry.image_ids, map_image_ids)
@@ -215,23 +242,39 @@ def main(ws: Workspace, options: EvidenceOptions) -> dict:
         kept = has & ~dropped
         fused = fuse(points[kept], votes["batch"][kept], llr[kept], votes["changed"][kept], options.prior_log_odds,
                      options.batch_cap, options.batch_decay)
-        state = states_of(fused.log_odds, options.min_confidence)
-        confidence = confidence_of(fused.log_odds)
+        # Every point of the map: those with votes, and those that may take their neighbours'.
+        ids, xyz = np.asarray(geometry.point_ids), np.asarray(geometry.point_xyz)
+        at = np.searchsorted(ids, fused.point_ids)
+        log_odds = np.full(len(ids), options.prior_log_odds)
+        log_odds[at] = fused.log_odds
+        votes_changed, votes_total = np.zeros(len(ids), np.int64), np.zeros(len(ids), np.int64)
+        votes_changed[at], votes_total[at] = fused.votes_changed, fused.votes_total
+        judged = states_of(log_odds, options.min_confidence) != 2
+        source = np.full(len(ids), "", dtype=object)
+        source[at] = "pairs"
+        near, near_log_odds = from_neighbours(xyz, log_odds, judged, options.prior_log_odds,
+                                              options.neighbour_radius_m, options.min_neighbours)
+        log_odds[near] = near_log_odds
+        source[near] = "neighbours"
+        rows_at = np.nonzero(source != "")[0]
+        state = states_of(log_odds[rows_at], options.min_confidence)
+        confidence = confidence_of(log_odds[rows_at])
         marked = store.marked_points()
-        rows = [(int(p), int(s == 0), marked.get(int(p), "pairs"), int(c), int(t), STATES[s], float(lo), float(cf))
-                for p, s, c, t, lo, cf in zip(fused.point_ids, state, fused.votes_changed, fused.votes_total,
-                                              fused.log_odds, confidence)]
+        rows = [(int(ids[k]), int(s == 0), marked.get(int(ids[k]), source[k]), int(votes_changed[k]),
+                 int(votes_total[k]), STATES[s], float(log_odds[k]), float(cf))
+                for k, s, cf in zip(rows_at, state, confidence)]
         evidence = [(int(p), batches[b], float(lo), int(c), int(u)) for p, b, lo, c, u in
                     zip(fused_all.batch_point, fused_all.batch_index, fused_all.batch_log_odds,
                         fused_all.batch_changed, fused_all.batch_unchanged)]
         with store.transaction():
             store.write_point_states(rows, evidence)
-        _, backed, on_changed = image_shares(geometry, fused.point_ids[state == 0])
+        _, backed, on_changed = image_shares(geometry, ids[rows_at][state == 0])
         with np.errstate(divide="ignore", invalid="ignore"):
             significant = int(((on_changed / backed) >= SIGNIFICANT_FRACTION).sum())
         ctx.counts.update(votes=int(has.sum()), votes_of_probes=int((has & votes["probe"]).sum()),
                           votes_dropped=int((has & dropped).sum()), batches=len(batches),
                           dropped_batches=list(options.drop_batches), points_with_votes=len(fused.point_ids),
+                          points_from_neighbours=len(near),
                           points_changed=int((state == 0).sum()), points_unchanged=int((state == 1).sum()),
                           points_unknown=int((state == 2).sum()), significant_images=significant,
                           points_changed_direct=sum(r[1] and r[2] == "direct" for r in rows),
