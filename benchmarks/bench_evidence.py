@@ -5,9 +5,11 @@
 Synthetic arrays shaped like a city's map: ``--images`` map images of 2,000 keypoints each,
 60 % of them on 3D points (a point seen by 4 images on average), and ``--votes`` judged votes
 (map image, keypoint, changed, in the mask, of a rejected pair, batch), as ``cd_feature_votes``
-holds them. Times, on one core: the votes' 3D points (``vote_points``), their log-likelihood
-ratios, the fusion (``fuse``: per batch capped, older batches decayed) and the states; then the
-same fusion by dictionaries and loops (``brute_force_fuse``). Exits 1 when the two differ.
+holds them; the points spread over a street 10 m wide and 15 m high, 40 m of it per 100 map
+images. Times, on one core: the votes' 3D points (``vote_points``), their log-likelihood ratios,
+the fusion (``fuse``: per batch capped, older batches decayed), the states, and the points
+without a state of their own taking their neighbours' (``from_neighbours``, a k-d tree); then
+the same fusion by dictionaries and loops (``brute_force_fuse``). Exits 1 when the two differ.
 """
 
 import argparse
@@ -17,19 +19,22 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from colmap_cd.evidence import EvidenceOptions, brute_force_fuse, confidence_of, fuse, states_of, vote_kinds, vote_points
+from colmap_cd.evidence import (EvidenceOptions, brute_force_fuse, confidence_of, from_neighbours, fuse, states_of,
+                                vote_kinds, vote_points)
 
 KEYPOINTS_PER_IMAGE = 2000
 
 
 def synthetic_map(num_images: int, rng) -> SimpleNamespace:
-    """image_ids, keypoint_offsets and point3D_ids as MapGeometry holds them."""
+    """image_ids, keypoint_offsets, point3D_ids, point_ids and point_xyz as MapGeometry holds them."""
     keypoints = num_images * KEYPOINTS_PER_IMAGE
     num_points = int(0.6 * keypoints / 4)
     point3D_ids = np.where(rng.random(keypoints) < 0.6, rng.integers(0, num_points, keypoints), -1)
+    xyz = rng.random((num_points, 3)) * [0.4 * num_images, 10.0, 15.0]
     return SimpleNamespace(image_ids=np.arange(1, num_images + 1, dtype=np.int64),
                            keypoint_offsets=np.arange(0, keypoints + 1, KEYPOINTS_PER_IMAGE, dtype=np.int64),
-                           point3D_ids=point3D_ids.astype(np.int64))
+                           point3D_ids=point3D_ids.astype(np.int64), point_ids=np.arange(num_points, dtype=np.int64),
+                           point_xyz=xyz)
 
 
 def main() -> int:
@@ -63,6 +68,12 @@ def main() -> int:
     states = states_of(fused.log_odds, o.min_confidence)
     confidence_of(fused.log_odds)
     timings["states and confidence"] = time.perf_counter() - t
+    t = time.perf_counter()
+    log_odds = np.full(len(geometry.point_ids), o.prior_log_odds)
+    log_odds[fused.point_ids] = fused.log_odds
+    near, _ = from_neighbours(geometry.point_xyz, log_odds, states_of(log_odds, o.min_confidence) != 2,
+                              o.prior_log_odds, o.neighbour_radius_m, o.min_neighbours)
+    timings["points without a state: their neighbours'"] = time.perf_counter() - t
     total = sum(timings.values())
     t = time.perf_counter()
     reference = brute_force_fuse(points, batch, llr, changed, o.prior_log_odds, o.batch_cap, o.batch_decay)
@@ -71,7 +82,8 @@ def main() -> int:
     same = sorted(reference) == fused.point_ids.tolist() and np.allclose(
         fused.log_odds, [reference[p] for p in fused.point_ids.tolist()], atol=1e-9)
     print(f"{args.images:,} map images, {n:,} votes ({int(has.sum()):,} on 3D points), {args.batches} batches, "
-          f"{len(fused.point_ids):,} points with votes ({int((states == 0).sum()):,} changed)\n")
+          f"{len(fused.point_ids):,} points with votes ({int((states == 0).sum()):,} changed), "
+          f"{len(near):,} more from their neighbours\n")
     print("| step | seconds |\n|---|---|")
     for step, seconds in timings.items():
         print(f"| {step} | {seconds:.2f} |")

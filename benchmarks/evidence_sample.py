@@ -13,7 +13,9 @@ changed when half its track is marked by a master mask or by propagation), and t
 the rebuilt facade's changed points by each. Seed 0 of the default preset, rebuilt ``facade``,
 is the one the defaults were chosen on; every other row is held out.
 
-Exits 1 when the fused states of a row differ from a brute-force fusion of the same votes.
+Exits 1 when the stored log-odds of a row differ from a brute-force fusion of the same votes
+(loops, and distances to every judged point for the points that take their neighbours').
+``--reuse`` scores the workspaces a previous run left in --work without running them again.
 """
 
 import argparse
@@ -36,12 +38,15 @@ from colmap_cd.synth.build import SynthOptions, build_dataset
 from colmap_cd.workspace import Workspace
 
 
-def street_and_workspace(work: Path, preset: str, rebuilt: str, seed: int, workers: int) -> tuple[Path, Workspace, float]:
+def street_and_workspace(work: Path, preset: str, rebuilt: str, seed: int, workers: int,
+                         reuse: bool = False) -> tuple[Path, Workspace, float]:
     street = work / f"{preset}_{rebuilt}_{seed}"
     if not (street / "summary.json").is_file():
         build_dataset(street, SynthOptions(seed=seed, preset=preset, rebuilt=rebuilt, num_workers=workers,
                                            progress=False, overwrite=True))
     ws = Workspace.at(work / f"{preset}_{rebuilt}_{seed}_ws")
+    if reuse and (ws.root / "database.db").is_file():
+        return street, ws, float("nan")
     if ws.root.exists():
         shutil.rmtree(ws.root)
     shutil.copytree(street / "map", ws.root)
@@ -78,6 +83,9 @@ def rebuilt_points(street: Path, geometry: MapGeometry, truth: dict) -> set[int]
 
 
 def fused_matches_brute_force(ws: Workspace, geometry: MapGeometry) -> bool:
+    """The stored log-odds against loops: brute_force_fuse for the points with votes, then for
+    each point without a state of its own the mean over the judged points within the radius,
+    found by distances to all of them."""
     o = EvidenceOptions(progress=False)
     with Store(ws.database, readonly=True) as s:
         votes = s.judged_votes()
@@ -85,9 +93,22 @@ def fused_matches_brute_force(ws: Workspace, geometry: MapGeometry) -> bool:
     points = vote_points(geometry, votes["map_image_id"], votes["point2D_idx"])
     llr = o.vote_llrs()[vote_kinds(votes["changed"], votes["in_mask"], votes["probe"])]
     has = points >= 0
-    reference = brute_force_fuse(points[has], votes["batch"][has], llr[has], votes["changed"][has], o.prior_log_odds,
-                                 o.batch_cap, o.batch_decay)
-    return stored.keys() == reference.keys() and all(abs(stored[p] - reference[p]) < 1e-9 for p in stored)
+    fused = brute_force_fuse(points[has], votes["batch"][has], llr[has], votes["changed"][has], o.prior_log_odds,
+                             o.batch_cap, o.batch_decay)
+    threshold = np.log(o.min_confidence / (1 - o.min_confidence))
+    judged = {p: v for p, v in fused.items() if abs(v) >= threshold}
+    expected = dict(fused)
+    xyz = dict(zip(np.asarray(geometry.point_ids).tolist(), np.asarray(geometry.point_xyz)))
+    judged_ids = list(judged)
+    judged_xyz = np.array([xyz[p] for p in judged_ids]).reshape(-1, 3)
+    judged_evidence = np.array([judged[p] - o.prior_log_odds for p in judged_ids])
+    for p, x in xyz.items():
+        if p in judged:
+            continue
+        near = np.linalg.norm(judged_xyz - x, axis=1) <= o.neighbour_radius_m
+        if near.sum() >= o.min_neighbours:
+            expected[p] = o.prior_log_odds + judged_evidence[near].mean()
+    return stored.keys() == expected.keys() and all(abs(stored[p] - expected[p]) < 1e-6 for p in stored)
 
 
 def scores(predicted: set, changed: set) -> tuple[float, float]:
@@ -102,6 +123,7 @@ def main() -> int:
     parser.add_argument("--rebuilt", nargs="+", default=["facade", "modern"])
     parser.add_argument("--work", type=Path)
     parser.add_argument("--workers", type=int, default=0)
+    parser.add_argument("--reuse", action="store_true", help="score the workspaces in --work as they are")
     args = parser.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="evidence_sample_"))
     work.mkdir(parents=True, exist_ok=True)
@@ -112,7 +134,7 @@ def main() -> int:
     for preset in args.presets:
         for rebuilt in args.rebuilt:
             for seed in args.seeds:
-                street, ws, seconds = street_and_workspace(work, preset, rebuilt, seed, args.workers)
+                street, ws, seconds = street_and_workspace(work, preset, rebuilt, seed, args.workers, args.reuse)
                 gt = street / "gt"
                 truth = read_point_states(gt / "points3D_state.txt")
                 scored = {p for p, s in truth.items() if s != "nuisance"}

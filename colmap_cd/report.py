@@ -192,7 +192,7 @@ def render_pair(worker: PairPanels, item) -> tuple[int, tuple[str, list]]:
     return pair_id, (block, row)
 
 
-POINT_COLOURS = {"unchanged": "tab:green", "unknown": "orange", "changed": "red"}  # drawn in this order
+POINT_COLOURS = {"unchanged": "tab:green", "unknown": "tab:purple", "changed": "red"}  # drawn in this order
 
 
 def top_view(model, point_states: dict, query_centres: np.ndarray, significant: set, path: Path) -> None:
@@ -503,7 +503,7 @@ def _write(ws, store, model, w: _Writer, options: ReportOptions, gt_masks, gt_po
              significant, top)
     top_image = cv2.imread(str(top))
     sections.append("<h2>Top view</h2>" + _img("img/top_view.png", top_image,
-                                               "3D points by state (changed red, unknown orange, unchanged green, "
+                                               "3D points by state (changed red, unknown purple, unchanged green, "
                                                "no votes grey), map cameras, queries"))
     if changes and significant:
         rows = [[html.escape(i["name"]), i["features_3d"], i["changed"], f"{100 * i['fraction']:.1f}"]

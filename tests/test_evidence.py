@@ -13,7 +13,7 @@ from colmap_cd.cli import main as cli
 from colmap_cd.detect import DetectOptions, DetectWorker
 from colmap_cd.errors import InputError
 from colmap_cd.evaluate import evaluate_points
-from colmap_cd.evidence import EvidenceOptions, brute_force_fuse, fuse, states_of, vote_kinds
+from colmap_cd.evidence import EvidenceOptions, brute_force_fuse, from_neighbours, fuse, states_of, vote_kinds
 from colmap_cd.keypoint_states import CHANGED, UNCHANGED
 from colmap_cd.map_geometry import map_geometry
 from colmap_cd.pose_probe import probe_options, probe_pair
@@ -54,6 +54,20 @@ def test_the_newest_batch_wins():
     # Without the decay the two batches cancel: too little evidence either way.
     no_decay = EvidenceOptions(batch_decay=1.0, progress=False)
     assert set(_fused_states(points, batches, changed, in_mask, options=no_decay).values()) == {"unknown"}
+
+
+def test_a_point_no_query_judged_takes_its_neighbours_evidence():
+    # Six changed points on a wall 0.2 m apart, a hidden point among them, one 3 m away, and
+    # a hidden point beside unchanged ones.
+    wall = np.array([[x, 8.0, z] for x in (0.0, 0.2, 0.4) for z in (1.0, 1.2)])
+    xyz = np.vstack([wall, [[0.2, 8.0, 0.8]], [[3.2, 8.0, 1.0]], wall + [10, 0, 0], [[10.2, 8.0, 0.8]]])
+    log_odds = np.array([7.0] * 6 + [-1.0, -1.0] + [-9.0] * 6 + [-1.0])
+    judged = np.array([True] * 6 + [False, False] + [True] * 6 + [False])
+    near, near_log_odds = from_neighbours(xyz, log_odds, judged, -1.0, 1.0, 5)
+    assert near.tolist() == [6, 14]
+    np.testing.assert_allclose(near_log_odds, [7.0, -9.0])
+    assert states_of(near_log_odds, 0.9).tolist() == [0, 1]  # changed, unchanged
+    assert from_neighbours(xyz, log_odds, judged, -1.0, 0.0, 5)[0].size == 0  # radius 0: off
 
 
 def test_fusion_equals_the_brute_force_reference():
