@@ -46,7 +46,6 @@ otherwise.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 from dataclasses import dataclass
 
@@ -56,7 +55,7 @@ from scipy.spatial import cKDTree
 from .errors import InputError, MissingStageError
 from .map_geometry import MapGeometry, map_geometry
 from .options import option
-from .stage import StageOptions, run_stage
+from .stage import StageOptions, rows_digest, run_stage
 from .store import Store
 from .workspace import Workspace
 
@@ -216,10 +215,7 @@ def image_shares(geometry: MapGeometry, changed_points: np.ndarray) -> tuple[np.
 
 def inputs_digest(store: Store) -> str:
     """What evidence reads besides the model: the votes, the batches and the observation marks."""
-    h = hashlib.sha1()
-    for row in store.evidence_inputs_summary():
-        h.update(repr(row).encode())
-    return h.hexdigest()[:16]
+    return rows_digest(store.evidence_inputs_summary())
 
 
 def main(ws: Workspace, options: EvidenceOptions) -> dict:

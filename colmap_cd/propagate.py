@@ -29,7 +29,6 @@ reads changed (master masks, direct marks, descriptors or options) and is skippe
 
 from __future__ import annotations
 
-import hashlib
 import logging
 from dataclasses import dataclass
 
@@ -41,7 +40,7 @@ from .errors import InputError
 from .poses import map_centres_and_axes
 from .describe import load_descriptors
 from .options import option
-from .stage import StageOptions, run_stage
+from .stage import StageOptions, rows_digest, run_stage
 from .store import Store
 from .workspace import Workspace
 
@@ -196,10 +195,7 @@ def master_verdicts(model, master_row: dict) -> MasterVerdicts:
 
 def inputs_digest(store: Store) -> str:
     """What propagate reads besides the model: master masks, direct marks and descriptors."""
-    h = hashlib.sha1()
-    for row in store.propagate_inputs_summary():
-        h.update(repr(row).encode())
-    return h.hexdigest()[:16]
+    return rows_digest(store.propagate_inputs_summary())
 
 
 def main(ws: Workspace, options: PropagateOptions) -> dict:

@@ -21,6 +21,7 @@ results in place (a new batch's pairs), a batch of work units per transaction.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import logging
 import sqlite3
@@ -54,6 +55,14 @@ def invalidate(store: Store, stage: str, count: bool = True) -> int:
     if count:
         store.count_invalidation()  # stages that redo everything see that their results went
     return cleared[stage]
+
+
+def rows_digest(rows) -> str:
+    """A short digest of rows (a stage's inputs summarised by SQL), for its identity."""
+    h = hashlib.sha1()
+    for row in rows:
+        h.update(repr(row).encode())
+    return h.hexdigest()[:16]
 
 
 def staging_path(ws: Workspace, stage: str) -> Path:
