@@ -118,7 +118,7 @@ class DetectOptions(StageOptions):
                                     "correct the pose", unit="px")
     probe_min_matches: int = option(10, "rejected pairs: matches needed for that correction")
     probe_guided_search_px: float = option(4.0, "rejected pairs: the guided test's search step", unit="px")
-    probe_segment_ratio: float = option(0.3, "rejected pairs: share of a segment's votes that must be changed for "
+    probe_segment_ratio: float = option(0.45, "rejected pairs: share of a segment's votes that must be changed for "
                                         "the segment to be")
     probe_margin_px: float = option(16.0, "rejected pairs: projections this close to the query's border are not "
                                     "judged", unit="px")

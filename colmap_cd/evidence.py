@@ -67,14 +67,14 @@ STATES = ("changed", "unchanged", "unknown")
 
 @dataclass
 class EvidenceOptions(StageOptions):
-    # Log-likelihood ratios, chosen on the sample's seed 0 (benchmarks/README.md, "Issue 22").
-    llr_changed_in_mask: float = option(7.5, "aligned pair: a changed vote inside the pair's mask")
+    # Chosen on seed 0 of the default and hard presets together (benchmarks/README.md, "Issue 22").
+    llr_changed_in_mask: float = option(0.75, "aligned pair: a changed vote inside the pair's mask")
     llr_changed: float = option(0.0, "aligned pair: a changed vote outside the pair's mask")
-    llr_unchanged_in_mask: float = option(3.0, "aligned pair: an unchanged vote inside the pair's mask")
-    llr_unchanged: float = option(-2.3, "aligned pair: an unchanged vote outside the pair's mask")
-    llr_probe_changed_in_mask: float = option(4.25, "rejected pair: a changed vote inside the probe's mask")
-    llr_probe_changed: float = option(2.25, "rejected pair: a changed vote outside the probe's mask")
-    llr_probe_unchanged_in_mask: float = option(3.25, "rejected pair: an unchanged vote inside the probe's mask")
+    llr_unchanged_in_mask: float = option(0.75, "aligned pair: an unchanged vote inside the pair's mask")
+    llr_unchanged: float = option(-0.75, "aligned pair: an unchanged vote outside the pair's mask")
+    llr_probe_changed_in_mask: float = option(0.75, "rejected pair: a changed vote inside the probe's mask")
+    llr_probe_changed: float = option(0.25, "rejected pair: a changed vote outside the probe's mask")
+    llr_probe_unchanged_in_mask: float = option(0.75, "rejected pair: an unchanged vote inside the probe's mask")
     llr_probe_unchanged: float = option(0.0, "rejected pair: an unchanged vote outside the probe's mask")
     prior_log_odds: float = option(-1.0, "log-odds of changed before any vote")
     batch_cap: float = option(8.0, "one batch's summed log-odds of a point is capped at this, both ways")

@@ -23,7 +23,8 @@ patch is still there:
 A candidate found is ``unchanged``, one not found ``changed``; the rest are ``ignored`` with
 their reason, as in an aligned pair. As an aligned pair's mask decides over the votes of a
 segment, the map image's visual segments with at least ``min_segment_votes`` votes of which more
-than ``probe_segment_ratio`` are changed form the probe's mask (a changed facade whose windows
+than ``probe_segment_ratio`` are changed form the probe's mask, less those whose grey levels still
+correlate with the query's warped by that homography (QMCHANGE's same-structure test) (a changed facade whose windows
 sit where the old ones did still changes a share of its keypoints far above an unchanged
 one's). Only the map side votes, and the mask is not stored: no homography holds over the pair.
 """
@@ -36,7 +37,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .change_masks import DetectOptions, SideInputs, at_keypoints, changed_area, in_classes
+from .change_masks import DetectOptions, SideInputs, _same_structure_here, at_keypoints, changed_area, in_classes
 from .guided import guided_found
 from .keypoint_states import CHANGED, IGNORED, UNCHANGED, IgnoredBecause
 from .lens import ImageTransfer
@@ -164,5 +165,9 @@ def probe_pair(map_image: SideInputs, query_image: SideInputs, query_cam_from_wo
     found = guided_found(map_image, query_image, query_from_map, candidate, placed, options)
     states[candidate] = np.where(found[candidate], UNCHANGED, CHANGED)
     mask = changed_area(map_image.size, map_image.kp[idx], ~found[idx], map_image.segments, options)
+    if options.structure_ncc > 0:  # segments whose grey levels still correlate: only the light changed
+        map_from_query = query_from_map.inverse()
+        covered = map_from_query.footprint(query_image.size, map_image.size)
+        mask &= ~_same_structure_here(map_image, query_image, map_from_query, covered, mask, options)
     return ProbeResult(states, reasons, at_keypoints(mask, map_image.kp) & candidate, int(len(idx)), matched,
                        tuple(map(float, offset)))

@@ -34,11 +34,11 @@ def _fused_states(points, batches, changed, in_mask, probe=None, options=DEFAULT
 
 
 def test_two_changed_pairs_against_thirty_unchanged_end_unchanged():
-    # Point 1: 2 pairs see it changed (inside their masks), 30 see it unchanged.
-    # Point 2: only the 2 changed votes. Point 3: one changed vote outside its pair's mask.
-    points = [1] * 32 + [2] * 2 + [3]
-    changed = [True] * 2 + [False] * 30 + [True] * 2 + [True]
-    in_mask = [True] * 2 + [False] * 30 + [True] * 2 + [False]
+    # Point 1: 2 pairs see it changed (inside their masks), 30 see it unchanged. Point 2: five
+    # changed votes inside masks and nothing else. Point 3: one changed vote outside its pair's mask.
+    points = [1] * 32 + [2] * 5 + [3]
+    changed = [True] * 2 + [False] * 30 + [True] * 5 + [True]
+    in_mask = [True] * 2 + [False] * 30 + [True] * 5 + [False]
     states = _fused_states(points, [0] * len(points), changed, in_mask)
     assert states == {1: "unchanged", 2: "changed", 3: "unknown"}
 
