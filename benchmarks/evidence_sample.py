@@ -15,7 +15,8 @@ is the one the defaults were chosen on; every other row is held out.
 
 Exits 1 when the stored log-odds of a row differ from a brute-force fusion of the same votes
 (loops, and distances to every judged point for the points that take their neighbours').
-``--reuse`` scores the workspaces a previous run left in --work without running them again.
+``--reuse`` takes the workspaces a previous run left in --work and runs only the evidence stage
+again (for its options; the run column is then that stage's time).
 """
 
 import argparse
@@ -29,6 +30,7 @@ from pathlib import Path
 import cv2  # noqa: F401  (before pycolmap)
 import numpy as np
 
+from colmap_cd import evidence
 from colmap_cd.evaluate import evaluate_masks, evaluate_points, read_point_states
 from colmap_cd.evidence import EvidenceOptions, brute_force_fuse, vote_kinds, vote_points
 from colmap_cd.map_geometry import MapGeometry, map_geometry
@@ -45,8 +47,10 @@ def street_and_workspace(work: Path, preset: str, rebuilt: str, seed: int, worke
         build_dataset(street, SynthOptions(seed=seed, preset=preset, rebuilt=rebuilt, num_workers=workers,
                                            progress=False, overwrite=True))
     ws = Workspace.at(work / f"{preset}_{rebuilt}_{seed}_ws")
-    if reuse and (ws.root / "database.db").is_file():
-        return street, ws, float("nan")
+    if reuse and _ran(ws):  # only the evidence stage again, with this checkout's defaults
+        started = time.perf_counter()
+        evidence.main(ws, evidence.EvidenceOptions(progress=False))
+        return street, ws, time.perf_counter() - started
     if ws.root.exists():
         shutil.rmtree(ws.root)
     shutil.copytree(street / "map", ws.root)
@@ -56,6 +60,14 @@ def street_and_workspace(work: Path, preset: str, rebuilt: str, seed: int, worke
                                batch="sample", semantics=f"labels:{gt / 'semantics'}", num_workers=workers,
                                progress=False))
     return street, ws, time.perf_counter() - started
+
+
+def _ran(ws: Workspace) -> bool:
+    """The workspace's batch ran through every stage of ``run``."""
+    if not (ws.root / "database.db").is_file():
+        return False
+    with Store(ws.database, readonly=True) as s:
+        return s.results_options("evidence") is not None
 
 
 def paper_path(ws: Workspace, geometry: MapGeometry) -> set[int]:

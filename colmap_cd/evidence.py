@@ -16,12 +16,13 @@ point: a log-likelihood ratio of changed against unchanged, by what kind of vote
 
 An aligned pair's mask is its map-side change mask; a rejected pair's is its probe's
 (pose_probe.py: the map keypoints projected by the query's VPS pose and tested there, the
-segments whose votes say changed).
-The defaults are the log ratios of each kind's frequency among the votes of truly changed and
-truly unchanged points on the sample's tuning seed (benchmarks/evidence_sample.py), rounded.
-The mask is the pair's decision over the keypoint's segment (votes around it, the same-structure
-test), so a keypoint inside it says more than its own descriptor test; the master masks of the
-paper are means of these masks and need nothing more.
+segments whose votes say changed). The mask is the pair's decision over the keypoint's segment
+(the votes around it, the same-structure test), and it says more than the keypoint's own test:
+with the defaults every vote inside an aligned pair's mask adds 1 whatever its own verdict
+(inside a probe's, 0.75), an aligned pair's unchanged vote outside its mask takes 1 away, a
+probe's changed vote outside its mask adds 0.25, and the other kinds say nothing. The master masks of the paper are means of the pair
+masks; counted per point, they need nothing more. The defaults were chosen on the point-level
+decision of seed 0 of the sample's default and hard presets (benchmarks/README.md, "Issue 22").
 
 Votes of one batch are summed per point and the sum is capped at ``batch_cap`` (one batch's
 votes of a point are not independent: the same map image, queries of one afternoon). Batches are
@@ -68,15 +69,15 @@ STATES = ("changed", "unchanged", "unknown")
 @dataclass
 class EvidenceOptions(StageOptions):
     # Chosen on seed 0 of the default and hard presets together (benchmarks/README.md, "Issue 22").
-    llr_changed_in_mask: float = option(0.75, "aligned pair: a changed vote inside the pair's mask")
+    llr_changed_in_mask: float = option(1.0, "aligned pair: a changed vote inside the pair's mask")
     llr_changed: float = option(0.0, "aligned pair: a changed vote outside the pair's mask")
-    llr_unchanged_in_mask: float = option(0.75, "aligned pair: an unchanged vote inside the pair's mask")
-    llr_unchanged: float = option(-0.75, "aligned pair: an unchanged vote outside the pair's mask")
+    llr_unchanged_in_mask: float = option(1.0, "aligned pair: an unchanged vote inside the pair's mask")
+    llr_unchanged: float = option(-1.0, "aligned pair: an unchanged vote outside the pair's mask")
     llr_probe_changed_in_mask: float = option(0.75, "rejected pair: a changed vote inside the probe's mask")
     llr_probe_changed: float = option(0.25, "rejected pair: a changed vote outside the probe's mask")
     llr_probe_unchanged_in_mask: float = option(0.75, "rejected pair: an unchanged vote inside the probe's mask")
     llr_probe_unchanged: float = option(0.0, "rejected pair: an unchanged vote outside the probe's mask")
-    prior_log_odds: float = option(-1.0, "log-odds of changed before any vote")
+    prior_log_odds: float = option(-0.5, "log-odds of changed before any vote")
     batch_cap: float = option(8.0, "one batch's summed log-odds of a point is capped at this, both ways")
     batch_decay: float = option(0.5, "an older batch's sum is multiplied by this for every newer batch with votes "
                                 "of the point")
