@@ -149,9 +149,9 @@ def test_a_rejected_pair_in_front_of_a_rebuilt_wall_votes_changed(detected_stree
 
 def test_changed_points_on_the_sample(propagated_street, street):
     result = evaluate_points(propagated_street, street / "gt" / "points3D_state.txt")
-    # Measured on seed 0 (benchmarks/README.md, "Issue 22"): precision 0.949, recall 0.885;
+    # Measured on seed 0 (benchmarks/README.md, "Issue 22"): precision 0.982, recall 0.935;
     # the master masks' path alone gave 0.993 / 0.455.
-    assert result["all"]["precision"] >= 0.93 and result["all"]["recall"] >= 0.86
+    assert result["all"]["precision"] >= 0.97 and result["all"]["recall"] >= 0.92
     assert result["direct"]["predicted"] > 500 and result["pairs"]["predicted"] > 500
     assert result["nuisance_left_out"] == 530
 
