@@ -249,7 +249,7 @@ def test_rerun_does_nothing(detected_street, street, copy_workspace):
     ws = copy_workspace(detected_street)
     before = cd_rows(ws.database)
     counts = detect.main(ws, DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}", progress=False))
-    assert counts == {"pairs": 0, "detected": 0}
+    assert counts == {"pairs": 0, "detected": 0, "rejected_pairs": 0, "probed": 0}
     after = cd_rows(ws.database)
     assert {k: v for k, v in after.items() if k != "cd_runs"} == {k: v for k, v in before.items() if k != "cd_runs"}
 
