@@ -479,7 +479,7 @@ def cmd_evaluate_masks(args) -> int:
 
 
 def cmd_evaluate_points(args) -> int:
-    from .evaluate import evaluate_points
+    from .evaluate import POINT_SOURCES, evaluate_points
     gt = args.gt / "points3D_state.txt" if args.gt.is_dir() else args.gt
     result = evaluate_points(_workspace(args), gt)
     if args.json:
@@ -488,7 +488,7 @@ def cmd_evaluate_points(args) -> int:
     print(f"changed 3D points: {result['points_changed_truth']} of {result['points_scored']} scored points "
           f"are truly changed ({result['nuisance_left_out']} nuisance points left out)")
     print("| source | predicted | precision | recall | F1 |\n|---|---|---|---|---|")
-    for source in ("direct", "indirect", "all"):
+    for source in (*POINT_SOURCES, "all"):
         sc = result[source]
         print(f"| {source} | {sc['predicted']} | {sc['precision']:.3f} | {sc['recall']:.3f} | {sc['F1']:.3f} |")
     return 0

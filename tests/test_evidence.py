@@ -152,7 +152,10 @@ def test_changed_points_on_the_sample(propagated_street, street):
     # Measured on seed 0 (benchmarks/README.md, "Issue 22"): precision 0.982, recall 0.935;
     # the master masks' path alone gave 0.993 / 0.455.
     assert result["all"]["precision"] >= 0.97 and result["all"]["recall"] >= 0.92
-    assert result["direct"]["predicted"] > 500 and result["pairs"]["predicted"] > 500
+    # By source on seed 0: 636 in master masks, 40 propagated, 433 from the pairs alone, 327 from
+    # their neighbours (nuisance points included).
+    assert result["direct"]["predicted"] > 500 and result["pairs"]["predicted"] > 300
+    assert result["neighbours"]["predicted"] > 200 and result["neighbours"]["precision"] >= 0.9
     assert result["nuisance_left_out"] == 530
 
 

@@ -5,7 +5,7 @@ import shutil
 
 import pytest
 
-from colmap_cd import aggregate, align, detect, pairs, propagate, describe
+from colmap_cd import aggregate, align, describe, detect, evidence, pairs, propagate
 from colmap_cd.cli import main
 from colmap_cd.errors import InputError
 from colmap_cd.queries import QueryBatchOptions, add_queries
@@ -15,8 +15,8 @@ from colmap_cd.workspace import Workspace, init_workspace
 from helpers import query_rows
 
 # What the stages compute (cd_runs and cd_meta hold times and run ids).
-RESULT_TABLES = ("cd_pairs", "cd_alignments", "cd_pair_masks", "cd_feature_votes", "cd_master_masks",
-                 "cd_global_descriptors", "cd_observation_changes", "cd_point_changes")
+RESULT_TABLES = ("cd_pairs", "cd_alignments", "cd_pair_masks", "cd_feature_votes", "cd_probes", "cd_master_masks",
+                 "cd_global_descriptors", "cd_observation_changes", "cd_point_changes", "cd_point_evidence")
 
 
 @pytest.fixture(scope="module")
@@ -56,6 +56,7 @@ def test_every_parallel_stage_on_dask_writes_what_the_local_pool_writes(cluster,
     aggregate.main(ws, aggregate.AggregateOptions(**on_dask))
     describe.main(ws, describe.DescribeOptions(**on_dask))
     propagate.main(ws, propagate.PropagateOptions(progress=False))
+    evidence.main(ws, evidence.EvidenceOptions(progress=False))
 
     on_dask_rows, local_rows = _result_rows(ws.database), _result_rows(propagated_street.database)
     for table in RESULT_TABLES:
