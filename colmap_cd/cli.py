@@ -780,8 +780,13 @@ def main(argv=None) -> int:
         print(f"colmap-cd: error: {message}", file=sys.stderr)
         return EXIT_STORAGE
     except KeyboardInterrupt:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C while we say so
-        print("colmap-cd: interrupted; what was committed stays, the next run goes on from there", file=sys.stderr)
+        # A second Ctrl-C while we say so is ignored; the handler comes back after, for a caller
+        # of main() in its own process (an ignored SIGINT would also reach every child it starts).
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            print("colmap-cd: interrupted; what was committed stays, the next run goes on from there", file=sys.stderr)
+        finally:
+            signal.signal(signal.SIGINT, previous)
         return EXIT_INTERRUPTED
 
 

@@ -140,11 +140,19 @@ def test_a_closed_pipe_is_quiet(propagated_street, command):
     assert done.returncode == 141
 
 
+def _as_from_a_terminal():
+    """In the child before exec: SIGINT handled and unblocked, as a shell starts a command; a
+    long test session may have left it ignored or blocked in this process, and exec keeps both."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
 def test_ctrl_c_is_exit_130_without_worker_tracebacks(aligned_street, copy_workspace, street):
     ws = copy_workspace(aligned_street)
     proc = subprocess.Popen([sys.executable, "-m", "colmap_cd.cli", "detect", str(ws.root), "--semantics",
                              f"labels:{street / 'gt' / 'semantics'}", "--workers", "2", "--quiet"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=_as_from_a_terminal)
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline:  # until the workers have detected a first batch of pairs
         with Store(ws.database, readonly=True) as s:
