@@ -237,8 +237,10 @@ def main(ws: Workspace, options: EvidenceOptions) -> dict:
                          options.batch_cap, options.batch_decay)
         dropped = np.isin(votes["batch"], [batches.index(b) for b in options.drop_batches])
         kept = has & ~dropped
-        fused = fuse(points[kept], votes["batch"][kept], llr[kept], votes["changed"][kept], options.prior_log_odds,
-                     options.batch_cap, options.batch_decay)
+        # The states leave the dropped batches out; every batch's contribution is kept all the same.
+        fused = fused_all if not dropped.any() else fuse(
+            points[kept], votes["batch"][kept], llr[kept], votes["changed"][kept], options.prior_log_odds,
+            options.batch_cap, options.batch_decay)
         # Every point of the map: those with votes, and those that may take their neighbours'.
         ids, xyz = np.asarray(geometry.point_ids), np.asarray(geometry.point_xyz)
         at = np.searchsorted(ids, fused.point_ids)
