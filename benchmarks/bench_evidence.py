@@ -7,7 +7,7 @@ Synthetic arrays shaped like a city's map: ``--images`` map images of 2,000 keyp
 (map image, keypoint, changed, in the mask, of a rejected pair, batch), as ``cd_feature_votes``
 holds them; the points spread over a street 10 m wide and 15 m high, 40 m of it per 100 map
 images. Times, on one core: the votes' 3D points (``vote_points``), their log-likelihood ratios,
-the fusion (``fuse``: per batch capped, older batches decayed), the states, and the points
+the fusion (``fuse``: per map image and per batch capped, older batches decayed), the states, and the points
 without a state of their own taking their neighbours' (``from_neighbours``, a k-d tree); then
 the same fusion by dictionaries and loops (``brute_force_fuse``). Exits 1 when the two differ.
 """
@@ -59,10 +59,10 @@ def main() -> int:
     t = time.perf_counter()
     llr = o.vote_llrs()[vote_kinds(changed, in_mask, probe)]
     has = points >= 0
-    points, batch, llr, changed = points[has], batch[has], llr[has], changed[has]
+    points, images, batch, llr, changed = points[has], map_image_ids[has], batch[has], llr[has], changed[has]
     timings["log-likelihood ratios"] = time.perf_counter() - t
     t = time.perf_counter()
-    fused = fuse(points, batch, llr, changed, o.prior_log_odds, o.batch_cap, o.batch_decay)
+    fused = fuse(points, images, batch, llr, changed, o.prior_log_odds, o.image_cap, o.batch_cap, o.batch_decay)
     timings["fusion"] = time.perf_counter() - t
     t = time.perf_counter()
     states = states_of(fused.log_odds, o.min_confidence)
@@ -76,7 +76,8 @@ def main() -> int:
     timings["points without a state: their neighbours'"] = time.perf_counter() - t
     total = sum(timings.values())
     t = time.perf_counter()
-    reference = brute_force_fuse(points, batch, llr, changed, o.prior_log_odds, o.batch_cap, o.batch_decay)
+    reference = brute_force_fuse(points, images, batch, llr, changed, o.prior_log_odds, o.image_cap, o.batch_cap,
+                                 o.batch_decay)
     brute = time.perf_counter() - t
 
     same = sorted(reference) == fused.point_ids.tolist() and np.allclose(

@@ -272,10 +272,15 @@ def cmd_init(args) -> int:
         print(f"{args.workspace}: {agreement['images']} map images re-extracted as queries will be: "
               f"{100 * agreement['keypoints_within']:.1f} % of their {agreement['keypoints']} keypoints within "
               f"0.5 px, {100 * agreement['descriptors_agree']:.1f} % of those with the same descriptor")
-        if not agreement["agree"]:
-            log.warning("the queries' features will differ from the map's (other extraction options or another "
-                        "SIFT): pass the options the map was extracted with (--extraction-options FILE), or expect "
-                        "fewer query-map matches")
+        if not agreement["agree"] and agreement.get("matchable"):
+            print(f"{args.workspace}: the map was extracted with other options or another SIFT (COLMAP 3.8's gives "
+                  f"this), but {100 * agreement['matched']:.1f} % of its keypoints are found again by matching, as "
+                  f"queries' will be: nothing needs doing")
+        elif not agreement["agree"]:
+            log.warning("only %.1f %% of the map's keypoints are found again by matching a re-extraction: queries "
+                        "will find fewer matches with this map (align rejects more pairs). Pass the options the map "
+                        "was extracted with (--extraction-options FILE), or re-build the map from features extracted "
+                        "by %s (docs/your-own-map.md)", 100 * agreement["matched"], agreement["extractor"])
     verb = {"created": "created", "migrated": "migrated", "current": "already initialised:"}[summary["schema"]]
     print(f"{args.workspace}: {verb} cd_ schema version {summary['schema_version']}; "
           f"{summary['map_images']} map images, {summary['points3D']} 3D points")

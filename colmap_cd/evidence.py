@@ -18,21 +18,28 @@ An aligned pair's mask is its map-side change mask; a rejected pair's is its pro
 (pose_probe.py: the map keypoints projected by the query's VPS pose and tested there, the
 segments whose votes say changed). The mask is the pair's decision over the keypoint's segment
 (the votes around it, the same-structure test), and it says more than the keypoint's own test:
-with the defaults every vote inside an aligned pair's mask adds 1 whatever its own verdict
-(inside a probe's, 0.75), an aligned pair's unchanged vote outside its mask takes 1 away, a
-probe's changed vote outside its mask adds 0.25, and the other kinds say nothing. The master masks of the paper are means of the pair
-masks; counted per point, they need nothing more. The defaults were chosen on the point-level
-decision of seed 0 of the sample's default and hard presets (benchmarks/README.md, "Issue 22").
+with the defaults every vote inside a mask, an aligned pair's or a probe's, adds 1 whatever its
+own verdict, an aligned pair's unchanged vote outside its mask takes 1 away, a probe's changed
+vote outside its mask adds 0.25, and the other kinds say nothing. The master masks of the paper
+are means of the pair masks; counted per point, they need nothing more. The defaults were chosen
+on the point-level decision of seed 0 of the sample's default and hard presets
+(benchmarks/README.md, "Issue 22").
 
-Votes of one batch are summed per point and the sum is capped at ``batch_cap`` (one batch's
-votes of a point are not independent: the same map image, queries of one afternoon). Batches are
-combined in the order they arrived, each older one's sum multiplied by ``batch_decay`` for every
-newer batch that has votes of the point, so the newest evidence wins: a change undone, or an old
-false alarm, follows what the newer queries see. With the prior, the point's log-odds L and its
-confidence P(changed) = 1 / (1 + exp(-L)): ``changed`` when P >= ``min_confidence``,
-``unchanged`` when P <= 1 - ``min_confidence``, ``unknown`` between (too little evidence). Every
-batch's capped sum is kept in ``cd_point_evidence``; ``--drop-batch NAME`` recomputes the states
-without the named batches' votes.
+One map image's votes of a point are not independent: its one keypoint, with one descriptor
+and one segment, compared with query after query of one place (23 rejected pairs of one map
+image put the same unchanged keypoints inside their probes' masks on the hard preset). Per
+batch, the votes of each (point, map image) are summed and capped at ``image_cap``: one map
+image's many queries can mark a point, but not outweigh the other map images that see it
+unchanged; then the votes of one batch are summed per point and capped at ``batch_cap`` (the
+queries of one afternoon). Batches are combined in the order they arrived, each older one's sum
+multiplied by ``batch_decay`` for every newer batch that has votes of the point, so the newest
+evidence wins: a change undone, or an old false alarm, follows what the newer queries see. With
+the prior, the point's log-odds L and its confidence P(changed) = 1 / (1 + exp(-L)): ``changed``
+when P >= ``min_confidence``, ``unchanged`` when P <= 1 - ``min_confidence``, ``unknown``
+between (too little evidence). With the defaults a point is changed when the masks covering
+it outnumber the aligned pairs that see it unchanged by three, one map image counting three
+at most. Every batch's capped sum is kept in ``cd_point_evidence``; ``--drop-batch NAME``
+recomputes the states without the named batches' votes.
 
 A point no query judged (hidden behind a parked car in every query, or its votes too weak
 either way) takes the evidence around it: with at least ``min_neighbours`` judged points within
@@ -73,11 +80,13 @@ class EvidenceOptions(StageOptions):
     llr_changed: float = option(0.0, "aligned pair: a changed vote outside the pair's mask")
     llr_unchanged_in_mask: float = option(1.0, "aligned pair: an unchanged vote inside the pair's mask")
     llr_unchanged: float = option(-1.0, "aligned pair: an unchanged vote outside the pair's mask")
-    llr_probe_changed_in_mask: float = option(0.75, "rejected pair: a changed vote inside the probe's mask")
+    llr_probe_changed_in_mask: float = option(1.0, "rejected pair: a changed vote inside the probe's mask")
     llr_probe_changed: float = option(0.25, "rejected pair: a changed vote outside the probe's mask")
-    llr_probe_unchanged_in_mask: float = option(0.75, "rejected pair: an unchanged vote inside the probe's mask")
+    llr_probe_unchanged_in_mask: float = option(1.0, "rejected pair: an unchanged vote inside the probe's mask")
     llr_probe_unchanged: float = option(0.0, "rejected pair: an unchanged vote outside the probe's mask")
     prior_log_odds: float = option(-0.5, "log-odds of changed before any vote")
+    image_cap: float = option(3.0, "one map image's summed log-odds of a point in one batch is capped at this, both "
+                              "ways (its keypoint compared with many queries)")
     batch_cap: float = option(8.0, "one batch's summed log-odds of a point is capped at this, both ways")
     batch_decay: float = option(0.5, "an older batch's sum is multiplied by this for every newer batch with votes "
                                 "of the point")
@@ -90,6 +99,7 @@ class EvidenceOptions(StageOptions):
 
     def check(self):
         self.drop_batches = tuple(self.drop_batches)
+        self.require("image_cap", self.image_cap > 0, "must be positive")
         self.require("batch_cap", self.batch_cap > 0, "must be positive")
         self.require("batch_decay", 0 <= self.batch_decay <= 1, "must be in [0, 1]")
         self.require("min_confidence", 0.5 <= self.min_confidence < 1, "must be in [0.5, 1)")
@@ -124,18 +134,26 @@ class FusedPoints:
     batch_unchanged: np.ndarray  # (B,) int64
 
 
-def fuse(point_ids: np.ndarray, batch: np.ndarray, llr: np.ndarray, changed: np.ndarray, prior: float,
-         cap: float, decay: float) -> FusedPoints:
-    """Fuse V votes: point_ids (V,), batch (V,) arrival index, llr (V,), changed (V,) bool.
+def fuse(point_ids: np.ndarray, map_image_ids: np.ndarray, batch: np.ndarray, llr: np.ndarray, changed: np.ndarray,
+         prior: float, image_cap: float, cap: float, decay: float) -> FusedPoints:
+    """Fuse V votes: point_ids (V,), map_image_ids (V,) the map image whose keypoint voted,
+    batch (V,) arrival index, llr (V,), changed (V,) bool.
 
-    Per (point, batch): the sum of llr, clipped to [-cap, cap]; per point: prior + the sum over
-    its batches of decay ** (its newer batches) x that. One sort of the V votes, then bincounts.
+    Per (point, map image, batch): the sum of llr, clipped to [-image_cap, image_cap]; per
+    (point, batch): the sum of those, clipped to [-cap, cap]; per point: prior + the sum over its
+    batches of decay ** (its newer batches) x that. Two sorts of the votes, then bincounts.
     """
     num_batches = int(batch.max()) + 1 if len(batch) else 1
-    keys, inverse = np.unique(point_ids * num_batches + batch, return_inverse=True)
-    sums = np.clip(np.bincount(inverse, weights=llr, minlength=len(keys)), -cap, cap)
-    n_changed = np.bincount(inverse, weights=changed, minlength=len(keys)).astype(np.int64)
-    n_total = np.bincount(inverse, minlength=len(keys)).astype(np.int64)
+    images, image_rank = np.unique(map_image_ids, return_inverse=True)
+    per_point = max(len(images), 1) * num_batches
+    keys, inverse = np.unique((point_ids * len(images) + image_rank) * num_batches + batch, return_inverse=True)
+    image_sums = np.clip(np.bincount(inverse, weights=llr, minlength=len(keys)), -image_cap, image_cap)
+    image_changed = np.bincount(inverse, weights=changed, minlength=len(keys))
+    image_total = np.bincount(inverse, minlength=len(keys))
+    keys, inverse = np.unique(keys // per_point * num_batches + keys % num_batches, return_inverse=True)
+    sums = np.clip(np.bincount(inverse, weights=image_sums, minlength=len(keys)), -cap, cap)
+    n_changed = np.bincount(inverse, weights=image_changed, minlength=len(keys)).astype(np.int64)
+    n_total = np.bincount(inverse, weights=image_total, minlength=len(keys)).astype(np.int64)
     row_point, row_batch = keys // num_batches, keys % num_batches
     # Rows are sorted by point, then batch: a row's newer batches are the rows after it in its point's run.
     points, start, count = np.unique(row_point, return_index=True, return_counts=True)
@@ -149,19 +167,21 @@ def fuse(point_ids: np.ndarray, batch: np.ndarray, llr: np.ndarray, changed: np.
                        row_point, row_batch, sums, n_changed, n_total - n_changed)
 
 
-def brute_force_fuse(point_ids, batch, llr, changed, prior: float, cap: float, decay: float) -> dict[int, float]:
+def brute_force_fuse(point_ids, map_image_ids, batch, llr, changed, prior: float, image_cap: float, cap: float,
+                     decay: float) -> dict[int, float]:
     """point -> log-odds, as fuse() computes them, by dictionaries and loops: the benchmark's
     and the tests' reference."""
-    per_batch: dict[int, dict[int, float]] = {}
-    for p, b, v in zip(point_ids.tolist(), batch.tolist(), llr.tolist()):
-        per_batch.setdefault(p, {}).setdefault(b, 0.0)
-        per_batch[p][b] += v
+    per_image: dict[int, dict[int, dict[int, float]]] = {}
+    for p, m, b, v in zip(point_ids.tolist(), map_image_ids.tolist(), batch.tolist(), llr.tolist()):
+        sums = per_image.setdefault(p, {}).setdefault(b, {})
+        sums[m] = sums.get(m, 0.0) + v
     out = {}
-    for p, sums in per_batch.items():
-        ordered = sorted(sums)
+    for p, batches in per_image.items():
+        ordered = sorted(batches)
         total = prior
         for k, b in enumerate(ordered):
-            total += min(cap, max(-cap, sums[b])) * decay ** (len(ordered) - 1 - k)
+            batch_sum = sum(min(image_cap, max(-image_cap, v)) for v in batches[b].values())
+            total += min(cap, max(-cap, batch_sum)) * decay ** (len(ordered) - 1 - k)
         out[p] = total
     return out
 
@@ -214,6 +234,16 @@ def image_shares(geometry: MapGeometry, changed_points: np.ndarray) -> tuple[np.
             np.bincount(image_of[changed], minlength=n))
 
 
+def significant_images(ws: Workspace, changed_points, fraction: float = SIGNIFICANT_FRACTION) -> dict[int, tuple]:
+    """Registered image id -> (3D-backed features, of those on changed_points, share, share >=
+    fraction), from the workspace model's cached arrays."""
+    image_ids, backed, on_changed = image_shares(map_geometry(ws.root / "cd_cache", ws.sparse),
+                                                 np.fromiter(changed_points, np.int64))
+    share = np.divide(on_changed, backed, out=np.zeros(len(backed)), where=backed > 0)
+    return {int(i): (int(b), int(c), float(f), bool(f >= fraction))
+            for i, b, c, f in zip(image_ids, backed, on_changed, share)}
+
+
 def inputs_digest(store: Store) -> str:
     """What evidence reads besides the model: the votes, the batches and the observation marks."""
     return rows_digest(store.evidence_inputs_summary())
@@ -233,14 +263,14 @@ def main(ws: Workspace, options: EvidenceOptions) -> dict:
         points = vote_points(geometry, votes["map_image_id"], votes["point2D_idx"])
         llr = options.vote_llrs()[vote_kinds(votes["changed"], votes["in_mask"], votes["probe"])]
         has = points >= 0
-        fused_all = fuse(points[has], votes["batch"][has], llr[has], votes["changed"][has], options.prior_log_odds,
-                         options.batch_cap, options.batch_decay)
+        fused_all = fuse(points[has], votes["map_image_id"][has], votes["batch"][has], llr[has], votes["changed"][has],
+                         options.prior_log_odds, options.image_cap, options.batch_cap, options.batch_decay)
         dropped = np.isin(votes["batch"], [batches.index(b) for b in options.drop_batches])
         kept = has & ~dropped
         # The states leave the dropped batches out; every batch's contribution is kept all the same.
         fused = fused_all if not dropped.any() else fuse(
-            points[kept], votes["batch"][kept], llr[kept], votes["changed"][kept], options.prior_log_odds,
-            options.batch_cap, options.batch_decay)
+            points[kept], votes["map_image_id"][kept], votes["batch"][kept], llr[kept], votes["changed"][kept],
+            options.prior_log_odds, options.image_cap, options.batch_cap, options.batch_decay)
         # Every point of the map: those with votes, and those that may take their neighbours'.
         ids, xyz = np.asarray(geometry.point_ids), np.asarray(geometry.point_xyz)
         at = np.searchsorted(ids, fused.point_ids)
@@ -267,9 +297,7 @@ def main(ws: Workspace, options: EvidenceOptions) -> dict:
                         fused_all.batch_changed, fused_all.batch_unchanged)]
         with store.transaction():
             store.write_point_states(rows, evidence)
-        _, backed, on_changed = image_shares(geometry, ids[rows_at][state == 0])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            significant = int(((on_changed / backed) >= SIGNIFICANT_FRACTION).sum())
+        significant = sum(s[3] for s in significant_images(ws, ids[rows_at][state == 0]).values())
         ctx.counts.update(votes=int(has.sum()), votes_of_probes=int((has & votes["probe"]).sum()),
                           votes_dropped=int((has & dropped).sum()), batches=len(batches),
                           dropped_batches=list(options.drop_batches), points_with_votes=len(fused.point_ids),
@@ -298,15 +326,10 @@ def summarise_changes(ws: Workspace, significant_fraction: float = SIGNIFICANT_F
         rows = store.point_changes()
     finally:
         store.close()
-    changed_ids = {r.point3D_id for r in rows if r.state == "changed"}
-    images = []
-    for image_id in sorted(model.reg_image_ids()):
-        image = model.images[image_id]
-        with_3d = image.num_points3D
-        on_changed = sum(1 for p in image.points2D if p.has_point3D() and p.point3D_id in changed_ids)
-        fraction = on_changed / with_3d if with_3d else 0.0
-        images.append({"image_id": image_id, "name": image.name, "features_3d": with_3d, "changed": on_changed,
-                       "fraction": fraction, "significant": fraction >= significant_fraction})
+    shares = significant_images(ws, (r.point3D_id for r in rows if r.state == "changed"), significant_fraction)
+    images = [{"image_id": image_id, "name": model.images[image_id].name, "features_3d": backed, "changed": on_changed,
+               "fraction": fraction, "significant": significant}
+              for image_id, (backed, on_changed, fraction, significant) in sorted(shares.items())]
     points = []
     for r in rows:
         if r.state in states:

@@ -16,6 +16,7 @@ from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from .errors import InputError
+from .matching import mutual_ratio_matches
 from .store import Store
 
 _SIFT_FIELDS = ("max_num_features", "first_octave", "num_octaves", "octave_resolution",
@@ -98,6 +99,10 @@ KEYPOINT_TOLERANCE_PX = 0.5
 # Descriptors of one keypoint agree when their L2 distance is below this share of a SIFT
 # descriptor's norm (512 for COLMAP's uint8 descriptors, whatever the normalisation's scale).
 DESCRIPTOR_TOLERANCE = 0.1
+# A stored keypoint is found again by matching when its mutual ratio-test match among the
+# re-extracted features lies this close: what query-map matching depends on.
+MATCHED_TOLERANCE_PX = 2.0
+MIN_MATCHED = 0.8
 
 
 def feature_agreement(image_dir: Path, images: list[tuple[str, np.ndarray, np.ndarray]],
@@ -109,10 +114,13 @@ def feature_agreement(image_dir: Path, images: list[tuple[str, np.ndarray, np.nd
     Returns {"images", "keypoints" (stored, over all images), "keypoints_within" (the share of
     stored keypoints with a re-extracted one within KEYPOINT_TOLERANCE_PX), "descriptors_agree"
     (the share of those whose nearest re-extracted descriptor there is within
-    DESCRIPTOR_TOLERANCE of the stored one), "agree" (both shares above their minimum)}.
+    DESCRIPTOR_TOLERANCE of the stored one), "agree" (both shares above their minimum),
+    "matched" (the share of stored keypoints whose mutual ratio-test match among the re-extracted
+    descriptors lies within MATCHED_TOLERANCE_PX: found again as a query's feature would be),
+    "matchable" (that share at least MIN_MATCHED), "extractor" (what re-extracted)}.
     """
     extracted = extract_sift(image_dir, [name for name, _, _ in images], options, num_threads, progress=False)
-    total = within = same = 0
+    total = within = same = matched = 0
     for name, stored_kp, stored_desc in images:
         (_, cols, kp_blob), (_, _, _, desc_blob) = extracted[name]
         kp = np.frombuffer(kp_blob, np.float32).reshape(-1, cols)[:, :2]
@@ -120,6 +128,9 @@ def feature_agreement(image_dir: Path, images: list[tuple[str, np.ndarray, np.nd
         total += len(stored_kp)
         if len(stored_kp) == 0 or len(kp) == 0:
             continue
+        pairs, _ = mutual_ratio_matches(stored_desc, desc)
+        offsets = np.linalg.norm(np.asarray(stored_kp[pairs[:, 0], :2], np.float64) - kp[pairs[:, 1]], axis=1)
+        matched += int((offsets <= MATCHED_TOLERANCE_PX).sum())
         tree = cKDTree(kp)
         near = tree.query_ball_point(np.asarray(stored_kp[:, :2], np.float64), KEYPOINT_TOLERANCE_PX)
         for i, candidates in enumerate(near):
@@ -131,6 +142,8 @@ def feature_agreement(image_dir: Path, images: list[tuple[str, np.ndarray, np.nd
             same += int(best <= DESCRIPTOR_TOLERANCE * max(float(np.linalg.norm(a)), 1.0))
     keypoints_within = within / total if total else 0.0
     descriptors_agree = same / within if within else 0.0
+    share_matched = matched / total if total else 0.0
     return {"images": len(images), "keypoints": total, "keypoints_within": round(keypoints_within, 4),
-            "descriptors_agree": round(descriptors_agree, 4),
+            "descriptors_agree": round(descriptors_agree, 4), "matched": round(share_matched, 4),
+            "matchable": bool(share_matched >= MIN_MATCHED), "extractor": f"pycolmap {pycolmap.__version__}",
             "agree": bool(keypoints_within >= MIN_KEYPOINT_AGREEMENT and descriptors_agree >= MIN_DESCRIPTOR_AGREEMENT)}

@@ -53,7 +53,7 @@ from .errors import DegenerateError, InputError
 from .formats import validate_image_name
 from .matching import mutual_ratio_matches
 from .poses import centres_and_axes
-from .evidence import SIGNIFICANT_FRACTION
+from .evidence import SIGNIFICANT_FRACTION, significant_images
 from .options import option
 from .stage import StageOptions, run_stage
 from .store import Store
@@ -200,15 +200,10 @@ def icp_refine(source: np.ndarray, target: np.ndarray, cameras: np.ndarray, max_
 
 # --- the changed area and its SfM -----------------------------------------------------------------
 
-def changed_area(store: Store, model: pycolmap.Reconstruction, fraction: float) -> tuple[list[int], list[int]]:
+def changed_area(ws: Workspace, store: Store, fraction: float) -> tuple[list[int], list[int]]:
     """(significantly changed map image ids, query image ids paired with them)."""
-    changed_points = {r.point3D_id for r in store.point_changes(changed_only=True)}
-    changed = []
-    for i in sorted(model.reg_image_ids()):
-        image = model.images[i]
-        if image.num_points3D and sum(p.point3D_id in changed_points for p in image.points2D
-                                      if p.has_point3D()) / image.num_points3D >= fraction:
-            changed.append(i)
+    shares = significant_images(ws, (r.point3D_id for r in store.point_changes(changed_only=True)), fraction)
+    changed = sorted(i for i, share in shares.items() if share[3])
     changed_set = set(changed)
     queries = sorted({q for q, m in store.pair_image_ids() if m in changed_set})
     return changed, queries
@@ -408,7 +403,7 @@ def main(ws: Workspace, options: RemapOptions) -> dict:
 
     def body(ctx):
         store, model = ctx.store, ctx.model
-        changed, queries = changed_area(store, model, options.significant_fraction)
+        changed, queries = changed_area(ws, store, options.significant_fraction)
         ctx.counts.update(changed_map_images=len(changed), area_queries=len(queries), remapped=False)
         if len(queries) < options.min_images:
             ctx.counts["nothing_to_remap"] = (f"the changed area has {len(queries)} query images ({len(changed)} "

@@ -24,23 +24,44 @@ from colmap_cd.store import Store
 DEFAULTS = EvidenceOptions(progress=False)
 
 
-def _fused_states(points, batches, changed, in_mask, probe=None, options=DEFAULTS):
+def _fused_states(points, batches, changed, in_mask, probe=None, options=DEFAULTS, map_images=None):
+    """Fused states of votes; by default every vote is of another map image's keypoint."""
     points, batches = np.asarray(points), np.asarray(batches)
     changed, in_mask = np.asarray(changed, bool), np.asarray(in_mask, bool)
     probe = np.zeros(len(points), bool) if probe is None else np.asarray(probe, bool)
+    map_images = np.arange(len(points)) if map_images is None else np.asarray(map_images)
     llr = options.vote_llrs()[vote_kinds(changed, in_mask, probe)]
-    f = fuse(points, batches, llr, changed, options.prior_log_odds, options.batch_cap, options.batch_decay)
+    f = fuse(points, map_images, batches, llr, changed, options.prior_log_odds, options.image_cap, options.batch_cap,
+             options.batch_decay)
     return dict(zip(f.point_ids.tolist(), (evidence.STATES[s] for s in states_of(f.log_odds, options.min_confidence))))
 
 
 def test_two_changed_pairs_against_thirty_unchanged_end_unchanged():
-    # Point 1: 2 pairs see it changed (inside their masks), 30 see it unchanged. Point 2: five
-    # changed votes inside masks and nothing else. Point 3: one changed vote outside its pair's mask.
+    # Point 1: 2 pairs see it changed (inside their masks), 30 see it unchanged; its track has
+    # 4 map images, each in 8 of the pairs. Point 2: five changed votes inside masks and nothing
+    # else. Point 3: one changed vote outside its pair's mask.
     points = [1] * 32 + [2] * 5 + [3]
     changed = [True] * 2 + [False] * 30 + [True] * 5 + [True]
     in_mask = [True] * 2 + [False] * 30 + [True] * 5 + [False]
-    states = _fused_states(points, [0] * len(points), changed, in_mask)
+    map_images = [100 + k % 4 for k in range(32)] + list(range(6))
+    states = _fused_states(points, [0] * len(points), changed, in_mask, map_images=map_images)
     assert states == {1: "unchanged", 2: "changed", 3: "unknown"}
+
+
+def test_one_map_keypoint_compared_with_many_queries_counts_as_one_image():
+    # Point 1: 23 rejected pairs of one map image put its keypoint inside their probes' masks,
+    # two pairs of other map images see it unchanged. Point 2: the same 23 probe votes spread
+    # over 23 map images. Point 3: 3 masks of 3 map images.
+    points = [1] * 25 + [2] * 25 + [3] * 3
+    changed = [False] * 53
+    in_mask = [True] * 23 + [False] * 2 + [True] * 23 + [False] * 2 + [True] * 3
+    probe = [True] * 23 + [False] * 2 + [True] * 23 + [False] * 2 + [False] * 3
+    map_images = [7] * 23 + [8, 9] + list(range(100, 125)) + [1, 2, 3]
+    states = _fused_states(points, [0] * 53, changed, in_mask, probe, map_images=map_images)
+    assert states == {1: "unknown", 2: "changed", 3: "changed"}
+    # Without the cap one map image's 23 votes outweigh everything else.
+    uncapped = EvidenceOptions(image_cap=100.0, progress=False)
+    assert _fused_states(points, [0] * 53, changed, in_mask, probe, uncapped, map_images)[1] == "changed"
 
 
 def test_the_newest_batch_wins():
@@ -75,9 +96,10 @@ def test_fusion_equals_the_brute_force_reference():
     n = 5000
     points, batches = rng.integers(0, 300, n), rng.integers(0, 4, n)
     changed, in_mask, probe = rng.random(n) < 0.3, rng.random(n) < 0.3, rng.random(n) < 0.2
+    map_images = rng.integers(1, 20, n)
     llr = DEFAULTS.vote_llrs()[vote_kinds(changed, in_mask, probe)]
-    f = fuse(points, batches, llr, changed, -1.0, 6.0, 0.5)
-    reference = brute_force_fuse(points, batches, llr, changed, -1.0, 6.0, 0.5)
+    f = fuse(points, map_images, batches, llr, changed, -1.0, 2.0, 6.0, 0.5)
+    reference = brute_force_fuse(points, map_images, batches, llr, changed, -1.0, 2.0, 6.0, 0.5)
     assert sorted(reference) == f.point_ids.tolist()
     np.testing.assert_allclose(f.log_odds, [reference[p] for p in f.point_ids.tolist()], atol=1e-9)
     assert f.votes_total.sum() == n and f.votes_changed.sum() == changed.sum()

@@ -88,6 +88,11 @@ def test_colmap38_map_upgrades_and_runs_the_pipeline(colmap38_workspace, street,
     assert agreement["images"] == 2 and agreement["keypoints"] > 500
     assert (f"{100 * agreement['keypoints_within']:.1f} % of their {agreement['keypoints']} keypoints within 0.5 px"
             in out)
+    # COLMAP 3.8's SIFT is not pycolmap 4.2's, but its keypoints are found again by matching, so
+    # init says nothing needs doing instead of sending the user after options that cannot help.
+    assert not agreement["agree"] and agreement["matched"] >= 0.8 and agreement["matchable"]
+    assert f"{100 * agreement['matched']:.1f} % of its keypoints are found again by matching" in out
+    assert "nothing needs doing" in out and "--extraction-options" not in err
     backup = root / "database.db.pre-3.12.bak"
     assert backup.read_bytes() == original
     with Store(ws.database, readonly=True) as s:
