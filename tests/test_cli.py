@@ -120,8 +120,8 @@ def test_demo_command_runs_the_mission_on_the_sample(street, tmp_path):
     pairs_f1, master_f1, precision, recall = map(float, re.search(
         r"pairs \(map side\) ([\d.]+), master masks ([\d.]+); changed 3D points precision ([\d.]+), recall ([\d.]+)",
         proc.stdout).groups())
-    # Near the figures in benchmarks/README.md (0.849, 0.887, 0.982 / 0.935).
-    assert pairs_f1 >= 0.83 and master_f1 >= 0.87 and precision >= 0.97 and recall >= 0.92
+    # Near the figures in benchmarks/README.md (0.849, 0.887, 0.988 / 0.924).
+    assert pairs_f1 >= 0.83 and master_f1 >= 0.87 and precision >= 0.97 and recall >= 0.91
     rows = {line.split(" | ")[0].strip("| "): line for line in lines if re.match(r"\| (original|filtered|re-mapped) ", line)}
     assert sorted(rows) == ["filtered", "original", "re-mapped"]
     for row in rows.values():

@@ -1,0 +1,308 @@
+"""Real photographs (Strecha et al.'s castle-P30 and fountain-P11) through the whole pipeline,
+with the defaults, against a planted change with exact ground truth (issue 24).
+
+    python benchmarks/real_photos.py [--sets castle-P30 fountain-P11] [--data DIR] [--work DIR]
+        [--query-every 3] [--config FILE.toml]
+
+For each set (``--data``: ../shared/data/strecha_dev beside the repository), as a user with
+COLMAP's command line would:
+
+1. **The map**: every photo but each ``--query-every``-th, built by Debian's COLMAP 3.8
+   (``feature_extractor`` with one SIMPLE_RADIAL camera, ``exhaustive_matcher``, ``mapper``),
+   aligned to the photos' true camera centres (``model_aligner --ref_is_gps 0``, metres), then
+   ``colmap-cd init --upgrade`` and ``describe``.
+2. **The queries**: the other photos, localised by ``colmap-cd localize`` with their true
+   pinhole intrinsics: these are the VPS poses (their error against the true poses is printed).
+3. **A planted change**: a poster on the plane of the map's points that the most queries see
+   (RANSAC), upright in the cameras' frame, rendered into every query through its true camera.
+   A map point within 5 cm of the plane and inside the poster is changed; within 10 % of the
+   poster's size outside it, or inside its prism off the plane, nuisance; every other point
+   unchanged (``gt/points3D_state.txt``).
+4. ``colmap-cd run`` on the batch with the posters and, in a copy of the map workspace, on the
+   same queries unchanged; ``evaluate points`` on the first, the share of the scored points
+   marked changed on the second.
+
+Prints one row per set: photos (map / queries), the VPS poses' median error, pairs selected and
+aligned, changed-point precision, recall and F1, the share of points marked on the unchanged
+photos, and the time of each step. The work folder keeps every workspace (``--work``; a
+temporary folder otherwise).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+
+from colmap_cd.evaluate import evaluate_points
+from colmap_cd.formats import read_poses, write_intrinsics, write_poses
+from colmap_cd.localize import pose_errors
+from colmap_cd.poses import quaternions_to_rotations
+from colmap_cd.store import Store
+from colmap_cd.synth import textures
+from colmap_cd.workspace import Workspace
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "strecha_dev"
+SIZE = (1024, 683)  # the photos' size in the data set
+ORIGINAL_WIDTH = 3072
+PLANE_TOLERANCE_M = 0.05
+
+
+@dataclass
+class TrueCamera:
+    """A photo's ground-truth camera at the data set's 1024 x 683 size."""
+
+    K: np.ndarray  # (3, 3)
+    R: np.ndarray  # (3, 3) cam_from_world rotation
+    t: np.ndarray  # (3,) cam_from_world translation
+    centre: np.ndarray  # (3,) world
+
+    def project(self, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) world points -> ((N, 2) pixels, (N,) depths)."""
+        cam = xyz @ self.R.T + self.t
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = cam[:, :2] / cam[:, 2:3]
+        return uv * [self.K[0, 0], self.K[1, 1]] + [self.K[0, 2], self.K[1, 2]], cam[:, 2]
+
+
+def read_true_camera(path: Path) -> TrueCamera:
+    """A Strecha ``.camera`` file: K, distortion, R (camera-to-world), C, size, at 3072 x 2048;
+    K scaled to 1024 x 683 with the pixel-centre convention."""
+    rows = [list(map(float, line.split())) for line in path.read_text().splitlines() if line.strip()]
+    K, R_world_from_cam, C = np.array(rows[0:3]), np.array(rows[4:7]), np.array(rows[7])
+    s = SIZE[0] / ORIGINAL_WIDTH
+    K = K.copy()
+    K[0, 0], K[1, 1] = K[0, 0] * s, K[1, 1] * s
+    K[0, 2], K[1, 2] = (K[0, 2] + 0.5) * s - 0.5, (K[1, 2] + 0.5) * s - 0.5
+    R = R_world_from_cam.T
+    return TrueCamera(K, R, -R @ C, C)
+
+
+def colmap(*args) -> None:
+    proc = subprocess.run(["colmap", *map(str, args)], capture_output=True, text=True,
+                          env={**os.environ, "QT_QPA_PLATFORM": "offscreen"})
+    if proc.returncode != 0:
+        raise RuntimeError(f"colmap {args[0]} failed: {proc.stderr[-1500:]}")
+
+
+def colmap_cd(*args) -> str:
+    proc = subprocess.run([sys.executable, "-m", "colmap_cd.cli", *map(str, args)], capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise RuntimeError(f"colmap-cd {args[0]} failed: {proc.stderr[-1500:]}")
+    return proc.stdout
+
+
+def build_map(root: Path, photos: Path, names: list[str], cameras: dict[str, TrueCamera]) -> float:
+    """A COLMAP 3.8 map of ``names`` in root (images/ linked, database.db, sparse/0), aligned to
+    the true camera centres, then colmap_cd's init and describe. Returns seconds."""
+    started = time.perf_counter()
+    (root / "images").mkdir(parents=True)
+    for name in names:
+        os.symlink(photos / name, root / "images" / name)
+    db = root / "database.db"
+    colmap("feature_extractor", "--database_path", db, "--image_path", root / "images",
+           "--ImageReader.single_camera", 1, "--SiftExtraction.use_gpu", 0)
+    colmap("exhaustive_matcher", "--database_path", db, "--SiftMatching.use_gpu", 0)
+    (root / "unaligned").mkdir()
+    colmap("mapper", "--database_path", db, "--image_path", root / "images", "--output_path", root / "unaligned")
+    ref = root / "positions.txt"
+    ref.write_text("".join(f"{n} {c[0]} {c[1]} {c[2]}\n" for n in names for c in [cameras[n].centre]))
+    (root / "sparse" / "0").mkdir(parents=True)
+    colmap("model_aligner", "--input_path", root / "unaligned" / "0", "--output_path", root / "sparse" / "0",
+           "--ref_images_path", ref, "--ref_is_gps", 0, "--robust_alignment", 1,
+           "--robust_alignment_max_error", 0.2)
+    colmap_cd("init", root, "--upgrade", "--quiet")
+    colmap_cd("describe", root, "--quiet")
+    return time.perf_counter() - started
+
+
+def fit_plane(xyz: np.ndarray, rng, iterations: int = 2000) -> tuple[np.ndarray, float, np.ndarray]:
+    """RANSAC plane of (N, 3) points: (unit normal, offset d with n.x = d, inlier mask)."""
+    best = np.zeros(len(xyz), bool)
+    for _ in range(iterations):
+        a, b, c = xyz[rng.choice(len(xyz), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        if np.linalg.norm(n) < 1e-9:
+            continue
+        n /= np.linalg.norm(n)
+        inliers = np.abs(xyz @ n - n @ a) < PLANE_TOLERANCE_M
+        if inliers.sum() > best.sum():
+            best = inliers
+    centre = xyz[best].mean(0)
+    n = np.linalg.svd(xyz[best] - centre)[2][2]  # refit on the inliers
+    return n, float(n @ centre), np.abs(xyz @ n - n @ centre) < PLANE_TOLERANCE_M
+
+
+@dataclass
+class Poster:
+    corner: np.ndarray  # (3,) world position of the poster's top-left corner
+    u: np.ndarray  # (3,) world vector along its width (metres)
+    v: np.ndarray  # (3,) world vector down its height
+    normal: np.ndarray  # (3,) unit
+    texture: np.ndarray  # (h, w, 3) BGR
+
+    def plane_coords(self, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(N, 3) world -> (s, t in poster units [0, 1], signed distance to its plane)."""
+        rel = xyz - self.corner
+        return (rel @ self.u / (self.u @ self.u), rel @ self.v / (self.v @ self.v), rel @ self.normal)
+
+    def render(self, image: np.ndarray, camera: TrueCamera) -> tuple[np.ndarray, np.ndarray]:
+        """The poster drawn into an image through its true camera: (image, change mask)."""
+        h, w = self.texture.shape[:2]
+        corners = np.array([self.corner, self.corner + self.u, self.corner + self.u + self.v, self.corner + self.v])
+        uv, depth = camera.project(corners)
+        mask = np.zeros(image.shape[:2], np.uint8)
+        if (depth <= 0).any():
+            return image, mask
+        H = cv2.getPerspectiveTransform(np.float32([[0, 0], [w, 0], [w, h], [0, h]]), uv.astype(np.float32))
+        size = (image.shape[1], image.shape[0])
+        warped = cv2.warpPerspective(self.texture, H, size, flags=cv2.INTER_LINEAR)
+        mask = cv2.warpPerspective(np.full((h, w), 255, np.uint8), H, size, flags=cv2.INTER_NEAREST)
+        out = image.copy()
+        out[mask > 0] = warped[mask > 0]
+        return out, mask
+
+
+def plant_poster(model: pycolmap.Reconstruction, queries: dict[str, TrueCamera], rng) -> Poster:
+    """A poster on the plane of the map points the most queries see, at those points' centre,
+    a quarter of their extent wide, upright in the queries' frame."""
+    ids = np.array(sorted(model.points3D), np.int64)
+    xyz = np.array([model.points3D[i].xyz for i in ids])
+    seen = np.zeros(len(xyz), int)
+    for cam in queries.values():
+        uv, depth = cam.project(xyz)
+        seen += (depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < SIZE[0]) & (uv[:, 1] >= 0) & (uv[:, 1] < SIZE[1])
+    common = xyz[seen >= max(2, int(0.5 * len(queries)))]
+    normal, _, on_plane = fit_plane(common, rng)
+    points = common[on_plane]
+    down = np.mean([cam.R[1] for cam in queries.values()], axis=0)  # the cameras' image-down axis, world
+    v_dir = down - (down @ normal) * normal
+    v_dir /= np.linalg.norm(v_dir)
+    u_dir = np.cross(normal, v_dir)
+    s, t = (points - points.mean(0)) @ u_dir, (points - points.mean(0)) @ v_dir
+    width = 0.25 * (np.percentile(s, 95) - np.percentile(s, 5))
+    height = 1.4 * width
+    centre = np.median(points, axis=0)
+    texture = textures.poster(width, height, rng)
+    return Poster(centre - 0.5 * width * u_dir - 0.5 * height * v_dir, width * u_dir, height * v_dir, normal, texture)
+
+
+def point_states(model: pycolmap.Reconstruction, poster: Poster) -> dict[int, str]:
+    """changed: on the poster (within 5 cm of its plane); nuisance: within 10 % of its size
+    around it, or in its prism off the plane; unchanged: the rest."""
+    ids = np.array(sorted(model.points3D), np.int64)
+    s, t, dist = poster.plane_coords(np.array([model.points3D[i].xyz for i in ids]))
+    inside = (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
+    near = (s >= -0.1) & (s <= 1.1) & (t >= -0.1) & (t <= 1.1)
+    states = np.where(inside & (np.abs(dist) < PLANE_TOLERANCE_M), "changed", np.where(near, "nuisance", "unchanged"))
+    return dict(zip(ids.tolist(), states.tolist()))
+
+
+def run_batch(ws_root: Path, images: Path, poses: Path, intrinsics: Path, batch: str, config: Path | None) -> float:
+    started = time.perf_counter()
+    colmap_cd("run", ws_root, "--images", images, "--poses", poses, "--intrinsics", intrinsics, "--batch", batch,
+              "--quiet", *(["--config", config] if config else []))
+    return time.perf_counter() - started
+
+
+def one_set(data: Path, name: str, work: Path, query_every: int, config: Path | None) -> dict:
+    photos = data / name / "images"
+    names = sorted(p.name for p in photos.iterdir() if p.suffix == ".jpg")
+    cameras = {n: read_true_camera(data / name / "gt_dense_cameras" / f"{n}.camera") for n in names}
+    query_names = names[1::query_every]
+    map_names = [n for n in names if n not in query_names]
+    root = work / name
+    if root.exists():
+        shutil.rmtree(root)
+    map_root = root / "map"
+    row = {"set": name, "map": len(map_names), "queries": len(query_names)}
+    row["map_s"] = build_map(map_root, photos, map_names, cameras)
+    model = pycolmap.Reconstruction(str(map_root / "sparse" / "0"))
+    row["registered"] = model.num_reg_images()
+
+    unchanged, planted = root / "queries_unchanged", root / "queries_posters"
+    for folder in (unchanged, planted):
+        (folder / "images").mkdir(parents=True)
+    K = {n: cameras[n].K for n in query_names}
+    write_intrinsics(root / "intrinsics.txt", [(n, {"model": "PINHOLE", "width": SIZE[0], "height": SIZE[1],
+                                                    "params": [K[n][0, 0], K[n][1, 1], K[n][0, 2], K[n][1, 2]]})
+                                               for n in query_names])
+    rng = np.random.default_rng(0)
+    poster = plant_poster(model, {n: cameras[n] for n in query_names}, rng)
+    (root / "gt").mkdir()
+    states = point_states(model, poster)
+    (root / "gt" / "points3D_state.txt").write_text("".join(f"{p} {s}\n" for p, s in states.items()))
+    row["changed_points"] = sum(s == "changed" for s in states.values())
+    for n in query_names:
+        image = cv2.imread(str(photos / n))
+        shutil.copy(photos / n, unchanged / "images" / n)
+        with_poster, _ = poster.render(image, cameras[n])
+        cv2.imwrite(str(planted / "images" / n), with_poster, [cv2.IMWRITE_JPEG_QUALITY, 92])
+
+    # The VPS: colmap-cd localize on the unchanged photos (a poster is not on the map either way).
+    started = time.perf_counter()
+    colmap_cd("localize", "--model", map_root / "sparse" / "0", "--database", map_root / "database.db",
+              "--images", unchanged / "images", "--intrinsics", root / "intrinsics.txt", "--out", root / "vps.txt",
+              "--quiet")
+    row["localize_s_per_query"] = (time.perf_counter() - started) / len(query_names)
+    vps = {e.name: e for e in read_poses(root / "vps.txt")} if (root / "vps.txt").stat().st_size else {}
+    errors = [pose_errors(quaternions_to_rotations(e.qvec)[0], e.tvec, cameras[n].R, cameras[n].t)[0]
+              for n, e in vps.items()]
+    row["localized"] = len(vps)
+    row["vps_error_m"] = float(np.median(errors)) if errors else float("nan")
+    write_poses(root / "vps_localized.txt", [(n, quaternions_to_rotations(e.qvec)[0], e.tvec) for n, e in vps.items()])
+
+    clean_root = root / "map_unchanged"
+    shutil.copytree(map_root, clean_root, symlinks=True)
+    row["run_s"] = run_batch(map_root, planted / "images", root / "vps_localized.txt", root / "intrinsics.txt",
+                             "posters", config)
+    ws = Workspace.at(map_root)
+    with Store(ws.database, readonly=True) as s:
+        status = [p.status for p in s.pairs()]
+    row["pairs"], row["aligned"] = len(status), status.count("detected")
+    scores = evaluate_points(ws, root / "gt" / "points3D_state.txt")["all"]
+    row.update(precision=scores["precision"], recall=scores["recall"], f1=scores["F1"])
+    run_batch(clean_root, unchanged / "images", root / "vps_localized.txt", root / "intrinsics.txt", "unchanged", config)
+    with Store(Workspace.at(clean_root).database, readonly=True) as s:
+        marked = {r.point3D_id for r in s.point_changes(changed_only=True)}
+    scored = [p for p, state in states.items() if state != "nuisance"]
+    row["unchanged_marked"] = len(marked & set(scored)) / len(scored)
+    return row
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--sets", nargs="+", default=["castle-P30", "fountain-P11"])
+    parser.add_argument("--data", type=Path, default=DATA)
+    parser.add_argument("--work", type=Path)
+    parser.add_argument("--query-every", type=int, default=3, help="every n-th photo is a query (default: 3)")
+    parser.add_argument("--config", type=Path, help="a run --config file (default: every default)")
+    args = parser.parse_args()
+    if not args.data.is_dir():
+        print(f"{args.data}: no such folder (the strecha_dev data set)", file=sys.stderr)
+        return 2
+    work = args.work or Path(tempfile.mkdtemp(prefix="real_photos_"))
+    print("| set | photos map / queries (registered) | localised, VPS error | pairs / aligned | changed points "
+          "(GT) | P / R / F1 | unchanged photos: points marked | map s | localize s/query | run s |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for name in args.sets:
+        r = one_set(args.data, name, work, args.query_every, args.config)
+        print(f"| {r['set']} | {r['map']} / {r['queries']} ({r['registered']}) | {r['localized']}, "
+              f"{100 * r['vps_error_m']:.1f} cm | {r['pairs']} / {r['aligned']} | {r['changed_points']} | "
+              f"{r['precision']:.3f} / {r['recall']:.3f} / {r['f1']:.3f} | {100 * r['unchanged_marked']:.2f} % | "
+              f"{r['map_s']:.0f} | {r['localize_s_per_query']:.1f} | {r['run_s']:.0f} |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
