@@ -25,7 +25,8 @@ COLMAP's command line would:
 Prints one row per set: photos (map / queries), the VPS poses' median error, pairs selected and
 aligned, changed-point precision, recall and F1, the share of points marked on the unchanged
 photos, and the time of each step. The work folder keeps every workspace (``--work``; a
-temporary folder otherwise).
+temporary folder otherwise); ``--reuse`` keeps the maps it holds (``map_built``) and redoes the
+rest, e.g. with another ``--config``.
 """
 
 from __future__ import annotations
@@ -215,18 +216,22 @@ def run_batch(ws_root: Path, images: Path, poses: Path, intrinsics: Path, batch:
     return time.perf_counter() - started
 
 
-def one_set(data: Path, name: str, work: Path, query_every: int, config: Path | None) -> dict:
+def one_set(data: Path, name: str, work: Path, query_every: int, config: Path | None, reuse: bool = False) -> dict:
     photos = data / name / "images"
     names = sorted(p.name for p in photos.iterdir() if p.suffix == ".jpg")
     cameras = {n: read_true_camera(data / name / "gt_dense_cameras" / f"{n}.camera") for n in names}
     query_names = names[1::query_every]
     map_names = [n for n in names if n not in query_names]
     root = work / name
-    if root.exists():
-        shutil.rmtree(root)
-    map_root = root / "map"
-    row = {"set": name, "map": len(map_names), "queries": len(query_names)}
-    row["map_s"] = build_map(map_root, photos, map_names, cameras)
+    built, map_root = root / "map_built", root / "map"
+    row = {"set": name, "map": len(map_names), "queries": len(query_names), "map_s": float("nan")}
+    if not (reuse and (built / "sparse" / "0").is_dir()):
+        if root.exists():
+            shutil.rmtree(root)
+        row["map_s"] = build_map(built, photos, map_names, cameras)
+    for folder in ("map", "map_unchanged", "queries_unchanged", "queries_posters", "gt"):
+        shutil.rmtree(root / folder, ignore_errors=True)
+    shutil.copytree(built, map_root, symlinks=True)
     model = pycolmap.Reconstruction(str(map_root / "sparse" / "0"))
     row["registered"] = model.num_reg_images()
 
@@ -263,7 +268,7 @@ def one_set(data: Path, name: str, work: Path, query_every: int, config: Path | 
     write_poses(root / "vps_localized.txt", [(n, quaternions_to_rotations(e.qvec)[0], e.tvec) for n, e in vps.items()])
 
     clean_root = root / "map_unchanged"
-    shutil.copytree(map_root, clean_root, symlinks=True)
+    shutil.copytree(built, clean_root, symlinks=True)
     row["run_s"] = run_batch(map_root, planted / "images", root / "vps_localized.txt", root / "intrinsics.txt",
                              "posters", config)
     ws = Workspace.at(map_root)
@@ -287,6 +292,7 @@ def main() -> int:
     parser.add_argument("--work", type=Path)
     parser.add_argument("--query-every", type=int, default=3, help="every n-th photo is a query (default: 3)")
     parser.add_argument("--config", type=Path, help="a run --config file (default: every default)")
+    parser.add_argument("--reuse", action="store_true", help="keep the maps --work holds, redo the rest")
     args = parser.parse_args()
     if not args.data.is_dir():
         print(f"{args.data}: no such folder (the strecha_dev data set)", file=sys.stderr)
@@ -296,7 +302,7 @@ def main() -> int:
           "(GT) | P / R / F1 | unchanged photos: points marked | map s | localize s/query | run s |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for name in args.sets:
-        r = one_set(args.data, name, work, args.query_every, args.config)
+        r = one_set(args.data, name, work, args.query_every, args.config, args.reuse)
         print(f"| {r['set']} | {r['map']} / {r['queries']} ({r['registered']}) | {r['localized']}, "
               f"{100 * r['vps_error_m']:.1f} cm | {r['pairs']} / {r['aligned']} | {r['changed_points']} | "
               f"{r['precision']:.3f} / {r['recall']:.3f} / {r['f1']:.3f} | {100 * r['unchanged_marked']:.2f} % | "

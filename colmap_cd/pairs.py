@@ -13,9 +13,12 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
+import pycolmap
 from scipy.spatial import cKDTree
 
 from .errors import InputError
+from .lens import camera_from_db
+from .map_geometry import MapGeometry, map_geometry
 from .poses import centres_and_axes, map_centres_and_axes
 from .options import option
 from .stage import StageOptions, run_stage
@@ -24,16 +27,36 @@ from .workspace import Workspace
 log = logging.getLogger(__name__)
 
 
+SELECTIONS = ("covisibility", "gates")
+
+
 @dataclass
 class PairOptions(StageOptions):
-    max_distance_m: float = option(1.0, "camera centres at most this far apart", unit="m")
+    selection: str = option("gates", "covisibility: map images seeing the 3D points in the query's VPS "
+                            "frustum alike, judged per point; gates: the paper's camera distance and axis angle",
+                            choices=SELECTIONS)
+    max_distance_m: float = option(1.0, "gates: camera centres at most this far apart", unit="m")
     # The paper's 0.2 rad.
-    max_angle_deg: float = option(float(np.degrees(0.2)), "optical axes at most this far apart", unit="degrees")
+    max_angle_deg: float = option(float(np.degrees(0.2)), "gates: optical axes at most this far apart",
+                                  unit="degrees")
+    max_depth_m: float = option(50.0, "covisibility: map points at most this far from the query", unit="m")
+    max_view_angle_deg: float = option(30.0, "covisibility: a point's two viewing rays at most this far apart",
+                                       unit="degrees")
+    max_scale: float = option(2.0, "covisibility: a point's two viewing distances within this factor")
+    min_points: int = option(50, "covisibility: 3D points of the map image the query sees alike, at least")
+    min_share: float = option(0.2, "covisibility: and at least this share of the map image's 3D points")
+    max_pairs: int = option(10, "covisibility: pairs per query, the largest shares first")
     batch: str | None = option(None, "only the queries of this batch (default: all)")
 
     def check(self):
         self.require("max_distance_m", self.max_distance_m >= 0, "must be at least 0")
         self.require("max_angle_deg", 0 <= self.max_angle_deg <= 180, "must be in [0, 180]")
+        self.require("max_depth_m", self.max_depth_m > 0, "must be positive")
+        self.require("max_view_angle_deg", 0 <= self.max_view_angle_deg <= 180, "must be in [0, 180]")
+        self.require("max_scale", self.max_scale >= 1, "must be at least 1")
+        self.require("min_points", self.min_points >= 1, "must be at least 1")
+        self.require("min_share", 0 <= self.min_share <= 1, "must be in [0, 1]")
+        self.require("max_pairs", self.max_pairs >= 1, "must be at least 1")
 
     @property
     def max_angle_rad(self) -> float:
@@ -92,6 +115,83 @@ def brute_force_pairs(map_centres, map_axes, query_centres, query_axes, max_dist
     return tuple(np.concatenate(parts) for parts in zip(*out))
 
 
+@dataclass
+class QueryView:
+    """A query as the co-visibility selection sees it: its VPS pose and camera."""
+
+    R: np.ndarray  # (3, 3) cam_from_world rotation
+    t: np.ndarray  # (3,) cam_from_world translation
+    camera: pycolmap.Camera
+
+
+def observations(geometry: MapGeometry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every observation of a 3D point in the map, sorted by point: (map image index into
+    geometry.image_ids (K,), index of the point into geometry.point_ids (K,)), and the first
+    observation of each point (P + 1,) as offsets into them."""
+    ids = np.asarray(geometry.point3D_ids)
+    image_of = np.repeat(np.arange(len(geometry.image_ids)), np.diff(np.asarray(geometry.keypoint_offsets)))
+    has = ids >= 0
+    point_index = np.searchsorted(np.asarray(geometry.point_ids), ids[has])
+    order = np.argsort(point_index, kind="stable")
+    point_index, image_index = point_index[order], image_of[has][order]
+    offsets = np.searchsorted(point_index, np.arange(len(geometry.point_ids) + 1))
+    return image_index, point_index, offsets
+
+
+def covisible_pairs(geometry: MapGeometry, queries: list[QueryView], max_depth_m: float, max_angle_rad: float,
+                    max_scale: float, min_points: int, min_share: float, max_pairs: int):
+    """Map images that observe the 3D points inside each query's VPS frustum, judged per point.
+
+    A map point is seen by the query when it is in front of it, within ``max_depth_m``, and
+    projects inside its frame (the camera's own model). An observation of such a point by a
+    map image counts when the two viewing rays to the point are within ``max_angle_rad`` and
+    their lengths within a factor ``max_scale``: the point looks alike from both. A map image
+    pairs with the query when at least ``min_points`` of its 3D points count and they are at
+    least ``min_share`` of its 3D points; the ``max_pairs`` with the largest share are kept.
+
+    Returns (query_index (P,), map_index (P,) into geometry.image_ids, shared points (P,))
+    sorted by (query_index, map_index).
+    """
+    xyz = np.asarray(geometry.point_xyz)
+    poses = np.asarray(geometry.cam_from_world)
+    map_centres = -np.einsum("nji,nj->ni", poses[:, :, :3], poses[:, :, 3])
+    image_index, point_index, offsets = observations(geometry)
+    backed = np.bincount(image_index, minlength=len(map_centres))
+    tree = cKDTree(xyz) if len(xyz) else None
+    out_q, out_m, out_n = [], [], []
+    for qi, q in enumerate(queries):
+        centre = -q.R.T @ q.t
+        near = np.asarray(tree.query_ball_point(centre, max_depth_m), np.int64) if tree is not None else []
+        if len(near) == 0:
+            continue
+        in_cam = xyz[near] @ q.R.T + q.t
+        front = in_cam[:, 2] > 1e-3
+        near, in_cam = near[front], in_cam[front]
+        uv = q.camera.img_from_cam(in_cam)
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < q.camera.width) & (uv[:, 1] >= 0) & (uv[:, 1] < q.camera.height)
+        near = near[inside]
+        # The observations of the points in the frustum.
+        starts, counts = offsets[near], offsets[near + 1] - offsets[near]
+        rows = np.repeat(starts - np.cumsum(counts) + counts, counts) + np.arange(int(counts.sum()))
+        images, points = image_index[rows], point_index[rows]
+        ray_q, ray_m = xyz[points] - centre, xyz[points] - map_centres[images]
+        len_q, len_m = np.linalg.norm(ray_q, axis=1), np.linalg.norm(ray_m, axis=1)
+        cosine = np.einsum("ij,ij->i", ray_q, ray_m) / np.maximum(len_q * len_m, 1e-12)
+        ratio = len_q / np.maximum(len_m, 1e-12)
+        alike = (cosine >= np.cos(max_angle_rad)) & (ratio <= max_scale) & (ratio >= 1 / max_scale)
+        shared = np.bincount(images[alike], minlength=len(map_centres))
+        share = np.divide(shared, backed, out=np.zeros(len(backed)), where=backed > 0)
+        chosen = np.nonzero((shared >= min_points) & (share >= min_share))[0]
+        chosen = np.sort(chosen[np.argsort(-share[chosen], kind="stable")[:max_pairs]])
+        out_q.append(np.full(len(chosen), qi, np.int64))
+        out_m.append(chosen)
+        out_n.append(shared[chosen])
+    if not out_q:
+        empty = np.zeros(0, np.int64)
+        return empty, empty, empty
+    return np.concatenate(out_q), np.concatenate(out_m), np.concatenate(out_n)
+
+
 def main(ws: Workspace, options: PairOptions) -> dict:
     """Select pairs for the workspace's queries and add the new ones to cd_pairs. Pairs are
     only ever added: other thresholds add the pairs they find, and keep those already there."""
@@ -107,10 +207,28 @@ def main(ws: Workspace, options: PairOptions) -> dict:
         if not len(query_ids):
             log.warning("no query images in the workspace yet: run 'colmap-cd queries add' first")
         query_c, query_a = centres_and_axes(query_R, query_t)
-        qi, mi, distance, angle = select_pairs(map_c, map_a, query_c, query_a,
-                                               options.max_distance_m, options.max_angle_rad)
-        if len(query_ids) and not len(qi):
-            _hint_no_pairs(map_c, map_a, query_R, query_t, options)
+        if options.selection == "gates":
+            qi, mi, distance, angle = select_pairs(map_c, map_a, query_c, query_a,
+                                                   options.max_distance_m, options.max_angle_rad)
+            if len(query_ids) and not len(qi):
+                _hint_no_pairs(map_c, map_a, query_R, query_t, options)
+        else:
+            images, cameras = store.images(), store.cameras()
+            views = [QueryView(R, t, camera_from_db(cameras[images[int(i)].camera_id]))
+                     for i, R, t in zip(query_ids, query_R, query_t)]
+            geometry = map_geometry(ws.root / "cd_cache", ws.sparse)
+            qi, k, _ = covisible_pairs(geometry, views, options.max_depth_m,
+                                       float(np.radians(options.max_view_angle_deg)), options.max_scale,
+                                       options.min_points, options.min_share, options.max_pairs)
+            # cd_pairs rows are by map image id; the geometry's images are the model's registered ones.
+            index_of = {int(m): n for n, m in enumerate(map_ids)}
+            mi = np.array([index_of[int(m)] for m in np.asarray(geometry.image_ids)[k]], np.int64)
+            distance, angle = _distance_and_angle(map_c, map_a, query_c, query_a, qi, mi)
+            if len(query_ids) and not len(qi):
+                log.warning("no query sees %d or more of a map image's 3D points alike (within %g degrees and "
+                            "a factor %g of distance): are the VPS poses in the map's frame? (--min-points, "
+                            "--max-view-angle-deg)", options.min_points, options.max_view_angle_deg,
+                            options.max_scale)
         with store.transaction():
             added = store.add_pairs(query_ids[qi], map_ids[mi], distance, angle)
         ctx.counts.update(queries=len(query_ids), map_images=len(map_ids), pairs_found=int(len(qi)),

@@ -208,7 +208,9 @@ def test_rerun_is_skipped_until_votes_change(propagated_street, copy_workspace):
     assert evidence.main(ws, EvidenceOptions(progress=False)) == {"skipped": True}
     before = _states(ws)
     with Store(ws.database) as s, s.transaction():
-        s.conn.execute("DELETE FROM cd_feature_votes WHERE pair_id = (SELECT min(pair_id) FROM cd_pairs"
-                       " WHERE status = 'detected')")
+        # Every vote of one map image's pairs (one pair's alone may leave every state as it was:
+        # a map image's votes of a point are capped).
+        s.conn.execute("DELETE FROM cd_feature_votes WHERE pair_id IN (SELECT pair_id FROM cd_pairs WHERE"
+                       " map_image_id = (SELECT map_image_id FROM cd_pairs WHERE status = 'detected' LIMIT 1))")
     counts = evidence.main(ws, EvidenceOptions(progress=False))
     assert not counts.get("skipped") and _states(ws) != before

@@ -97,3 +97,61 @@ def test_batch_option_restricts_queries(workspace, query_subset):
     assert one["queries"] == 5
     with pytest.raises(InputError, match=r"--batch nope: no such batch in .* \(batches: one, two\)"):
         main(workspace, PairOptions(batch="nope"))
+
+
+def _look_at(centre, target):
+    """cam_from_world (R, t) of a camera at centre looking at target, image-down along -z."""
+    z = np.asarray(target, float) - centre
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, -1.0])
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z])
+    return R, -R @ centre
+
+
+def _wall_map(map_cameras):
+    """A MapGeometry-shaped map: a 10 m x 4 m wall of points (y = 8, both faces: a point on each
+    face 2 cm apart) and each map camera observing the points of the face it sees in its frame."""
+    from types import SimpleNamespace
+    xs, zs = np.meshgrid(np.linspace(0, 10, 60), np.linspace(0, 4, 24))
+    front = np.column_stack([xs.ravel(), np.full(xs.size, 7.99), zs.ravel()])
+    back = front + [0.0, 0.02, 0.0]
+    xyz = np.vstack([front, back])
+    camera = pycolmap.Camera.create_from_model_name(1, "PINHOLE", 500.0, 640, 480)
+    camera.params = [500.0, 500.0, 320.0, 240.0]
+    poses, observed = [], []
+    for centre, target in map_cameras:
+        R, t = _look_at(np.asarray(centre, float), target)
+        in_cam = xyz @ R.T + t
+        uv = camera.img_from_cam(in_cam)
+        faces_it = np.arange(len(xyz)) < len(front) if centre[1] < 8 else np.arange(len(xyz)) >= len(front)
+        seen = faces_it & (in_cam[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < 640) & (uv[:, 1] >= 0) & (uv[:, 1] < 480)
+        poses.append(np.column_stack([R, t]))
+        observed.append(np.nonzero(seen)[0])
+    offsets = np.concatenate([[0], np.cumsum([len(o) for o in observed])]).astype(np.int64)
+    return SimpleNamespace(image_ids=np.arange(1, len(map_cameras) + 1, dtype=np.int64),
+                           cam_from_world=np.array(poses), keypoint_offsets=offsets,
+                           point3D_ids=np.concatenate(observed).astype(np.int64),
+                           point_ids=np.arange(len(xyz), dtype=np.int64), point_xyz=xyz), camera
+
+
+def test_covisibility_pairs_a_turned_query_and_not_the_wall_behind():
+    from colmap_cd.pairs import QueryView, covisible_pairs
+    # Map cameras 4 m in front of the wall looking straight at it, one 3 m behind it looking back.
+    geometry, camera = _wall_map([((2.0, 4.0, 1.6), (2.0, 8.0, 1.6)), ((6.0, 4.0, 1.6), (6.0, 8.0, 1.6)),
+                                  ((4.0, 11.0, 1.6), (4.0, 8.0, 1.6))])
+    # The query stands 2.2 m from the second map camera, looking at the wall turned by 35 degrees:
+    # beyond the paper's gates (1 m, 0.2 rad); its frustum holds most of that camera's points,
+    # seen within 30 degrees of that camera's rays, and the back face's points are behind the
+    # wall's front face for it (their rays from the camera behind the wall point the other way).
+    query = np.array([4.0, 3.0, 1.6])
+    R, t = _look_at(query, (4.0 + 5 * np.tan(np.radians(35)), 8.0, 1.6))
+    views = [QueryView(R, t, camera)]
+    qi, mi, shared = covisible_pairs(geometry, views, 50.0, np.radians(30), 2.0, 50, 0.2, 10)
+    assert qi.tolist() == [0] and mi.tolist() == [1] and shared[0] >= 200
+    map_c, map_a = centres_and_axes(geometry.cam_from_world[:, :, :3], geometry.cam_from_world[:, :, 3])
+    query_c, query_a = centres_and_axes(R[None], t[None])
+    assert len(select_pairs(map_c, map_a, query_c, query_a, 1.0, 0.2)[0]) == 0
+    # Judged per point: the same points at 45 degrees apart are not alike at 30.
+    far = QueryView(*_look_at(np.array([12.0, 3.0, 1.6]), (6.0, 8.0, 1.6)), camera)
+    assert 0 not in covisible_pairs(geometry, [far], 50.0, np.radians(30), 2.0, 50, 0.2, 10)[1].tolist()
