@@ -5,9 +5,11 @@ Per query image, as hloc's pipeline does with COLMAP's own parts:
   1. SIFT with the map's extraction options (COLMAP's extractor, cd_meta.feature_extraction);
   2. retrieval of the ``top_k`` map images by global descriptor (the ``describe`` backend the
      database holds: VLAD with the map's codebook and whitening, or the TorchScript network);
-  3. mutual k=2 matching with the ratio test against each retrieved map image; a map keypoint
-     gives a 2D-3D correspondence only when it observes a 3D point *of the given model*, so a
-     filtered model localises with its remaining points only;
+  3. matching against the keypoints of each retrieved map image that observe a 3D point *of
+     the given model* (a filtered model localises with its remaining points only): OpenCV's
+     FLANN (randomised k-d trees, seeded, built once per map image) gives each query keypoint
+     its two nearest map descriptors, Lowe's ratio test keeps the distinct ones, and a map
+     keypoint keeps its closest query keypoint;
   4. ``pycolmap.estimate_and_refine_absolute_pose`` (LO-RANSAC, then refinement).
 Poses are written in hloc's format (``name qw qx qy qz tx ty tz``, cam_from_world) and a log
 (``<poses stem>.log.tsv``) lists every query with its status, 2D-3D matches, inliers and time; a
@@ -23,13 +25,13 @@ from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pycolmap
 
 from .errors import InputError
 from .features import extract_sift, extraction_options_from_dict
 from .formats import read_intrinsics, read_poses, rotation_to_qvec
-from .matching import mutual_ratio_matches
 from .describe import TorchScriptGlobal, VladModel, load_descriptors
 from .options import option
 from .executors import LocalExecutor, WorkerState
@@ -38,11 +40,16 @@ from .store import Store
 from .workspace import read_model
 
 LOG_COLUMNS = ("name", "status", "reason", "num_retrieved", "num_matches_2d3d", "num_inliers", "seconds")
+FLANN_TREES = 4
+FLANN_CHECKS = 32  # leaves visited per search
 
 
 @dataclass
 class LocalizeOptions(StageOptions):
     top_k: int = option(10, "map images retrieved per query")
+    max_features: int = option(4096, "query keypoints extracted, at most (COLMAP keeps the coarsest scales)")
+    first_octave: int = option(0, "SIFT's first octave for the queries, when the map's is lower (-1 doubles the "
+                               "image first: 4x the extraction time)")
     ratio: float = option(0.8, "Lowe's ratio test")
     max_error_px: float = option(12.0, "PnP RANSAC threshold", unit="px")
     min_inliers: int = option(12, "PnP inliers a query needs; fewer: it failed")
@@ -51,6 +58,7 @@ class LocalizeOptions(StageOptions):
 
     def check(self):
         self.require("top_k", self.top_k >= 1, "must be at least 1")
+        self.require("max_features", self.max_features >= 16, "must be at least 16")
         self.require("ratio", 0 < self.ratio <= 1, "must be in (0, 1]")
         self.require("max_error_px", self.max_error_px > 0, "must be positive")
         self.require("min_inliers", self.min_inliers >= 4, "must be at least 4")
@@ -96,18 +104,38 @@ class MapIndex(WorkerState):
         self.features = {}
 
     def map_features(self, image_id: int):
-        """(descriptors (M, 128), has_point (M,) bool, xyz (M, 3) world positions of the
-        keypoints' 3D points in this model, NaN where they have none)."""
+        """(FLANN index over the descriptors (M, 128) of the image's keypoints with a 3D point in
+        this model, their world positions (M, 3))."""
         if image_id not in self.features:
             if len(self.features) >= self.CACHE_IMAGES:
                 self.features.pop(next(iter(self.features)))
             image = self.model.images[image_id]
-            xyz = np.full((image.num_points2D(), 3), np.nan)
             idx = np.asarray(image.get_observation_point2D_idxs(), np.int64)
-            if len(idx):
-                xyz[idx] = [self.model.points3D[image.points2D[i].point3D_id].xyz for i in idx]
-            self.features[image_id] = (self.store.descriptors(image_id), ~np.isnan(xyz[:, 0]), xyz)
+            xyz = np.array([self.model.points3D[image.points2D[i].point3D_id].xyz for i in idx]).reshape(-1, 3)
+            descriptors = np.ascontiguousarray(self.store.descriptors(image_id)[idx], np.float32)
+            index = None
+            if len(idx) >= 2:
+                cv2.setRNGSeed(0)  # the trees are random: the same index, the same matches
+                index = cv2.flann_Index(descriptors, {"algorithm": 1, "trees": FLANN_TREES})
+            self.features[image_id] = (index, xyz)
         return self.features[image_id]
+
+
+def ratio_matches(index, query_descriptors: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
+    """Query keypoints (K,) and map rows (K,) matched through a FLANN index: the nearest map
+    descriptor of each query descriptor (N, 128) when the ratio test passes, each map row kept
+    for its closest query keypoint only."""
+    if index is None or len(query_descriptors) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    nearest, squared = index.knnSearch(np.ascontiguousarray(query_descriptors, np.float32), 2,
+                                       params={"checks": FLANN_CHECKS})
+    keep = squared[:, 0] < ratio * ratio * squared[:, 1]
+    query_rows, map_rows, distance = np.nonzero(keep)[0], nearest[keep, 0].astype(np.int64), squared[keep, 0]
+    order = np.lexsort((distance, map_rows))
+    first = np.ones(len(order), bool)
+    first[1:] = map_rows[order][1:] != map_rows[order][:-1]
+    chosen = np.sort(order[first])
+    return query_rows[chosen], map_rows[chosen]
 
 
 def localize_query(index: MapIndex, q: QueryUnit) -> dict:
@@ -120,11 +148,10 @@ def localize_query(index: MapIndex, q: QueryUnit) -> dict:
     retrieved = index.image_ids[np.argsort(-similarity, kind="stable")[:k]]
     points2D, points3D = [], []
     for image_id in retrieved:
-        descriptors, has_point, xyz = index.map_features(int(image_id))
-        matches, _ = mutual_ratio_matches(q.descriptors, descriptors, o.ratio)
-        matches = matches[has_point[matches[:, 1]]]
-        points2D.append(q.keypoints[matches[:, 0]])
-        points3D.append(xyz[matches[:, 1]])
+        flann, xyz = index.map_features(int(image_id))
+        query_rows, map_rows = ratio_matches(flann, q.descriptors, o.ratio)
+        points2D.append(q.keypoints[query_rows])
+        points3D.append(xyz[map_rows])
     row = {"name": q.name, "status": "failed", "reason": None, "num_retrieved": int(k),
            "num_matches_2d3d": int(sum(len(p) for p in points2D)), "num_inliers": 0}
     if row["num_matches_2d3d"] < 4:
@@ -158,7 +185,6 @@ def _query_describer(store: Store, spec: str, options: LocalizeOptions):
     if not (options.global_backend or "").startswith("torchscript:"):
         raise InputError(f"{store.path}: map images are described by {spec}; pass --global torchscript:PATH "
                          "with that model")
-    import cv2
     # The spec names the input size the map images were described at (describe.TorchScriptGlobal).
     input_size = int(spec.rpartition("input_size=")[2]) if "input_size=" in spec else 640
     network = TorchScriptGlobal(Path(options.global_backend.partition(":")[2]), input_size)
@@ -189,6 +215,8 @@ def localize(model_dir: Path, database: Path, images: Path, intrinsics: Path, ou
         spec, _ = load_descriptors(store, spec)
         describer = _query_describer(store, spec, options)
         extraction = extraction_options_from_dict(json.loads(meta["feature_extraction"]))
+        extraction.sift.max_num_features = min(extraction.sift.max_num_features, options.max_features)
+        extraction.sift.first_octave = max(extraction.sift.first_octave, options.first_octave)
     read_model(model_dir)  # a bad model folder fails here, before the features are extracted
     features = extract_sift(images, [e.name for e in entries], extraction, progress=options.progress)
     units = []

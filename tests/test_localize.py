@@ -23,8 +23,8 @@ def test_localiser_is_accurate_against_the_full_map(localized_full, street):
     counts, out = localized_full
     assert counts["queries"] == counts["localized"] == 12
     r = evaluate_localization(out, street / "localization" / "poses_true.txt")
-    # Measured on seed 0: 0.002 m median, 2,310 inliers.
-    assert r["median_error_m"] < 0.01 and r["within_1m"] == 1.0 and r["median_inliers"] > 2000
+    # Measured on seed 0: 0.004 m median, 1,182 inliers (2,310 before the bounded query features).
+    assert r["median_error_m"] < 0.01 and r["within_1m"] == 1.0 and r["median_inliers"] > 900
     lines = log_path(out).read_text().splitlines()
     assert tuple(lines[0].split("\t")) == LOG_COLUMNS and len(lines) == 13
 
