@@ -216,9 +216,11 @@ def run_batch(ws_root: Path, images: Path, poses: Path, intrinsics: Path, batch:
     return time.perf_counter() - started
 
 
-def one_set(data: Path, name: str, work: Path, query_every: int, config: Path | None, reuse: bool = False) -> dict:
+def one_set(data: Path, name: str, work: Path, query_every: int, config: Path | None, reuse: bool = False,
+            subset: list[str] | None = None) -> dict:
+    """One set's row (see the module's docstring); ``subset``: only these photos of it."""
     photos = data / name / "images"
-    names = sorted(p.name for p in photos.iterdir() if p.suffix == ".jpg")
+    names = sorted(p.name for p in photos.iterdir() if p.suffix == ".jpg" and (subset is None or p.name in subset))
     cameras = {n: read_true_camera(data / name / "gt_dense_cameras" / f"{n}.camera") for n in names}
     query_names = names[1::query_every]
     map_names = [n for n in names if n not in query_names]

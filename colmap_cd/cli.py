@@ -467,8 +467,10 @@ def cmd_runs(args) -> int:
 
 
 def cmd_evaluate_masks(args) -> int:
-    from .evaluate import evaluate_masks
-    gt = args.gt / "change_masks" if (args.gt / "change_masks").is_dir() else args.gt
+    from .evaluate import evaluate_masks, ground_truth
+    gt = ground_truth(args.gt).masks
+    if gt is None:
+        raise InputError(f"{args.gt}: no change masks there (change_masks/ or *.png)")
     result = evaluate_masks(_workspace(args), gt, args.side, args.masks, args.region, args.per)
     if args.json:
         print(json.dumps(result.as_dict(), indent=1))
@@ -484,8 +486,10 @@ def cmd_evaluate_masks(args) -> int:
 
 
 def cmd_evaluate_points(args) -> int:
-    from .evaluate import POINT_SOURCES, evaluate_points
-    gt = args.gt / "points3D_state.txt" if args.gt.is_dir() else args.gt
+    from .evaluate import POINT_SOURCES, evaluate_points, ground_truth
+    gt = ground_truth(args.gt).points
+    if gt is None:
+        raise InputError(f"{args.gt}: no points3D_state.txt there")
     result = evaluate_points(_workspace(args), gt)
     if args.json:
         print(json.dumps(result, indent=1))
@@ -630,7 +634,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_workspace_args(p)
     p.add_argument("--out", type=Path, required=True, help="report folder (index.html and its images)")
     p.add_argument("--gt", type=Path, metavar="DIR",
-                   help="ground truth: a folder with change_masks/ and/or points3D_state.txt (synth's gt/)")
+                   help="ground truth: synth's gt/ folder (change_masks/, points3D_state.txt), its change_masks/ "
+                        "folder, or a points3D_state.txt file")
     p.add_argument("--localization", action="append", metavar="LABEL=RESULTS",
                    help="a 'colmap-cd localize' results file to tabulate (repeatable)")
     p.add_argument("--localization-gt", type=Path, help="true poses of the localised images")
@@ -645,7 +650,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = esub.add_parser("masks", parents=[common], help="fwIOU, mIOU, F1 of pair or master change masks")
     _add_workspace_args(p)
     p.add_argument("--gt", type=Path, required=True, metavar="DIR",
-                   help="ground-truth masks: DIR/change_masks/<image name>.png (synth's gt/), or that folder itself")
+                   help="ground truth: synth's gt/ folder, or its change_masks/ folder (<image name>.png)")
     p.add_argument("--side", choices=["map", "query"], default="map",
                    help="which image of each pair is scored (default: map)")
     p.add_argument("--masks", choices=["pair", "master"], default="pair", help="which masks (default: pair)")
@@ -658,7 +663,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = esub.add_parser("points", parents=[common], help="precision, recall, F1 of the changed 3D points")
     _add_workspace_args(p)
     p.add_argument("--gt", type=Path, required=True, metavar="PATH",
-                   help="points3D_state.txt (point3D_id state ...), or the folder holding it (synth's gt/)")
+                   help="ground truth: synth's gt/ folder, or a points3D_state.txt file (point3D_id state ...)")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=cmd_evaluate_points, parser=p)
     p = esub.add_parser("localization", parents=[common], help="the paper's localisation table")

@@ -63,6 +63,30 @@ def _ground_truth(gt_dir: Path, name: str, shape) -> np.ndarray:
     return gt
 
 
+@dataclass
+class GroundTruth:
+    """Where a --gt argument's masks and point states are (None: not there)."""
+
+    masks: Path | None  # a folder of <image name>.png change masks
+    points: Path | None  # a points3D_state.txt file
+
+
+def ground_truth(path: Path) -> GroundTruth:
+    """What ``--gt PATH`` means for every command: synth's gt/ folder (change_masks/ and
+    points3D_state.txt), its change_masks/ folder itself, or a points3D_state.txt file."""
+    path = Path(path)
+    if path.is_file():
+        return GroundTruth(None, path)
+    if not path.is_dir():
+        raise InputError(f"{path}: no such ground-truth file or folder")
+    masks = path / "change_masks" if (path / "change_masks").is_dir() else (
+        path if any(path.glob("*.png")) else None)
+    points = path / "points3D_state.txt" if (path / "points3D_state.txt").is_file() else None
+    if masks is None and points is None:
+        raise InputError(f"{path}: neither change masks (change_masks/ or *.png) nor points3D_state.txt")
+    return GroundTruth(masks, points)
+
+
 def evaluate_masks(ws: Workspace, gt_dir: Path, side: str = "map", masks: str = "pair",
                    region: str = "common", per: str = "pair") -> MaskEvaluation:
     for value, allowed, flag in ((side, ("map", "query"), "--side"), (masks, MASK_KINDS, "--masks"),

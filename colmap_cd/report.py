@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from .align import AlignOptions
 from .errors import InputError
-from .evaluate import evaluate_masks, evaluate_points
+from .evaluate import evaluate_masks, evaluate_points, ground_truth
 from .homography import transfer
 from .lens import ImageTransfer, lenses_by_image
 from .localize import evaluate_localization
@@ -359,13 +359,8 @@ def write_report(ws: Workspace, options: ReportOptions) -> dict:
     check_output_folder(out, options.overwrite)
     if not out.parent.is_dir():
         raise InputError(f"{out.parent}: no such folder")
-    gt = Path(options.gt) if options.gt is not None else None
-    if gt is not None and not gt.is_dir():
-        raise InputError(f"{gt}: no such ground-truth folder")
-    gt_masks = gt / "change_masks" if gt is not None and (gt / "change_masks").is_dir() else None
-    gt_points = gt / "points3D_state.txt" if gt is not None and (gt / "points3D_state.txt").is_file() else None
-    if gt is not None and gt_masks is None and gt_points is None:
-        raise InputError(f"{gt}: neither change_masks/ nor points3D_state.txt")
+    truth = ground_truth(options.gt) if options.gt is not None else None
+    gt_masks, gt_points = (truth.masks, truth.points) if truth is not None else (None, None)
     localization = [(label, evaluate_localization(path, options.localization_gt))
                     for label, path in options.localization]
 
@@ -475,7 +470,7 @@ def _write(ws, store, model, w: _Writer, options: ReportOptions, gt_masks, gt_po
                               ("master masks, full image", dict(masks="master", region="full"))):
             if kwargs.get("masks") == "master" and not masters:
                 continue
-            r = evaluate_masks(ws, gt_masks.parent / "change_masks", **kwargs)
+            r = evaluate_masks(ws, gt_masks, **kwargs)
             metrics.append([html.escape(label), r.num_masks] + [_fmt(r.pooled[k]) for k in
                                                                ("fwIOU", "mIOU", "F1", "precision", "recall")])
     if metrics:

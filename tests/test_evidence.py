@@ -214,3 +214,23 @@ def test_rerun_is_skipped_until_votes_change(propagated_street, copy_workspace):
                        " map_image_id = (SELECT map_image_id FROM cd_pairs WHERE status = 'detected' LIMIT 1))")
     counts = evidence.main(ws, EvidenceOptions(progress=False))
     assert not counts.get("skipped") and _states(ws) != before
+
+
+def test_gt_means_one_thing_for_every_command(propagated_street, street, tmp_path, capsys):
+    from colmap_cd.evaluate import GroundTruth, ground_truth
+    gt = street / "gt"
+    assert ground_truth(gt).masks == gt / "change_masks" and ground_truth(gt).points == gt / "points3D_state.txt"
+    assert ground_truth(gt / "change_masks").masks == gt / "change_masks"
+    assert ground_truth(gt / "points3D_state.txt") == GroundTruth(None, gt / "points3D_state.txt")
+    root = str(propagated_street.root)
+    outputs = []
+    for what, paths in (("points", (gt, gt / "points3D_state.txt")), ("masks", (gt, gt / "change_masks"))):
+        for path in paths:
+            assert cli(["evaluate", what, root, "--gt", str(path), "--json", "--quiet"]) == 0
+            outputs.append(capsys.readouterr().out)
+    assert outputs[0] == outputs[1] and outputs[2] == outputs[3]
+    (tmp_path / "empty").mkdir()
+    assert cli(["evaluate", "masks", root, "--gt", str(gt / "points3D_state.txt"), "--quiet"]) == 2
+    assert "no change masks there" in capsys.readouterr().err
+    with pytest.raises(InputError, match="neither change masks"):
+        ground_truth(tmp_path / "empty")

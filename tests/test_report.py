@@ -69,7 +69,7 @@ def test_report_bad_input_is_one_line_exit_2(propagated_street, street, tmp_path
     (out / "index.html").write_text("an earlier report")
     cases = {
         "exists": (["--out", out], "exists already (pass --overwrite"),
-        "no gt": (["--out", tmp_path / "r2", "--gt", tmp_path / "nope"], "no such ground-truth folder"),
+        "no gt": (["--out", tmp_path / "r2", "--gt", tmp_path / "nope"], "no such ground-truth file or folder"),
         "bad localisation": (["--out", tmp_path / "r3", "--localization", "results.txt"], "expected LABEL=RESULTS"),
         "localisation without truth": (["--out", tmp_path / "r4", "--localization", f"a={street / 'summary.json'}"],
                                        "needs --localization-gt"),

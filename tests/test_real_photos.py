@@ -1,0 +1,40 @@
+"""Real photographs through the whole pipeline: a COLMAP 3.8 map of five of Strecha's
+fountain-P11 photos, two others as queries localised by `colmap-cd localize`, a poster planted
+on the wall with exact ground truth (benchmarks/real_photos.py, the benchmark's code)."""
+
+import shutil
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from real_photos import DATA, one_set  # noqa: E402
+
+pytestmark = pytest.mark.slow
+SUBSET = [f"{i:04d}.jpg" for i in range(3, 10)]  # 0004 and 0007 are the queries (every third from the second)
+
+
+@pytest.fixture(scope="module")
+def fountain(tmp_path_factory):
+    if not (DATA / "fountain-P11" / "images").is_dir():
+        pytest.skip(f"{DATA}: the strecha_dev data set is not on this machine")
+    work = tmp_path_factory.mktemp("real")
+    config = work / "covisibility.toml"
+    config.write_text('[pairs]\nselection = "covisibility"\n')
+    return work, config
+
+
+def test_covisibility_finds_a_poster_on_real_photos_the_gates_miss(fountain):
+    work, config = fountain
+    row = one_set(DATA, "fountain-P11", work, 3, config, subset=SUBSET)
+    assert (row["map"], row["queries"], row["registered"]) == (5, 2, 5) and row["localized"] == 2
+    assert row["vps_error_m"] < 0.1  # the localiser on real photos: centimetres
+    # Measured: 5 pairs, 5 aligned; P / R 0.98 / 0.95 (the benchmark's 7 / 4 split: 0.995 / 0.982).
+    assert row["aligned"] >= 2 and row["changed_points"] > 100
+    assert row["precision"] >= 0.8 and row["recall"] >= 0.6
+    assert row["unchanged_marked"] < 0.01
+    # The paper's gates on the same map and queries: no pair, nothing found.
+    gates = one_set(DATA, "fountain-P11", work, 3, None, reuse=True, subset=SUBSET)
+    assert gates["pairs"] == 0 and gates["recall"] == 0.0
+    shutil.rmtree(work / "fountain-P11", ignore_errors=True)
