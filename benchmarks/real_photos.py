@@ -4,7 +4,7 @@ with the defaults, against a planted change with exact ground truth (issue 24).
     python benchmarks/real_photos.py [--sets castle-P30 fountain-P11] [--data DIR] [--work DIR]
         [--query-every 3] [--config FILE.toml]
 
-For each set (``--data``: ../shared/data/strecha_dev beside the repository), as a user with
+For each set (``--data``: ../shared/data/strecha_dev beside the repository, or $STRECHA_DEV), as a user with
 COLMAP's command line would:
 
 1. **The map**: every photo but each ``--query-every``-th, built by Debian's COLMAP 3.8
@@ -53,7 +53,8 @@ from colmap_cd.store import Store
 from colmap_cd.synth import textures
 from colmap_cd.workspace import Workspace
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "strecha_dev"
+# The data set beside the repository (../shared/data/strecha_dev), or where $STRECHA_DEV says.
+DATA = Path(os.environ.get("STRECHA_DEV", Path(__file__).resolve().parents[2] / "shared" / "data" / "strecha_dev"))
 SIZE = (1024, 683)  # the photos' size in the data set
 ORIGINAL_WIDTH = 3072
 PLANE_TOLERANCE_M = 0.05

@@ -30,7 +30,8 @@ def test_covisibility_finds_a_poster_on_real_photos_the_gates_miss(fountain):
     row = one_set(DATA, "fountain-P11", work, 3, config, subset=SUBSET)
     assert (row["map"], row["queries"], row["registered"]) == (5, 2, 5) and row["localized"] == 2
     assert row["vps_error_m"] < 0.1  # the localiser on real photos: centimetres
-    # Measured: 5 pairs, 5 aligned; P / R 0.98 / 0.95 (the benchmark's 7 / 4 split: 0.995 / 0.982).
+    # Measured: 7 pairs, 7 aligned, 601 changed points; P / R 0.980 / 0.970, 0.41 % of the points
+    # marked on the unchanged photos (the benchmark's 7 / 4 split: 0.995 / 0.982, 0.04 %).
     assert row["aligned"] >= 2 and row["changed_points"] > 100
     assert row["precision"] >= 0.8 and row["recall"] >= 0.6
     assert row["unchanged_marked"] < 0.01
