@@ -4,8 +4,8 @@ with the defaults, against a planted change with exact ground truth (issue 24).
     python benchmarks/real_photos.py [--sets castle-P30 fountain-P11] [--data DIR] [--work DIR]
         [--query-every 3] [--config FILE.toml]
 
-For each set (``--data``: ../shared/data/strecha_dev beside the repository, or $STRECHA_DEV), as a user with
-COLMAP's command line would:
+For each set (``--data``: ../shared/data/strecha_dev beside the repository, or $STRECHA_DEV),
+as a user with COLMAP's command line would:
 
 1. **The map**: every photo but each ``--query-every``-th, built by Debian's COLMAP 3.8
    (``feature_extractor`` with one SIMPLE_RADIAL camera, ``exhaustive_matcher``, ``mapper``),
