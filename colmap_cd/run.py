@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from . import registry
@@ -51,7 +51,6 @@ class BatchOptions:
     executor: str = "local"  # or "dask", with scheduler: the executor of the parallel stages
     scheduler: str = ""
     progress: bool = True
-    stage_options: dict = field(default_factory=dict)  # filled from the config
 
 
 def config_keys(cls) -> dict[str, str]:
