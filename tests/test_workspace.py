@@ -63,7 +63,10 @@ def test_init_checks_that_queries_will_be_described_as_the_map_was(map_copy, str
     line = next(x for x in out.splitlines() if "re-extracted as queries will be" in x)
     share = float(re.search(r"will be: ([\d.]+) % of their", line).group(1))
     assert share < 90
-    assert any("features will differ from the map's" in r.getMessage() for r in caplog.records)
+    # Other options than the map's: few keypoints are found again by matching, and init says
+    # what helps (the options the map was extracted with).
+    warning = next(r.getMessage() for r in caplog.records if "found again by matching" in r.getMessage())
+    assert float(re.search(r"only ([\d.]+) %", warning).group(1)) < 80 and "--extraction-options" in warning
 
 
 def test_init_twice_is_a_no_op(map_copy):
