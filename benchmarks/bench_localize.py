@@ -15,7 +15,6 @@ PnP (the log's column), and the whole command's wall time divided by the queries
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from functools import partial
@@ -28,7 +27,7 @@ import pycolmap
 from colmap_cd import localize as loc
 from colmap_cd.describe import load_descriptors
 from colmap_cd.executors import LocalExecutor
-from colmap_cd.features import extract_sift, extraction_options_from_dict
+from colmap_cd.features import extract_sift
 from colmap_cd.formats import read_intrinsics, read_poses
 from colmap_cd.matching import mutual_ratio_matches
 from colmap_cd.poses import quaternions_to_rotations
@@ -96,19 +95,11 @@ def run(work: Path, setting: str, workers: int) -> dict:
     with Store(ws / "database.db", readonly=True) as store:
         spec, _ = load_descriptors(store, None)
         describer = loc._query_describer(store, spec, options)
-        extraction = extraction_options_from_dict(json.loads(store.meta()["feature_extraction"]))
-    if setting == "today":
-        extraction.sift.max_num_features = min(extraction.sift.max_num_features, options.max_features)
-        extraction.sift.first_octave = max(extraction.sift.first_octave, options.first_octave)
+        extraction = loc.query_extraction(store.meta()["feature_extraction"], options if setting == "today" else None)
     extract_started = time.perf_counter()
     features = extract_sift(images, [e.name for e in entries], extraction, progress=False)
     extract_s = (time.perf_counter() - extract_started) / len(entries)
-    units = []
-    for e in entries:
-        (rows, cols, kp_blob), (_, d_rows, d_cols, d_blob) = features[e.name]
-        keypoints = np.frombuffer(kp_blob, np.float32).reshape(rows, cols)[:, :2].astype(np.float64)
-        sift = np.frombuffer(d_blob, np.uint8).reshape(d_rows, d_cols)
-        units.append(loc.QueryUnit(e.name, e.camera(), keypoints, sift, describer(sift, images / e.name)))
+    units = loc.query_units(images, entries, features, describer)
     index_class, task = (loc.MapIndex, loc.localize_query) if setting == "today" else (ExhaustiveIndex, exhaustive_query)
     state = partial(index_class, ws / "sparse" / "0", ws / "database.db", spec, options)
     rows = list(LocalExecutor(workers).map(units, task, state, False, unit="query", desc="localize"))

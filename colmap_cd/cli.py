@@ -272,7 +272,7 @@ def cmd_init(args) -> int:
         print(f"{args.workspace}: {agreement['images']} map images re-extracted as queries will be: "
               f"{100 * agreement['keypoints_within']:.1f} % of their {agreement['keypoints']} keypoints within "
               f"0.5 px, {100 * agreement['descriptors_agree']:.1f} % of those with the same descriptor")
-        if not agreement["agree"] and agreement.get("matchable"):
+        if not agreement["agree"] and agreement["matchable"]:
             print(f"{args.workspace}: the map was extracted with other options or another SIFT (COLMAP 3.8's gives "
                   f"this), but {100 * agreement['matched']:.1f} % of its keypoints are found again by matching, as "
                   f"queries' will be: nothing needs doing")

@@ -61,7 +61,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import InputError, MissingStageError
-from .map_geometry import MapGeometry, map_geometry
+from .map_geometry import MapGeometry, keypoint_images, map_geometry
 from .options import option
 from .stage import StageOptions, rows_digest, run_stage
 from .store import Store
@@ -225,8 +225,7 @@ def vote_points(geometry: MapGeometry, map_image_ids: np.ndarray, point2D_idx: n
 def image_shares(geometry: MapGeometry, changed_points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(image_ids (N,), 3D-backed features (N,), of those on changed points (N,)) per registered image."""
     ids = np.asarray(geometry.point3D_ids)
-    offsets = np.asarray(geometry.keypoint_offsets)
-    image_of = np.repeat(np.arange(len(geometry.image_ids)), np.diff(offsets))
+    image_of = keypoint_images(geometry)
     backed = ids >= 0
     changed = backed & np.isin(ids, changed_points)
     n = len(geometry.image_ids)

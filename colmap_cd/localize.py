@@ -199,6 +199,27 @@ def _query_describer(store: Store, spec: str, options: LocalizeOptions):
     return describe
 
 
+def query_extraction(map_extraction: str, options: LocalizeOptions | None) -> pycolmap.FeatureExtractionOptions:
+    """The queries' SIFT options: the map's (cd_meta.feature_extraction, JSON), bounded by
+    ``max_features`` and ``first_octave``; None: the map's as they are."""
+    extraction = extraction_options_from_dict(json.loads(map_extraction))
+    if options is not None:
+        extraction.sift.max_num_features = min(extraction.sift.max_num_features, options.max_features)
+        extraction.sift.first_octave = max(extraction.sift.first_octave, options.first_octave)
+    return extraction
+
+
+def query_units(images: Path, entries, features: dict, describer) -> list[QueryUnit]:
+    """QueryUnits of intrinsics ``entries`` from extract_sift's ``features`` and a describer."""
+    units = []
+    for e in entries:
+        (rows, cols, kp_blob), (_, d_rows, d_cols, d_blob) = features[e.name]
+        keypoints = np.frombuffer(kp_blob, np.float32).reshape(rows, cols)[:, :2].astype(np.float64)
+        sift = np.frombuffer(d_blob, np.uint8).reshape(d_rows, d_cols)
+        units.append(QueryUnit(e.name, e.camera(), keypoints, sift, describer(sift, images / e.name)))
+    return units
+
+
 def localize(model_dir: Path, database: Path, images: Path, intrinsics: Path, out: Path,
              options: LocalizeOptions) -> dict:
     """Localise every query of ``intrinsics`` (hloc's queries_with_intrinsics.txt, names
@@ -214,17 +235,10 @@ def localize(model_dir: Path, database: Path, images: Path, intrinsics: Path, ou
         spec = options.global_backend if (options.global_backend or "").startswith("vlad") else None
         spec, _ = load_descriptors(store, spec)
         describer = _query_describer(store, spec, options)
-        extraction = extraction_options_from_dict(json.loads(meta["feature_extraction"]))
-        extraction.sift.max_num_features = min(extraction.sift.max_num_features, options.max_features)
-        extraction.sift.first_octave = max(extraction.sift.first_octave, options.first_octave)
+        extraction = query_extraction(meta["feature_extraction"], options)
     read_model(model_dir)  # a bad model folder fails here, before the features are extracted
     features = extract_sift(images, [e.name for e in entries], extraction, progress=options.progress)
-    units = []
-    for e in entries:
-        (rows, cols, kp_blob), (_, d_rows, d_cols, d_blob) = features[e.name]
-        keypoints = np.frombuffer(kp_blob, np.float32).reshape(rows, cols)[:, :2].astype(np.float64)
-        sift = np.frombuffer(d_blob, np.uint8).reshape(d_rows, d_cols)
-        units.append(QueryUnit(e.name, e.camera(), keypoints, sift, describer(sift, images / e.name)))
+    units = query_units(images, entries, features, describer)
     log = {}
     index = partial(MapIndex, Path(model_dir), Path(database), spec, options)
     for row in LocalExecutor(options.num_workers).map(units, localize_query, index, options.progress, unit="query",

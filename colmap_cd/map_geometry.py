@@ -166,6 +166,11 @@ def model_key(model_dir: Path) -> str:
     return hashlib.sha1("\n".join(parts).encode()).hexdigest()[:16]
 
 
+def keypoint_images(geometry: MapGeometry) -> np.ndarray:
+    """(K,) the index into geometry.image_ids of every keypoint row."""
+    return np.repeat(np.arange(len(geometry.image_ids)), np.diff(np.asarray(geometry.keypoint_offsets)))
+
+
 def map_geometry(cache_root: Path, model_dir: Path) -> MapGeometry:
     """The MapGeometry of the model in model_dir, built under cache_root/map_geometry/ unless
     already there; other models' folders there are removed."""

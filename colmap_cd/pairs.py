@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 
 from .errors import InputError
 from .lens import camera_from_db
-from .map_geometry import MapGeometry, map_geometry
+from .map_geometry import MapGeometry, keypoint_images, map_geometry
 from .poses import centres_and_axes, map_centres_and_axes
 from .options import option
 from .stage import StageOptions, run_stage
@@ -129,7 +129,7 @@ def observations(geometry: MapGeometry) -> tuple[np.ndarray, np.ndarray, np.ndar
     geometry.image_ids (K,), index of the point into geometry.point_ids (K,)), and the first
     observation of each point (P + 1,) as offsets into them."""
     ids = np.asarray(geometry.point3D_ids)
-    image_of = np.repeat(np.arange(len(geometry.image_ids)), np.diff(np.asarray(geometry.keypoint_offsets)))
+    image_of = keypoint_images(geometry)
     has = ids >= 0
     point_index = np.searchsorted(np.asarray(geometry.point_ids), ids[has])
     order = np.argsort(point_index, kind="stable")
@@ -154,7 +154,7 @@ def covisible_pairs(geometry: MapGeometry, queries: list[QueryView], max_depth_m
     """
     xyz = np.asarray(geometry.point_xyz)
     poses = np.asarray(geometry.cam_from_world)
-    map_centres = -np.einsum("nji,nj->ni", poses[:, :, :3], poses[:, :, 3])
+    map_centres, _ = centres_and_axes(poses[:, :, :3], poses[:, :, 3])
     image_index, point_index, offsets = observations(geometry)
     backed = np.bincount(image_index, minlength=len(map_centres))
     tree = cKDTree(xyz) if len(xyz) else None
