@@ -4,8 +4,9 @@
         [--work DIR] [--workers N]
 
 For each preset and seed, builds the small street (kept in --work) and runs ``colmap-cd run``
-on its query batch with label-map semantics, as the demo does, once per selection: the gates
-(the default) and co-visibility with each ``--max-pairs``. Prints pairs selected and aligned,
+on its query batch with label-map semantics, as the demo does, once per selection: the gates,
+hybrid (the gates, co-visibility for the queries they leave without a pair) and co-visibility
+alone with each ``--max-pairs`` (none: ``--max-pairs`` with no value). Prints pairs selected and aligned,
 pair-mask F1 (map side, common area), master-mask F1 (full image), changed 3D points
 precision / recall, and the time of the run and of its detect stage.
 """
@@ -67,13 +68,13 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--presets", nargs="+", default=["default"])
-    parser.add_argument("--max-pairs", type=int, nargs="+", default=[10, 3])
+    parser.add_argument("--max-pairs", type=int, nargs="*", default=[10, 3])
     parser.add_argument("--work", type=Path)
     parser.add_argument("--workers", type=int, default=0)
     args = parser.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="pairs_sample_"))
     work.mkdir(parents=True, exist_ok=True)
-    settings = [("gates", {})] + [(f"covisibility, max {n}", {"selection": "covisibility", "max_pairs": n})
+    settings = [("gates", {"selection": "gates"}), ("hybrid", {"selection": "hybrid"})] + [(f"covisibility, max {n}", {"selection": "covisibility", "max_pairs": n})
                                   for n in args.max_pairs]
     for _, options in settings:
         PairOptions(**options).check()

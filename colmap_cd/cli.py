@@ -181,8 +181,11 @@ def cmd_stage(args) -> int:
 
 
 def _pairs_summary(c, o):
-    yield (f"{c['pairs_found']} pairs within {o.max_distance_m:g} m and {o.max_angle_deg:.4g} degrees "
-           f"({c['queries_with_pairs']} of {c['queries']} queries), {c['pairs_added']} new")
+    gates = f"within {o.max_distance_m:g} m and {o.max_angle_deg:.4g} degrees"
+    how = {"gates": gates, "covisibility": "by co-visibility",
+           "hybrid": f"({c.get('queries_with_gated_pairs', 0)} queries {gates}, the others by co-visibility)"}
+    yield (f"{c['pairs_found']} pairs {how[o.selection]} for {c['queries_with_pairs']} of {c['queries']} queries, "
+           f"{c['pairs_added']} new")
 
 
 def _align_summary(c, o):

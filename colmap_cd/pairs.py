@@ -1,10 +1,14 @@
 """QMGIPS: geometric query-map image pair selection.
 
-A (query, map image) pair is selected when the camera centres are at most ``max_distance_m``
-apart and the optical axes differ by at most ``max_angle_rad``, from the queries' VPS poses and
-the map model's poses. A k-d tree over map centres proposes candidates; the final tests use
-exactly the arithmetic of ``brute_force_pairs``, so both give the same pairs, thresholds
-included.
+The paper's gates: a (query, map image) pair is selected when the camera centres are at most
+``max_distance_m`` apart and the optical axes differ by at most ``max_angle_rad``, from the
+queries' VPS poses and the map model's poses. A k-d tree over map centres proposes candidates;
+the final tests use exactly the arithmetic of ``brute_force_pairs``, so both give the same
+pairs, thresholds included.
+
+Co-visibility (``covisible_pairs``): the map images that see the 3D points inside the query's
+frustum alike, judged per point; it pairs sparse captures and turned cameras the gates refuse.
+``hybrid`` takes the gates' pairs and co-visibility's for the queries the gates leave alone.
 """
 
 from __future__ import annotations
@@ -27,13 +31,14 @@ from .workspace import Workspace
 log = logging.getLogger(__name__)
 
 
-SELECTIONS = ("covisibility", "gates")
+SELECTIONS = ("covisibility", "gates", "hybrid")
 
 
 @dataclass
 class PairOptions(StageOptions):
-    selection: str = option("gates", "covisibility: map images seeing the 3D points in the query's VPS "
-                            "frustum alike, judged per point; gates: the paper's camera distance and axis angle",
+    selection: str = option("gates", "gates: the paper's camera distance and axis angle; covisibility: map "
+                            "images seeing the 3D points in the query's VPS frustum alike, judged per point; "
+                            "hybrid: the gates' pairs, co-visibility's for queries the gates leave without one",
                             choices=SELECTIONS)
     max_distance_m: float = option(1.0, "gates: camera centres at most this far apart", unit="m")
     # The paper's 0.2 rad.
@@ -207,34 +212,46 @@ def main(ws: Workspace, options: PairOptions) -> dict:
         if not len(query_ids):
             log.warning("no query images in the workspace yet: run 'colmap-cd queries add' first")
         query_c, query_a = centres_and_axes(query_R, query_t)
-        if options.selection == "gates":
-            qi, mi, distance, angle = select_pairs(map_c, map_a, query_c, query_a,
-                                                   options.max_distance_m, options.max_angle_rad)
-            if len(query_ids) and not len(qi):
+        qi = mi = np.zeros(0, np.int64)
+        if options.selection in ("gates", "hybrid"):
+            qi, mi, _, _ = select_pairs(map_c, map_a, query_c, query_a, options.max_distance_m, options.max_angle_rad)
+            if len(query_ids) and not len(qi) and options.selection == "gates":
                 _hint_no_pairs(map_c, map_a, query_R, query_t, options)
-        else:
-            images, cameras = store.images(), store.cameras()
-            views = [QueryView(R, t, camera_from_db(cameras[images[int(i)].camera_id]))
-                     for i, R, t in zip(query_ids, query_R, query_t)]
-            geometry = map_geometry(ws.root / "cd_cache", ws.sparse)
-            qi, k, _ = covisible_pairs(geometry, views, options.max_depth_m,
-                                       float(np.radians(options.max_view_angle_deg)), options.max_scale,
-                                       options.min_points, options.min_share, options.max_pairs)
-            # cd_pairs rows are by map image id; the geometry's images are the model's registered ones.
-            index_of = {int(m): n for n, m in enumerate(map_ids)}
-            mi = np.array([index_of[int(m)] for m in np.asarray(geometry.image_ids)[k]], np.int64)
-            distance, angle = _distance_and_angle(map_c, map_a, query_c, query_a, qi, mi)
-            if len(query_ids) and not len(qi):
+        gated = len(np.unique(qi))
+        if options.selection in ("covisibility", "hybrid"):
+            alone = np.setdiff1d(np.arange(len(query_ids)), qi)
+            cq, cm = _covisible(ws, store, map_ids, query_ids[alone], query_R[alone], query_t[alone], options)
+            qi, mi = np.concatenate([qi, alone[cq]]), np.concatenate([mi, cm])
+            order = np.lexsort((mi, qi))
+            qi, mi = qi[order], mi[order]
+            if len(alone) and not len(cq):
                 log.warning("no query sees %d or more of a map image's 3D points alike (within %g degrees and "
                             "a factor %g of distance): are the VPS poses in the map's frame? (--min-points, "
                             "--max-view-angle-deg)", options.min_points, options.max_view_angle_deg,
                             options.max_scale)
+        distance, angle = _distance_and_angle(map_c, map_a, query_c, query_a, qi, mi)
         with store.transaction():
             added = store.add_pairs(query_ids[qi], map_ids[mi], distance, angle)
         ctx.counts.update(queries=len(query_ids), map_images=len(map_ids), pairs_found=int(len(qi)),
-                          pairs_added=added, queries_with_pairs=int(len(np.unique(qi))))
+                          pairs_added=added, queries_with_pairs=int(len(np.unique(qi))),
+                          queries_with_gated_pairs=gated)
 
     return run_stage(ws, "pairs", options, body)
+
+
+def _covisible(ws: Workspace, store, map_ids, query_ids, query_R, query_t, options: PairOptions):
+    """covisible_pairs for these queries: (index into query_ids (P,), index into map_ids (P,))."""
+    if not len(query_ids):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    images, cameras = store.images(), store.cameras()
+    views = [QueryView(R, t, camera_from_db(cameras[images[int(i)].camera_id]))
+             for i, R, t in zip(query_ids, query_R, query_t)]
+    geometry = map_geometry(ws.root / "cd_cache", ws.sparse)
+    qi, k, _ = covisible_pairs(geometry, views, options.max_depth_m, float(np.radians(options.max_view_angle_deg)),
+                               options.max_scale, options.min_points, options.min_share, options.max_pairs)
+    # cd_pairs rows are by map image id; the geometry's images are the model's registered ones.
+    index_of = {int(m): n for n, m in enumerate(map_ids)}
+    return qi, np.array([index_of[int(m)] for m in np.asarray(geometry.image_ids)[k]], np.int64)
 
 
 def _hint_no_pairs(map_c, map_a, query_R, query_t, options: PairOptions) -> None:

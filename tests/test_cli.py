@@ -76,7 +76,7 @@ def test_usage_error_exit_status(capsys):
 def test_pairs_align_and_detect_commands_do_the_work(aligned_street, copy_workspace, street, capsys):
     ws = copy_workspace(aligned_street)
     code, out, _ = _run(capsys, "pairs", ws.root, "--quiet")
-    assert code == 0 and out.strip() == "180 pairs within 1 m and 11.46 degrees (180 of 186 queries), 0 new"
+    assert code == 0 and out.strip() == "180 pairs within 1 m and 11.46 degrees for 180 of 186 queries, 0 new"
     keep_first_pairs(ws)
     code, out, _ = _run(capsys, "align", ws.root, "--workers", "2", "--quiet")
     aligned, rejected = map(int, re.fullmatch(r"aligned (\d+), rejected (\d+) of 16 pairs to do", out.strip()).groups())

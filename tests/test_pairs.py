@@ -155,3 +155,31 @@ def test_covisibility_pairs_a_turned_query_and_not_the_wall_behind():
     # Judged per point: the same points at 45 degrees apart are not alike at 30.
     far = QueryView(*_look_at(np.array([12.0, 3.0, 1.6]), (6.0, 8.0, 1.6)), camera)
     assert 0 not in covisible_pairs(geometry, [far], 50.0, np.radians(30), 2.0, 50, 0.2, 10)[1].tolist()
+
+
+def test_hybrid_keeps_the_gates_pairs_and_pairs_a_query_they_refuse(workspace, query_subset):
+    from colmap_cd.formats import read_poses, write_poses
+    from colmap_cd.poses import quaternions_to_rotations
+    images, poses, intrinsics = query_subset(12)
+    # Turn the first query by 15 degrees about its own image-down axis, around its centre:
+    # beyond the gates' 0.2 rad, while its frustum still holds the street it saw.
+    entries = read_poses(poses)
+    a = np.radians(15)
+    turn = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    turned = entries[0].name
+    rotations = quaternions_to_rotations(np.array([e.qvec for e in entries]))
+    write_poses(poses, [(e.name, turn @ R, turn @ e.tvec) if e.name == turned else (e.name, R, e.tvec)
+                        for e, R in zip(entries, rotations)])
+    add_queries(workspace, QueryBatchOptions(images, poses, intrinsics, batch="b", progress=False))
+    gates = main(workspace, PairOptions())
+    with Store(workspace.database) as s:
+        gated = {(r[1], r[2]) for r in s.pairs()}
+        turned_id = s.image_ids_by_name()[turned]
+    assert gates["queries_with_pairs"] == 11 and all(q != turned_id for q, _ in gated)
+    hybrid = main(workspace, PairOptions(selection="hybrid"))
+    with Store(workspace.database) as s:
+        now = {(r[1], r[2]) for r in s.pairs()}
+    # The gates' pairs, unchanged, and co-visibility's for the turned query only.
+    assert gated <= now and {q for q, _ in now - gated} == {turned_id}
+    assert hybrid["queries_with_pairs"] == 12 and hybrid["queries_with_gated_pairs"] == 11
+    assert hybrid["pairs_added"] == len(now - gated) >= 1
