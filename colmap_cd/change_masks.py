@@ -122,6 +122,10 @@ class DetectOptions(StageOptions):
                                         "the segment to be")
     probe_margin_px: float = option(16.0, "rejected pairs: projections this close to the query's border are not "
                                     "judged", unit="px")
+    # The pixel options above were tuned on 640 to 1024 pixel photos (working_size.py).
+    working_size: int = option(1024, "images longer than this are judged at this size, their masks given back at "
+                               "theirs; the pixel options are in its pixels; 0: every image at its own size",
+                               unit="px")
     superpixels: SuperpixelOptions = option(help="superpixel parameters", factory=SuperpixelOptions)
     write_batch: int = option(32, "results written per transaction", runtime=True)
     batch_size: int = option(8, "images per TorchScript forward pass", runtime=True)
@@ -136,6 +140,7 @@ class DetectOptions(StageOptions):
         self.require("min_segment_votes", self.min_segment_votes >= 1, "must be at least 1")
         self.require("segment_change_ratio", 0 <= self.segment_change_ratio < 1, "must be in [0, 1)")
         self.require("batch_size", self.batch_size >= 1, "must be at least 1")
+        self.require("working_size", self.working_size == 0 or self.working_size >= 64, "must be 0 or at least 64")
         self.require("probe_search_px", self.probe_search_px > 0, "must be positive")
         self.require("probe_min_matches", self.probe_min_matches >= 1, "must be at least 1")
         self.require("probe_guided_search_px", self.probe_guided_search_px >= 0, "must be at least 0")
@@ -229,6 +234,9 @@ class SideInputs:
     # inputs are kept across its pairs (DetectWorker).
     own_desc: np.ndarray | None = None
     described: np.ndarray | None = None
+    # (w, h) of the photo when the side is judged at a working size (working_size.py): kp, size,
+    # frames, rasters, lens and project are then the working frame's. None: the photo's own.
+    photo_size: tuple | None = None
 
 
 def keypoint_frames(keypoints: np.ndarray) -> np.ndarray:

@@ -30,6 +30,7 @@ from .errors import InputError
 from .homography import warp_image
 from .segmentation.semantic import excluded_ids, semantic_backend
 from .segmentation.visual import segment_backend
+from .working_size import homography_to_photo, mask_to_photo, resized, working_size_of
 
 ALIGN_MODES = ("auto", "5dof", "8dof", "identity")
 COMPARE_SEARCH_PX = 4.0
@@ -47,10 +48,10 @@ def compare_options(**kw) -> DetectOptions:
 @dataclass
 class Comparison:
     mask: np.ndarray  # (h, w) uint8 0/255 change mask of image A
-    a_from_b: np.ndarray  # (3, 3) homography taking image B's pixels to image A's
+    a_from_b: np.ndarray  # (3, 3) homography taking image B's pixels to image A's (the photos')
     alignment: str  # identity | 5dof | 8dof
     num_inliers: int | None  # alignment inliers (None for identity)
-    num_keypoints: tuple  # (A, B)
+    num_keypoints: tuple  # (A, B), found at the working size (DetectOptions.working_size)
     num_changed: tuple  # changed keypoints (A, B)
     num_unchanged: tuple  # unchanged keypoints (A, B)
 
@@ -105,13 +106,18 @@ def compare_images(image_a: np.ndarray, image_b: np.ndarray, options: DetectOpti
     extractor = extractor or SiftExtractor()
     sides = []
     for name, image in zip(names, (image_a, image_b)):
-        keypoints, descriptors = extractor(image)
+        # Features, segments and votes at the working size; the mask comes back at the photo's.
+        photo_size = (image.shape[1], image.shape[0])
+        size = working_size_of(photo_size, options.working_size)
+        working = resized(image, size)
+        keypoints, descriptors = extractor(working)
+        labels = semantics.predict(name, image)
         n = len(keypoints)
         sides.append(SideInputs(
             kp=keypoints[:, :2], desc=descriptors, has_3d=np.ones(n, bool), depth=np.full(n, np.inf),
-            labels=semantics.predict(name, image), segments=segments.predict(image),
-            size=(image.shape[1], image.shape[0]), gray=cv2.cvtColor(image, cv2.COLOR_BGR2GRAY),
-            frames=keypoint_frames(keypoints)))
+            labels=resized(labels, size, labels=True) if labels is not None else None,
+            segments=segments.predict(working), size=size, gray=cv2.cvtColor(working, cv2.COLOR_BGR2GRAY),
+            frames=keypoint_frames(keypoints), photo_size=photo_size if size != photo_size else None))
     a, b = sides
     num_inliers = None
     if align == "identity":
@@ -120,16 +126,16 @@ def compare_images(image_a: np.ndarray, image_b: np.ndarray, options: DetectOpti
         align_options = align_options or AlignOptions(model=align)
         if align_options.model != align:
             raise InputError(f"--align {align} conflicts with the alignment options' model {align_options.model}")
-        centre = [(im.shape[1] / 2, im.shape[0] / 2) for im in (image_a, image_b)]
-        result = align_features(b.kp, b.desc, a.kp, a.desc, align_options, centre_query=centre[1],
-                                centre_map=centre[0], map_size=a.size)
+        result = align_features(b.kp, b.desc, a.kp, a.desc, align_options, centre_query=(b.size[0] / 2, b.size[1] / 2),
+                                centre_map=(a.size[0] / 2, a.size[1] / 2), map_size=a.size)
         if result.status != "aligned":
             raise InputError(f"the images do not align ({result.reason}); for a pair that is aligned "
                              "already pass --align identity")
         a_from_b, model, num_inliers = result.H, result.model, result.num_inliers
     side_a, side_b = detect_pair(a, b, a_from_b, excluded_ids(options.excluded_classes), options)
     return Comparison(
-        mask=side_a.mask, a_from_b=a_from_b, alignment=model, num_inliers=num_inliers,
+        mask=mask_to_photo(side_a.mask, a), a_from_b=homography_to_photo(a_from_b, a, b), alignment=model,
+        num_inliers=num_inliers,
         num_keypoints=(len(a.kp), len(b.kp)),
         num_changed=tuple(int((s.states == KeypointState.CHANGED).sum()) for s in (side_a, side_b)),
         num_unchanged=tuple(int((s.states == KeypointState.UNCHANGED).sum()) for s in (side_a, side_b)))

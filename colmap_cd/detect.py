@@ -9,6 +9,7 @@ start (segmentation/cache.py), so forked workers never run torch.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from functools import partial
 from pathlib import Path
 
@@ -20,13 +21,14 @@ from .change_masks import DetectOptions, SideInputs, detect_pair, keypoint_frame
 from .pose_probe import probe_options, probe_pair
 from .lens import lenses_by_image
 from .map_geometry import MapGeometry, map_geometry
-from .segmentation.cache import SegmentationCache, precompute_batched
+from .segmentation.cache import SegmentationCache, precompute_batched, segment_cache
 from .segmentation.semantic import excluded_ids, semantic_backend
 from .segmentation.visual import segment_backend
 from .executors import WorkerState
 from .stage import run_stage
 from .store import Store
 from .workspace import ImageReader, Workspace
+from .working_size import homography_to_working, mask_to_photo, offset_to_photo, resized, to_working
 
 __all__ = ["DetectOptions", "main"]
 
@@ -48,7 +50,7 @@ class DetectWorker(WorkerState):
         self.excluded = excluded_ids(options.excluded_classes)
         self.semantics, self.segments = semantics, segments
         self.semantic_cache = SegmentationCache(ws.root, "semantics", semantics.spec)
-        self.segment_cache = SegmentationCache(ws.root, "segments", segments.spec)
+        self.segment_cache = segment_cache(ws.root, segments, options.working_size)
         self.map_inputs: dict[int, SideInputs] = {}
         self.lens = lenses_by_image(self.store.images(), self.store.cameras())
         ids, rotations, translations = self.store.query_poses()
@@ -65,6 +67,7 @@ class DetectWorker(WorkerState):
         return inputs
 
     def _read(self, image_id: int) -> SideInputs:
+        """The image's inputs in its working frame (working_size.py)."""
         image, name = self.reader.read(image_id)
         keypoints = self.store.keypoints(image_id)
         kp = keypoints[:, :2].astype(np.float64)
@@ -80,10 +83,14 @@ class DetectWorker(WorkerState):
             project = partial(_project, self.query_poses[image_id], self.lens[image_id].camera)
         labels = (self.semantic_cache.get(image_id, lambda: self.semantics.predict(name, image))
                   if getattr(self.semantics, "cached", True) else self.semantics.predict(name, image))
+        photo = SideInputs(kp, desc, has_3d, depth, labels, None, (image.shape[1], image.shape[0]), None,
+                           keypoint_frames(keypoints), self.lens[image_id], world, project)
+        side = to_working(photo, self.options.working_size)
+        # Segments and grey levels from the working image itself, not resized from the photo's.
+        image = resized(image, side.size)
         segments = self.segment_cache.get(image_id, lambda: self.segments.predict(image))
         gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
-        return SideInputs(kp, desc, has_3d, depth, labels, segments, (image.shape[1], image.shape[0]), gray,
-                          keypoint_frames(keypoints), self.lens[image_id], world, project)
+        return replace(side, segments=segments, gray=gray)
 
 
 def _project(cam_from_world: tuple, camera: pycolmap.Camera, xyz: np.ndarray) -> np.ndarray:
@@ -103,12 +110,16 @@ def detect_pair_unit(worker: DetectWorker, pair):
     """One work unit: (pair_id, query_image_id, map_image_id, H) of an aligned pair -> (pair_id,
     map SideResult, query SideResult); with H None, a rejected pair -> (pair_id, ProbeResult, None)."""
     pair_id, query_id, map_id, map_from_query = pair
+    map_image, query_image = worker.side_inputs(map_id), worker.side_inputs(query_id)
     if map_from_query is None:
-        return pair_id, probe_pair(worker.side_inputs(map_id), worker.side_inputs(query_id),
-                                   worker.query_poses[query_id], worker.excluded, worker.probe_options), None
-    map_side, query_side = detect_pair(worker.side_inputs(map_id), worker.side_inputs(query_id), map_from_query,
+        probed = probe_pair(map_image, query_image, worker.query_poses[query_id], worker.excluded,
+                            worker.probe_options)
+        return pair_id, replace(probed, offset_px=offset_to_photo(probed.offset_px, query_image)), None
+    map_side, query_side = detect_pair(map_image, query_image,
+                                       homography_to_working(map_from_query, map_image, query_image),
                                        worker.excluded, worker.options)
-    return pair_id, map_side, query_side
+    return (pair_id, replace(map_side, mask=mask_to_photo(map_side.mask, map_image)),
+            replace(query_side, mask=mask_to_photo(query_side.mask, query_image)))
 
 
 def write_detections(ctx, store: Store, results: list) -> None:
@@ -135,7 +146,7 @@ def main(ws: Workspace, options: DetectOptions) -> dict:
         # Learned backends run here, in batches, so forked workers never run torch.
         image_ids = sorted({i for _, query_id, map_id, _ in todo for i in (query_id, map_id)})
         precompute_batched(ws, ctx.store, {"semantics": semantics, "segments": segments}, image_ids,
-                           options.batch_size, options.progress)
+                           options.batch_size, options.progress, options.working_size)
         geometry = map_geometry(ws.root / "cd_cache", ws.sparse).folder
         ctx.map_units(todo, ws, options, semantics, segments, geometry)
 

@@ -15,6 +15,7 @@ from tqdm import tqdm
 from ..errors import InputError
 from ..store import Store
 from ..workspace import ImageReader, Workspace
+from ..working_size import resized, working_size_of
 
 
 class SegmentationCache:
@@ -65,22 +66,37 @@ class SegmentationCache:
         return value if value.dtype == np.uint8 else value.astype(np.int32)
 
 
+def segment_cache(root: Path, backend, working_size: int) -> SegmentationCache:
+    """The cache of a visual segments backend: segments are computed on the working image
+    (working_size.py), so the working size is part of the key; semantic label maps are the photo's."""
+    return SegmentationCache(root, "segments", f"{backend.spec}@{working_size}")
+
+
 def precompute_batched(ws: Workspace, store: Store, backends: dict, image_ids, batch_size: int,
-                       progress: bool = True) -> int:
+                       progress: bool = True, working_size: int = 0) -> int:
     """Fill the caches of the backends that run in batches (the TorchScript ones) for image_ids,
-    ``batch_size`` images per forward pass. backends: {cache kind: backend}. Run in the main
-    process before the pair workers start, so they only read the cache. Returns images run."""
+    ``batch_size`` images per forward pass. backends: {cache kind: backend}: "semantics" run on
+    the photos, "segments" on the working images. Run in the main process before the pair
+    workers start, so they only read the cache. Returns images run."""
     reader = ImageReader(ws, store)
     done = 0
     for kind, backend in backends.items():
         if not hasattr(backend, "predict_batch"):
             continue
-        cache = SegmentationCache(ws.root, kind, backend.spec)
+        if kind == "segments":
+            cache = segment_cache(ws.root, backend, working_size)
+            def read(image_id):
+                image = reader.read(image_id)[0]
+                return resized(image, working_size_of((image.shape[1], image.shape[0]), working_size))
+        else:
+            cache = SegmentationCache(ws.root, kind, backend.spec)
+            def read(image_id):
+                return reader.read(image_id)[0]
         missing = [i for i in image_ids if not cache.has(i)]
         with tqdm(total=len(missing), desc=f"{kind} ({backend.spec})", unit="image", disable=not progress) as bar:
             for start in range(0, len(missing), batch_size):
                 ids = missing[start:start + batch_size]
-                for image_id, value in zip(ids, backend.predict_batch([reader.read(i)[0] for i in ids])):
+                for image_id, value in zip(ids, backend.predict_batch([read(i) for i in ids])):
                     cache.put(image_id, value)
                 bar.update(len(ids))
         done += len(missing)
