@@ -74,8 +74,8 @@ def main() -> int:
     args = parser.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="pairs_sample_"))
     work.mkdir(parents=True, exist_ok=True)
-    settings = [("gates", {"selection": "gates"}), ("hybrid", {"selection": "hybrid"})] + [(f"covisibility, max {n}", {"selection": "covisibility", "max_pairs": n})
-                                  for n in args.max_pairs]
+    settings = [("gates", {"selection": "gates"}), ("hybrid (default)", {"selection": "hybrid"})]
+    settings += [(f"covisibility, max {n}", {"selection": "covisibility", "max_pairs": n}) for n in args.max_pairs]
     for _, options in settings:
         PairOptions(**options).check()
     print("| preset | seed | selection | pairs / aligned | pair F1 | master F1 | changed points P / R | run s | "
@@ -85,7 +85,8 @@ def main() -> int:
         for seed in args.seeds:
             folder = street(work, preset, seed, args.workers)
             for label, options in settings:
-                r = run_with(folder, work, label.replace(", max ", "").replace(" ", ""), options, args.workers)
+                name = label.split(" (")[0].replace(", max ", "").replace(" ", "")
+                r = run_with(folder, work, name, options, args.workers)
                 print(f"| {preset} | {seed} | {label} | {r['pairs']} / {r['aligned']} | {r['pair_f1']:.3f} | "
                       f"{r['master_f1']:.3f} | {r['precision']:.3f} / {r['recall']:.3f} | {r['run_s']:.0f} | "
                       f"{r['detect_s']:.0f} |", flush=True)

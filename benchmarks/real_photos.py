@@ -18,13 +18,19 @@ as a user with COLMAP's command line would:
    A map point within 5 cm of the plane and inside the poster is changed; within 10 % of the
    poster's size outside it, or inside its prism off the plane, nuisance; every other point
    unchanged (``gt/points3D_state.txt``).
-4. ``colmap-cd run`` on the batch with the posters and, in a copy of the map workspace, on the
-   same queries unchanged; ``evaluate points`` on the first, the share of the scored points
-   marked changed on the second.
+4. **A parked car**, for the unchanged batch: the side of a car in front of the wall beside the
+   poster, in one query only (a transient object, not a change of the map).
+5. ``colmap-cd run`` on the batch with the posters and, in a copy of the map workspace, on the
+   same queries unchanged but for the car; ``evaluate points`` on the first; on the second, the
+   share of the scored points marked changed and of the map points the car hides in its query.
 
 Prints one row per set: photos (map / queries), the VPS poses' median error, pairs selected and
 aligned, changed-point precision, recall and F1, the share of points marked on the unchanged
-photos, and the time of each step. The work folder keeps every workspace (``--work``; a
+photos and of the points behind the car, the time of each step (the run's ingestion of the
+queries (their SIFT and the start-up: the run's time less its stages'), align and detect apart) and the
+run's peak memory (its largest process). ``--query-scale 3`` sends the queries at 3072 x 2049,
+a phone's size, upscaled from the data set's photos (bicubic; the originals are not here):
+the map stays at 1024 x 683. The work folder keeps every workspace (``--work``; a
 temporary folder otherwise); ``--reuse`` keeps the maps it holds (``map_built``) and redoes the
 rest, e.g. with another ``--config``.
 """
@@ -39,6 +45,7 @@ import sys
 import tempfile
 import time
 from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 
 import cv2
@@ -97,11 +104,20 @@ def colmap(*args) -> None:
         raise RuntimeError(f"colmap {args[0]} failed: {proc.stderr[-1500:]}")
 
 
+PEAK_MB: dict[str, float] = {}  # colmap-cd command -> the largest peak resident memory of one of its processes
+
+
 def colmap_cd(*args) -> str:
-    proc = subprocess.run([sys.executable, "-m", "colmap_cd.cli", *map(str, args)], capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise RuntimeError(f"colmap-cd {args[0]} failed: {proc.stderr[-1500:]}")
-    return proc.stdout
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen([sys.executable, "-m", "colmap_cd.cli", *map(str, args)], stdout=out, stderr=err,
+                                text=True)
+        _, status, usage = os.wait4(proc.pid, 0)
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        out.seek(0), err.seek(0)
+        if proc.returncode != 0:
+            raise RuntimeError(f"colmap-cd {args[0]} failed: {err.read()[-1500:]}")
+        PEAK_MB[str(args[0])] = max(PEAK_MB.get(str(args[0]), 0.0), usage.ru_maxrss / 1024)
+        return out.read()
 
 
 def build_map(root: Path, photos: Path, names: list[str], cameras: dict[str, TrueCamera]) -> float:
@@ -199,6 +215,44 @@ def plant_poster(model: pycolmap.Reconstruction, queries: dict[str, TrueCamera],
     return Poster(centre - 0.5 * width * u_dir - 0.5 * height * v_dir, width * u_dir, height * v_dir, normal, texture)
 
 
+def plant_transient(poster: Poster, queries: dict[str, TrueCamera], rng) -> tuple[Poster, str] | None:
+    """A parked car for one query only: the side of a car 1.5 posters wide, half its width in
+    front of the poster's plane (towards the cameras), beside the poster at its lower edge, in
+    the first query (by name) whose frame holds all of it. None when no query does."""
+    centre = poster.corner + 0.5 * poster.u + 0.5 * poster.v
+    width_m = 1.5 * np.linalg.norm(poster.u)
+    height_m = 0.45 * width_m
+    u_dir, v_dir = poster.u / np.linalg.norm(poster.u), poster.v / np.linalg.norm(poster.v)
+    towards = poster.normal if np.mean([poster.normal @ (c.centre - centre) for c in queries.values()]) > 0 \
+        else -poster.normal
+    texture = textures.car(width_m, height_m, rng)
+    for side in (-1, 1):
+        middle = (centre + side * (0.5 * np.linalg.norm(poster.u) + 0.6 * width_m) * u_dir
+                  + 0.5 * np.linalg.norm(poster.v) * v_dir + 0.5 * width_m * towards)
+        car = Poster(middle - 0.5 * width_m * u_dir - 0.5 * height_m * v_dir, width_m * u_dir, height_m * v_dir,
+                     towards, texture)
+        corners = np.array([car.corner, car.corner + car.u, car.corner + car.u + car.v, car.corner + car.v])
+        for name in sorted(queries):
+            uv, depth = queries[name].project(corners)
+            if (depth > 0).all() and (uv >= 0).all() and (uv[:, 0] < SIZE[0]).all() and (uv[:, 1] < SIZE[1]).all():
+                return car, name
+    return None
+
+
+def hidden_points(model: pycolmap.Reconstruction, car: Poster, camera: TrueCamera) -> set[int]:
+    """The map points the car hides in its query: inside its image there, farther than it."""
+    ids = np.array(sorted(model.points3D), np.int64)
+    xyz = np.array([model.points3D[i].xyz for i in ids])
+    _, mask = car.render(np.zeros((SIZE[1], SIZE[0], 3), np.uint8), camera)
+    uv, depth = camera.project(xyz)
+    corners = np.array([car.corner, car.corner + car.u, car.corner + car.u + car.v, car.corner + car.v])
+    inside = np.all(np.isfinite(uv), axis=1) & (depth > camera.project(corners)[1].max())
+    inside &= (uv[:, 0] >= 0) & (uv[:, 0] < SIZE[0]) & (uv[:, 1] >= 0) & (uv[:, 1] < SIZE[1])
+    rows, cols = uv[inside, 1].astype(int), uv[inside, 0].astype(int)
+    inside[np.nonzero(inside)[0][mask[rows, cols] == 0]] = False
+    return set(ids[inside].tolist())
+
+
 def point_states(model: pycolmap.Reconstruction, poster: Poster) -> dict[int, str]:
     """changed: on the poster (within 5 cm of its plane); nuisance: within 10 % of its size
     around it, or in its prism off the plane; unchanged: the rest."""
@@ -217,9 +271,18 @@ def run_batch(ws_root: Path, images: Path, poses: Path, intrinsics: Path, batch:
     return time.perf_counter() - started
 
 
+def stage_seconds(ws: Workspace, since: float) -> dict[str, float]:
+    """Seconds of each stage run since ``since`` (a time.time()), the last of each."""
+    with Store(ws.database, readonly=True) as store:
+        return {r["stage"]: (datetime.fromisoformat(r["finished_at"]) - datetime.fromisoformat(r["started_at"]))
+                .total_seconds() for r in store.runs()
+                if r["status"] == "finished" and datetime.fromisoformat(r["started_at"]).timestamp() >= since - 1}
+
+
 def one_set(data: Path, name: str, work: Path, query_every: int, config: Path | None, reuse: bool = False,
-            subset: list[str] | None = None) -> dict:
-    """One set's row (see the module's docstring); ``subset``: only these photos of it."""
+            subset: list[str] | None = None, query_scale: int = 1) -> dict:
+    """One set's row (see the module's docstring); ``subset``: only these photos of it;
+    ``query_scale``: the queries are the photos upscaled this many times (bicubic)."""
     photos = data / name / "images"
     names = sorted(p.name for p in photos.iterdir() if p.suffix == ".jpg" and (subset is None or p.name in subset))
     cameras = {n: read_true_camera(data / name / "gt_dense_cameras" / f"{n}.camera") for n in names}
@@ -232,18 +295,23 @@ def one_set(data: Path, name: str, work: Path, query_every: int, config: Path | 
         if root.exists():
             shutil.rmtree(root)
         row["map_s"] = build_map(built, photos, map_names, cameras)
-    for folder in ("map", "map_unchanged", "queries_unchanged", "queries_posters", "gt"):
+    for folder in ("map", "map_unchanged", "queries_unchanged", "queries_posters", "queries_car", "gt"):
         shutil.rmtree(root / folder, ignore_errors=True)
     shutil.copytree(built, map_root, symlinks=True)
     model = pycolmap.Reconstruction(str(map_root / "sparse" / "0"))
     row["registered"] = model.num_reg_images()
 
-    unchanged, planted = root / "queries_unchanged", root / "queries_posters"
-    for folder in (unchanged, planted):
+    unchanged, planted, with_car = root / "queries_unchanged", root / "queries_posters", root / "queries_car"
+    for folder in (unchanged, planted, with_car):
         (folder / "images").mkdir(parents=True)
+    # At query_scale, pixel-centre coordinates c become (c + 0.5) n - 0.5.
+    n_up = query_scale
     K = {n: cameras[n].K for n in query_names}
-    write_intrinsics(root / "intrinsics.txt", [(n, {"model": "PINHOLE", "width": SIZE[0], "height": SIZE[1],
-                                                    "params": [K[n][0, 0], K[n][1, 1], K[n][0, 2], K[n][1, 2]]})
+    write_intrinsics(root / "intrinsics.txt", [(n, {"model": "PINHOLE", "width": SIZE[0] * n_up,
+                                                    "height": SIZE[1] * n_up,
+                                                    "params": [K[n][0, 0] * n_up, K[n][1, 1] * n_up,
+                                                               (K[n][0, 2] + 0.5) * n_up - 0.5,
+                                                               (K[n][1, 2] + 0.5) * n_up - 0.5]})
                                                for n in query_names])
     rng = np.random.default_rng(0)
     poster = plant_poster(model, {n: cameras[n] for n in query_names}, rng)
@@ -251,11 +319,18 @@ def one_set(data: Path, name: str, work: Path, query_every: int, config: Path | 
     states = point_states(model, poster)
     (root / "gt" / "points3D_state.txt").write_text("".join(f"{p} {s}\n" for p, s in states.items()))
     row["changed_points"] = sum(s == "changed" for s in states.values())
+    transient = plant_transient(poster, {n: cameras[n] for n in query_names}, rng)
+    hidden = hidden_points(model, *transient[:1], cameras[transient[1]]) if transient else set()
+    hidden = {p for p in hidden if states[p] == "unchanged"}
+    row["car_points"] = len(hidden)
     for n in query_names:
         image = cv2.imread(str(photos / n))
-        shutil.copy(photos / n, unchanged / "images" / n)
         with_poster, _ = poster.render(image, cameras[n])
-        cv2.imwrite(str(planted / "images" / n), with_poster, [cv2.IMWRITE_JPEG_QUALITY, 92])
+        parked = transient[0].render(image, cameras[n])[0] if transient and n == transient[1] else image
+        for folder, photo in ((unchanged, image), (planted, with_poster), (with_car, parked)):
+            if n_up != 1:
+                photo = cv2.resize(photo, (SIZE[0] * n_up, SIZE[1] * n_up), interpolation=cv2.INTER_CUBIC)
+            cv2.imwrite(str(folder / "images" / n), photo, [cv2.IMWRITE_JPEG_QUALITY, 92])
 
     # The VPS: colmap-cd localize on the unchanged photos (a poster is not on the map either way).
     started = time.perf_counter()
@@ -272,19 +347,27 @@ def one_set(data: Path, name: str, work: Path, query_every: int, config: Path | 
 
     clean_root = root / "map_unchanged"
     shutil.copytree(built, clean_root, symlinks=True)
+    run_started = time.time()
     row["run_s"] = run_batch(map_root, planted / "images", root / "vps_localized.txt", root / "intrinsics.txt",
                              "posters", config)
     ws = Workspace.at(map_root)
     with Store(ws.database, readonly=True) as s:
         status = [p.status for p in s.pairs()]
     row["pairs"], row["aligned"] = len(status), status.count("detected")
+    row["stage_s"] = stage_seconds(ws, run_started)
+    # queries_add records its run once the SIFT of the batch is done: the rest of the run is that.
+    row["stage_s"]["ingest"] = row["run_s"] - sum(row["stage_s"].values())
+    row["run_peak_mb"] = PEAK_MB.get("run", float("nan"))
     scores = evaluate_points(ws, root / "gt" / "points3D_state.txt")["all"]
     row.update(precision=scores["precision"], recall=scores["recall"], f1=scores["F1"])
-    run_batch(clean_root, unchanged / "images", root / "vps_localized.txt", root / "intrinsics.txt", "unchanged", config)
+    # Nothing of the map changed; one query has a parked car in front of the wall.
+    run_batch(clean_root, with_car / "images", root / "vps_localized.txt", root / "intrinsics.txt", "unchanged",
+              config)
     with Store(Workspace.at(clean_root).database, readonly=True) as s:
         marked = {r.point3D_id for r in s.point_changes(changed_only=True)}
     scored = [p for p, state in states.items() if state != "nuisance"]
     row["unchanged_marked"] = len(marked & set(scored)) / len(scored)
+    row["car_marked"] = len(marked & hidden) / len(hidden) if hidden else float("nan")
     return row
 
 
@@ -296,20 +379,27 @@ def main() -> int:
     parser.add_argument("--query-every", type=int, default=3, help="every n-th photo is a query (default: 3)")
     parser.add_argument("--config", type=Path, help="a run --config file (default: every default)")
     parser.add_argument("--reuse", action="store_true", help="keep the maps --work holds, redo the rest")
+    parser.add_argument("--query-scale", type=int, default=1,
+                        help="queries upscaled this many times (3: 3072 x 2049, a phone's size; default: 1)")
     args = parser.parse_args()
     if not args.data.is_dir():
         print(f"{args.data}: no such folder (the strecha_dev data set)", file=sys.stderr)
         return 2
     work = args.work or Path(tempfile.mkdtemp(prefix="real_photos_"))
     print("| set | photos map / queries (registered) | localised, VPS error | pairs / aligned | changed points "
-          "(GT) | P / R / F1 | unchanged photos: points marked | map s | localize s/query | run s |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "(GT) | P / R / F1 | unchanged photos: points marked | map s | localize s/query | run s | "
+          "ingest / align / detect s | run peak MB | car: points behind it marked |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name in args.sets:
-        r = one_set(args.data, name, work, args.query_every, args.config, args.reuse)
+        PEAK_MB.clear()
+        r = one_set(args.data, name, work, args.query_every, args.config, args.reuse, query_scale=args.query_scale)
+        stages = r["stage_s"]
         print(f"| {r['set']} | {r['map']} / {r['queries']} ({r['registered']}) | {r['localized']}, "
               f"{100 * r['vps_error_m']:.1f} cm | {r['pairs']} / {r['aligned']} | {r['changed_points']} | "
               f"{r['precision']:.3f} / {r['recall']:.3f} / {r['f1']:.3f} | {100 * r['unchanged_marked']:.2f} % | "
-              f"{r['map_s']:.0f} | {r['localize_s_per_query']:.1f} | {r['run_s']:.0f} |", flush=True)
+              f"{r['map_s']:.0f} | {r['localize_s_per_query']:.1f} | {r['run_s']:.0f} | "
+              f"{stages['ingest']:.0f} / {stages.get('align', 0):.0f} / {stages.get('detect', 0):.0f} | "
+              f"{r['run_peak_mb']:.0f} | {100 * r['car_marked']:.1f} % of {r['car_points']} |", flush=True)
     return 0
 
 

@@ -122,6 +122,9 @@ class DetectOptions(StageOptions):
                                         "the segment to be")
     probe_margin_px: float = option(16.0, "rejected pairs: projections this close to the query's border are not "
                                     "judged", unit="px")
+    # A pair seen from further round is rejected for that alone, and SIFT does not carry across it.
+    probe_max_view_angle_deg: float = option(20.0, "rejected pairs: map points whose viewing rays from the two "
+                                             "cameras are further apart are not judged", unit="degrees")
     # The pixel options above were tuned on 640 to 1024 pixel photos (working_size.py).
     working_size: int = option(1024, "images longer than this are judged at this size, their masks given back at "
                                "theirs; the pixel options are in its pixels; 0: every image at its own size",
@@ -145,6 +148,7 @@ class DetectOptions(StageOptions):
         self.require("probe_min_matches", self.probe_min_matches >= 1, "must be at least 1")
         self.require("probe_guided_search_px", self.probe_guided_search_px >= 0, "must be at least 0")
         self.require("probe_margin_px", self.probe_margin_px >= 0, "must be at least 0")
+        self.require("probe_max_view_angle_deg", 0 < self.probe_max_view_angle_deg <= 180, "must be in (0, 180]")
         self.require("probe_segment_ratio", 0 <= self.probe_segment_ratio < 1, "must be in [0, 1)")
         if isinstance(self.superpixels, dict):  # from a TOML table
             self.superpixels = SuperpixelOptions(**self.superpixels)
@@ -237,6 +241,7 @@ class SideInputs:
     # (w, h) of the photo when the side is judged at a working size (working_size.py): kp, size,
     # frames, rasters, lens and project are then the working frame's. None: the photo's own.
     photo_size: tuple | None = None
+    centre: np.ndarray | None = None  # (3,) the camera's centre, world (map images)
 
 
 def keypoint_frames(keypoints: np.ndarray) -> np.ndarray:

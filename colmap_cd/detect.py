@@ -74,17 +74,18 @@ class DetectWorker(WorkerState):
         desc = self.store.descriptors(image_id)
         has_3d = np.ones(len(kp), bool)
         depth = np.full(len(kp), np.inf)
-        world, project = None, None
+        world, project, centre = None, None, None
         if image_id in self.geometry:
             cam_from_world, _, point3D_ids, world = self.geometry.image(image_id)
             has_3d = point3D_ids >= 0
             depth[has_3d] = (world[has_3d] @ cam_from_world[:, :3].T + cam_from_world[:, 3])[:, 2]
+            centre = -cam_from_world[:, :3].T @ cam_from_world[:, 3]
         elif image_id in self.query_poses:
             project = partial(_project, self.query_poses[image_id], self.lens[image_id].camera)
         labels = (self.semantic_cache.get(image_id, lambda: self.semantics.predict(name, image))
                   if getattr(self.semantics, "cached", True) else self.semantics.predict(name, image))
         photo = SideInputs(kp, desc, has_3d, depth, labels, None, (image.shape[1], image.shape[0]), None,
-                           keypoint_frames(keypoints), self.lens[image_id], world, project)
+                           keypoint_frames(keypoints), self.lens[image_id], world, project, centre=centre)
         side = to_working(photo, self.options.working_size)
         # Segments and grey levels from the working image itself, not resized from the photo's.
         image = resized(image, side.size)

@@ -25,10 +25,11 @@ class IgnoredBecause(enum.IntEnum):
     EXCLUDED = 3
     TOO_CLOSE = 4
     NO_3D_POINT = 5
+    OBLIQUE = 6  # a rejected pair's probe: the point seen from too far round (pose_probe.py)
 
 
 #: The text of each state and reason, as cd_feature_votes holds them (indexed by the enums).
 STATE_NAMES = np.array(["ignored", "changed", "unchanged"], dtype=object)
 REASON_NAMES = np.array([None, "outside common area", "excluded class in the other image", "excluded class",
-                         "too close", "no 3D point"], dtype=object)
+                         "too close", "no 3D point", "oblique view"], dtype=object)
 CHANGED, UNCHANGED, IGNORED = KeypointState.CHANGED, KeypointState.UNCHANGED, KeypointState.IGNORED

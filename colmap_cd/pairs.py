@@ -36,7 +36,9 @@ SELECTIONS = ("covisibility", "gates", "hybrid")
 
 @dataclass
 class PairOptions(StageOptions):
-    selection: str = option("gates", "gates: the paper's camera distance and axis angle; covisibility: map "
+    # hybrid: the gates' pairs on a street of crowd-sourced queries, co-visibility's on a sparse
+    # capture they leave alone (benchmarks/README.md, "Issue 24").
+    selection: str = option("hybrid", "gates: the paper's camera distance and axis angle; covisibility: map "
                             "images seeing the 3D points in the query's VPS frustum alike, judged per point; "
                             "hybrid: the gates' pairs, co-visibility's for queries the gates leave without one",
                             choices=SELECTIONS)
@@ -50,7 +52,8 @@ class PairOptions(StageOptions):
     max_scale: float = option(2.0, "covisibility: a point's two viewing distances within this factor")
     min_points: int = option(50, "covisibility: 3D points of the map image the query sees alike, at least")
     min_share: float = option(0.2, "covisibility: and at least this share of the map image's 3D points")
-    max_pairs: int = option(10, "covisibility: pairs per query, the largest shares first")
+    # 3: castle-P30 F1 0.921 against 0.877 at 10, fountain-P11 the same (benchmarks/README.md).
+    max_pairs: int = option(3, "covisibility: pairs per query, the largest shares first")
     batch: str | None = option(None, "only the queries of this batch (default: all)")
 
     def check(self):
@@ -215,8 +218,6 @@ def main(ws: Workspace, options: PairOptions) -> dict:
         qi = mi = np.zeros(0, np.int64)
         if options.selection in ("gates", "hybrid"):
             qi, mi, _, _ = select_pairs(map_c, map_a, query_c, query_a, options.max_distance_m, options.max_angle_rad)
-            if len(query_ids) and not len(qi) and options.selection == "gates":
-                _hint_no_pairs(map_c, map_a, query_R, query_t, options)
         gated = len(np.unique(qi))
         if options.selection in ("covisibility", "hybrid"):
             alone = np.setdiff1d(np.arange(len(query_ids)), qi)
@@ -224,11 +225,8 @@ def main(ws: Workspace, options: PairOptions) -> dict:
             qi, mi = np.concatenate([qi, alone[cq]]), np.concatenate([mi, cm])
             order = np.lexsort((mi, qi))
             qi, mi = qi[order], mi[order]
-            if len(alone) and not len(cq):
-                log.warning("no query sees %d or more of a map image's 3D points alike (within %g degrees and "
-                            "a factor %g of distance): are the VPS poses in the map's frame? (--min-points, "
-                            "--max-view-angle-deg)", options.min_points, options.max_view_angle_deg,
-                            options.max_scale)
+        if len(query_ids) and not len(qi):
+            _hint_no_pairs(map_c, map_a, query_R, query_t, options)
         distance, angle = _distance_and_angle(map_c, map_a, query_c, query_a, qi, mi)
         with store.transaction():
             added = store.add_pairs(query_ids[qi], map_ids[mi], distance, angle)
@@ -255,15 +253,20 @@ def _covisible(ws: Workspace, store, map_ids, query_ids, query_R, query_t, optio
 
 
 def _hint_no_pairs(map_c, map_a, query_R, query_t, options: PairOptions) -> None:
-    """Say why no query found a pair: poses given as world_from_cam, or gates too tight."""
+    """Say why no query found a pair: poses given as world_from_cam, or the selection too tight."""
     R_inv = np.transpose(query_R, (0, 2, 1))
     inverted_c, inverted_a = centres_and_axes(R_inv, -np.einsum("nij,nj->ni", R_inv, query_t))
     if len(select_pairs(map_c, map_a, inverted_c, inverted_a, options.max_distance_m, options.max_angle_rad)[0]):
-        log.warning("no query has a map image within %g m and %g degrees, but the inverted poses would: "
+        log.warning("no query has a pair, but the inverted poses would have map images within %g m and %g degrees: "
                     "the poses look like world_from_cam; hloc's format and COLMAP's images.txt hold "
                     "cam_from_world", options.max_distance_m, options.max_angle_deg)
         return
-    nearest = cKDTree(map_c).query(centres_and_axes(query_R, query_t)[0])[0]
-    log.warning("no query has a map image within %g m and %g degrees (nearest map camera centres: median %.2f m); "
-                "a sparse capture may need wider gates (--max-distance-m, --max-angle-deg)",
-                options.max_distance_m, options.max_angle_deg, float(np.median(nearest)))
+    if options.selection == "gates":
+        nearest = cKDTree(map_c).query(centres_and_axes(query_R, query_t)[0])[0]
+        log.warning("no query has a map image within %g m and %g degrees (nearest map camera centres: median "
+                    "%.2f m); a sparse capture may need wider gates (--max-distance-m, --max-angle-deg) or "
+                    "--selection hybrid", options.max_distance_m, options.max_angle_deg, float(np.median(nearest)))
+        return
+    log.warning("no query sees %d or more of a map image's 3D points alike (within %g degrees and a factor %g of "
+                "distance): are the VPS poses in the map's frame? (--min-points, --max-view-angle-deg)",
+                options.min_points, options.max_view_angle_deg, options.max_scale)

@@ -7,10 +7,12 @@ the query and the guided descriptor test of QMCHANGE (``guided.guided_found``) a
 patch is still there:
 
   1. candidates: map keypoints with a 3D point at least ``min_depth_m`` away, not on an
-     excluded class, projected in front of the query and at least ``probe_margin_px`` inside
-     its frame, not where the query shows an excluded class (road, sky, a parked car: nothing
-     to compare with), and not behind another of the map image's points from the query's
-     viewpoint (a z-buffer of 8 px cells);
+     excluded class, seen from the two cameras by rays at most ``probe_max_view_angle_deg``
+     apart (a pair seen from further round is rejected for that alone, and the descriptor test
+     does not carry across such a view: the point is ``oblique``), projected in front of the
+     query and at least ``probe_margin_px`` inside its frame, not where the query shows an
+     excluded class (road, sky, a parked car: nothing to compare with), and not behind another
+     of the map image's points from the query's viewpoint (a z-buffer of 8 px cells);
   2. the pose's error: each candidate's nearest query keypoint by descriptor within
      ``probe_search_px`` of its projection, kept when it passes Lowe's ratio (0.8) against the
      second nearest there; with at least ``probe_min_matches`` of them, every projection moves by
@@ -124,6 +126,15 @@ def probe_pair(map_image: SideInputs, query_image: SideInputs, query_cam_from_wo
         excluded_here = in_classes(map_image.labels[rows, cols], excluded) & has
     reasons[excluded_here & ~too_close] = IgnoredBecause.EXCLUDED
     judged = has & ~too_close & ~excluded_here
+    if map_image.centre is not None:
+        R, t = query_cam_from_world
+        ray_q, ray_m = map_image.xyz[judged] + R.T @ t, map_image.xyz[judged] - map_image.centre
+        cosine = np.einsum("ij,ij->i", ray_q, ray_m) / np.maximum(
+            np.linalg.norm(ray_q, axis=1) * np.linalg.norm(ray_m, axis=1), 1e-12)
+        oblique = np.zeros(n, bool)
+        oblique[judged] = cosine < np.cos(np.radians(options.probe_max_view_angle_deg))
+        reasons[oblique] = IgnoredBecause.OBLIQUE
+        judged &= ~oblique
 
     projected = np.full((n, 2), np.inf)
     projected[has] = query_image.project(map_image.xyz[has])

@@ -76,7 +76,8 @@ def test_usage_error_exit_status(capsys):
 def test_pairs_align_and_detect_commands_do_the_work(aligned_street, copy_workspace, street, capsys):
     ws = copy_workspace(aligned_street)
     code, out, _ = _run(capsys, "pairs", ws.root, "--quiet")
-    assert code == 0 and out.strip() == "180 pairs within 1 m and 11.46 degrees for 180 of 186 queries, 0 new"
+    assert code == 0 and out.strip() == ("198 pairs (180 queries within 1 m and 11.46 degrees, the others by "
+                                         "co-visibility) for 186 of 186 queries, 0 new")
     keep_first_pairs(ws)
     code, out, _ = _run(capsys, "align", ws.root, "--workers", "2", "--quiet")
     aligned, rejected = map(int, re.fullmatch(r"aligned (\d+), rejected (\d+) of 16 pairs to do", out.strip()).groups())
@@ -104,7 +105,7 @@ def test_detect_and_evaluate_commands(detected_street, street, copy_workspace, c
     assert code == 0 and out.strip() == "every aligned pair has its change masks already: nothing to do"
     code, out, _ = _run(capsys, "evaluate", "masks", ws.root, "--gt", street / "gt" / "change_masks", "--json")
     result = json.loads(out)
-    assert code == 0 and result["side"] == "map" and result["num_masks"] == 152
+    assert code == 0 and result["side"] == "map" and result["num_masks"] == 163
     assert result["pooled"]["F1"] >= 0.84  # measured on seed 0: 0.849
     code, _, err = _run(capsys, "detect", ws.root, "--batch-size", "0")
     assert code == 2 and err.strip() == "colmap-cd: error: --batch-size must be at least 1, got 0"

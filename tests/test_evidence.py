@@ -139,19 +139,27 @@ def test_dropping_a_batch_restores_the_states_without_it(propagated_street, copy
         evidence.main(ws, EvidenceOptions(drop_batches=("nosuch",), progress=False))
 
 
-def test_a_rejected_pair_in_front_of_a_rebuilt_wall_votes_changed(detected_street, street):
-    """An aligned pair treated as rejected, its query's middle third painted over with a new
-    texture: the map keypoints projected there by the VPS pose vote changed, the rest unchanged."""
-    ws = detected_street
+def _first_pair_probe(ws, street):
+    """The first detected pair's (map SideInputs, query SideInputs, probe: (map side, query
+    side) -> ProbeResult as if the pair had been rejected)."""
     options = DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}", progress=False)
     worker = DetectWorker(ws, options, semantic_backend(options.semantics, ws),
                           segment_backend(options.segments, options.superpixels),
                           map_geometry(ws.root / "cd_cache", ws.sparse).folder)
     with Store(ws.database) as s:
         pair = s.pairs("detected")[0]
-    map_side, query_side = worker.side_inputs(pair.map_image_id), worker.side_inputs(pair.query_image_id)
-    unchanged = probe_pair(map_side, query_side, worker.query_poses[pair.query_image_id], worker.excluded,
-                           probe_options(options))
+
+    def probe(map_side, query_side):
+        return probe_pair(map_side, query_side, worker.query_poses[pair.query_image_id], worker.excluded,
+                          probe_options(options))
+    return worker.side_inputs(pair.map_image_id), worker.side_inputs(pair.query_image_id), probe
+
+
+def test_a_rejected_pair_in_front_of_a_rebuilt_wall_votes_changed(detected_street, street):
+    """An aligned pair treated as rejected, its query's middle third painted over with a new
+    texture: the map keypoints projected there by the VPS pose vote changed, the rest unchanged."""
+    map_side, query_side, probe = _first_pair_probe(detected_street, street)
+    unchanged = probe(map_side, query_side)
     judged = (unchanged.states == CHANGED) | (unchanged.states == UNCHANGED)
     assert judged.sum() > 200 and (unchanged.states[judged] == UNCHANGED).mean() >= 0.9
     w, h = query_side.size
@@ -159,14 +167,31 @@ def test_a_rejected_pair_in_front_of_a_rebuilt_wall_votes_changed(detected_stree
     gray = query_side.gray.copy()
     gray[:, w // 3: 2 * w // 3] = cv2.resize(rebuilt, (2 * w // 3 - w // 3, h), interpolation=cv2.INTER_NEAREST)
     query_side.gray = gray
-    result = probe_pair(map_side, query_side, worker.query_poses[pair.query_image_id], worker.excluded,
-                        probe_options(options))
+    result = probe(map_side, query_side)
     projected = query_side.project(map_side.xyz[judged]) + np.array(result.offset_px)
     inside = (projected[:, 0] > w // 3 + 8) & (projected[:, 0] < 2 * w // 3 - 8)
     states = result.states[judged]
     assert inside.sum() > 50
     assert (states[inside] == CHANGED).mean() >= 0.8 and (states[~inside] == UNCHANGED).mean() >= 0.85
     assert result.in_mask[judged][inside].mean() >= 0.8
+
+
+def test_a_probe_does_not_judge_points_it_sees_from_far_round(detected_street, street):
+    """The same pair as if the map camera had stood 35 degrees round the points it sees: its
+    points are ``oblique`` for the probe, none judged changed (such a pair is rejected for its
+    view alone)."""
+    from dataclasses import replace
+    from colmap_cd.keypoint_states import IgnoredBecause
+    map_side, query_side, probe = _first_pair_probe(detected_street, street)
+    near = probe(map_side, query_side)
+    assert (near.reasons == IgnoredBecause.OBLIQUE).sum() < 0.05 * (near.states != 0).sum()
+    seen = map_side.xyz[np.all(np.isfinite(map_side.xyz), axis=1)].mean(0)
+    a = np.radians(35)
+    turn = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])  # about the vertical
+    far = replace(map_side, centre=seen + turn @ (map_side.centre - seen))
+    result = probe(far, query_side)
+    assert (result.reasons == IgnoredBecause.OBLIQUE).sum() > 200
+    assert (result.states == CHANGED).sum() == 0
 
 
 def test_changed_points_on_the_sample(propagated_street, street):

@@ -70,9 +70,9 @@ def test_centres_and_axes_from_cam_from_world():
 def test_stage_writes_selected_pairs_once(workspace, street, query_subset):
     images, poses, intrinsics = query_subset(30)
     add_queries(workspace, QueryBatchOptions(images, poses, intrinsics, batch="b", progress=False))
-    counts = main(workspace, PairOptions())
+    counts = main(workspace, PairOptions(selection="gates"))
     assert counts["pairs_added"] == counts["pairs_found"] > 20
-    again = main(workspace, PairOptions())
+    again = main(workspace, PairOptions(selection="gates"))
     assert again["pairs_added"] == 0 and again["pairs_found"] == counts["pairs_found"]
     with Store(workspace.database) as s:
         rows = s.pairs()
@@ -171,7 +171,7 @@ def test_hybrid_keeps_the_gates_pairs_and_pairs_a_query_they_refuse(workspace, q
     write_poses(poses, [(e.name, turn @ R, turn @ e.tvec) if e.name == turned else (e.name, R, e.tvec)
                         for e, R in zip(entries, rotations)])
     add_queries(workspace, QueryBatchOptions(images, poses, intrinsics, batch="b", progress=False))
-    gates = main(workspace, PairOptions())
+    gates = main(workspace, PairOptions(selection="gates"))
     with Store(workspace.database) as s:
         gated = {(r[1], r[2]) for r in s.pairs()}
         turned_id = s.image_ids_by_name()[turned]

@@ -20,22 +20,25 @@ def fountain(tmp_path_factory):
     if not (DATA / "fountain-P11" / "images").is_dir():
         pytest.skip(f"{DATA}: the strecha_dev data set is not on this machine")
     work = tmp_path_factory.mktemp("real")
-    config = work / "covisibility.toml"
-    config.write_text('[pairs]\nselection = "covisibility"\n')
-    return work, config
+    gates = work / "gates.toml"
+    gates.write_text('[pairs]\nselection = "gates"\n')
+    return work, gates
 
 
-def test_covisibility_finds_a_poster_on_real_photos_the_gates_miss(fountain):
-    work, config = fountain
-    row = one_set(DATA, "fountain-P11", work, 3, config, subset=SUBSET)
+def test_the_defaults_find_a_poster_on_real_photos_the_papers_gates_miss(fountain):
+    work, gates_config = fountain
+    row = one_set(DATA, "fountain-P11", work, 3, None, subset=SUBSET)
     assert (row["map"], row["queries"], row["registered"]) == (5, 2, 5) and row["localized"] == 2
     assert row["vps_error_m"] < 0.1  # the localiser on real photos: centimetres
-    # Measured: 7 pairs, 7 aligned, 601 changed points; P / R 0.980 / 0.970, 0.41 % of the points
-    # marked on the unchanged photos (the benchmark's 7 / 4 split: 0.995 / 0.982, 0.04 %).
+    # Measured with co-visibility (max 10 pairs): 7 pairs, 7 aligned, 601 changed points; P / R
+    # 0.980 / 0.970, 0.41 % of the points marked on the unchanged photos (the benchmark's 7 / 4
+    # split: 0.998 / 0.980, 0.02 %).
     assert row["aligned"] >= 2 and row["changed_points"] > 100
     assert row["precision"] >= 0.8 and row["recall"] >= 0.6
     assert row["unchanged_marked"] < 0.01
+    if row["car_points"]:  # a parked car in one query is not a change of the map
+        assert row["car_marked"] < 0.1
     # The paper's gates on the same map and queries: no pair, nothing found.
-    gates = one_set(DATA, "fountain-P11", work, 3, None, reuse=True, subset=SUBSET)
+    gates = one_set(DATA, "fountain-P11", work, 3, gates_config, reuse=True, subset=SUBSET)
     assert gates["pairs"] == 0 and gates["recall"] == 0.0
     shutil.rmtree(work / "fountain-P11", ignore_errors=True)

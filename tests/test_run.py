@@ -79,6 +79,6 @@ def test_rerunning_a_batch_changes_nothing(propagated_street, copy_workspace, st
     after = cd_rows(ws.database)
     assert {k: v for k, v in after.items() if k != "cd_runs"} == {k: v for k, v in before.items() if k != "cd_runs"}
     s = result["summary"]
-    assert (s["pairs"], s["aligned"], s["masks"], s["master_masks"]) == (180, 152, 152, 5)
+    assert (s["pairs"], s["aligned"], s["masks"], s["master_masks"]) == (198, 163, 163, 5)
     with Store(ws.database) as store:
         assert s["points_changed"] == len(store.point_changes(changed_only=True)) > 1000
