@@ -122,6 +122,10 @@ class DetectOptions(StageOptions):
                                         "the segment to be")
     probe_margin_px: float = option(16.0, "rejected pairs: projections this close to the query's border are not "
                                     "judged", unit="px")
+    probe_max_distance_m: float = option(1.0, "rejected pairs are probed only when their camera centres are at most "
+                                         "this far apart (the paper's gates)", unit="m")
+    probe_max_angle_deg: float = option(float(np.degrees(0.2)), "and their optical axes at most this far apart",
+                                        unit="degrees")
     # A pair seen from further round is rejected for that alone, and SIFT does not carry across it.
     probe_max_view_angle_deg: float = option(20.0, "rejected pairs: map points whose viewing rays from the two "
                                              "cameras are further apart are not judged", unit="degrees")
@@ -148,6 +152,8 @@ class DetectOptions(StageOptions):
         self.require("probe_min_matches", self.probe_min_matches >= 1, "must be at least 1")
         self.require("probe_guided_search_px", self.probe_guided_search_px >= 0, "must be at least 0")
         self.require("probe_margin_px", self.probe_margin_px >= 0, "must be at least 0")
+        self.require("probe_max_distance_m", self.probe_max_distance_m >= 0, "must be at least 0")
+        self.require("probe_max_angle_deg", 0 <= self.probe_max_angle_deg <= 180, "must be in [0, 180]")
         self.require("probe_max_view_angle_deg", 0 < self.probe_max_view_angle_deg <= 180, "must be in (0, 180]")
         self.require("probe_segment_ratio", 0 <= self.probe_segment_ratio < 1, "must be in [0, 1)")
         if isinstance(self.superpixels, dict):  # from a TOML table

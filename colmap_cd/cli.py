@@ -45,7 +45,8 @@ RENAMED_FLAGS = {
 }
 #: Fields of the detect kernel that need a workspace's 3D points: compare has no such flags.
 NEEDS_MAP = ("min_depth_m", "parallax", "query_parallax", "query_parallax_px", "probe_rejected", "probe_search_px",
-             "probe_min_matches", "probe_guided_search_px", "probe_margin_px", "probe_max_view_angle_deg")
+             "probe_min_matches", "probe_guided_search_px", "probe_margin_px", "probe_max_view_angle_deg",
+             "probe_max_distance_m", "probe_max_angle_deg")
 EXECUTOR_FIELDS = ("num_workers", "executor", "scheduler", "write_batch")
 OPTION = "option:"  # the prefix of generated options' dests
 METAVARS = {"px": "PX", "m": "METRES", "degrees": "DEGREES"}

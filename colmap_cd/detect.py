@@ -141,7 +141,11 @@ def main(ws: Workspace, options: DetectOptions) -> dict:
         # By map image, 4 pairs a chunk (a map image has about 3): its pairs meet in one worker, which
         # reads its inputs and describes its keypoints' own frames once.
         todo = ctx.store.aligned_pairs_with_H()
-        rejected = ctx.store.rejected_pairs_to_probe() if options.probe_rejected else []
+        # Only pairs within the paper's gates were expected to align: one further apart is rejected
+        # for its view alone, and its probe would read the view as change (benchmarks/README.md).
+        rejected = (ctx.store.rejected_pairs_to_probe(options.probe_max_distance_m,
+                                                      np.radians(options.probe_max_angle_deg))
+                    if options.probe_rejected else [])
         ctx.counts.update(pairs=len(todo), detected=0, rejected_pairs=len(rejected), probed=0)
         todo = sorted(todo + rejected, key=lambda p: (p.map_image_id, p.pair_id))
         # Learned backends run here, in batches, so forked workers never run torch.

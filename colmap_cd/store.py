@@ -579,11 +579,14 @@ class Store:
             if query_side is not None:
                 self.conn.execute("UPDATE cd_pairs SET status = 'detected' WHERE pair_id = ?", (int(pair_id),))
 
-    def rejected_pairs_to_probe(self) -> list[RejectedPair]:
-        """The rejected pairs without probe results, by pair id."""
+    def rejected_pairs_to_probe(self, max_distance_m: float, max_angle_rad: float) -> list[RejectedPair]:
+        """The rejected pairs without probe results whose cameras are within the distance and
+        the axis angle, by pair id."""
         return [RejectedPair(*r) for r in self.conn.execute(
             "SELECT pair_id, query_image_id, map_image_id FROM cd_pairs WHERE status = 'rejected'"
-            " AND pair_id NOT IN (SELECT pair_id FROM cd_probes) ORDER BY pair_id")]
+            " AND distance_m <= ? AND angle_rad <= ?"
+            " AND pair_id NOT IN (SELECT pair_id FROM cd_probes) ORDER BY pair_id",
+            (float(max_distance_m), float(max_angle_rad)))]
 
     def judged_votes(self) -> dict[str, np.ndarray]:
         """Every changed or unchanged vote, as arrays of one length V: pair_id, map_image_id,

@@ -360,3 +360,26 @@ def test_the_default_test_beats_the_papers_detected_test_on_the_same_pairs(align
         scores[match] = evaluate_masks(ws, street / "gt" / "change_masks", "map").pooled["F1"]
     # Measured: 0.709 against 0.695 on these pairs (0.849 against 0.791 over all of them).
     assert scores["guided"] >= 0.70 and scores["guided"] >= scores["detected"] + 0.01, scores
+
+
+def test_only_rejected_pairs_within_the_gates_are_probed(aligned_street, copy_workspace):
+    """A rejected pair whose cameras stand further apart than the probes' gates was never
+    expected to align: it is not probed (no cd_probes row, no votes)."""
+    ws = copy_workspace(aligned_street)
+    with Store(ws.database) as s, s.transaction():
+        rejected = [r.pair_id for r in s.pairs("rejected")][:3]
+        assert len(rejected) == 3
+        others = f"SELECT pair_id FROM cd_pairs WHERE pair_id NOT IN ({','.join(map(str, rejected))})"
+        for table in ("cd_alignments", "cd_pairs"):
+            s.conn.execute(f"DELETE FROM {table} WHERE pair_id IN ({others})")
+        s.conn.execute("UPDATE cd_pairs SET distance_m = 1.5 WHERE pair_id = ?", (rejected[0],))
+    counts = detect.main(ws, DetectOptions(progress=False, num_workers=1))
+    assert counts["rejected_pairs"] == counts["probed"] == 2
+    with Store(ws.database, readonly=True) as s:
+        probed = [r[0] for r in s.conn.execute("SELECT pair_id FROM cd_probes ORDER BY pair_id")]
+        voted = {r[0] for r in s.conn.execute("SELECT DISTINCT pair_id FROM cd_feature_votes")}
+    assert probed == rejected[1:] and voted == set(rejected[1:])
+    # Wider gates probe it too.
+    counts = detect.main(ws, DetectOptions(progress=False, num_workers=1, probe_max_distance_m=2.0))
+    with Store(ws.database, readonly=True) as s:
+        assert [r[0] for r in s.conn.execute("SELECT pair_id FROM cd_probes ORDER BY pair_id")] == rejected
