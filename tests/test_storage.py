@@ -104,8 +104,11 @@ def test_a_full_disk_in_the_segmentation_cache_leaves_no_partial_file(aligned_st
 
 
 def test_a_full_disk_while_the_map_arrays_are_written_is_one_line_and_leaves_nothing(aligned_street, mounts,
-                                                                                      tmp_path, capsys):
-    ws = _disk_nearly_full(mounts, tmp_path, aligned_street, free_kib=300)  # the arrays take about 3 MB
+                                                                                      copy_workspace, tmp_path, capsys):
+    source = copy_workspace(aligned_street)
+    # pairs' co-visibility read the map's arrays already: detect is to write them here.
+    shutil.rmtree(source.root / "cd_cache" / "map_geometry")
+    ws = _disk_nearly_full(mounts, tmp_path, source, free_kib=300)  # the arrays take about 3 MB
     assert main(["detect", str(ws.root), "--semantics", "none", "--workers", "1", "--quiet"]) == 1
     line = _error_line(capsys)
     assert f"{ws.root / 'cd_cache' / 'map_geometry'}/" in line and "No space left on device" in line
