@@ -101,16 +101,19 @@ def to_working(side: SideInputs, working_size: int) -> SideInputs:
                    lens=rescaled_lens(side.lens, size), project=project)
 
 
+def _to_working(side: SideInputs) -> np.ndarray:
+    """(3, 3) working_from_photo pixels of a side."""
+    return np.diag([*scaling(side.photo_size or side.size, side.size), 1.0])
+
+
 def homography_to_working(target_from_source: np.ndarray, target: SideInputs, source: SideInputs) -> np.ndarray:
     """(3, 3) target_from_source between the photos' pinhole pixels -> between working pixels."""
-    s_t, s_s = (np.diag([*scaling(side.photo_size or side.size, side.size), 1.0]) for side in (target, source))
-    return s_t @ np.asarray(target_from_source, np.float64) @ np.linalg.inv(s_s)
+    return _to_working(target) @ np.asarray(target_from_source, np.float64) @ np.linalg.inv(_to_working(source))
 
 
 def homography_to_photo(target_from_source: np.ndarray, target: SideInputs, source: SideInputs) -> np.ndarray:
     """The inverse of homography_to_working: between working pixels -> between the photos'."""
-    s_t, s_s = (np.diag([*scaling(side.photo_size or side.size, side.size), 1.0]) for side in (target, source))
-    return np.linalg.inv(s_t) @ np.asarray(target_from_source, np.float64) @ s_s
+    return np.linalg.inv(_to_working(target)) @ np.asarray(target_from_source, np.float64) @ _to_working(source)
 
 
 def mask_to_photo(mask: np.ndarray, side: SideInputs) -> np.ndarray:
