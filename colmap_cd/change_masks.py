@@ -80,6 +80,9 @@ class DetectOptions(StageOptions):
     min_segment_votes: int = option(10, "votes a segment needs before it can change", flag="--min-votes")
     segment_change_ratio: float = option(0.7, "share of a segment's votes that must be changed",
                                          flag="--segment-ratio")
+    # Clouds, glare and power lines give a sky a few changed keypoints over a wide segment.
+    segment_min_density: float = option(0.0, "a segment is judged only when its votes per pixel are at least this "
+                                        "share of the image's (over the segments with votes); 0: off")
     min_blob_px: int = option(400, "changed regions smaller than this are dropped", unit="px")
     max_hole_px: int = option(2000, "holes smaller than this in a changed region are filled", unit="px")
     disk_radius_px: int = option(20, "radius of the disk a changed keypoint marks without segments", unit="px")
@@ -89,7 +92,7 @@ class DetectOptions(StageOptions):
     guided_quantile: float = option(0.1, "guided test: unchanged below this quantile of the distances to unrelated "
                                     "positions")
     # detect needs no search: its pairs are aligned and map keypoints placed by their 3D points;
-    # compare aligns two photos by one homography and searches (COMPARE_SEARCH_PX).
+    # compare aligns two photos by one homography and searches (compare.COMPARE_DEFAULTS).
     guided_search_px: float = option(0.0, "guided test: also try 8 positions this far around the transferred one; "
                                      "0: off", unit="px")
     guided_min_size_px: float = option(4.0, "guided test: a keypoint's frame is at least this wide", unit="px")
@@ -146,6 +149,7 @@ class DetectOptions(StageOptions):
         self.require("min_depth_m", self.min_depth_m >= 0, "must be at least 0")
         self.require("min_segment_votes", self.min_segment_votes >= 1, "must be at least 1")
         self.require("segment_change_ratio", 0 <= self.segment_change_ratio < 1, "must be in [0, 1)")
+        self.require("segment_min_density", self.segment_min_density >= 0, "must be at least 0")
         self.require("batch_size", self.batch_size >= 1, "must be at least 1")
         self.require("working_size", self.working_size == 0 or self.working_size >= 64, "must be 0 or at least 64")
         self.require("probe_search_px", self.probe_search_px > 0, "must be positive")
@@ -354,6 +358,10 @@ def changed_area(size, points: np.ndarray, changed: np.ndarray, segments: np.nda
     bad = np.bincount(seg_ids, weights=changed.astype(float), minlength=n)
     with np.errstate(divide="ignore", invalid="ignore"):
         is_changed = (total >= options.min_segment_votes) & (bad / total > options.segment_change_ratio)
+    if options.segment_min_density > 0:
+        pixels = np.bincount(segments.ravel(), minlength=n)
+        per_pixel = total.sum() / max(pixels[total > 0].sum(), 1)
+        is_changed &= total >= options.segment_min_density * per_pixel * pixels
     return is_changed[segments]
 
 

@@ -545,15 +545,12 @@ def _add_workers_arg(p: argparse.ArgumentParser):
 
 def _kernel_options(args):
     """compare's options of the detect kernel: compare's defaults < the flags given."""
-    from .compare import COMPARE_OCTAVE_SHIFT, COMPARE_SEARCH_PX
-    from .change_masks import DetectOptions
-    values = {"guided_search_px": COMPARE_SEARCH_PX, "guided_octave_shift": COMPARE_OCTAVE_SHIFT,
-              **given_options(args)}
-    return DetectOptions(**values, progress=not args.quiet)
+    from .compare import compare_options
+    return compare_options(**given_options(args), progress=not args.quiet)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .compare import ALIGN_MODES, COMPARE_OCTAVE_SHIFT, COMPARE_SEARCH_PX
+    from .compare import ALIGN_MODES, COMPARE_DEFAULTS
     from .change_masks import DetectOptions
     from .localize import LocalizeOptions
     from .evidence import SIGNIFICANT_FRACTION
@@ -699,7 +696,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overlay", type=Path, help="also write A blended with B warped, changes in red")
     p.add_argument("--gt", type=Path, metavar="MASK.png", help="a ground-truth mask of A: print F1, precision, recall")
     add_options(p, DetectOptions, skip=NEEDS_MAP + EXECUTOR_FIELDS + ("batch_size",),
-                defaults={"guided_search_px": COMPARE_SEARCH_PX, "guided_octave_shift": COMPARE_OCTAVE_SHIFT},
+                defaults=COMPARE_DEFAULTS,
                 title="change detection (the detect kernel)")
     p.set_defaults(func=cmd_compare, parser=p)
 

@@ -6,11 +6,13 @@ that are aligned already), and the QMCHANGE kernel (``change_masks.detect_pair``
 map's role and every keypoint treated as 3D-backed (no depth filter: there is no 3D). The result
 is A's combined change mask.
 
-Two defaults differ from detect's: the guided test searches 3 x 3 positions ``COMPARE_SEARCH_PX``
-apart, because one homography (or none) leaves off-plane structure a few pixels off, while
-detect places map keypoints by their 3D points; and it samples descriptors at the frames' own
-octaves (``COMPARE_OCTAVE_SHIFT``). The figures behind both: benchmarks/README.md
-(``compare_tsunami.py``).
+Three defaults differ from detect's (``COMPARE_DEFAULTS``): the guided test searches 3 x 3
+positions 4 px apart, because one homography (or none) leaves off-plane structure a few pixels
+off, while detect places map keypoints by their 3D points; it samples descriptors at the frames'
+own octaves; and a segment is judged only where its votes are at least half as dense as the
+image's, because without semantics or 3D points a sky's or a bus's few changed keypoints would
+mark all of it. The figures behind them: benchmarks/README.md (``compare_sets.py``,
+``compare_tsunami.py``).
 """
 
 from __future__ import annotations
@@ -33,16 +35,15 @@ from .segmentation.visual import segment_backend
 from .working_size import homography_to_photo, mask_to_photo, resized, working_size_of
 
 ALIGN_MODES = ("auto", "5dof", "8dof", "identity")
-COMPARE_SEARCH_PX = 4.0
-# Descriptors at the frames' own octaves: with the search, TSUNAMI's F1 is 0.573 at 0 and 0.562 at
-# detect's 0.5 (DetectOptions.guided_octave_shift).
-COMPARE_OCTAVE_SHIFT = 0.0
+# DetectOptions fields whose defaults differ for compare. Descriptors at the frames' own octaves:
+# with the search, TSUNAMI's F1 was 0.573 at 0 and 0.562 at detect's 0.5. The density was chosen
+# on the synthetic streets' seed 0 and the planted posters of fountain-P11 (compare_sets.py).
+COMPARE_DEFAULTS = {"guided_search_px": 4.0, "guided_octave_shift": 0.0, "segment_min_density": 0.5}
 
 
 def compare_options(**kw) -> DetectOptions:
-    """compare's kernel options: detect's defaults but the guided search (COMPARE_SEARCH_PX)
-    and the descriptors' octaves (COMPARE_OCTAVE_SHIFT)."""
-    return DetectOptions(**{"guided_search_px": COMPARE_SEARCH_PX, "guided_octave_shift": COMPARE_OCTAVE_SHIFT, **kw})
+    """compare's kernel options: detect's defaults but COMPARE_DEFAULTS, then ``kw``."""
+    return DetectOptions(**{**COMPARE_DEFAULTS, **kw})
 
 
 @dataclass

@@ -96,3 +96,20 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(street, tmp_path, capsy
         assert code == 2 and message in err and len(err.strip().splitlines()) == 1, (case, err)
         assert not out.exists(), case
     assert not any(p.name.startswith(".") for p in tmp_path.iterdir())
+
+
+def test_a_sparsely_voted_segment_is_not_judged_under_the_density_rule():
+    """A wide segment with a few changed votes (a sky with clouds) changes without the rule and not
+    with it; a small densely voted changed segment changes either way."""
+    from colmap_cd.change_masks import DetectOptions, changed_area
+
+    segments = np.zeros((300, 400), np.int32)
+    segments[:50, :50] = 1  # 2,500 px against the wide segment's 117,500
+    rng = np.random.default_rng(0)
+    wide = np.column_stack([rng.uniform(100, 400, 12), rng.uniform(60, 300, 12)])
+    small = np.column_stack([rng.uniform(0, 50, 30), rng.uniform(0, 50, 30)])
+    points, changed = np.vstack([wide, small]), np.ones(42, bool)
+    for density, wide_changes in ((0.0, True), (0.5, False)):
+        area = changed_area((400, 300), points, changed, segments, DetectOptions(segment_min_density=density))
+        assert area[:50, :50].all(), density
+        assert area[100:, 100:].all() == wide_changes and area[100:, 100:].any() == wide_changes, density
