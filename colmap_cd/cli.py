@@ -470,6 +470,67 @@ def cmd_runs(args) -> int:
     return 0
 
 
+def cmd_release(args) -> int:
+    from . import releases
+    options = releases.ReleaseOptions(**given_options(args), progress=not args.quiet)
+    c = releases.main(_workspace(args), options)
+    folder = releases.current_folder(_workspace(args))
+    if c.get("nothing_changed"):
+        print(f"the map has not changed since version {c['current']}: no new version ({folder})")
+        return 0
+    print(f"version {c['version']} (from {c['parent']}): {c['points3D_removed']} 3D points removed, "
+          f"{c['points3D_added']} added, {c['images_added']} images added, {c['significantly_changed_map_images']} "
+          f"map images significantly changed; {c['stored_bytes']:,} bytes stored; {folder}")
+    return 0
+
+
+def cmd_versions(args) -> int:
+    from . import releases
+    rows = releases.versions(_workspace(args))
+    if args.json:
+        print(json.dumps(rows, indent=1))
+        return 0
+    print("| version | status | from | created | images | 3D points | removed | added | stored bytes |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        mark = " (current)" if r["current"] else ""
+        print(f"| {r['version']}{mark} | {r['status']} | {'' if r['parent'] is None else r['parent']} | "
+              f"{r['created_at'] or ''} | {r['counts']['images']} | {r['counts']['points3D']} | "
+              f"{r.get('points3D_removed', '')} | {r.get('points3D_added', '')} | {r['stored_bytes']:,} |")
+    return 0
+
+
+def cmd_diff(args) -> int:
+    from . import releases
+    d = releases.diff(_workspace(args), args.a, args.b)
+    if args.json:
+        print(json.dumps(d, indent=1))
+        return 0
+    print(f"from version {args.a} to {args.b}:")
+    for what in ("points3D", "images"):
+        print(f"  {what:<9} {len(d[what]['removed'])} removed, {len(d[what]['added'])} added, "
+              f"{len(d[what]['changed'])} changed")
+    return 0
+
+
+def cmd_checkout(args) -> int:
+    from . import releases
+    release = releases.checkout(_workspace(args), args.version, args.out, args.overwrite)
+    counts = release.manifest["counts"] if release is not None else None
+    what = (f"{counts['images']} images, {counts['points3D']} 3D points, checksums as released" if counts
+            else "the workspace's own model")
+    print(f"{args.out}: map version {args.version} ({what})")
+    return 0
+
+
+def cmd_rollback(args) -> int:
+    from . import releases
+    withdrawn = releases.rollback(_workspace(args), args.version)
+    print(f"map version {args.version} is current again; withdrawn: "
+          f"{', '.join(map(str, withdrawn)) or 'none'} (kept: 'colmap-cd versions' lists them)")
+    return 0
+
+
 def cmd_evaluate_masks(args) -> int:
     from .evaluate import evaluate_masks, ground_truth
     gt = ground_truth(args.gt).masks
@@ -630,6 +691,40 @@ def build_parser() -> argparse.ArgumentParser:
     _add_workspace_args(p)
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=cmd_runs, parser=p)
+
+    from .releases import ReleaseOptions
+    p = sub.add_parser("release", parents=[common],
+                       help="the next version of the map: the filtered model (re-mapped with --remap), its manifest "
+                            "and changelog, in WS/releases/current")
+    _add_workspace_args(p)
+    add_options(p, ReleaseOptions, skip=EXECUTOR_FIELDS)
+    p.set_defaults(func=cmd_release, parser=p)
+
+    p = sub.add_parser("versions", parents=[common], help="the map's versions, the current one marked")
+    _add_workspace_args(p)
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(func=cmd_versions, parser=p)
+
+    p = sub.add_parser("diff", parents=[common], help="3D points and images removed, added and changed between "
+                                                      "two map versions")
+    _add_workspace_args(p)
+    p.add_argument("a", type=int, metavar="A", help="a version (0: the workspace's model)")
+    p.add_argument("b", type=int, metavar="B", help="another version")
+    p.add_argument("--json", action="store_true", help="print the ids and image names as JSON")
+    p.set_defaults(func=cmd_diff, parser=p)
+
+    p = sub.add_parser("checkout", parents=[common], help="write a map version as a COLMAP model, as released")
+    _add_workspace_args(p)
+    p.add_argument("version", type=int, metavar="VERSION", help="the version (0: the workspace's model)")
+    p.add_argument("out", type=Path, metavar="OUT", help="model folder to write")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
+    p.set_defaults(func=cmd_checkout, parser=p)
+
+    p = sub.add_parser("rollback", parents=[common], help="make an earlier map version current again (the later "
+                                                          "ones are kept, withdrawn)")
+    _add_workspace_args(p)
+    p.add_argument("version", type=int, metavar="VERSION", help="the version to serve again (0: the workspace's model)")
+    p.set_defaults(func=cmd_rollback, parser=p)
 
     p = sub.add_parser("report", parents=[common], help="a static HTML report of the workspace")
     _add_workspace_args(p)

@@ -47,6 +47,11 @@ class ExportOptions(StageOptions):
         self.require("min_confidence", 0 < self.min_confidence < 1, "must be in (0, 1)")
 
 
+def changed_points(store, min_confidence: float) -> set[int]:
+    """The 3D points whose fused confidence of change is at least ``min_confidence``."""
+    return {r.point3D_id for r in store.point_changes() if (r.confidence or 0) >= min_confidence}
+
+
 def main(ws: Workspace, options: ExportOptions) -> dict:
     """Write the filtered model to ``options.output``; returns the counts (also in cd_runs)."""
     out = Path(options.output)
@@ -58,7 +63,7 @@ def main(ws: Workspace, options: ExportOptions) -> dict:
         store = ctx.store
         model = ctx.model
         if options.include == "points":
-            points = {r.point3D_id for r in store.point_changes() if (r.confidence or 0) >= options.min_confidence}
+            points = changed_points(store, options.min_confidence)
             marked = observations_of(model, points)
             ctx.counts["points_changed"] = len(points)
         else:

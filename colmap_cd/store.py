@@ -31,14 +31,15 @@ from .keypoint_states import REASON_NAMES, STATE_NAMES
 from .poses import quaternions_to_rotations
 
 SQL_DIR = importlib.resources.files("colmap_cd.sql")  # sql/ of the repository (pyproject.toml)
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 
 #: Tables every COLMAP (>= 3.12, pycolmap 4) database has.
 COLMAP_TABLES = frozenset({"cameras", "images", "keypoints", "descriptors", "matches",
                            "two_view_geometries", "rigs", "rig_sensors", "frames", "frame_data"})
 CD_TABLES = ("cd_meta", "cd_queries", "cd_pairs", "cd_alignments", "cd_pair_masks",
              "cd_feature_votes", "cd_master_masks", "cd_global_descriptors", "cd_retrieval_models",
-             "cd_observation_changes", "cd_point_changes", "cd_runs", "cd_probes", "cd_point_evidence")
+             "cd_observation_changes", "cd_point_changes", "cd_runs", "cd_probes", "cd_point_evidence",
+             "cd_releases", "cd_release_changes")
 CAMERA_SENSOR = int(pycolmap.SensorType.CAMERA.value)
 
 #: The results a stage writes, by name (registry.StageSpec.results): (table, the condition of
@@ -127,6 +128,17 @@ class RejectedPair(NamedTuple):
     query_image_id: int
     map_image_id: int
     map_from_query: None = None
+
+
+@dataclass
+class Release:
+    """One map version (cd_releases)."""
+    version: int
+    parent: int  # the version its changes apply to (0: the workspace's model)
+    created_at: str
+    status: str  # released | withdrawn
+    manifest: dict
+    changelog: dict
 
 
 @dataclass(frozen=True)
@@ -860,6 +872,48 @@ class Store:
     def finish_run(self, run_id: int, finished_at: str, counts: dict, status: str = "finished"):
         self.conn.execute("UPDATE cd_runs SET finished_at = ?, status = ?, counts = ? WHERE run_id = ?",
                           (finished_at, status, json.dumps(counts, sort_keys=True), run_id))
+
+    # --- map releases (releases.py) ------------------------------------------------------------
+
+    def releases(self) -> list[Release]:
+        """Every version, oldest first."""
+        return [Release(r[0], r[1], r[2], r[3], json.loads(r[4]), json.loads(r[5])) for r in self.conn.execute(
+            "SELECT version, parent, created_at, status, manifest, changelog FROM cd_releases ORDER BY version")]
+
+    def current_release(self) -> int:
+        """The version a VPS should serve: the last released one not withdrawn, or the one a
+        rollback made current (cd_meta current_release); 0 (the workspace's model) before any."""
+        value = self.meta().get("current_release")
+        return int(value) if value is not None else 0
+
+    def add_release(self, release: Release, changes) -> None:
+        """A new version and its model_records.Change rows; it becomes the current one."""
+        self.conn.execute("INSERT INTO cd_releases (version, parent, created_at, status, manifest, changelog)"
+                          " VALUES (?, ?, ?, ?, ?, ?)",
+                          (release.version, release.parent, release.created_at, release.status,
+                           json.dumps(release.manifest, sort_keys=True), json.dumps(release.changelog, sort_keys=True)))
+        self.conn.executemany("INSERT INTO cd_release_changes (version, file, key, kind, payload) VALUES (?, ?, ?, ?, ?)",
+                              ((release.version, c.file, c.key, c.kind, c.payload) for c in changes))
+        self.set_meta("current_release", str(release.version))
+
+    def release_changes(self, version: int) -> list[tuple[str, int, str, str | None]]:
+        """(file, key, kind, payload) of one version against its parent."""
+        return self.conn.execute("SELECT file, key, kind, payload FROM cd_release_changes WHERE version = ?"
+                                 " ORDER BY file, key", (version,)).fetchall()
+
+    def release_change_bytes(self) -> dict[int, int]:
+        """{version: bytes its change rows hold (payloads and keys)}."""
+        return dict(self.conn.execute("SELECT version, sum(length(coalesce(payload, '')) + 16) FROM cd_release_changes"
+                                      " GROUP BY version"))
+
+    def roll_back_to(self, version: int) -> list[int]:
+        """Make ``version`` current; the versions released after it are withdrawn (kept).
+        Returns the versions withdrawn."""
+        later = [r[0] for r in self.conn.execute("SELECT version FROM cd_releases WHERE version > ?"
+                                                 " AND status = 'released' ORDER BY version", (version,))]
+        self.conn.execute("UPDATE cd_releases SET status = 'withdrawn' WHERE version > ?", (version,))
+        self.set_meta("current_release", str(version))
+        return later
 
     def table_counts(self) -> dict[str, int]:
         present = self.tables()

@@ -142,3 +142,23 @@ CREATE TABLE IF NOT EXISTS cd_runs (
     status       TEXT    NOT NULL CHECK (status IN ('running', 'finished', 'failed')),
     counts       TEXT               -- JSON
 );
+
+-- Map releases (releases.py): each version a delta from its parent (0: the workspace's model).
+CREATE TABLE IF NOT EXISTS cd_releases (
+    version      INTEGER PRIMARY KEY NOT NULL,
+    parent       INTEGER NOT NULL,  -- the version it was computed against
+    created_at   TEXT    NOT NULL,
+    status       TEXT    NOT NULL CHECK (status IN ('released', 'withdrawn')),  -- withdrawn: by a rollback
+    manifest     TEXT    NOT NULL,  -- JSON: batches, runs, options, counts, checksums
+    changelog    TEXT    NOT NULL   -- JSON: against the parent
+);
+
+-- The records a version changes against its parent (model_records.py): a text model line per key.
+CREATE TABLE IF NOT EXISTS cd_release_changes (
+    version  INTEGER NOT NULL REFERENCES cd_releases(version),
+    file     TEXT    NOT NULL,  -- cameras, rigs, frames, images, points3D
+    key      INTEGER NOT NULL,  -- its id
+    kind     TEXT    NOT NULL CHECK (kind IN ('remove', 'set', 'point_ids')),
+    payload  TEXT,              -- the record (set), "idx:point3D_id ..." (point_ids), NULL (remove)
+    PRIMARY KEY (version, file, key)
+);

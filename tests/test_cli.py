@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from colmap_cd.cli import main
-from colmap_cd.store import Store
+from colmap_cd.store import SCHEMA_VERSION, Store
 
 from helpers import keep_first_pairs, sparse_checksums
 
@@ -23,7 +23,7 @@ def _run(capsys, *argv):
 def test_init_queries_status_round_trip(map_copy, query_subset, capsys):
     ws = map_copy.root
     code, out, _ = _run(capsys, "init", ws, "--quiet")
-    assert code == 0 and "created cd_ schema version 3; 48 map images" in out
+    assert code == 0 and f"created cd_ schema version {SCHEMA_VERSION}; 48 map images" in out
     code, out, _ = _run(capsys, "init", ws, "--quiet")
     assert code == 0 and "already initialised" in out
     images, poses, intrinsics = query_subset(3)

@@ -12,7 +12,7 @@ import pytest
 from colmap_cd import align, detect, pairs
 from colmap_cd.cli import main
 from colmap_cd.queries import QueryBatchOptions, add_queries
-from colmap_cd.store import Store
+from colmap_cd.store import SCHEMA_VERSION, Store
 from colmap_cd.workspace import Workspace
 
 from helpers import assert_only_appended, colmap_rows, query_batch_near
@@ -80,7 +80,7 @@ def test_colmap38_map_upgrades_and_runs_the_pipeline(colmap38_workspace, street,
 
     code, out, err = _run(capsys, "init", root, "--upgrade", "--quiet")
     assert code == 0, err
-    assert "8 trivial frames" in out and "created cd_ schema version 3; 8 map images" in out
+    assert "8 trivial frames" in out and f"created cd_ schema version {SCHEMA_VERSION}; 8 map images" in out
     # init compares the map's COLMAP 3.8 features with this toolkit's re-extraction of two map
     # images, prints the shares and keeps them in cd_meta.
     with Store(ws.database, readonly=True) as s:
