@@ -123,7 +123,3 @@ def _point_id_patch(before: str, after: str) -> str | None:
         return None
     return " ".join(f"{i // 3}:{b[i]}" for i in range(2, len(a), 3) if a[i] != b[i])
 
-
-def payload_bytes(changes: list[Change]) -> int:
-    """What the changes cost to store: their payloads and keys, in bytes."""
-    return sum(len(c.payload or "") + 16 for c in changes)

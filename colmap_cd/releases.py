@@ -34,7 +34,7 @@ from . import __version__
 from .errors import InputError, MissingStageError
 from .evidence import significant_images
 from .export import changed_points
-from .model_records import (Change, apply, delta, model_records, payload_bytes, records_digest, records_model)
+from .model_records import Change, apply, delta, model_records, records_digest, records_model
 from .models import filter_model, observations_of
 from .options import option
 from .outputs import folder_written_atomically
@@ -116,12 +116,12 @@ def _release(ctx, options: ReleaseOptions, remapped: dict | None, merged: Path) 
         "options": options.result_options(),
         "counts": model_counts(model),
         "checksums": model_checksums(model),
-        "stored_bytes": payload_bytes(changes),
     }
     with store.transaction():
         store.add_release(Release(version, parent, utc_now(), "released", manifest, changelog), changes)
     publish(ws, store, base)
-    ctx.counts.update(version=version, parent=parent, changes=len(changes), stored_bytes=manifest["stored_bytes"],
+    ctx.counts.update(version=version, parent=parent, changes=len(changes),
+                      stored_bytes=store.release_change_bytes()[version],
                       points3D_removed=len(changelog["points3D"]["removed"]),
                       points3D_added=len(changelog["points3D"]["added"]),
                       images_added=len(changelog["images"]["added"]),

@@ -17,6 +17,7 @@ import importlib.resources
 import json
 import os
 import sqlite3
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
@@ -893,17 +894,19 @@ class Store:
                           (release.version, release.parent, release.created_at, release.status,
                            json.dumps(release.manifest, sort_keys=True), json.dumps(release.changelog, sort_keys=True)))
         self.conn.executemany("INSERT INTO cd_release_changes (version, file, key, kind, payload) VALUES (?, ?, ?, ?, ?)",
-                              ((release.version, c.file, c.key, c.kind, c.payload) for c in changes))
+                              ((release.version, c.file, c.key, c.kind,
+                                None if c.payload is None else zlib.compress(c.payload.encode(), 6)) for c in changes))
         self.set_meta("current_release", str(release.version))
 
     def release_changes(self, version: int) -> list[tuple[str, int, str, str | None]]:
         """(file, key, kind, payload) of one version against its parent."""
-        return self.conn.execute("SELECT file, key, kind, payload FROM cd_release_changes WHERE version = ?"
+        rows = self.conn.execute("SELECT file, key, kind, payload FROM cd_release_changes WHERE version = ?"
                                  " ORDER BY file, key", (version,)).fetchall()
+        return [(f, k, kind, None if p is None else zlib.decompress(p).decode()) for f, k, kind, p in rows]
 
     def release_change_bytes(self) -> dict[int, int]:
-        """{version: bytes its change rows hold (payloads and keys)}."""
-        return dict(self.conn.execute("SELECT version, sum(length(coalesce(payload, '')) + 16) FROM cd_release_changes"
+        """{version: bytes its change rows hold (compressed payloads, and 16 for a row's keys)}."""
+        return dict(self.conn.execute("SELECT version, sum(coalesce(length(payload), 0) + 16) FROM cd_release_changes"
                                       " GROUP BY version"))
 
     def roll_back_to(self, version: int) -> list[int]:

@@ -159,6 +159,6 @@ CREATE TABLE IF NOT EXISTS cd_release_changes (
     file     TEXT    NOT NULL,  -- cameras, rigs, frames, images, points3D
     key      INTEGER NOT NULL,  -- its id
     kind     TEXT    NOT NULL CHECK (kind IN ('remove', 'set', 'point_ids')),
-    payload  TEXT,              -- the record (set), "idx:point3D_id ..." (point_ids), NULL (remove)
+    payload  BLOB,              -- zlib: the record (set), "idx:point3D_id ..." (point_ids); NULL (remove)
     PRIMARY KEY (version, file, key)
 );

@@ -13,6 +13,6 @@ CREATE TABLE IF NOT EXISTS cd_release_changes (
     file     TEXT    NOT NULL,
     key      INTEGER NOT NULL,
     kind     TEXT    NOT NULL CHECK (kind IN ('remove', 'set', 'point_ids')),
-    payload  TEXT,
+    payload  BLOB,
     PRIMARY KEY (version, file, key)
 );
