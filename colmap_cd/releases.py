@@ -24,6 +24,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -65,23 +66,32 @@ class ReleaseOptions(StageOptions):
 def main(ws: Workspace, options: ReleaseOptions) -> dict:
     """Release the next version when the map changed since the current one; returns counts
     (``version``, or ``nothing_changed``)."""
-    with workspace_lock(ws), tempfile.TemporaryDirectory(prefix=".release_", dir=ws.root) as tmp:
-        remapped = None
-        if options.remap:  # its own recorded run, before release's
-            from . import remap
-            with Store(ws.database, readonly=True) as store:
-                if store.schema_version() is not None and store.results_options("evidence") is None:
-                    raise MissingStageError(f"{ws.database}: release needs the results of evidence, and there are "
-                                            "none; run 'colmap-cd evidence' first")
-            remapped = remap.main(ws, remap.RemapOptions(output=str(Path(tmp) / "merged"), progress=options.progress))
-        return run_stage(ws, "release", options, lambda ctx: _release(ctx, options, remapped, Path(tmp) / "merged"))
+    with workspace_lock(ws):
+        if not options.remap:
+            return run_stage(ws, "release", options, lambda ctx: _release(ctx, options, None, None))
+        from . import remap
+        store, _ = open_workspace(ws, readonly=True, full_model=False)
+        try:
+            _require_evidence(ws, store)
+        finally:
+            store.close()
+        for stale in ws.root.glob(".release_*"):  # a release with --remap cut off (the lock is ours)
+            shutil.rmtree(stale, ignore_errors=True)
+        with tempfile.TemporaryDirectory(prefix=".release_", dir=ws.root) as tmp:
+            merged = Path(tmp) / "merged"
+            remapped = remap.main(ws, remap.RemapOptions(output=str(merged), progress=options.progress))
+            return run_stage(ws, "release", options, lambda ctx: _release(ctx, options, remapped, merged))
 
 
-def _release(ctx, options: ReleaseOptions, remapped: dict | None, merged: Path) -> None:
-    ws, store = ctx.ws, ctx.store
+def _require_evidence(ws: Workspace, store: Store) -> None:
     if store.results_options("evidence") is None:
         raise MissingStageError(f"{ws.database}: release needs the results of evidence, and there are none; "
                                 "run 'colmap-cd evidence' first")
+
+
+def _release(ctx, options: ReleaseOptions, remapped: dict | None, merged: Path | None) -> None:
+    ws, store = ctx.ws, ctx.store
+    _require_evidence(ws, store)
     base = _base_records(ws, store, ctx.model)
     parent = store.current_release()
     parent_records = version_records(store, base, parent)
