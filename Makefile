@@ -51,6 +51,13 @@ benchmark: $(STAMP)
 	$(BIN)/python benchmarks/new_cloud.py
 	$(BIN)/python benchmarks/city_scale.py
 	$(BIN)/python benchmarks/staging.py
+	$(BIN)/python benchmarks/evidence_sample.py
+	$(BIN)/python benchmarks/bench_evidence.py
+	$(BIN)/python benchmarks/pairs_sample.py
+	$(BIN)/python benchmarks/real_photos.py --work $(SAMPLE)/real_photos
+	$(BIN)/python benchmarks/bench_localize.py $(SAMPLE)/real_photos/castle-P30 $(SAMPLE)/real_photos/fountain-P11
+	$(BIN)/python benchmarks/compare_sets.py
+	$(BIN)/python benchmarks/releases_sample.py --remap-last
 
 clean-sample:
 	rm -rf $(SAMPLE)
