@@ -531,6 +531,15 @@ def cmd_rollback(args) -> int:
     return 0
 
 
+def cmd_watch(args) -> int:
+    from .watch import WatchOptions, watch
+    options = WatchOptions(once=args.once, interval_s=args.interval, config=args.config, semantics=args.semantics,
+                           release_every=args.release_every, release_when_changed=args.release_when_changed,
+                           num_workers=args.num_workers, progress=not args.quiet)
+    watch(_workspace(args), args.inbox, options, report=lambda line: print(line, flush=True))
+    return 0
+
+
 def cmd_evaluate_masks(args) -> int:
     from .evaluate import evaluate_masks, ground_truth
     gt = ground_truth(args.gt).masks
@@ -691,6 +700,25 @@ def build_parser() -> argparse.ArgumentParser:
     _add_workspace_args(p)
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=cmd_runs, parser=p)
+
+    p = sub.add_parser("watch", parents=[common], help="process the batches dropped in an inbox as they arrive "
+                                                       "(run on each, releases as asked)")
+    _add_workspace_args(p)
+    p.add_argument("inbox", type=Path, metavar="INBOX",
+                   help="folder of batches: INBOX/NAME/{images/, poses.txt, intrinsics.txt}, complete once "
+                        "INBOX/NAME/READY exists")
+    p.add_argument("--once", action="store_true", help="process the ready batches and exit (for cron)")
+    p.add_argument("--interval", type=float, default=10.0, metavar="SECONDS",
+                   help="seconds between looks at the inbox (default: 10)")
+    p.add_argument("--config", type=Path, metavar="FILE.toml", help="run's options, a table per stage")
+    p.add_argument("--semantics", metavar="BACKEND", help="detect's semantics for every batch")
+    p.add_argument("--release-every", type=int, default=0, metavar="N",
+                   help="release a map version after every N batches (default: 0, not by count)")
+    p.add_argument("--release-when-changed", type=float, default=0.0, metavar="FRACTION",
+                   help="release when this share of the map's 3D points would change against the current "
+                        "version (default: 0, off)")
+    _add_workers_arg(p)
+    p.set_defaults(func=cmd_watch, parser=p)
 
     from .releases import ReleaseOptions
     p = sub.add_parser("release", parents=[common],

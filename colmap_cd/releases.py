@@ -300,3 +300,19 @@ def diff(ws: Workspace, a: int, b: int) -> dict:
         return {"from": a, "to": b, **changelog_between(version_records(store, base, a), version_records(store, base, b))}
     finally:
         store.close()
+
+
+def pending_change_fraction(ws: Workspace, min_confidence: float = ReleaseOptions.min_confidence) -> float:
+    """The share of the workspace model's 3D points that a release now would leave out or put
+    back against the current version (filtered releases; points left with one observation are
+    not counted)."""
+    store, headers = open_workspace(ws, readonly=True, full_model=False)
+    try:
+        current = store.current_release()
+        base = _base_records(ws, store)
+        base_ids = set(base["points3D"])
+        kept = set(version_records(store, base, current)["points3D"])
+        would_remove = changed_points(store, min_confidence) & base_ids
+        return len(would_remove ^ (base_ids - kept)) / max(len(base_ids), 1)
+    finally:
+        store.close()

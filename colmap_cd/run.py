@@ -100,14 +100,15 @@ def stage_options(stage: str, config: dict, overrides: dict) -> object:
         raise InputError(f"[{stage}]: {e}") from None
 
 
-def run_batch(ws: Workspace, options: BatchOptions) -> dict:
+def run_batch(ws: Workspace, options: BatchOptions, before_stage=None) -> dict:
     """Ingest the batch and run every stage; returns {"batch", "stages": {stage: (counts,
-    seconds)}, "summary": {...}}. Options are all built (and checked) before any work."""
+    seconds)}, "summary": {...}}. Options are all built (and checked) before any work.
+    before_stage(name): called before each stage after the ingestion (watch stops there)."""
     with workspace_lock(ws):
-        return _run_batch(ws, options)
+        return _run_batch(ws, options, before_stage)
 
 
-def _run_batch(ws: Workspace, options: BatchOptions) -> dict:
+def _run_batch(ws: Workspace, options: BatchOptions, before_stage=None) -> dict:
     config = read_config(options.config) if options.config else {}
     executor = {"num_workers": options.num_workers, "executor": options.executor, "scheduler": options.scheduler}
     asked = {"export": options.export, "remap": options.remap}
@@ -138,6 +139,8 @@ def _run_batch(ws: Workspace, options: BatchOptions) -> dict:
     stages["queries add"] = ({"added": len(result.added), "skipped": len(result.skipped)},
                              time.perf_counter() - started)
     for s in order:
+        if before_stage is not None:
+            before_stage(s.name)
         started = time.perf_counter()
         counts = s.main(ws, built[s.name])
         stages[s.name] = (counts, time.perf_counter() - started)
@@ -152,7 +155,8 @@ def _run_batch(ws: Workspace, options: BatchOptions) -> dict:
         status = [p.status for p in store.pairs()]
         masters = len(store.master_mask_pair_counts())
         num_queries = len(store.query_image_ids())
-    summary = {"batch": result.batch, "queries": num_queries, "pairs": len(status),
+    summary = {"batch": result.batch, "queries": num_queries,
+               "queries_in_batch": len(result.added) + len(result.skipped), "pairs": len(status),
                "aligned": sum(st in ("aligned", "detected") for st in status),
                "masks": sum(st == "detected" for st in status), "master_masks": masters,
                "points_changed": changes["points_changed"],

@@ -1,0 +1,118 @@
+"""watch: batches from an inbox in arrival order, each exactly once, a failed one set aside, and a
+watcher killed at any moment ending, once restarted, where an uninterrupted one ends."""
+
+import fcntl
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from colmap_cd.store import Store
+from colmap_cd.watch import WatchOptions, watch
+from colmap_cd.workspace import Workspace
+
+
+def _inbox(street, root, batches=((0, 4), (4, 4)), bad=True):
+    """An inbox of query batches of the street (start, count), READY in order, and a bad one last."""
+    inbox = root / "inbox"
+    for k, (start, n) in enumerate(batches):
+        folder = inbox / f"b{k + 1}"
+        (folder / "images").mkdir(parents=True)
+        poses = (street / "queries" / "poses.txt").read_text().splitlines()[start:start + n]
+        intr = (street / "queries" / "intrinsics.txt").read_text().splitlines()[start:start + n]
+        (folder / "poses.txt").write_text("\n".join(poses) + "\n")
+        (folder / "intrinsics.txt").write_text("\n".join(intr) + "\n")
+        for line in poses:
+            shutil.copy(street / "queries" / "images" / line.split()[0], folder / "images")
+        (folder / "READY").touch()
+        os.utime(folder / "READY", ns=(k * 10**9, k * 10**9))
+    if bad:
+        folder = inbox / "bad"
+        (folder / "images").mkdir(parents=True)
+        (folder / "poses.txt").write_text("x.jpg 1 0 0 0 nan 0 0\n")
+        (folder / "READY").touch()
+        os.utime(folder / "READY", ns=(len(batches) * 10**9,) * 2)
+    return inbox
+
+
+def _state(ws: Workspace) -> dict:
+    with Store(ws.database, readonly=True) as s:
+        return {"batches": s.batches(), "queries": sorted(s.query_names()),
+                "pairs": sorted((p.query_image_id, p.map_image_id, p.status) for p in s.pairs()),
+                "points": sorted((r.point3D_id, r.state, round(r.confidence or 0, 9)) for r in s.point_changes())}
+
+
+def test_watch_once_processes_the_ready_batches_in_order_and_sets_the_bad_one_aside(street, map_copy, tmp_path):
+    inbox = _inbox(street, tmp_path)
+    (inbox / "unfinished" / "images").mkdir(parents=True)  # no READY yet
+    lines = []
+    assert watch(map_copy, inbox, WatchOptions(once=True, progress=False, num_workers=1), report=lines.append) == 2
+    assert [line.split(":")[0] for line in lines] == ["b1", "b2", "bad"]
+    assert "4 queries" in lines[0] and "failed (" in lines[2] and "non-finite" in lines[2]
+    assert sorted(p.name for p in (inbox / "done").iterdir()) == ["b1", "b2"]
+    assert "non-finite" in (inbox / "failed" / "bad.error.txt").read_text()
+    assert (inbox / "unfinished").is_dir()
+    assert _state(map_copy)["batches"] == ["b1", "b2"]
+    # Nothing left to do: a second pass does nothing.
+    assert watch(map_copy, inbox, WatchOptions(once=True, progress=False), report=lines.append) == 0
+
+
+def _watcher(ws, inbox, *flags):
+    return subprocess.Popen([sys.executable, "-m", "colmap_cd.cli", "watch", str(ws.root), str(inbox), "--quiet",
+                             "--workers", "1", *flags], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_until_locked(path, timeout=120):
+    """Until another process holds the flock on ``path``."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.exists():
+            fd = os.open(path, os.O_RDONLY)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                fcntl.flock(fd, fcntl.LOCK_UN)
+            except BlockingIOError:
+                return
+            finally:
+                os.close(fd)
+        time.sleep(0.2)
+    raise AssertionError(f"{path}: nobody took the lock")
+
+
+def test_a_second_watcher_refuses_and_sigterm_stops_between_stages(street, map_copy, tmp_path):
+    inbox = _inbox(street, tmp_path, batches=((0, 4),), bad=False)
+    first = _watcher(map_copy, inbox, "--interval", "0.5")
+    _wait_until_locked(map_copy.root / "watch.lock")
+    second = _watcher(map_copy, inbox, "--once")
+    _, err = second.communicate(timeout=120)
+    assert second.returncode == 2 and "another watcher is running on this workspace" in err
+    first.send_signal(signal.SIGTERM)
+    out, err = first.communicate(timeout=600)
+    assert first.returncode == 0, err
+    # Either it finished b1 before the signal, or it stopped between two of b1's stages.
+    assert ("b1: 4 queries" in out) or ("stopped by SIGTERM before" in out and (inbox / "b1").is_dir())
+
+
+@pytest.mark.parametrize("trial", range(3))
+def test_killed_at_a_random_moment_and_restarted_ends_as_uninterrupted(street, map_copy, copy_workspace, tmp_path,
+                                                                       trial):
+    reference_ws = copy_workspace(map_copy)
+    reference_inbox = _inbox(street, tmp_path / "reference")
+    watch(reference_ws, reference_inbox, WatchOptions(once=True, progress=False, num_workers=1), report=lambda _: None)
+
+    inbox = _inbox(street, tmp_path / "killed")
+    proc = _watcher(map_copy, inbox, "--once")
+    time.sleep(random.Random(trial).uniform(1, 40))
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=60)
+    restarted = _watcher(map_copy, inbox, "--once")
+    _, err = restarted.communicate(timeout=900)
+    assert restarted.returncode == 0, err
+    assert _state(map_copy) == _state(reference_ws)
+    assert sorted(p.name for p in (inbox / "done").iterdir()) == ["b1", "b2"]
+    assert sorted(p.name for p in (inbox / "failed").iterdir()) == ["bad", "bad.error.txt"]
