@@ -599,7 +599,7 @@ def cmd_synth(args) -> int:
     started = time.time()
     summary = build_dataset(args.output, SynthOptions(
         seed=args.seed, size=args.size, preset=args.preset, map_k1=args.map_k1, rebuilt=args.rebuilt,
-        num_workers=args.num_workers,
+        batches=args.batches, num_workers=args.num_workers,
         overwrite=args.overwrite, progress=not args.quiet))
     print(f"{args.output}: {summary['num_map_images']} map images, {summary['num_queries']} queries, "
           f"{summary['num_points3D']} 3D points ({summary['points3D_state_counts']['changed']} changed), "
@@ -844,6 +844,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="radial distortion of the map camera: SIMPLE_RADIAL with this k1 (e.g. -0.12, "
                         "barrel); 0 keeps SIMPLE_PINHOLE (default: 0, or -0.08 with --preset hard). "
                         "Queries stay pinhole")
+    p.add_argument("--batches", type=int, default=0, metavar="N",
+                   help="the queries arrive in N batches (batches/001 ..., each a watch inbox batch) while the "
+                        "changes happen: some from the first batch, some later, one undone; gt/batches/NNN/ has "
+                        "each batch's points3D_state.txt (default: 0, one queries/ batch after every change)")
     _add_workers_arg(p)
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     p.set_defaults(func=cmd_synth, parser=p)

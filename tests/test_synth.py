@@ -122,8 +122,8 @@ def test_same_seed_same_dataset_through_the_command_line(street, tmp_path, capsy
 def test_other_seed_other_street():
     a, b = build_scene(0, "small"), build_scene(1, "small")
     view = cams.map_views(a, np.random.default_rng(5))[10]
-    img_a, _, _ = render_view(view, a, 0)
-    img_b, _, _ = render_view(view, b, 0)
+    img_a, *_ = render_view(view, a, 0)
+    img_b, *_ = render_view(view, b, 0)
     assert np.abs(img_a.astype(int) - img_b.astype(int)).mean() > 10
 
 
@@ -158,8 +158,8 @@ def test_the_hard_preset_keeps_the_street_and_its_ground_truth():
     query = cams.query_views(default, maps, [4], 1, rng)[0]
     phone = cams.with_phone_nuisances(query, np.random.default_rng([0, 2]))
     assert phone.R is query.R and phone.camera != query.camera
-    img_default, labels_default, mask_default = render_view(query, default, 0)
-    img_hard, labels_hard, mask_hard = render_view(query, hard, 0)
+    img_default, labels_default, mask_default, _ = render_view(query, default, 0)
+    img_hard, labels_hard, mask_hard, _ = render_view(query, hard, 0)
     # Shadows and light change the pixels, not what is there or what changed.
     np.testing.assert_array_equal(labels_hard, labels_default)
     np.testing.assert_array_equal(mask_hard, mask_default)
@@ -181,3 +181,46 @@ def test_a_modern_rebuild_changes_only_the_rebuilt_facade():
     assert len(differ) == 1 and differ[0][1] == 1  # one texture, at t1: the rebuilt front
     with pytest.raises(ValueError, match="unknown rebuilt facade 'brick'"):
         build_scene(0, "small", rebuilt="brick")
+
+
+def test_changes_arrive_over_time_in_batches(street, tmp_path):
+    out = tmp_path / "timeline"
+    summary = build_dataset(out, SynthOptions(seed=0, size="small", batches=4, progress=False))
+    timeline = json.loads((out / "gt" / "timeline.json").read_text())
+    changes = {c["change_id"]: c for c in timeline["changes"]}
+    assert summary["num_batches"] == 4 and not (out / "queries").exists()
+    # The batches partition the queries: watch inbox batches.
+    names = [line.split()[0] for b in range(1, 5) for line in (out / "batches" / f"{b:03d}" / "poses.txt")
+             .read_text().splitlines()]
+    assert sorted(names) == sorted(timeline["batch_of_query"]) and len(names) == summary["num_queries"] == 186
+    assert sorted(p.name for p in (out / "batches" / "002" / "images").iterdir()) == sorted(
+        q for q, b in timeline["batch_of_query"].items() if b == 2)
+    # Some changes from the first batch, some later, one undone.
+    appears = [c["appears_batch"] for c in changes.values()]
+    undone = [c for c in changes.values() if c["undone_batch"]]
+    assert 1 in appears and max(appears) > 1 and len(undone) == 1 and undone[0]["undone_batch"] == 3
+    # The map and its ground truth after every change are those of the one-batch street.
+    for f in ("gt/points3D_state.txt", "map/sparse/0/points3D.bin"):
+        assert (out / f).read_bytes() == (street / f).read_bytes(), f
+
+    def changed(batch):
+        lines = (out / "gt" / "batches" / f"{batch:03d}" / "points3D_state.txt").read_text().splitlines()[1:]
+        return {int(line.split()[0]) for line in lines if line.split()[1] == "changed"}
+
+    everything = {int(line.split()[0]) for line in (out / "gt" / "points3D_state.txt").read_text().splitlines()[1:]
+                  if line.split()[1] == "changed"}
+    u = undone[0]["change_id"]
+    model = pycolmap.Reconstruction(out / "map" / "sparse" / "0")
+    near_undone = {p for p in everything if abs(model.points3D[p].xyz[0] - changes[u]["x_m"]) < 3
+                   and np.sign(model.points3D[p].xyz[1]) == changes[u]["side"]}
+    assert near_undone and near_undone <= changed(1) and not near_undone & changed(3)
+    later = [c for c in changes.values() if c["appears_batch"] > 1]
+    assert len(changed(1)) < len(changed(4)) and changed(4) <= everything
+    # A query sees only the changes in effect at its batch.
+    sources = json.loads((out / "gt" / "changes.json").read_text())["query_sources"]
+    for c in later + undone:
+        first, gone = c["appears_batch"], c["undone_batch"] or 99
+        facing = f"map_{round(c['x_m'] / 2):04d}_{'L' if c['side'] > 0 else 'R'}.jpg"
+        seen = [(timeline["batch_of_query"][q], cv2.imread(str(out / "gt" / "change_masks" / q.replace(".jpg", ".png")),
+                                                          0).mean()) for q in sources if facing in sources[q]]
+        assert seen and all((v > 1) == (first <= b < gone) for b, v in seen), (c, seen)

@@ -10,7 +10,7 @@ import json
 import logging
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 from pathlib import Path
 
@@ -26,6 +26,7 @@ from ..segmentation.ade20k import ADE20K_ID
 from . import cameras as cams
 from .render import pixel_rays, ray_cast, shade, sun_visibility
 from .scene import BLOCK_M, NUISANCE_LABELS, PRESETS, REBUILT, SIZES, Scene, build_scene
+from .timeline import make_timeline, split_into_batches
 
 log = logging.getLogger(__name__)
 
@@ -44,26 +45,37 @@ class SynthOptions:
     preset: str = "default"  # default | hard (shadows, phones' cameras and photometry, distortion)
     map_k1: float | None = None  # radial distortion of the map camera (SIMPLE_RADIAL); None: the preset's
     rebuilt: str = "facade"  # scene.REBUILT: how the rebuilt facade is rebuilt
+    batches: int = 0  # >= 2: the queries arrive in this many batches as the changes happen (timeline.py)
     num_workers: int = 0  # 0 = all cores
     overwrite: bool = False
     progress: bool = True
 
 
-
-
-def _content(layer, quads, time: int) -> np.ndarray:
+def _content(layer, quads, time: int, active: frozenset | None = None) -> np.ndarray:
     """(H, W) int64 id of what a static layer shows: quad index + 1, and at t1 a patch offset
-    where the pixel lies inside a patch whose texture changed. 0 is sky."""
+    where the pixel lies inside a patch whose texture changed (of a change in ``active``, None:
+    every change). 0 is sky."""
     content = layer.quad_index.astype(np.int64) + 1
     if time == 1:
         for qi in np.unique(layer.quad_index):
             if qi < 0:
                 continue
             for p in quads[qi].patches:
+                if active is not None and p.patch_id not in active:
+                    continue
                 inside = ((layer.quad_index == qi) & (layer.s >= p.s0) & (layer.s <= p.s1)
                           & (layer.q >= p.q0) & (layer.q <= p.q1))
                 content[inside] += PATCH_CONTENT_STEP * p.patch_id
     return content
+
+
+def _change_ids(static0, static1, content1: np.ndarray, quads) -> np.ndarray:
+    """(H, W) int64: the change each pixel's content comes from where time 1 shows an added
+    quad or a changed patch, or time 0 a removed quad; 0 elsewhere."""
+    quad_change = np.array([q.change_id for q in quads] + [0], np.int64)  # index -1: sky
+    ids = content1 // PATCH_CONTENT_STEP
+    ids = np.where(quad_change[static0.quad_index] > 0, quad_change[static0.quad_index], ids)
+    return np.where(quad_change[static1.quad_index] > 0, quad_change[static1.quad_index], ids)
 
 
 HARD_MAP_K1 = -0.08  # the hard preset's map camera: SIMPLE_RADIAL, mild barrel distortion
@@ -77,13 +89,16 @@ def _sky(rays_world: np.ndarray, ill) -> np.ndarray:
 
 def render_view(view: cams.View, scene: Scene, noise_seed: int):
     """Render one view. Returns (BGR uint8 image, ADE20K label map uint8, GT change mask
-    uint8 0/255): change is where the static structure seen at t0 and at t1 differs, except
-    where the view's own render shows a nuisance class (sky, cars, trees, road, pavement)."""
+    uint8 0/255, change ids uint16): change is where the static structure seen at t0 and at t1
+    (with the view's changes in effect) differs, except where the view's own render shows a
+    nuisance class (sky, cars, trees, road, pavement); the change ids say which change each
+    changed pixel shows (0 elsewhere)."""
+    active = view.active
     K, lens = cams.intrinsics_matrix(view.camera), cams.camera_lens(view.camera)
     w, h = view.camera["width"], view.camera["height"]
     rays = pixel_rays(K, w, h, lens)
     full, static0, static1 = ray_cast(
-        scene.quads, [scene.members(view.time, False), scene.members(0, True), scene.members(1, True)],
+        scene.quads, [scene.members(view.time, False, active), scene.members(0, True), scene.members(1, True, active)],
         scene.alphas, K, view.R, view.t, w, h, rays, lens)
     ill = scene.illumination[view.time]
     sky = _sky(rays @ view.R.astype(np.float32), ill)
@@ -91,11 +106,11 @@ def render_view(view: cams.View, scene: Scene, noise_seed: int):
     if scene.shadows:
         depth = np.where(full.quad_index >= 0, full.depth, 0.0)
         world = ((rays * depth[..., None]).reshape(-1, 3) - view.t) @ view.R  # R^T (p_cam - t)
-        lit = sun_visibility(world, full.quad_index.ravel(), scene.quads, scene.members(view.time, False),
+        lit = sun_visibility(world, full.quad_index.ravel(), scene.quads, scene.members(view.time, False, active),
                              scene.alphas, ill.sun).reshape(h, w)
         lit = cv2.GaussianBlur(lit, (0, 0), 0.8)  # a soft penumbra, and no aliased shadow edges
         shadow_shading = scene.shading(view.time, in_shadow=True)
-    linear = shade(full, scene.quads, scene.textures_at(view.time), scene.shading(view.time), sky, lit,
+    linear = shade(full, scene.quads, scene.textures_at(view.time, active), scene.shading(view.time), sky, lit,
                    shadow_shading)
     img = 255.0 * np.power(np.clip(linear / 255.0, 0, 1), ill.gamma) * ill.exposure * view.exposure
     img = img * np.asarray(view.white_balance, np.float32)
@@ -107,10 +122,11 @@ def render_view(view: cams.View, scene: Scene, noise_seed: int):
 
     labels_of_quads = np.array([q.label for q in scene.quads] + [SKY_LABEL], np.uint8)
     labels = labels_of_quads[full.quad_index]  # index -1 picks the sky entry
-    changed = _content(static0, scene.quads, 0) != _content(static1, scene.quads, 1)
-    nuisance = np.isin(labels, list(NUISANCE_LABELS))
-    mask = np.where(changed & ~nuisance, 255, 0).astype(np.uint8)
-    return img, labels, mask
+    content1 = _content(static1, scene.quads, 1, active)
+    changed = (_content(static0, scene.quads, 0) != content1) & ~np.isin(labels, list(NUISANCE_LABELS))
+    mask = np.where(changed, 255, 0).astype(np.uint8)
+    ids = np.where(changed, _change_ids(static0, static1, content1, scene.quads), 0).astype(np.uint16)
+    return img, labels, mask, ids
 
 
 def _motion_blur(img: np.ndarray, length_px: float, angle_rad: float) -> np.ndarray:
@@ -131,10 +147,12 @@ class _SceneWorker(WorkerState):
 
 
 def _render_task(worker: _SceneWorker, job):
-    """One work unit: (view, image path, label path, mask path, noise seed) -> the view's name."""
-    view, out_image, out_label, out_mask, noise_seed = job
-    img, labels, mask = render_view(view, worker.scene, noise_seed)
-    for path, data in ((out_image, img), (out_label, labels), (out_mask, mask)):
+    """One work unit: (view, image path, label path, mask path, change ids path or None, noise
+    seed) -> the view's name."""
+    view, out_image, out_label, out_mask, out_ids, noise_seed = job
+    img, labels, mask, ids = render_view(view, worker.scene, noise_seed)
+    written = [(out_image, img), (out_label, labels), (out_mask, mask)] + ([(out_ids, ids)] if out_ids else [])
+    for path, data in written:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         params = [cv2.IMWRITE_JPEG_QUALITY, view.jpeg_quality] if str(path).endswith(".jpg") else []
         if not cv2.imwrite(str(path), data, params):
@@ -236,39 +254,67 @@ def _colmap_map(map_dir: Path, maps: list[cams.View], num_threads: int, seed: in
     return {"pairs_matched": len(pairs), "verified_matches": verified, "reconstruction": rec}
 
 
-def _point_states(rec: pycolmap.Reconstruction, gt_dir: Path) -> dict[int, dict]:
-    """Ground-truth state of every 3D point from its observations: an observation is a
-    nuisance when the map image shows a nuisance class there, changed when the static
-    structure it sees differs at t1; a point takes its observations' majority."""
+@dataclass
+class _Observations:
+    """What every observation of the map's 3D points shows (flat over the points' tracks)."""
+
+    point_ids: np.ndarray  # (P,) int64
+    point: np.ndarray  # (O,) int64 index into point_ids of each observation
+    shows: np.ndarray  # (O,) int64 -1 a nuisance class, else the change id at its keypoint (0 none)
+
+
+def _observations(rec: pycolmap.Reconstruction, gt_dir: Path) -> _Observations:
+    """Read the map images' labels and change ids at every observation's keypoint."""
     cache = {}
-    states = {}
-    for pid, point in rec.points3D.items():
-        votes = {"changed": 0, "unchanged": 0, "nuisance": 0}
-        for el in point.track.elements:
+    point_ids, point, shows = sorted(rec.points3D), [], []
+    for k, pid in enumerate(point_ids):
+        for el in rec.points3D[pid].track.elements:
             image = rec.images[el.image_id]
             if image.name not in cache:
                 cache[image.name] = (
                     cv2.imread(str(gt_dir / "semantics" / _label_name(image.name)), cv2.IMREAD_UNCHANGED),
-                    cv2.imread(str(gt_dir / "change_masks" / _label_name(image.name)), cv2.IMREAD_UNCHANGED))
-            labels, mask = cache[image.name]
+                    cv2.imread(str(gt_dir / "change_ids" / _label_name(image.name)), cv2.IMREAD_UNCHANGED))
+            labels, ids = cache[image.name]
             x, y = image.points2D[el.point2D_idx].xy
             col = int(np.clip(np.floor(x), 0, labels.shape[1] - 1))
             row = int(np.clip(np.floor(y), 0, labels.shape[0] - 1))
-            if labels[row, col] in NUISANCE_LABELS:
-                votes["nuisance"] += 1
-            elif mask[row, col]:
-                votes["changed"] += 1
-            else:
-                votes["unchanged"] += 1
-        n = sum(votes.values())
-        if votes["nuisance"] * 2 > n:
+            point.append(k)
+            shows.append(-1 if labels[row, col] in NUISANCE_LABELS else int(ids[row, col]))
+    return _Observations(np.array(point_ids, np.int64), np.array(point, np.int64), np.array(shows, np.int64))
+
+
+def _point_states(obs: _Observations, active: frozenset | None = None) -> dict[int, dict]:
+    """Ground-truth state of every 3D point with the ``active`` changes in effect (None: every
+    change): an observation is a nuisance when the map image shows a nuisance class there,
+    changed when it shows a change in effect; a point takes its observations' majority."""
+    in_effect = obs.shows > 0
+    if active is not None:
+        lut = np.zeros(max(int(obs.shows.max(initial=0)), max(active, default=0)) + 1, bool)
+        lut[list(active)] = True
+        in_effect &= lut[np.maximum(obs.shows, 0)]
+    size = len(obs.point_ids)
+    changed = np.bincount(obs.point, in_effect, size).astype(np.int64)
+    nuisance = np.bincount(obs.point, obs.shows < 0, size).astype(np.int64)
+    unchanged = np.bincount(obs.point, minlength=size) - changed - nuisance
+    states = {}
+    for pid, c, u, n in zip(obs.point_ids.tolist(), changed.tolist(), unchanged.tolist(), nuisance.tolist()):
+        if n * 2 > c + u + n:
             state = "nuisance"
-        elif votes["changed"] * 2 >= n - votes["nuisance"] and votes["changed"] > 0:
+        elif c * 2 >= c + u and c > 0:
             state = "changed"
         else:
             state = "unchanged"
-        states[pid] = dict(state=state, **votes)
+        states[pid] = dict(state=state, changed=c, unchanged=u, nuisance=n)
     return states
+
+
+def _write_point_states(path: Path, states: dict[int, dict]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as f:
+        f.write("# point3D_id state votes_changed votes_unchanged votes_nuisance\n")
+        for pid in sorted(states):
+            s = states[pid]
+            f.write(f"{pid} {s['state']} {s['changed']} {s['unchanged']} {s['nuisance']}\n")
 
 
 def build_dataset(out: Path, options: SynthOptions) -> dict:
@@ -287,6 +333,8 @@ def build_dataset(out: Path, options: SynthOptions) -> dict:
         raise InputError(f"--map-k1 {map_k1:g}: choose a mild distortion in [-0.5, 0.5]")
     if options.rebuilt not in REBUILT:
         raise InputError(f"unknown rebuilt facade {options.rebuilt!r}; choose from {', '.join(REBUILT)}")
+    if options.batches == 1 or options.batches < 0:
+        raise InputError(f"--batches {options.batches}: 0 (one batch after every change) or at least 2")
     scene = build_scene(options.seed, options.size, options.preset, options.rebuilt)
     rng = np.random.default_rng([options.seed, 1])
     maps = cams.map_views(scene, rng, cams.map_camera(map_k1))
@@ -299,40 +347,53 @@ def build_dataset(out: Path, options: SynthOptions) -> dict:
         phones = np.random.default_rng([options.seed, 2])
         queries = [cams.with_phone_nuisances(q, phones) for q in queries]
         locs = [cams.with_phone_nuisances(v, phones) for v in locs]
+    timeline = query_batch = None
+    query_folders = ["queries"] * len(queries)
+    if options.batches:
+        timeline = make_timeline(scene.changes, options.batches, options.seed, len(scene.changes) // scene.num_blocks)
+        query_batch = split_into_batches(len(queries), options.batches, options.seed)
+        queries = [replace(q, active=timeline.active_at(b)) for q, b in zip(queries, query_batch.tolist())]
+        query_folders = [f"batches/{b:03d}" for b in query_batch.tolist()]
+        locs = [replace(v, active=timeline.active_at(options.batches)) for v in locs]  # after the last batch
 
     with folder_written_atomically(out, options.overwrite) as tmp:
         gt = tmp / "gt"
         jobs = []
-        for folder, views in (("map/images", maps), ("queries/images", queries),
-                              ("localization/images", locs)):
-            for v in views:
-                jobs.append((v, tmp / folder / v.name, gt / "semantics" / _label_name(v.name),
-                             gt / "change_masks" / _label_name(v.name),
-                             [options.seed, len(jobs)]))
+        for folders, views in ((["map"] * len(maps), maps), (query_folders, queries),
+                               (["localization"] * len(locs), locs)):
+            for folder, v in zip(folders, views):
+                ids = gt / "change_ids" / _label_name(v.name) if v.time == 0 else None
+                jobs.append((v, tmp / folder / "images" / v.name, gt / "semantics" / _label_name(v.name),
+                             gt / "change_masks" / _label_name(v.name), ids, [options.seed, len(jobs)]))
         _render_all(scene, jobs, num_workers, options.progress, "render")
         log.info("running COLMAP feature extraction, matching and triangulation")
         colmap = _colmap_map(tmp / "map", maps, num_workers, options.seed)
         rec = colmap["reconstruction"]
 
-        write_poses(tmp / "queries" / "poses.txt", [(q.name, R, t) for q, (R, t) in zip(queries, vps)])
+        for folder in sorted(set(query_folders)):
+            members = [k for k, f in enumerate(query_folders) if f == folder]
+            write_poses(tmp / folder / "poses.txt", [(queries[k].name, *vps[k]) for k in members])
+            write_intrinsics(tmp / folder / "intrinsics.txt", [(queries[k].name, queries[k].camera) for k in members])
         write_poses(gt / "queries_poses_true.txt", [(q.name, q.R, q.t) for q in queries])
-        write_intrinsics(tmp / "queries" / "intrinsics.txt", [(q.name, q.camera) for q in queries])
         write_poses(tmp / "localization" / "poses_true.txt", [(v.name, v.R, v.t) for v in locs])
         write_intrinsics(tmp / "localization" / "intrinsics.txt", [(v.name, v.camera) for v in locs])
 
-        states = _point_states(rec, gt)
-        with open(gt / "points3D_state.txt", "w") as f:
-            f.write("# point3D_id state votes_changed votes_unchanged votes_nuisance\n")
-            for pid in sorted(states):
-                s = states[pid]
-                f.write(f"{pid} {s['state']} {s['changed']} {s['unchanged']} {s['nuisance']}\n")
+        observations = _observations(rec, gt)
+        states = _point_states(observations)
+        _write_point_states(gt / "points3D_state.txt", states)
+        if timeline:
+            for b in range(1, options.batches + 1):
+                _write_point_states(gt / "batches" / f"{b:03d}" / "points3D_state.txt",
+                                    _point_states(observations, timeline.active_at(b)))
+            (gt / "timeline.json").write_text(json.dumps(dict(timeline.as_dict(scene.changes), batch_of_query={
+                q.name: int(b) for q, b in zip(queries, query_batch)}), indent=1))
         counts = {k: sum(1 for s in states.values() if s["state"] == k)
                   for k in ("changed", "unchanged", "nuisance")}
         verified = colmap["verified_matches"]
         summary = {
             "seed": options.seed, "size": options.size, "preset": options.preset, "rebuilt": options.rebuilt,
             "map_camera": {"model": maps[0].camera["model"], "params": list(maps[0].camera["params"])},
-            "num_map_images": len(maps), "num_queries": len(queries),
+            "num_map_images": len(maps), "num_queries": len(queries), "num_batches": options.batches,
             "num_localization_images": len(locs),
             "num_hot_map_images": len(hot),
             "hot_map_images": [maps[i].name for i in hot],

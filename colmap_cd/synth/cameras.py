@@ -21,7 +21,8 @@ MAP_PITCH_RAD = 0.04  # slightly up, to see more of the facades
 
 @dataclass
 class View:
-    """One image to render. ``time`` is 0 for the map traversal, 1 for queries."""
+    """One image to render. ``time`` is 0 for the map traversal, 1 for queries; ``active``
+    the changes in effect at time 1 when they arrive over time (None: every change)."""
 
     name: str
     R: np.ndarray  # (3, 3) cam_from_world rotation
@@ -35,6 +36,7 @@ class View:
     blur_px: float = 0.0  # length of a linear motion blur, pixels (0: none)
     blur_angle_rad: float = 0.0
     jpeg_quality: int = 95
+    active: frozenset | None = None
 
     @property
     def centre(self) -> np.ndarray:

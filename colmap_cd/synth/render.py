@@ -45,6 +45,7 @@ class Quad:
     tile_m: float = 0.0
     quad_id: int = -1
     patches: list = field(default_factory=list)  # ChangePatch on this quad
+    change_id: int = 0  # the change whose state decides whether the quad exists (a kiosk removed or added)
 
     @property
     def normal(self) -> np.ndarray:

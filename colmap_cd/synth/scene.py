@@ -125,12 +125,40 @@ class Scene:
         self.objects[oid] = description
         return oid
 
-    def members(self, time: int, static_only: bool) -> np.ndarray:
-        """(num_quads,) bool: quads that exist at ``time`` (static structure only if asked)."""
-        return np.array([(time in q.times) and not (static_only and q.nuisance) for q in self.quads])
+    def members(self, time: int, static_only: bool, active: frozenset | None = None) -> np.ndarray:
+        """(num_quads,) bool: quads that exist at ``time`` (static structure only if asked).
+        ``active``: the ids of the changes in effect at time 1 (None: every change); the quads
+        of a change not in effect exist as at time 0."""
+        def exists(q: Quad) -> bool:
+            at = 0 if time == 1 and active is not None and q.change_id and q.change_id not in active else time
+            return at in q.times and not (static_only and q.nuisance)
+        return np.array([exists(q) for q in self.quads])
 
-    def textures_at(self, time: int) -> dict:
-        return {key: tex for (key, t), tex in self.textures.items() if t == time}
+    def textures_at(self, time: int, active: frozenset | None = None) -> dict:
+        """texture_key -> BGR texture at ``time``; at time 1 with ``active``, a quad's change
+        patches not in effect show their time-0 texture."""
+        out = {key: tex for (key, t), tex in self.textures.items() if t == time}
+        if time == 1 and active is not None:
+            for q in self.quads:
+                if q.patches and any(p.patch_id not in active for p in q.patches):
+                    out[q.texture_key] = self._patched(q, active)
+        return out
+
+    def _patched(self, quad: Quad, active: frozenset) -> np.ndarray:
+        """The quad's time-0 texture with the patches of the ``active`` changes from time 1."""
+        tex0, tex1 = self.textures[(quad.texture_key, 0)], self.textures[(quad.texture_key, 1)]
+        out = tex0.copy()
+        for p in quad.patches:
+            if p.patch_id not in active:
+                continue
+            if tex0.shape != tex1.shape:  # a front replaced whole
+                out = tex1.copy()
+                continue
+            h, w = out.shape[:2]
+            rows = slice(round(h * (1 - p.q1)), round(h * (1 - p.q0)))
+            cols = slice(round(w * p.s0), round(w * p.s1))
+            out[rows, cols] = tex1[rows, cols]
+        return out
 
     def shading(self, time: int, in_shadow: bool = False) -> np.ndarray:
         """(num_quads, 3) colour gain per quad for the sun and tint at ``time``; in_shadow:
@@ -143,7 +171,7 @@ class Scene:
 
 
 def _box(scene: Scene, centre, size, key_prefix, label, object_id, times, nuisance,
-         side_texture, end_texture, top_texture=None, textures_t1=None):
+         side_texture, end_texture, top_texture=None, textures_t1=None, change_id=0):
     """Five faces of an axis-aligned box (no bottom). size = (dx, dy, dz)."""
     cx, cy, cz = centre
     dx, dy, dz = size
@@ -164,7 +192,7 @@ def _box(scene: Scene, centre, size, key_prefix, label, object_id, times, nuisan
         else:
             tex = end_texture(name)
         tex1 = textures_t1(name) if textures_t1 else None
-        scene.add(Quad(o, u, v, key, label, object_id, times, nuisance), tex, tex1)
+        scene.add(Quad(o, u, v, key, label, object_id, times, nuisance, change_id=change_id), tex, tex1)
 
 
 def _facade_quad(x0: float, width: float, height: float, side: int):
@@ -287,11 +315,11 @@ def _build_block(scene: Scene, rng, block: int, first: bool, last: bool):
 
     # kiosk removed from the left pavement at x = 24.
     c = new_change("removed", "kiosk removed", 24.0, +1)
-    _kiosk(scene, rng, (c.x_m, 6.6), times=(0,), key=f"b{block}_kiosk_removed")
+    _kiosk(scene, rng, (c.x_m, 6.6), times=(0,), key=f"b{block}_kiosk_removed", change_id=c.change_id)
 
     # kiosk added on the right pavement at x = 32.
     c = new_change("added", "kiosk added", 32.0, -1)
-    _kiosk(scene, rng, (c.x_m, -6.6), times=(1,), key=f"b{block}_kiosk_added")
+    _kiosk(scene, rng, (c.x_m, -6.6), times=(1,), key=f"b{block}_kiosk_added", change_id=c.change_id)
 
     # facade rebuilt: the left building at x = 40 gets a wholly new front.
     c = new_change("rebuilt", "facade rebuilt", 40.0, +1)
@@ -327,13 +355,13 @@ def _build_block(scene: Scene, rng, block: int, first: bool, last: bool):
             _tree(scene, rng, (float(x), side * 5.6), f"b{block}_tree_{side:+d}_{x:.0f}")
 
 
-def _kiosk(scene, rng, xy, times, key):
+def _kiosk(scene, rng, xy, times, key, change_id=0):
     oid = scene.new_object(f"kiosk at x {xy[0]:.1f} y {xy[1]:.1f}, times {times}")
     size = (2.2, 1.4, 2.6)
     _box(scene, (xy[0], xy[1], 0.0), size, key, ADE20K_ID["booth"], oid, times, False,
          side_texture=lambda _n: tx.kiosk(size[0], size[2], rng),
          end_texture=lambda _n: tx.kiosk(size[1], size[2], rng),
-         top_texture=lambda _n: tx.trunk(size[0], size[1], rng))
+         top_texture=lambda _n: tx.trunk(size[0], size[1], rng), change_id=change_id)
 
 
 def _car(scene, rng, xy, time, key):
