@@ -157,3 +157,19 @@ def test_a_release_cut_off_before_its_folder_is_repaired_by_the_next(propagated_
     assert releases.published_version(ws) == 2
     with pytest.raises(InputError, match="no map version 3"):
         releases.checkout(ws, 3, ws.root / "x")
+
+
+def test_the_pending_change_decides_a_release_when_changed(propagated_street, copy_workspace):
+    from colmap_cd.export import changed_points
+    from colmap_cd.watch import WatchOptions, _release_due
+    ws = copy_workspace(propagated_street)
+    pending = releases.pending_change_fraction(ws)
+    with Store(ws.database, readonly=True) as s:
+        marked = len(changed_points(s, releases.ReleaseOptions.min_confidence))
+    assert 0 < pending and abs(pending - marked / pycolmap.Reconstruction(ws.sparse).num_points3D()) < 0.01
+    assert _release_due(ws, WatchOptions(release_when_changed=pending * 0.9), 1)
+    assert not _release_due(ws, WatchOptions(release_when_changed=min(0.99, pending * 1.1)), 1)
+    releases.main(ws, releases.ReleaseOptions(progress=False))
+    assert releases.pending_change_fraction(ws) == 0
+    assert not _release_due(ws, WatchOptions(release_when_changed=1e-9), 1)
+    assert _release_due(ws, WatchOptions(release_every=2), 2) and not _release_due(ws, WatchOptions(release_every=2), 1)

@@ -51,9 +51,12 @@ def test_watch_once_processes_the_ready_batches_in_order_and_sets_the_bad_one_as
     inbox = _inbox(street, tmp_path)
     (inbox / "unfinished" / "images").mkdir(parents=True)  # no READY yet
     lines = []
-    assert watch(map_copy, inbox, WatchOptions(once=True, progress=False, num_workers=1), report=lines.append) == 2
-    assert [line.split(":")[0] for line in lines] == ["b1", "b2", "bad"]
-    assert "4 queries" in lines[0] and "failed (" in lines[2] and "non-finite" in lines[2]
+    assert watch(map_copy, inbox, WatchOptions(once=True, progress=False, num_workers=1, release_every=2),
+                 report=lines.append) == 2
+    assert [line.split(":")[0] for line in lines] == ["b1", "b2", "release", "bad"]
+    assert "4 queries" in lines[0] and "failed (" in lines[3] and "non-finite" in lines[3]
+    # Eight queries mark no point at the release's confidence: the release finds nothing to do.
+    assert lines[2] == "release: the map has not changed since version 0"
     assert sorted(p.name for p in (inbox / "done").iterdir()) == ["b1", "b2"]
     assert "non-finite" in (inbox / "failed" / "bad.error.txt").read_text()
     assert (inbox / "unfinished").is_dir()
