@@ -302,6 +302,14 @@ def diff(ws: Workspace, a: int, b: int) -> dict:
         store.close()
 
 
+def unreleased_batches(ws: Workspace) -> list[str]:
+    """The workspace's query batches that the current version does not include, oldest first."""
+    with Store(ws.database, readonly=True) as store:
+        current = store.current_release()
+        included = set(next((r.manifest["batches"] for r in store.releases() if r.version == current), []))
+        return [b for b in store.batches() if b not in included]
+
+
 def pending_change_fraction(ws: Workspace, min_confidence: float = ReleaseOptions.min_confidence) -> float:
     """The share of the workspace model's 3D points that a release now would leave out or put
     back against the current version (filtered releases; points left with one observation are

@@ -14,7 +14,9 @@ killed at any moment and started again ends in the state an uninterrupted one re
 is lost or counted twice. SIGTERM lets the stage in progress finish and stops before the next;
 the batch resumes at the next start. One watcher per workspace (a lock on ``WS/watch.lock``).
 With ``release_every`` or ``release_when_changed`` a map version is released (releases.py)
-after the batches that call for one.
+after the batches that call for one; both are judged from the workspace (batches the current
+version does not include, points changed since it), so they hold across restarts and for a
+watcher started per batch.
 """
 
 from __future__ import annotations
@@ -122,19 +124,21 @@ def watch(ws: Workspace, inbox: Path, options: WatchOptions, report=print) -> in
         if stop["asked"]:
             raise StopRequested(stage)
 
-    done, since_release = 0, 0
+    done = 0
     with _WatcherLock(ws):
         previous = signal.signal(signal.SIGTERM, on_term)
         try:
+            # A release a killed watcher owed is made first.
+            if _release_due(ws, inbox, options):
+                _release(ws, options, report)
             while not stop["asked"]:
                 for folder in ready_batches(inbox):
                     if stop["asked"]:
                         break
                     if _process(ws, inbox, folder, options, check_stop, report):
-                        done, since_release = done + 1, since_release + 1
-                        if _release_due(ws, options, since_release):
+                        done += 1
+                        if _release_due(ws, inbox, options):
                             _release(ws, options, report)
-                            since_release = 0
                 if options.once:
                     break
                 deadline = time.monotonic() + options.interval_s
@@ -170,11 +174,16 @@ def _process(ws: Workspace, inbox: Path, folder: Path, options: WatchOptions, ch
     return True
 
 
-def _release_due(ws: Workspace, options: WatchOptions, since_release: int) -> bool:
-    if options.release_every and since_release >= options.release_every:
-        return True
+def _release_due(ws: Workspace, inbox: Path, options: WatchOptions) -> bool:
+    """Whether a release is due: ``release_every`` finished batches (in the workspace, out of the
+    inbox) that the current version does not include, or ``release_when_changed`` of the map's
+    points changed since it. Counted from the store, so a watcher per batch (cron) counts too."""
+    from .releases import pending_change_fraction, unreleased_batches
+    if options.release_every:
+        in_progress = {f.name for f in ready_batches(inbox)}
+        if len([b for b in unreleased_batches(ws) if b not in in_progress]) >= options.release_every:
+            return True
     if options.release_when_changed:
-        from .releases import pending_change_fraction
         return pending_change_fraction(ws) >= options.release_when_changed
     return False
 

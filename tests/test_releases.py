@@ -159,17 +159,25 @@ def test_a_release_cut_off_before_its_folder_is_repaired_by_the_next(propagated_
         releases.checkout(ws, 3, ws.root / "x")
 
 
-def test_the_pending_change_decides_a_release_when_changed(propagated_street, copy_workspace):
+def test_the_workspace_decides_when_a_release_is_due(propagated_street, copy_workspace, tmp_path):
     from colmap_cd.export import changed_points
     from colmap_cd.watch import WatchOptions, _release_due
-    ws = copy_workspace(propagated_street)
+    ws, inbox = copy_workspace(propagated_street), tmp_path / "inbox"
+    inbox.mkdir()
     pending = releases.pending_change_fraction(ws)
     with Store(ws.database, readonly=True) as s:
         marked = len(changed_points(s, releases.ReleaseOptions.min_confidence))
+        batches = s.batches()
     assert 0 < pending and abs(pending - marked / pycolmap.Reconstruction(ws.sparse).num_points3D()) < 0.01
-    assert _release_due(ws, WatchOptions(release_when_changed=pending * 0.9), 1)
-    assert not _release_due(ws, WatchOptions(release_when_changed=min(0.99, pending * 1.1)), 1)
+    assert _release_due(ws, inbox, WatchOptions(release_when_changed=pending * 0.9))
+    assert not _release_due(ws, inbox, WatchOptions(release_when_changed=min(0.99, pending * 1.1)))
+    # Batches count from the store: a watcher started per batch (cron) counts them too.
+    assert releases.unreleased_batches(ws) == batches
+    assert _release_due(ws, inbox, WatchOptions(release_every=len(batches)))
+    assert not _release_due(ws, inbox, WatchOptions(release_every=len(batches) + 1))
+    (inbox / batches[-1]).mkdir()
+    (inbox / batches[-1] / "READY").touch()  # still in the inbox: in progress, not counted
+    assert not _release_due(ws, inbox, WatchOptions(release_every=len(batches)))
     releases.main(ws, releases.ReleaseOptions(progress=False))
-    assert releases.pending_change_fraction(ws) == 0
-    assert not _release_due(ws, WatchOptions(release_when_changed=1e-9), 1)
-    assert _release_due(ws, WatchOptions(release_every=2), 2) and not _release_due(ws, WatchOptions(release_every=2), 1)
+    assert releases.pending_change_fraction(ws) == 0 and releases.unreleased_batches(ws) == []
+    assert not _release_due(ws, inbox, WatchOptions(release_when_changed=1e-9, release_every=1))
