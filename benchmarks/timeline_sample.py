@@ -103,6 +103,7 @@ def main() -> int:
         queries, aligned = parts[0].split()[1], parts[1].split()[0]
         truth = street / "gt" / "batches" / name / "points3D_state.txt"
         points = evaluate_points(ws, truth)["all"]
+        num_true = sum(1 for state in read_point_states(truth).values() if state == "changed")
         with Store(ws.database, readonly=True) as s:
             marked = changed_points(s, releases.ReleaseOptions.min_confidence)
         in_effect = sum(1 for c in timeline["changes"] if c["appears_batch"] <= b
@@ -116,10 +117,10 @@ def main() -> int:
             whole = sum(p.stat().st_size for p in releases.current_folder(ws).glob("*.bin"))
             stored, ratio = f"{stored_bytes:,}", f"{100 * stored_bytes / whole:.2f} %"
             totals["stored"].append(stored_bytes)
-            release = f"v{version}: -{release.split()[3]} / +{release.split()[8]}"
+            release = f"v{version}: -{release.split()[3]} / +{release.split()[7]}"
         totals["seconds"].append(seconds)
         print(f"| {b} | {in_effect} of {len(timeline['changes'])} | {queries} | {aligned} | {seconds:.0f} | "
-              f"{points['num_true']:,} | {points['precision']:.3f} / {points['recall']:.3f} | "
+              f"{num_true:,} | {points['precision']:.3f} / {points['recall']:.3f} | "
               f"{len(undone & marked) / max(len(undone), 1):.0%} | {release or ''} | {stored} | {ratio} |", flush=True)
     print(f"\nwatch: median {np.median(totals['seconds']):.0f} s per batch, {sum(totals['seconds']) / 60:.1f} min in "
           f"all; {len(totals['stored'])} versions store {sum(totals['stored']):,} bytes, "

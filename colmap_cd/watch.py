@@ -6,7 +6,8 @@ last). Ready batches are taken in arrival order (their READY file's time, then t
 through ``run`` with NAME as its batch name, then moved to ``INBOX/done/NAME``. A batch that is
 bad input (``run`` raises InputError, having written nothing of it: ``queries add`` validates a
 batch whole before it writes) moves to ``INBOX/failed/NAME`` with ``NAME.error.txt`` beside it,
-and the next batch goes on.
+and the next batch goes on. The images of a batch are kept in ``WS/queries/NAME/images`` (hard
+links where the inbox is on the workspace's file system), where the workspace reads them again.
 
 A batch stays in the inbox until its run has returned, and ``run`` resumes what a killed run left
 (queries already ingested are skipped, each stage skips the work it has done), so a watcher
@@ -24,6 +25,7 @@ from __future__ import annotations
 import fcntl
 import logging
 import os
+import shutil
 import signal
 import time
 from dataclasses import dataclass
@@ -32,12 +34,14 @@ from pathlib import Path
 from .errors import InputError
 from .formats import validate_image_name
 from .run import BatchOptions, run_batch
+from .store import Store
 from .workspace import Workspace
 
 log = logging.getLogger(__name__)
 
 READY = "READY"
 DONE, FAILED = "done", "failed"
+QUERIES = "queries"  # WS/queries/NAME/images: the images of the batches watch ran
 
 
 class StopRequested(Exception):
@@ -157,12 +161,13 @@ def _process(ws: Workspace, inbox: Path, folder: Path, options: WatchOptions, ch
     try:
         name = validate_image_name(folder.name, str(inbox))
         intrinsics = folder / "intrinsics.txt"
-        result = run_batch(ws, BatchOptions(images=folder / "images", poses=folder / "poses.txt",
+        result = run_batch(ws, BatchOptions(images=_kept_images(ws, folder), poses=folder / "poses.txt",
                                             intrinsics=intrinsics if intrinsics.is_file() else None, batch=name,
                                             config=options.config, semantics=options.semantics,
                                             num_workers=options.num_workers, progress=options.progress),
                            before_stage=check_stop)
     except InputError as e:
+        shutil.rmtree(ws.root / QUERIES / folder.name, ignore_errors=True)
         target = _moved(folder, inbox / FAILED)
         (target.parent / f"{target.name}.error.txt").write_text(f"{e}\n")
         report(f"{folder.name}: failed ({e}) -> {target}")
@@ -174,11 +179,44 @@ def _process(ws: Workspace, inbox: Path, folder: Path, options: WatchOptions, ch
     return True
 
 
+def _kept_images(ws: Workspace, folder: Path) -> Path:
+    """``WS/queries/NAME/images``: the batch's images linked (copied across file systems) into the
+    workspace, which reads queries again from the folder they were added from (aggregate, a
+    later pair of an earlier query) after the batch has left the inbox. Written beside and
+    renamed, so it is there whole or not at all."""
+    kept = ws.root / QUERIES / folder.name / "images"
+    if kept.is_dir():
+        return kept
+    source = folder / "images"
+    if not source.is_dir():
+        raise InputError(f"{source}: no such image folder")
+    partial = kept.parent.parent / f".{folder.name}.partial"
+    shutil.rmtree(partial, ignore_errors=True)
+    for path in sorted(source.rglob("*")):
+        target = partial / "images" / path.relative_to(source)
+        if path.is_dir():
+            target.mkdir(parents=True, exist_ok=True)
+            continue
+        target.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.link(path, target)
+        except OSError:
+            shutil.copy2(path, target)
+    (partial / "images").mkdir(parents=True, exist_ok=True)
+    os.rename(partial, kept.parent)
+    return kept
+
+
 def _release_due(ws: Workspace, inbox: Path, options: WatchOptions) -> bool:
     """Whether a release is due: ``release_every`` finished batches (in the workspace, out of the
     inbox) that the current version does not include, or ``release_when_changed`` of the map's
     points changed since it. Counted from the store, so a watcher per batch (cron) counts too."""
     from .releases import pending_change_fraction, unreleased_batches
+    if not (options.release_every or options.release_when_changed):
+        return False
+    with Store(ws.database, readonly=True) as store:
+        if store.schema_version() is None:  # nothing run yet
+            return False
     if options.release_every:
         in_progress = {f.name for f in ready_batches(inbox)}
         if len([b for b in unreleased_batches(ws) if b not in in_progress]) >= options.release_every:

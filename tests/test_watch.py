@@ -14,7 +14,7 @@ import pytest
 
 from colmap_cd.store import Store
 from colmap_cd.watch import WatchOptions, watch
-from colmap_cd.workspace import Workspace
+from colmap_cd.workspace import ImageReader, Workspace
 
 
 def _inbox(street, root, batches=((0, 4), (4, 4)), bad=True):
@@ -61,6 +61,12 @@ def test_watch_once_processes_the_ready_batches_in_order_and_sets_the_bad_one_as
     assert "non-finite" in (inbox / "failed" / "bad.error.txt").read_text()
     assert (inbox / "unfinished").is_dir()
     assert _state(map_copy)["batches"] == ["b1", "b2"]
+    # The workspace keeps the batches' images: it reads them again once the batches left the inbox.
+    shutil.rmtree(inbox / "done")
+    assert sorted(p.name for p in (map_copy.root / "queries").iterdir()) == ["b1", "b2"]
+    with Store(map_copy.database, readonly=True) as s:
+        reader = ImageReader(map_copy, s)
+        assert all(reader.read(image_id)[0].shape == (480, 640, 3) for image_id in s.query_image_ids())
     # Nothing left to do: a second pass does nothing.
     assert watch(map_copy, inbox, WatchOptions(once=True, progress=False), report=lines.append) == 0
 
