@@ -62,7 +62,7 @@ def main() -> int:
     points, images, batch, llr, changed = points[has], map_image_ids[has], batch[has], llr[has], changed[has]
     timings["log-likelihood ratios"] = time.perf_counter() - t
     t = time.perf_counter()
-    fused = fuse(points, images, batch, llr, changed, o.prior_log_odds, o.image_cap, o.batch_cap, o.batch_decay)
+    fused = fuse(points, images, batch, llr, changed, o.prior_log_odds, o.image_cap, o.batch_cap, o.batch_switch)
     timings["fusion"] = time.perf_counter() - t
     t = time.perf_counter()
     states = states_of(fused.log_odds, o.min_confidence)
@@ -77,7 +77,7 @@ def main() -> int:
     total = sum(timings.values())
     t = time.perf_counter()
     reference = brute_force_fuse(points, images, batch, llr, changed, o.prior_log_odds, o.image_cap, o.batch_cap,
-                                 o.batch_decay)
+                                 o.batch_switch)
     brute = time.perf_counter() - t
 
     same = sorted(reference) == fused.point_ids.tolist() and np.allclose(

@@ -106,7 +106,7 @@ def fused_matches_brute_force(ws: Workspace, geometry: MapGeometry) -> bool:
     llr = o.vote_llrs()[vote_kinds(votes["changed"], votes["in_mask"], votes["probe"])]
     has = points >= 0
     fused = brute_force_fuse(points[has], votes["map_image_id"][has], votes["batch"][has], llr[has],
-                             votes["changed"][has], o.prior_log_odds, o.image_cap, o.batch_cap, o.batch_decay)
+                             votes["changed"][has], o.prior_log_odds, o.image_cap, o.batch_cap, o.batch_switch)
     threshold = np.log(o.min_confidence / (1 - o.min_confidence))
     judged = {p: v for p, v in fused.items() if abs(v) >= threshold}
     expected = dict(fused)

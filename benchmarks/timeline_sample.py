@@ -137,6 +137,7 @@ def main() -> int:
         model = ws.sparse
         if version:
             model = work / "checkout" / f"v{version}"
+            model.parent.mkdir(exist_ok=True)
             releases.checkout(ws, version, model, overwrite=True)
         poses = work / f"loc_v{version}.txt"
         localize(model, ws.database, loc / "images", loc / "intrinsics.txt", poses,

@@ -31,10 +31,14 @@ image put the same unchanged keypoints inside their probes' masks on the hard pr
 batch, the votes of each (point, map image) are summed and capped at ``image_cap``: one map
 image's many queries can mark a point, but not outweigh the other map images that see it
 unchanged; then the votes of one batch are summed per point and capped at ``batch_cap`` (the
-queries of one afternoon). Batches are combined in the order they arrived, each older one's sum
-multiplied by ``batch_decay`` for every newer batch that has votes of the point, so the newest
-evidence wins: a change undone, or an old false alarm, follows what the newer queries see. With
-the prior, the point's log-odds L and its confidence P(changed) = 1 / (1 + exp(-L)): ``changed``
+queries of one afternoon). Batches are combined in the order they arrived as the forward pass
+of a two-state Markov chain: between two batches that see the point, its state flips with
+probability ``batch_switch`` (p), so the log-odds L carried from the older batches becomes
+log(((1 - p) e^L + p) / (p e^L + 1 - p)) before the newer batch's sum is added. That is L
+itself while L is small, and never more than log((1 - p) / p) either way (4.6 with p = 0.01):
+batches that agree add up, as one batch's votes do, and a change undone, or an old false alarm,
+follows the newer queries once they say so with that much evidence. With the prior (added
+with the first batch), the point's log-odds L and its confidence P(changed) = 1 / (1 + exp(-L)): ``changed``
 when P >= ``min_confidence``, ``unchanged`` when P <= 1 - ``min_confidence``, ``unknown``
 between (too little evidence). With the defaults a point is changed when the masks covering
 it outnumber the aligned pairs that see it unchanged by three, one map image counting three
@@ -55,6 +59,7 @@ otherwise.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -88,8 +93,9 @@ class EvidenceOptions(StageOptions):
     image_cap: float = option(3.0, "one map image's summed log-odds of a point in one batch is capped at this, both "
                               "ways (its keypoint compared with many queries)")
     batch_cap: float = option(8.0, "one batch's summed log-odds of a point is capped at this, both ways")
-    batch_decay: float = option(0.5, "an older batch's sum is multiplied by this for every newer batch with votes "
-                                "of the point")
+    batch_switch: float = option(0.01, "the chance that a point's state flips between two batches that see it: "
+                                 "the older batches' log-odds count up to log((1 - p) / p) either way; 0: they "
+                                 "add up without bound, 0.5: the newest batch alone")
     min_confidence: float = option(0.9, "changed when P(changed) is at least this, unchanged when at most 1 minus "
                                    "it, unknown between")
     drop_batches: tuple = option((), "batches whose votes are left out", flag="--drop-batch", metavar="NAME,NAME,...")
@@ -101,7 +107,7 @@ class EvidenceOptions(StageOptions):
         self.drop_batches = tuple(self.drop_batches)
         self.require("image_cap", self.image_cap > 0, "must be positive")
         self.require("batch_cap", self.batch_cap > 0, "must be positive")
-        self.require("batch_decay", 0 <= self.batch_decay <= 1, "must be in [0, 1]")
+        self.require("batch_switch", 0 <= self.batch_switch <= 0.5, "must be in [0, 0.5]")
         self.require("min_confidence", 0.5 <= self.min_confidence < 1, "must be in [0.5, 1)")
         self.require("neighbour_radius_m", self.neighbour_radius_m >= 0, "must be at least 0")
         self.require("min_neighbours", self.min_neighbours >= 1, "must be at least 1")
@@ -135,13 +141,15 @@ class FusedPoints:
 
 
 def fuse(point_ids: np.ndarray, map_image_ids: np.ndarray, batch: np.ndarray, llr: np.ndarray, changed: np.ndarray,
-         prior: float, image_cap: float, cap: float, decay: float) -> FusedPoints:
+         prior: float, image_cap: float, cap: float, switch: float) -> FusedPoints:
     """Fuse V votes: point_ids (V,), map_image_ids (V,) the map image whose keypoint voted,
     batch (V,) arrival index, llr (V,), changed (V,) bool.
 
     Per (point, map image, batch): the sum of llr, clipped to [-image_cap, image_cap]; per
-    (point, batch): the sum of those, clipped to [-cap, cap]; per point: prior + the sum over its
-    batches of decay ** (its newer batches) x that. Two sorts of the votes, then bincounts.
+    (point, batch): the sum of those, clipped to [-cap, cap]; per point: prior + its first
+    batch's sum, then for each newer batch carried (``carried``, flip probability ``switch``)
+    plus that batch's sum. Two sorts of the votes and bincounts, then one vector step per batch
+    rank (a point's k-th batch).
     """
     num_batches = int(batch.max()) + 1 if len(batch) else 1
     images, image_rank = np.unique(map_image_ids, return_inverse=True)
@@ -155,20 +163,33 @@ def fuse(point_ids: np.ndarray, map_image_ids: np.ndarray, batch: np.ndarray, ll
     n_changed = np.bincount(inverse, weights=image_changed, minlength=len(keys)).astype(np.int64)
     n_total = np.bincount(inverse, weights=image_total, minlength=len(keys)).astype(np.int64)
     row_point, row_batch = keys // num_batches, keys % num_batches
-    # Rows are sorted by point, then batch: a row's newer batches are the rows after it in its point's run.
+    # Rows are sorted by point, then batch: a row's rank is its place in its point's run.
     points, start, count = np.unique(row_point, return_index=True, return_counts=True)
-    run_end = np.repeat(start + count, count)
-    newer = run_end - 1 - np.arange(len(keys))
-    weighted = sums * np.power(decay, newer)
     group = np.repeat(np.arange(len(points)), count)
-    return FusedPoints(points, prior + np.bincount(group, weights=weighted, minlength=len(points)),
+    rank = np.arange(len(keys)) - np.repeat(start, count)
+    order = np.argsort(rank, kind="stable")
+    bounds = np.searchsorted(rank[order], np.arange(int(count.max(initial=0)) + 1))
+    log_odds = np.full(len(points), float(prior))
+    for k in range(len(bounds) - 1):
+        rows = order[bounds[k]:bounds[k + 1]]
+        at = group[rows]
+        log_odds[at] = (log_odds[at] if k == 0 else carried(log_odds[at], switch)) + sums[rows]
+    return FusedPoints(points, log_odds,
                        np.bincount(group, weights=n_changed, minlength=len(points)).astype(np.int64),
                        np.bincount(group, weights=n_total, minlength=len(points)).astype(np.int64),
                        row_point, row_batch, sums, n_changed, n_total - n_changed)
 
 
+def carried(log_odds: np.ndarray, switch: float) -> np.ndarray:
+    """Log-odds carried to the next batch when the state flips with probability ``switch``:
+    log(((1 - p) e^L + p) / (p e^L + 1 - p))."""
+    with np.errstate(divide="ignore"):
+        stay, flip = np.log1p(-switch), np.log(switch)
+    return np.logaddexp(stay + log_odds, flip) - np.logaddexp(flip + log_odds, stay)
+
+
 def brute_force_fuse(point_ids, map_image_ids, batch, llr, changed, prior: float, image_cap: float, cap: float,
-                     decay: float) -> dict[int, float]:
+                     switch: float) -> dict[int, float]:
     """point -> log-odds, as fuse() computes them, by dictionaries and loops: the benchmark's
     and the tests' reference."""
     per_image: dict[int, dict[int, dict[int, float]]] = {}
@@ -177,11 +198,14 @@ def brute_force_fuse(point_ids, map_image_ids, batch, llr, changed, prior: float
         sums[m] = sums.get(m, 0.0) + v
     out = {}
     for p, batches in per_image.items():
-        ordered = sorted(batches)
         total = prior
-        for k, b in enumerate(ordered):
+        for k, b in enumerate(sorted(batches)):
             batch_sum = sum(min(image_cap, max(-image_cap, v)) for v in batches[b].values())
-            total += min(cap, max(-cap, batch_sum)) * decay ** (len(ordered) - 1 - k)
+            if k:  # the Markov step, written for either sign of the log-odds without overflow
+                e = math.exp(-abs(total))
+                flip = math.log(((1 - switch) + switch * e) / (switch + (1 - switch) * e))
+                total = flip if total >= 0 else -flip
+            total += min(cap, max(-cap, batch_sum))
         out[p] = total
     return out
 
@@ -263,13 +287,13 @@ def main(ws: Workspace, options: EvidenceOptions) -> dict:
         llr = options.vote_llrs()[vote_kinds(votes["changed"], votes["in_mask"], votes["probe"])]
         has = points >= 0
         fused_all = fuse(points[has], votes["map_image_id"][has], votes["batch"][has], llr[has], votes["changed"][has],
-                         options.prior_log_odds, options.image_cap, options.batch_cap, options.batch_decay)
+                         options.prior_log_odds, options.image_cap, options.batch_cap, options.batch_switch)
         dropped = np.isin(votes["batch"], [batches.index(b) for b in options.drop_batches])
         kept = has & ~dropped
         # The states leave the dropped batches out; every batch's contribution is kept all the same.
         fused = fused_all if not dropped.any() else fuse(
             points[kept], votes["map_image_id"][kept], votes["batch"][kept], llr[kept], votes["changed"][kept],
-            options.prior_log_odds, options.image_cap, options.batch_cap, options.batch_decay)
+            options.prior_log_odds, options.image_cap, options.batch_cap, options.batch_switch)
         # Every point of the map: those with votes, and those that may take their neighbours'.
         ids, xyz = np.asarray(geometry.point_ids), np.asarray(geometry.point_xyz)
         at = np.searchsorted(ids, fused.point_ids)

@@ -152,12 +152,17 @@ def _run_batch(ws: Workspace, options: BatchOptions, before_stage=None) -> dict:
             counts = summarise_changes(ws)["summary"]
         changes = {k: counts[k] for k in changes}
     with Store(ws.database, readonly=True) as store:
-        status = [p.status for p in store.pairs()]
+        pairs = store.pairs()
+        status = [p.status for p in pairs]
         masters = len(store.master_mask_pair_counts())
         num_queries = len(store.query_image_ids())
+        ids = store.image_ids_by_name()
+        batch_ids = {ids[name] for name in result.added + result.skipped if name in ids}
+    aligned = ("aligned", "detected")
     summary = {"batch": result.batch, "queries": num_queries,
                "queries_in_batch": len(result.added) + len(result.skipped), "pairs": len(status),
-               "aligned": sum(st in ("aligned", "detected") for st in status),
+               "aligned": sum(st in aligned for st in status),
+               "aligned_in_batch": sum(p.status in aligned for p in pairs if p.query_image_id in batch_ids),
                "masks": sum(st == "detected" for st in status), "master_masks": masters,
                "points_changed": changes["points_changed"],
                "points_changed_direct": changes["points_changed_direct"],

@@ -174,7 +174,7 @@ def _process(ws: Workspace, inbox: Path, folder: Path, options: WatchOptions, ch
         return False
     _moved(folder, inbox / DONE)
     s = result["summary"]
-    report(f"{folder.name}: {s['queries_in_batch']} queries, {s['aligned']} pairs aligned, "
+    report(f"{folder.name}: {s['queries_in_batch']} queries, {s['aligned_in_batch']} pairs aligned, "
            f"{s['points_changed']} points changed, {time.perf_counter() - started:.0f} s")
     return True
 

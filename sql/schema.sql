@@ -127,7 +127,7 @@ CREATE TABLE IF NOT EXISTS cd_point_changes (
 CREATE TABLE IF NOT EXISTS cd_point_evidence (
     point3D_id       INTEGER NOT NULL,
     batch            TEXT    NOT NULL,
-    log_odds         REAL    NOT NULL,  -- this batch's votes, capped (before the decay of older batches)
+    log_odds         REAL    NOT NULL,  -- this batch's votes, capped (before it is combined with the older batches)
     votes_changed    INTEGER NOT NULL,
     votes_unchanged  INTEGER NOT NULL,
     PRIMARY KEY (point3D_id, batch)

@@ -32,7 +32,7 @@ def _fused_states(points, batches, changed, in_mask, probe=None, options=DEFAULT
     map_images = np.arange(len(points)) if map_images is None else np.asarray(map_images)
     llr = options.vote_llrs()[vote_kinds(changed, in_mask, probe)]
     f = fuse(points, map_images, batches, llr, changed, options.prior_log_odds, options.image_cap, options.batch_cap,
-             options.batch_decay)
+             options.batch_switch)
     return dict(zip(f.point_ids.tolist(), (evidence.STATES[s] for s in states_of(f.log_odds, options.min_confidence))))
 
 
@@ -72,9 +72,26 @@ def test_the_newest_batch_wins():
     changed = [True] * 10 + [False] * 10 + [False] * 10 + [True] * 10
     in_mask = changed
     assert _fused_states(points, batches, changed, in_mask) == {1: "unchanged", 2: "changed"}
-    # Without the decay the two batches cancel: too little evidence either way.
-    no_decay = EvidenceOptions(batch_decay=1.0, progress=False)
+    # Without forgetting the two batches cancel: too little evidence either way.
+    no_decay = EvidenceOptions(batch_switch=0.0, progress=False)
     assert set(_fused_states(points, batches, changed, in_mask, options=no_decay).values()) == {"unknown"}
+
+
+def test_small_batches_that_agree_add_up_and_a_long_change_undone_follows_the_newer():
+    # Point 1: one mask covers it in each of 20 batches (a query or two per batch pass by).
+    # Points 2 and 3: the same 20 batches, then two unchanged votes in each of 3 and of 5
+    # batches (the change undone): 2 is no longer changed (a release keeps it), 3 is unchanged.
+    undone = [b for b in range(20, 25) for _ in range(2)]
+    points = [1] * 20 + [2] * 26 + [3] * 30
+    batches = list(range(20)) + list(range(20)) + undone[:6] + list(range(20)) + undone
+    changed = [True] * 20 + [True] * 20 + [False] * 6 + [True] * 20 + [False] * 10
+    states = _fused_states(points, batches, changed, changed)
+    assert states == {1: "changed", 2: "unknown", 3: "unchanged"}
+    # Each batch alone is too little: the older batches must count.
+    newest_only = EvidenceOptions(batch_switch=0.5, progress=False)
+    assert _fused_states(points[:20], batches[:20], changed[:20], changed[:20], options=newest_only) == {1: "unknown"}
+    # The log-odds carried never pass log((1 - p) / p), so the change undone is followed.
+    np.testing.assert_allclose(evidence.carried(np.array([50.0, -50.0, 0.0]), 0.01), [np.log(99), -np.log(99), 0])
 
 
 def test_a_point_no_query_judged_takes_its_neighbours_evidence():
@@ -98,8 +115,8 @@ def test_fusion_equals_the_brute_force_reference():
     changed, in_mask, probe = rng.random(n) < 0.3, rng.random(n) < 0.3, rng.random(n) < 0.2
     map_images = rng.integers(1, 20, n)
     llr = DEFAULTS.vote_llrs()[vote_kinds(changed, in_mask, probe)]
-    f = fuse(points, map_images, batches, llr, changed, -1.0, 2.0, 6.0, 0.5)
-    reference = brute_force_fuse(points, map_images, batches, llr, changed, -1.0, 2.0, 6.0, 0.5)
+    f = fuse(points, map_images, batches, llr, changed, -1.0, 2.0, 6.0, 0.05)
+    reference = brute_force_fuse(points, map_images, batches, llr, changed, -1.0, 2.0, 6.0, 0.05)
     assert sorted(reference) == f.point_ids.tolist()
     np.testing.assert_allclose(f.log_odds, [reference[p] for p in f.point_ids.tolist()], atol=1e-9)
     assert f.votes_total.sum() == n and f.votes_changed.sum() == changed.sum()
