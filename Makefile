@@ -58,6 +58,8 @@ benchmark: $(STAMP)
 	$(BIN)/python benchmarks/bench_localize.py $(SAMPLE)/real_photos/castle-P30 $(SAMPLE)/real_photos/fountain-P11
 	$(BIN)/python benchmarks/compare_sets.py
 	$(BIN)/python benchmarks/releases_sample.py --remap-last
+	$(BIN)/python benchmarks/timeline_sample.py --work $(SAMPLE)/timeline
+	$(BIN)/python benchmarks/timeline_sample.py --work $(SAMPLE)/timeline --seed 1
 
 clean-sample:
 	rm -rf $(SAMPLE)
