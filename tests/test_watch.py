@@ -18,7 +18,8 @@ from colmap_cd.workspace import ImageReader, Workspace
 
 
 def _inbox(street, root, batches=((0, 4), (4, 4)), bad=True):
-    """An inbox of query batches of the street (start, count), READY in order, and a bad one last."""
+    """An inbox of query batches of the street (start, count), READY in order, and a bad one
+    after the first."""
     inbox = root / "inbox"
     for k, (start, n) in enumerate(batches):
         folder = inbox / f"b{k + 1}"
@@ -36,7 +37,7 @@ def _inbox(street, root, batches=((0, 4), (4, 4)), bad=True):
         (folder / "images").mkdir(parents=True)
         (folder / "poses.txt").write_text("x.jpg 1 0 0 0 nan 0 0\n")
         (folder / "READY").touch()
-        os.utime(folder / "READY", ns=(len(batches) * 10**9,) * 2)
+        os.utime(folder / "READY", ns=(5 * 10**8,) * 2)
     return inbox
 
 
@@ -53,10 +54,10 @@ def test_watch_once_processes_the_ready_batches_in_order_and_sets_the_bad_one_as
     lines = []
     assert watch(map_copy, inbox, WatchOptions(once=True, progress=False, num_workers=1, release_every=2),
                  report=lines.append) == 2
-    assert [line.split(":")[0] for line in lines] == ["b1", "b2", "release", "bad"]
-    assert "4 queries" in lines[0] and "failed (" in lines[3] and "non-finite" in lines[3]
+    assert [line.split(":")[0] for line in lines] == ["b1", "bad", "b2", "release"]
+    assert "4 queries" in lines[0] and "failed (" in lines[1] and "non-finite" in lines[1]
     # Eight queries mark no point at the release's confidence: the release finds nothing to do.
-    assert lines[2] == "release: the map has not changed since version 0"
+    assert lines[3] == "release: the map has not changed since version 0"
     assert sorted(p.name for p in (inbox / "done").iterdir()) == ["b1", "b2"]
     assert "non-finite" in (inbox / "failed" / "bad.error.txt").read_text()
     assert (inbox / "unfinished").is_dir()
