@@ -2,7 +2,7 @@
 the changes happening meanwhile (issue 25).
 
     python benchmarks/timeline_sample.py [--size medium] [--batches 24] [--seed 0]
-        [--release-every 4] [--work DIR] [--workers N] [--localize 0,1,3,6]
+        [--release-every 4] [--work DIR] [--workers N] [--localize 0,1,3,6] [--config FILE.toml]
 
 Builds the street with ``synth --batches`` (kept in --work; some changes there from the first
 batch, some later, one undone half-way), then drops its batches into an inbox one at a time,
@@ -49,11 +49,13 @@ def undone_points(street: Path) -> set[int]:
     return {p for p, s in before.items() if s == "changed" and after[p] == "unchanged"}
 
 
-def watch_once(ws: Workspace, inbox: Path, street: Path, release_every: int, workers: int) -> tuple[list[str], float]:
+def watch_once(ws: Workspace, inbox: Path, street: Path, release_every: int, workers: int,
+               config: Path | None) -> tuple[list[str], float]:
     started = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "colmap_cd.cli", "watch", str(ws.root), str(inbox), "--once", "--quiet",
                            "--release-every", str(release_every), "--semantics", f"labels:{street / 'gt' / 'semantics'}",
-                           "--workers", str(workers)], capture_output=True, text=True)
+                           "--workers", str(workers), *(["--config", str(config)] if config else [])],
+                          capture_output=True, text=True)
     if proc.returncode:
         raise SystemExit(f"watch failed: {proc.stderr.strip()}")
     return proc.stdout.splitlines(), time.perf_counter() - started
@@ -68,6 +70,7 @@ def main() -> int:
     parser.add_argument("--localize", default="0,1,3,6", help="versions to localise against (0: the map as built)")
     parser.add_argument("--work", type=Path)
     parser.add_argument("--workers", type=int, default=0)
+    parser.add_argument("--config", type=Path, help="run's TOML options for every batch (e.g. [evidence] batch-switch)")
     args = parser.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="timeline_sample_"))
     work.mkdir(parents=True, exist_ok=True)
@@ -97,7 +100,7 @@ def main() -> int:
         name = f"{b:03d}"
         shutil.copytree(street / "batches" / name, inbox / name)
         (inbox / name / "READY").touch()
-        lines, seconds = watch_once(ws, inbox, street, args.release_every, args.workers)
+        lines, seconds = watch_once(ws, inbox, street, args.release_every, args.workers, args.config)
         batch_line = next(line for line in lines if line.startswith(f"{name}:"))
         parts = batch_line.split(", ")
         queries, aligned = parts[0].split()[1], parts[1].split()[0]
