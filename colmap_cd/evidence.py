@@ -35,7 +35,7 @@ queries of one afternoon). Batches are combined in the order they arrived as the
 of a two-state Markov chain: between two batches that see the point, its state flips with
 probability ``batch_switch`` (p), so the log-odds L carried from the older batches becomes
 log(((1 - p) e^L + p) / (p e^L + 1 - p)) before the newer batch's sum is added. That is L
-itself while L is small, and never more than log((1 - p) / p) either way (4.6 with p = 0.01):
+itself while L is small, and never more than log((1 - p) / p) either way (2.9 with p = 0.05):
 batches that agree add up, as one batch's votes do, and a change undone, or an old false alarm,
 follows the newer queries once they say so with that much evidence. With the prior (added
 with the first batch), the point's log-odds L and its confidence P(changed) = 1 / (1 + exp(-L)): ``changed``
@@ -93,7 +93,7 @@ class EvidenceOptions(StageOptions):
     image_cap: float = option(3.0, "one map image's summed log-odds of a point in one batch is capped at this, both "
                               "ways (its keypoint compared with many queries)")
     batch_cap: float = option(8.0, "one batch's summed log-odds of a point is capped at this, both ways")
-    batch_switch: float = option(0.01, "the chance that a point's state flips between two batches that see it: "
+    batch_switch: float = option(0.05, "the chance that a point's state flips between two batches that see it: "
                                  "the older batches' log-odds count up to log((1 - p) / p) either way; 0: they "
                                  "add up without bound, 0.5: the newest batch alone")
     min_confidence: float = option(0.9, "changed when P(changed) is at least this, unchanged when at most 1 minus "

@@ -79,12 +79,12 @@ def test_the_newest_batch_wins():
 
 def test_small_batches_that_agree_add_up_and_a_long_change_undone_follows_the_newer():
     # Point 1: one mask covers it in each of 20 batches (a query or two per batch pass by).
-    # Points 2 and 3: the same 20 batches, then two unchanged votes in each of 3 and of 5
+    # Points 2 and 3: the same 20 batches, then two unchanged votes in each of 1 and of 3
     # batches (the change undone): 2 is no longer changed (a release keeps it), 3 is unchanged.
-    undone = [b for b in range(20, 25) for _ in range(2)]
-    points = [1] * 20 + [2] * 26 + [3] * 30
-    batches = list(range(20)) + list(range(20)) + undone[:6] + list(range(20)) + undone
-    changed = [True] * 20 + [True] * 20 + [False] * 6 + [True] * 20 + [False] * 10
+    undone = [b for b in range(20, 23) for _ in range(2)]
+    points = [1] * 20 + [2] * 22 + [3] * 26
+    batches = list(range(20)) + list(range(20)) + undone[:2] + list(range(20)) + undone
+    changed = [True] * 20 + [True] * 20 + [False] * 2 + [True] * 20 + [False] * 6
     states = _fused_states(points, batches, changed, changed)
     assert states == {1: "changed", 2: "unknown", 3: "unchanged"}
     # Each batch alone is too little: the older batches must count.
