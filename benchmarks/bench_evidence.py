@@ -7,7 +7,7 @@ Synthetic arrays shaped like a city's map: ``--images`` map images of 2,000 keyp
 (map image, keypoint, changed, in the mask, of a rejected pair, batch), as ``cd_feature_votes``
 holds them; the points spread over a street 10 m wide and 15 m high, 40 m of it per 100 map
 images. Times, on one core: the votes' 3D points (``vote_points``), their log-likelihood ratios,
-the fusion (``fuse``: per map image and per batch capped, older batches decayed), the states, and the points
+the fusion (``fuse``: per map image and per batch capped, batches chained), the states, and the points
 without a state of their own taking their neighbours' (``from_neighbours``, a k-d tree); then
 the same fusion by dictionaries and loops (``brute_force_fuse``). Exits 1 when the two differ.
 """
