@@ -192,19 +192,16 @@ def _kept_images(ws: Workspace, folder: Path) -> Path:
         raise InputError(f"{source}: no such image folder")
     partial = kept.parent.parent / f".{folder.name}.partial"
     shutil.rmtree(partial, ignore_errors=True)
-    for path in sorted(source.rglob("*")):
-        target = partial / "images" / path.relative_to(source)
-        if path.is_dir():
-            target.mkdir(parents=True, exist_ok=True)
-            continue
-        target.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            os.link(path, target)
-        except OSError:
-            shutil.copy2(path, target)
-    (partial / "images").mkdir(parents=True, exist_ok=True)
+    shutil.copytree(source, partial / "images", copy_function=_link_or_copy)
     os.rename(partial, kept.parent)
     return kept
+
+
+def _link_or_copy(source: str, target: str) -> None:
+    try:
+        os.link(source, target)
+    except OSError:
+        shutil.copy2(source, target)
 
 
 def _release_due(ws: Workspace, inbox: Path, options: WatchOptions) -> bool:
