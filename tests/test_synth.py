@@ -108,7 +108,14 @@ def test_changed_points_lie_at_the_changes(street):
 def test_same_seed_same_dataset_through_the_command_line(street, tmp_path, capsys):
     again = tmp_path / "again"
     assert cli(["synth", str(again), "--seed", "0", "--size", "small", "--workers", "2", "--quiet"]) == 0
-    assert capsys.readouterr().out.startswith(f"{again}: 48 map images, 186 queries, 13177 3D points (1507 changed)")
+    # The counts are the street's own, not figures of one machine: the last bits of rendering
+    # follow the CPU's SIMD, so another CPU draws a street with a few points more or fewer.
+    n_points = len(pycolmap.Reconstruction(street / "map" / "sparse" / "0").points3D)
+    states = (street / "gt" / "points3D_state.txt").read_text().splitlines()[1:]
+    n_changed = sum(line.split()[1] == "changed" for line in states)
+    assert 12000 < n_points < 15000 and 1000 < n_changed < 2000
+    assert capsys.readouterr().out.startswith(
+        f"{again}: 48 map images, 186 queries, {n_points} 3D points ({n_changed} changed)")
     for sub in ("map/images", "queries/images", "localization/images", "gt/semantics", "gt/change_masks"):
         names = sorted(p.name for p in (street / sub).iterdir())
         assert names == sorted(p.name for p in (again / sub).iterdir())
