@@ -272,10 +272,10 @@ def versions(ws: Workspace) -> list[dict]:
     status (base, released, withdrawn), current, counts, stored_bytes, changelog counts."""
     store, headers = open_workspace(ws, readonly=True, full_model=False)
     try:
-        current, stored = store.current_release(), store.release_change_bytes()
+        current, stored, releases = store.current_release(), store.release_change_bytes(), store.releases()
         rows = [{"version": 0, "parent": None, "created_at": None, "status": "base", "current": current == 0,
                  "counts": {"images": len(headers.images), "points3D": headers.num_points3D}, "stored_bytes": 0}]
-        for r in store.releases():
+        for r in releases:
             rows.append({"version": r.version, "parent": r.parent, "created_at": r.created_at, "status": r.status,
                          "current": r.version == current, "counts": r.manifest["counts"],
                          "stored_bytes": stored.get(r.version, 0), "batches": r.manifest["batches"],
@@ -284,7 +284,7 @@ def versions(ws: Workspace) -> list[dict]:
                          "images_added": len(r.changelog["images"]["added"]),
                          "significantly_changed_map_images": len(r.changelog["significantly_changed_map_images"])})
         published = published_version(ws)
-        if store.releases() and published != current:
+        if releases and published != current:
             log.warning("%s holds version %s, not the current %d: the next release or rollback rewrites it",
                         current_folder(ws), published, current)
         return rows
