@@ -120,10 +120,13 @@ def test_redetecting_with_other_options_invalidates_master_masks(propagated_stre
     """run_stage compares the recorded options (here with a body that detects nothing, which
     is all this needs) and clears detect's results and everything downstream."""
     ws = copy_workspace(propagated_street)
+    with Store(ws.database) as s:
+        detected = [p.pair_id for p in s.pairs("detected")]
+    assert len(detected) > 100
     options = detect.DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}", min_segment_votes=7)
     run_stage(ws, "detect", options, lambda ctx: None)
     with Store(ws.database) as s:
-        assert len(s.pairs("aligned")) == 163 and not s.pairs("detected")
+        assert [p.pair_id for p in s.pairs("aligned")] == detected and not s.pairs("detected")
         assert s.master_masks() == [] and s.observation_changes("direct") == [] and s.point_changes() == []
         assert s.global_descriptors(s.global_descriptor_backends()[0])  # describe does not depend on detect
 

@@ -105,7 +105,9 @@ def test_detect_and_evaluate_commands(detected_street, street, copy_workspace, c
     assert code == 0 and out.strip() == "every aligned pair has its change masks already: nothing to do"
     code, out, _ = _run(capsys, "evaluate", "masks", ws.root, "--gt", street / "gt" / "change_masks", "--json")
     result = json.loads(out)
-    assert code == 0 and result["side"] == "map" and result["num_masks"] == 163
+    with Store(ws.database, readonly=True) as store:
+        num_detected = len(store.pairs("detected"))
+    assert code == 0 and result["side"] == "map" and result["num_masks"] == num_detected > 100
     assert result["pooled"]["F1"] >= 0.84  # measured on seed 0: 0.849
     code, _, err = _run(capsys, "detect", ws.root, "--batch-size", "0")
     assert code == 2 and err.strip() == "colmap-cd: error: --batch-size must be at least 1, got 0"

@@ -220,7 +220,8 @@ def test_changed_points_on_the_sample(propagated_street, street):
     # their neighbours (nuisance points included).
     assert result["direct"]["predicted"] > 500 and result["pairs"]["predicted"] > 300
     assert result["neighbours"]["predicted"] > 200 and result["neighbours"]["precision"] >= 0.9
-    assert result["nuisance_left_out"] == 530
+    states = (street / "gt" / "points3D_state.txt").read_text().splitlines()[1:]
+    assert result["nuisance_left_out"] == sum(line.split()[1] == "nuisance" for line in states) > 0
 
 
 def test_changes_command_prints_states_and_confidence(propagated_street, capsys):
