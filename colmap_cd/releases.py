@@ -57,7 +57,8 @@ def current_folder(ws: Workspace) -> Path:
 class ReleaseOptions(StageOptions):
     remap: bool = option(False, "re-map the changed areas by SfM and merge them (remap's defaults) before releasing")
     # export's default, chosen on the sample's seed 0 (benchmarks/README.md, "Issue 22").
-    min_confidence: float = option(0.9, "the confidence of change a 3D point needs to be left out")
+    min_confidence: float = option(0.9, "the confidence of change a 3D point needs to be left out (with --remap: "
+                                        "remap leaves out the points evidence marked changed)")
 
     def check(self):
         self.require("min_confidence", 0 < self.min_confidence < 1, "must be in (0, 1)")
