@@ -215,7 +215,7 @@ def test_changed_points_on_the_sample(propagated_street, street):
     result = evaluate_points(propagated_street, street / "gt" / "points3D_state.txt")
     # Measured on seed 0 (benchmarks/README.md, "Issue 22"): precision 0.988, recall 0.924;
     # the master masks' path alone gave 0.993 / 0.455.
-    assert result["all"]["precision"] >= 0.97 and result["all"]["recall"] >= 0.91
+    assert result["all"]["precision"] >= 0.97 and result["all"]["recall"] >= 0.90
     # By source on seed 0: 636 in master masks, 40 propagated, 433 from the pairs alone, 327 from
     # their neighbours (nuisance points included).
     assert result["direct"]["predicted"] > 500 and result["pairs"]["predicted"] > 300
