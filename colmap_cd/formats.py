@@ -121,7 +121,8 @@ def read_poses(path: Path) -> list[PoseEntry]:
         name = validate_image_name(fields[0], where)
         values = _numbers(fields[1:], where, "pose")
         q = values[:4]
-        norm = float(np.linalg.norm(q))
+        with np.errstate(over="ignore"):  # a huge quaternion has norm inf, refused below
+            norm = float(np.linalg.norm(q))
         if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
             raise InputError(f"{where}: quaternion norm {norm:.6f} is not 1 (tolerance "
                              f"{QUATERNION_NORM_TOLERANCE:g})")
