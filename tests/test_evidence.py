@@ -12,7 +12,7 @@ from colmap_cd import evidence
 from colmap_cd.cli import main as cli
 from colmap_cd.detect import DetectOptions, DetectWorker
 from colmap_cd.errors import InputError
-from colmap_cd.evaluate import evaluate_points
+from colmap_cd.evaluate import evaluate_points, read_point_states
 from colmap_cd.evidence import EvidenceOptions, brute_force_fuse, from_neighbours, fuse, states_of, vote_kinds
 from colmap_cd.keypoint_states import CHANGED, UNCHANGED
 from colmap_cd.map_geometry import map_geometry
@@ -220,8 +220,8 @@ def test_changed_points_on_the_sample(propagated_street, street):
     # their neighbours (nuisance points included).
     assert result["direct"]["predicted"] > 500 and result["pairs"]["predicted"] > 300
     assert result["neighbours"]["predicted"] > 200 and result["neighbours"]["precision"] >= 0.9
-    states = (street / "gt" / "points3D_state.txt").read_text().splitlines()[1:]
-    assert result["nuisance_left_out"] == sum(line.split()[1] == "nuisance" for line in states) > 0
+    states = read_point_states(street / "gt" / "points3D_state.txt")
+    assert result["nuisance_left_out"] == list(states.values()).count("nuisance") > 0
 
 
 def test_changes_command_prints_states_and_confidence(propagated_street, capsys):

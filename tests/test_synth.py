@@ -11,6 +11,7 @@ import pytest
 
 from colmap_cd.cli import main as cli
 from colmap_cd.errors import InputError
+from colmap_cd.evaluate import read_point_states
 from colmap_cd.formats import read_poses
 from colmap_cd.synth import cameras as cams
 from colmap_cd.synth.build import SynthOptions, build_dataset, render_view
@@ -111,8 +112,7 @@ def test_same_seed_same_dataset_through_the_command_line(street, tmp_path, capsy
     # The counts are the street's own, not figures of one machine: the last bits of rendering
     # follow the CPU's SIMD, so another CPU draws a street with a few points more or fewer.
     n_points = len(pycolmap.Reconstruction(street / "map" / "sparse" / "0").points3D)
-    states = (street / "gt" / "points3D_state.txt").read_text().splitlines()[1:]
-    n_changed = sum(line.split()[1] == "changed" for line in states)
+    n_changed = list(read_point_states(street / "gt" / "points3D_state.txt").values()).count("changed")
     assert 12000 < n_points < 15000 and 1000 < n_changed < 2000
     assert capsys.readouterr().out.startswith(
         f"{again}: 48 map images, 186 queries, {n_points} 3D points ({n_changed} changed)")
