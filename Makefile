@@ -26,8 +26,9 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
-# The inner loop: unit tests and one small end-to-end batch, a few minutes on 2 cores.
+# The inner loop: the linter, unit tests and one small end-to-end batch, a few minutes on 2 cores.
 check: $(STAMP)
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q -m "not slow"
 
 benchmark: $(STAMP)

@@ -18,11 +18,11 @@ from pathlib import Path
 
 import cv2  # noqa: F401  (before pycolmap)
 import numpy as np
-
-from colmap_cd import align, pairs
-from colmap_cd.store import Store
-from colmap_cd.synth.geometry import pair_transfer_errors
 from sample_workspace import ingested_workspace, run_from_command_line, sample_street
+
+from colmap_cd.db.store import Store
+from colmap_cd.stages import align, pairs
+from colmap_cd.tools.synth.geometry import pair_transfer_errors
 
 
 def run(street: Path | None, num_workers: int):

@@ -19,8 +19,16 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from colmap_cd.evidence import (EvidenceOptions, brute_force_fuse, confidence_of, from_neighbours, fuse, states_of,
-                                vote_kinds, vote_points)
+from colmap_cd.stages.evidence import (
+    EvidenceOptions,
+    brute_force_fuse,
+    confidence_of,
+    from_neighbours,
+    fuse,
+    states_of,
+    vote_kinds,
+    vote_points,
+)
 
 KEYPOINTS_PER_IMAGE = 2000
 

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from sample_workspace import sample_street
 from skimage.segmentation import felzenszwalb as skimage_felzenszwalb
 
-from colmap_cd.segmentation.felzenszwalb import felzenszwalb
-from sample_workspace import sample_street
+from colmap_cd.kernel.segmentation.felzenszwalb import felzenszwalb
 
 SCALE, SIGMA, MIN_SIZE = 400, 0.8, 400
 DEFAULT_TSUNAMI = Path(__file__).resolve().parents[2] / "shared" / "data" / "tsunami_dev"
@@ -77,7 +77,8 @@ def main():
         street = sample_street(args.street, Path(tmp))
         paths = sorted((street / "map" / "images").glob("*.jpg"))[: args.images // 2]
         paths += sorted((street / "queries" / "images").glob("*.jpg"))[: args.images - len(paths)]
-        print("| images | implementation | s per image | speed-up | segments per image | same segments as scikit-image's "
+        print("| images | implementation | s per image | speed-up | segments per image "
+              "| same segments as scikit-image's "
               "| same ids |")
         print("|---|---|---|---|---|---|---|")
         exact = rows("sample street", [np.ascontiguousarray(cv2.imread(str(p))[..., ::-1]) for p in paths])

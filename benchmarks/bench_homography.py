@@ -10,7 +10,7 @@ import time
 import cv2
 import numpy as np
 
-from colmap_cd.homography import params_to_H, ransac_5dof, transfer
+from colmap_cd.kernel.homography import params_to_H, ransac_5dof, transfer
 
 N, REPEATS = 2000, 7
 

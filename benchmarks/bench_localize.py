@@ -24,14 +24,14 @@ import cv2  # noqa: F401  (before pycolmap)
 import numpy as np
 import pycolmap
 
-from colmap_cd import localize as loc
-from colmap_cd.describe import load_descriptors
-from colmap_cd.executors import LocalExecutor
-from colmap_cd.features import extract_sift
+from colmap_cd.colmap.features import extract_sift
+from colmap_cd.db.store import Store
 from colmap_cd.formats import read_intrinsics, read_poses
-from colmap_cd.matching import mutual_ratio_matches
-from colmap_cd.poses import quaternions_to_rotations
-from colmap_cd.store import Store
+from colmap_cd.kernel.matching import mutual_ratio_matches
+from colmap_cd.kernel.poses import quaternions_to_rotations
+from colmap_cd.stages.describe import load_descriptors
+from colmap_cd.stages.executors import LocalExecutor
+from colmap_cd.tools import localize as loc
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from real_photos import DATA, read_true_camera  # noqa: E402
@@ -100,7 +100,8 @@ def run(work: Path, setting: str, workers: int) -> dict:
     features = extract_sift(images, [e.name for e in entries], extraction, progress=False)
     extract_s = (time.perf_counter() - extract_started) / len(entries)
     units = loc.query_units(images, entries, features, describer)
-    index_class, task = (loc.MapIndex, loc.localize_query) if setting == "today" else (ExhaustiveIndex, exhaustive_query)
+    index_class, task = ((loc.MapIndex, loc.localize_query) if setting == "today"
+                         else (ExhaustiveIndex, exhaustive_query))
     state = partial(index_class, ws / "sparse" / "0", ws / "database.db", spec, options)
     rows = list(LocalExecutor(workers).map(units, task, state, False, unit="query", desc="localize"))
     wall = (time.perf_counter() - started) / len(entries)

@@ -22,15 +22,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pycolmap
+from sample_workspace import built_street, ingested_workspace, work_folder
 from scipy.spatial import cKDTree
 from threadpoolctl import threadpool_limits
 
-from colmap_cd import pairs
-from colmap_cd.change_masks import median_nn_distance
-from colmap_cd.matching import mutual_ratio_matches
-from colmap_cd.store import Store
-from colmap_cd.workspace import Workspace
-from sample_workspace import built_street, ingested_workspace, work_folder
+from colmap_cd.colmap.workspace import Workspace
+from colmap_cd.db.store import Store
+from colmap_cd.kernel.change_masks import median_nn_distance
+from colmap_cd.kernel.matching import mutual_ratio_matches
+from colmap_cd.stages import pairs
 
 RATIO = 0.8
 
@@ -121,7 +121,8 @@ def main():
                 for label, fn in runs:
                     seconds, out = timed(fn, items)
                     values = values if values is not None else np.array(out)
-                    print(f"| {label} | {threads or 'all'} | {seconds:.4f} | {np.abs(np.array(out) - values).max():.2g} |",
+                    error = np.abs(np.array(out) - values).max()
+                    print(f"| {label} | {threads or 'all'} | {seconds:.4f} | {error:.2g} |",
                           flush=True)
     sys.exit(0)
 

@@ -1,5 +1,5 @@
 """QMGIPS pair selection at the paper's D285 scale: 17,652 map poses x 1,945 query poses along
-a street, k-d tree selection (colmap_cd.pairs.select_pairs) against brute-force numpy, one core.
+a street, k-d tree selection (colmap_cd.stages.pairs.select_pairs) against brute-force numpy, one core.
 
     OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/bench_pairs.py
 """
@@ -14,7 +14,7 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from colmap_cd.pairs import brute_force_pairs, select_pairs  # noqa: E402
+from colmap_cd.stages.pairs import brute_force_pairs, select_pairs  # noqa: E402
 
 NUM_MAP, NUM_QUERY = 17_652, 1_945
 

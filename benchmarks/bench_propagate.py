@@ -18,8 +18,14 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from colmap_cd.propagate import (ImageObservations, MasterVerdicts, PropagateOptions, brute_force_indirect,
-                                 choose_masters, indirect_marks)
+from colmap_cd.stages.propagate import (
+    ImageObservations,
+    MasterVerdicts,
+    PropagateOptions,
+    brute_force_indirect,
+    choose_masters,
+    indirect_marks,
+)
 
 
 def synthetic_map(num_images: int, num_masters: int, points_per_image: int, seed: int = 0):

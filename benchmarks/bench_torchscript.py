@@ -18,7 +18,7 @@ import cv2  # noqa: F401  (before pycolmap, which colmap_cd imports)
 import numpy as np
 import torch
 
-from colmap_cd.segmentation.semantic import semantic_backend
+from colmap_cd.kernel.segmentation.semantic import semantic_backend
 
 
 class SmallFCN(torch.nn.Module):

@@ -26,7 +26,6 @@ import time
 from pathlib import Path
 
 import psutil
-
 from city_workspace import build_city
 from executors import peak_tree_memory
 from sample_workspace import built_street, work_folder
@@ -86,7 +85,8 @@ def run_batch(table: Table, where: str, ws: Path, images: Path, poses: Path, int
     table.row(where, batch, n, before, "queries add (SIFT, 2 threads)", "", 0, seconds, peak)
     pairs_before = count(ws, "cd_pairs")
     seconds, peak = colmap_cd("pairs", ws)
-    table.row(where, batch, n, before, f"pairs ({queries_before + n} queries x {count(ws, 'images') - queries_before - n}"
+    map_images = count(ws, 'images') - queries_before - n
+    table.row(where, batch, n, before, f"pairs ({queries_before + n} queries x {map_images}"
               " map images)", "", count(ws, "cd_pairs") - pairs_before, seconds, peak)
     cluster = None
     if executor == "dask":

@@ -133,7 +133,8 @@ def _copy_queries(street: Path, out: Path, num_queries: int) -> int:
             name = block_name(block, entry.name)
             lines.append(f"{name} {' '.join(repr(float(v)) for v in q)} {' '.join(repr(float(v)) for v in t)}")
             intr = intrinsics[entry.name]
-            cams.append(f"{name} {intr.model} {intr.width} {intr.height} {' '.join(repr(float(v)) for v in intr.params)}")
+            params = ' '.join(repr(float(v)) for v in intr.params)
+            cams.append(f"{name} {intr.model} {intr.width} {intr.height} {params}")
     (folder / "poses.txt").write_text("\n".join(lines) + "\n")
     (folder / "intrinsics.txt").write_text("\n".join(cams) + "\n")
     return blocks

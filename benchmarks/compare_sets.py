@@ -36,13 +36,13 @@ import cv2  # noqa: F401  (before pycolmap)
 import numpy as np
 import pycolmap
 
-from colmap_cd.compare import compare_images, compare_options, image_difference, read_image
 from colmap_cd.errors import InputError
 from colmap_cd.formats import read_poses
-from colmap_cd.metrics import confusion, scores
-from colmap_cd.poses import centres_and_axes, quaternions_to_rotations
-from colmap_cd.segmentation.visual import SuperpixelOptions
-from colmap_cd.synth.build import SynthOptions, build_dataset
+from colmap_cd.kernel.metrics import confusion, scores
+from colmap_cd.kernel.poses import centres_and_axes, quaternions_to_rotations
+from colmap_cd.kernel.segmentation.visual import SuperpixelOptions
+from colmap_cd.tools.compare import compare_images, compare_options, image_difference, read_image
+from colmap_cd.tools.synth.build import SynthOptions, build_dataset
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import real_photos  # noqa: E402
@@ -60,7 +60,8 @@ CANDIDATES = {
     "density 0.75": {"segment_min_density": 0.75},
     "density 1": {"segment_min_density": 1.0},
     "density 0, finer segments (scale 200, min 200 px)": {
-        "segment_min_density": 0.0, "superpixels": SuperpixelOptions(felzenszwalb_scale=200, felzenszwalb_min_size=200)},
+        "segment_min_density": 0.0,
+        "superpixels": SuperpixelOptions(felzenszwalb_scale=200, felzenszwalb_min_size=200)},
     "density 0, segment ratio 0.8": {"segment_min_density": 0.0, "segment_change_ratio": 0.8},
     "density 0, A's side only (no combined sides)": {"segment_min_density": 0.0, "combine_sides": False},
     "density 0, no guided search (detect's)": {"segment_min_density": 0.0, "guided_search_px": 0.0},
@@ -146,9 +147,11 @@ def main() -> int:
                 build_dataset(folder, SynthOptions(seed=seed, preset=preset, progress=False, overwrite=True))
             key = "synth, seed 0 (tuning)" if seed == 0 else "synth, held seeds"
             sets.setdefault(key, []).extend(
-                (read_image(a), read_image(b), gt, None, "auto") for a, b, gt in street_pairs(folder, args.pairs_per_street))
+                (read_image(a), read_image(b), gt, None, "auto")
+                for a, b, gt in street_pairs(folder, args.pairs_per_street))
     for name in () if args.tsunami_only else ("fountain-P11", "castle-P30"):
-        sets[f"{name}, poster"] = [(a, b, gt, clean, "auto") for a, b, gt, clean in poster_pairs(args.strecha, name, work)]
+        sets[f"{name}, poster"] = [(a, b, gt, clean, "auto")
+                                   for a, b, gt, clean in poster_pairs(args.strecha, name, work)]
     tsunami = [(read_image(args.tsunami / "t0" / f"{n}.jpg"), read_image(args.tsunami / "t1" / f"{n}.jpg"),
                 cv2.imread(str(args.tsunami / "mask" / f"{n}.png"), cv2.IMREAD_GRAYSCALE))
                for n in sorted(p.stem for p in (args.tsunami / "t0").glob("*.jpg"))]
@@ -174,7 +177,8 @@ def main() -> int:
                     if result is not None:
                         marked.append(result.changed_fraction)
             s = scores(total)
-            cells.append(f"{s['F1']:.3f} ({s['precision']:.3f} / {s['recall']:.3f})" + (f", {failed} unaligned" if failed else "")
+            cells.append(f"{s['F1']:.3f} ({s['precision']:.3f} / {s['recall']:.3f})"
+                         + (f", {failed} unaligned" if failed else "")
                          + (f"; unchanged: {100 * np.mean(marked):.1f} % marked" if marked else ""))
         per_pair = [confusion(gt, compare_images(a, b, options, align="identity").mask) for a, b, gt in tsunami]
         tsunami_confusions[label] = per_pair

@@ -20,8 +20,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from colmap_cd.compare import compare_images, compare_options, image_difference, read_image
-from colmap_cd.metrics import confusion, scores
+from colmap_cd.kernel.metrics import confusion, scores
+from colmap_cd.tools.compare import compare_images, compare_options, image_difference, read_image
 
 DIFF_THRESHOLDS = np.round(np.arange(0.0, 2.01, 0.1), 2)
 

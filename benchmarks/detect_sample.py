@@ -15,13 +15,13 @@ import time
 from pathlib import Path
 
 import cv2  # noqa: F401  (before pycolmap)
-
-from colmap_cd import align, detect, pairs
-from colmap_cd.stage import invalidate
-from colmap_cd.evaluate import evaluate_masks
-from colmap_cd.store import Store
-from colmap_cd.workspace import Workspace
 from sample_workspace import ingested_workspace, run_from_command_line, sample_street
+
+from colmap_cd.colmap.workspace import Workspace
+from colmap_cd.db.store import Store
+from colmap_cd.stages import align, detect, pairs
+from colmap_cd.stages.stage import invalidate
+from colmap_cd.tools.evaluate import evaluate_masks
 
 
 def prepare(street: Path, root: Path) -> Workspace:
@@ -48,7 +48,8 @@ def run(street: Path | None, num_workers: int):
             ("one-way: own keypoints only, masks not combined", dict(semantics=labels, cross_votes=False,
                                                                      combine_sides=False)),
         ]
-        print("| configuration | map fwIOU | map mIOU | map F1 | query fwIOU | query mIOU | query F1 | s/pair uncached | s/pair cached |")
+        print("| configuration | map fwIOU | map mIOU | map F1 | query fwIOU | query mIOU | query F1 "
+              "| s/pair uncached | s/pair cached |")
         print("|---|---|---|---|---|---|---|---|---|")
         for name, kw in configs:
             ws = Workspace.at(tmp / f"ws_{len(name)}")

@@ -24,15 +24,15 @@ from pathlib import Path
 
 import cv2
 import pycolmap
-
-from colmap_cd import align, detect, pairs
-from colmap_cd.evaluate import evaluate_masks
-from colmap_cd.map_geometry import map_geometry
-from colmap_cd.segmentation.semantic import semantic_backend
-from colmap_cd.segmentation.visual import segment_backend
-from colmap_cd.store import Store
-from colmap_cd.workspace import Workspace
 from sample_workspace import built_street, ingested_workspace, work_folder
+
+from colmap_cd.colmap.map_geometry import map_geometry
+from colmap_cd.colmap.workspace import Workspace
+from colmap_cd.db.store import Store
+from colmap_cd.kernel.segmentation.semantic import semantic_backend
+from colmap_cd.kernel.segmentation.visual import segment_backend
+from colmap_cd.stages import align, detect, pairs
+from colmap_cd.tools.evaluate import evaluate_masks
 
 # Profile rows: (label, functions whose cumulative time the row is). Rows are disjoint.
 PARTS = [

@@ -22,11 +22,11 @@ from pathlib import Path
 import cv2  # noqa: F401  (before pycolmap)
 import numpy as np
 import pycolmap
-
-from colmap_cd import align, detect, pairs
-from colmap_cd.evaluate import evaluate_masks
-from colmap_cd.synth.geometry import pair_transfer_errors
 from sample_workspace import built_street, ingested_workspace, seeds_parser, work_folder
+
+from colmap_cd.stages import align, detect, pairs
+from colmap_cd.tools.evaluate import evaluate_masks
+from colmap_cd.tools.synth.geometry import pair_transfer_errors
 
 
 def declare_pinhole(database: Path) -> None:

@@ -30,14 +30,14 @@ from pathlib import Path
 import cv2  # noqa: F401  (before pycolmap)
 import numpy as np
 
-from colmap_cd import evidence
-from colmap_cd.evaluate import evaluate_masks, evaluate_points, read_point_states
-from colmap_cd.evidence import EvidenceOptions, brute_force_fuse, vote_kinds, vote_points
-from colmap_cd.map_geometry import MapGeometry, map_geometry
-from colmap_cd.run import BatchOptions, run_batch
-from colmap_cd.store import Store
-from colmap_cd.synth.build import SynthOptions, build_dataset
-from colmap_cd.workspace import Workspace
+from colmap_cd.colmap.map_geometry import MapGeometry, map_geometry
+from colmap_cd.colmap.workspace import Workspace
+from colmap_cd.db.store import Store
+from colmap_cd.stages import evidence
+from colmap_cd.stages.evidence import EvidenceOptions, brute_force_fuse, vote_kinds, vote_points
+from colmap_cd.tools.evaluate import evaluate_masks, evaluate_points, read_point_states
+from colmap_cd.tools.run import BatchOptions, run_batch
+from colmap_cd.tools.synth.build import SynthOptions, build_dataset
 
 
 def street_and_workspace(work: Path, preset: str, rebuilt: str, seed: int, workers: int,
@@ -89,7 +89,8 @@ def rebuilt_points(street: Path, geometry: MapGeometry, truth: dict) -> set[int]
     for c in changes:
         if c["kind"] == "rebuilt":
             xyz = np.asarray(geometry.point_xyz)
-            on = ((xyz[:, 0] >= c["x_from_m"]) & (xyz[:, 0] <= c["x_to_m"]) & (np.abs(xyz[:, 1] - 8.0 * c["side"]) < 0.5))
+            on = ((xyz[:, 0] >= c["x_from_m"]) & (xyz[:, 0] <= c["x_to_m"])
+                  & (np.abs(xyz[:, 1] - 8.0 * c["side"]) < 0.5))
             out |= {int(p) for p in np.asarray(geometry.point_ids)[on] if truth.get(int(p)) == "changed"}
     return out
 

@@ -22,11 +22,11 @@ from pathlib import Path
 
 import psutil
 import pycolmap
-
-from colmap_cd import align, detect, pairs
-from colmap_cd.run import BatchOptions, run_batch
-from colmap_cd.workspace import Workspace
 from sample_workspace import built_street, ingested_workspace, work_folder
+
+from colmap_cd.colmap.workspace import Workspace
+from colmap_cd.stages import align, detect, pairs
+from colmap_cd.tools.run import BatchOptions, run_batch
 
 RESULTS = ("cd_alignments", "cd_pair_masks", "cd_feature_votes")
 
@@ -131,7 +131,7 @@ def main():
         run_root = work / "ws_executors_run"
         shutil.rmtree(run_root, ignore_errors=True)
         shutil.copytree(street / "map", run_root)
-        from colmap_cd.workspace import init_workspace
+        from colmap_cd.colmap.workspace import init_workspace
         init_workspace(Workspace.at(run_root))
         with peak_tree_memory() as peak:
             start = time.perf_counter()

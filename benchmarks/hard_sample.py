@@ -17,11 +17,11 @@ import sys
 
 import cv2  # noqa: F401  (before pycolmap)
 import pycolmap
-
-from colmap_cd import align, detect, pairs
-from colmap_cd.evaluate import evaluate_masks
-from colmap_cd.workspace import Workspace
 from sample_workspace import built_street, ingested_workspace, seeds_parser, work_folder
+
+from colmap_cd.colmap.workspace import Workspace
+from colmap_cd.stages import align, detect, pairs
+from colmap_cd.tools.evaluate import evaluate_masks
 
 # Rows before the half-octave guided descriptors pin guided_octave_shift=0 (their default then).
 CONFIGS = [

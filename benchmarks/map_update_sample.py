@@ -21,13 +21,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pycolmap
-
-from colmap_cd import remap, export
-from colmap_cd.formats import read_poses
-from colmap_cd.localize import LocalizeOptions, evaluate_localization, localize
-from colmap_cd.poses import quaternions_to_rotations
-from colmap_cd.workspace import Workspace
 from propagate_sample import detected_workspace, run_qmpost
+
+from colmap_cd.colmap.workspace import Workspace
+from colmap_cd.formats import read_poses
+from colmap_cd.kernel.poses import quaternions_to_rotations
+from colmap_cd.stages import export, remap
+from colmap_cd.tools.localize import LocalizeOptions, evaluate_localization, localize
 
 
 def looking_at_changes(street: Path, fraction: float = 0.05) -> set[str]:
@@ -83,16 +83,19 @@ def main():
     print("| seed | map | queries | n | median inliers | median error (m) | 0-1 m | 1-3 m | > 3 m | "
           "median rotation (deg) | s/query |\n|---|---|---|---|---|---|---|---|---|---|---|")
     for seed, label, subset, r in rows:
-        print(f"| {seed} | {label} | {subset} | {r['queries']} | {r['median_inliers']:.0f} | {r['median_error_m']:.4f} | "
+        print(f"| {seed} | {label} | {subset} | {r['queries']} | {r['median_inliers']:.0f} | "
+              f"{r['median_error_m']:.4f} | "
               f"{100 * r['within_1m']:.0f} % | {100 * r['within_1_3m']:.0f} % | {100 * r['beyond_3m']:.0f} % | "
               f"{r['median_rotation_deg']:.3f} | {r['seconds_per_query']:.2f} |")
     print("\n| seed | 3D points removed by export | changed map images | sites | queries merged | map points tied | "
-          "new camera centre to true position, median / max (m) | export s | remap s |\n|---|---|---|---|---|---|---|---|---|")
+          "new camera centre to true position, median / max (m) | export s | remap s |\n"
+          "|---|---|---|---|---|---|---|---|---|")
     for seed, m, errors, e, t_export, t_remap in placement:
         share = e["points3D_removed"] / e["points3D_before"]
         print(f"| {seed} | {e['points3D_removed']} of {e['points3D_before']} ({100 * share:.1f} %) | "
               f"{m['changed_map_images']} | {m['sites']} | {m['new_images']} of {m['area_queries']} | "
-              f"{m['map_points_tied']} | {np.median(errors):.4f} / {np.max(errors):.4f} | {t_export:.1f} | {t_remap:.0f} |")
+              f"{m['map_points_tied']} | {np.median(errors):.4f} / {np.max(errors):.4f} | {t_export:.1f} | "
+              f"{t_remap:.0f} |")
     if args.work is None:
         shutil.rmtree(work, ignore_errors=True)
 

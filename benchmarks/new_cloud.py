@@ -30,13 +30,13 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
+from sample_workspace import ingested_workspace, sample_street
 from scipy.spatial import cKDTree
 
-from colmap_cd import aggregate, align, describe, detect, evidence, pairs, propagate
-from colmap_cd.evaluate import evaluate_points, read_point_states
-from colmap_cd.store import Store
-from colmap_cd.workspace import Workspace
-from sample_workspace import ingested_workspace, sample_street
+from colmap_cd.colmap.workspace import Workspace
+from colmap_cd.db.store import Store
+from colmap_cd.stages import aggregate, align, describe, detect, evidence, pairs, propagate
+from colmap_cd.tools.evaluate import evaluate_points, read_point_states
 
 RADII_M = (0.1, 0.2, 0.3, 0.5, 0.75, 1.0)
 MAX_DEPTH_M = 50.0

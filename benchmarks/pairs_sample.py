@@ -21,12 +21,12 @@ from pathlib import Path
 
 import cv2  # noqa: F401  (before pycolmap)
 
-from colmap_cd.evaluate import evaluate_masks, evaluate_points
-from colmap_cd.pairs import PairOptions
-from colmap_cd.run import BatchOptions, run_batch
-from colmap_cd.store import Store
-from colmap_cd.synth.build import SynthOptions, build_dataset
-from colmap_cd.workspace import Workspace
+from colmap_cd.colmap.workspace import Workspace
+from colmap_cd.db.store import Store
+from colmap_cd.stages.pairs import PairOptions
+from colmap_cd.tools.evaluate import evaluate_masks, evaluate_points
+from colmap_cd.tools.run import BatchOptions, run_batch
+from colmap_cd.tools.synth.build import SynthOptions, build_dataset
 
 
 def street(work: Path, preset: str, seed: int, workers: int) -> Path:

@@ -21,14 +21,14 @@ from pathlib import Path
 import cv2  # noqa: F401  (before pycolmap)
 import numpy as np
 import pycolmap
-
-from colmap_cd import aggregate, align, describe, detect, evidence, pairs, propagate
-from colmap_cd.evaluate import evaluate_masks, evaluate_points
-from colmap_cd.stage import invalidate
-from colmap_cd.store import Store
-from colmap_cd.synth.build import SynthOptions, build_dataset
-from colmap_cd.workspace import Workspace
 from sample_workspace import ingested_workspace
+
+from colmap_cd.colmap.workspace import Workspace
+from colmap_cd.db.store import Store
+from colmap_cd.stages import aggregate, align, describe, detect, evidence, pairs, propagate
+from colmap_cd.stages.stage import invalidate
+from colmap_cd.tools.evaluate import evaluate_masks, evaluate_points
+from colmap_cd.tools.synth.build import SynthOptions, build_dataset
 
 # (label, detect, aggregate, describe, propagate options changed from the defaults)
 DEFAULTS = ("defaults (min-pairs 20, rho 0.25, radius 1 m, nearest verdict)", {}, {}, {}, {})
@@ -90,8 +90,8 @@ def run_qmpost(ws: Workspace, num_workers: int, agg: dict, desc: dict, prop: dic
 def rho_calibration(ws: Workspace) -> list[tuple]:
     """Share of facing map-image pairs (optical axes within 0.4 rad) at or above each rho:
     co-visible ones (sharing > 10 % of their 3D points) and unrelated ones (sharing none)."""
-    from colmap_cd.map_geometry import headers_of
-    from colmap_cd.poses import map_centres_and_axes
+    from colmap_cd.colmap.map_geometry import headers_of
+    from colmap_cd.kernel.poses import map_centres_and_axes
     model = pycolmap.Reconstruction(ws.sparse)
     ids = sorted(model.reg_image_ids())
     with Store(ws.database) as s:

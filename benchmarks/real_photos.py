@@ -52,13 +52,13 @@ import cv2
 import numpy as np
 import pycolmap
 
-from colmap_cd.evaluate import evaluate_points
+from colmap_cd.colmap.workspace import Workspace
+from colmap_cd.db.store import Store
 from colmap_cd.formats import read_poses, write_intrinsics, write_poses
-from colmap_cd.localize import pose_errors
-from colmap_cd.poses import quaternions_to_rotations
-from colmap_cd.store import Store
-from colmap_cd.synth import textures
-from colmap_cd.workspace import Workspace
+from colmap_cd.kernel.poses import quaternions_to_rotations
+from colmap_cd.tools.evaluate import evaluate_points
+from colmap_cd.tools.localize import pose_errors
+from colmap_cd.tools.synth import textures
 
 # The data set beside the repository (../shared/data/strecha_dev), or where $STRECHA_DEV says.
 DATA = Path(os.environ.get("STRECHA_DEV", Path(__file__).resolve().parents[2] / "shared" / "data" / "strecha_dev"))
@@ -207,7 +207,7 @@ def plant_poster(model: pycolmap.Reconstruction, queries: dict[str, TrueCamera],
     v_dir = down - (down @ normal) * normal
     v_dir /= np.linalg.norm(v_dir)
     u_dir = np.cross(normal, v_dir)
-    s, t = (points - points.mean(0)) @ u_dir, (points - points.mean(0)) @ v_dir
+    s = (points - points.mean(0)) @ u_dir
     width = 0.25 * (np.percentile(s, 95) - np.percentile(s, 5))
     height = 1.4 * width
     centre = np.median(points, axis=0)

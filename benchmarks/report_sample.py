@@ -19,8 +19,8 @@ from pathlib import Path
 
 from sample_workspace import ingested_workspace, run_from_command_line, sample_street
 
-from colmap_cd import aggregate, align, detect, pairs, queries
-from colmap_cd.report import ReportOptions, write_report
+from colmap_cd.stages import aggregate, align, detect, pairs, queries
+from colmap_cd.tools.report import ReportOptions, write_report
 
 
 def second_batch(street: Path, folder: Path) -> tuple[Path, Path, Path, Path]:

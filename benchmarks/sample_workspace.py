@@ -11,10 +11,10 @@ from pathlib import Path
 import cv2  # noqa: F401  (before pycolmap)
 import pycolmap
 
-from colmap_cd import queries
-from colmap_cd.store import Store
-from colmap_cd.synth.build import SynthOptions, build_dataset
-from colmap_cd.workspace import Workspace, init_workspace
+from colmap_cd.colmap.workspace import Workspace, init_workspace
+from colmap_cd.db.store import Store
+from colmap_cd.stages import queries
+from colmap_cd.tools.synth.build import SynthOptions, build_dataset
 
 
 def sample_street(street: Path | None, tmp: Path) -> Path:

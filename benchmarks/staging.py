@@ -15,12 +15,12 @@ import tempfile
 import time
 from pathlib import Path
 
-from colmap_cd import align, detect, pairs
-from colmap_cd.stage import invalidate, staging_path
-from colmap_cd.store import Store
-from colmap_cd.workspace import Workspace
-
 from sample_workspace import ingested_workspace, run_from_command_line, sample_street
+
+from colmap_cd.colmap.workspace import Workspace
+from colmap_cd.db.store import Store
+from colmap_cd.stages import align, detect, pairs
+from colmap_cd.stages.stage import invalidate, staging_path
 
 COMPARED = {"align": ("SELECT * FROM cd_pairs", "SELECT * FROM cd_alignments"),
             "detect": ("SELECT * FROM cd_pairs", "SELECT * FROM cd_pair_masks", "SELECT * FROM cd_feature_votes")}

@@ -31,13 +31,13 @@ import cv2  # noqa: F401  (before pycolmap)
 import numpy as np
 import pycolmap
 
-from colmap_cd import releases
-from colmap_cd.evaluate import evaluate_points, read_point_states
-from colmap_cd.export import changed_points
-from colmap_cd.localize import LocalizeOptions, evaluate_localization, localize
-from colmap_cd.store import Store
-from colmap_cd.synth.build import SynthOptions, build_dataset
-from colmap_cd.workspace import Workspace
+from colmap_cd.colmap.workspace import Workspace
+from colmap_cd.db.store import Store
+from colmap_cd.stages.export import changed_points
+from colmap_cd.tools import releases
+from colmap_cd.tools.evaluate import evaluate_points, read_point_states
+from colmap_cd.tools.localize import LocalizeOptions, evaluate_localization, localize
+from colmap_cd.tools.synth.build import SynthOptions, build_dataset
 
 
 def undone_points(street: Path) -> set[int]:
@@ -52,8 +52,9 @@ def undone_points(street: Path) -> set[int]:
 def watch_once(ws: Workspace, inbox: Path, street: Path, release_every: int, workers: int,
                config: Path | None) -> tuple[list[str], float]:
     started = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "colmap_cd.cli", "watch", str(ws.root), str(inbox), "--once", "--quiet",
-                           "--release-every", str(release_every), "--semantics", f"labels:{street / 'gt' / 'semantics'}",
+    proc = subprocess.run([sys.executable, "-m", "colmap_cd.cli", "watch", str(ws.root), str(inbox), "--once",
+                           "--quiet", "--release-every", str(release_every),
+                           "--semantics", f"labels:{street / 'gt' / 'semantics'}",
                            "--workers", str(workers), *(["--config", str(config)] if config else [])],
                           capture_output=True, text=True)
     if proc.returncode:

@@ -23,9 +23,9 @@ import sys
 import time
 from pathlib import Path
 
-from . import __version__, registry
-from .errors import InputError
-from .options import field_flag
+from colmap_cd import __version__, registry
+from colmap_cd.errors import InputError
+from colmap_cd.options import field_flag
 
 log = logging.getLogger("colmap_cd")
 
@@ -62,7 +62,7 @@ class Parser(argparse.ArgumentParser):
 
 
 def _workspace(args):
-    from .workspace import Workspace
+    from colmap_cd.colmap.workspace import Workspace
     return Workspace.at(args.workspace, args.database, args.image_path, args.sparse)
 
 
@@ -132,8 +132,8 @@ def add_options(p: argparse.ArgumentParser, cls, skip=(), defaults: dict | None 
         if f.metadata.get("choices"):
             kwargs["choices"] = f.metadata["choices"]
         if not f.metadata.get("choices"):
-            kwargs["metavar"] = f.metadata.get("metavar") or METAVARS.get(f.metadata.get("unit"), _field_type(f).__name__
-                                                                           .replace("_comma_list", "LIST").upper())
+            kind = _field_type(f).__name__.replace("_comma_list", "LIST").upper()
+            kwargs["metavar"] = f.metadata.get("metavar") or METAVARS.get(f.metadata.get("unit"), kind)
         group.add_argument(flag, type=_field_type(f), **kwargs)
 
 
@@ -161,7 +161,7 @@ def _merge(config: dict, given: dict) -> dict:
 
 def stage_options_from_args(name: str, args):
     """A stage's options: its defaults < its table in --config < the flags given."""
-    from .run import read_config, stage_options
+    from colmap_cd.tools.run import read_config, stage_options
     config = read_config(args.config) if getattr(args, "config", None) else {}
     given = given_options(args)
     values = _merge(config.get(name, {}), given)
@@ -257,7 +257,7 @@ def _add_stage_parser(sub, spec: registry.StageSpec, common) -> None:
 
 
 def cmd_init(args) -> int:
-    from .workspace import init_workspace
+    from colmap_cd.colmap.workspace import init_workspace
     options = None
     if args.extraction_options:
         try:
@@ -292,7 +292,7 @@ def cmd_init(args) -> int:
 
 
 def cmd_queries_add(args) -> int:
-    from .queries import QueryBatchOptions, add_queries
+    from colmap_cd.stages.queries import QueryBatchOptions, add_queries
     result = add_queries(_workspace(args), QueryBatchOptions(
         images=args.images, poses=args.poses, intrinsics=args.intrinsics, batch=args.batch,
         num_threads=args.num_threads, progress=not args.quiet))
@@ -304,7 +304,7 @@ def cmd_queries_add(args) -> int:
 
 
 def cmd_status(args) -> int:
-    from .workspace import open_workspace
+    from colmap_cd.colmap.workspace import open_workspace
     store, headers = open_workspace(_workspace(args), readonly=True, full_model=False)
     try:
         counts = store.table_counts()
@@ -323,11 +323,11 @@ def cmd_status(args) -> int:
 def cmd_compare(args) -> int:
     import cv2
 
-    from .align import AlignOptions
-    from .compare import compare_images, overlay, read_image, write_image_atomically
-    from .metrics import confusion, scores
-    from .segmentation.semantic import semantic_backend
-    from .segmentation.visual import segment_backend
+    from colmap_cd.kernel.alignment import AlignOptions
+    from colmap_cd.kernel.metrics import confusion, scores
+    from colmap_cd.kernel.segmentation.semantic import semantic_backend
+    from colmap_cd.kernel.segmentation.visual import segment_backend
+    from colmap_cd.tools.compare import compare_images, overlay, read_image, write_image_atomically
     options = _kernel_options(args)
     a, b = read_image(args.image_a), read_image(args.image_b)
     gt = None
@@ -352,7 +352,8 @@ def cmd_compare(args) -> int:
     aligned = "identity" if result.num_inliers is None else f"{result.alignment}, {result.num_inliers} inliers"
     print(f"{args.out}: {100 * result.changed_fraction:.1f} % of {args.image_a.name} changed "
           f"(alignment {aligned}; keypoints changed/unchanged A {result.num_changed[0]}/{result.num_unchanged[0]}"
-          f" of {result.num_keypoints[0]}, B {result.num_changed[1]}/{result.num_unchanged[1]} of {result.num_keypoints[1]})")
+          f" of {result.num_keypoints[0]}, B {result.num_changed[1]}/{result.num_unchanged[1]} of "
+          f"{result.num_keypoints[1]})")
     if gt is not None:
         s = scores(confusion(gt, result.mask))
         print(f"against {args.gt}: F1 {s['F1']:.3f}, precision {s['precision']:.3f}, recall {s['recall']:.3f}")
@@ -360,7 +361,7 @@ def cmd_compare(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from .report import ReportOptions, parse_localization, write_report
+    from colmap_cd.tools.report import ReportOptions, parse_localization, write_report
     localization = parse_localization(args.localization, args.localization_gt)
     result = write_report(_workspace(args), ReportOptions(
         out=args.out, gt=args.gt, localization=localization, localization_gt=args.localization_gt,
@@ -373,7 +374,8 @@ def cmd_report(args) -> int:
 
 def cmd_changes(args) -> int:
     import csv
-    from .evidence import STATES, summarise_changes
+
+    from colmap_cd.stages.evidence import STATES, summarise_changes
     states = STATES if args.state == "all" else (args.state,)
     result = summarise_changes(_workspace(args), args.significant, states=states)
     if result["stale"]:
@@ -399,7 +401,8 @@ def cmd_changes(args) -> int:
             if r["significant"]:
                 print(f"| {r['name']} | {r['features_3d']} | {r['changed']} | {r['fraction']:.3f} |")
     else:
-        print("| point3D_id | x | y | z | state | confidence | source | votes changed |\n|---|---|---|---|---|---|---|---|")
+        print("| point3D_id | x | y | z | state | confidence | source | votes changed |\n"
+              "|---|---|---|---|---|---|---|---|")
         for r in rows:
             print(f"| {r['point3D_id']} | {r['x']:.2f} | {r['y']:.2f} | {r['z']:.2f} | {r['state']} | "
                   f"{r['confidence']:.3f} | {r['source']} | {r['votes_changed']}/{r['votes_total']} |")
@@ -407,7 +410,7 @@ def cmd_changes(args) -> int:
 
 
 def cmd_localize(args) -> int:
-    from .localize import LocalizeOptions, localize
+    from colmap_cd.tools.localize import LocalizeOptions, localize
     c = localize(args.model, args.database, args.images, args.intrinsics, args.out,
                  LocalizeOptions(**given_options(args), progress=not args.quiet))
     print(f"localized {c['localized']} of {c['queries']} queries ({c['failed']} failed), median "
@@ -416,7 +419,7 @@ def cmd_localize(args) -> int:
 
 
 def cmd_evaluate_localization(args) -> int:
-    from .localize import evaluate_localization
+    from colmap_cd.tools.localize import evaluate_localization
     names = None
     if args.names:
         names = {line.split()[0] for line in Path(args.names).read_text().splitlines()
@@ -435,7 +438,7 @@ def cmd_evaluate_localization(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from .run import BatchOptions, run_batch
+    from colmap_cd.tools.run import BatchOptions, run_batch
     result = run_batch(_workspace(args), BatchOptions(
         images=args.images, poses=args.poses, intrinsics=args.intrinsics, batch=args.batch, config=args.config,
         semantics=args.semantics, export=args.export, remap=args.remap, overwrite=args.overwrite,
@@ -454,7 +457,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_runs(args) -> int:
-    from .workspace import open_workspace
+    from colmap_cd.colmap.workspace import open_workspace
     store, _ = open_workspace(_workspace(args), readonly=True, full_model=False)
     try:
         runs = store.runs()
@@ -471,7 +474,7 @@ def cmd_runs(args) -> int:
 
 
 def cmd_release(args) -> int:
-    from . import releases
+    from colmap_cd.tools import releases
     options = releases.ReleaseOptions(**given_options(args), progress=not args.quiet)
     c = releases.main(_workspace(args), options)
     folder = releases.current_folder(_workspace(args))
@@ -485,7 +488,7 @@ def cmd_release(args) -> int:
 
 
 def cmd_versions(args) -> int:
-    from . import releases
+    from colmap_cd.tools import releases
     rows = releases.versions(_workspace(args))
     if args.json:
         print(json.dumps(rows, indent=1))
@@ -501,7 +504,7 @@ def cmd_versions(args) -> int:
 
 
 def cmd_diff(args) -> int:
-    from . import releases
+    from colmap_cd.tools import releases
     d = releases.diff(_workspace(args), args.a, args.b)
     if args.json:
         print(json.dumps(d, indent=1))
@@ -514,7 +517,7 @@ def cmd_diff(args) -> int:
 
 
 def cmd_checkout(args) -> int:
-    from . import releases
+    from colmap_cd.tools import releases
     release = releases.checkout(_workspace(args), args.version, args.out, args.overwrite)
     counts = release.manifest["counts"] if release is not None else None
     what = (f"{counts['images']} images, {counts['points3D']} 3D points, checksums as released" if counts
@@ -524,7 +527,7 @@ def cmd_checkout(args) -> int:
 
 
 def cmd_rollback(args) -> int:
-    from . import releases
+    from colmap_cd.tools import releases
     withdrawn = releases.rollback(_workspace(args), args.version)
     print(f"map version {args.version} is current again; withdrawn: "
           f"{', '.join(map(str, withdrawn)) or 'none'} (kept: 'colmap-cd versions' lists them)")
@@ -532,7 +535,7 @@ def cmd_rollback(args) -> int:
 
 
 def cmd_watch(args) -> int:
-    from .watch import WatchOptions, watch
+    from colmap_cd.tools.watch import WatchOptions, watch
     options = WatchOptions(once=args.once, interval_s=args.interval, config=args.config, semantics=args.semantics,
                            release_every=args.release_every, release_when_changed=args.release_when_changed,
                            num_workers=args.num_workers, progress=not args.quiet)
@@ -541,7 +544,7 @@ def cmd_watch(args) -> int:
 
 
 def cmd_evaluate_masks(args) -> int:
-    from .evaluate import evaluate_masks, ground_truth
+    from colmap_cd.tools.evaluate import evaluate_masks, ground_truth
     gt = ground_truth(args.gt).masks
     if gt is None:
         raise InputError(f"{args.gt}: no change masks there (change_masks/ or *.png)")
@@ -560,7 +563,7 @@ def cmd_evaluate_masks(args) -> int:
 
 
 def cmd_evaluate_points(args) -> int:
-    from .evaluate import POINT_SOURCES, evaluate_points, ground_truth
+    from colmap_cd.tools.evaluate import POINT_SOURCES, evaluate_points, ground_truth
     gt = ground_truth(args.gt).points
     if gt is None:
         raise InputError(f"{args.gt}: no points3D_state.txt there")
@@ -578,7 +581,7 @@ def cmd_evaluate_points(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from .demo import run_demo
+    from colmap_cd.tools.demo import run_demo
     result = run_demo(args.output, num_workers=args.num_workers, progress=not args.quiet)
     m, s = result["metrics"], result["batch"]["summary"]
     points = m["changed_points"]
@@ -595,7 +598,7 @@ def cmd_demo(args) -> int:
 
 
 def cmd_synth(args) -> int:
-    from .synth.build import SynthOptions, build_dataset
+    from colmap_cd.tools.synth.build import SynthOptions, build_dataset
     started = time.time()
     summary = build_dataset(args.output, SynthOptions(
         seed=args.seed, size=args.size, preset=args.preset, map_k1=args.map_k1, rebuilt=args.rebuilt,
@@ -615,16 +618,16 @@ def _add_workers_arg(p: argparse.ArgumentParser):
 
 def _kernel_options(args):
     """compare's options of the detect kernel: compare's defaults < the flags given."""
-    from .compare import compare_options
+    from colmap_cd.tools.compare import compare_options
     return compare_options(**given_options(args), progress=not args.quiet)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .compare import ALIGN_MODES, COMPARE_DEFAULTS
-    from .change_masks import DetectOptions
-    from .localize import LocalizeOptions
-    from .evidence import SIGNIFICANT_FRACTION
-    from .align import AlignOptions
+    from colmap_cd.kernel.alignment import AlignOptions
+    from colmap_cd.kernel.pair_inputs import DetectOptions
+    from colmap_cd.stages.evidence import SIGNIFICANT_FRACTION
+    from colmap_cd.tools.compare import ALIGN_MODES, COMPARE_DEFAULTS
+    from colmap_cd.tools.localize import LocalizeOptions
     parser = Parser(prog="colmap-cd", description=__doc__.split("\n\n")[0].split(": ", 1)[1],
                     epilog="Each command's own flags: colmap-cd COMMAND --help. Exit status: 0 done, 1 the "
                            "workspace cannot be written, 2 bad input or a missing earlier stage, 130 interrupted.")
@@ -720,7 +723,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_workers_arg(p)
     p.set_defaults(func=cmd_watch, parser=p)
 
-    from .releases import ReleaseOptions
+    from colmap_cd.tools.releases import ReleaseOptions
     p = sub.add_parser("release", parents=[common],
                        help="the next version of the map: the filtered model (re-mapped with --remap), its manifest "
                             "and changelog, in WS/releases/current")
@@ -802,7 +805,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--database", type=Path, required=True, help="the workspace's database.db (features, descriptors)")
     p.add_argument("--images", type=Path, required=True, metavar="DIR", help="folder the query names are relative to")
     p.add_argument("--intrinsics", type=Path, required=True, help="queries_with_intrinsics.txt")
-    p.add_argument("--out", type=Path, required=True, help="poses file to write (hloc's format); the log goes beside it")
+    p.add_argument("--out", type=Path, required=True, help="poses file to write (hloc's format); the log goes "
+                   "beside it")
     add_options(p, LocalizeOptions, skip=EXECUTOR_FIELDS[1:])
     p.set_defaults(func=cmd_localize, parser=p)
 

@@ -17,7 +17,7 @@ from pathlib import Path, PurePosixPath, PureWindowsPath
 import numpy as np
 import pycolmap
 
-from .errors import InputError
+from colmap_cd.errors import InputError
 
 QUATERNION_NORM_TOLERANCE = 1e-3
 MAX_IMAGE_PIXELS = 100_000_000  # a phone photo has 12-50 million

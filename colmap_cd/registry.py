@@ -1,7 +1,7 @@
 """The stages, each declared once: what ``run``, the command line, the TOML config, invalidation,
 the "run X first" messages and the report's stage order are derived from.
 
-A declaration names its module (``colmap_cd.<module>``, holding ``main(ws, options)`` and the
+A declaration names its module (``colmap_cd.stages.<module>``, holding ``main(ws, options)`` and the
 options class) instead of importing it, so that the skeleton (``stage.py``) reads the
 dependencies without importing every stage and its libraries.
 """
@@ -53,7 +53,7 @@ class StageSpec:
         assert self.parallel == bool(self.task and self.worker and self.write), self.name
 
     def load(self):
-        return importlib.import_module(f"colmap_cd.{self.module}")
+        return importlib.import_module(f"colmap_cd.stages.{self.module}")
 
     @property
     def options_class(self):

@@ -36,7 +36,10 @@ def _subcommands(parser: argparse.ArgumentParser, prefix: str):
 
 
 def _flags(action) -> str:
-    flags = ", ".join(f"`{f}`" for f in action.option_strings) if action.option_strings else f"`{action.metavar or action.dest}`"
+    if action.option_strings:
+        flags = ", ".join(f"`{f}`" for f in action.option_strings)
+    else:
+        flags = f"`{action.metavar or action.dest}`"
     if action.choices and not isinstance(action, argparse.BooleanOptionalAction):
         flags += " " + "\\|".join(map(str, action.choices))
     elif action.option_strings and action.nargs != 0 and not isinstance(action, argparse.BooleanOptionalAction):

@@ -1,14 +1,14 @@
 """Shared fixtures: the synthetic street is built once per test session."""
 
-import cv2  # noqa: F401  (before pycolmap: see colmap_cd/__init__.py)
 import shutil
 from pathlib import Path
 
+import cv2  # noqa: F401  (before pycolmap: see colmap_cd/__init__.py)
 import pycolmap
 import pytest
 
-from colmap_cd.synth.build import SynthOptions, build_dataset
-from colmap_cd.workspace import Workspace, init_workspace
+from colmap_cd.colmap.workspace import Workspace, init_workspace
+from colmap_cd.tools.synth.build import SynthOptions, build_dataset
 
 pycolmap.logging.minloglevel = pycolmap.logging.ERROR
 
@@ -58,8 +58,8 @@ def query_subset(street, tmp_path):
 def aligned_street(street, tmp_path_factory) -> Workspace:
     """The street's map with all its queries ingested, paired and aligned (default options),
     built once; tests must not modify it (copy it with ``copy_workspace``)."""
-    from colmap_cd import align, pairs
-    from colmap_cd.queries import QueryBatchOptions, add_queries
+    from colmap_cd.stages import align, pairs
+    from colmap_cd.stages.queries import QueryBatchOptions, add_queries
 
     root = tmp_path_factory.mktemp("aligned") / "ws"
     shutil.copytree(street / "map", root)
@@ -88,7 +88,7 @@ def copy_workspace(tmp_path):
 @pytest.fixture(scope="session")
 def detected_street(aligned_street, street, tmp_path_factory) -> Workspace:
     """aligned_street copied, with change detection run (label-map semantics); read only."""
-    from colmap_cd import detect
+    from colmap_cd.stages import detect
 
     root = tmp_path_factory.mktemp("detected") / "ws"
     shutil.copytree(aligned_street.root, root)
@@ -101,7 +101,7 @@ def detected_street(aligned_street, street, tmp_path_factory) -> Workspace:
 def propagated_street(detected_street, tmp_path_factory) -> Workspace:
     """detected_street copied, with aggregate, describe (VLAD), propagate and evidence run with
     default options: every 3D point's state; read only."""
-    from colmap_cd import aggregate, evidence, propagate, describe
+    from colmap_cd.stages import aggregate, describe, evidence, propagate
 
     root = tmp_path_factory.mktemp("propagated") / "ws"
     shutil.copytree(detected_street.root, root)

@@ -95,8 +95,8 @@ def interrupted_after(function, calls: int):
 def keep_first_pairs(ws, n: int = 16, redo: str = "align"):
     """Keep the first n pairs of a workspace, their results from ``redo`` on cleared (``align``:
     sent back to ``selected``; ``detect``: aligned pairs back to ``aligned``)."""
-    from colmap_cd.stage import invalidate
-    from colmap_cd.store import Store
+    from colmap_cd.db.store import Store
+    from colmap_cd.stages.stage import invalidate
     with Store(ws.database) as s, s.transaction():
         for table in ("cd_feature_votes", "cd_pair_masks", "cd_alignments", "cd_pairs"):
             s.conn.execute(f"DELETE FROM {table} WHERE pair_id NOT IN "

@@ -2,15 +2,14 @@
 
 import numpy as np
 import pytest
-
-from colmap_cd import aggregate, detect
-from colmap_cd.aggregate import AggregateOptions, aggregate_masks, direct_marks
-from colmap_cd.errors import InputError
-from colmap_cd.evaluate import evaluate_masks
-from colmap_cd.stage import run_stage
-from colmap_cd.store import Store
-
 from helpers import cd_rows
+
+from colmap_cd.db.store import Store
+from colmap_cd.errors import InputError
+from colmap_cd.stages import aggregate, detect
+from colmap_cd.stages.aggregate import AggregateOptions, aggregate_masks, direct_marks
+from colmap_cd.stages.stage import run_stage
+from colmap_cd.tools.evaluate import evaluate_masks
 
 
 def test_mean_is_over_the_pairs_that_cover_a_pixel():

@@ -5,15 +5,14 @@ import json
 
 import numpy as np
 import pytest
-
-from colmap_cd import align
-from colmap_cd.align import AlignOptions, align_features
-from colmap_cd.errors import InputError
-from colmap_cd.stage import invalidate
-from colmap_cd.store import Store
-from colmap_cd.synth.geometry import pair_transfer_errors
-
 from helpers import cd_rows, interrupted_after
+
+from colmap_cd.db.store import Store
+from colmap_cd.errors import InputError
+from colmap_cd.kernel.alignment import AlignOptions, align_features
+from colmap_cd.stages import align
+from colmap_cd.stages.stage import invalidate
+from colmap_cd.tools.synth.geometry import pair_transfer_errors
 
 
 def _status(ws):
@@ -84,7 +83,8 @@ def test_interrupted_run_resumes_where_it_stopped(aligned_street, copy_workspace
     with Store(ws.database) as s:
         stage, status, counts = s.conn.execute(
             "SELECT stage, status, counts FROM cd_runs ORDER BY run_id DESC LIMIT 1").fetchone()
-    assert (stage, status) == ("align", "failed") and json.loads(counts)["aligned"] + json.loads(counts)["rejected"] == 64
+    counts = json.loads(counts)
+    assert (stage, status) == ("align", "failed") and counts["aligned"] + counts["rejected"] == 64
     monkeypatch.setattr(align, "align_features", real)
     counts = align.main(ws, AlignOptions(progress=False, num_workers=1))
     assert counts["pairs"] == len(reference) - 64

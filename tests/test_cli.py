@@ -7,11 +7,10 @@ import subprocess
 import sys
 
 import pytest
+from helpers import keep_first_pairs, sparse_checksums
 
 from colmap_cd.cli import main
-from colmap_cd.store import SCHEMA_VERSION, Store
-
-from helpers import keep_first_pairs, sparse_checksums
+from colmap_cd.db.store import SCHEMA_VERSION, Store
 
 
 def _run(capsys, *argv):
@@ -125,10 +124,12 @@ def test_demo_command_runs_the_mission_on_the_sample(street, tmp_path):
         proc.stdout).groups())
     # Near the figures in benchmarks/README.md (0.849, 0.887, 0.988 / 0.924).
     assert pairs_f1 >= 0.83 and master_f1 >= 0.87 and precision >= 0.97 and recall >= 0.91
-    rows = {line.split(" | ")[0].strip("| "): line for line in lines if re.match(r"\| (original|filtered|re-mapped) ", line)}
+    rows = {line.split(" | ")[0].strip("| "): line for line in lines
+            if re.match(r"\| (original|filtered|re-mapped) ", line)}
     assert sorted(rows) == ["filtered", "original", "re-mapped"]
     for row in rows.values():
         localised, _, error = row.strip("| ").split(" | ")[1:]
         done, total = map(int, localised.split("/"))
         assert done == total and float(error) < 0.01
-    assert lines[-1].startswith(f"report: {out / 'report' / 'index.html'}") and (out / "report" / "index.html").is_file()
+    index = out / "report" / "index.html"
+    assert lines[-1].startswith(f"report: {index}") and index.is_file()

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from colmap_cd.cli import main
-from colmap_cd.compare import compare_images, compare_options, image_difference
-from colmap_cd.metrics import confusion, scores
-from colmap_cd.store import Store
+from colmap_cd.db.store import Store
+from colmap_cd.kernel.metrics import confusion, scores
+from colmap_cd.tools.compare import compare_images, compare_options, image_difference
 
 TSUNAMI = Path(__file__).resolve().parents[2] / "shared" / "data" / "tsunami_dev"
 
@@ -101,7 +101,8 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(street, tmp_path, capsy
 def test_a_sparsely_voted_segment_is_not_judged_under_the_density_rule():
     """A wide segment with a few changed votes (a sky with clouds) changes without the rule and not
     with it; a small densely voted changed segment changes either way."""
-    from colmap_cd.change_masks import DetectOptions, changed_area
+    from colmap_cd.kernel.change_masks import changed_area
+    from colmap_cd.kernel.pair_inputs import DetectOptions
 
     segments = np.zeros((300, 400), np.int32)
     segments[:50, :50] = 1  # 2,500 px against the wide segment's 117,500

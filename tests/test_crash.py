@@ -8,17 +8,16 @@ import sys
 import time
 
 import pytest
-
-from colmap_cd.store import Store
-
 from helpers import query_rows
+
+from colmap_cd.db.store import Store
 
 # Runs one stage on the workspace argv[2] with 2 worker processes and small write batches (so a
 # kill lands between many commits); the options decide nothing else than the defaults.
 RUN_STAGE = """
 import sys
-from colmap_cd import aggregate, align, detect, propagate
-from colmap_cd.workspace import Workspace
+from colmap_cd.stages import aggregate, align, detect, propagate
+from colmap_cd.colmap.workspace import Workspace
 stage, root, labels = sys.argv[1:4]
 ws = Workspace.at(root)
 run = dict(num_workers=2, progress=False)
@@ -71,7 +70,7 @@ def _kill_when(cmd, until, limit_s=300.0) -> bool:
 @pytest.fixture
 def before_stage(aligned_street, detected_street, propagated_street, copy_workspace):
     """A copy of the workspace as it is before ``stage`` ran, and the finished reference."""
-    from colmap_cd.stage import invalidate
+    from colmap_cd.stages.stage import invalidate
 
     def make(stage):
         reference = {"align": aligned_street, "detect": detected_street}.get(stage, propagated_street)

@@ -5,12 +5,12 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmap_cd import describe
+from colmap_cd.colmap.map_geometry import headers_of
+from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
-from colmap_cd.map_geometry import headers_of
-from colmap_cd.poses import map_centres_and_axes
-from colmap_cd.describe import DescribeOptions, VladModel, rootsift, train_whitening, vlad
-from colmap_cd.store import Store
+from colmap_cd.kernel.poses import map_centres_and_axes
+from colmap_cd.stages import describe
+from colmap_cd.stages.describe import DescribeOptions, VladModel, rootsift, train_whitening, vlad
 
 
 def test_rootsift_and_vlad_are_normalised():
@@ -119,7 +119,7 @@ def test_torchscript_global_descriptors(propagated_street, copy_workspace, tmp_p
     assert len(descriptors) == 48 and all(d.shape == (12,) for d in descriptors.values())
     # Batched and one-by-one give the same descriptors.
     network = describe.TorchScriptGlobal(path, options.input_size)
-    from colmap_cd.workspace import ImageReader
+    from colmap_cd.colmap.workspace import ImageReader
     with Store(ws.database) as s:
         reader = ImageReader(ws, s)
         first = sorted(descriptors)[:3]

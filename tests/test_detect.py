@@ -5,20 +5,19 @@ import cv2
 import numpy as np
 import pycolmap
 import pytest
-
-from colmap_cd import detect
-from colmap_cd import guided
-from colmap_cd.change_masks import DetectOptions, SideInputs, detect_pair, warp_area
-from colmap_cd.keypoint_states import IgnoredBecause, KeypointState
-from colmap_cd.homography import footprint
-from colmap_cd.lens import ImageTransfer, Lens
-from colmap_cd.errors import InputError
-from colmap_cd.evaluate import evaluate_masks
-from colmap_cd.segmentation.ade20k import ADE20K_ID
-from colmap_cd.store import Store
-
 from helpers import cd_rows
 
+from colmap_cd.db.store import Store
+from colmap_cd.errors import InputError
+from colmap_cd.kernel import guided
+from colmap_cd.kernel.change_masks import detect_pair, warp_area
+from colmap_cd.kernel.homography import footprint
+from colmap_cd.kernel.keypoint_states import IgnoredBecause, KeypointState
+from colmap_cd.kernel.lens import ImageTransfer, Lens
+from colmap_cd.kernel.pair_inputs import DetectOptions, SideInputs
+from colmap_cd.kernel.segmentation.ade20k import ADE20K_ID
+from colmap_cd.stages import detect
+from colmap_cd.tools.evaluate import evaluate_masks
 
 SIZE = (200, 100)  # (w, h)
 HALVES = np.repeat((np.arange(SIZE[0]) >= 100)[None].astype(np.int32), SIZE[1], axis=0)  # 0 left, 1 right
@@ -141,7 +140,8 @@ def test_guided_test_finds_unchanged_texture_under_new_light_and_new_texture_cha
     right = kp[:, 0] > 100 + 8
     for side in (m, q):
         assert (side.states[left] == KeypointState.UNCHANGED).mean() > 0.9
-        assert (side.states[right] == KeypointState.CHANGED).mean() > 0.7  # ~10 % of unrelated patches pass (quantile 0.1)
+        # ~10 % of unrelated patches pass (quantile 0.1)
+        assert (side.states[right] == KeypointState.CHANGED).mean() > 0.7
     assert (m.mask[HALVES == 1] == 255).all() and not m.mask[:, :90].any()
     with pytest.raises(ValueError, match="needs both images"):
         map_image.gray = None
@@ -286,7 +286,7 @@ def test_a_missing_label_map_is_one_line_even_from_worker_processes(aligned_stre
 
 
 def test_same_structure_passes_a_shadowed_segment_and_keeps_a_new_texture():
-    from colmap_cd.change_masks import same_structure
+    from colmap_cd.kernel.change_masks import same_structure
     rng = np.random.default_rng(0)
     texture = cv2.GaussianBlur(rng.uniform(0, 255, (100, 200)).astype(np.float32), (0, 0), 3)
     texture = cv2.normalize(texture, None, 20, 230, cv2.NORM_MINMAX).astype(np.uint8)
@@ -307,7 +307,7 @@ def test_same_structure_passes_a_shadowed_segment_and_keeps_a_new_texture():
 
 
 def test_map_keypoints_in_front_of_the_plane_go_where_the_pose_projects_them():
-    from colmap_cd.change_masks import projected_into
+    from colmap_cd.kernel.change_masks import projected_into
     kp = np.array([[10.0, 10], [20, 20], [30, 30]] * 5)
     xyz = np.column_stack([kp, np.ones(len(kp))])
     xyz[-1] = np.nan  # no 3D point: H's placement stays
@@ -325,7 +325,7 @@ def test_map_keypoints_in_front_of_the_plane_go_where_the_pose_projects_them():
 def test_query_keypoints_move_with_the_parallax_of_the_map_keypoints_around_them():
     """A kiosk 15 px off H's plane: the map keypoints on it, placed in the query by their 3D points,
     show H's error there, and the query keypoints among them move by it; elsewhere H stays."""
-    from colmap_cd.change_masks import query_placed_by_neighbours
+    from colmap_cd.kernel.change_masks import query_placed_by_neighbours
     H = ImageTransfer(np.eye(3))  # map_from_query
     kiosk = np.stack(np.meshgrid(np.arange(20.0, 60, 8), np.arange(20.0, 60, 8)), -1).reshape(-1, 2)
     wall = kiosk + [100.0, 0]
@@ -337,7 +337,7 @@ def test_query_keypoints_move_with_the_parallax_of_the_map_keypoints_around_them
     transferred = H.points(query_kp)
     out = query_placed_by_neighbours(query_kp, transferred, map_kp, in_query, by_H, H, DetectOptions())
     np.testing.assert_allclose(out, [[45.0, 30], [130.0, 30], [190.0, 90]])
-    from colmap_cd.change_masks import _grouped_median
+    from colmap_cd.kernel.change_masks import _grouped_median
     counts = np.array([3, 0, 4, 1])
     values = np.random.default_rng(0).normal(size=(8, 2))
     expected = [np.median(values[a:b], axis=0) if b > a else [np.nan] * 2 for a, b in [(0, 3), (3, 3), (3, 7), (7, 8)]]

@@ -8,17 +8,17 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmap_cd import align, detect, pairs
-from colmap_cd.evaluate import evaluate_masks
-from colmap_cd.homography import transfer
-from colmap_cd.lens import ImageTransfer, Lens
-from colmap_cd.queries import QueryBatchOptions, add_queries
-from colmap_cd.store import Store
-from colmap_cd.synth.build import SynthOptions, build_dataset
-from colmap_cd.synth.cameras import View
-from colmap_cd.synth.geometry import facade_correspondences, pair_transfer_errors
-from colmap_cd.synth.scene import build_scene
-from colmap_cd.workspace import Workspace, init_workspace
+from colmap_cd.colmap.workspace import Workspace, init_workspace
+from colmap_cd.db.store import Store
+from colmap_cd.kernel.homography import transfer
+from colmap_cd.kernel.lens import ImageTransfer, Lens
+from colmap_cd.stages import align, detect, pairs
+from colmap_cd.stages.queries import QueryBatchOptions, add_queries
+from colmap_cd.tools.evaluate import evaluate_masks
+from colmap_cd.tools.synth.build import SynthOptions, build_dataset
+from colmap_cd.tools.synth.cameras import View
+from colmap_cd.tools.synth.geometry import facade_correspondences, pair_transfer_errors
+from colmap_cd.tools.synth.scene import build_scene
 
 K1 = -0.12
 

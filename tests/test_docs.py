@@ -13,8 +13,8 @@ import cv2
 import numpy as np
 import pycolmap
 
-from colmap_cd.describe import TorchScriptGlobal
-from colmap_cd.segmentation.semantic import semantic_backend
+from colmap_cd.kernel.segmentation.semantic import semantic_backend
+from colmap_cd.stages.describe import TorchScriptGlobal
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "docs" / "examples"
@@ -139,7 +139,7 @@ def test_your_own_map_walkthrough_runs_as_written(street, tmp_path):
     for im in model.images.values():
         assert np.linalg.norm(im.projection_center() - truth.find_image_with_name(im.name).projection_center()) < 0.2
     # The batch went through: pairs aligned, masks detected, a filtered map COLMAP reads.
-    from colmap_cd.store import Store
+    from colmap_cd.db.store import Store
     with Store(tmp_path / "WS" / "database.db", readonly=True) as s:
         assert len(s.alignments()) > 0 and len(s.pair_masks("map")) == len(s.alignments())
         assert len(s.master_mask_pair_counts()) >= 1

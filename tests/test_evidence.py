@@ -8,18 +8,18 @@ import cv2
 import numpy as np
 import pytest
 
-from colmap_cd import evidence
 from colmap_cd.cli import main as cli
-from colmap_cd.detect import DetectOptions, DetectWorker
+from colmap_cd.colmap.map_geometry import map_geometry
+from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
-from colmap_cd.evaluate import evaluate_points, read_point_states
-from colmap_cd.evidence import EvidenceOptions, brute_force_fuse, from_neighbours, fuse, states_of, vote_kinds
-from colmap_cd.keypoint_states import CHANGED, UNCHANGED
-from colmap_cd.map_geometry import map_geometry
-from colmap_cd.pose_probe import probe_options, probe_pair
-from colmap_cd.segmentation.semantic import semantic_backend
-from colmap_cd.segmentation.visual import segment_backend
-from colmap_cd.store import Store
+from colmap_cd.kernel.keypoint_states import CHANGED, UNCHANGED
+from colmap_cd.kernel.pose_probe import probe_options, probe_pair
+from colmap_cd.kernel.segmentation.semantic import semantic_backend
+from colmap_cd.kernel.segmentation.visual import segment_backend
+from colmap_cd.stages import evidence
+from colmap_cd.stages.detect import DetectOptions, DetectWorker
+from colmap_cd.stages.evidence import EvidenceOptions, brute_force_fuse, from_neighbours, fuse, states_of, vote_kinds
+from colmap_cd.tools.evaluate import evaluate_points, read_point_states
 
 DEFAULTS = EvidenceOptions(progress=False)
 
@@ -198,7 +198,8 @@ def test_a_probe_does_not_judge_points_it_sees_from_far_round(detected_street, s
     points are ``oblique`` for the probe, none judged changed (such a pair is rejected for its
     view alone)."""
     from dataclasses import replace
-    from colmap_cd.keypoint_states import IgnoredBecause
+
+    from colmap_cd.kernel.keypoint_states import IgnoredBecause
     map_side, query_side, probe = _first_pair_probe(detected_street, street)
     near = probe(map_side, query_side)
     assert (near.reasons == IgnoredBecause.OBLIQUE).sum() < 0.05 * (near.states != 0).sum()
@@ -260,7 +261,7 @@ def test_rerun_is_skipped_until_votes_change(propagated_street, copy_workspace):
 
 
 def test_gt_means_one_thing_for_every_command(propagated_street, street, tmp_path, capsys):
-    from colmap_cd.evaluate import GroundTruth, ground_truth
+    from colmap_cd.tools.evaluate import GroundTruth, ground_truth
     gt = street / "gt"
     assert ground_truth(gt).masks == gt / "change_masks" and ground_truth(gt).points == gt / "points3D_state.txt"
     assert ground_truth(gt / "change_masks").masks == gt / "change_masks"

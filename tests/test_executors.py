@@ -4,15 +4,14 @@ loopback and write exactly what the local process pool writes."""
 import shutil
 
 import pytest
-
-from colmap_cd import aggregate, align, describe, detect, evidence, pairs, propagate
-from colmap_cd.cli import main
-from colmap_cd.errors import InputError
-from colmap_cd.queries import QueryBatchOptions, add_queries
-from colmap_cd.stage import StageOptions
-from colmap_cd.workspace import Workspace, init_workspace
-
 from helpers import query_rows
+
+from colmap_cd.cli import main
+from colmap_cd.colmap.workspace import Workspace, init_workspace
+from colmap_cd.errors import InputError
+from colmap_cd.options import StageOptions
+from colmap_cd.stages import aggregate, align, describe, detect, evidence, pairs, propagate
+from colmap_cd.stages.queries import QueryBatchOptions, add_queries
 
 # What the stages compute (cd_runs and cd_meta hold times and run ids).
 RESULT_TABLES = ("cd_pairs", "cd_alignments", "cd_pair_masks", "cd_feature_votes", "cd_probes", "cd_master_masks",
@@ -70,7 +69,7 @@ def test_every_parallel_stage_on_dask_writes_what_the_local_pool_writes(cluster,
 
 
 def _states_left() -> int:
-    from colmap_cd.executors import DaskExecutor
+    from colmap_cd.stages.executors import DaskExecutor
     return DaskExecutor.states_left()
 
 
@@ -89,8 +88,8 @@ def test_a_work_unit_error_on_a_worker_reaches_the_command_line(cluster, aligned
 
 
 def test_a_scheduler_that_does_not_answer_is_one_line(aligned_street, copy_workspace, capsys):
-    from colmap_cd.stage import invalidate
-    from colmap_cd.store import Store
+    from colmap_cd.db.store import Store
+    from colmap_cd.stages.stage import invalidate
 
     ws = copy_workspace(aligned_street)
     with Store(ws.database) as s, s.transaction():

@@ -4,14 +4,13 @@ workspace untouched, and COLMAP 3.8 reads what was written."""
 
 import pycolmap
 import pytest
-
-from colmap_cd import export
-from colmap_cd.cli import main as cli
-from colmap_cd.errors import InputError
-from colmap_cd.store import Store
-
 from conftest import colmap_model_analyzer
 from helpers import cd_rows, sparse_checksums
+
+from colmap_cd.cli import main as cli
+from colmap_cd.db.store import Store
+from colmap_cd.errors import InputError
+from colmap_cd.stages import export
 
 
 def test_export_removes_exactly_the_changed_points(remapped_street):

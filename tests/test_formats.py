@@ -4,8 +4,7 @@ import numpy as np
 import pytest
 
 from colmap_cd.errors import InputError
-from colmap_cd.formats import (read_intrinsics, read_poses, rotation_to_qvec, write_intrinsics,
-                               write_poses)
+from colmap_cd.formats import read_intrinsics, read_poses, rotation_to_qvec, write_intrinsics, write_poses
 
 GOOD_POSE = "q1.jpg 1 0 0 0 0.5 -1 2"
 
@@ -117,4 +116,5 @@ def test_write_read_round_trip(tmp_path):
     cam = dict(model="SIMPLE_PINHOLE", width=640, height=480, params=(500.0, 320.0, 240.0))
     write_intrinsics(tmp_path / "i.txt", [("a.jpg", cam)])
     (e,) = read_intrinsics(tmp_path / "i.txt")
-    assert (e.name, e.model, e.width, e.height, tuple(e.params)) == ("a.jpg", "SIMPLE_PINHOLE", 640, 480, (500, 320, 240))
+    expected = ("a.jpg", "SIMPLE_PINHOLE", 640, 480, (500, 320, 240))
+    assert (e.name, e.model, e.width, e.height, tuple(e.params)) == expected

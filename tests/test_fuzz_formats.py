@@ -4,11 +4,11 @@ what the writers write reads back."""
 
 import numpy as np
 import pycolmap
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from colmap_cd.errors import InputError
-from colmap_cd.formats import (SUPPORTED_CAMERA_MODELS, read_intrinsics, read_poses, write_intrinsics,
-                               write_poses)
+from colmap_cd.formats import SUPPORTED_CAMERA_MODELS, read_intrinsics, read_poses, write_intrinsics, write_poses
 
 FUZZ = settings(max_examples=500, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 

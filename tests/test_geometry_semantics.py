@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from colmap_cd.cli import main
+from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
-from colmap_cd.evaluate import evaluate_masks
-from colmap_cd.segmentation.ade20k import ADE20K_ID
-from colmap_cd.segmentation.semantic import semantic_backend
-from colmap_cd.store import Store
+from colmap_cd.kernel.segmentation.ade20k import ADE20K_ID
+from colmap_cd.kernel.segmentation.semantic import semantic_backend
+from colmap_cd.tools.evaluate import evaluate_masks
 
 
 def _image(ws, street: Path, name: str) -> np.ndarray:

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from colmap_cd.homography import (fit_5dof, params_to_H, ransac_5dof, ransac_8dof, transfer)
+from colmap_cd.kernel.homography import fit_5dof, params_to_H, ransac_5dof, ransac_8dof, transfer
 
 TRUE = np.array([0.92, 31.0, 0.97, -12.0, 2.0e-4])  # a, b, c, d, e
 
@@ -112,7 +112,7 @@ def _synthetic_pair(H, rng, n=600, outliers=0.3):
 
 @pytest.mark.parametrize("kind, expected", [("tilted", "8dof"), ("upright", "5dof")])
 def test_auto_keeps_the_model_with_more_inliers(kind, expected):
-    from colmap_cd.align import AlignOptions, align_features
+    from colmap_cd.kernel.alignment import AlignOptions, align_features
     rng = np.random.default_rng(7)
     if kind == "tilted":
         H = np.array([[0.95, 0.08, 20.0], [-0.06, 1.02, 15.0], [1e-4, 2e-4, 1.0]])

@@ -4,8 +4,8 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmap_cd.homography import footprint, transfer, warp_image
-from colmap_cd.lens import ImageTransfer, Lens
+from colmap_cd.kernel.homography import footprint, transfer, warp_image
+from colmap_cd.kernel.lens import ImageTransfer, Lens
 
 
 def camera(model, params, width=640, height=480):

@@ -7,7 +7,14 @@ import pytest
 from colmap_cd.cli import main as cli
 from colmap_cd.errors import InputError
 from colmap_cd.formats import write_poses
-from colmap_cd.localize import LOG_COLUMNS, LocalizeOptions, evaluate_localization, localize, log_path, write_results
+from colmap_cd.tools.localize import (
+    LOG_COLUMNS,
+    LocalizeOptions,
+    evaluate_localization,
+    localize,
+    log_path,
+    write_results,
+)
 
 
 @pytest.fixture(scope="module")
@@ -106,7 +113,8 @@ def test_merged_map_gives_more_inliers_than_the_filtered_map(remapped_street, st
                  LocalizeOptions(num_workers=2, progress=False))
         results[name] = out
     changed = {line.split()[0] for line in (loc / "intrinsics.txt").read_text().splitlines()
-               if (cv2.imread(str(street / "gt" / "change_masks" / line.split()[0].replace(".jpg", ".png")), 0) > 127).mean()
+               if (cv2.imread(str(street / "gt" / "change_masks" / line.split()[0].replace(".jpg", ".png")), 0)
+                   > 127).mean()
                >= 0.05}
     assert changed
     filtered = evaluate_localization(results["filtered"], loc / "poses_true.txt", changed)

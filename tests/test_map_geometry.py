@@ -4,9 +4,9 @@ import numpy as np
 import pycolmap
 import pytest
 
+from colmap_cd.colmap.map_geometry import headers_of, map_geometry, read_headers
+from colmap_cd.colmap.workspace import read_model_headers
 from colmap_cd.errors import InputError
-from colmap_cd.map_geometry import headers_of, map_geometry, read_headers
-from colmap_cd.workspace import read_model_headers
 
 
 def expected(model: pycolmap.Reconstruction, image_id: int):

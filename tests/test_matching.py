@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from colmap_cd import matching
-from colmap_cd.matching import epipolar_inliers, mutual_ratio_matches
+from colmap_cd.kernel import matching
+from colmap_cd.kernel.matching import epipolar_inliers, mutual_ratio_matches
 
 
 def _reference(a, b, ratio):
@@ -65,7 +65,7 @@ DEGENERATE_MAP = np.array([[410.94, 222.89], [470.78, 69.16], [463.54, 82.12], [
 
 
 def test_degenerate_matches_give_no_model_not_an_error():
-    from colmap_cd.homography import ransac_8dof
+    from colmap_cd.kernel.homography import ransac_8dof
     inliers = epipolar_inliers(DEGENERATE_QUERY, DEGENERATE_MAP)
     assert inliers.shape == (11,) and inliers.dtype == bool
     result = ransac_8dof(DEGENERATE_QUERY, DEGENERATE_MAP)

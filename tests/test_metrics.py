@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from colmap_cd.metrics import confusion, scores
+from colmap_cd.kernel.metrics import confusion, scores
 
 
 def test_confusion_counts_pixels_by_truth_and_prediction():

@@ -4,11 +4,11 @@ import numpy as np
 import pycolmap
 import pytest
 
+from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
-from colmap_cd.pairs import PairOptions, brute_force_pairs, main, select_pairs
-from colmap_cd.poses import centres_and_axes
-from colmap_cd.queries import QueryBatchOptions, add_queries
-from colmap_cd.store import Store
+from colmap_cd.kernel.poses import centres_and_axes
+from colmap_cd.stages.pairs import PairOptions, brute_force_pairs, main, select_pairs
+from colmap_cd.stages.queries import QueryBatchOptions, add_queries
 
 
 def _street_poses(rng, n, length=200.0):
@@ -136,7 +136,7 @@ def _wall_map(map_cameras):
 
 
 def test_covisibility_pairs_a_turned_query_and_not_the_wall_behind():
-    from colmap_cd.pairs import QueryView, covisible_pairs
+    from colmap_cd.stages.pairs import QueryView, covisible_pairs
     # Map cameras 4 m in front of the wall looking straight at it, one 3 m behind it looking back.
     geometry, camera = _wall_map([((2.0, 4.0, 1.6), (2.0, 8.0, 1.6)), ((6.0, 4.0, 1.6), (6.0, 8.0, 1.6)),
                                   ((4.0, 11.0, 1.6), (4.0, 8.0, 1.6))])
@@ -159,7 +159,7 @@ def test_covisibility_pairs_a_turned_query_and_not_the_wall_behind():
 
 def test_hybrid_keeps_the_gates_pairs_and_pairs_a_query_they_refuse(workspace, query_subset):
     from colmap_cd.formats import read_poses, write_poses
-    from colmap_cd.poses import quaternions_to_rotations
+    from colmap_cd.kernel.poses import quaternions_to_rotations
     images, poses, intrinsics = query_subset(12)
     # Turn the first query by 15 degrees about its own image-down axis, around its centre:
     # beyond the gates' 0.2 rad, while its frustum still holds the street it saw.

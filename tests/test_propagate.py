@@ -5,11 +5,17 @@ stage on the sample street."""
 import numpy as np
 import pytest
 
-from colmap_cd import propagate
+from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError, MissingStageError
-from colmap_cd.propagate import (ImageObservations, MasterVerdicts, PropagateOptions, brute_force_indirect,
-                                 choose_masters, indirect_marks)
-from colmap_cd.store import Store
+from colmap_cd.stages import propagate
+from colmap_cd.stages.propagate import (
+    ImageObservations,
+    MasterVerdicts,
+    PropagateOptions,
+    brute_force_indirect,
+    choose_masters,
+    indirect_marks,
+)
 
 
 def _unit(v):
@@ -55,7 +61,8 @@ def test_fast_path_equals_brute_force(rule):
     rng = np.random.default_rng(3)
     n_images, n_masters, d = 60, 7, 16
     desc, master_desc = _unit(rng.normal(size=(n_images, d))), _unit(rng.normal(size=(n_masters, d)))
-    axes, master_axes = _unit(rng.normal(size=(n_images, 3)) * [1, 1, 0.1]), _unit(rng.normal(size=(n_masters, 3)) * [1, 1, 0.1])
+    axes = _unit(rng.normal(size=(n_images, 3)) * [1, 1, 0.1])
+    master_axes = _unit(rng.normal(size=(n_masters, 3)) * [1, 1, 0.1])
     observations = [ImageObservations(np.arange(k), np.arange(k), rng.uniform(0, 10, (k, 3)))
                     for k in rng.integers(0, 60, n_images)]
     masters = [MasterVerdicts(rng.uniform(0, 10, (k, 3)), rng.random(k) < 0.3) for k in rng.integers(0, 80, n_masters)]
@@ -107,7 +114,7 @@ def test_missing_inputs_are_input_errors(detected_street, propagated_street, cop
 def test_results_cleared_and_rebuilt_with_the_same_inputs_are_propagated_again(propagated_street, copy_workspace):
     """describe with other options and back: the descriptors look as before, but propagation's
     results were cleared on the way, so it must run again, not be skipped."""
-    from colmap_cd import describe
+    from colmap_cd.stages import describe
     ws = copy_workspace(propagated_street)
     before = _marks(ws)
     describe.main(ws, describe.DescribeOptions(clusters=16, progress=False))

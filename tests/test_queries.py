@@ -5,13 +5,12 @@ import shutil
 import numpy as np
 import pycolmap
 import pytest
-
-from colmap_cd.errors import InputError
-from colmap_cd.queries import QueryBatchOptions, add_queries
-from colmap_cd.store import Store
-from colmap_cd.workspace import init_workspace
-
 from helpers import assert_only_appended, cd_rows, colmap_rows, sparse_checksums
+
+from colmap_cd.colmap.workspace import init_workspace
+from colmap_cd.db.store import Store
+from colmap_cd.errors import InputError
+from colmap_cd.stages.queries import QueryBatchOptions, add_queries
 
 
 def _add(ws, images, poses, intrinsics=None, batch="b"):

@@ -6,16 +6,15 @@ import json
 
 import pycolmap
 import pytest
-
-from colmap_cd import releases
-from colmap_cd.cli import main as cli
-from colmap_cd.errors import InputError
-from colmap_cd.model_records import apply, delta, model_records, records_digest, records_model
-from colmap_cd.models import filter_model, observations_of
-from colmap_cd.store import Store
-
 from conftest import colmap_model_analyzer
 from helpers import cd_rows, sparse_checksums
+
+from colmap_cd.cli import main as cli
+from colmap_cd.colmap.model_records import apply, delta, model_records, records_digest, records_model
+from colmap_cd.colmap.models import filter_model, observations_of
+from colmap_cd.db.store import Store
+from colmap_cd.errors import InputError
+from colmap_cd.tools import releases
 
 
 def _files(folder):
@@ -160,8 +159,8 @@ def test_a_release_cut_off_before_its_folder_is_repaired_by_the_next(propagated_
 
 
 def test_the_workspace_decides_when_a_release_is_due(propagated_street, copy_workspace, tmp_path):
-    from colmap_cd.export import changed_points
-    from colmap_cd.watch import WatchOptions, _release_due
+    from colmap_cd.stages.export import changed_points
+    from colmap_cd.tools.watch import WatchOptions, _release_due
     ws, inbox = copy_workspace(propagated_street), tmp_path / "inbox"
     inbox.mkdir()
     pending = releases.pending_change_fraction(ws)

@@ -4,16 +4,22 @@ on the sample street, checked with pycolmap and COLMAP 3.8."""
 import numpy as np
 import pycolmap
 import pytest
+from conftest import colmap_model_analyzer
 
-from colmap_cd import remap
 from colmap_cd.cli import main as cli
 from colmap_cd.errors import DegenerateError, InputError
 from colmap_cd.formats import read_poses
-from colmap_cd.remap import (RemapOptions, align_centres, align_rotation, apply_sim3, median_scale, sim3_from,
-                             split_sites)
-from colmap_cd.poses import quaternions_to_rotations
-
-from conftest import colmap_model_analyzer
+from colmap_cd.kernel.poses import quaternions_to_rotations
+from colmap_cd.stages import remap
+from colmap_cd.stages.remap import (
+    RemapOptions,
+    align_centres,
+    align_rotation,
+    apply_sim3,
+    median_scale,
+    sim3_from,
+    split_sites,
+)
 
 
 def _rotation(rng):

@@ -8,7 +8,7 @@ import cv2
 import pytest
 
 from colmap_cd.cli import main
-from colmap_cd.localize import LocalizeOptions, localize
+from colmap_cd.tools.localize import LocalizeOptions, localize
 
 
 def _run(capsys, *argv):
@@ -77,4 +77,5 @@ def test_report_bad_input_is_one_line_exit_2(propagated_street, street, tmp_path
     for case, (argv, message) in cases.items():
         code, _, err = _run(capsys, "report", propagated_street.root, *argv, "--quiet")
         assert code == 2 and message in err and len(err.strip().splitlines()) == 1, (case, err)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["report"] and [p.name for p in out.iterdir()] == ["index.html"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["report"]
+    assert [p.name for p in out.iterdir()] == ["index.html"]

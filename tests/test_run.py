@@ -3,13 +3,12 @@
 import json
 
 import pytest
+from helpers import cd_rows
 
 from colmap_cd.cli import main as cli
+from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
-from colmap_cd.run import BatchOptions, read_config, run_batch, stage_options
-from colmap_cd.store import Store
-
-from helpers import cd_rows
+from colmap_cd.tools.run import BatchOptions, read_config, run_batch, stage_options
 
 
 def _config(tmp_path, text):

@@ -4,14 +4,14 @@ import cv2
 import numpy as np
 import pytest
 
-from colmap_cd.segmentation.cache import SegmentationCache, precompute_batched
-from colmap_cd.workspace import ImageReader
-from colmap_cd.store import Store
-from colmap_cd.torchscript import model_spec
+from colmap_cd.colmap.workspace import ImageReader
+from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
-from colmap_cd.segmentation.ade20k import ADE20K_ID
-from colmap_cd.segmentation.semantic import DEFAULT_EXCLUDED, excluded_ids, semantic_backend
-from colmap_cd.segmentation.visual import segment_backend
+from colmap_cd.kernel.segmentation.ade20k import ADE20K_ID
+from colmap_cd.kernel.segmentation.semantic import DEFAULT_EXCLUDED, excluded_ids, semantic_backend
+from colmap_cd.kernel.segmentation.visual import segment_backend
+from colmap_cd.kernel.torchscript import model_spec
+from colmap_cd.stages.segmentation_cache import SegmentationCache, precompute_batched
 
 torch = pytest.importorskip("torch")
 
@@ -115,7 +115,7 @@ def test_precompute_runs_torchscript_in_batches_into_the_cache(aligned_street, c
 def test_detect_with_torchscript_semantics_in_worker_processes(detected_street, copy_workspace, tmp_path):
     """torch runs in the main process only (batched pre-processing); the forked pair workers
     read its results from the cache."""
-    from colmap_cd import detect
+    from colmap_cd.stages import detect
     ws = copy_workspace(detected_street)  # its superpixel cache comes along
     with Store(ws.database) as s, s.transaction():  # 16 pairs are enough to run two workers
         keep = "SELECT pair_id FROM cd_pairs WHERE status = 'detected' ORDER BY pair_id LIMIT 16"
@@ -195,8 +195,9 @@ def test_felzenszwalb_gives_scikit_images_segments(street):
     the same ids at every pixel, in colour and in grey, at the defaults and finer."""
     from skimage.segmentation import felzenszwalb as skimage_felzenszwalb
 
-    from colmap_cd.segmentation.felzenszwalb import felzenszwalb
-    paths = sorted((street / "map" / "images").glob("*.jpg"))[:3] + sorted((street / "queries" / "images").glob("*.jpg"))[:3]
+    from colmap_cd.kernel.segmentation.felzenszwalb import felzenszwalb
+    paths = (sorted((street / "map" / "images").glob("*.jpg"))[:3]
+             + sorted((street / "queries" / "images").glob("*.jpg"))[:3])
     assert len(paths) == 6
     for path in paths:
         rgb = np.ascontiguousarray(cv2.imread(str(path))[..., ::-1])
@@ -211,7 +212,7 @@ def test_felzenszwalb_gives_scikit_images_segments(street):
 
 
 def test_felzenszwalb_in_opencv_and_here(monkeypatch):
-    from colmap_cd.segmentation import visual
+    from colmap_cd.kernel.segmentation import visual
     image = _image()
     ours, opencv = segment_backend("felzenszwalb"), segment_backend("felzenszwalb-opencv")
     assert ours.spec == "felzenszwalb:400,0.8,400" and opencv.spec == "felzenszwalb-opencv:400,0.8,400"

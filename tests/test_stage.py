@@ -5,12 +5,12 @@ from dataclasses import dataclass
 
 import pytest
 
+from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
-from colmap_cd.options import option
+from colmap_cd.options import StageOptions, option
 from colmap_cd.registry import downstream
-from colmap_cd.executors import WorkerState
-from colmap_cd.stage import StageOptions, invalidate, run_stage
-from colmap_cd.store import Store
+from colmap_cd.stages.executors import WorkerState
+from colmap_cd.stages.stage import invalidate, run_stage
 
 
 @dataclass
@@ -137,14 +137,14 @@ def test_a_second_process_on_one_workspace_is_refused_until_the_first_is_gone(al
     import subprocess
     import sys
 
-    from colmap_cd.cli import main
-    from colmap_cd.workspace import workspace_lock
-
     from helpers import cd_rows
+
+    from colmap_cd.cli import main
+    from colmap_cd.colmap.workspace import workspace_lock
 
     ws = copy_workspace(aligned_street)
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time\nfrom colmap_cd.workspace import Workspace, workspace_lock\n"
+        [sys.executable, "-c", "import sys, time\nfrom colmap_cd.colmap.workspace import Workspace, workspace_lock\n"
          "with workspace_lock(Workspace.at(sys.argv[1])):\n    print('held', flush=True)\n    time.sleep(120)\n",
          str(ws.root)], stdout=subprocess.PIPE, text=True)
     try:

@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 
 from colmap_cd.cli import main
-from colmap_cd.map_geometry import map_geometry
-from colmap_cd.workspace import Workspace
+from colmap_cd.colmap.map_geometry import map_geometry
+from colmap_cd.colmap.workspace import Workspace
 
 
 def _mount(*args) -> bool:

@@ -11,11 +11,11 @@ import pytest
 
 from colmap_cd.cli import main as cli
 from colmap_cd.errors import InputError
-from colmap_cd.evaluate import read_point_states
 from colmap_cd.formats import read_poses
-from colmap_cd.synth import cameras as cams
-from colmap_cd.synth.build import SynthOptions, build_dataset, render_view
-from colmap_cd.synth.scene import build_scene
+from colmap_cd.tools.evaluate import read_point_states
+from colmap_cd.tools.synth import cameras as cams
+from colmap_cd.tools.synth.build import SynthOptions, build_dataset, render_view
+from colmap_cd.tools.synth.scene import build_scene
 
 
 def _centres_axes(poses):
@@ -147,7 +147,7 @@ def test_refuses_to_overwrite(street):
 
 
 def test_a_quad_between_a_point_and_the_sun_shadows_it():
-    from colmap_cd.synth.render import Quad, sun_visibility
+    from colmap_cd.tools.synth.render import Quad, sun_visibility
     ground = Quad(np.array([-10.0, -10, 0]), np.array([20.0, 0, 0]), np.array([0, 20.0, 0]), "g", 0, 1)
     roof = Quad(np.array([-1.0, -1, 3]), np.array([2.0, 0, 0]), np.array([0, 2.0, 0]), "r", 0, 2)
     sun = np.array([1.0, 0, 1]) / np.sqrt(2)  # 45 degrees: the roof's shadow is shifted 3 m in -x

@@ -13,15 +13,14 @@ import time
 import cv2
 import numpy as np
 import pytest
-
-from colmap_cd import align, detect
-from colmap_cd.align import AlignOptions
-from colmap_cd.cli import main as cli
-from colmap_cd.poses import quaternions_to_rotations
-from colmap_cd.segmentation.semantic import excluded_ids
-from colmap_cd.store import Store
-
 from helpers import cd_rows, interrupted_after, keep_first_pairs, query_rows
+
+from colmap_cd.cli import main as cli
+from colmap_cd.db.store import Store
+from colmap_cd.kernel.poses import quaternions_to_rotations
+from colmap_cd.kernel.segmentation.semantic import excluded_ids
+from colmap_cd.stages import align, detect
+from colmap_cd.stages.align import AlignOptions
 
 RESULTS = ("SELECT * FROM cd_pairs", "SELECT * FROM cd_alignments", "SELECT * FROM cd_pair_masks",
            "SELECT * FROM cd_feature_votes", "SELECT * FROM cd_master_masks", "SELECT * FROM cd_observation_changes",
@@ -172,7 +171,8 @@ def test_usage_errors_name_the_command_and_refuse_abbreviations(capsys):
         cli(["align", "WS", "--min-inlers", "80"])
     assert e.value.code == 2
     err = capsys.readouterr().err
-    assert err.startswith("usage: colmap-cd align ") and "colmap-cd align: error: unrecognized arguments: --min-inlers" in err
+    assert err.startswith("usage: colmap-cd align ")
+    assert "colmap-cd align: error: unrecognized arguments: --min-inlers" in err
     with pytest.raises(SystemExit):
         cli(["align", "WS", "--min-inl", "80"])
     assert "unrecognized arguments: --min-inl" in capsys.readouterr().err
@@ -208,7 +208,8 @@ def test_angles_are_degrees_and_units_are_in_the_names(workspace, query_subset, 
 def test_silent_no_ops_say_why(workspace, query_subset, tmp_path, capsys, caplog):
     root = str(workspace.root)
     assert cli(["detect", root, "--quiet"]) == 2
-    assert "detect needs the results of align, and there are none; run 'colmap-cd align' first" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "detect needs the results of align, and there are none; run 'colmap-cd align' first" in err
     images, poses, intrinsics = query_subset(6)
     assert cli(["queries", "add", root, "--images", str(images), "--poses", str(poses), "--intrinsics",
                 str(intrinsics), "--batch", "b1", "--quiet"]) == 0
@@ -304,7 +305,7 @@ def test_a_wheel_carries_the_schema_and_runs_init_and_a_stage(map_copy, tmp_path
     import sysconfig
     env = {"PYTHONPATH": f"{site}:{sysconfig.get_paths()['purelib']}:{sysconfig.get_paths()['platlib']}",
            "PATH": "/usr/bin:/bin"}
-    where = subprocess.run([sys.executable, "-S", "-c", "import colmap_cd.store as s; print(s.__file__, s.SQL_DIR)"],
+    where = subprocess.run([sys.executable, "-S", "-c", "import colmap_cd.db.store as s; print(s.__file__, s.SQL_DIR)"],
                            env=env, capture_output=True, text=True, check=True, cwd=tmp_path).stdout
     assert where.startswith(str(site)) and f"{site}/colmap_cd/sql" in where
     for argv in (["init", str(map_copy.root)], ["pairs", str(map_copy.root)]):
@@ -316,7 +317,7 @@ def test_a_wheel_carries_the_schema_and_runs_init_and_a_stage(map_copy, tmp_path
 
 
 def test_a_folder_replaced_atomically_keeps_the_old_one_when_writing_fails(tmp_path):
-    from colmap_cd.outputs import folder_written_atomically
+    from colmap_cd.colmap.outputs import folder_written_atomically
     out = tmp_path / "model"
     out.mkdir()
     (out / "old.txt").write_text("old")

@@ -8,14 +8,13 @@ import subprocess
 
 import pycolmap
 import pytest
-
-from colmap_cd import align, detect, pairs
-from colmap_cd.cli import main
-from colmap_cd.queries import QueryBatchOptions, add_queries
-from colmap_cd.store import SCHEMA_VERSION, Store
-from colmap_cd.workspace import Workspace
-
 from helpers import assert_only_appended, colmap_rows, query_batch_near
+
+from colmap_cd.cli import main
+from colmap_cd.colmap.workspace import Workspace
+from colmap_cd.db.store import SCHEMA_VERSION, Store
+from colmap_cd.stages import align, detect, pairs
+from colmap_cd.stages.queries import QueryBatchOptions, add_queries
 
 MAP_IMAGES = [f"map_{i:04d}_L.jpg" for i in range(8)]  # one facade, seen from 8 positions along the street
 

@@ -12,9 +12,9 @@ import time
 
 import pytest
 
-from colmap_cd.store import Store
-from colmap_cd.watch import WatchOptions, watch
-from colmap_cd.workspace import ImageReader, Workspace
+from colmap_cd.colmap.workspace import ImageReader, Workspace
+from colmap_cd.db.store import Store
+from colmap_cd.tools.watch import WatchOptions, watch
 
 
 def _inbox(street, root, batches=((0, 4), (4, 4)), bad=True):

@@ -10,11 +10,11 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmap_cd import detect
-from colmap_cd.compare import compare_images, compare_options
-from colmap_cd.lens import Lens
-from colmap_cd.store import Store
-from colmap_cd.working_size import rescaled_lens, working_size_of
+from colmap_cd.db.store import Store
+from colmap_cd.kernel.lens import Lens
+from colmap_cd.kernel.working_size import rescaled_lens, working_size_of
+from colmap_cd.stages import detect
+from colmap_cd.tools.compare import compare_images, compare_options
 
 
 def _twice(image: np.ndarray) -> np.ndarray:

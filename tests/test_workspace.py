@@ -8,13 +8,12 @@ from pathlib import Path
 
 import pycolmap
 import pytest
-
-from colmap_cd import store as store_module
-from colmap_cd.errors import InputError
-from colmap_cd.store import CD_TABLES, SCHEMA_VERSION, Store
-from colmap_cd.workspace import Workspace, init_workspace, open_workspace
-
 from helpers import cd_rows, colmap_rows, sparse_checksums
+
+from colmap_cd.colmap.workspace import Workspace, init_workspace, open_workspace
+from colmap_cd.db import store as store_module
+from colmap_cd.db.store import CD_TABLES, SCHEMA_VERSION, Store
+from colmap_cd.errors import InputError
 
 
 def _sql(ws, statement, params=()):

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import cv2  # noqa: F401  (import OpenCV before pycolmap, as colmap_cd does)
 
-from colmap_cd import aggregate, align, describe, detect, evidence, export, pairs, propagate, remap
-from colmap_cd.queries import QueryBatchOptions, add_queries
-from colmap_cd.workspace import Workspace, init_workspace
+from colmap_cd.colmap.workspace import Workspace, init_workspace
+from colmap_cd.stages import aggregate, align, describe, detect, evidence, export, pairs, propagate, remap
+from colmap_cd.stages.queries import QueryBatchOptions, add_queries
 
 
 def process_batch(ws: Workspace, images: Path, poses: Path, intrinsics: Path | None, batch: str,

@@ -1,0 +1,305 @@
+"""Open and validate a COLMAP workspace, and initialise its cd_ tables.
+
+A workspace is COLMAP's usual layout: ``WS/database.db``, ``WS/images/``, ``WS/sparse/0/``
+(binary or text model), each overridable. Validation reads everything and writes nothing;
+``init_workspace`` then creates the cd_ tables, after re-extracting a few map images to check
+that queries will be described as the map was. Existing rows of COLMAP's tables and the model
+files are never modified.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+
+from colmap_cd import __version__
+from colmap_cd.colmap.features import extraction_options_from_dict, extraction_options_to_dict, feature_agreement
+from colmap_cd.colmap.map_geometry import ModelHeaders, headers_of, read_headers
+from colmap_cd.db.store import COLMAP_TABLES, SCHEMA_VERSION, Store
+from colmap_cd.db.upgrade import legacy_summary, upgrade_database
+from colmap_cd.errors import InputError
+from colmap_cd.formats import SUPPORTED_CAMERA_MODELS, validate_image_name
+
+log = logging.getLogger(__name__)
+
+MODEL_FILES = ("cameras", "images", "points3D")
+AGREEMENT_IMAGES = 2  # map images re-extracted at init to check the queries' features will match
+
+
+@dataclass(frozen=True)
+class Workspace:
+    root: Path
+    database: Path
+    images: Path
+    sparse: Path
+
+    @classmethod
+    def at(cls, root, database=None, image_path=None, sparse=None) -> "Workspace":
+        root = Path(root)
+        return cls(root, Path(database) if database else root / "database.db",
+                   Path(image_path) if image_path else root / "images",
+                   Path(sparse) if sparse else root / "sparse" / "0")
+
+    def open_store(self, readonly: bool = False) -> Store:
+        return Store(self.database, readonly=readonly)
+
+    def image_file(self, name: str) -> Path:
+        """Path of a map image; names from the database never leave the image folder."""
+        return self.images / validate_image_name(name, str(self.database))
+
+
+# Databases this process holds the workspace lock of: resolved path -> (fd, depth).
+_LOCKS: dict[str, list] = {}
+
+
+@contextlib.contextmanager
+def workspace_lock(ws: Workspace):
+    """Hold the workspace's write lock for the block: an exclusive flock on its database file.
+
+    Two colmap-cd processes never write one workspace at once; the second gets an InputError
+    (exit 2) before it reads or writes anything. Re-entrant within a process (``run`` holds it
+    over its stages) and released by the kernel when the process exits, even killed; forked
+    workers let go of their inherited copy (``forget_inherited_locks``) so that a worker that
+    outlives a killed driver does not hold it. SQLite's own locks are fcntl locks, which flock
+    does not touch.
+    """
+    if not Path(ws.database).is_file():
+        yield  # the store's own check says what is wrong
+        return
+    key = str(Path(ws.database).resolve())
+    if key in _LOCKS:
+        _LOCKS[key][1] += 1
+        try:
+            yield
+        finally:
+            _LOCKS[key][1] -= 1
+        return
+    fd = os.open(key, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise InputError(f"{ws.database}: another colmap-cd process is working on this workspace; run again "
+                         "when it has finished") from None
+    _LOCKS[key] = [fd, 1]
+    try:
+        yield
+    finally:
+        del _LOCKS[key]
+        os.close(fd)
+
+
+def forget_inherited_locks() -> None:
+    """In a forked worker: close the inherited descriptors of the parent's workspace locks.
+    The parent still holds each lock (a flock lasts while any descriptor of it is open)."""
+    for fd, _ in _LOCKS.values():
+        os.close(fd)
+    _LOCKS.clear()
+
+
+def _check_model_folder(path: Path) -> None:
+    if not path.is_dir():
+        raise InputError(f"{path}: no such model folder")
+    for stem in MODEL_FILES:
+        if not ((path / f"{stem}.bin").is_file() or (path / f"{stem}.txt").is_file()):
+            raise InputError(f"{path}: not a COLMAP model ({stem}.bin or {stem}.txt is missing)")
+
+
+def read_model(path: Path) -> pycolmap.Reconstruction:
+    """Read a COLMAP model folder (binary or text); InputError when it is missing or broken."""
+    path = Path(path)
+    _check_model_folder(path)
+    try:
+        return pycolmap.Reconstruction(path)
+    except Exception as e:  # pycolmap raises plain RuntimeError/ValueError on corrupt files
+        first_line = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
+        raise InputError(f"{path}: cannot read the COLMAP model ({first_line})") from None
+
+
+def read_model_headers(path: Path) -> ModelHeaders:
+    """The ModelHeaders of a COLMAP model folder: from the binary files' headers, without
+    points2D or tracks, or from the whole model when it is text; InputError when it is
+    missing or broken."""
+    path = Path(path)
+    _check_model_folder(path)
+    try:
+        headers = read_headers(path)
+    except (ValueError, OSError) as e:
+        raise InputError(f"{path}: cannot read the COLMAP model ({e})") from None
+    return headers if headers is not None else headers_of(read_model(path))
+
+
+def check_colmap_database(store: Store, root: Path | None = None):
+    missing = COLMAP_TABLES - store.tables()
+    legacy = legacy_summary(store) if missing else None
+    if legacy is not None:
+        raise InputError(
+            f"{store.path}: a COLMAP database from before 3.12 ({legacy['images']} images, {legacy['cameras']} "
+            f"cameras, no rigs or frames); run 'colmap-cd init {root or store.path.parent} --upgrade' to upgrade "
+            "it as COLMAP 3.12+ does (a backup copy is kept)")
+    if missing:
+        raise InputError(f"{store.path}: not a COLMAP (>= 3.12) database: missing tables "
+                         f"{', '.join(sorted(missing))}")
+    if store.user_version() <= 0:
+        raise InputError(f"{store.path}: not a COLMAP database (user_version is 0)")
+
+
+def validate(ws: Workspace, store: Store, model: ModelHeaders) -> dict:
+    """Check that the database, the model and the image folder describe the same map.
+    Raises InputError on the first inconsistency; returns a summary."""
+    check_colmap_database(store, ws.root)
+    db_images = store.images()
+    counts = store.keypoint_counts()
+    descriptor_counts = store.descriptor_counts()
+    cameras = store.cameras()
+    if not ws.images.is_dir():
+        raise InputError(f"{ws.images}: no such image folder")
+    if not model.images:
+        raise InputError(f"{ws.sparse}: the model has no registered images")
+    for image_id, image in sorted(model.images.items()):
+        where = f"{ws.sparse}: image {image_id} {image.name!r}"
+        db_image = db_images.get(image_id)
+        if db_image is None:
+            raise InputError(f"{where} is not in {ws.database}")
+        if db_image.name != image.name:
+            raise InputError(f"{where} is named {db_image.name!r} in {ws.database}")
+        n_db = counts.get(image_id, 0)
+        if n_db != image.num_points2D:
+            raise InputError(f"{where} has {image.num_points2D} points2D but {n_db} keypoints in "
+                             f"{ws.database}")
+        if descriptor_counts.get(image_id, 0) != n_db:
+            raise InputError(
+                f"{where} has {n_db} keypoints but {descriptor_counts.get(image_id, 0)} descriptors in {ws.database}: "
+                "colmap_cd compares the map's SIFT descriptors, which it reads from the database (hloc keeps its "
+                "descriptors in features.h5 and writes only keypoints); extract the map's features with COLMAP's "
+                "feature_extractor, or write the SIFT descriptors into the database's descriptors table")
+        if not ws.image_file(image.name).is_file():
+            raise InputError(f"{where}: image file {ws.image_file(image.name)} is missing")
+    for camera_id in sorted({img.camera_id for img in model.images.values()}):
+        if camera_id not in model.camera_models:
+            raise InputError(f"{ws.sparse}: image of camera {camera_id}, which the model does not have")
+        if model.camera_models[camera_id] not in SUPPORTED_CAMERA_MODELS:
+            raise InputError(f"{ws.sparse}: camera {camera_id} uses model {model.camera_models[camera_id]}, which "
+                             f"is not supported (supported: {', '.join(SUPPORTED_CAMERA_MODELS)})")
+        if camera_id not in cameras:
+            raise InputError(f"{ws.sparse}: camera {camera_id} is not in {ws.database}")
+    return {"map_images": len(model.images), "points3D": model.num_points3D,
+            "cameras": len({img.camera_id for img in model.images.values()})}
+
+
+def open_workspace(ws: Workspace, require_init: bool = True, readonly: bool = False, full_model: bool = True):
+    """Open, validate and return (store, model). The caller closes the store. ``readonly``:
+    for commands that only read (they work on a read-only workspace too). ``model`` is the
+    pycolmap Reconstruction, or with ``full_model=False`` the model's ModelHeaders, for
+    commands that need no points2D or tracks (2.2 GB and 5-10 s fewer on a city's map)."""
+    store = ws.open_store(readonly)
+    try:
+        check_colmap_database(store, ws.root)
+        if full_model:
+            model = read_model(ws.sparse)
+            validate(ws, store, headers_of(model))
+        else:
+            model = read_model_headers(ws.sparse)
+            validate(ws, store, model)
+        version = store.schema_version()
+        if require_init and version is None:
+            raise InputError(f"{ws.database}: no cd_ tables; run 'colmap-cd init {ws.root}' first")
+        if require_init and version > SCHEMA_VERSION:
+            raise InputError(f"{ws.database}: cd_ schema version {version} is newer than this colmap_cd "
+                             f"supports ({SCHEMA_VERSION}); upgrade colmap_cd")
+        if require_init and version < SCHEMA_VERSION:
+            raise InputError(f"{ws.database}: cd_ schema version {version} is older than this colmap_cd's "
+                             f"({SCHEMA_VERSION}); run 'colmap-cd init {ws.root}' to migrate it")
+    except BaseException:
+        store.close()
+        raise
+    return store, model
+
+
+def init_workspace(ws: Workspace, extraction_options: dict | None = None, upgrade: bool = False) -> dict:
+    """Validate the workspace and create (or migrate) its cd_ tables. Re-running is a no-op.
+
+    ``extraction_options``: the SIFT options the map's features were extracted with (as in
+    features.extraction_options_to_dict); default COLMAP's. Recorded in cd_meta so that
+    queries are extracted the same way. ``upgrade``: upgrade a database from before COLMAP 3.12
+    first (colmap_cd.db.upgrade, a backup copy kept); without it such a database is an InputError
+    that says so.
+    """
+    with workspace_lock(ws):
+        return _init_workspace(ws, extraction_options, upgrade)
+
+
+def _init_workspace(ws: Workspace, extraction_options: dict | None, upgrade: bool) -> dict:
+    upgraded = None
+    if upgrade:
+        with ws.open_store() as store:
+            is_legacy = legacy_summary(store) is not None
+        if is_legacy:
+            # Validate what can be validated before touching the database.
+            read_model_headers(ws.sparse)
+            upgraded = upgrade_database(ws.database)
+    store = ws.open_store()
+    try:
+        check_colmap_database(store, ws.root)
+        model = read_model_headers(ws.sparse)
+        summary = validate(ws, store, model)
+        extraction = extraction_options_from_dict(extraction_options or {})
+        options = extraction_options_to_dict(extraction)
+        agreement = None
+        if store.schema_version() is None:
+            agreement = map_feature_agreement(ws, store, model, extraction)
+        if store.schema_version() is not None and extraction_options is not None:
+            recorded = json.loads(store.meta().get("feature_extraction", "{}"))
+            if recorded != options:
+                raise InputError(f"{ws.database}: already initialised with other feature "
+                                 f"extraction options ({json.dumps(recorded, sort_keys=True)})")
+        meta = {"feature_extraction": json.dumps(options, sort_keys=True), "created_by": f"colmap_cd {__version__}"}
+        if agreement is not None:
+            meta["feature_agreement"] = json.dumps(agreement, sort_keys=True)
+        state = store.create_or_migrate_schema(meta)
+        summary["schema"] = state
+        summary["schema_version"] = store.schema_version()
+        summary["upgraded"] = upgraded
+        summary["feature_agreement"] = agreement
+        return summary
+    finally:
+        store.close()
+
+
+def map_feature_agreement(ws: Workspace, store: Store, model: ModelHeaders,
+                          options: pycolmap.FeatureExtractionOptions, num_images: int = AGREEMENT_IMAGES) -> dict:
+    """features.feature_agreement on ``num_images`` registered map images spread over the map:
+    whether queries extracted with ``options`` will be described as the map was."""
+    ids = sorted(model.images)
+    picked = [ids[i] for i in np.unique(np.linspace(0, len(ids) - 1, min(num_images, len(ids))).round().astype(int))]
+    images = [(model.images[i].name, store.keypoints(i), store.descriptors(i)) for i in picked]
+    return feature_agreement(ws.images, images, options)
+
+
+class ImageReader:
+    """Reads the images of pairs: map images from the workspace, queries from the folder
+    recorded at ingestion (cd_queries.image_dir)."""
+
+    def __init__(self, ws: Workspace, store: Store):
+        self.ws, self.images, self.query_dirs = ws, store.images(), store.query_image_dirs()
+
+    def read(self, image_id: int) -> tuple[np.ndarray, str]:
+        """(BGR uint8 image, image name)."""
+        name = self.images[image_id].name
+        if image_id in self.query_dirs:
+            path = Path(self.query_dirs[image_id]) / validate_image_name(name, str(self.ws.database))
+        else:
+            path = self.ws.image_file(name)
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if image is None:
+            raise InputError(f"{path}: missing or unreadable image")
+        return image, name

@@ -1,0 +1,156 @@
+"""QMPOST, change mask aggregation: master change masks per map image, and direct marking.
+
+A single pair's mask is noisy (segments that do not follow the change, a query that saw a
+car, an alignment off by a few pixels). For each map image with at least ``min_pairs`` detected
+pairs, the map-side masks of its pairs are averaged into a mean mask; the master mask is where
+the mean reaches ``threshold`` (the paper: 20 pairs, 50 %, i.e. a pixel must be changed in half
+of the masks). Each pair says something only inside its common area (the query's footprint
+under H), so the mean at a pixel is taken over the pairs whose footprint covers it, and pixels
+covered by fewer than ``min_coverage`` of the pairs get none (0).
+
+The mean of the pairs' query images warped onto the map image (the paper's "average of the
+aligned supporting queries") is stored with each master mask, for the report.
+
+Map keypoints with a 3D point inside a master mask are marked changed in
+cd_observation_changes (source ``direct``, evidence the mean mask at the keypoint).
+
+Work units are map images: an image is done again when it has more detected pairs than its
+master mask was made of (a new batch of queries adds to the evidence).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from colmap_cd.colmap.map_geometry import MapGeometry, map_geometry
+from colmap_cd.colmap.workspace import ImageReader, Workspace
+from colmap_cd.db.store import Store
+from colmap_cd.kernel.change_masks import at_keypoints
+from colmap_cd.kernel.lens import ImageTransfer, lenses_by_image
+from colmap_cd.options import StageOptions, option
+from colmap_cd.stages.executors import WorkerState
+from colmap_cd.stages.stage import run_stage
+
+
+@dataclass
+class AggregateOptions(StageOptions):
+    min_pairs: int = option(20, "detected pairs a map image needs for a master mask (the paper's 20 fits a street "
+                            "with many queries per image)")
+    threshold: float = option(0.5, "share of the pairs' masks a pixel needs to be changed")
+    # Near the image border only a few queries overlap, and their mean is as noisy as one mask.
+    min_coverage: float = option(0.25, "share of the image's pairs that must cover a pixel before their mean counts")
+    mean_queries: bool = option(True, "store the mean of the aligned queries (the report shows it)")
+    write_batch: int = option(8, "results written per transaction", runtime=True)
+
+    def check(self):
+        self.require("min_pairs", self.min_pairs >= 1, "must be at least 1")
+        self.require("threshold", 0 < self.threshold <= 1, "must be in (0, 1]")
+        self.require("min_coverage", 0 <= self.min_coverage <= 1, "must be in [0, 1]")
+
+
+@dataclass
+class MasterMask:
+    """The aggregate of one map image's pairs, and the observations it marks changed."""
+
+    map_image_id: int
+    num_pairs: int
+    mean: np.ndarray  # (h, w) float32 in [0, 1]: mean of the covering pairs' masks
+    binary: np.ndarray  # (h, w) bool: mean >= threshold
+    support: np.ndarray  # (h, w) bool: covered by enough pairs for the mean to count
+    mean_query: np.ndarray | None  # (h, w, 3) uint8 BGR, or None
+    point2D_idx: np.ndarray  # (K,) map keypoints with a 3D point inside the binary mask
+    point3D_ids: np.ndarray  # (K,) their 3D points
+    evidence: np.ndarray  # (K,) the mean mask at those keypoints
+
+
+def aggregate_masks(masks: list[np.ndarray], coverages: list[np.ndarray], threshold: float,
+                    min_coverage: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean (h, w) float32, binary (h, w) bool master mask and support (h, w) bool (where the
+    mean counts) of one map image.
+
+    masks: the pairs' map-side masks, (h, w) uint8 0/255 each; coverages: (h, w) bool, where
+    each pair's query image lands (its common area). The mean at a pixel is over the pairs
+    covering it; pixels covered by fewer than ``min_coverage`` x len(masks) pairs (and at
+    least one) get 0.
+    """
+    changed = np.zeros(masks[0].shape, np.float32)
+    covered = np.zeros(masks[0].shape, np.float32)
+    for mask, cover in zip(masks, coverages):
+        changed += (mask > 127) & cover
+        covered += cover
+    support = covered >= max(1.0, min_coverage * len(masks))
+    mean = np.where(support, changed / np.maximum(covered, 1), 0).astype(np.float32)
+    return mean, mean >= threshold, support
+
+
+def direct_marks(keypoints: np.ndarray, point3D_ids: np.ndarray, mean: np.ndarray, binary: np.ndarray):
+    """Keypoints (N, 2) of the map image with a 3D point (point3D_ids (N,), -1 for none) that
+    fall inside the binary mask: (point2D_idx (K,), point3D_id (K,), evidence (K,) the mean
+    mask there)."""
+    idx = np.nonzero((point3D_ids >= 0) & (at_keypoints(binary, keypoints) > 0))[0]
+    return idx, point3D_ids[idx], at_keypoints(mean, keypoints[idx]).astype(np.float64)
+
+
+class AggregateWorker(WorkerState):
+    def __init__(self, ws: Workspace, options: AggregateOptions, geometry: Path):
+        self.store = Store(ws.database, readonly=True)
+        self.geometry = MapGeometry(geometry)
+        self.reader = ImageReader(ws, self.store)
+        self.cameras = self.store.cameras()
+        self.images = self.store.images()
+        self.lens = lenses_by_image(self.images, self.cameras)
+        self.options = options
+
+
+def aggregate_image(worker: AggregateWorker, map_image_id: int) -> MasterMask:
+    """One work unit: a map image id -> its MasterMask."""
+    o = worker.options
+    pairs = worker.store.map_side_masks(map_image_id)  # (pair_id, query_image_id, H, mask)
+    size = (pairs[0][3].shape[1], pairs[0][3].shape[0])
+    coverages, masks = [], []
+    query_sum = np.zeros((size[1], size[0], 3), np.float32) if o.mean_queries else None
+    query_count = np.zeros((size[1], size[0]), np.float32)
+    for _, query_id, map_from_query, mask in pairs:
+        camera = worker.cameras[worker.images[query_id].camera_id]
+        to_map = ImageTransfer(map_from_query, worker.lens[query_id], worker.lens[map_image_id])
+        cover = to_map.footprint((camera.width, camera.height), size)
+        coverages.append(cover)
+        masks.append(mask)
+        if o.mean_queries:
+            image, _ = worker.reader.read(query_id)
+            query_sum += to_map.warp(image, size).astype(np.float32) * cover[..., None]
+            query_count += cover
+    mean, binary, support = aggregate_masks(masks, coverages, o.threshold, o.min_coverage)
+    mean_query = None
+    if o.mean_queries:
+        mean_query = np.clip(query_sum / np.maximum(query_count, 1)[..., None] + 0.5, 0, 255).astype(np.uint8)
+    _, keypoints, point_ids, _ = worker.geometry.image(map_image_id)
+    return MasterMask(map_image_id, len(pairs), mean, binary, support, mean_query,
+                      *direct_marks(keypoints, point_ids, mean, binary))
+
+
+def write_master_masks(ctx, store: Store, results: list[MasterMask]) -> None:
+    """Write a batch of aggregate_image results."""
+    store.write_master_masks(results, ctx.options.threshold)
+    ctx.counts["master_masks"] += len(results)
+    ctx.counts["observations_changed"] += sum(len(r.point2D_idx) for r in results)
+
+
+def main(ws: Workspace, options: AggregateOptions) -> dict:
+    """Master masks of every map image with enough detected pairs that has none yet or got
+    new pairs since; returns counts of this run."""
+    def body(ctx):
+        store = ctx.store
+        detected = store.detected_pair_counts()  # map_image_id -> detected pairs
+        done = store.master_mask_pair_counts()  # map_image_id -> pairs its master mask has
+        todo = sorted(i for i, n in detected.items() if n >= options.min_pairs and done.get(i) != n)
+        ctx.counts.update(map_images=len(todo), master_masks=0, observations_changed=0,
+                          images_below_min_pairs=sum(1 for n in detected.values() if n < options.min_pairs))
+        geometry = map_geometry(ws.root / "cd_cache", ws.sparse).folder
+        ctx.map_units(todo, ws, options, geometry)
+
+    return run_stage(ws, "aggregate", options, body)
+

@@ -1,0 +1,71 @@
+"""QMALIGN: align each selected query-map pair by a homography (query pixels -> map pixels).
+
+The homography holds between pinhole cameras: for a camera with distortion, keypoints are first
+undistorted into its pinhole pixels (lens.py), and H takes the query's pinhole pixels to the
+map's. For pinhole cameras these are the images' pixels.
+
+Per pair, from the SIFT features already in the database: mutual k=2 matching with the ratio
+test, an epipolar filter, then the 5-DOF homography RANSAC (with refinement) and OpenCV's
+8-DOF one; ``auto`` keeps whichever has more inliers. Pairs with fewer than ``min_inliers``
+are rejected with the reason. Pairs are aligned in parallel; results are written in batches,
+one transaction each, so an interrupted run resumes with the pairs still ``selected``.
+"""
+
+from __future__ import annotations
+
+from colmap_cd.colmap.workspace import Workspace
+from colmap_cd.db.store import Store
+from colmap_cd.kernel.alignment import AlignOptions, align_features
+from colmap_cd.kernel.lens import lenses_by_image
+from colmap_cd.stages.executors import WorkerState
+from colmap_cd.stages.stage import run_stage
+
+
+class AlignWorker(WorkerState):
+    """A worker's read-only connection, the cameras' lenses and sizes, and the features of
+    recent images in pinhole pixels (map images recur across pairs)."""
+
+    CACHE_IMAGES = 256
+
+    def __init__(self, database: str, options: AlignOptions):
+        self.store = Store(database, readonly=True)
+        self.options = options
+        images = self.store.images()
+        self.lens = lenses_by_image(images, self.store.cameras())
+        self.features = {}  # image_id -> (keypoints (N, 2) pinhole pixels, descriptors (N, 128))
+
+    def image_features(self, image_id: int):
+        if image_id not in self.features:
+            if len(self.features) >= self.CACHE_IMAGES:
+                self.features.pop(next(iter(self.features)))
+            keypoints = self.lens[image_id].to_pinhole(self.store.keypoints(image_id)[:, :2])
+            self.features[image_id] = (keypoints, self.store.descriptors(image_id))
+        return self.features[image_id]
+
+
+def align_pair(worker: AlignWorker, pair):
+    """One work unit: (pair_id, query_image_id, map_image_id) -> (pair_id, PairAlignment)."""
+    pair_id, query_id, map_id = pair
+    kq, dq = worker.image_features(query_id)
+    km, dm = worker.image_features(map_id)
+    lq, lm = worker.lens[query_id], worker.lens[map_id]
+    return pair_id, align_features(kq, dq, km, dm, worker.options, lq.K[:2, 2], lm.K[:2, 2], lm.size)
+
+
+def write_alignments(ctx, store: Store, results: list) -> None:
+    """Write a batch of align_pair results and count them by status."""
+    store.write_alignments(results)
+    for _, result in results:
+        ctx.counts[result.status] += 1
+
+
+def main(ws: Workspace, options: AlignOptions) -> dict:
+    """Align every pair still ``selected``; returns counts of this run."""
+    def body(ctx):
+        # By map image: the pairs of one map image tend to meet in one worker's cache.
+        todo = sorted(((p.pair_id, p.query_image_id, p.map_image_id) for p in ctx.store.pairs("selected")),
+                      key=lambda p: (p[2], p[0]))
+        ctx.counts.update(pairs=len(todo), aligned=0, rejected=0)
+        ctx.map_units(todo, str(ws.database), options)
+
+    return run_stage(ws, "align", options, body)

@@ -1,0 +1,168 @@
+"""QMCHANGE over a workspace (``colmap-cd detect``): every aligned pair's change masks and its map
+keypoints' votes, by the kernel in change_masks.py, and the map keypoints' votes of every
+rejected pair, placed by the query's VPS pose (pose_probe.py), on the executor's workers.
+
+Map images' inputs (keypoints, 3D points through MapGeometry, segmentations) are read once per
+worker and kept across their pairs; the learned backends run in batches before the workers
+start (segmentation/cache.py), so forked workers never run torch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from functools import partial
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+
+from colmap_cd.colmap.map_geometry import MapGeometry, map_geometry
+from colmap_cd.colmap.workspace import ImageReader, Workspace
+from colmap_cd.db.store import Store
+from colmap_cd.kernel.change_masks import detect_pair, keypoint_frames
+from colmap_cd.kernel.lens import lenses_by_image
+from colmap_cd.kernel.pair_inputs import DetectOptions, SideInputs
+from colmap_cd.kernel.pose_probe import probe_options, probe_pair
+from colmap_cd.kernel.segmentation.semantic import excluded_ids, semantic_backend
+from colmap_cd.kernel.segmentation.visual import segment_backend
+from colmap_cd.kernel.working_size import homography_to_working, mask_to_photo, offset_to_photo, resized, to_working
+from colmap_cd.stages.executors import WorkerState
+from colmap_cd.stages.geometry_semantics import GeometrySemantics
+from colmap_cd.stages.segmentation_cache import SegmentationCache, precompute_batched, segment_cache
+from colmap_cd.stages.stage import run_stage
+
+__all__ = ["DetectOptions", "main"]
+
+
+class DetectWorker(WorkerState):
+    """A worker's read-only connection, the map model's arrays (MapGeometry), its backends
+    (built once by main() and inherited through fork, so a TorchScript model is loaded once; a
+    dask worker loads it from its file) and the inputs of recent map images, which recur
+    across pairs."""
+
+    CACHE_MAP_IMAGES = 64
+
+    def __init__(self, ws: Workspace, options: DetectOptions, semantics, segments, geometry: Path):
+        self.store = Store(ws.database, readonly=True)
+        self.geometry = MapGeometry(geometry)
+        self.reader = ImageReader(ws, self.store)
+        self.options = options
+        self.probe_options = probe_options(options)
+        self.excluded = excluded_ids(options.excluded_classes)
+        self.semantics, self.segments = semantics, segments
+        self.semantic_cache = SegmentationCache(ws.root, "semantics", semantics.spec)
+        self.segment_cache = segment_cache(ws.root, segments, options.working_size)
+        self.map_inputs: dict[int, SideInputs] = {}
+        self.lens = lenses_by_image(self.store.images(), self.store.cameras())
+        ids, rotations, translations = self.store.query_poses()
+        self.query_poses = {int(i): (R, t) for i, R, t in zip(ids, rotations, translations)}
+
+    def side_inputs(self, image_id: int) -> SideInputs:
+        if image_id in self.map_inputs:
+            return self.map_inputs[image_id]
+        inputs = self._read(image_id)
+        if image_id in self.geometry:
+            if len(self.map_inputs) >= self.CACHE_MAP_IMAGES:
+                self.map_inputs.pop(next(iter(self.map_inputs)))
+            self.map_inputs[image_id] = inputs
+        return inputs
+
+    def _read(self, image_id: int) -> SideInputs:
+        """The image's inputs in its working frame (working_size.py)."""
+        image, name = self.reader.read(image_id)
+        keypoints = self.store.keypoints(image_id)
+        kp = keypoints[:, :2].astype(np.float64)
+        desc = self.store.descriptors(image_id)
+        has_3d = np.ones(len(kp), bool)
+        depth = np.full(len(kp), np.inf)
+        world, project, centre = None, None, None
+        if image_id in self.geometry:
+            cam_from_world, _, point3D_ids, world = self.geometry.image(image_id)
+            has_3d = point3D_ids >= 0
+            depth[has_3d] = (world[has_3d] @ cam_from_world[:, :3].T + cam_from_world[:, 3])[:, 2]
+            centre = -cam_from_world[:, :3].T @ cam_from_world[:, 3]
+        elif image_id in self.query_poses:
+            project = partial(_project, self.query_poses[image_id], self.lens[image_id].camera)
+        labels = (self.semantic_cache.get(image_id, lambda: self.semantics.predict(name, image))
+                  if getattr(self.semantics, "cached", True) else self.semantics.predict(name, image))
+        photo = SideInputs(kp, desc, has_3d, depth, labels, None, (image.shape[1], image.shape[0]), None,
+                           keypoint_frames(keypoints), self.lens[image_id], world, project, centre=centre)
+        side = to_working(photo, self.options.working_size)
+        # Segments and grey levels from the working image itself, not resized from the photo's.
+        image = resized(image, side.size)
+        segments = self.segment_cache.get(image_id, lambda: self.segments.predict(image))
+        gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+        return replace(side, segments=segments, gray=gray)
+
+
+def _project(cam_from_world: tuple, camera: pycolmap.Camera, xyz: np.ndarray) -> np.ndarray:
+    """(K, 2) pixels of world points (K, 3) in a camera at cam_from_world (R (3, 3), t (3,)); inf
+    behind it."""
+    R, t = cam_from_world
+    cam = xyz @ R.T + t
+    out = np.full((len(xyz), 2), np.inf)
+    front = cam[:, 2] > 1e-6
+    if front.any():
+        out[front] = np.asarray(camera.img_from_cam(cam[front]), np.float64)
+    out[~np.all(np.isfinite(out), axis=1)] = np.inf
+    return out
+
+
+def detect_pair_unit(worker: DetectWorker, pair):
+    """One work unit: (pair_id, query_image_id, map_image_id, H) of an aligned pair -> (pair_id,
+    map SideResult, query SideResult); with H None, a rejected pair -> (pair_id, ProbeResult, None)."""
+    pair_id, query_id, map_id, map_from_query = pair
+    map_image, query_image = worker.side_inputs(map_id), worker.side_inputs(query_id)
+    if map_from_query is None:
+        probed = probe_pair(map_image, query_image, worker.query_poses[query_id], worker.excluded,
+                            worker.probe_options)
+        return pair_id, replace(probed, offset_px=offset_to_photo(probed.offset_px, query_image)), None
+    map_side, query_side = detect_pair(map_image, query_image,
+                                       homography_to_working(map_from_query, map_image, query_image),
+                                       worker.excluded, worker.options)
+    return (pair_id, replace(map_side, mask=mask_to_photo(map_side.mask, map_image)),
+            replace(query_side, mask=mask_to_photo(query_side.mask, query_image)))
+
+
+def write_detections(ctx, store: Store, results: list) -> None:
+    """Write a batch of detect_pair_unit results."""
+    store.write_detections(results)
+    probed = sum(r[2] is None for r in results)
+    ctx.counts["detected"] += len(results) - probed
+    ctx.counts["probed"] += probed
+
+
+def main(ws: Workspace, options: DetectOptions) -> dict:
+    """Detect changes in every aligned pair without masks; returns counts of this run."""
+    # Backends are built (and validated) before any work and before workers are forked.
+    geometry = GeometrySemantics.from_workspace(ws) if options.semantics == "geometry" else None
+    semantics = semantic_backend(options.semantics, geometry)
+    segments = segment_backend(options.segments, options.superpixels)
+
+    def body(ctx):
+        # By map image, 4 pairs a chunk (a map image has about 3): its pairs meet in one worker, which
+        # reads its inputs and describes its keypoints' own frames once.
+        todo = ctx.store.aligned_pairs_with_H()
+        # Only pairs within the paper's gates were expected to align: one further apart is rejected
+        # for its view alone, and its probe would read the view as change (benchmarks/README.md).
+        rejected = (ctx.store.rejected_pairs_to_probe(options.probe_max_distance_m,
+                                                      np.radians(options.probe_max_angle_deg))
+                    if options.probe_rejected else [])
+        ctx.counts.update(pairs=len(todo), detected=0, rejected_pairs=len(rejected), probed=0)
+        todo = sorted(todo + rejected, key=lambda p: (p.map_image_id, p.pair_id))
+        # Learned backends run here, in batches, so forked workers never run torch.
+        image_ids = sorted({i for _, query_id, map_id, _ in todo for i in (query_id, map_id)})
+        precompute_batched(ws, ctx.store, {"semantics": semantics, "segments": segments}, image_ids,
+                           options.batch_size, options.progress, options.working_size)
+        geometry = map_geometry(ws.root / "cd_cache", ws.sparse).folder
+        ctx.map_units(todo, ws, options, semantics, segments, geometry)
+
+    def identity(store: Store) -> dict:
+        out = {"semantics_backend": semantics.spec, "segments_backend": segments.spec}
+        if hasattr(semantics, "digest"):  # the label maps the detected pairs were computed with
+            images = store.images()
+            out["label_maps"] = semantics.digest({images[i].name for i in store.detected_image_ids()})
+        return out
+
+    return run_stage(ws, "detect", options, body, identity=identity)

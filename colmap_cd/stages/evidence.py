@@ -1,0 +1,370 @@
+"""Changed 3D points from every pair's evidence, over batches (the ``evidence`` stage).
+
+Master masks form only where one map image collects many pairs, and the biggest changes break
+alignment; the votes of every pair say more. Each judged vote of a map keypoint with a 3D point
+(``cd_feature_votes``: changed or unchanged; ignored votes say nothing) is evidence about that
+point: a log-likelihood ratio of changed against unchanged, by what kind of vote it is:
+
+  ===============================  =========================  ===============================
+  vote                             of an aligned pair         of a rejected pair
+  ===============================  =========================  ===============================
+  changed, inside the mask         ``llr_changed_in_mask``    ``llr_probe_changed_in_mask``
+  changed, outside the mask        ``llr_changed``            ``llr_probe_changed``
+  unchanged, inside the mask       ``llr_unchanged_in_mask``  ``llr_probe_unchanged_in_mask``
+  unchanged, outside the mask      ``llr_unchanged``          ``llr_probe_unchanged``
+  ===============================  =========================  ===============================
+
+An aligned pair's mask is its map-side change mask; a rejected pair's is its probe's
+(pose_probe.py: the map keypoints projected by the query's VPS pose and tested there, the
+segments whose votes say changed). The mask is the pair's decision over the keypoint's segment
+(the votes around it, the same-structure test), and it says more than the keypoint's own test:
+with the defaults every vote inside a mask, an aligned pair's or a probe's, adds 1 whatever its
+own verdict, an aligned pair's unchanged vote outside its mask takes 1 away, a probe's changed
+vote outside its mask adds 0.25, and the other kinds say nothing. The master masks of the paper
+are means of the pair masks; counted per point, they need nothing more. The defaults were chosen
+on the point-level decision of seed 0 of the sample's default and hard presets
+(benchmarks/README.md, "Issue 22").
+
+One map image's votes of a point are not independent: its one keypoint, with one descriptor
+and one segment, compared with query after query of one place (23 rejected pairs of one map
+image put the same unchanged keypoints inside their probes' masks on the hard preset). Per
+batch, the votes of each (point, map image) are summed and capped at ``image_cap``: one map
+image's many queries can mark a point, but not outweigh the other map images that see it
+unchanged; then the votes of one batch are summed per point and capped at ``batch_cap`` (the
+queries of one afternoon). Batches are combined in the order they arrived as the forward pass
+of a two-state Markov chain: between two batches that see the point, its state flips with
+probability ``batch_switch`` (p), so the log-odds L carried from the older batches becomes
+log(((1 - p) e^L + p) / (p e^L + 1 - p)) before the newer batch's sum is added. That is L
+itself while L is small, and never more than log((1 - p) / p) either way (2.9 with p = 0.05):
+batches that agree add up, as one batch's votes do, and a change undone, or an old false alarm,
+follows the newer queries once they say so with that much evidence. With the prior (added
+with the first batch), the point's log-odds L and its confidence P(changed) = 1 / (1 + exp(-L)): ``changed``
+when P >= ``min_confidence``, ``unchanged`` when P <= 1 - ``min_confidence``, ``unknown``
+between (too little evidence). With the defaults a point is changed when the masks covering
+it outnumber the aligned pairs that see it unchanged by three, one map image counting three
+at most. Every batch's capped sum is kept in ``cd_point_evidence``; ``--drop-batch NAME``
+recomputes the states without the named batches' votes.
+
+A point no query judged (hidden behind a parked car in every query, or its votes too weak
+either way) takes the evidence around it: with at least ``min_neighbours`` judged points within
+``neighbour_radius_m`` (the paper's 1 m search radius), its log-odds is the prior plus their mean
+evidence (log-odds minus prior), and its source ``neighbours``. A change is a region of the
+map; a point that has evidence of its own keeps it.
+
+The stage reads the whole map's votes at once and is cheap (10 million votes in seconds,
+benchmarks/bench_evidence.py), so it redoes everything when what it reads changed and is skipped
+otherwise.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from colmap_cd.colmap.map_geometry import MapGeometry, keypoint_images, map_geometry
+from colmap_cd.colmap.workspace import Workspace
+from colmap_cd.db.store import Store
+from colmap_cd.errors import InputError, MissingStageError
+from colmap_cd.options import StageOptions, option
+from colmap_cd.stages.stage import rows_digest, run_stage
+
+log = logging.getLogger(__name__)
+
+SIGNIFICANT_FRACTION = 0.05  # the paper: an image changed in 5 % of its 3D-backed features
+STATES = ("changed", "unchanged", "unknown")
+
+
+@dataclass
+class EvidenceOptions(StageOptions):
+    # Chosen on seed 0 of the default and hard presets together (benchmarks/README.md, "Issue 22").
+    llr_changed_in_mask: float = option(1.0, "aligned pair: a changed vote inside the pair's mask")
+    llr_changed: float = option(0.0, "aligned pair: a changed vote outside the pair's mask")
+    llr_unchanged_in_mask: float = option(1.0, "aligned pair: an unchanged vote inside the pair's mask")
+    llr_unchanged: float = option(-1.0, "aligned pair: an unchanged vote outside the pair's mask")
+    llr_probe_changed_in_mask: float = option(1.0, "rejected pair: a changed vote inside the probe's mask")
+    llr_probe_changed: float = option(0.25, "rejected pair: a changed vote outside the probe's mask")
+    llr_probe_unchanged_in_mask: float = option(1.0, "rejected pair: an unchanged vote inside the probe's mask")
+    llr_probe_unchanged: float = option(0.0, "rejected pair: an unchanged vote outside the probe's mask")
+    prior_log_odds: float = option(-0.5, "log-odds of changed before any vote")
+    image_cap: float = option(3.0, "one map image's summed log-odds of a point in one batch is capped at this, both "
+                              "ways (its keypoint compared with many queries)")
+    batch_cap: float = option(8.0, "one batch's summed log-odds of a point is capped at this, both ways")
+    batch_switch: float = option(0.05, "the chance that a point's state flips between two batches that see it: "
+                                 "the older batches' log-odds count up to log((1 - p) / p) either way; 0: they "
+                                 "add up without bound, 0.5: the newest batch alone")
+    min_confidence: float = option(0.9, "changed when P(changed) is at least this, unchanged when at most 1 minus "
+                                   "it, unknown between")
+    drop_batches: tuple = option((), "batches whose votes are left out", flag="--drop-batch", metavar="NAME,NAME,...")
+    neighbour_radius_m: float = option(1.0, "a point without a state of its own takes the mean evidence of the judged "
+                                       "points within this; 0: off", unit="m")
+    min_neighbours: int = option(5, "judged points it needs there")
+
+    def check(self):
+        self.drop_batches = tuple(self.drop_batches)
+        self.require("image_cap", self.image_cap > 0, "must be positive")
+        self.require("batch_cap", self.batch_cap > 0, "must be positive")
+        self.require("batch_switch", 0 <= self.batch_switch <= 0.5, "must be in [0, 0.5]")
+        self.require("min_confidence", 0.5 <= self.min_confidence < 1, "must be in [0.5, 1)")
+        self.require("neighbour_radius_m", self.neighbour_radius_m >= 0, "must be at least 0")
+        self.require("min_neighbours", self.min_neighbours >= 1, "must be at least 1")
+
+    def vote_llrs(self) -> np.ndarray:
+        """(8,) the log-likelihood ratio of each vote kind (vote_kinds' codes)."""
+        return np.array([self.llr_changed_in_mask, self.llr_changed, self.llr_unchanged_in_mask,
+                         self.llr_unchanged, self.llr_probe_changed_in_mask, self.llr_probe_changed,
+                         self.llr_probe_unchanged_in_mask, self.llr_probe_unchanged])
+
+
+def vote_kinds(changed: np.ndarray, in_mask: np.ndarray, probe: np.ndarray) -> np.ndarray:
+    """(V,) int codes 0-7 of votes (EvidenceOptions.vote_llrs' order) from (V,) bools: the
+    vote is changed, the pair's (or probe's) mask covers it, it is a rejected pair's."""
+    return 4 * probe.astype(np.int64) + np.where(changed, np.where(in_mask, 0, 1), np.where(in_mask, 2, 3))
+
+
+@dataclass
+class FusedPoints:
+    """Points with votes and their fused log-odds; rows of every (point, batch)."""
+
+    point_ids: np.ndarray  # (P,) int64, sorted
+    log_odds: np.ndarray  # (P,) float64, prior included
+    votes_changed: np.ndarray  # (P,) int64
+    votes_total: np.ndarray  # (P,) int64
+    batch_point: np.ndarray  # (B,) int64 point of each (point, batch) row
+    batch_index: np.ndarray  # (B,) int64 batch (arrival order) of each row
+    batch_log_odds: np.ndarray  # (B,) float64 the batch's capped sum
+    batch_changed: np.ndarray  # (B,) int64
+    batch_unchanged: np.ndarray  # (B,) int64
+
+
+def fuse(point_ids: np.ndarray, map_image_ids: np.ndarray, batch: np.ndarray, llr: np.ndarray, changed: np.ndarray,
+         prior: float, image_cap: float, cap: float, switch: float) -> FusedPoints:
+    """Fuse V votes: point_ids (V,), map_image_ids (V,) the map image whose keypoint voted,
+    batch (V,) arrival index, llr (V,), changed (V,) bool.
+
+    Per (point, map image, batch): the sum of llr, clipped to [-image_cap, image_cap]; per
+    (point, batch): the sum of those, clipped to [-cap, cap]; per point: prior + its first
+    batch's sum, then for each newer batch carried (``carried``, flip probability ``switch``)
+    plus that batch's sum. Two sorts of the votes and bincounts, then one vector step per batch
+    rank (a point's k-th batch).
+    """
+    num_batches = int(batch.max()) + 1 if len(batch) else 1
+    images, image_rank = np.unique(map_image_ids, return_inverse=True)
+    per_point = max(len(images), 1) * num_batches
+    keys, inverse = np.unique((point_ids * len(images) + image_rank) * num_batches + batch, return_inverse=True)
+    image_sums = np.clip(np.bincount(inverse, weights=llr, minlength=len(keys)), -image_cap, image_cap)
+    image_changed = np.bincount(inverse, weights=changed, minlength=len(keys))
+    image_total = np.bincount(inverse, minlength=len(keys))
+    keys, inverse = np.unique(keys // per_point * num_batches + keys % num_batches, return_inverse=True)
+    sums = np.clip(np.bincount(inverse, weights=image_sums, minlength=len(keys)), -cap, cap)
+    n_changed = np.bincount(inverse, weights=image_changed, minlength=len(keys)).astype(np.int64)
+    n_total = np.bincount(inverse, weights=image_total, minlength=len(keys)).astype(np.int64)
+    row_point, row_batch = keys // num_batches, keys % num_batches
+    # Rows are sorted by point, then batch: a row's rank is its place in its point's run.
+    points, start, count = np.unique(row_point, return_index=True, return_counts=True)
+    group = np.repeat(np.arange(len(points)), count)
+    rank = np.arange(len(keys)) - np.repeat(start, count)
+    order = np.argsort(rank, kind="stable")
+    bounds = np.searchsorted(rank[order], np.arange(int(count.max(initial=0)) + 1))
+    log_odds = np.full(len(points), float(prior))
+    for k in range(len(bounds) - 1):
+        rows = order[bounds[k]:bounds[k + 1]]
+        at = group[rows]
+        log_odds[at] = (log_odds[at] if k == 0 else carried(log_odds[at], switch)) + sums[rows]
+    return FusedPoints(points, log_odds,
+                       np.bincount(group, weights=n_changed, minlength=len(points)).astype(np.int64),
+                       np.bincount(group, weights=n_total, minlength=len(points)).astype(np.int64),
+                       row_point, row_batch, sums, n_changed, n_total - n_changed)
+
+
+def carried(log_odds: np.ndarray, switch: float) -> np.ndarray:
+    """Log-odds carried to the next batch when the state flips with probability ``switch``:
+    log(((1 - p) e^L + p) / (p e^L + 1 - p))."""
+    with np.errstate(divide="ignore"):
+        stay, flip = np.log1p(-switch), np.log(switch)
+    return np.logaddexp(stay + log_odds, flip) - np.logaddexp(flip + log_odds, stay)
+
+
+def brute_force_fuse(point_ids, map_image_ids, batch, llr, changed, prior: float, image_cap: float, cap: float,
+                     switch: float) -> dict[int, float]:
+    """point -> log-odds, as fuse() computes them, by dictionaries and loops: the benchmark's
+    and the tests' reference."""
+    per_image: dict[int, dict[int, dict[int, float]]] = {}
+    for p, m, b, v in zip(point_ids.tolist(), map_image_ids.tolist(), batch.tolist(), llr.tolist()):
+        sums = per_image.setdefault(p, {}).setdefault(b, {})
+        sums[m] = sums.get(m, 0.0) + v
+    out = {}
+    for p, batches in per_image.items():
+        total = prior
+        for k, b in enumerate(sorted(batches)):
+            batch_sum = sum(min(image_cap, max(-image_cap, v)) for v in batches[b].values())
+            if k:  # the Markov step, written for either sign of the log-odds without overflow
+                e = math.exp(-abs(total))
+                flip = math.log(((1 - switch) + switch * e) / (switch + (1 - switch) * e))
+                total = flip if total >= 0 else -flip
+            total += min(cap, max(-cap, batch_sum))
+        out[p] = total
+    return out
+
+
+def states_of(log_odds: np.ndarray, min_confidence: float) -> np.ndarray:
+    """(P,) indices into STATES."""
+    threshold = np.log(min_confidence / (1 - min_confidence))
+    return np.where(log_odds >= threshold, 0, np.where(log_odds <= -threshold, 1, 2))
+
+
+def confidence_of(log_odds: np.ndarray) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-log_odds))
+
+
+def from_neighbours(xyz: np.ndarray, log_odds: np.ndarray, judged: np.ndarray, prior: float, radius_m: float,
+                    min_neighbours: int) -> tuple[np.ndarray, np.ndarray]:
+    """For the points not judged: (indices into xyz (K,), log-odds (K,)) of those with at least
+    min_neighbours judged points within radius_m: the prior plus those points' mean (log-odds -
+    prior). xyz (N, 3) world positions, log_odds (N,) (read where judged), judged (N,) bool."""
+    inside, outside = np.nonzero(judged)[0], np.nonzero(~judged)[0]
+    if radius_m <= 0 or len(inside) == 0 or len(outside) == 0:
+        return np.zeros(0, np.int64), np.zeros(0)
+    pairs = cKDTree(xyz[outside]).sparse_distance_matrix(cKDTree(xyz[inside]), radius_m, output_type="ndarray")
+    count = np.bincount(pairs["i"], minlength=len(outside))
+    total = np.bincount(pairs["i"], weights=log_odds[inside][pairs["j"]] - prior, minlength=len(outside))
+    enough = count >= min_neighbours
+    return outside[enough], prior + total[enough] / count[enough]
+
+
+def vote_points(geometry: MapGeometry, map_image_ids: np.ndarray, point2D_idx: np.ndarray) -> np.ndarray:
+    """(V,) 3D point ids of map keypoints (map_image_ids (V,), point2D_idx (V,)); -1 for none."""
+    k = np.searchsorted(geometry.image_ids, map_image_ids)
+    known = (k < len(geometry.image_ids)) & (geometry.image_ids[np.minimum(k, len(geometry.image_ids) - 1)]
+                                              == map_image_ids)
+    rows = np.asarray(geometry.keypoint_offsets)[np.minimum(k, len(geometry.image_ids) - 1)] + point2D_idx
+    out = np.full(len(map_image_ids), -1, np.int64)
+    out[known] = np.asarray(geometry.point3D_ids)[rows[known]]
+    return out
+
+
+def image_shares(geometry: MapGeometry, changed_points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(image_ids (N,), 3D-backed features (N,), of those on changed points (N,)) per registered image."""
+    ids = np.asarray(geometry.point3D_ids)
+    image_of = keypoint_images(geometry)
+    backed = ids >= 0
+    changed = backed & np.isin(ids, changed_points)
+    n = len(geometry.image_ids)
+    return (np.asarray(geometry.image_ids), np.bincount(image_of[backed], minlength=n),
+            np.bincount(image_of[changed], minlength=n))
+
+
+def significant_images(ws: Workspace, changed_points, fraction: float = SIGNIFICANT_FRACTION) -> dict[int, tuple]:
+    """Registered image id -> (3D-backed features, of those on changed_points, share, share >=
+    fraction), from the workspace model's cached arrays."""
+    image_ids, backed, on_changed = image_shares(map_geometry(ws.root / "cd_cache", ws.sparse),
+                                                 np.fromiter(changed_points, np.int64))
+    share = np.divide(on_changed, backed, out=np.zeros(len(backed)), where=backed > 0)
+    return {int(i): (int(b), int(c), float(f), bool(f >= fraction))
+            for i, b, c, f in zip(image_ids, backed, on_changed, share)}
+
+
+def inputs_digest(store: Store) -> str:
+    """What evidence reads besides the model: the votes, the batches and the observation marks."""
+    return rows_digest(store.evidence_inputs_summary())
+
+
+def main(ws: Workspace, options: EvidenceOptions) -> dict:
+    """Fuse every judged vote into 3D point states; skipped when nothing it reads changed."""
+    def body(ctx):
+        store = ctx.store
+        batches = store.batches()
+        unknown = [b for b in options.drop_batches if b not in batches]
+        if unknown:
+            raise InputError(f"--drop-batch: no batch {unknown[0]!r} in {ws.database} (batches: "
+                             f"{', '.join(batches) or 'none'})")
+        geometry = MapGeometry(map_geometry(ws.root / "cd_cache", ws.sparse).folder)
+        votes = store.judged_votes()
+        points = vote_points(geometry, votes["map_image_id"], votes["point2D_idx"])
+        llr = options.vote_llrs()[vote_kinds(votes["changed"], votes["in_mask"], votes["probe"])]
+        has = points >= 0
+        fused_all = fuse(points[has], votes["map_image_id"][has], votes["batch"][has], llr[has], votes["changed"][has],
+                         options.prior_log_odds, options.image_cap, options.batch_cap, options.batch_switch)
+        dropped = np.isin(votes["batch"], [batches.index(b) for b in options.drop_batches])
+        kept = has & ~dropped
+        # The states leave the dropped batches out; every batch's contribution is kept all the same.
+        fused = fused_all if not dropped.any() else fuse(
+            points[kept], votes["map_image_id"][kept], votes["batch"][kept], llr[kept], votes["changed"][kept],
+            options.prior_log_odds, options.image_cap, options.batch_cap, options.batch_switch)
+        # Every point of the map: those with votes, and those that may take their neighbours'.
+        ids, xyz = np.asarray(geometry.point_ids), np.asarray(geometry.point_xyz)
+        at = np.searchsorted(ids, fused.point_ids)
+        log_odds = np.full(len(ids), options.prior_log_odds)
+        log_odds[at] = fused.log_odds
+        votes_changed, votes_total = np.zeros(len(ids), np.int64), np.zeros(len(ids), np.int64)
+        votes_changed[at], votes_total[at] = fused.votes_changed, fused.votes_total
+        judged = states_of(log_odds, options.min_confidence) != 2
+        source = np.full(len(ids), "", dtype=object)
+        source[at] = "pairs"
+        near, near_log_odds = from_neighbours(xyz, log_odds, judged, options.prior_log_odds,
+                                              options.neighbour_radius_m, options.min_neighbours)
+        log_odds[near] = near_log_odds
+        source[near] = "neighbours"
+        rows_at = np.nonzero(source != "")[0]
+        state = states_of(log_odds[rows_at], options.min_confidence)
+        confidence = confidence_of(log_odds[rows_at])
+        marked = store.marked_points()
+        rows = [(int(ids[k]), int(s == 0), marked.get(int(ids[k]), source[k]), int(votes_changed[k]),
+                 int(votes_total[k]), STATES[s], float(log_odds[k]), float(cf))
+                for k, s, cf in zip(rows_at, state, confidence)]
+        evidence = [(int(p), batches[b], float(lo), int(c), int(u)) for p, b, lo, c, u in
+                    zip(fused_all.batch_point, fused_all.batch_index, fused_all.batch_log_odds,
+                        fused_all.batch_changed, fused_all.batch_unchanged)]
+        with store.transaction():
+            store.write_point_states(rows, evidence)
+        significant = sum(s[3] for s in significant_images(ws, ids[rows_at][state == 0]).values())
+        ctx.counts.update(votes=int(has.sum()), votes_of_probes=int((has & votes["probe"]).sum()),
+                          votes_dropped=int((has & dropped).sum()), batches=len(batches),
+                          dropped_batches=list(options.drop_batches), points_with_votes=len(fused.point_ids),
+                          points_from_neighbours=len(near),
+                          points_changed=int((state == 0).sum()), points_unchanged=int((state == 1).sum()),
+                          points_unknown=int((state == 2).sum()), significant_images=significant,
+                          points_changed_direct=sum(r[1] and r[2] == "direct" for r in rows),
+                          points_changed_indirect=sum(r[1] and r[2] == "indirect" for r in rows))
+
+    return run_stage(ws, "evidence", options, body, identity=lambda store: {"inputs": inputs_digest(store)},
+                     skip_unchanged=True)
+
+
+def summarise_changes(ws: Workspace, significant_fraction: float = SIGNIFICANT_FRACTION, model=None,
+                      states: tuple[str, ...] = ("changed",)) -> dict:
+    """What evidence found: the 3D points in ``states`` with their confidence, and per map image
+    the share of its 3D-backed features on changed points (``significant`` at or above the
+    fraction). ``model``: the workspace's pycolmap model when the caller holds it already."""
+    from colmap_cd.colmap.workspace import open_workspace
+    store, read = open_workspace(ws, readonly=True, full_model=model is None)
+    model = read if model is None else model
+    try:
+        if store.results_options("evidence") is None:
+            raise MissingStageError(f"{ws.database}: no 3D point states yet; run 'colmap-cd evidence' first")
+        stale = store.last_finished_run_options("evidence", {}).get("inputs") != inputs_digest(store)
+        rows = store.point_changes()
+    finally:
+        store.close()
+    shares = significant_images(ws, (r.point3D_id for r in rows if r.state == "changed"), significant_fraction)
+    images = [{"image_id": image_id, "name": model.images[image_id].name, "features_3d": backed, "changed": on_changed,
+               "fraction": fraction, "significant": significant}
+              for image_id, (backed, on_changed, fraction, significant) in sorted(shares.items())]
+    points = []
+    for r in rows:
+        if r.state in states:
+            x, y, z = model.points3D[r.point3D_id].xyz
+            points.append({"point3D_id": r.point3D_id, "x": float(x), "y": float(y), "z": float(z), "state": r.state,
+                           "confidence": r.confidence, "log_odds": r.log_odds, "source": r.source,
+                           "votes_changed": r.votes_changed, "votes_total": r.votes_total})
+    by_state = {s: sum(r.state == s for r in rows) for s in STATES}
+    return {"stale": stale, "significant_fraction": significant_fraction, "images": images, "points": points,
+            "summary": {"map_images": len(images), "significant_images": sum(i["significant"] for i in images),
+                        "points3D": model.num_points3D(), "points_with_votes": len(rows),
+                        "points_changed": by_state["changed"], "points_unchanged": by_state["unchanged"],
+                        "points_unknown": by_state["unknown"],
+                        "points_changed_direct": sum(r.state == "changed" and r.source == "direct" for r in rows),
+                        "points_changed_indirect": sum(r.state == "changed" and r.source == "indirect" for r in rows)}}

@@ -1,0 +1,182 @@
+"""Ingest a batch of localisation queries: images plus the poses a positioning service returned.
+
+Each query becomes a COLMAP image in the workspace database (its own camera, a trivial rig and
+frame as COLMAP 3.12+ requires, SIFT keypoints and descriptors extracted with the map's
+options) and a cd_queries row holding the batch, the VPS pose and the time it was added.
+Everything is checked before anything is written, and a batch is written in one transaction.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import logging
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import PIL.Image
+import pycolmap
+
+from colmap_cd.colmap.features import extract_sift, extraction_options_from_dict
+from colmap_cd.colmap.workspace import Workspace, open_workspace, read_model, workspace_lock
+from colmap_cd.db.store import QueryRecord, utc_now
+from colmap_cd.errors import InputError
+from colmap_cd.formats import (
+    MAX_IMAGE_PIXELS,
+    SUPPORTED_CAMERA_MODELS,
+    IntrinsicsEntry,
+    PoseEntry,
+    read_intrinsics,
+    read_poses,
+    rotation_to_qvec,
+    validate_image_name,
+)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class QueryBatchOptions:
+    images: Path  # folder the query names are relative to
+    poses: Path  # hloc result file, or a COLMAP model folder
+    intrinsics: Path | None = None  # queries_with_intrinsics.txt; None: infer from the images
+    batch: str | None = None  # default: a UTC timestamp
+    num_threads: int = -1
+    progress: bool = True
+
+
+@dataclass
+class QueryBatchResult:
+    batch: str
+    added: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)  # already ingested
+    inferred_cameras: list[str] = field(default_factory=list)
+
+
+def _poses_from_model(path: Path) -> tuple[list[PoseEntry], dict[str, IntrinsicsEntry]]:
+    """Registered images of a COLMAP model as poses, with their cameras as intrinsics."""
+    model = read_model(path)
+    poses, intrinsics = [], {}
+    for image_id in sorted(model.reg_image_ids()):
+        image = model.images[image_id]
+        name = validate_image_name(image.name, f"{path}: image {image_id}")
+        pose = image.cam_from_world()
+        poses.append(PoseEntry(name, rotation_to_qvec(pose.rotation.matrix()),
+                               np.asarray(pose.translation, dtype=np.float64), image_id))
+        cam = model.cameras[image.camera_id]
+        if cam.model.name not in SUPPORTED_CAMERA_MODELS:
+            raise InputError(f"{path}: camera {cam.camera_id} uses unsupported model {cam.model.name}")
+        intrinsics[name] = IntrinsicsEntry(name, cam.model.name, cam.width, cam.height,
+                                           np.asarray(cam.params, dtype=np.float64), image_id)
+    return poses, intrinsics
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of an image file; InputError when it is missing, cannot be decoded, or
+    is larger than MAX_IMAGE_PIXELS. The size is read from the header before anything is
+    decoded, so a 20,000 x 20,000 image is refused without allocating it."""
+    if not path.is_file():
+        raise InputError(f"{path}: no such image")
+    try:
+        with warnings.catch_warnings():  # PIL warns above 89 M pixels; the limit here is ours
+            warnings.simplefilter("ignore", PIL.Image.DecompressionBombWarning)
+            with PIL.Image.open(path) as header:
+                width, height = header.size
+    except PIL.Image.DecompressionBombError:
+        width = height = None  # above PIL's own limit, which is above ours
+    except (PIL.UnidentifiedImageError, OSError, ValueError, SyntaxError):
+        raise InputError(f"{path}: cannot decode image (corrupt or not an image)") from None
+    if width is None or width * height > MAX_IMAGE_PIXELS:
+        size = "" if width is None else f" ({width}x{height})"
+        raise InputError(f"{path}: the image{size} has more than {MAX_IMAGE_PIXELS:,} pixels; downscale it first")
+    data = np.fromfile(path, dtype=np.uint8)
+    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if image is None:
+        raise InputError(f"{path}: cannot decode image (corrupt or not an image)")
+    return image.shape[1], image.shape[0]
+
+
+def add_queries(ws: Workspace, options: QueryBatchOptions) -> QueryBatchResult:
+    """Validate and ingest one batch of queries. Raises InputError, having written nothing,
+    on any bad input."""
+    with workspace_lock(ws):
+        return _add_queries(ws, options)
+
+
+def _add_queries(ws: Workspace, options: QueryBatchOptions) -> QueryBatchResult:
+    images_dir = Path(options.images)
+    if not images_dir.is_dir():
+        raise InputError(f"{images_dir}: no such image folder")
+    poses_path = Path(options.poses)
+    if poses_path.is_dir():
+        poses, model_intrinsics = _poses_from_model(poses_path)
+    else:
+        poses, model_intrinsics = read_poses(poses_path), {}
+    if options.intrinsics is not None:
+        intrinsics = {e.name: e for e in read_intrinsics(Path(options.intrinsics))}
+    else:
+        intrinsics = model_intrinsics
+
+    batch = options.batch or datetime.datetime.now(datetime.timezone.utc).strftime("batch-%Y%m%dT%H%M%SZ")
+    result = QueryBatchResult(batch)
+    store, headers = open_workspace(ws, full_model=False)
+    try:
+        map_names = {image.name for image in headers.images.values()}
+        existing = store.image_ids_by_name()
+        ingested = store.query_names()
+        new = []
+        for entry in poses:
+            where = f"{poses_path}:{entry.line}" if not poses_path.is_dir() else f"{poses_path}: image {entry.name!r}"
+            if entry.name in map_names:
+                raise InputError(f"{where}: query {entry.name!r} has the name of a map image")
+            if entry.name in ingested:
+                result.skipped.append(entry.name)
+                continue
+            if entry.name in existing:
+                raise InputError(f"{where}: {entry.name!r} is already an image of {ws.database} "
+                                 "that is neither a map image nor a query")
+            new.append(entry)
+
+        cameras = {}
+        for entry in new:
+            path = images_dir / entry.name
+            width, height = _image_size(path)
+            if entry.name in intrinsics:
+                intr = intrinsics[entry.name]
+                if (intr.width, intr.height) != (width, height):
+                    src = (f"{options.intrinsics}:{intr.line}" if options.intrinsics is not None
+                           else f"{poses_path}: camera of {entry.name!r}")
+                    raise InputError(f"{src}: intrinsics say {intr.width}x{intr.height} but "
+                                     f"{path} is {width}x{height}")
+                cameras[entry.name] = (intr.camera(), True)
+            elif options.intrinsics is not None:
+                raise InputError(f"{options.intrinsics}: no intrinsics for query {entry.name!r}")
+            else:
+                cameras[entry.name] = (pycolmap.infer_camera_from_image(path), False)
+                result.inferred_cameras.append(entry.name)
+        if result.inferred_cameras:
+            log.warning("no intrinsics given for %d queries: cameras inferred from the images "
+                        "(COLMAP's default focal length guess); pass --intrinsics for real values",
+                        len(result.inferred_cameras))
+
+        extraction = extraction_options_from_dict(json.loads(store.meta()["feature_extraction"]))
+        features = extract_sift(images_dir, [e.name for e in new], extraction,
+                                options.num_threads, options.progress)
+        added_at = utc_now()
+        image_dir = str(images_dir.resolve())
+        records = [QueryRecord(e.name, cameras[e.name][0], cameras[e.name][1], *features[e.name],
+                               e.qvec, e.tvec, batch, added_at, image_dir) for e in new]
+        with store.transaction():
+            run_id = store.start_run("queries_add", {
+                "images": str(images_dir), "poses": str(poses_path),
+                "intrinsics": str(options.intrinsics) if options.intrinsics else None,
+                "batch": batch}, added_at)
+            store.add_query_images(records)
+            store.finish_run(run_id, utc_now(), {"added": len(records), "skipped": len(result.skipped)})
+        result.added = [r.name for r in records]
+        return result
+    finally:
+        store.close()

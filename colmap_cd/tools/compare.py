@@ -1,0 +1,184 @@
+"""Change detection between any two photos of one place, without a COLMAP workspace.
+
+``compare_images`` runs what ``detect`` runs on a pair, on two image arrays: pycolmap SIFT on
+both, an alignment (``auto``/``5dof``/``8dof`` as QMALIGN finds it, or ``identity`` for pairs
+that are aligned already), and the QMCHANGE kernel (``change_masks.detect_pair``) with image A in the
+map's role and every keypoint treated as 3D-backed (no depth filter: there is no 3D). The result
+is A's combined change mask.
+
+Three defaults differ from detect's (``COMPARE_DEFAULTS``): the guided test searches 3 x 3
+positions 4 px apart, because one homography (or none) leaves off-plane structure a few pixels
+off, while detect places map keypoints by their 3D points; it samples descriptors at the frames'
+own octaves; and a segment is judged only where its votes are at least half as dense as the
+image's, because without semantics or 3D points a sky's or a bus's few changed keypoints would
+mark all of it. The figures behind them: benchmarks/README.md (``compare_sets.py``,
+``compare_tsunami.py``).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+
+from colmap_cd.errors import InputError
+from colmap_cd.kernel.alignment import AlignOptions, align_features
+from colmap_cd.kernel.change_masks import detect_pair, keypoint_frames
+from colmap_cd.kernel.homography import warp_image
+from colmap_cd.kernel.keypoint_states import KeypointState
+from colmap_cd.kernel.pair_inputs import DetectOptions, SideInputs
+from colmap_cd.kernel.segmentation.semantic import excluded_ids, semantic_backend
+from colmap_cd.kernel.segmentation.visual import segment_backend
+from colmap_cd.kernel.working_size import homography_to_photo, mask_to_photo, resized, working_size_of
+
+ALIGN_MODES = ("auto", "5dof", "8dof", "identity")
+# DetectOptions fields whose defaults differ for compare. Descriptors at the frames' own octaves:
+# with the search, TSUNAMI's F1 was 0.573 at 0 and 0.562 at detect's 0.5. The density was chosen
+# on the synthetic streets' seed 0 and the planted posters of fountain-P11 (compare_sets.py).
+COMPARE_DEFAULTS = {"guided_search_px": 4.0, "guided_octave_shift": 0.0, "segment_min_density": 0.5}
+
+
+def compare_options(**kw) -> DetectOptions:
+    """compare's kernel options: detect's defaults but COMPARE_DEFAULTS, then ``kw``."""
+    return DetectOptions(**{**COMPARE_DEFAULTS, **kw})
+
+
+@dataclass
+class Comparison:
+    mask: np.ndarray  # (h, w) uint8 0/255 change mask of image A
+    a_from_b: np.ndarray  # (3, 3) homography taking image B's pixels to image A's (the photos')
+    alignment: str  # identity | 5dof | 8dof
+    num_inliers: int | None  # alignment inliers (None for identity)
+    num_keypoints: tuple  # (A, B), found at the working size (DetectOptions.working_size)
+    num_changed: tuple  # changed keypoints (A, B)
+    num_unchanged: tuple  # unchanged keypoints (A, B)
+
+    @property
+    def changed_fraction(self) -> float:
+        return float((self.mask > 0).mean())
+
+
+def read_image(path: Path) -> np.ndarray:
+    """(h, w, 3) uint8 BGR; InputError naming the file when it is missing or not an image."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such image")
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise InputError(f"{path}: not a readable image")
+    return image
+
+
+class SiftExtractor:
+    """pycolmap's SIFT (COLMAP's defaults unless given) on BGR arrays."""
+
+    def __init__(self, options: pycolmap.FeatureExtractionOptions | None = None):
+        options = options or pycolmap.FeatureExtractionOptions()
+        options.num_threads = 1
+        self.extractor = pycolmap.FeatureExtractor.create(options, pycolmap.Device.cpu)
+
+    def __call__(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 6) keypoints (x, y, a11, a12, a21, a22) and (N, 128) uint8 descriptors, as COLMAP's
+        feature_extractor stores them in a database."""
+        gray = np.ascontiguousarray(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY).astype(np.float32) / 255.0)
+        keypoints, descriptors = self.extractor.extract_from_float32_array(gray)
+        frames = np.array([(k.x, k.y, k.a11, k.a12, k.a21, k.a22) for k in keypoints], np.float64).reshape(-1, 6)
+        return frames, np.asarray(descriptors.data, np.uint8).reshape(-1, 128)
+
+
+def compare_images(image_a: np.ndarray, image_b: np.ndarray, options: DetectOptions | None = None,
+                   align: str = "auto", align_options: AlignOptions | None = None,
+                   semantics=None, segments=None, names=("a", "b"), extractor: SiftExtractor | None = None
+                   ) -> Comparison:
+    """A's change mask against B (BGR arrays, any sizes).
+
+    semantics / segments: backends as built by ``semantic_backend`` / ``segment_backend``
+    (default: none / the options' segments); names: the images' names for a label-map backend.
+    Raises InputError when ``align`` is not ``identity`` and the pair does not align.
+    """
+    options = options or compare_options()
+    if align not in ALIGN_MODES:
+        raise InputError(f"--align must be one of {', '.join(ALIGN_MODES)}, got {align!r}")
+    semantics = semantics or semantic_backend("none")
+    segments = segments or segment_backend(options.segments, options.superpixels)
+    extractor = extractor or SiftExtractor()
+    sides = []
+    for name, image in zip(names, (image_a, image_b)):
+        # Features, segments and votes at the working size; the mask comes back at the photo's.
+        photo_size = (image.shape[1], image.shape[0])
+        size = working_size_of(photo_size, options.working_size)
+        working = resized(image, size)
+        keypoints, descriptors = extractor(working)
+        labels = semantics.predict(name, image)
+        n = len(keypoints)
+        sides.append(SideInputs(
+            kp=keypoints[:, :2], desc=descriptors, has_3d=np.ones(n, bool), depth=np.full(n, np.inf),
+            labels=resized(labels, size, labels=True) if labels is not None else None,
+            segments=segments.predict(working), size=size, gray=cv2.cvtColor(working, cv2.COLOR_BGR2GRAY),
+            frames=keypoint_frames(keypoints), photo_size=photo_size if size != photo_size else None))
+    a, b = sides
+    num_inliers = None
+    if align == "identity":
+        a_from_b, model = np.eye(3), "identity"
+    else:
+        align_options = align_options or AlignOptions(model=align)
+        if align_options.model != align:
+            raise InputError(f"--align {align} conflicts with the alignment options' model {align_options.model}")
+        result = align_features(b.kp, b.desc, a.kp, a.desc, align_options, centre_query=(b.size[0] / 2, b.size[1] / 2),
+                                centre_map=(a.size[0] / 2, a.size[1] / 2), map_size=a.size)
+        if result.status != "aligned":
+            raise InputError(f"the images do not align ({result.reason}); for a pair that is aligned "
+                             "already pass --align identity")
+        a_from_b, model, num_inliers = result.H, result.model, result.num_inliers
+    side_a, side_b = detect_pair(a, b, a_from_b, excluded_ids(options.excluded_classes), options)
+    return Comparison(
+        mask=mask_to_photo(side_a.mask, a), a_from_b=homography_to_photo(a_from_b, a, b), alignment=model,
+        num_inliers=num_inliers,
+        num_keypoints=(len(a.kp), len(b.kp)),
+        num_changed=tuple(int((s.states == KeypointState.CHANGED).sum()) for s in (side_a, side_b)),
+        num_unchanged=tuple(int((s.states == KeypointState.UNCHANGED).sum()) for s in (side_a, side_b)))
+
+
+def image_difference(image_a: np.ndarray, image_b: np.ndarray, a_from_b: np.ndarray | None = None) -> np.ndarray:
+    """(h, w) float32 change score of A by normalised image differencing, the baseline compare is
+    measured against: B warped onto A (identity by default), both grey images standardised to
+    zero mean and unit variance, their absolute difference blurred (Gaussian, sigma 3 px)."""
+    if a_from_b is not None:
+        image_b = warp_image(image_b, a_from_b, (image_a.shape[1], image_a.shape[0]))
+
+    def standardise(image):
+        grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY).astype(np.float32)
+        return (grey - grey.mean()) / max(float(grey.std()), 1e-6)
+    return cv2.GaussianBlur(np.abs(standardise(image_a) - standardise(image_b)), (0, 0), 3.0)
+
+
+def overlay(image_a: np.ndarray, image_b: np.ndarray, a_from_b: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(h, w, 3) uint8: A blended with B warped onto it, the changed area tinted red and outlined."""
+    warped = warp_image(image_b, a_from_b, (image_a.shape[1], image_a.shape[0]))
+    out = cv2.addWeighted(image_a, 0.5, warped, 0.5, 0.0)
+    changed = mask > 0
+    out[changed] = (0.5 * out[changed] + np.array([0, 0, 127.5])).astype(np.uint8)
+    contours, _ = cv2.findContours(changed.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    cv2.drawContours(out, contours, -1, (0, 0, 255), 1)
+    return out
+
+
+def write_image_atomically(path: Path, image: np.ndarray) -> None:
+    """Write an image through a temporary file in the same folder, so no half-written file is
+    left behind; InputError when the folder does not exist or the format is unknown."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise InputError(f"{path.parent}: no such output folder")
+    if path.suffix.lower() not in (".png", ".jpg", ".jpeg"):
+        raise InputError(f"{path}: the output must be .png, .jpg or .jpeg")
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    try:
+        if not cv2.imwrite(str(tmp), image):
+            raise InputError(f"{path}: could not be written")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)

@@ -1,0 +1,519 @@
+"""colmap-cd report: a static HTML report of a workspace, readable offline in any browser.
+
+    OUT/index.html          what was run and found: stage counts and times, results, metrics
+                            (with ground truth), the localisation table, the map's top view
+    OUT/pairs-NNN.html      detected pairs, ``per_page`` a page: query and map image, the query
+                            warped onto the map (blended), inlier matches, the map's features
+                            by state, both sides' change masks
+    OUT/masters-NNN.html    master masks: mean mask, binary mask, mean of the aligned queries
+    OUT/img/                JPEG thumbnails and the top view PNG the pages show
+
+Nothing is fetched from the network. The folder is built beside OUT and moved into place when
+complete, so a failed report leaves no half-written folder.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import time
+from dataclasses import dataclass
+from datetime import datetime
+from functools import partial
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from colmap_cd.colmap.outputs import check_output_folder, folder_written_atomically
+from colmap_cd.colmap.workspace import ImageReader, Workspace, open_workspace
+from colmap_cd.db.store import Store
+from colmap_cd.errors import InputError
+from colmap_cd.kernel.alignment import AlignOptions
+from colmap_cd.kernel.homography import transfer
+from colmap_cd.kernel.lens import ImageTransfer, lenses_by_image
+from colmap_cd.kernel.matching import mutual_ratio_matches
+from colmap_cd.kernel.metrics import confusion, scores
+from colmap_cd.registry import PIPELINE_ORDER
+from colmap_cd.stages.evidence import STATES, summarise_changes
+from colmap_cd.stages.executors import LocalExecutor, WorkerState
+from colmap_cd.tools.evaluate import evaluate_masks, evaluate_points, ground_truth
+from colmap_cd.tools.localize import evaluate_localization
+
+STATE_COLOURS = {"changed": (0, 0, 255), "unchanged": (0, 200, 0), "no 3D point": (255, 80, 0),
+                 "ignored": (160, 160, 160)}  # BGR
+
+
+@dataclass
+class ReportOptions:
+    out: Path
+    gt: Path | None = None  # colmap-cd synth's gt/ layout: change_masks/*.png, points3D_state.txt
+    localization: tuple = ()  # ((label, poses file written by colmap-cd localize), ...)
+    localization_gt: Path | None = None  # true poses of the localised images
+    per_page: int = 25
+    thumb_width: int = 240
+    overwrite: bool = False
+    num_workers: int = 0  # 0: every core
+    progress: bool = True
+
+
+def parse_localization(specs, gt: Path | None) -> tuple:
+    """``LABEL=FILE`` strings -> ((label, Path), ...); InputError for a malformed or missing one."""
+    out = []
+    for spec in specs or ():
+        label, sep, path = spec.partition("=")
+        if not sep or not label or not path:
+            raise InputError(f"--localization {spec!r}: expected LABEL=RESULTS.txt")
+        if not Path(path).is_file():
+            raise InputError(f"{path}: no such localisation results file")
+        out.append((label, Path(path)))
+    if out and gt is None:
+        raise InputError("--localization needs --localization-gt (the true poses)")
+    if gt is not None and not Path(gt).is_file():
+        raise InputError(f"{gt}: no such true poses file")
+    return tuple(out)
+
+
+# --- images -----------------------------------------------------------------------------------
+
+def _thumb(image: np.ndarray, width: int) -> np.ndarray:
+    h, w = image.shape[:2]
+    return cv2.resize(image, (width, max(1, round(h * width / w))), interpolation=cv2.INTER_AREA)
+
+
+def _tint(image: np.ndarray, mask: np.ndarray, colour=(0, 0, 255)) -> np.ndarray:
+    """The image with mask > 0 blended half-way to colour and outlined."""
+    out = image.copy()
+    on = mask > 0
+    out[on] = (0.5 * out[on] + 0.5 * np.array(colour)).astype(np.uint8)
+    contours, _ = cv2.findContours(on.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    cv2.drawContours(out, contours, -1, colour, 2)
+    return out
+
+
+def _side_by_side(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """left | right at a common height; returns the canvas and both scale factors."""
+    h = max(left.shape[0], right.shape[0])
+    sl, sr = h / left.shape[0], h / right.shape[0]
+    a = cv2.resize(left, (round(left.shape[1] * sl), h))
+    b = cv2.resize(right, (round(right.shape[1] * sr), h))
+    return np.hstack([a, b]), sl, sr
+
+
+def inlier_matches(store: Store, query_id: int, map_id: int, map_from_query: ImageTransfer,
+                   options: AlignOptions) -> tuple[np.ndarray, np.ndarray]:
+    """(K, 2) query and (K, 2) map pixels of the mutual ratio-test matches that agree with the
+    stored homography within ``max_error_px`` in pinhole pixels (the alignment's inliers,
+    recomputed)."""
+    kq, km = store.keypoints(query_id)[:, :2], store.keypoints(map_id)[:, :2]
+    matches, _ = mutual_ratio_matches(store.descriptors(query_id), store.descriptors(map_id), options.ratio)
+    if len(matches) == 0:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    pq, pm = kq[matches[:, 0]].astype(np.float64), km[matches[:, 1]].astype(np.float64)
+    error = transfer(map_from_query.H, map_from_query.source_pinhole(pq)) - map_from_query.target_pinhole(pm)
+    ok = np.linalg.norm(error, axis=1) <= options.max_error_px
+    return pq[ok], pm[ok]
+
+
+def _matches_image(query, map_image, pq, pm, width: int, max_lines: int = 60) -> np.ndarray:
+    canvas, sq, sm = _side_by_side(query, map_image)
+    offset = query.shape[1] * sq
+    step = max(1, len(pq) // max_lines)
+    for (xq, yq), (xm, ym) in zip(pq[::step], pm[::step]):
+        cv2.line(canvas, (int(xq * sq), int(yq * sq)), (int(xm * sm + offset), int(ym * sm)), (0, 255, 0), 1,
+                 cv2.LINE_AA)
+    return _thumb(canvas, 2 * width)
+
+
+def _features_image(map_image, keypoints, votes, width: int) -> np.ndarray:
+    out = map_image.copy()
+    radius = max(2, round(map_image.shape[1] / width * 1.5))
+    for idx, state, reason in votes:
+        key = "no 3D point" if state == "ignored" and reason == "no 3D point" else state
+        x, y = keypoints[idx, :2]
+        cv2.circle(out, (int(x), int(y)), radius, STATE_COLOURS[key], -1)
+    return _thumb(out, width)
+
+
+class PairPanels(WorkerState):
+    """A worker's read-only connection and what it needs to draw the panels of detected pairs
+    into the report's img/ folder."""
+
+    def __init__(self, ws: Workspace, folder: Path, width: int, align_options: AlignOptions, gt_masks: Path | None):
+        self.store = Store(ws.database, readonly=True)
+        self.reader = ImageReader(ws, self.store)
+        self.names = {i: im.name for i, im in self.reader.images.items()}
+        self.alignments = {a["pair_id"]: a for a in self.store.alignments()}
+        self.lens = lenses_by_image(self.store.images(), self.store.cameras())
+        self.writer = _Writer(folder, create=False)
+        self.width, self.align_options, self.gt_masks = width, align_options, gt_masks
+
+
+def render_pair(worker: PairPanels, item) -> tuple[int, tuple[str, list]]:
+    """One work unit: ((pair row), page name) -> (pair_id, (HTML block, index table row))."""
+    (pair_id, query_id, map_id, distance, angle, _, _), page = item
+    store, names, width, w = worker.store, worker.names, worker.width, worker.writer
+    a = worker.alignments[pair_id]
+    to_map = ImageTransfer(a["H"], worker.lens[query_id], worker.lens[map_id])
+    query, _ = worker.reader.read(query_id)
+    map_image, _ = worker.reader.read(map_id)
+    map_size = (map_image.shape[1], map_image.shape[0])
+    map_mask, query_mask = store.pair_mask(pair_id, "map"), store.pair_mask(pair_id, "query")
+    warped = to_map.warp(query, map_size)
+    covered = to_map.footprint((query.shape[1], query.shape[0]), map_size)
+    blend = map_image.copy()
+    blend[covered] = (0.5 * map_image[covered] + 0.5 * warped[covered]).astype(np.uint8)
+    pq, pm = inlier_matches(store, query_id, map_id, to_map, worker.align_options)
+    tag = f"p{pair_id}"
+    images_pair = _thumb(_side_by_side(query, map_image)[0], 2 * width)
+    matches = _matches_image(query, map_image, pq, pm, width)
+    features = _features_image(map_image, store.keypoints(map_id), store.feature_votes(pair_id), width)
+    masks = _thumb(_side_by_side(_tint(query, query_mask), _tint(map_image, map_mask))[0], 2 * width)
+    overlay = _thumb(blend, width)
+    f1 = ""
+    if worker.gt_masks is not None:
+        truth = cv2.imread(str(worker.gt_masks / Path(names[map_id]).with_suffix(".png")), cv2.IMREAD_GRAYSCALE)
+        if truth is not None and truth.shape == map_mask.shape:
+            f1 = f", map mask F1 {scores(confusion(truth, map_mask))['F1']:.3f}"
+    changed = 100 * (map_mask > 0).mean()
+    caption = (f"pair {pair_id}: query {names[query_id]} / map {names[map_id]}, {distance:.2f} m, "
+               f"{angle:.2f} rad; {a['model']}, {a['num_inliers']} inliers; map side {changed:.1f} % changed{f1}")
+    block = (f"<div class=pair id={tag}><p>{html.escape(caption)}</p><div class=row>"
+             + _img(w.image(f"{tag}_images.jpg", images_pair), images_pair, "query | map")
+             + _img(w.image(f"{tag}_overlay.jpg", overlay), overlay, "query warped onto the map, blended")
+             + _img(w.image(f"{tag}_features.jpg", features), features, "map features by state")
+             + "</div><div class=row>"
+             + _img(w.image(f"{tag}_matches.jpg", matches), matches, f"{len(pq)} inlier matches")
+             + _img(w.image(f"{tag}_masks.jpg", masks), masks, "change masks: query | map")
+             + "</div></div>")
+    row = [f"<a href='{page}#{tag}'>{pair_id}</a>", html.escape(names[query_id]), html.escape(names[map_id]),
+           a["model"], a["num_inliers"], f"{changed:.1f}"]
+    return pair_id, (block, row)
+
+
+POINT_COLOURS = {"unchanged": "tab:green", "unknown": "tab:purple", "changed": "red"}  # drawn in this order
+
+
+def top_view(model, point_states: dict, query_centres: np.ndarray, significant: set, path: Path) -> None:
+    """A matplotlib top view of the map: 3D points coloured by state (point_states: point3D_id
+    -> changed / unchanged / unknown; grey without votes), map cameras (significantly changed
+    images outlined), query positions. The ground plane is the one orthogonal to the
+    cameras' mean up direction."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    images = [model.images[i] for i in sorted(model.reg_image_ids())]
+    poses = [im.cam_from_world() for im in images]
+    centres = np.array([p.inverse().translation for p in poses]).reshape(-1, 3)
+    ups = np.array([-p.rotation.matrix()[1] for p in poses])  # camera -y in world
+    forwards = np.array([p.rotation.matrix()[2] for p in poses])
+    up = ups.mean(0)
+    up /= np.linalg.norm(up)
+    # In-plane axes: the mean viewing direction's ground part, and the up x it.
+    f = forwards.mean(0) - up * (forwards.mean(0) @ up)
+    if np.linalg.norm(f) < 1e-6:
+        f = np.cross(up, [1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.cross(up, [0.0, 1.0, 0.0])
+    e1 = f / np.linalg.norm(f)
+    e2 = np.cross(up, e1)
+    plane = np.stack([e2, e1], axis=1)  # (3, 2): x to the right of the mean view, y along it
+
+    ids = np.array(list(model.points3D.keys()))
+    xyz = np.array([model.points3D[i].xyz for i in ids]).reshape(-1, 3)
+    state = np.array([point_states.get(int(i), "") for i in ids], dtype=object)
+    p2 = xyz @ plane
+    c2, d2 = centres @ plane, forwards @ plane
+    span = np.ptp(np.vstack([c2, np.percentile(p2, [1, 99], axis=0)]) if len(p2) else c2, axis=0) + 2.0
+    aspect = float(np.clip(span[1] / span[0], 0.4, 2.5))
+    fig, ax = plt.subplots(figsize=(8, 1.0 + 6.5 * aspect) if aspect < 1 else (1.5 + 7.5 / aspect, 8), dpi=100)
+    none = state == ""
+    ax.scatter(p2[none, 0], p2[none, 1], s=0.5, c="0.6", label="3D points without votes", rasterized=True)
+    for name, colour in POINT_COLOURS.items():
+        these = state == name
+        ax.scatter(p2[these, 0], p2[these, 1], s=2 if name == "changed" else 0.8, c=colour,
+                   label=f"{name} 3D points", rasterized=name != "changed")
+    arrow = 0.04 * float(span.max())  # viewing directions, drawn this long (m)
+    ax.quiver(c2[:, 0], c2[:, 1], d2[:, 0], d2[:, 1], color="tab:blue", angles="xy", scale_units="xy",
+              scale=1.0 / arrow, width=0.003)
+    ax.scatter(c2[:, 0], c2[:, 1], s=12, c="tab:blue", label="map cameras")
+    sig = np.array([im.image_id in significant for im in images], bool)
+    if sig.any():
+        ax.scatter(c2[sig, 0], c2[sig, 1], s=70, facecolors="none", edgecolors="red", linewidths=1.5,
+                   label="significantly changed images")
+    if len(query_centres):
+        q2 = query_centres @ plane
+        ax.scatter(q2[:, 0], q2[:, 1], s=14, marker="x", c="tab:orange", label="queries")
+    # Frame the street (the cameras and the bulk of the points), not the few far-off points.
+    both = np.vstack([c2, np.percentile(p2, [1, 99], axis=0)]) if len(p2) else c2
+    low, high = both.min(0), both.max(0)
+    pad = 0.05 * (high - low).max() + 1.0
+    ax.set_xlim(low[0] - pad, high[0] + pad)
+    ax.set_ylim(low[1] - pad, high[1] + pad)
+    ax.set_aspect("equal")
+    ax.set_xlabel("metres")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.07), ncol=3, fontsize=8, markerscale=2)
+    ax.set_title("Top view of the map")
+    fig.tight_layout()
+    fig.savefig(path, bbox_inches="tight")
+    plt.close(fig)
+
+
+# --- HTML -------------------------------------------------------------------------------------
+
+STYLE = """body{font:14px/1.4 system-ui,sans-serif;margin:1.5em;color:#222}
+table{border-collapse:collapse;margin:.5em 0 1.5em}
+td,th{border:1px solid #ccc;padding:3px 8px;text-align:left}th{background:#f0f0f0}
+.pair,.master{border-top:1px solid #ccc;padding:.6em 0}
+.row{display:flex;flex-wrap:wrap;gap:8px;margin-bottom:6px}
+figure{margin:0}figcaption{font-size:12px;color:#555}img{display:block;background:#eee}
+.broken{outline:3px solid red}nav a{margin-right:.6em}
+.key span{display:inline-block;width:10px;height:10px;margin:0 3px}"""
+# Each page records whether its images loaded (data-images-loaded / -total on <body>, broken
+# ones outlined in red), so a reader, or a test in a real browser, sees a missing file at once.
+CHECK_IMAGES = """<script>window.addEventListener('load',function(){var all=document.images,ok=0;
+for(var i=0;i<all.length;i++){if(all[i].complete&&all[i].naturalWidth>0){ok++}else{all[i].className+=' broken'}}
+document.body.setAttribute('data-images-total',all.length);document.body.setAttribute('data-images-loaded',ok);
+document.body.setAttribute('data-load-ms',Math.round(performance.now()));});</script>"""
+
+
+def _page(title: str, nav: str, body: str) -> str:
+    return (f"<!DOCTYPE html><html lang=en><head><meta charset=utf-8><title>{html.escape(title)}</title>"
+            f"<style>{STYLE}</style>{CHECK_IMAGES}</head><body><nav>{nav}</nav><h1>{html.escape(title)}</h1>"
+            f"{body}</body></html>\n")
+
+
+def _table(header, rows, cls: str = "") -> str:
+    head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{c}</td>" for c in row) + "</tr>" for row in rows)
+    return f"<table class='{cls}'><tr>{head}</tr>{body}</table>"
+
+
+def _img(src: str, image: np.ndarray, caption: str) -> str:
+    h, w = image.shape[:2]
+    return (f"<figure><img src='{src}' width={w} height={h} alt='{html.escape(caption)}'>"
+            f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+
+
+def _fmt(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.3f}"
+    return html.escape(str(value))
+
+
+class _Writer:
+    def __init__(self, folder: Path, create: bool = True):
+        self.folder = folder
+        if create:
+            (folder / "img").mkdir(parents=True)
+
+    def image(self, name: str, image: np.ndarray, quality: int = 85) -> str:
+        path = self.folder / "img" / name
+        if not cv2.imwrite(str(path), image, [cv2.IMWRITE_JPEG_QUALITY, quality]):
+            raise OSError(f"could not write {path}")
+        return f"img/{name}"
+
+    def page(self, name: str, text: str) -> None:
+        (self.folder / name).write_text(text, encoding="utf-8")
+
+
+def _seconds(run: dict) -> float | None:
+    if not run["finished_at"]:
+        return None
+    return (datetime.fromisoformat(run["finished_at"]) - datetime.fromisoformat(run["started_at"])).total_seconds()
+
+
+def _stage_rows(runs: list[dict]) -> list[list[str]]:
+    """The latest run of each stage: status, what it did, seconds."""
+    latest = {}
+    for run in runs:
+        latest[run["stage"]] = run
+    known = PIPELINE_ORDER
+    order = sorted(latest, key=lambda s: (known.index(s) if s in known else len(known), s))
+    rows = []
+    for stage in order:
+        run = latest[stage]
+        counts = run["counts"] or {}
+        did = ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in counts.items()
+                        if isinstance(v, (int, float)) and not isinstance(v, bool))
+        sec = _seconds(run)  # cd_runs records whole seconds
+        rows.append([html.escape(stage), html.escape(run["status"]), html.escape(did or ("skipped" if counts.get(
+            "skipped") else "")), "" if sec is None else f"{sec:.0f}"])
+    return rows
+
+
+def _pages(prefix: str, n_items: int, per_page: int) -> list[str]:
+    return [f"{prefix}-{i + 1:03d}.html" for i in range(max(1, -(-n_items // per_page)))] if n_items else []
+
+
+def _nav(pair_pages, master_pages) -> str:
+    links = ["<a href='index.html'>summary</a>"]
+    links += [f"<a href='{p}'>pairs {i + 1}</a>" for i, p in enumerate(pair_pages)]
+    links += [f"<a href='{p}'>masters {i + 1}</a>" for i, p in enumerate(master_pages)]
+    return " ".join(links)
+
+
+def write_report(ws: Workspace, options: ReportOptions) -> dict:
+    """Write the report folder; returns {"index": path, "pairs": n, "masters": n, "pages": n}."""
+    out = Path(options.out)
+    check_output_folder(out, options.overwrite)
+    if not out.parent.is_dir():
+        raise InputError(f"{out.parent}: no such folder")
+    truth = ground_truth(options.gt) if options.gt is not None else None
+    gt_masks, gt_points = (truth.masks, truth.points) if truth is not None else (None, None)
+    localization = [(label, evaluate_localization(path, options.localization_gt))
+                    for label, path in options.localization]
+
+    store, model = open_workspace(ws, readonly=True)
+    try:
+        with folder_written_atomically(out, options.overwrite) as tmp:
+            result = _write(ws, store, model, _Writer(tmp), options, gt_masks, gt_points, localization)
+    finally:
+        store.close()
+    result["index"] = out / "index.html"
+    return result
+
+
+def _write(ws, store, model, w: _Writer, options: ReportOptions, gt_masks, gt_points, localization) -> dict:
+    started = time.perf_counter()
+    width = options.thumb_width
+    reader = ImageReader(ws, store)
+    names = {i: im.name for i, im in reader.images.items()}
+    runs = store.runs()
+    align_run = store.last_finished_run_options("align", {}) or {}
+    align_options = AlignOptions(ratio=align_run.get("ratio", AlignOptions.ratio),
+                                 max_error_px=align_run.get("max_error_px", AlignOptions.max_error_px))
+    all_pairs = store.pairs()
+    detected = [p for p in all_pairs if p.status == "detected"]
+    masters = store.master_masks(with_mean_query=True)
+    changes = (summarise_changes(ws, model=model, states=STATES) if store.results_options("evidence") is not None
+               else None)
+    pair_pages = _pages("pairs", len(detected), options.per_page)
+    master_pages = _pages("masters", len(masters), options.per_page)
+    nav = _nav(pair_pages, master_pages)
+
+    # Pair pages: the panels are drawn in worker processes, the pages assembled here in order.
+    page_of = {p.pair_id: pair_pages[i // options.per_page] for i, p in enumerate(detected)}
+    make_state = partial(PairPanels, ws, w.folder, width, align_options, gt_masks)
+    units = [(p, page_of[p.pair_id]) for p in detected]
+    panels = dict(LocalExecutor(options.num_workers).map(units, render_pair, make_state, options.progress,
+                                                         unit="pair", desc="report pairs"))
+    pair_rows = [panels[p.pair_id][1] for p in detected]
+    key = ("<p class=key>map features: " + "".join(
+        f"<span style='background:rgb({c[2]},{c[1]},{c[0]})'></span>{html.escape(k)} "
+        for k, c in STATE_COLOURS.items()) + "</p>")
+    for page_no, page in enumerate(pair_pages):
+        blocks = [panels[p.pair_id][0] for p in detected[page_no * options.per_page:(page_no + 1) * options.per_page]]
+        w.page(page, _page(f"Detected pairs, page {page_no + 1} of {len(pair_pages)}", nav, key + "".join(blocks)))
+
+    # Master pages.
+    master_rows = []
+    bar = tqdm(total=len(masters), desc="report master masks", unit="image", disable=not options.progress)
+    significant = {i["image_id"] for i in changes["images"] if i["significant"]} if changes else set()
+    for page_no, page in enumerate(master_pages):
+        blocks = []
+        for m in masters[page_no * options.per_page:(page_no + 1) * options.per_page]:
+            image_id = m["map_image_id"]
+            map_image, _ = reader.read(image_id)
+            tag = f"m{image_id}"
+            heat = _thumb(cv2.applyColorMap(m["mean"], cv2.COLORMAP_INFERNO), width)
+            binary = _thumb(_tint(map_image, m["binary"]), width)
+            thumb = _thumb(map_image, width)
+            parts = [_img(w.image(f"{tag}_image.jpg", thumb), thumb, "map image"),
+                     _img(w.image(f"{tag}_mean.jpg", heat), heat, "mean of the pair masks"),
+                     _img(w.image(f"{tag}_binary.jpg", binary), binary, f"master mask (mean >= {m['threshold']:.2f})")]
+            if m["mean_query"] is not None:
+                mean_query = _thumb(m["mean_query"], width)
+                parts.append(_img(w.image(f"{tag}_queries.jpg", mean_query), mean_query,
+                                  "mean of the aligned supporting queries"))
+            f1 = ""
+            if gt_masks is not None:
+                truth = cv2.imread(str(gt_masks / Path(names[image_id]).with_suffix(".png")), cv2.IMREAD_GRAYSCALE)
+                if truth is not None and truth.shape == m["binary"].shape:
+                    f1 = f", F1 {scores(confusion(truth, m['binary']))['F1']:.3f}"
+            flag = "; significantly changed" if image_id in significant else ""
+            caption = (f"{names[image_id]}: {m['num_pairs']} pairs, {100 * (m['binary'] > 0).mean():.1f} % "
+                       f"changed{f1}{flag}")
+            blocks.append(f"<div class=master id={tag}><p>{html.escape(caption)}</p><div class=row>"
+                          + "".join(parts) + "</div></div>")
+            master_rows.append([f"<a href='{page}#{tag}'>{html.escape(names[image_id])}</a>", m["num_pairs"],
+                                f"{100 * (m['binary'] > 0).mean():.1f}", "yes" if image_id in significant else ""])
+            bar.update()
+        w.page(page, _page(f"Master masks, page {page_no + 1} of {len(master_pages)}", nav, "".join(blocks)))
+    bar.close()
+
+    # Index.
+    status = [p.status for p in all_pairs]
+    query_ids = store.query_image_ids()
+    sections = [f"<p>Workspace <code>{html.escape(str(ws.root))}</code>: {len(model.reg_image_ids())} map images, "
+                f"{model.num_points3D()} 3D points, {len(query_ids)} query images. Report written "
+                f"{datetime.now().isoformat(timespec='seconds')}.</p>"]
+    summary = [["pairs selected", len(status)], ["aligned", sum(s in ("aligned", "detected") for s in status)],
+               ["rejected", status.count("rejected")], ["with change masks", len(detected)],
+               ["master masks", len(masters)]]
+    if changes:
+        s = changes["summary"]
+        summary += [["3D points changed", s["points_changed"]],
+                    ["of them marked by master masks (direct, indirect)",
+                     f"{s['points_changed_direct']}, {s['points_changed_indirect']}"],
+                    ["3D points unchanged", s["points_unchanged"]],
+                    ["3D points unknown (too little evidence)", s["points_unknown"]],
+                    [f"significantly changed map images (>= {100 * changes['significant_fraction']:.0f} % "
+                     "of their 3D-backed features)", s["significant_images"]]]
+    sections.append("<h2>Results</h2>" + _table(["", "count"], [[html.escape(k), v] for k, v in summary]))
+    sections.append("<h2>Stages</h2><p>The latest run of each stage.</p>"
+                    + _table(["stage", "status", "did", "seconds"], _stage_rows(runs)))
+    metrics = []
+    if gt_masks is not None and detected:
+        for label, kwargs in (("pair masks, map side, common area", dict(masks="pair", region="common")),
+                              ("pair masks, query side, common area", dict(side="query", masks="pair",
+                                                                           region="common")),
+                              ("master masks, full image", dict(masks="master", region="full"))):
+            if kwargs.get("masks") == "master" and not masters:
+                continue
+            r = evaluate_masks(ws, gt_masks, **kwargs)
+            metrics.append([html.escape(label), r.num_masks] + [_fmt(r.pooled[k]) for k in
+                                                               ("fwIOU", "mIOU", "F1", "precision", "recall")])
+    if metrics:
+        sections.append("<h2>Change masks against ground truth</h2>" + _table(
+            ["masks", "n", "fwIOU", "mIOU", "F1", "precision", "recall"], metrics))
+    if gt_points is not None and changes:
+        r = evaluate_points(ws, gt_points, model=model)
+        rows = [[html.escape(k)] + [_fmt(v[m]) for m in ("precision", "recall", "F1")]
+                for k, v in r.items() if isinstance(v, dict) and "precision" in v]
+        if rows:
+            sections.append("<h2>Changed 3D points against ground truth</h2>"
+                            + _table(["points", "precision", "recall", "F1"], rows))
+    if localization:
+        rows = [[html.escape(label), r["localized"], r["queries"], f"{r['median_inliers']:.0f}",
+                 f"{r['median_error_m']:.3f}", f"{r['median_rotation_deg']:.2f}", f"{100 * r['within_1m']:.0f}",
+                 f"{100 * r['within_1_3m']:.0f}", f"{100 * r['beyond_3m']:.0f}", f"{r['seconds_per_query']:.2f}"]
+                for label, r in localization]
+        sections.append("<h2>Localisation</h2>" + _table(
+            ["map", "localised", "queries", "median inliers", "median error (m)", "median rotation (deg)",
+             "0-1 m %", "1-3 m %", "> 3 m %", "s/query"], rows))
+    _, rotations, translations = store.query_poses()
+    query_centres = -np.einsum("qji,qj->qi", rotations, translations)  # -R^T t: the VPS camera centres
+    top = w.folder / "img" / "top_view.png"
+    top_view(model, {p["point3D_id"]: p["state"] for p in changes["points"]} if changes else {}, query_centres,
+             significant, top)
+    top_image = cv2.imread(str(top))
+    sections.append("<h2>Top view</h2>" + _img("img/top_view.png", top_image,
+                                               "3D points by state (changed red, unknown purple, unchanged green, "
+                                               "no votes grey), map cameras, queries"))
+    if changes and significant:
+        rows = [[html.escape(i["name"]), i["features_3d"], i["changed"], f"{100 * i['fraction']:.1f}"]
+                for i in sorted(changes["images"], key=lambda i: -i["fraction"]) if i["significant"]]
+        sections.append(f"<h2>Significantly changed map images ({len(rows)})</h2>" + _table(
+            ["map image", "3D-backed features", "on changed 3D points", "share %"], rows))
+    if pair_rows:
+        sections.append(f"<h2>Detected pairs ({len(pair_rows)})</h2>" + _table(
+            ["pair", "query", "map image", "model", "inliers", "map side changed %"], pair_rows))
+    if master_rows:
+        sections.append(f"<h2>Master masks ({len(master_rows)})</h2>" + _table(
+            ["map image", "pairs", "changed %", "significantly changed"], master_rows))
+    sections.append(f"<p>Built in {time.perf_counter() - started:.1f} s.</p>")
+    w.page("index.html", _page("colmap_cd report", nav, "".join(sections)))
+    (w.folder / "report.json").write_text(json.dumps({"pairs": len(detected), "masters": len(masters),
+                                                       "localization": dict(localization)}, indent=1))
+    return {"pairs": len(detected), "masters": len(masters), "pages": 1 + len(pair_pages) + len(master_pages)}

@@ -1,0 +1,171 @@
+"""One command for a batch of queries (``colmap-cd run``): ingest, then every stage in order.
+
+queries add → pairs → align → detect → aggregate → describe → propagate [→ export] [→ remap]
+(the order of ``registry.STAGES``). A workspace without cd_ tables is initialised first. Each
+stage skips the work already done, so a second batch adds to the evidence of the first and a
+re-run does nothing. Options come from the stages' dataclasses (the paper's values), then a
+TOML file (``--config``: a table per stage, keys as the stage's flags without the dashes, e.g.
+``[align] min-inliers = 80``), then the command's own flags. What each stage ran with is
+recorded in cd_runs (``colmap-cd runs WS``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from colmap_cd import registry
+from colmap_cd.colmap.outputs import check_output_folder
+from colmap_cd.colmap.workspace import Workspace, init_workspace, workspace_lock
+from colmap_cd.db.store import Store
+from colmap_cd.errors import InputError
+from colmap_cd.options import field_flag
+from colmap_cd.stages.queries import QueryBatchOptions, add_queries
+
+log = logging.getLogger(__name__)
+
+try:
+    import tomllib
+except ImportError:  # Python 3.10
+    import tomli as tomllib
+
+#: Options the commands set themselves, not a config file.
+COMMAND_KEYS = ("progress", "output", "overwrite")
+
+
+@dataclass
+class BatchOptions:
+    images: Path
+    poses: Path
+    intrinsics: Path | None = None
+    batch: str | None = None
+    config: Path | None = None
+    semantics: str | None = None  # overrides [detect] semantics
+    export: Path | None = None
+    remap: Path | None = None
+    overwrite: bool = False  # replace existing export and remap folders
+    num_workers: int = 0
+    executor: str = "local"  # or "dask", with scheduler: the executor of the parallel stages
+    scheduler: str = ""
+    progress: bool = True
+
+
+def config_keys(cls) -> dict[str, str]:
+    """{TOML key: field name} of an options class: each field's flag without its dashes,
+    with dashes or underscores (``max-error-px`` or ``max_error_px``)."""
+    out = {}
+    for f in dataclasses.fields(cls):
+        if f.name in COMMAND_KEYS or not f.metadata.get("cli", True):
+            continue
+        key = field_flag(f).lstrip("-")
+        out[key] = out[key.replace("-", "_")] = f.name
+    return out
+
+
+def read_config(path: Path) -> dict[str, dict]:
+    """{stage: {field: value}} from a TOML file; unknown tables or keys are an InputError
+    naming them."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such config file")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: not valid TOML ({e})") from None
+    out = {}
+    for stage, table in data.items():
+        if stage not in registry.BY_NAME:
+            raise InputError(f"{path}: unknown table [{stage}] (one of {', '.join(registry.BY_NAME)})")
+        if not isinstance(table, dict):
+            raise InputError(f"{path}: [{stage}] must be a table of options")
+        keys = config_keys(registry.spec(stage).options_class)
+        unknown = sorted(set(table) - set(keys))
+        if unknown:
+            known = sorted(k for k in keys if "_" not in k or k.replace("_", "-") not in keys)
+            raise InputError(f"{path}: [{stage}] has unknown option {unknown[0]!r} (known: {', '.join(known)})")
+        out[stage] = {keys[k]: v for k, v in table.items()}
+    return out
+
+
+def stage_options(stage: str, config: dict, overrides: dict) -> object:
+    """The options of one stage: dataclass defaults < config table < overrides."""
+    cls = registry.spec(stage).options_class
+    values = {**config.get(stage, {}), **overrides}
+    try:
+        return cls(**values)
+    except TypeError as e:
+        raise InputError(f"[{stage}]: {e}") from None
+
+
+def run_batch(ws: Workspace, options: BatchOptions, before_stage=None) -> dict:
+    """Ingest the batch and run every stage; returns {"batch", "stages": {stage: (counts,
+    seconds)}, "summary": {...}}. Options are all built (and checked) before any work.
+    before_stage(name): called before each stage after the ingestion (watch stops there)."""
+    with workspace_lock(ws):
+        return _run_batch(ws, options, before_stage)
+
+
+def _run_batch(ws: Workspace, options: BatchOptions, before_stage=None) -> dict:
+    config = read_config(options.config) if options.config else {}
+    executor = {"num_workers": options.num_workers, "executor": options.executor, "scheduler": options.scheduler}
+    asked = {"export": options.export, "remap": options.remap}
+    order = [s for s in registry.STAGES if s.in_run == "always" or (s.in_run == "asked" and asked.get(s.name))]
+    overrides = {s.name: {"progress": options.progress, **(executor if s.parallel else {})} for s in order}
+    if options.semantics:
+        overrides["detect"]["semantics"] = options.semantics
+    for name, out in asked.items():
+        if out:
+            overrides[name].update(output=str(out), overwrite=options.overwrite)
+    built = {s.name: stage_options(s.name, config, overrides[s.name]) for s in order}
+    for out in asked.values():  # before any work, not after every stage
+        if out:
+            check_output_folder(out, options.overwrite)
+
+    stages = {}
+    with Store(ws.database, readonly=True) as s:
+        initialised = s.schema_version() is not None
+    if not initialised:
+        started = time.perf_counter()
+        summary = init_workspace(ws)
+        log.info("%s: no cd_ tables yet: initialised the workspace (%d map images, %d 3D points)",
+                 ws.root, summary["map_images"], summary["points3D"])
+        stages["init"] = ({"map_images": summary["map_images"]}, time.perf_counter() - started)
+    started = time.perf_counter()
+    result = add_queries(ws, QueryBatchOptions(options.images, options.poses, options.intrinsics, options.batch,
+                                               progress=options.progress))
+    stages["queries add"] = ({"added": len(result.added), "skipped": len(result.skipped)},
+                             time.perf_counter() - started)
+    for s in order:
+        if before_stage is not None:
+            before_stage(s.name)
+        started = time.perf_counter()
+        counts = s.main(ws, built[s.name])
+        stages[s.name] = (counts, time.perf_counter() - started)
+    changes = {"points_changed": 0, "points_changed_direct": 0, "points_changed_indirect": 0, "significant_images": 0}
+    if "evidence" in stages:
+        counts = stages["evidence"][0]
+        if counts.get("skipped"):  # nothing changed: the recorded results hold the figures
+            from colmap_cd.stages.evidence import summarise_changes
+            counts = summarise_changes(ws)["summary"]
+        changes = {k: counts[k] for k in changes}
+    with Store(ws.database, readonly=True) as store:
+        pairs = store.pairs()
+        status = [p.status for p in pairs]
+        masters = len(store.master_mask_pair_counts())
+        num_queries = len(store.query_image_ids())
+        ids = store.image_ids_by_name()
+        batch_ids = {ids[name] for name in result.added + result.skipped if name in ids}
+    aligned = ("aligned", "detected")
+    summary = {"batch": result.batch, "queries": num_queries,
+               "queries_in_batch": len(result.added) + len(result.skipped), "pairs": len(status),
+               "aligned": sum(st in aligned for st in status),
+               "aligned_in_batch": sum(p.status in aligned for p in pairs if p.query_image_id in batch_ids),
+               "masks": sum(st == "detected" for st in status), "master_masks": masters,
+               "points_changed": changes["points_changed"],
+               "points_changed_direct": changes["points_changed_direct"],
+               "points_changed_indirect": changes["points_changed_indirect"],
+               "significant_images": changes["significant_images"]}
+    return {"batch": result.batch, "stages": stages, "summary": summary}
