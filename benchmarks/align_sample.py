@@ -22,6 +22,7 @@ from sample_workspace import ingested_workspace, run_from_command_line, sample_s
 
 from colmap_cd.db.store import Store
 from colmap_cd.stages import align, pairs
+from colmap_cd.stages.align import alignments
 from colmap_cd.tools.synth.geometry import pair_transfer_errors
 
 
@@ -37,7 +38,7 @@ def run(street: Path | None, num_workers: int):
         t2 = time.perf_counter()
         with Store(ws.database) as s:
             all_pairs = s.pairs()
-            rows = s.alignments()
+            rows = alignments(s)
         reasons = collections.Counter(
             (p[6] or "").split(" (")[0] for p in all_pairs if p[5] == "rejected")
         wins = collections.Counter(r["model"] for r in rows)

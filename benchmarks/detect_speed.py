@@ -32,6 +32,7 @@ from colmap_cd.db.store import Store
 from colmap_cd.kernel.segmentation.semantic import semantic_backend
 from colmap_cd.kernel.segmentation.visual import segment_backend
 from colmap_cd.stages import align, detect, pairs
+from colmap_cd.stages.detect import aligned_pairs_with_H
 from colmap_cd.tools.evaluate import evaluate_masks
 
 # Profile rows: (label, functions whose cumulative time the row is). Rows are disjoint.
@@ -86,7 +87,7 @@ def profile(base: Workspace, street: Path, count: int, tmp: Path) -> tuple[float
                                  segment_backend(options.segments, options.superpixels), geometry)
     worker.semantic_cache.folder, worker.segment_cache.folder = tmp / "semantics", tmp / "segments"
     with Store(base.database, readonly=True) as store:
-        todo = sorted(store.aligned_pairs_with_H(), key=lambda p: (p[2], p[0]))[:count]
+        todo = sorted(aligned_pairs_with_H(store), key=lambda p: (p[2], p[0]))[:count]
     profiler = cProfile.Profile()
     start = time.perf_counter()
     profiler.enable()
@@ -121,8 +122,8 @@ def main():
         pairs.main(base, pairs.PairOptions())
         align.main(base, align.AlignOptions(num_workers=args.num_workers, progress=False))
         with Store(base.database, readonly=True) as store:
-            num_pairs = len(store.aligned_pairs_with_H())
-            num_images = len({i for _, q, m, _ in store.aligned_pairs_with_H() for i in (q, m)})
+            num_pairs = len(aligned_pairs_with_H(store))
+            num_images = len({i for _, q, m, _ in aligned_pairs_with_H(store) for i in (q, m)})
         sift = sift_seconds(base)
         runs = [("detect, from scratch", False, {}),
                 ("detect, segmentations cached", True, {}),

@@ -34,7 +34,15 @@ from colmap_cd.colmap.map_geometry import MapGeometry, map_geometry
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
 from colmap_cd.stages import evidence
-from colmap_cd.stages.evidence import EvidenceOptions, brute_force_fuse, vote_kinds, vote_points
+from colmap_cd.stages.aggregate import master_mask_pair_counts, observation_changes
+from colmap_cd.stages.evidence import (
+    EvidenceOptions,
+    brute_force_fuse,
+    judged_votes,
+    point_changes,
+    vote_kinds,
+    vote_points,
+)
 from colmap_cd.tools.evaluate import evaluate_masks, evaluate_points, read_point_states
 from colmap_cd.tools.run import BatchOptions, run_batch
 from colmap_cd.tools.synth.build import SynthOptions, build_dataset
@@ -76,7 +84,7 @@ def paper_path(ws: Workspace, geometry: MapGeometry) -> set[int]:
     ids = np.asarray(geometry.point3D_ids)
     track = np.bincount(ids[ids >= 0])
     with Store(ws.database, readonly=True) as s:
-        marked = np.array([o.point3D_id for source in ("direct", "indirect") for o in s.observation_changes(source)],
+        marked = np.array([o.point3D_id for source in ("direct", "indirect") for o in observation_changes(s, source)],
                           np.int64)
     counts = np.bincount(marked, minlength=len(track)) if len(marked) else np.zeros(len(track))
     return {int(p) for p in np.nonzero((counts > 0) & (counts >= 0.5 * track[:len(counts)]))[0]}
@@ -101,8 +109,8 @@ def fused_matches_brute_force(ws: Workspace, geometry: MapGeometry) -> bool:
     found by distances to all of them."""
     o = EvidenceOptions(progress=False)
     with Store(ws.database, readonly=True) as s:
-        votes = s.judged_votes()
-        stored = {r.point3D_id: r.log_odds for r in s.point_changes()}
+        votes = judged_votes(s)
+        stored = {r.point3D_id: r.log_odds for r in point_changes(s)}
     points = vote_points(geometry, votes["map_image_id"], votes["point2D_idx"])
     llr = o.vote_llrs()[vote_kinds(votes["changed"], votes["in_mask"], votes["probe"])]
     has = points >= 0
@@ -159,8 +167,8 @@ def main() -> int:
                 rebuilt_changed = rebuilt_points(street, geometry, truth)
                 with Store(ws.database, readonly=True) as s:
                     status = [p.status for p in s.pairs()]
-                    fused = {r.point3D_id for r in s.point_changes(changed_only=True)}
-                    masters = bool(s.master_mask_pair_counts())
+                    fused = {r.point3D_id for r in point_changes(s, changed_only=True)}
+                    masters = bool(master_mask_pair_counts(s))
                 pair_f1 = evaluate_masks(ws, gt / "change_masks").pooled["F1"]
                 master_f1 = (evaluate_masks(ws, gt / "change_masks", masks="master", region="full").pooled["F1"]
                              if masters else float("nan"))

@@ -23,6 +23,7 @@ import cv2  # noqa: F401  (before pycolmap)
 
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
+from colmap_cd.stages.aggregate import master_mask_pair_counts
 from colmap_cd.stages.pairs import PairOptions
 from colmap_cd.tools.evaluate import evaluate_masks, evaluate_points
 from colmap_cd.tools.run import BatchOptions, run_batch
@@ -53,7 +54,7 @@ def run_with(folder: Path, work: Path, label: str, pairs: dict, workers: int) ->
     with Store(ws.database, readonly=True) as s:
         status = [p.status for p in s.pairs()]
         detect = next(r for r in reversed(s.runs()) if r["stage"] == "detect" and r["status"] == "finished")
-        masters = bool(s.master_mask_pair_counts())
+        masters = bool(master_mask_pair_counts(s))
     points = evaluate_points(ws, gt / "points3D_state.txt")["all"]
     return {"pairs": len(status), "aligned": status.count("detected"),
             "pair_f1": evaluate_masks(ws, gt / "change_masks").pooled["F1"],

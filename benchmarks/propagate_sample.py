@@ -26,6 +26,8 @@ from sample_workspace import ingested_workspace
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
 from colmap_cd.stages import aggregate, align, describe, detect, evidence, pairs, propagate
+from colmap_cd.stages.aggregate import master_masks
+from colmap_cd.stages.describe import global_descriptor_backends, global_descriptors
 from colmap_cd.stages.stage import invalidate
 from colmap_cd.tools.evaluate import evaluate_masks, evaluate_points
 from colmap_cd.tools.synth.build import SynthOptions, build_dataset
@@ -95,8 +97,8 @@ def rho_calibration(ws: Workspace) -> list[tuple]:
     model = pycolmap.Reconstruction(ws.sparse)
     ids = sorted(model.reg_image_ids())
     with Store(ws.database) as s:
-        (spec,) = s.global_descriptor_backends()
-        d = s.global_descriptors(spec)
+        (spec,) = global_descriptor_backends(s)
+        d = global_descriptors(s, spec)
     X = np.stack([d[i] for i in ids])
     points = [{p.point3D_id for p in model.images[i].points2D if p.has_point3D()} for i in ids]
     shared = np.array([[len(a & b) / max(1, min(len(a), len(b))) for b in points] for a in points])
@@ -143,7 +145,7 @@ def main():
             pts = evaluate_points(ws, gt / "points3D_state.txt")
             t = result["times"]
             with Store(ws.database) as s:
-                masters = len(s.master_masks())
+                masters = len(master_masks(s))
             print(f"| {seed} | {name} | {masters} | {full['F1']:.3f} | {common['F1']:.3f} | "
                   f"{pts['all']['precision']:.3f} | {pts['all']['recall']:.3f} | {pts['all']['F1']:.3f} | "
                   f"{pts['direct']['precision']:.3f} / {pts['direct']['recall']:.3f} | "

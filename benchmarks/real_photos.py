@@ -56,6 +56,7 @@ from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
 from colmap_cd.formats import read_poses, write_intrinsics, write_poses
 from colmap_cd.kernel.poses import quaternions_to_rotations
+from colmap_cd.stages.evidence import point_changes
 from colmap_cd.tools.evaluate import evaluate_points
 from colmap_cd.tools.localize import pose_errors
 from colmap_cd.tools.synth import textures
@@ -364,7 +365,7 @@ def one_set(data: Path, name: str, work: Path, query_every: int, config: Path | 
     run_batch(clean_root, with_car / "images", root / "vps_localized.txt", root / "intrinsics.txt", "unchanged",
               config)
     with Store(Workspace.at(clean_root).database, readonly=True) as s:
-        marked = {r.point3D_id for r in s.point_changes(changed_only=True)}
+        marked = {r.point3D_id for r in point_changes(s, changed_only=True)}
     scored = [p for p, state in states.items() if state != "nuisance"]
     row["unchanged_marked"] = len(marked & set(scored)) / len(scored)
     row["car_marked"] = len(marked & hidden) / len(hidden) if hidden else float("nan")

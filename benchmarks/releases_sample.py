@@ -30,6 +30,7 @@ from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
 from colmap_cd.tools import releases
 from colmap_cd.tools.evaluate import evaluate_points
+from colmap_cd.tools.releases import release_change_bytes
 from colmap_cd.tools.run import BatchOptions, run_batch
 from colmap_cd.tools.synth.build import SynthOptions, build_dataset
 
@@ -99,7 +100,7 @@ def main() -> int:
         released[version] = files_digest(releases.current_folder(ws))
         whole = sum(p.stat().st_size for p in releases.current_folder(ws).glob("*.bin"))
         with Store(ws.database, readonly=True) as s:
-            stored = s.release_change_bytes()[version]
+            stored = release_change_bytes(s)[version]
         started = time.perf_counter()
         out = work / "checkout"
         releases.checkout(ws, version, out, overwrite=True)

@@ -37,6 +37,7 @@ from colmap_cd.stages.export import changed_points
 from colmap_cd.tools import releases
 from colmap_cd.tools.evaluate import evaluate_points, read_point_states
 from colmap_cd.tools.localize import LocalizeOptions, evaluate_localization, localize
+from colmap_cd.tools.releases import release_change_bytes
 from colmap_cd.tools.synth.build import SynthOptions, build_dataset
 
 
@@ -117,7 +118,7 @@ def main() -> int:
         if release:
             version = int(release.split()[2].rstrip(","))
             with Store(ws.database, readonly=True) as s:
-                stored_bytes = s.release_change_bytes()[version]
+                stored_bytes = release_change_bytes(s)[version]
             whole = sum(p.stat().st_size for p in releases.current_folder(ws).glob("*.bin"))
             stored, ratio = f"{stored_bytes:,}", f"{100 * stored_bytes / whole:.2f} %"
             totals["stored"].append(stored_bytes)

@@ -7,7 +7,16 @@ from helpers import cd_rows
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
 from colmap_cd.stages import aggregate, detect
-from colmap_cd.stages.aggregate import AggregateOptions, aggregate_masks, direct_marks
+from colmap_cd.stages.aggregate import (
+    AggregateOptions,
+    aggregate_masks,
+    direct_marks,
+    master_masks,
+    observation_changes,
+)
+from colmap_cd.stages.describe import global_descriptor_backends, global_descriptors
+from colmap_cd.stages.detect import detected_pair_counts
+from colmap_cd.stages.evidence import point_changes
 from colmap_cd.stages.stage import run_stage
 from colmap_cd.tools.evaluate import evaluate_masks
 
@@ -52,7 +61,7 @@ def test_direct_marks_take_keypoints_with_3d_points_inside_the_mask():
 @pytest.fixture(scope="module")
 def aggregated(propagated_street):
     with Store(propagated_street.database) as s:
-        return s.master_masks(with_mean_query=True), s.detected_pair_counts(), s.observation_changes("direct")
+        return master_masks(s, with_mean_query=True), detected_pair_counts(s), observation_changes(s, "direct")
 
 
 def test_master_masks_for_images_with_enough_pairs(aggregated, propagated_street):
@@ -98,7 +107,7 @@ def test_rerun_does_nothing_and_new_pairs_redo_only_their_image(propagated_stree
     assert {k: v for k, v in after.items() if k != "cd_runs"} == {k: v for k, v in before.items() if k != "cd_runs"}
     # A master image whose recorded pair count is off (as after a new batch) is done again.
     with Store(ws.database) as s:
-        image_id = s.master_masks()[0]["map_image_id"]
+        image_id = master_masks(s)[0]["map_image_id"]
         with s.transaction():
             s.conn.execute("UPDATE cd_master_masks SET num_pairs = 1 WHERE map_image_id = ?", (image_id,))
     counts = aggregate.main(ws, AggregateOptions(progress=False))
@@ -111,8 +120,8 @@ def test_changed_options_redo_masks_and_drop_propagation(propagated_street, copy
     counts = aggregate.main(ws, AggregateOptions(threshold=0.3, progress=False))
     assert counts["map_images"] == 5
     with Store(ws.database) as s:
-        assert s.point_changes() == [] and s.observation_changes("indirect") == []
-        assert all(m["threshold"] == 0.3 for m in s.master_masks())
+        assert point_changes(s) == [] and observation_changes(s, "indirect") == []
+        assert all(m["threshold"] == 0.3 for m in master_masks(s))
 
 
 def test_redetecting_with_other_options_invalidates_master_masks(propagated_street, copy_workspace, street):
@@ -126,8 +135,8 @@ def test_redetecting_with_other_options_invalidates_master_masks(propagated_stre
     run_stage(ws, "detect", options, lambda ctx: None)
     with Store(ws.database) as s:
         assert [p.pair_id for p in s.pairs("aligned")] == detected and not s.pairs("detected")
-        assert s.master_masks() == [] and s.observation_changes("direct") == [] and s.point_changes() == []
-        assert s.global_descriptors(s.global_descriptor_backends()[0])  # describe does not depend on detect
+        assert master_masks(s) == [] and observation_changes(s, "direct") == [] and point_changes(s) == []
+        assert global_descriptors(s, global_descriptor_backends(s)[0])  # describe does not depend on detect
 
 
 def test_bad_options():

@@ -11,6 +11,7 @@ from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
 from colmap_cd.kernel.alignment import AlignOptions, align_features
 from colmap_cd.stages import align
+from colmap_cd.stages.align import alignments
 from colmap_cd.stages.stage import invalidate
 from colmap_cd.tools.synth.geometry import pair_transfer_errors
 
@@ -33,7 +34,7 @@ def test_every_aligned_pair_transfers_facade_points_within_3_px(aligned_street, 
 
 def test_alignment_rows_and_rejection_reasons(aligned_street):
     with Store(aligned_street.database) as s:
-        rows = s.alignments()
+        rows = alignments(s)
         statuses = s.pairs()
     assert {r["model"] for r in rows} == {"5dof", "8dof"}  # both models win somewhere
     for r in rows:
@@ -64,7 +65,7 @@ def test_changed_options_realign_every_pair(aligned_street, copy_workspace):
     assert sum(s == "aligned" for s, _ in after.values()) < sum(s == "aligned" for s, _ in before.values())
     assert any(r and "< 550" in r for _, r in after.values())
     with Store(ws.database) as s:
-        assert all(r["num_inliers"] >= 550 for r in s.alignments())
+        assert all(r["num_inliers"] >= 550 for r in alignments(s))
 
 
 def test_interrupted_run_resumes_where_it_stopped(aligned_street, copy_workspace, monkeypatch):

@@ -9,6 +9,7 @@ import pytest
 from colmap_cd.cli import main
 from colmap_cd.db.store import Store
 from colmap_cd.kernel.metrics import confusion, scores
+from colmap_cd.stages.detect import aligned_pairs_with_H
 from colmap_cd.tools.compare import compare_images, compare_options, image_difference
 
 TSUNAMI = Path(__file__).resolve().parents[2] / "shared" / "data" / "tsunami_dev"
@@ -25,7 +26,7 @@ def _changed_pair(street, aligned_street):
     first aligned pair whose map image has at least 10 % changed pixels."""
     with Store(aligned_street.database, readonly=True) as store:
         names = {i: n for n, i in store.image_ids_by_name().items()}
-        aligned = store.aligned_pairs_with_H()
+        aligned = aligned_pairs_with_H(store)
     for _, query_id, map_id, _ in aligned:
         gt = cv2.imread(str(street / "gt" / "change_masks" / Path(names[map_id]).with_suffix(".png")), 0)
         if (gt > 127).mean() > 0.10:

@@ -10,7 +10,17 @@ from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
 from colmap_cd.kernel.poses import map_centres_and_axes
 from colmap_cd.stages import describe
-from colmap_cd.stages.describe import DescribeOptions, VladModel, rootsift, train_whitening, vlad
+from colmap_cd.stages.describe import (
+    DescribeOptions,
+    VladModel,
+    global_descriptor_backends,
+    global_descriptors,
+    retrieval_model,
+    rootsift,
+    train_whitening,
+    vlad,
+)
+from colmap_cd.stages.evidence import point_changes
 
 
 def test_rootsift_and_vlad_are_normalised():
@@ -64,9 +74,9 @@ def _covisibility(ws):
 
 def test_describe_separates_covisible_map_images(propagated_street):
     with Store(propagated_street.database) as s:
-        (spec,) = s.global_descriptor_backends()
-        descriptors = s.global_descriptors(spec)
-        assert s.retrieval_model(spec) is not None
+        (spec,) = global_descriptor_backends(s)
+        descriptors = global_descriptors(s, spec)
+        assert retrieval_model(s, spec) is not None
     ids, shared, axes = _covisibility(propagated_street)
     assert set(descriptors) == set(ids) and spec.startswith("vlad:k=64")
     X = np.stack([descriptors[i] for i in ids])
@@ -86,8 +96,8 @@ def test_describe_rerun_and_changed_options(propagated_street, copy_workspace):
     counts = describe.main(ws, DescribeOptions(clusters=16, progress=False))
     assert counts["described"] == 48 and "k=16" in counts["backend"]
     with Store(ws.database) as s:
-        assert s.global_descriptor_backends() == [counts["backend"]]
-        assert s.point_changes() == []  # propagation depended on the old descriptors
+        assert global_descriptor_backends(s) == [counts["backend"]]
+        assert point_changes(s) == []  # propagation depended on the old descriptors
 
 
 torch = pytest.importorskip("torch")
@@ -115,7 +125,7 @@ def test_torchscript_global_descriptors(propagated_street, copy_workspace, tmp_p
     counts = describe.main(ws, options)
     assert counts["described"] == 48 and counts["backend"].startswith("torchscript:sha256=")
     with Store(ws.database) as s:
-        descriptors = s.global_descriptors(counts["backend"])
+        descriptors = global_descriptors(s, counts["backend"])
     assert len(descriptors) == 48 and all(d.shape == (12,) for d in descriptors.values())
     # Batched and one-by-one give the same descriptors.
     network = describe.TorchScriptGlobal(path, options.input_size)

@@ -17,6 +17,7 @@ from colmap_cd.kernel.lens import ImageTransfer, Lens
 from colmap_cd.kernel.pair_inputs import DetectOptions, SideInputs
 from colmap_cd.kernel.segmentation.ade20k import ADE20K_ID
 from colmap_cd.stages import detect
+from colmap_cd.stages.detect import pair_masks
 from colmap_cd.tools.evaluate import evaluate_masks
 
 SIZE = (200, 100)  # (w, h)
@@ -217,7 +218,7 @@ def test_every_aligned_pair_gets_two_masks_and_votes(detected_street):
         masks = s.conn.execute("SELECT pair_id, side, changed_fraction FROM cd_pair_masks").fetchall()
         votes = dict(s.conn.execute("SELECT state, count(*) FROM cd_feature_votes GROUP BY state").fetchall())
         reasons = {r[0] for r in s.conn.execute("SELECT DISTINCT reason FROM cd_feature_votes WHERE state = 'ignored'")}
-        map_masks = s.pair_masks("map")
+        map_masks = pair_masks(s, "map")
     assert len(masks) == 2 * len(detected)
     assert votes["changed"] > 1000 and votes["unchanged"] > 1000
     assert {"no 3D point", "outside common area", "excluded class"} <= reasons

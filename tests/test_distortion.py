@@ -13,6 +13,8 @@ from colmap_cd.db.store import Store
 from colmap_cd.kernel.homography import transfer
 from colmap_cd.kernel.lens import ImageTransfer, Lens
 from colmap_cd.stages import align, detect, pairs
+from colmap_cd.stages.align import alignments
+from colmap_cd.stages.detect import pair_masks
 from colmap_cd.stages.queries import QueryBatchOptions, add_queries
 from colmap_cd.tools.evaluate import evaluate_masks
 from colmap_cd.tools.synth.build import SynthOptions, build_dataset
@@ -72,10 +74,10 @@ def test_the_distorted_street_is_rendered_through_its_camera(distorted_street, s
 def test_a_distorted_map_aligns_and_detects_as_the_pinhole_map(distorted_detected, distorted_street, detected_street,
                                                                street):
     with Store(distorted_detected.database, readonly=True) as s:
-        aligned = len(s.alignments())
-        masks = s.pair_masks("map")
+        aligned = len(alignments(s))
+        masks = pair_masks(s, "map")
     with Store(detected_street.database, readonly=True) as s:
-        aligned_pinhole = len(s.alignments())
+        aligned_pinhole = len(alignments(s))
     assert aligned >= 0.95 * aligned_pinhole
     # H holds between pinhole pixels: the true transfer error of the aligned pairs stays sub-pixel.
     errors = pair_transfer_errors(distorted_street, distorted_detected)

@@ -14,7 +14,10 @@ import numpy as np
 import pycolmap
 
 from colmap_cd.kernel.segmentation.semantic import semantic_backend
+from colmap_cd.stages.aggregate import master_mask_pair_counts
+from colmap_cd.stages.align import alignments
 from colmap_cd.stages.describe import TorchScriptGlobal
+from colmap_cd.stages.detect import pair_masks
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "docs" / "examples"
@@ -141,6 +144,6 @@ def test_your_own_map_walkthrough_runs_as_written(street, tmp_path):
     # The batch went through: pairs aligned, masks detected, a filtered map COLMAP reads.
     from colmap_cd.db.store import Store
     with Store(tmp_path / "WS" / "database.db", readonly=True) as s:
-        assert len(s.alignments()) > 0 and len(s.pair_masks("map")) == len(s.alignments())
-        assert len(s.master_mask_pair_counts()) >= 1
+        assert len(alignments(s)) > 0 and len(pair_masks(s, "map")) == len(alignments(s))
+        assert len(master_mask_pair_counts(s)) >= 1
     assert pycolmap.Reconstruction(tmp_path / "WS" / "filtered").num_reg_images() == 8

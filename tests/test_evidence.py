@@ -18,7 +18,16 @@ from colmap_cd.kernel.segmentation.semantic import semantic_backend
 from colmap_cd.kernel.segmentation.visual import segment_backend
 from colmap_cd.stages import evidence
 from colmap_cd.stages.detect import DetectOptions, DetectWorker
-from colmap_cd.stages.evidence import EvidenceOptions, brute_force_fuse, from_neighbours, fuse, states_of, vote_kinds
+from colmap_cd.stages.evidence import (
+    EvidenceOptions,
+    brute_force_fuse,
+    from_neighbours,
+    fuse,
+    point_changes,
+    point_evidence,
+    states_of,
+    vote_kinds,
+)
 from colmap_cd.tools.evaluate import evaluate_points, read_point_states
 
 DEFAULTS = EvidenceOptions(progress=False)
@@ -125,7 +134,7 @@ def test_fusion_equals_the_brute_force_reference():
 
 def _states(ws):
     with Store(ws.database) as s:
-        return {r.point3D_id: (r.state, round(r.log_odds, 9)) for r in s.point_changes()}
+        return {r.point3D_id: (r.state, round(r.log_odds, 9)) for r in point_changes(s)}
 
 
 def test_dropping_a_batch_restores_the_states_without_it(propagated_street, copy_workspace, capsys):
@@ -149,7 +158,7 @@ def test_dropping_a_batch_restores_the_states_without_it(propagated_street, copy
     evidence.main(reference, EvidenceOptions(progress=False))
     assert dropped == _states(reference) != both
     with Store(ws.database) as s:  # every batch's contribution is kept, the dropped one too
-        assert {b for _, b, *_ in s.point_evidence()} == {"later", s.batches()[0]}
+        assert {b for _, b, *_ in point_evidence(s)} == {"later", s.batches()[0]}
     evidence.main(ws, EvidenceOptions(progress=False))
     assert _states(ws) == both
     with pytest.raises(InputError, match=r"--drop-batch: no batch 'nosuch' in .* \(batches: .*later\)"):

@@ -11,6 +11,8 @@ from colmap_cd.cli import main as cli
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
 from colmap_cd.stages import export
+from colmap_cd.stages.aggregate import observation_changes
+from colmap_cd.stages.evidence import point_changes
 
 
 def test_export_removes_exactly_the_changed_points(remapped_street):
@@ -18,7 +20,7 @@ def test_export_removes_exactly_the_changed_points(remapped_street):
     original = pycolmap.Reconstruction(ws.sparse)
     exported = pycolmap.Reconstruction(ws.root / "filtered")
     with Store(ws.database) as s:
-        changed = {r.point3D_id for r in s.point_changes() if r.confidence >= 0.9}
+        changed = {r.point3D_id for r in point_changes(s) if r.confidence >= 0.9}
         run = [r for r in s.runs() if r["stage"] == "export"][-1]
     marked = {(el.image_id, el.point2D_idx) for p in changed for el in original.points3D[p].track.elements}
     assert len(changed) > 1000 and run["status"] == "finished" and run["counts"]["points_changed"] == len(changed)
@@ -56,7 +58,7 @@ def test_export_leaves_the_workspace_untouched_and_refuses_to_overwrite(propagat
     assert sparse_checksums(ws.sparse) == before
     direct = pycolmap.Reconstruction(out)
     with Store(ws.database) as s:
-        indirect = s.observation_changes("indirect")
+        indirect = observation_changes(s, "indirect")
         runs = len(s.runs())
     # Indirect marks are kept with --include direct (where their point survived).
     assert any(direct.images[i].points2D[j].has_point3D() for i, j, _ in indirect)

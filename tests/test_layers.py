@@ -3,6 +3,7 @@ the ones below it, and no modules import each other in a loop. Read from the sou
 (those inside functions too), so a lazy import that runs upward fails here as well."""
 
 import ast
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -87,3 +88,20 @@ def test_the_kernel_and_compare_load_no_workspace_or_database(module):
             "'colmap_cd.stages'))))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]", out
+
+
+WRITE = re.compile(r"\b(?:INSERT(?: OR (?:REPLACE|IGNORE))? INTO|UPDATE|DELETE FROM) (?:main\.)?(cd_\w+|cameras|images|"
+                   r"keypoints|descriptors|rigs|rig_sensors|frames|frame_data)\b")
+
+
+def test_each_table_has_one_writer():
+    """The SQL that writes a table lives in one module (the store core writes cd_meta and cd_runs,
+    and clears result sets by their declarations, which name no table in SQL text)."""
+    writers = {}
+    for path in PACKAGE.rglob("*.py"):
+        for table in WRITE.findall(path.read_text()):
+            writers.setdefault(table, set()).add(_module_name(path))
+    assert writers["cd_pairs"] == {"colmap_cd.stages.pairs"}
+    assert writers["cd_queries"] == {"colmap_cd.stages.queries"}
+    shared = {t: sorted(m) for t, m in writers.items() if len(m) > 1}
+    assert not shared, shared

@@ -8,6 +8,7 @@ import pytest
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError, MissingStageError
 from colmap_cd.stages import propagate
+from colmap_cd.stages.aggregate import observation_changes
 from colmap_cd.stages.propagate import (
     ImageObservations,
     MasterVerdicts,
@@ -78,7 +79,7 @@ def test_fast_path_equals_brute_force(rule):
 
 def _marks(ws):
     with Store(ws.database) as s:
-        return s.observation_changes("indirect")
+        return observation_changes(s, "indirect")
 
 
 def test_rerun_is_skipped_until_inputs_change(propagated_street, copy_workspace):

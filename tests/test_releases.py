@@ -14,6 +14,7 @@ from colmap_cd.colmap.model_records import apply, delta, model_records, records_
 from colmap_cd.colmap.models import filter_model, observations_of
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
+from colmap_cd.stages.evidence import point_changes
 from colmap_cd.tools import releases
 
 
@@ -68,8 +69,8 @@ def test_release_checkout_diff_and_rollback(propagated_street, copy_workspace, t
     d = json.loads(out)
     assert d["points3D"]["removed"] and not d["points3D"]["added"] and not d["images"]["added"]
     with Store(ws.database, readonly=True) as s:
-        confident = {r.point3D_id for r in s.point_changes() if (r.confidence or 0) >= 0.9}
-        loose = {r.point3D_id for r in s.point_changes() if (r.confidence or 0) >= 0.5}
+        confident = {r.point3D_id for r in point_changes(s) if (r.confidence or 0) >= 0.9}
+        loose = {r.point3D_id for r in point_changes(s) if (r.confidence or 0) >= 0.5}
     assert set(d["points3D"]["removed"]) <= loose - confident
 
     for version, files in ((1, v1), (2, v2)):
@@ -100,7 +101,7 @@ def test_release_checkout_diff_and_rollback(propagated_street, copy_workspace, t
 
 def manifest_counts(ws, version):
     with Store(ws.database, readonly=True) as s:
-        return next(r for r in s.releases() if r.version == version).manifest["counts"]
+        return next(r for r in releases.read_releases(s) if r.version == version).manifest["counts"]
 
 
 def test_release_with_remap_adds_the_queries_and_checks_out_as_released(propagated_street, copy_workspace, tmp_path,

@@ -8,6 +8,7 @@ from helpers import cd_rows
 from colmap_cd.cli import main as cli
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
+from colmap_cd.stages.evidence import point_changes
 from colmap_cd.tools.run import BatchOptions, read_config, run_batch, stage_options
 
 
@@ -80,4 +81,4 @@ def test_rerunning_a_batch_changes_nothing(propagated_street, copy_workspace, st
     s = result["summary"]
     assert (s["pairs"], s["aligned"], s["masks"], s["master_masks"]) == (198, 163, 163, 5)
     with Store(ws.database) as store:
-        assert s["points_changed"] == len(store.point_changes(changed_only=True)) > 1000
+        assert s["points_changed"] == len(point_changes(store, changed_only=True)) > 1000

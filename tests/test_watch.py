@@ -14,6 +14,7 @@ import pytest
 
 from colmap_cd.colmap.workspace import ImageReader, Workspace
 from colmap_cd.db.store import Store
+from colmap_cd.stages.evidence import point_changes
 from colmap_cd.tools.watch import WatchOptions, watch
 
 
@@ -45,7 +46,7 @@ def _state(ws: Workspace) -> dict:
     with Store(ws.database, readonly=True) as s:
         return {"batches": s.batches(), "queries": sorted(s.query_names()),
                 "pairs": sorted((p.query_image_id, p.map_image_id, p.status) for p in s.pairs()),
-                "points": sorted((r.point3D_id, r.state, round(r.confidence or 0, 9)) for r in s.point_changes())}
+                "points": sorted((r.point3D_id, r.state, round(r.confidence or 0, 9)) for r in point_changes(s))}
 
 
 def test_watch_once_processes_the_ready_batches_in_order_and_sets_the_bad_one_aside(street, map_copy, tmp_path):

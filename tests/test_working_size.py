@@ -14,6 +14,8 @@ from colmap_cd.db.store import Store
 from colmap_cd.kernel.lens import Lens
 from colmap_cd.kernel.working_size import rescaled_lens, working_size_of
 from colmap_cd.stages import detect
+from colmap_cd.stages.detect import aligned_pairs_with_H, feature_votes, pair_mask
+from colmap_cd.stages.evidence import judged_votes
 from colmap_cd.tools.compare import compare_images, compare_options
 
 
@@ -40,7 +42,7 @@ def test_a_rescaled_lens_is_the_camera_at_that_size():
 def test_compare_judges_a_large_pair_as_its_working_size(street, aligned_street):
     with Store(aligned_street.database, readonly=True) as store:
         names = {i: n for n, i in store.image_ids_by_name().items()}
-        _, query_id, map_id, _ = store.aligned_pairs_with_H()[0]
+        _, query_id, map_id, _ = aligned_pairs_with_H(store)[0]
     a = cv2.imread(str(street / "map" / "images" / names[map_id]))
     b = cv2.imread(str(street / "queries" / "images" / names[query_id]))
     small = compare_images(a, b, compare_options())
@@ -101,11 +103,11 @@ def test_detect_gives_large_queries_the_masks_and_votes_of_their_working_size(al
         pairs = [r[0] for r in a.pairs() if r[5] == "detected"]
         assert len(pairs) == 6
         for pair_id in pairs:
-            np.testing.assert_array_equal(b.pair_mask(pair_id, "map"), a.pair_mask(pair_id, "map"))
-            query_mask = a.pair_mask(pair_id, "query")
-            np.testing.assert_array_equal(b.pair_mask(pair_id, "query"), _twice(query_mask))
-            assert b.feature_votes(pair_id) == a.feature_votes(pair_id)
-        votes_a, votes_b = a.judged_votes(), b.judged_votes()
+            np.testing.assert_array_equal(pair_mask(b, pair_id, "map"), pair_mask(a, pair_id, "map"))
+            query_mask = pair_mask(a, pair_id, "query")
+            np.testing.assert_array_equal(pair_mask(b, pair_id, "query"), _twice(query_mask))
+            assert feature_votes(b, pair_id) == feature_votes(a, pair_id)
+        votes_a, votes_b = judged_votes(a), judged_votes(b)
         assert votes_a["probe"].sum() > 0
         for key in votes_a:
             np.testing.assert_array_equal(votes_b[key], votes_a[key])

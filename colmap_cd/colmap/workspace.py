@@ -24,6 +24,7 @@ import pycolmap
 from colmap_cd import __version__
 from colmap_cd.colmap.features import extraction_options_from_dict, extraction_options_to_dict, feature_agreement
 from colmap_cd.colmap.map_geometry import ModelHeaders, headers_of, read_headers
+from colmap_cd.db.schema import create_or_migrate_schema
 from colmap_cd.db.store import COLMAP_TABLES, SCHEMA_VERSION, Store
 from colmap_cd.db.upgrade import legacy_summary, upgrade_database
 from colmap_cd.errors import InputError
@@ -265,7 +266,7 @@ def _init_workspace(ws: Workspace, extraction_options: dict | None, upgrade: boo
         meta = {"feature_extraction": json.dumps(options, sort_keys=True), "created_by": f"colmap_cd {__version__}"}
         if agreement is not None:
             meta["feature_agreement"] = json.dumps(agreement, sort_keys=True)
-        state = store.create_or_migrate_schema(meta)
+        state = create_or_migrate_schema(store, meta)
         summary["schema"] = state
         summary["schema_version"] = store.schema_version()
         summary["upgraded"] = upgraded

@@ -22,17 +22,27 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
+import cv2
 import numpy as np
 
 from colmap_cd.colmap.map_geometry import MapGeometry, map_geometry
 from colmap_cd.colmap.workspace import ImageReader, Workspace
+from colmap_cd.db.blobs import decode_homography, decode_image, encode_image
 from colmap_cd.db.store import Store
 from colmap_cd.kernel.change_masks import at_keypoints
 from colmap_cd.kernel.lens import ImageTransfer, lenses_by_image
 from colmap_cd.options import StageOptions, option
+from colmap_cd.stages.detect import detected_pair_counts
 from colmap_cd.stages.executors import WorkerState
 from colmap_cd.stages.stage import run_stage
+
+
+class ObservationChange(NamedTuple):
+    image_id: int
+    point2D_idx: int
+    point3D_id: int
 
 
 @dataclass
@@ -108,7 +118,7 @@ class AggregateWorker(WorkerState):
 def aggregate_image(worker: AggregateWorker, map_image_id: int) -> MasterMask:
     """One work unit: a map image id -> its MasterMask."""
     o = worker.options
-    pairs = worker.store.map_side_masks(map_image_id)  # (pair_id, query_image_id, H, mask)
+    pairs = map_side_masks(worker.store, map_image_id)  # (pair_id, query_image_id, H, mask)
     size = (pairs[0][3].shape[1], pairs[0][3].shape[0])
     coverages, masks = [], []
     query_sum = np.zeros((size[1], size[0], 3), np.float32) if o.mean_queries else None
@@ -134,7 +144,7 @@ def aggregate_image(worker: AggregateWorker, map_image_id: int) -> MasterMask:
 
 def write_master_masks(ctx, store: Store, results: list[MasterMask]) -> None:
     """Write a batch of aggregate_image results."""
-    store.write_master_masks(results, ctx.options.threshold)
+    record_master_masks(store, results, ctx.options.threshold)
     ctx.counts["master_masks"] += len(results)
     ctx.counts["observations_changed"] += sum(len(r.point2D_idx) for r in results)
 
@@ -144,8 +154,8 @@ def main(ws: Workspace, options: AggregateOptions) -> dict:
     new pairs since; returns counts of this run."""
     def body(ctx):
         store = ctx.store
-        detected = store.detected_pair_counts()  # map_image_id -> detected pairs
-        done = store.master_mask_pair_counts()  # map_image_id -> pairs its master mask has
+        detected = detected_pair_counts(store)  # map_image_id -> detected pairs
+        done = master_mask_pair_counts(store)  # map_image_id -> pairs its master mask has
         todo = sorted(i for i, n in detected.items() if n >= options.min_pairs and done.get(i) != n)
         ctx.counts.update(map_images=len(todo), master_masks=0, observations_changed=0,
                           images_below_min_pairs=sum(1 for n in detected.values() if n < options.min_pairs))
@@ -154,3 +164,73 @@ def main(ws: Workspace, options: AggregateOptions) -> dict:
 
     return run_stage(ws, "aggregate", options, body)
 
+
+def map_side_masks(store: Store, map_image_id: int) -> list[tuple]:
+    """(pair_id, query_image_id, H (3, 3) map_from_query, mask (h, w) uint8) of the map
+    image's detected pairs, by pair id."""
+    rows = store.conn.execute(
+        "SELECT p.pair_id, p.query_image_id, a.H, m.mask FROM cd_pair_masks m JOIN cd_pairs p USING (pair_id)"
+        " JOIN cd_alignments a USING (pair_id) WHERE m.side = 'map' AND p.map_image_id = ? ORDER BY p.pair_id",
+        (int(map_image_id),)).fetchall()
+    return [(r[0], r[1], decode_homography(r[2]), decode_image(r[3])) for r in rows]
+
+
+def master_mask_pair_counts(store: Store) -> dict[int, int]:
+    """map_image_id -> number of pairs its master mask was made of."""
+    return dict(store.conn.execute("SELECT map_image_id, num_pairs FROM cd_master_masks"))
+
+
+def record_master_masks(store: Store, results, threshold: float) -> None:
+    """Record aggregate.MasterMask results: the masks, and the image's direct observation
+    changes in place of any it had (an image with a master mask gets no indirect ones)."""
+    for r in results:
+        mean_query = encode_image(r.mean_query, ".jpg") if r.mean_query is not None else None
+        store.conn.execute(
+            "INSERT OR REPLACE INTO cd_master_masks (map_image_id, num_pairs, mean_mask, binary_mask,"
+            " mean_query, threshold, support_mask) VALUES (?, ?, ?, ?, ?, ?, ?)",
+            (int(r.map_image_id), int(r.num_pairs), encode_image(np.round(r.mean * 255).astype(np.uint8)),
+             encode_image(np.where(r.binary, 255, 0).astype(np.uint8)), mean_query, float(threshold),
+             encode_image(np.where(r.support, 255, 0).astype(np.uint8))))
+        store.conn.execute("DELETE FROM cd_observation_changes WHERE image_id = ?", (int(r.map_image_id),))
+        store.conn.executemany(
+            "INSERT INTO cd_observation_changes (image_id, point2D_idx, point3D_id, source, evidence,"
+            " master_image_id) VALUES (?, ?, ?, 'direct', ?, ?)",
+            ((int(r.map_image_id), int(i), int(p), float(e), int(r.map_image_id))
+             for i, p, e in zip(r.point2D_idx, r.point3D_ids, r.evidence)))
+
+
+def master_masks(store: Store, with_mean_query: bool = False) -> list[dict]:
+    """Every master mask, by map image id: map_image_id, num_pairs, threshold, mean (h, w)
+    uint8 0-255, binary and support (h, w) uint8 0/255 and, when asked for, mean_query
+    (h, w, 3) BGR."""
+    out = []
+    for image_id, num_pairs, mean, binary, mean_query, threshold, support in store.conn.execute(
+            "SELECT map_image_id, num_pairs, mean_mask, binary_mask, mean_query, threshold, support_mask"
+            " FROM cd_master_masks ORDER BY map_image_id"):
+        out.append({"map_image_id": image_id, "num_pairs": num_pairs, "threshold": threshold,
+                    "mean": decode_image(mean), "binary": decode_image(binary), "support": decode_image(support),
+                    "mean_query": decode_image(mean_query, cv2.IMREAD_COLOR)
+                    if with_mean_query and mean_query is not None else None})
+    return out
+
+
+def observation_changes(store: Store, source: str) -> list[ObservationChange]:
+    """The observations one source marked changed, by image and keypoint."""
+    return [ObservationChange(*r) for r in store.conn.execute(
+        "SELECT image_id, point2D_idx, point3D_id FROM cd_observation_changes WHERE source = ?"
+        " ORDER BY image_id, point2D_idx", (source,))]
+
+
+def marked_points(store: Store) -> dict[int, str]:
+    """point3D_id -> the source of its observations marked by master masks: direct when any
+    is direct, else indirect."""
+    return dict(store.conn.execute("SELECT point3D_id, min(source) FROM cd_observation_changes GROUP BY point3D_id"))
+
+
+def replace_indirect_marks(store: Store, marks) -> None:
+    """Replace the indirect observation changes (propagate's) with ``marks`` (image_id,
+    point2D_idx, point3D_id, distance, master_image_id)."""
+    store.clear_result_sets(("indirect_marks",))
+    store.conn.executemany(
+        "INSERT INTO cd_observation_changes (image_id, point2D_idx, point3D_id, source, evidence, master_image_id)"
+        " VALUES (?, ?, ?, 'indirect', ?, ?)", marks)

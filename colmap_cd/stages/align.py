@@ -13,11 +13,15 @@ one transaction each, so an interrupted run resumes with the pairs still ``selec
 
 from __future__ import annotations
 
+import numpy as np
+
 from colmap_cd.colmap.workspace import Workspace
+from colmap_cd.db.blobs import decode_homography
 from colmap_cd.db.store import Store
 from colmap_cd.kernel.alignment import AlignOptions, align_features
 from colmap_cd.kernel.lens import lenses_by_image
 from colmap_cd.stages.executors import WorkerState
+from colmap_cd.stages.pairs import set_statuses
 from colmap_cd.stages.stage import run_stage
 
 
@@ -54,7 +58,7 @@ def align_pair(worker: AlignWorker, pair):
 
 def write_alignments(ctx, store: Store, results: list) -> None:
     """Write a batch of align_pair results and count them by status."""
-    store.write_alignments(results)
+    record_alignments(store, results)
     for _, result in results:
         ctx.counts[result.status] += 1
 
@@ -69,3 +73,34 @@ def main(ws: Workspace, options: AlignOptions) -> dict:
         ctx.map_units(todo, str(ws.database), options)
 
     return run_stage(ws, "align", options, body)
+
+
+def record_alignments(store: Store, results) -> None:
+    """Record ``(pair_id, PairAlignment)`` outcomes: the pair's status and reason, and for
+    aligned pairs their cd_alignments row."""
+    set_statuses(store, ((r.status, r.reason, pair_id) for pair_id, r in results))
+    for pair_id, r in results:
+        if r.status != "aligned":
+            continue
+        store.conn.execute(
+            "INSERT OR REPLACE INTO cd_alignments (pair_id, model, H, num_matches, num_inliers, sigma_x,"
+            " sigma_y, rmse_px, num_epipolar, num_inliers_initial, inliers_5dof, inliers_8dof)"
+            " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (int(pair_id), r.model, np.ascontiguousarray(r.H, dtype=np.float64).tobytes(), r.num_matches,
+             r.num_inliers, r.sigma_x, r.sigma_y, r.rmse_px, r.num_epipolar, r.num_inliers_initial,
+             r.inliers_5dof, r.inliers_8dof))
+
+
+def alignments(store: Store) -> list[dict]:
+    """Every cd_alignments row joined with its pair, H as a (3, 3) array."""
+    cur = store.conn.execute(
+        "SELECT a.pair_id, p.query_image_id, p.map_image_id, a.model, a.H, a.num_matches, a.num_inliers,"
+        " a.sigma_x, a.sigma_y, a.rmse_px, a.num_epipolar, a.num_inliers_initial, a.inliers_5dof,"
+        " a.inliers_8dof FROM cd_alignments a JOIN cd_pairs p USING (pair_id) ORDER BY a.pair_id")
+    names = [d[0] for d in cur.description]
+    out = []
+    for row in cur:
+        item = dict(zip(names, row))
+        item["H"] = decode_homography(item["H"])
+        out.append(item)
+    return out

@@ -220,7 +220,7 @@ def describe_image(worker: VladWorker, image_id: int):
 
 def write_descriptors(ctx, store: Store, results: list) -> None:
     """Write a batch of describe_image results (the VLAD backend's)."""
-    store.write_global_descriptors(vlad_spec(ctx.options), results)
+    write_global_descriptors(store, vlad_spec(ctx.options), results)
     ctx.counts["described"] += len(results)
 
 
@@ -236,7 +236,7 @@ def main(ws: Workspace, options: DescribeOptions) -> dict:
     def body(ctx):
         store = ctx.store
         map_ids = [int(i) for i in ctx.headers.image_ids]
-        have = store.global_descriptor_ids(spec)
+        have = global_descriptor_ids(store, spec)
         todo = [i for i in map_ids if i not in have]
         ctx.counts.update(map_images=len(map_ids), to_describe=len(todo), described=0, backend=spec)
         if network is not None:
@@ -246,15 +246,15 @@ def main(ws: Workspace, options: DescribeOptions) -> dict:
                     ids = todo[start:start + options.batch_size]
                     descriptors = network.describe_batch([reader.read(i)[0] for i in ids])
                     with store.transaction():
-                        store.write_global_descriptors(spec, list(zip(ids, descriptors)))
+                        write_global_descriptors(store, spec, list(zip(ids, descriptors)))
                     ctx.counts["described"] += len(ids)
                     bar.update(len(ids))
             return
-        blob = store.retrieval_model(spec)
+        blob = retrieval_model(store, spec)
         if blob is None:
             model = train_vlad(store, map_ids, options)
             with store.transaction():
-                store.write_retrieval_model(spec, model.to_bytes(), len(map_ids), utc_now())
+                write_retrieval_model(store, spec, model.to_bytes(), len(map_ids), utc_now())
         else:
             model = VladModel.from_bytes(blob)
         ctx.map_units(todo, str(ws.database), model)
@@ -265,11 +265,43 @@ def main(ws: Workspace, options: DescribeOptions) -> dict:
 def load_descriptors(store: Store, spec: str | None = None) -> tuple[str, dict[int, np.ndarray]]:
     """(backend spec, image_id -> (d,) descriptor) of the workspace's global descriptors; with
     spec None, the backend they were all computed with (an error when there is none or mixed)."""
-    specs = store.global_descriptor_backends()
+    specs = global_descriptor_backends(store)
     if spec is None:
         if not specs:
             raise InputError(f"{store.path}: no global descriptors; run 'colmap-cd describe' first")
         if len(specs) > 1:
             raise InputError(f"{store.path}: global descriptors of several backends ({', '.join(specs)})")
         spec = specs[0]
-    return spec, store.global_descriptors(spec)
+    return spec, global_descriptors(store, spec)
+
+
+def global_descriptor_backends(store: Store) -> list[str]:
+    return [r[0] for r in store.conn.execute("SELECT DISTINCT backend FROM cd_global_descriptors ORDER BY backend")]
+
+
+def global_descriptor_ids(store: Store, backend: str) -> set[int]:
+    return {r[0] for r in store.conn.execute("SELECT image_id FROM cd_global_descriptors WHERE backend = ?",
+                                             (backend,))}
+
+
+def global_descriptors(store: Store, backend: str) -> dict[int, np.ndarray]:
+    """image_id -> (dim,) float32 descriptor of one backend."""
+    return {r[0]: np.frombuffer(r[1], np.float32) for r in store.conn.execute(
+        "SELECT image_id, descriptor FROM cd_global_descriptors WHERE backend = ?", (backend,))}
+
+
+def write_global_descriptors(store: Store, backend: str, results) -> None:
+    """Record (image_id, (dim,) float32 descriptor) pairs."""
+    store.conn.executemany(
+        "INSERT OR REPLACE INTO cd_global_descriptors (image_id, backend, dim, descriptor) VALUES (?, ?, ?, ?)",
+        ((int(i), backend, int(d.shape[0]), np.ascontiguousarray(d, np.float32).tobytes()) for i, d in results))
+
+
+def retrieval_model(store: Store, backend: str) -> bytes | None:
+    row = store.conn.execute("SELECT model FROM cd_retrieval_models WHERE backend = ?", (backend,)).fetchone()
+    return None if row is None else row[0]
+
+
+def write_retrieval_model(store: Store, backend: str, model: bytes, num_images: int, created_at: str) -> None:
+    store.conn.execute("INSERT OR REPLACE INTO cd_retrieval_models (backend, model, num_images, created_at)"
+                       " VALUES (?, ?, ?, ?)", (backend, model, int(num_images), created_at))

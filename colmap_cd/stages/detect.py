@@ -9,9 +9,11 @@ start (segmentation/cache.py), so forked workers never run torch.
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 from functools import partial
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -19,8 +21,10 @@ import pycolmap
 
 from colmap_cd.colmap.map_geometry import MapGeometry, map_geometry
 from colmap_cd.colmap.workspace import ImageReader, Workspace
+from colmap_cd.db.blobs import decode_homography, decode_image, encode_image
 from colmap_cd.db.store import Store
 from colmap_cd.kernel.change_masks import detect_pair, keypoint_frames
+from colmap_cd.kernel.keypoint_states import REASON_NAMES, STATE_NAMES
 from colmap_cd.kernel.lens import lenses_by_image
 from colmap_cd.kernel.pair_inputs import DetectOptions, SideInputs
 from colmap_cd.kernel.pose_probe import probe_options, probe_pair
@@ -29,10 +33,39 @@ from colmap_cd.kernel.segmentation.visual import segment_backend
 from colmap_cd.kernel.working_size import homography_to_working, mask_to_photo, offset_to_photo, resized, to_working
 from colmap_cd.stages.executors import WorkerState
 from colmap_cd.stages.geometry_semantics import GeometrySemantics
+from colmap_cd.stages.pairs import set_statuses
 from colmap_cd.stages.segmentation_cache import SegmentationCache, precompute_batched, segment_cache
 from colmap_cd.stages.stage import run_stage
 
 __all__ = ["DetectOptions", "main"]
+
+
+class AlignedPair(NamedTuple):
+    """A pair with its homography, as the stages after align read it."""
+
+    pair_id: int
+    query_image_id: int
+    map_image_id: int
+    map_from_query: np.ndarray  # (3, 3) H, query pixels -> map pixels
+
+
+class PairMask(NamedTuple):
+    """One side's change mask of a detected pair."""
+
+    pair_id: int
+    query_image_id: int
+    map_image_id: int
+    map_from_query: np.ndarray  # (3, 3)
+    mask: np.ndarray  # (h, w) uint8 0/255
+
+
+class RejectedPair(NamedTuple):
+    """A rejected pair detect probes by the query's VPS pose (no homography)."""
+
+    pair_id: int
+    query_image_id: int
+    map_image_id: int
+    map_from_query: None = None
 
 
 class DetectWorker(WorkerState):
@@ -127,7 +160,7 @@ def detect_pair_unit(worker: DetectWorker, pair):
 
 def write_detections(ctx, store: Store, results: list) -> None:
     """Write a batch of detect_pair_unit results."""
-    store.write_detections(results)
+    record_detections(store, results)
     probed = sum(r[2] is None for r in results)
     ctx.counts["detected"] += len(results) - probed
     ctx.counts["probed"] += probed
@@ -143,10 +176,10 @@ def main(ws: Workspace, options: DetectOptions) -> dict:
     def body(ctx):
         # By map image, 4 pairs a chunk (a map image has about 3): its pairs meet in one worker, which
         # reads its inputs and describes its keypoints' own frames once.
-        todo = ctx.store.aligned_pairs_with_H()
+        todo = aligned_pairs_with_H(ctx.store)
         # Only pairs within the paper's gates were expected to align: one further apart is rejected
         # for its view alone, and its probe would read the view as change (benchmarks/README.md).
-        rejected = (ctx.store.rejected_pairs_to_probe(options.probe_max_distance_m,
+        rejected = (rejected_pairs_to_probe(ctx.store, options.probe_max_distance_m,
                                                       np.radians(options.probe_max_angle_deg))
                     if options.probe_rejected else [])
         ctx.counts.update(pairs=len(todo), detected=0, rejected_pairs=len(rejected), probed=0)
@@ -162,7 +195,88 @@ def main(ws: Workspace, options: DetectOptions) -> dict:
         out = {"semantics_backend": semantics.spec, "segments_backend": segments.spec}
         if hasattr(semantics, "digest"):  # the label maps the detected pairs were computed with
             images = store.images()
-            out["label_maps"] = semantics.digest({images[i].name for i in store.detected_image_ids()})
+            out["label_maps"] = semantics.digest({images[i].name for i in detected_image_ids(store)})
         return out
 
     return run_stage(ws, "detect", options, body, identity=identity)
+
+
+def aligned_pairs_with_H(store: Store) -> list[AlignedPair]:
+    """The pairs still ``aligned``, by pair id."""
+    rows = store.conn.execute(
+        "SELECT p.pair_id, p.query_image_id, p.map_image_id, a.H FROM cd_pairs p JOIN cd_alignments a"
+        " USING (pair_id) WHERE p.status = 'aligned' ORDER BY p.pair_id").fetchall()
+    return [AlignedPair(r[0], r[1], r[2], decode_homography(r[3])) for r in rows]
+
+
+def record_detections(store: Store, results) -> None:
+    """Record ``(pair_id, map SideResult, query SideResult)`` of aligned pairs (both masks
+    as PNG, the map keypoints' votes with whether the map-side mask covers them, the status
+    ``detected``) and ``(pair_id, ProbeResult, None)`` of rejected pairs (the votes and a
+    cd_probes row; the status stays ``rejected``)."""
+    set_statuses(store, (("detected", None, pair_id) for pair_id, _, query_side in results if query_side is not None))
+    for pair_id, map_side, query_side in results:
+        if query_side is not None:
+            for side, r in (("map", map_side), ("query", query_side)):
+                store.conn.execute("INSERT OR REPLACE INTO cd_pair_masks (pair_id, side, mask, changed_fraction)"
+                                   " VALUES (?, ?, ?, ?)",
+                                   (int(pair_id), side, encode_image(r.mask), r.changed_fraction))
+        else:
+            store.conn.execute("INSERT OR REPLACE INTO cd_probes (pair_id, num_candidates, num_matched, offset_x,"
+                               " offset_y) VALUES (?, ?, ?, ?, ?)", (int(pair_id), map_side.num_candidates,
+                                                                    map_side.num_matched, *map_side.offset_px))
+        store.conn.execute("DELETE FROM cd_feature_votes WHERE pair_id = ?", (int(pair_id),))
+        # One statement per pair, its rows as a JSON array that SQLite unpacks: half the time
+        # of binding ~3,000 rows one by one (the driver writes while the workers detect).
+        votes = json.dumps(list(zip(STATE_NAMES[map_side.states].tolist(), REASON_NAMES[map_side.reasons].tolist(),
+                                    map_side.in_mask.astype(int).tolist())))
+        store.conn.execute(
+            "INSERT INTO cd_feature_votes (pair_id, point2D_idx, state, reason, in_mask) SELECT ?, key,"
+            " json_extract(value, '$[0]'), json_extract(value, '$[1]'), json_extract(value, '$[2]')"
+            " FROM json_each(?)", (int(pair_id), votes))
+
+
+def rejected_pairs_to_probe(store: Store, max_distance_m: float, max_angle_rad: float) -> list[RejectedPair]:
+    """The rejected pairs without probe results whose cameras are within the distance and
+    the axis angle, by pair id."""
+    return [RejectedPair(*r) for r in store.conn.execute(
+        "SELECT pair_id, query_image_id, map_image_id FROM cd_pairs WHERE status = 'rejected'"
+        " AND distance_m <= ? AND angle_rad <= ?"
+        " AND pair_id NOT IN (SELECT pair_id FROM cd_probes) ORDER BY pair_id",
+        (float(max_distance_m), float(max_angle_rad)))]
+
+
+def pair_masks(store: Store, side: str) -> list[PairMask]:
+    """One side's masks of every detected pair, by pair id."""
+    rows = store.conn.execute(
+        "SELECT p.pair_id, p.query_image_id, p.map_image_id, a.H, m.mask FROM cd_pair_masks m"
+        " JOIN cd_pairs p USING (pair_id) JOIN cd_alignments a USING (pair_id)"
+        " WHERE m.side = ? ORDER BY p.pair_id", (side,)).fetchall()
+    return [PairMask(r[0], r[1], r[2], decode_homography(r[3]), decode_image(r[4]))
+            for r in rows]
+
+
+def pair_mask(store: Store, pair_id: int, side: str) -> np.ndarray | None:
+    """(h, w) uint8 0/255 mask of one side of a detected pair, or None."""
+    row = store.conn.execute("SELECT mask FROM cd_pair_masks WHERE pair_id = ? AND side = ?",
+                             (int(pair_id), side)).fetchone()
+    return None if row is None else decode_image(row[0])
+
+
+def feature_votes(store: Store, pair_id: int) -> list[tuple]:
+    """(point2D_idx, state, reason) of the map image's keypoints in one detected pair."""
+    return store.conn.execute("SELECT point2D_idx, state, reason FROM cd_feature_votes WHERE pair_id = ?"
+                              " ORDER BY point2D_idx", (int(pair_id),)).fetchall()
+
+
+def detected_image_ids(store: Store) -> set[int]:
+    """The query and map images of the detected pairs."""
+    rows = store.conn.execute("SELECT query_image_id, map_image_id FROM cd_pairs WHERE status = 'detected'")
+    return {int(i) for row in rows for i in row}
+
+
+def detected_pair_counts(store: Store) -> dict[int, int]:
+    """map_image_id -> number of its pairs with a map-side mask."""
+    return dict(store.conn.execute(
+        "SELECT p.map_image_id, count(*) FROM cd_pair_masks m JOIN cd_pairs p USING (pair_id)"
+        " WHERE m.side = 'map' GROUP BY p.map_image_id"))

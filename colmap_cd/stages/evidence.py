@@ -61,6 +61,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -70,12 +71,26 @@ from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError, MissingStageError
 from colmap_cd.options import StageOptions, option
+from colmap_cd.stages.aggregate import marked_points
 from colmap_cd.stages.stage import rows_digest, run_stage
 
 log = logging.getLogger(__name__)
 
 SIGNIFICANT_FRACTION = 0.05  # the paper: an image changed in 5 % of its 3D-backed features
 STATES = ("changed", "unchanged", "unknown")
+
+
+class PointChange(NamedTuple):
+    """A cd_point_changes row."""
+
+    point3D_id: int
+    changed: int  # 0 / 1
+    source: str | None  # direct / indirect (a master mask marked an observation) / pairs
+    votes_changed: int
+    votes_total: int
+    state: str  # changed / unchanged / unknown
+    log_odds: float
+    confidence: float  # P(changed)
 
 
 @dataclass
@@ -269,7 +284,7 @@ def significant_images(ws: Workspace, changed_points, fraction: float = SIGNIFIC
 
 def inputs_digest(store: Store) -> str:
     """What evidence reads besides the model: the votes, the batches and the observation marks."""
-    return rows_digest(store.evidence_inputs_summary())
+    return rows_digest(evidence_inputs_summary(store))
 
 
 def main(ws: Workspace, options: EvidenceOptions) -> dict:
@@ -282,7 +297,7 @@ def main(ws: Workspace, options: EvidenceOptions) -> dict:
             raise InputError(f"--drop-batch: no batch {unknown[0]!r} in {ws.database} (batches: "
                              f"{', '.join(batches) or 'none'})")
         geometry = MapGeometry(map_geometry(ws.root / "cd_cache", ws.sparse).folder)
-        votes = store.judged_votes()
+        votes = judged_votes(store)
         points = vote_points(geometry, votes["map_image_id"], votes["point2D_idx"])
         llr = options.vote_llrs()[vote_kinds(votes["changed"], votes["in_mask"], votes["probe"])]
         has = points >= 0
@@ -311,7 +326,7 @@ def main(ws: Workspace, options: EvidenceOptions) -> dict:
         rows_at = np.nonzero(source != "")[0]
         state = states_of(log_odds[rows_at], options.min_confidence)
         confidence = confidence_of(log_odds[rows_at])
-        marked = store.marked_points()
+        marked = marked_points(store)
         rows = [(int(ids[k]), int(s == 0), marked.get(int(ids[k]), source[k]), int(votes_changed[k]),
                  int(votes_total[k]), STATES[s], float(log_odds[k]), float(cf))
                 for k, s, cf in zip(rows_at, state, confidence)]
@@ -319,7 +334,7 @@ def main(ws: Workspace, options: EvidenceOptions) -> dict:
                     zip(fused_all.batch_point, fused_all.batch_index, fused_all.batch_log_odds,
                         fused_all.batch_changed, fused_all.batch_unchanged)]
         with store.transaction():
-            store.write_point_states(rows, evidence)
+            write_point_states(store, rows, evidence)
         significant = sum(s[3] for s in significant_images(ws, ids[rows_at][state == 0]).values())
         ctx.counts.update(votes=int(has.sum()), votes_of_probes=int((has & votes["probe"]).sum()),
                           votes_dropped=int((has & dropped).sum()), batches=len(batches),
@@ -346,7 +361,7 @@ def summarise_changes(ws: Workspace, significant_fraction: float = SIGNIFICANT_F
         if store.results_options("evidence") is None:
             raise MissingStageError(f"{ws.database}: no 3D point states yet; run 'colmap-cd evidence' first")
         stale = store.last_finished_run_options("evidence", {}).get("inputs") != inputs_digest(store)
-        rows = store.point_changes()
+        rows = point_changes(store)
     finally:
         store.close()
     shares = significant_images(ws, (r.point3D_id for r in rows if r.state == "changed"), significant_fraction)
@@ -368,3 +383,61 @@ def summarise_changes(ws: Workspace, significant_fraction: float = SIGNIFICANT_F
                         "points_unknown": by_state["unknown"],
                         "points_changed_direct": sum(r.state == "changed" and r.source == "direct" for r in rows),
                         "points_changed_indirect": sum(r.state == "changed" and r.source == "indirect" for r in rows)}}
+
+
+def judged_votes(store: Store) -> dict[str, np.ndarray]:
+    """Every changed or unchanged vote, as arrays of one length V: pair_id, map_image_id,
+    point2D_idx, changed (bool), in_mask (bool), probe (bool: of a rejected pair) and batch
+    (the query's batch's index in ``batches()``), ordered by map image."""
+    batch_index = {b: i for i, b in enumerate(store.batches())}
+    rows = store.conn.execute(
+        "SELECT v.pair_id, p.map_image_id, v.point2D_idx, v.state = 'changed', coalesce(v.in_mask, 0),"
+        " p.status = 'rejected', q.batch"
+        " FROM cd_feature_votes v JOIN cd_pairs p USING (pair_id)"
+        " JOIN cd_queries q ON q.image_id = p.query_image_id"
+        " WHERE v.state != 'ignored' ORDER BY p.map_image_id, v.pair_id, v.point2D_idx").fetchall()
+    columns = list(zip(*rows)) if rows else [()] * 7
+    return {"pair_id": np.asarray(columns[0], np.int64), "map_image_id": np.asarray(columns[1], np.int64),
+            "point2D_idx": np.asarray(columns[2], np.int64), "changed": np.asarray(columns[3], bool),
+            "in_mask": np.asarray(columns[4], bool), "probe": np.asarray(columns[5], bool),
+            "batch": np.asarray([batch_index[b] for b in columns[6]], np.int64)}
+
+
+def evidence_inputs_summary(store: Store) -> list[tuple]:
+    """Rows that change whenever evidence's inputs do: the judged votes per pair, the
+    batches, the observation marks per image and source, and the count of invalidations."""
+    rows = store.conn.execute(
+        "SELECT 'votes', pair_id, count(*), sum(state = 'changed'), sum(coalesce(in_mask, -1)), sum(point2D_idx)"
+        " FROM cd_feature_votes WHERE state != 'ignored' GROUP BY pair_id ORDER BY pair_id").fetchall()
+    rows += store.conn.execute("SELECT 'batch', batch, count(*), min(image_id) FROM cd_queries GROUP BY batch"
+                               " ORDER BY batch").fetchall()
+    rows += store.conn.execute("SELECT 'marks', image_id, source, count(*) FROM cd_observation_changes"
+                               " GROUP BY image_id, source ORDER BY image_id, source").fetchall()
+    rows += store.conn.execute("SELECT key, value FROM cd_meta WHERE key = 'invalidations'").fetchall()
+    return rows
+
+
+def write_point_states(store: Store, states, evidence) -> None:
+    """Replace the point states with ``states`` (PointChange rows) and the per-batch
+    contributions with ``evidence`` (point3D_id, batch, log_odds, votes_changed, votes_unchanged)."""
+    store.clear_result_sets(("point_changes", "point_evidence"))
+    store.conn.executemany(
+        "INSERT INTO cd_point_changes (point3D_id, changed, source, votes_changed, votes_total, state, log_odds,"
+        " confidence) VALUES (?, ?, ?, ?, ?, ?, ?, ?)", states)
+    store.conn.executemany("INSERT INTO cd_point_evidence (point3D_id, batch, log_odds, votes_changed, "
+                           "votes_unchanged) VALUES (?, ?, ?, ?, ?)", evidence)
+
+
+def point_changes(store: Store, changed_only: bool = False) -> list[PointChange]:
+    """Every point with evidence (or only those changed), by point id."""
+    where = " WHERE changed = 1" if changed_only else ""
+    return [PointChange(*r) for r in store.conn.execute(
+        "SELECT point3D_id, changed, source, votes_changed, votes_total, coalesce(state, CASE changed WHEN 1 THEN"
+        " 'changed' ELSE 'unknown' END), log_odds, confidence FROM cd_point_changes" + where +
+        " ORDER BY point3D_id")]
+
+
+def point_evidence(store: Store) -> list[tuple]:
+    """(point3D_id, batch, log_odds, votes_changed, votes_unchanged) of every point and batch."""
+    return store.conn.execute("SELECT point3D_id, batch, log_odds, votes_changed, votes_unchanged"
+                              " FROM cd_point_evidence ORDER BY point3D_id, batch").fetchall()

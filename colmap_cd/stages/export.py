@@ -22,6 +22,8 @@ from colmap_cd.colmap.outputs import check_output_folder
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.errors import InputError, MissingStageError
 from colmap_cd.options import StageOptions, option
+from colmap_cd.stages.aggregate import observation_changes
+from colmap_cd.stages.evidence import point_changes
 from colmap_cd.stages.stage import run_stage
 
 log = logging.getLogger(__name__)
@@ -49,7 +51,7 @@ class ExportOptions(StageOptions):
 
 def changed_points(store, min_confidence: float) -> set[int]:
     """The 3D points whose fused confidence of change is at least ``min_confidence``."""
-    return {r.point3D_id for r in store.point_changes() if (r.confidence or 0) >= min_confidence}
+    return {r.point3D_id for r in point_changes(store) if (r.confidence or 0) >= min_confidence}
 
 
 def main(ws: Workspace, options: ExportOptions) -> dict:
@@ -74,7 +76,7 @@ def main(ws: Workspace, options: ExportOptions) -> dict:
             if options.include == "all" and store.results_options("propagate") is None:
                 log.warning("no change propagation yet: only the observations inside master masks (direct) are "
                             "removed; run 'colmap-cd describe' and 'colmap-cd propagate' for the rest")
-            marked = [(image_id, idx) for source in sources for image_id, idx, _ in store.observation_changes(source)]
+            marked = [(image_id, idx) for source in sources for image_id, idx, _ in observation_changes(store, source)]
         ctx.counts.update(filter_model(model, marked), include=options.include, output=str(out))
         write_model_atomically(model, out, options.overwrite, options.text)
 

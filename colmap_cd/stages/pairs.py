@@ -22,6 +22,7 @@ from scipy.spatial import cKDTree
 
 from colmap_cd.colmap.map_geometry import MapGeometry, keypoint_images, map_geometry
 from colmap_cd.colmap.workspace import Workspace
+from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
 from colmap_cd.kernel.lens import camera_from_db
 from colmap_cd.kernel.poses import centres_and_axes, map_centres_and_axes
@@ -229,7 +230,7 @@ def main(ws: Workspace, options: PairOptions) -> dict:
             _hint_no_pairs(map_c, map_a, query_R, query_t, options)
         distance, angle = _distance_and_angle(map_c, map_a, query_c, query_a, qi, mi)
         with store.transaction():
-            added = store.add_pairs(query_ids[qi], map_ids[mi], distance, angle)
+            added = add_pairs(store, query_ids[qi], map_ids[mi], distance, angle)
         ctx.counts.update(queries=len(query_ids), map_images=len(map_ids), pairs_found=int(len(qi)),
                           pairs_added=added, queries_with_pairs=int(len(np.unique(qi))),
                           queries_with_gated_pairs=gated)
@@ -270,3 +271,21 @@ def _hint_no_pairs(map_c, map_a, query_R, query_t, options: PairOptions) -> None
     log.warning("no query sees %d or more of a map image's 3D points alike (within %g degrees and a factor %g of "
                 "distance): are the VPS poses in the map's frame? (--min-points, --max-view-angle-deg)",
                 options.min_points, options.max_view_angle_deg, options.max_scale)
+
+
+def add_pairs(store: Store, query_ids, map_ids, distances, angles) -> int:
+    """Insert selected pairs; pairs already present are left as they are. Returns how
+    many were added."""
+    before = store.conn.total_changes
+    store.conn.executemany(
+        "INSERT OR IGNORE INTO cd_pairs (query_image_id, map_image_id, distance_m, angle_rad, status)"
+        " VALUES (?, ?, ?, ?, 'selected')",
+        zip(map(int, query_ids), map(int, map_ids), map(float, distances), map(float, angles)))
+    return store.conn.total_changes - before
+
+
+def set_statuses(store: Store, rows) -> None:
+    """Move pairs on: ``rows`` of (status, reason, pair_id), the status aligned or rejected
+    (align) or detected (detect), the reason None unless rejected."""
+    store.conn.executemany("UPDATE cd_pairs SET status = ?, reason = ? WHERE pair_id = ?",
+                           ((status, reason, int(pair_id)) for status, reason, pair_id in rows))

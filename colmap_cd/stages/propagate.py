@@ -41,7 +41,14 @@ from colmap_cd.errors import InputError
 from colmap_cd.kernel.change_masks import at_keypoints
 from colmap_cd.kernel.poses import map_centres_and_axes
 from colmap_cd.options import StageOptions, option
+from colmap_cd.stages.aggregate import (
+    master_mask_pair_counts,
+    master_masks,
+    observation_changes,
+    replace_indirect_marks,
+)
 from colmap_cd.stages.describe import load_descriptors
+from colmap_cd.stages.detect import detected_pair_counts
 from colmap_cd.stages.stage import rows_digest, run_stage
 
 log = logging.getLogger(__name__)
@@ -196,24 +203,24 @@ def master_verdicts(model, master_row: dict) -> MasterVerdicts:
 
 def inputs_digest(store: Store) -> str:
     """What propagate reads besides the model: master masks, direct marks and descriptors."""
-    return rows_digest(store.propagate_inputs_summary())
+    return rows_digest(propagate_inputs_summary(store))
 
 
 def main(ws: Workspace, options: PropagateOptions) -> dict:
     """Mark indirect changes; skipped when nothing it reads changed."""
     def body(ctx):
         store, model = ctx.store, ctx.model
-        masters = store.master_mask_pair_counts()
+        masters = master_mask_pair_counts(store)
         ctx.counts.update(master_images=len(masters), observations_indirect=0)
         if not masters:
-            detected = store.detected_pair_counts()
+            detected = detected_pair_counts(store)
             needed = (store.results_options("aggregate") or {}).get("min_pairs")
             log.warning("aggregate formed no master mask: no map image has %s detected pairs (the most any has is %d), "
                         "so nothing is propagated; 3D point states come from every pair's votes ('colmap-cd "
                         "evidence'). For master masks, add batches or run 'colmap-cd aggregate WS --min-pairs N' with "
                         "a lower N", needed or "the --min-pairs", max(detected.values(), default=0))
             with store.transaction():
-                store.write_propagation([])
+                replace_indirect_marks(store, [])
             return
         map_ids = sorted(model.reg_image_ids())
         marks = []  # (image_id, point2D_idx, point3D_id, distance, master_image_id)
@@ -227,7 +234,7 @@ def main(ws: Workspace, options: PropagateOptions) -> dict:
             axis_of = dict(zip(map_ids, axes))
             master_ids = sorted(masters)
             others = [i for i in map_ids if i not in masters]
-            verdicts = [master_verdicts(model, row) for row in store.master_masks()]
+            verdicts = [master_verdicts(model, row) for row in master_masks(store)]
             chosen, _ = choose_masters(np.stack([descriptors[i] for i in others]).reshape(len(others), -1),
                                        np.stack([axis_of[i] for i in others]).reshape(-1, 3),
                                        np.stack([descriptors[m] for m in master_ids]),
@@ -242,10 +249,24 @@ def main(ws: Workspace, options: PropagateOptions) -> dict:
             ctx.counts.update(images_with_master=int((chosen >= 0).sum()), images_without_master=len(others),
                               descriptor_backend=spec)
         with store.transaction():
-            store.write_propagation(marks)
-        ctx.counts.update(observations_direct=len(store.observation_changes("direct")),
+            replace_indirect_marks(store, marks)
+        ctx.counts.update(observations_direct=len(observation_changes(store, "direct")),
                           observations_indirect=len(marks),
                           images_marked_indirect=len({m[0] for m in marks}))
 
     return run_stage(ws, "propagate", options, body, identity=lambda store: {"inputs": inputs_digest(store)},
                      skip_unchanged=True)
+
+
+def propagate_inputs_summary(store: Store) -> list[tuple]:
+    """Rows that change whenever propagate's inputs do: master masks with their pair
+    counts, direct marks per image, descriptors per backend, and the count of
+    invalidations (results cleared and made again with the same counts are new inputs)."""
+    rows = store.conn.execute("SELECT 'master', map_image_id, num_pairs FROM cd_master_masks"
+                              " ORDER BY map_image_id").fetchall()
+    rows += store.conn.execute("SELECT 'direct', image_id, count(*), sum(point3D_id) FROM cd_observation_changes"
+                               " WHERE source = 'direct' GROUP BY image_id ORDER BY image_id").fetchall()
+    rows += store.conn.execute("SELECT 'descriptors', backend, count(*) FROM cd_global_descriptors"
+                               " GROUP BY backend ORDER BY backend").fetchall()
+    rows += store.conn.execute("SELECT key, value FROM cd_meta WHERE key = 'invalidations'").fetchall()
+    return rows

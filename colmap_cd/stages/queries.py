@@ -22,7 +22,7 @@ import pycolmap
 
 from colmap_cd.colmap.features import extract_sift, extraction_options_from_dict
 from colmap_cd.colmap.workspace import Workspace, open_workspace, read_model, workspace_lock
-from colmap_cd.db.store import QueryRecord, utc_now
+from colmap_cd.db.store import CAMERA_SENSOR, Store, utc_now
 from colmap_cd.errors import InputError
 from colmap_cd.formats import (
     MAX_IMAGE_PIXELS,
@@ -36,6 +36,22 @@ from colmap_cd.formats import (
 )
 
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class QueryRecord:
+    """Everything one query image adds to the database."""
+
+    name: str
+    camera: pycolmap.Camera
+    prior_focal_length: bool
+    keypoints: tuple[int, int, bytes]  # rows, cols, float32 blob (COLMAP's 6-column layout)
+    descriptors: tuple[int, int, int, bytes]  # type, rows, cols, uint8 blob
+    qvec: np.ndarray  # (4,) VPS cam_from_world, w first
+    tvec: np.ndarray  # (3,)
+    batch: str
+    added_at: str
+    image_dir: str  # absolute folder of the image file
 
 
 @dataclass
@@ -174,9 +190,42 @@ def _add_queries(ws: Workspace, options: QueryBatchOptions) -> QueryBatchResult:
                 "images": str(images_dir), "poses": str(poses_path),
                 "intrinsics": str(options.intrinsics) if options.intrinsics else None,
                 "batch": batch}, added_at)
-            store.add_query_images(records)
+            add_query_images(store, records)
             store.finish_run(run_id, utc_now(), {"added": len(records), "skipped": len(result.skipped)})
         result.added = [r.name for r in records]
         return result
     finally:
         store.close()
+
+
+def add_query_images(store: Store, records: list[QueryRecord]) -> list[int]:
+    """Append query images (camera, trivial rig and frame, image, features, cd_queries row)
+    inside the caller's transaction. Returns the new image ids in order."""
+    ids = []
+    for r in records:
+        cam = r.camera
+        cur = store.conn.execute(
+            "INSERT INTO cameras (model, width, height, params, prior_focal_length) VALUES (?, ?, ?, ?, ?)",
+            (int(cam.model.value), cam.width, cam.height,
+             np.asarray(cam.params, dtype=np.float64).tobytes(), int(r.prior_focal_length)))
+        camera_id = cur.lastrowid
+        cur = store.conn.execute("INSERT INTO rigs (ref_sensor_id, ref_sensor_type) VALUES (?, ?)",
+                                 (camera_id, CAMERA_SENSOR))
+        rig_id = cur.lastrowid
+        image_id = store.conn.execute("INSERT INTO images (name, camera_id) VALUES (?, ?)",
+                                      (r.name, camera_id)).lastrowid
+        frame_id = store.conn.execute("INSERT INTO frames (rig_id) VALUES (?)", (rig_id,)).lastrowid
+        store.conn.execute(
+            "INSERT INTO frame_data (frame_id, data_id, sensor_id, sensor_type) VALUES (?, ?, ?, ?)",
+            (frame_id, image_id, camera_id, CAMERA_SENSOR))
+        store.conn.execute("INSERT INTO keypoints (image_id, rows, cols, data) VALUES (?, ?, ?, ?)",
+                           (image_id, *r.keypoints))
+        store.conn.execute(
+            "INSERT INTO descriptors (image_id, type, rows, cols, data) VALUES (?, ?, ?, ?, ?)",
+            (image_id, *r.descriptors))
+        store.conn.execute(
+            "INSERT INTO cd_queries (image_id, batch, qw, qx, qy, qz, tx, ty, tz, added_at, image_dir)"
+            " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (image_id, r.batch, *map(float, r.qvec), *map(float, r.tvec), r.added_at, r.image_dir))
+        ids.append(image_id)
+    return ids

@@ -52,13 +52,13 @@ import pycolmap
 from colmap_cd.colmap.models import filter_model, observations_of, write_model_atomically
 from colmap_cd.colmap.outputs import check_output_folder
 from colmap_cd.colmap.workspace import Workspace
-from colmap_cd.db.store import Store
+from colmap_cd.db.store import CAMERA_SENSOR, Store
 from colmap_cd.errors import DegenerateError, InputError
 from colmap_cd.formats import validate_image_name
 from colmap_cd.kernel.matching import mutual_ratio_matches
 from colmap_cd.kernel.poses import centres_and_axes
 from colmap_cd.options import StageOptions, option
-from colmap_cd.stages.evidence import SIGNIFICANT_FRACTION, significant_images
+from colmap_cd.stages.evidence import SIGNIFICANT_FRACTION, point_changes, significant_images
 from colmap_cd.stages.stage import run_stage
 
 log = logging.getLogger(__name__)
@@ -204,7 +204,7 @@ def icp_refine(source: np.ndarray, target: np.ndarray, cameras: np.ndarray, max_
 
 def changed_area(ws: Workspace, store: Store, fraction: float) -> tuple[list[int], list[int]]:
     """(significantly changed map image ids, query image ids paired with them)."""
-    shares = significant_images(ws, (r.point3D_id for r in store.point_changes(changed_only=True)), fraction)
+    shares = significant_images(ws, (r.point3D_id for r in point_changes(store, changed_only=True)), fraction)
     changed = sorted(i for i, share in shares.items() if share[3])
     changed_set = set(changed)
     queries = sorted({q for q, m in store.pair_image_ids() if m in changed_set})
@@ -232,7 +232,7 @@ def sub_models(store: Store, query_ids: list[int], image_paths: dict[int, Path],
     workspace."""
     database = scratch / "database.db"
     pycolmap.Database.open(str(database)).close()  # COLMAP's schema
-    store.copy_images_to(database, query_ids)
+    copy_images_to(store, database, query_ids)
     images = scratch / "images"
     names = store.images()
     for image_id in query_ids:
@@ -423,7 +423,7 @@ def main(ws: Workspace, options: RemapOptions) -> dict:
                                                        options.site_radius_m, options.site_max_angle_rad)]
         sites = [site for site in sites if len(site) >= options.min_images]
         # ICP target: the map's points seen by the changed images that are not changed.
-        changed_points = {r.point3D_id for r in store.point_changes(changed_only=True)}
+        changed_points = {r.point3D_id for r in point_changes(store, changed_only=True)}
         area_points = {model.images[i].points2D[j].point3D_id for i in changed
                        for j in model.images[i].get_observation_point2D_idxs()}
         map_points = np.array([model.points3D[p].xyz for p in sorted(area_points - changed_points)]).reshape(-1, 3)
@@ -480,3 +480,32 @@ def _query_paths(store: Store, queries: list[int], images: str | None, ws: Works
             raise InputError(f"{path}: query image of the changed area is missing (pass --images)")
         paths[q] = path
     return paths
+
+
+def copy_images_to(store: Store, database: Path, image_ids) -> None:
+    """Copy images with their ids into another COLMAP database of the same schema (an empty
+    one): their cameras, rigs, frames, keypoints and descriptors (remap's scratch database)."""
+    ids = sorted({int(i) for i in image_ids})
+    marks = ",".join("?" * len(ids))
+    store.conn.execute("ATTACH DATABASE ? AS scratch", (str(database),))
+    try:
+        store.conn.execute("BEGIN")
+        frames = f"SELECT frame_id FROM frame_data WHERE data_id IN ({marks}) AND sensor_type = {CAMERA_SENSOR}"
+        rigs = f"SELECT rig_id FROM frames WHERE frame_id IN ({frames})"
+        for table, where in (
+                ("cameras", f"camera_id IN (SELECT camera_id FROM images WHERE image_id IN ({marks}))"),
+                ("rigs", f"rig_id IN ({rigs})"), ("rig_sensors", f"rig_id IN ({rigs})"),
+                ("frames", f"frame_id IN ({frames})"), ("frame_data", f"frame_id IN ({frames})"),
+                ("images", f"image_id IN ({marks})"), ("keypoints", f"image_id IN ({marks})"),
+                ("descriptors", f"image_id IN ({marks})")):
+            # Named columns: a database upgraded from before COLMAP 3.12 keeps its old column
+            # order and extra columns (images.prior_qw, ...), the scratch database has 3.12's.
+            cols = ", ".join(r[1] for r in store.conn.execute(f"PRAGMA scratch.table_info({table})"))
+            store.conn.execute(f"INSERT INTO scratch.{table} ({cols}) SELECT {cols} FROM main.{table}"  # noqa: S608
+                               f" WHERE {where}", ids * (where.count("?") // len(ids)))
+        store.conn.execute("COMMIT")
+    except BaseException:
+        store._rollback()
+        raise
+    finally:
+        store.conn.execute("DETACH DATABASE scratch")

@@ -32,6 +32,14 @@ from typing import Callable
 from colmap_cd import registry
 from colmap_cd.colmap.map_geometry import ModelHeaders
 from colmap_cd.colmap.workspace import Workspace, open_workspace, read_model, workspace_lock
+from colmap_cd.db.staging import (
+    adopt_staging,
+    create_staging,
+    open_staged,
+    set_staging_value,
+    staging_attached,
+    staging_header,
+)
 from colmap_cd.db.store import RESETS, RESULT_SETS, Store, utc_now
 from colmap_cd.errors import InputError, MissingStageError
 from colmap_cd.options import StageOptions
@@ -198,10 +206,10 @@ def _run_stage(ws, stage, options, body, identity, skip_unchanged) -> dict:
             if staged is not None:
                 staged.close()
                 staged = None
-                with store.staging_attached(path), store.transaction():
+                with staging_attached(store, path), store.transaction():
                     # Counted only when something depends on it: its own new results are no new input.
                     invalidate(store, stage, count=len(downstream(stage)) > 1)
-                    store.adopt_staging(spec.results, spec.resets)
+                    adopt_staging(store, spec.results, spec.resets)
                     store.set_results_options(stage, identity_now())
                     store.finish_run(run_id, utc_now(), ctx.counts)
                 path.unlink(missing_ok=True)
@@ -244,8 +252,8 @@ def _record_added_results(store: Store, spec, replacing: bool, identity_now: Cal
 def _open_staging(store: Store, ws: Workspace, stage: str, recorded: dict, run_id: int, path: Path) -> Store:
     """The staged store of a run that replaces results: the staging database a cut-off run
     with the same options left (when nothing ran since), or a new one."""
-    header = Store.staging_header(path)
-    last_other = store.conn.execute("SELECT max(run_id) FROM cd_runs WHERE run_id < ?", (run_id,)).fetchone()[0]
+    header = staging_header(path)
+    last_other = store.previous_run_id(run_id)
     if header is not None and header.get("stage") == stage and header.get("options") == recorded \
             and header.get("run_id") == last_other:
         log.info("%s: resuming the replacement of its results that an earlier run began", stage)
@@ -254,7 +262,7 @@ def _open_staging(store: Store, ws: Workspace, stage: str, recorded: dict, run_i
                  "the old ones, which stay until this run finishes (and what depends on them)", stage)
         path.unlink(missing_ok=True)
         tables, resets = _staged_tables(stage)
-        store.create_staging(path, tables, resets, {"stage": stage, "options": recorded, "run_id": run_id})
-    staged = Store.open_staged(path, ws.database)
-    staged.set_staging_value("run_id", run_id)
+        create_staging(store, path, tables, resets, {"stage": stage, "options": recorded, "run_id": run_id})
+    staged = open_staged(path, ws.database)
+    set_staging_value(staged, "run_id", run_id)
     return staged

@@ -28,6 +28,9 @@ from colmap_cd.errors import InputError
 from colmap_cd.formats import validate_image_name
 from colmap_cd.kernel.lens import ImageTransfer, lenses_by_image
 from colmap_cd.kernel.metrics import confusion, scores
+from colmap_cd.stages.aggregate import master_masks
+from colmap_cd.stages.detect import pair_masks
+from colmap_cd.stages.evidence import point_changes
 
 POINT_SOURCES = ("direct", "indirect", "pairs", "neighbours")  # cd_point_changes.source
 
@@ -101,8 +104,8 @@ def evaluate_masks(ws: Workspace, gt_dir: Path, side: str = "map", masks: str = 
     store, _ = open_workspace(ws, readonly=True, full_model=False)
     try:
         images, cameras = store.images(), store.cameras()
-        pair_rows = store.pair_masks("map" if masks == "master" else side)
-        master_rows = store.master_masks() if masks == "master" else None
+        pair_rows = pair_masks(store, "map" if masks == "master" else side)
+        master_rows = master_masks(store) if masks == "master" else None
     finally:
         store.close()
 
@@ -188,7 +191,7 @@ def evaluate_points(ws: Workspace, gt_file: Path, model=None) -> dict:
     store, read = open_workspace(ws, readonly=True, full_model=model is None)
     model = read if model is None else model
     try:
-        rows = store.point_changes()
+        rows = point_changes(store)
     finally:
         store.close()
     missing = set(model.point3D_ids()) - set(truth)

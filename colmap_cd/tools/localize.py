@@ -35,7 +35,7 @@ from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
 from colmap_cd.formats import read_intrinsics, read_poses, rotation_to_qvec
 from colmap_cd.options import StageOptions, option
-from colmap_cd.stages.describe import TorchScriptGlobal, VladModel, load_descriptors
+from colmap_cd.stages.describe import TorchScriptGlobal, VladModel, load_descriptors, retrieval_model
 from colmap_cd.stages.executors import LocalExecutor, WorkerState
 
 LOG_COLUMNS = ("name", "status", "reason", "num_retrieved", "num_matches_2d3d", "num_inliers", "seconds")
@@ -94,7 +94,7 @@ class MapIndex(WorkerState):
         # described here from their SIFT when the backend is VLAD.
         missing = [i for i in self.model.reg_image_ids() if i not in descriptors]
         if missing and backend.startswith("vlad:"):
-            vlad = VladModel.from_bytes(self.store.retrieval_model(backend))
+            vlad = VladModel.from_bytes(retrieval_model(self.store, backend))
             descriptors = {**descriptors, **{i: vlad.describe(self.store.descriptors(i)) for i in missing}}
         self.image_ids = np.array(sorted(i for i in self.model.reg_image_ids() if i in descriptors), np.int64)
         if len(self.image_ids) == 0:
@@ -176,7 +176,7 @@ def localize_query(index: MapIndex, q: QueryUnit) -> dict:
 def _query_describer(store: Store, spec: str, options: LocalizeOptions):
     """A function (SIFT descriptors, image path) -> global descriptor in the database's space."""
     if spec.startswith("vlad:"):
-        blob = store.retrieval_model(spec)
+        blob = retrieval_model(store, spec)
         if blob is None:
             raise InputError(f"{store.path}: no VLAD model stored for {spec}; run 'colmap-cd describe'")
         model = VladModel.from_bytes(blob)

@@ -26,6 +26,7 @@ import json
 import logging
 import shutil
 import tempfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,16 +37,27 @@ from colmap_cd.colmap.model_records import Change, apply, delta, model_records, 
 from colmap_cd.colmap.models import filter_model, observations_of
 from colmap_cd.colmap.outputs import folder_written_atomically
 from colmap_cd.colmap.workspace import Workspace, open_workspace, read_model, workspace_lock
-from colmap_cd.db.store import Release, Store, utc_now
+from colmap_cd.db.store import Store, utc_now
 from colmap_cd.errors import InputError, MissingStageError
 from colmap_cd.options import StageOptions, option
-from colmap_cd.stages.evidence import significant_images
+from colmap_cd.stages.evidence import point_changes, significant_images
 from colmap_cd.stages.export import changed_points
 from colmap_cd.stages.stage import run_stage
 
 log = logging.getLogger(__name__)
 
 MODEL_FILES = ("cameras.bin", "images.bin", "points3D.bin", "rigs.bin", "frames.bin")
+
+
+@dataclass
+class Release:
+    """One map version (cd_releases)."""
+    version: int
+    parent: int  # the version its changes apply to (0: the workspace's model)
+    created_at: str
+    status: str  # released | withdrawn
+    manifest: dict
+    changelog: dict
 
 
 def current_folder(ws: Workspace) -> Path:
@@ -94,11 +106,11 @@ def _release(ctx, options: ReleaseOptions, remapped: dict | None, merged: Path |
     ws, store = ctx.ws, ctx.store
     _require_evidence(ws, store)
     base = _base_records(ws, store, ctx.model)
-    parent = store.current_release()
+    parent = current_release(store)
     parent_records = version_records(store, base, parent)
     if remapped is not None and remapped.get("remapped"):
         new_model = pycolmap.Reconstruction(str(merged))
-        points = {r.point3D_id for r in store.point_changes(changed_only=True)}
+        points = {r.point3D_id for r in point_changes(store, changed_only=True)}
     else:
         new_model = pycolmap.Reconstruction(ctx.model)
         points = changed_points(store, options.min_confidence)
@@ -109,7 +121,7 @@ def _release(ctx, options: ReleaseOptions, remapped: dict | None, merged: Path |
         publish(ws, store, base)
         return
     records = apply(parent_records, changes)
-    version = max([r.version for r in store.releases()], default=0) + 1
+    version = max([r.version for r in read_releases(store)], default=0) + 1
     significant = significant_images(ws, points)
     names = {i: image.name for i, image in ctx.model.images.items()}
     remap_counts = {k: remapped[k] for k in ("remapped", "sites", "sub_models", "registered_queries",
@@ -129,10 +141,10 @@ def _release(ctx, options: ReleaseOptions, remapped: dict | None, merged: Path |
         "checksums": model_checksums(model),
     }
     with store.transaction():
-        store.add_release(Release(version, parent, utc_now(), "released", manifest, changelog), changes)
+        add_release(store, Release(version, parent, utc_now(), "released", manifest, changelog), changes)
     publish(ws, store, base)
     ctx.counts.update(version=version, parent=parent, changes=len(changes),
-                      stored_bytes=store.release_change_bytes()[version],
+                      stored_bytes=release_change_bytes(store)[version],
                       points3D_removed=len(changelog["points3D"]["removed"]),
                       points3D_added=len(changelog["points3D"]["added"]),
                       images_added=len(changelog["images"]["added"]),
@@ -142,7 +154,7 @@ def _release(ctx, options: ReleaseOptions, remapped: dict | None, merged: Path |
 def version_records(store: Store, base: dict, version: int) -> dict:
     """The records of ``version``: the base with the changes of each version from its oldest
     ancestor down to it applied."""
-    by_version = {r.version: r for r in store.releases()}
+    by_version = {r.version: r for r in read_releases(store)}
     if version != 0 and version not in by_version:
         known = ", ".join(str(v) for v in sorted(by_version)) or "none"
         raise InputError(f"{store.path}: no map version {version} (versions: 0, the workspace's model; {known})")
@@ -152,7 +164,7 @@ def version_records(store: Store, base: dict, version: int) -> dict:
         version = by_version[version].parent
     records = base
     for v in reversed(chain):
-        records = apply(records, [Change(*row) for row in store.release_changes(v)])
+        records = apply(records, [Change(*row) for row in release_changes(store, v)])
     return records
 
 
@@ -189,7 +201,7 @@ def model_checksums(model: pycolmap.Reconstruction) -> dict[str, str]:
 def write_version(store: Store, base: dict, version: int, out: Path, overwrite: bool) -> Release | None:
     """Version ``version`` rebuilt into ``out`` (its model, and its manifest.json and
     changelog.json unless it is 0), checked against its manifest; returns its release."""
-    release = next((r for r in store.releases() if r.version == version), None)
+    release = next((r for r in read_releases(store) if r.version == version), None)
     records = version_records(store, base, version)
     if release is not None and records_digest(records) != release.manifest["records_digest"]:
         raise InputError(f"{store.path}: map version {version} does not rebuild as released (the stored changes "
@@ -219,8 +231,8 @@ def published_version(ws: Workspace) -> int | None:
 
 def publish(ws: Workspace, store: Store, base: dict) -> None:
     """WS/releases/current made the current version, unless it is already."""
-    current = store.current_release()
-    if current == 0 and not store.releases():
+    current = current_release(store)
+    if current == 0 and not read_releases(store):
         return  # nothing released yet: a VPS serves the workspace's model
     if published_version(ws) != current:
         current_folder(ws).parent.mkdir(exist_ok=True)
@@ -231,7 +243,7 @@ def publish(ws: Workspace, store: Store, base: dict) -> None:
 def _base_records(ws: Workspace, store: Store, model: pycolmap.Reconstruction | None = None) -> dict:
     """The workspace model's records, refused when they are not the base the releases were made from."""
     base = model_records(model if model is not None else read_model(ws.sparse))
-    releases = store.releases()
+    releases = read_releases(store)
     if releases and releases[0].manifest["base"]["records_digest"] != records_digest(base):
         raise InputError(f"{ws.sparse}: the workspace's model is not the one the map versions were released from "
                          "(its records' digest differs); its versions cannot be rebuilt")
@@ -254,14 +266,14 @@ def rollback(ws: Workspace, version: int) -> list[int]:
     with workspace_lock(ws):
         store, _ = open_workspace(ws, full_model=False)
         try:
-            current = store.current_release()
+            current = current_release(store)
             if version >= current:
                 raise InputError(f"{ws.root}: map version {version} is not older than the current one ({current}); "
                                  "rollback goes back to an earlier version")
             base = _base_records(ws, store)
             version_records(store, base, version)  # it exists
             with store.transaction():
-                withdrawn = store.roll_back_to(version)
+                withdrawn = roll_back_to(store, version)
             publish(ws, store, base)
             return withdrawn
         finally:
@@ -273,7 +285,7 @@ def versions(ws: Workspace) -> list[dict]:
     status (base, released, withdrawn), current, counts, stored_bytes, changelog counts."""
     store, headers = open_workspace(ws, readonly=True, full_model=False)
     try:
-        current, stored, releases = store.current_release(), store.release_change_bytes(), store.releases()
+        current, stored, releases = current_release(store), release_change_bytes(store), read_releases(store)
         rows = [{"version": 0, "parent": None, "created_at": None, "status": "base", "current": current == 0,
                  "counts": {"images": len(headers.images), "points3D": headers.num_points3D}, "stored_bytes": 0}]
         for r in releases:
@@ -307,8 +319,8 @@ def diff(ws: Workspace, a: int, b: int) -> dict:
 def unreleased_batches(ws: Workspace) -> list[str]:
     """The workspace's query batches that the current version does not include, oldest first."""
     with Store(ws.database, readonly=True) as store:
-        current = store.current_release()
-        included = set(next((r.manifest["batches"] for r in store.releases() if r.version == current), []))
+        current = current_release(store)
+        included = set(next((r.manifest["batches"] for r in read_releases(store) if r.version == current), []))
         return [b for b in store.batches() if b not in included]
 
 
@@ -318,7 +330,7 @@ def pending_change_fraction(ws: Workspace, min_confidence: float = ReleaseOption
     not counted)."""
     store, headers = open_workspace(ws, readonly=True, full_model=False)
     try:
-        current = store.current_release()
+        current = current_release(store)
         base = _base_records(ws, store)
         base_ids = set(base["points3D"])
         kept = set(version_records(store, base, current)["points3D"])
@@ -326,3 +338,52 @@ def pending_change_fraction(ws: Workspace, min_confidence: float = ReleaseOption
         return len(would_remove ^ (base_ids - kept)) / max(len(base_ids), 1)
     finally:
         store.close()
+
+
+def read_releases(store: Store) -> list[Release]:
+    """Every version, oldest first."""
+    return [Release(r[0], r[1], r[2], r[3], json.loads(r[4]), json.loads(r[5])) for r in store.conn.execute(
+        "SELECT version, parent, created_at, status, manifest, changelog FROM cd_releases ORDER BY version")]
+
+
+def current_release(store: Store) -> int:
+    """The version a VPS should serve: the last released one not withdrawn, or the one a
+    rollback made current (cd_meta current_release); 0 (the workspace's model) before any."""
+    value = store.meta().get("current_release")
+    return int(value) if value is not None else 0
+
+
+def add_release(store: Store, release: Release, changes) -> None:
+    """A new version and its model_records.Change rows; it becomes the current one."""
+    store.conn.execute("INSERT INTO cd_releases (version, parent, created_at, status, manifest, changelog)"
+                       " VALUES (?, ?, ?, ?, ?, ?)",
+                       (release.version, release.parent, release.created_at, release.status,
+                       json.dumps(release.manifest, sort_keys=True), json.dumps(release.changelog, sort_keys=True)))
+    store.conn.executemany("INSERT INTO cd_release_changes (version, file, key, kind, payload)"
+                           " VALUES (?, ?, ?, ?, ?)",
+                           ((release.version, c.file, c.key, c.kind,
+                            None if c.payload is None else zlib.compress(c.payload.encode(), 6)) for c in changes))
+    store.set_meta("current_release", str(release.version))
+
+
+def release_changes(store: Store, version: int) -> list[tuple[str, int, str, str | None]]:
+    """(file, key, kind, payload) of one version against its parent."""
+    rows = store.conn.execute("SELECT file, key, kind, payload FROM cd_release_changes WHERE version = ?"
+                              " ORDER BY file, key", (version,)).fetchall()
+    return [(f, k, kind, None if p is None else zlib.decompress(p).decode()) for f, k, kind, p in rows]
+
+
+def release_change_bytes(store: Store) -> dict[int, int]:
+    """{version: bytes its change rows hold (compressed payloads, and 16 for a row's keys)}."""
+    return dict(store.conn.execute("SELECT version, sum(coalesce(length(payload), 0) + 16) FROM cd_release_changes"
+                                   " GROUP BY version"))
+
+
+def roll_back_to(store: Store, version: int) -> list[int]:
+    """Make ``version`` current; the versions released after it are withdrawn (kept).
+    Returns the versions withdrawn."""
+    later = [r[0] for r in store.conn.execute("SELECT version FROM cd_releases WHERE version > ?"
+                                              " AND status = 'released' ORDER BY version", (version,))]
+    store.conn.execute("UPDATE cd_releases SET status = 'withdrawn' WHERE version > ?", (version,))
+    store.set_meta("current_release", str(version))
+    return later

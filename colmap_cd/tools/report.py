@@ -36,6 +36,9 @@ from colmap_cd.kernel.lens import ImageTransfer, lenses_by_image
 from colmap_cd.kernel.matching import mutual_ratio_matches
 from colmap_cd.kernel.metrics import confusion, scores
 from colmap_cd.registry import PIPELINE_ORDER
+from colmap_cd.stages.aggregate import master_masks
+from colmap_cd.stages.align import alignments
+from colmap_cd.stages.detect import feature_votes, pair_mask
 from colmap_cd.stages.evidence import STATES, summarise_changes
 from colmap_cd.stages.executors import LocalExecutor, WorkerState
 from colmap_cd.tools.evaluate import evaluate_masks, evaluate_points, ground_truth
@@ -144,7 +147,7 @@ class PairPanels(WorkerState):
         self.store = Store(ws.database, readonly=True)
         self.reader = ImageReader(ws, self.store)
         self.names = {i: im.name for i, im in self.reader.images.items()}
-        self.alignments = {a["pair_id"]: a for a in self.store.alignments()}
+        self.alignments = {a["pair_id"]: a for a in alignments(self.store)}
         self.lens = lenses_by_image(self.store.images(), self.store.cameras())
         self.writer = _Writer(folder, create=False)
         self.width, self.align_options, self.gt_masks = width, align_options, gt_masks
@@ -159,7 +162,7 @@ def render_pair(worker: PairPanels, item) -> tuple[int, tuple[str, list]]:
     query, _ = worker.reader.read(query_id)
     map_image, _ = worker.reader.read(map_id)
     map_size = (map_image.shape[1], map_image.shape[0])
-    map_mask, query_mask = store.pair_mask(pair_id, "map"), store.pair_mask(pair_id, "query")
+    map_mask, query_mask = pair_mask(store, pair_id, "map"), pair_mask(store, pair_id, "query")
     warped = to_map.warp(query, map_size)
     covered = to_map.footprint((query.shape[1], query.shape[0]), map_size)
     blend = map_image.copy()
@@ -168,7 +171,7 @@ def render_pair(worker: PairPanels, item) -> tuple[int, tuple[str, list]]:
     tag = f"p{pair_id}"
     images_pair = _thumb(_side_by_side(query, map_image)[0], 2 * width)
     matches = _matches_image(query, map_image, pq, pm, width)
-    features = _features_image(map_image, store.keypoints(map_id), store.feature_votes(pair_id), width)
+    features = _features_image(map_image, store.keypoints(map_id), feature_votes(store, pair_id), width)
     masks = _thumb(_side_by_side(_tint(query, query_mask), _tint(map_image, map_mask))[0], 2 * width)
     overlay = _thumb(blend, width)
     f1 = ""
@@ -385,7 +388,7 @@ def _write(ws, store, model, w: _Writer, options: ReportOptions, gt_masks, gt_po
                                  max_error_px=align_run.get("max_error_px", AlignOptions.max_error_px))
     all_pairs = store.pairs()
     detected = [p for p in all_pairs if p.status == "detected"]
-    masters = store.master_masks(with_mean_query=True)
+    masters = master_masks(store, with_mean_query=True)
     changes = (summarise_changes(ws, model=model, states=STATES) if store.results_options("evidence") is not None
                else None)
     pair_pages = _pages("pairs", len(detected), options.per_page)

@@ -23,6 +23,7 @@ from colmap_cd.colmap.workspace import Workspace, init_workspace, workspace_lock
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
 from colmap_cd.options import field_flag
+from colmap_cd.stages.aggregate import master_mask_pair_counts
 from colmap_cd.stages.queries import QueryBatchOptions, add_queries
 
 log = logging.getLogger(__name__)
@@ -154,7 +155,7 @@ def _run_batch(ws: Workspace, options: BatchOptions, before_stage=None) -> dict:
     with Store(ws.database, readonly=True) as store:
         pairs = store.pairs()
         status = [p.status for p in pairs]
-        masters = len(store.master_mask_pair_counts())
+        masters = len(master_mask_pair_counts(store))
         num_queries = len(store.query_image_ids())
         ids = store.image_ids_by_name()
         batch_ids = {ids[name] for name in result.added + result.skipped if name in ids}

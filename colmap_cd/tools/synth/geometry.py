@@ -13,6 +13,7 @@ from colmap_cd.db.store import Store
 from colmap_cd.formats import read_intrinsics, read_poses
 from colmap_cd.kernel.lens import ImageTransfer, lenses_by_image
 from colmap_cd.kernel.segmentation.ade20k import ADE20K_ID
+from colmap_cd.stages.align import alignments
 from colmap_cd.tools.synth.cameras import View, camera_lens, intrinsics_matrix
 from colmap_cd.tools.synth.render import pixel_rays, ray_cast
 from colmap_cd.tools.synth.scene import Scene, build_scene
@@ -74,7 +75,7 @@ def pair_transfer_errors(street: Path, ws) -> dict[int, float]:
         images = s.images()
         names = {i.image_id: i.name for i in images.values()}
         lens = lenses_by_image(images, s.cameras())
-        rows = s.alignments()
+        rows = alignments(s)
     out = {}
     for row in rows:
         qname, mimage = names[row["query_image_id"]], model.images[row["map_image_id"]]
