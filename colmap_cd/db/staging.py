@@ -76,6 +76,7 @@ def set_staging_value(store: Store, key: str, value) -> None:
         store.conn.execute("UPDATE cd_staging SET value = ? WHERE key = ?", (json.dumps(value, sort_keys=True), key))
 
 
+@contextlib.contextmanager
 def staging_attached(store: Store, path: Path):
     """The staging database attached as ``staged`` for the block (SQLite attaches and
     detaches only outside a transaction)."""
