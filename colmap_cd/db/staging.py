@@ -8,6 +8,7 @@ workspace's database attached behind it, so reads of other tables go to the work
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sqlite3
