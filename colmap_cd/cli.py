@@ -1,8 +1,9 @@
 """``colmap-cd``: keep a COLMAP map up to date from the localisation queries a VPS receives.
 
-The stage commands (pairs, align, detect, aggregate, describe, propagate, export, remap) and their
-flags are generated from the stage declarations (``registry.STAGES``) and their options
-classes: each option's help, unit, default and choices come from its field (``options.option``).
+Every command is declared once (``COMMANDS``, the stages from ``registry.STAGES``) with the
+options classes its flags and arguments come from: each field's help, unit, default and
+choices (``options.option``). Only the command that is run has its options classes imported,
+so ``colmap-cd --help`` and a usage error need none of the pipeline's libraries.
 
 Exit status: 0 done; 1 the workspace cannot be written (a full disk, a read-only folder) or an
 unexpected failure; 2 bad input or usage, or an earlier stage missing; 130 interrupted (Ctrl-C);
@@ -14,22 +15,25 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import errno
+import importlib
 import json
 import logging
 import os
 import signal
-import sqlite3
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from colmap_cd import __version__, registry
-from colmap_cd.errors import InputError
+from colmap_cd.errors import InputError, StorageError
 from colmap_cd.options import field_flag
 
 log = logging.getLogger("colmap_cd")
 
 EXIT_STORAGE, EXIT_INPUT, EXIT_INTERRUPTED, EXIT_CLOSED_PIPE = 1, 2, 130, 141
+EXIT_STATUS = ("Exit status: 0 done, 1 the workspace cannot be written, 2 bad input or a missing earlier stage, "
+               "130 interrupted, 141 the reader of the output closed it.")
 
 #: Flags renamed since 0.1: what to use instead (so a script's old flag gets a precise error).
 RENAMED_FLAGS = {
@@ -43,13 +47,122 @@ RENAMED_FLAGS = {
     "--num-workers": "--workers",
     "--min-changed-fraction": "evidence --min-confidence (3D point states are fused from every pair's votes)",
 }
-#: Fields of the detect kernel that need a workspace's 3D points: compare has no such flags.
-NEEDS_MAP = ("min_depth_m", "parallax", "query_parallax", "query_parallax_px", "probe_rejected", "probe_search_px",
-             "probe_min_matches", "probe_guided_search_px", "probe_margin_px", "probe_max_view_angle_deg",
-             "probe_max_distance_m", "probe_max_angle_deg")
 EXECUTOR_FIELDS = ("num_workers", "executor", "scheduler", "write_batch")
-OPTION = "option:"  # the prefix of generated options' dests
-METAVARS = {"px": "PX", "m": "METRES", "degrees": "DEGREES"}
+OPTION = "option:"  # the prefix of generated options' dests: option:<index of its class>:<field>
+METAVARS = {"px": "PX", "m": "METRES", "degrees": "DEGREES", "s": "SECONDS", "int": "N", "float": "X",
+            "str": "TEXT", "Path": "PATH", "tuple": "LIST"}
+
+
+@dataclass(frozen=True)
+class Flags:
+    """An options class a command takes (``module:Class``, or a factory function building it):
+    each of its fields a flag or an argument. ``skip``: fields without one; ``without_map``: no
+    flags for the fields that need a workspace's 3D points; ``shown``: ``module:NAME`` of a dict
+    of the defaults the factory uses instead of the class's; ``title``: their group in --help."""
+
+    cls: str
+    factory: str = ""
+    skip: tuple[str, ...] = ()
+    without_map: bool = False
+    shown: str = ""
+    title: str = ""
+
+    def load(self):
+        return _load(self.cls)
+
+
+@dataclass(frozen=True)
+class Command:
+    """A command as typed (``queries add``), its one-line summary, the handler in this module
+    (``run(args, *options)`` -> exit status) and the options classes of its flags."""
+
+    name: str
+    summary: str
+    run: str
+    flags: tuple[Flags, ...] = ()
+    workspace: bool = True  # WS and --database, --image-path, --sparse
+    stage: str = ""  # a stage of the registry: --config and its TOML table
+
+    def options(self, args) -> list:
+        """The command's options objects from parsed arguments: each class's defaults < the
+        values given (< --config's table for a stage, between them)."""
+        if self.stage:
+            return [stage_options_from_args(self.stage, args)]
+        out = []
+        for index, spec in enumerate(self.flags):
+            cls = spec.load()
+            values = given_options(args, index)
+            if "progress" in cls.__dataclass_fields__:
+                values["progress"] = not args.quiet
+            out.append((_load(spec.factory) if spec.factory else cls)(**values))
+        return out
+
+
+def _load(path: str):
+    module, _, name = path.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def _stage_command(s: registry.StageSpec) -> Command:
+    return Command(s.name, s.summary, "cmd_stage", (Flags(f"colmap_cd.stages.{s.module}:{s.options}",
+                                                          skip=() if s.parallel else EXECUTOR_FIELDS),),
+                   stage=s.name)
+
+
+# In the order a user meets them: set up, the pipeline (registry order), results, tools.
+COMMANDS = (
+    Command("init", "validate a COLMAP workspace and create the cd_ tables", "cmd_init",
+            (Flags("colmap_cd.colmap.workspace:InitOptions"),)),
+    Command("queries add", "ingest a batch of query images with their VPS poses", "cmd_queries_add",
+            (Flags("colmap_cd.stages.queries:QueryBatchOptions"),)),
+    Command("run", "initialise if needed, ingest a batch and run every stage on it", "cmd_run",
+            (Flags("colmap_cd.tools.run:BatchOptions"),)),
+    *(_stage_command(s) for s in registry.STAGES),
+    Command("changes", "3D point states and significantly changed map images", "cmd_changes",
+            (Flags("colmap_cd.stages.evidence:ChangesOptions"),)),
+    Command("status", "counts of map and query images and of the cd_ tables", "cmd_status"),
+    Command("runs", "the recorded runs and the options each ran with", "cmd_runs",
+            (Flags("colmap_cd.tools.run:RunsOptions"),)),
+    Command("watch", "process the batches dropped in an inbox as they arrive (run on each, releases as asked)",
+            "cmd_watch", (Flags("colmap_cd.tools.watch:WatchInbox"), Flags("colmap_cd.tools.watch:WatchOptions"))),
+    Command("release", "the next version of the map: the filtered model (re-mapped with --remap), its manifest "
+            "and changelog, in WS/releases/current", "cmd_release",
+            (Flags("colmap_cd.tools.releases:ReleaseOptions", skip=EXECUTOR_FIELDS),)),
+    Command("versions", "the map's versions, the current one marked", "cmd_versions",
+            (Flags("colmap_cd.tools.releases:VersionsOptions"),)),
+    Command("diff", "3D points and images removed, added and changed between two map versions", "cmd_diff",
+            (Flags("colmap_cd.tools.releases:DiffOptions"),)),
+    Command("checkout", "write a map version as a COLMAP model, as released", "cmd_checkout",
+            (Flags("colmap_cd.tools.releases:CheckoutOptions"),)),
+    Command("rollback", "make an earlier map version current again (the later ones are kept, withdrawn)",
+            "cmd_rollback", (Flags("colmap_cd.tools.releases:RollbackOptions"),)),
+    Command("report", "a static HTML report of the workspace", "cmd_report",
+            (Flags("colmap_cd.tools.report:ReportOptions"),)),
+    Command("evaluate masks", "fwIOU, mIOU, F1 of pair or master change masks", "cmd_evaluate_masks",
+            (Flags("colmap_cd.tools.evaluate:EvaluateMasksOptions"),)),
+    Command("evaluate points", "precision, recall, F1 of the changed 3D points", "cmd_evaluate_points",
+            (Flags("colmap_cd.tools.evaluate:EvaluatePointsOptions"),)),
+    Command("evaluate localization", "the paper's localisation table", "cmd_evaluate_localization",
+            (Flags("colmap_cd.tools.localize:EvaluateLocalizationOptions"),), workspace=False),
+    Command("localize", "localise query images against a COLMAP model", "cmd_localize",
+            (Flags("colmap_cd.tools.localize:LocalizeInputs"),
+             Flags("colmap_cd.tools.localize:LocalizeOptions", skip=EXECUTOR_FIELDS[1:])), workspace=False),
+    Command("compare", "change mask of one photo against another of the same place (no workspace)", "cmd_compare",
+            (Flags("colmap_cd.tools.compare:CompareOptions"),
+             Flags("colmap_cd.kernel.pair_inputs:DetectOptions", factory="colmap_cd.tools.compare:compare_options",
+                   skip=EXECUTOR_FIELDS + ("batch_size",), without_map=True,
+                   shown="colmap_cd.tools.compare:COMPARE_DEFAULTS", title="change detection (the detect kernel)")),
+            workspace=False),
+    Command("demo", "the whole mission on the sample street, with its report", "cmd_demo",
+            (Flags("colmap_cd.tools.demo:DemoOptions"),), workspace=False),
+    Command("synth", "build the synthetic street sample with its ground truth", "cmd_synth",
+            (Flags("colmap_cd.tools.synth.build:SynthTarget"), Flags("colmap_cd.tools.synth.build:SynthOptions")),
+            workspace=False),
+)
+#: Commands with subcommands: their one-line summaries.
+GROUPS = {"queries": "manage query batches (queries add)",
+          "evaluate": "evaluate results against ground truth (masks, points, localization)"}
+BY_NAME = {c.name: c for c in COMMANDS}
 
 
 class Parser(argparse.ArgumentParser):
@@ -66,18 +179,11 @@ def _workspace(args):
     return Workspace.at(args.workspace, args.database, args.image_path, args.sparse)
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
-
-
 def _add_workspace_args(p: argparse.ArgumentParser):
     p.add_argument("workspace", type=Path, metavar="WS", help="COLMAP workspace folder")
-    p.add_argument("--database", type=Path, help="database path (default: WS/database.db)")
-    p.add_argument("--image-path", type=Path, help="map image folder (default: WS/images)")
-    p.add_argument("--sparse", type=Path, help="map model folder (default: WS/sparse/0)")
+    p.add_argument("--database", type=Path, metavar="FILE", help="database path (default: WS/database.db)")
+    p.add_argument("--image-path", type=Path, metavar="DIR", help="map image folder (default: WS/images)")
+    p.add_argument("--sparse", type=Path, metavar="DIR", help="map model folder (default: WS/sparse/0)")
 
 
 def _shown(value) -> str:
@@ -92,8 +198,8 @@ def _shown(value) -> str:
 
 def _option_help(f, default) -> str:
     md = f.metadata
-    if "(default:" in md.get("help", ""):
-        return md["help"]
+    if default is dataclasses.MISSING:
+        return md.get("help", "")
     unit = f" {md['unit']}" if md.get("unit") and default not in (None, "") else ""
     return f"{md.get('help', '')} (default: {_shown(default)}{unit})"
 
@@ -102,52 +208,72 @@ def _comma_list(text: str) -> tuple:
     return tuple(t.strip() for t in text.split(",") if t.strip())
 
 
-def _field_type(f):
+def _field_kind(f) -> str:
     kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", "str")
-    return {"int": int, "float": float, "tuple": _comma_list}.get(kind.split(" |")[0], str)
+    return kind.split(" |")[0]
 
 
-def add_options(p: argparse.ArgumentParser, cls, skip=(), defaults: dict | None = None, prefix: str = "",
-                title: str | None = None) -> None:
-    """A flag for every field of the options class ``cls`` (nested options classes get their
-    fields' flags prefixed with the field's name); values land in ``option:NAME`` only when
-    given, so that a config file's value stands otherwise. ``defaults``: shown instead of the
-    class's (compare's)."""
+def _field_type(f):
+    return {"int": int, "float": float, "tuple": _comma_list, "Path": Path}.get(_field_kind(f), str)
+
+
+def add_options(p: argparse.ArgumentParser, cls, index: int = 0, skip=(), defaults: dict | None = None,
+                prefix: str = "", title: str | None = None, without_map: bool = False) -> None:
+    """A flag or argument for every field of the options class ``cls`` (nested options classes
+    get their fields' flags prefixed with the field's name); values land in
+    ``option:INDEX:NAME`` only when given, so that a config file's value stands otherwise.
+    ``defaults``: shown instead of the class's (compare's)."""
     group = p.add_argument_group(title) if title else p
     defaults = defaults or {}
     for f in dataclasses.fields(cls):
-        if f.name in skip or not f.metadata.get("cli", True):
+        md = f.metadata
+        if f.name in skip or not md.get("cli", True) or (without_map and md.get("needs_map")):
             continue
-        default = defaults.get(f.name, f.default if f.default is not dataclasses.MISSING else None)
+        default = defaults.get(f.name, f.default)
         if f.default_factory is not dataclasses.MISSING:
             nested = f.default_factory()
             if dataclasses.is_dataclass(nested):
-                add_options(p, type(nested), prefix=f"{prefix}{f.name}.", title=f"{f.name} options")
+                add_options(p, type(nested), index, prefix=f"{prefix}{f.name}.", title=f"{f.name} options")
                 continue
-        flag = "--" + f"{prefix}{field_flag(f).lstrip('-')}".replace(".", "-").replace("_", "-")
-        kwargs = dict(dest=OPTION + prefix + f.name, default=argparse.SUPPRESS, help=_option_help(f, default))
-        if f.type in ("bool", bool):
-            group.add_argument(flag, action=argparse.BooleanOptionalAction, **kwargs)
+            default = nested
+        dest = f"{OPTION}{index}:{prefix}{f.name}"
+        kind = _field_kind(f)
+        metavar = md.get("metavar") or METAVARS.get(md.get("unit")) or METAVARS.get(kind, kind.upper())
+        if md.get("positional"):
+            optional = default is not dataclasses.MISSING
+            group.add_argument(dest, type=_field_type(f), metavar=metavar, help=_option_help(f, default),
+                               **({"nargs": "?", "default": default} if optional else {}))
             continue
-        if f.metadata.get("choices"):
-            kwargs["choices"] = f.metadata["choices"]
-        if not f.metadata.get("choices"):
-            kind = _field_type(f).__name__.replace("_comma_list", "LIST").upper()
-            kwargs["metavar"] = f.metadata.get("metavar") or METAVARS.get(f.metadata.get("unit"), kind)
-        group.add_argument(flag, type=_field_type(f), **kwargs)
+        flag = "--" + f"{prefix}{field_flag(f).lstrip('-')}".replace(".", "-").replace("_", "-")
+        required = default is dataclasses.MISSING or md.get("required")
+        kwargs = dict(dest=dest, default=argparse.SUPPRESS, required=required,
+                      help=_option_help(f, dataclasses.MISSING if required else default))
+        if kind == "bool":
+            # A flag that is off unless given; a stage's bools also turn off what a config turned on.
+            negatable = default is True or hasattr(cls, "result_options")
+            group.add_argument(flag, action=argparse.BooleanOptionalAction if negatable else "store_true", **kwargs)
+            continue
+        if md.get("choices"):
+            kwargs["choices"] = md["choices"]
+        else:
+            kwargs["metavar"] = metavar
+        if md.get("repeat"):
+            kwargs["action"] = "append"
+        group.add_argument(flag, type=str if md.get("repeat") else _field_type(f), **kwargs)
 
 
-def given_options(args) -> dict:
-    """The generated options given on the command line: {field: value}, nested options as
-    {field: {field: value}}."""
+def given_options(args, index: int = 0) -> dict:
+    """The generated options of one class given on the command line: {field: value}, nested
+    options as {field: {field: value}}."""
     out = {}
+    head = f"{OPTION}{index}:"
     for key, value in vars(args).items():
-        if key.startswith(OPTION):
-            *outer, name = key[len(OPTION):].split(".")
+        if key.startswith(head):
+            *outer, name = key[len(head):].split(".")
             target = out
             for part in outer:
                 target = target.setdefault(part, {})
-            target[name] = value
+            target[name] = tuple(value) if isinstance(value, list) else value
     return out
 
 
@@ -163,20 +289,88 @@ def stage_options_from_args(name: str, args):
     """A stage's options: its defaults < its table in --config < the flags given."""
     from colmap_cd.tools.run import read_config, stage_options
     config = read_config(args.config) if getattr(args, "config", None) else {}
-    given = given_options(args)
-    values = _merge(config.get(name, {}), given)
+    values = _merge(config.get(name, {}), given_options(args))
     return stage_options(name, {name: values}, {"progress": not args.quiet})
 
 
-def cmd_stage(args) -> int:
+def _named_command(argv) -> str | None:
+    """The command ``argv`` names (``queries add``), None when it names none."""
+    words = [a for a in argv if not a.startswith("-")][:2]
+    if not words:
+        return None
+    return " ".join(words) if words[0] in GROUPS else words[0]
+
+
+def build_parser(argv=None) -> Parser:
+    """The command line. With ``argv``, only the command it names gets its flags (and imports
+    its options classes); the others are listed by name and summary. Without: every command
+    whole (the docs' reference, the tests)."""
+    wanted = None if argv is None else _named_command(argv)
+    parser = Parser(prog="colmap-cd", description=__doc__.split("\n\n")[0].split(": ", 1)[1],
+                    epilog=f"Each command's own flags: colmap-cd COMMAND --help. {EXIT_STATUS}")
+    parser.add_argument("--version", action="version", version=f"colmap_cd {__version__}")
+    common = Parser(add_help=False)
+    common.add_argument("--quiet", action="store_true", help="no progress bars or info messages")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=Parser)
+    groups = {}
+    for command in COMMANDS:
+        group, _, name = command.name.rpartition(" ")
+        where = sub
+        if group:
+            if group not in groups:
+                g = sub.add_parser(group, help=GROUPS[group], description=GROUPS[group])
+                groups[group] = g.add_subparsers(dest=f"{group}_command", required=True, metavar="WHAT",
+                                                 parser_class=Parser)
+            where = groups[group]
+        whole = argv is None or command.name == wanted
+        p = where.add_parser(name, parents=[common] if whole else [], help=command.summary,
+                             description=command.summary, epilog=EXIT_STATUS if whole else None,
+                             add_help=whole)
+        if whole:
+            _add_command_args(p, command)
+        p.set_defaults(command_spec=command, parser=p)
+    return parser
+
+
+def _add_command_args(p: argparse.ArgumentParser, command: Command) -> None:
+    if command.workspace:
+        _add_workspace_args(p)
+    if command.stage:
+        p.add_argument("--config", type=Path, metavar="FILE.toml",
+                       help=f"options from the [{command.stage}] table of a TOML file (keys as the flags); flags win")
+    for index, spec in enumerate(command.flags):
+        add_options(p, spec.load(), index, skip=spec.skip, defaults=_load(spec.shown) if spec.shown else None,
+                    title=spec.title or None, without_map=spec.without_map)
+
+
+def _parse(argv):
+    """Parse; an unknown flag is reported by the command it was given to, with its usage (and
+    the new name of a renamed flag)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        command = getattr(args, "parser", parser)
+        renamed = [f"{flag} is now {RENAMED_FLAGS[flag]}" for flag in (e.split("=")[0] for e in extra)
+                   if flag in RENAMED_FLAGS]
+        command.error("; ".join(renamed) if renamed else f"unrecognized arguments: {' '.join(extra)}")
+    return args
+
+
+def command_options(argv) -> list:
+    """The options objects a command line gives its command (what it would run with)."""
+    args = _parse(argv)
+    return args.command_spec.options(args)
+
+
+def cmd_stage(args, options) -> int:
     """Any stage command: its options from the flags, its run, its one-line summary."""
-    spec = registry.spec(args.stage)
-    options = stage_options_from_args(args.stage, args)
-    counts = spec.main(_workspace(args), options)
+    stage = args.command_spec.stage
+    counts = registry.spec(stage).main(_workspace(args), options)
     if counts.get("skipped"):
-        print(f"{args.stage}: nothing changed since its last run")
+        print(f"{stage}: nothing changed since its last run")
         return 0
-    for line in SUMMARIES[args.stage](counts, options):
+    for line in SUMMARIES[stage](counts, options):
         print(line)
     return 0
 
@@ -247,26 +441,18 @@ SUMMARIES = {"pairs": _pairs_summary, "align": _align_summary, "detect": _detect
              "evidence": _evidence_summary, "export": _export_summary, "remap": _remap_summary}
 
 
-def _add_stage_parser(sub, spec: registry.StageSpec, common) -> None:
-    p = sub.add_parser(spec.name, parents=[common], help=spec.summary, description=spec.summary)
-    _add_workspace_args(p)
-    p.add_argument("--config", type=Path, metavar="FILE.toml",
-                   help=f"options from the [{spec.name}] table of a TOML file (keys as the flags); flags win")
-    add_options(p, spec.options_class, skip=() if spec.parallel else EXECUTOR_FIELDS)
-    p.set_defaults(func=cmd_stage, stage=spec.name, parser=p)
-
-
-def cmd_init(args) -> int:
+def cmd_init(args, options) -> int:
     from colmap_cd.colmap.workspace import init_workspace
-    options = None
-    if args.extraction_options:
+    extraction = None
+    if options.extraction_options:
+        path = options.extraction_options
         try:
-            options = json.loads(Path(args.extraction_options).read_text())
+            extraction = json.loads(Path(path).read_text())
         except FileNotFoundError:
-            raise InputError(f"{args.extraction_options}: no such file") from None
+            raise InputError("no such file", path=path) from None
         except json.JSONDecodeError as e:
-            raise InputError(f"{args.extraction_options}: not valid JSON ({e})") from None
-    summary = init_workspace(_workspace(args), options, upgrade=args.upgrade)
+            raise InputError(f"not valid JSON ({e})", path=path) from None
+    summary = init_workspace(_workspace(args), extraction, upgrade=options.upgrade)
     if summary["upgraded"]:
         u = summary["upgraded"]
         print(f"{args.workspace}: upgraded the pre-3.12 database as COLMAP 3.12+ does ({u['rigs']} trivial rigs, "
@@ -291,11 +477,9 @@ def cmd_init(args) -> int:
     return 0
 
 
-def cmd_queries_add(args) -> int:
-    from colmap_cd.stages.queries import QueryBatchOptions, add_queries
-    result = add_queries(_workspace(args), QueryBatchOptions(
-        images=args.images, poses=args.poses, intrinsics=args.intrinsics, batch=args.batch,
-        num_threads=args.num_threads, progress=not args.quiet))
+def cmd_queries_add(args, options) -> int:
+    from colmap_cd.stages.queries import add_queries
+    result = add_queries(_workspace(args), options)
     print(f"batch {result.batch}: added {len(result.added)} queries, skipped {len(result.skipped)} "
           "already ingested")
     for name in result.skipped:
@@ -320,7 +504,7 @@ def cmd_status(args) -> int:
     return 0
 
 
-def cmd_compare(args) -> int:
+def cmd_compare(args, o, kernel) -> int:
     import cv2
 
     from colmap_cd.kernel.alignment import AlignOptions
@@ -328,64 +512,59 @@ def cmd_compare(args) -> int:
     from colmap_cd.kernel.segmentation.semantic import semantic_backend
     from colmap_cd.kernel.segmentation.visual import segment_backend
     from colmap_cd.tools.compare import compare_images, overlay, read_image, write_image_atomically
-    options = _kernel_options(args)
-    a, b = read_image(args.image_a), read_image(args.image_b)
+    a, b = read_image(o.image_a), read_image(o.image_b)
     gt = None
-    if args.gt is not None:
-        gt = cv2.imread(str(args.gt), cv2.IMREAD_GRAYSCALE)
+    if o.gt is not None:
+        gt = cv2.imread(str(o.gt), cv2.IMREAD_GRAYSCALE)
         if gt is None:
-            raise InputError(f"{args.gt}: missing or unreadable ground-truth mask")
+            raise InputError("missing or unreadable ground-truth mask", path=o.gt)
         if gt.shape != a.shape[:2]:
-            raise InputError(f"{args.gt}: ground truth is {gt.shape[1]}x{gt.shape[0]}, "
-                             f"{args.image_a} is {a.shape[1]}x{a.shape[0]}")
-    for out in (args.out, args.overlay):
+            raise InputError(f"ground truth is {gt.shape[1]}x{gt.shape[0]}, {o.image_a} is {a.shape[1]}x{a.shape[0]}",
+                             path=o.gt)
+    for out in (o.out, o.overlay):
         if out is not None and not out.parent.is_dir():
-            raise InputError(f"{out.parent}: no such output folder")
-    align_options = None if args.align == "identity" else AlignOptions(model=args.align, min_inliers=args.min_inliers)
-    result = compare_images(a, b, options, align=args.align, align_options=align_options,
-                            semantics=semantic_backend(options.semantics),
-                            segments=segment_backend(options.segments, options.superpixels),
-                            names=(args.image_a.name, args.image_b.name))
-    write_image_atomically(args.out, result.mask)
-    if args.overlay is not None:
-        write_image_atomically(args.overlay, overlay(a, b, result.a_from_b, result.mask))
+            raise InputError("no such output folder", path=out.parent)
+    align_options = None if o.align == "identity" else AlignOptions(model=o.align, min_inliers=o.min_inliers)
+    result = compare_images(a, b, kernel, align=o.align, align_options=align_options,
+                            semantics=semantic_backend(kernel.semantics),
+                            segments=segment_backend(kernel.segments, kernel.superpixels),
+                            names=(o.image_a.name, o.image_b.name))
+    write_image_atomically(o.out, result.mask)
+    if o.overlay is not None:
+        write_image_atomically(o.overlay, overlay(a, b, result.a_from_b, result.mask))
     aligned = "identity" if result.num_inliers is None else f"{result.alignment}, {result.num_inliers} inliers"
-    print(f"{args.out}: {100 * result.changed_fraction:.1f} % of {args.image_a.name} changed "
+    print(f"{o.out}: {100 * result.changed_fraction:.1f} % of {o.image_a.name} changed "
           f"(alignment {aligned}; keypoints changed/unchanged A {result.num_changed[0]}/{result.num_unchanged[0]}"
           f" of {result.num_keypoints[0]}, B {result.num_changed[1]}/{result.num_unchanged[1]} of "
           f"{result.num_keypoints[1]})")
     if gt is not None:
         s = scores(confusion(gt, result.mask))
-        print(f"against {args.gt}: F1 {s['F1']:.3f}, precision {s['precision']:.3f}, recall {s['recall']:.3f}")
+        print(f"against {o.gt}: F1 {s['F1']:.3f}, precision {s['precision']:.3f}, recall {s['recall']:.3f}")
     return 0
 
 
-def cmd_report(args) -> int:
-    from colmap_cd.tools.report import ReportOptions, parse_localization, write_report
-    localization = parse_localization(args.localization, args.localization_gt)
-    result = write_report(_workspace(args), ReportOptions(
-        out=args.out, gt=args.gt, localization=localization, localization_gt=args.localization_gt,
-        per_page=args.per_page, thumb_width=args.thumb_width, overwrite=args.overwrite,
-        num_workers=args.num_workers, progress=not args.quiet))
+def cmd_report(args, options) -> int:
+    from colmap_cd.tools.report import write_report
+    result = write_report(_workspace(args), options)
     print(f"report: {result['index']} ({result['pairs']} pairs, {result['masters']} master masks, "
           f"{result['pages']} pages)")
     return 0
 
 
-def cmd_changes(args) -> int:
+def cmd_changes(args, o) -> int:
     import csv
 
     from colmap_cd.stages.evidence import STATES, summarise_changes
-    states = STATES if args.state == "all" else (args.state,)
-    result = summarise_changes(_workspace(args), args.significant, states=states)
+    states = STATES if o.state == "all" else (o.state,)
+    result = summarise_changes(_workspace(args), o.significant, states=states)
     if result["stale"]:
         log.warning("votes, batches or master masks changed since the 3D point states were fused: run "
                     "'colmap-cd evidence'")
-    if args.format == "json":
+    if o.format == "json":
         print(json.dumps(result, indent=1))
         return 0
-    rows = result[args.list]
-    if args.format == "csv":
+    rows = result[o.list]
+    if o.format == "csv":
         writer = csv.DictWriter(sys.stdout, fieldnames=list(rows[0]) if rows else ["image_id"], lineterminator="\n")
         writer.writeheader()
         writer.writerows(rows)
@@ -395,7 +574,7 @@ def cmd_changes(args) -> int:
           f"{s['points_unknown']} unknown ({s['points_with_votes']} with votes); {s['significant_images']} of "
           f"{s['map_images']} map images significantly changed (>= {100 * result['significant_fraction']:g} % of "
           "their 3D-backed features)")
-    if args.list == "images":
+    if o.list == "images":
         print("| image | 3D features | on changed points | share |\n|---|---|---|---|")
         for r in rows:
             if r["significant"]:
@@ -409,23 +588,22 @@ def cmd_changes(args) -> int:
     return 0
 
 
-def cmd_localize(args) -> int:
-    from colmap_cd.tools.localize import LocalizeOptions, localize
-    c = localize(args.model, args.database, args.images, args.intrinsics, args.out,
-                 LocalizeOptions(**given_options(args), progress=not args.quiet))
+def cmd_localize(args, inputs, options) -> int:
+    from colmap_cd.tools.localize import localize
+    c = localize(inputs.model, inputs.database, inputs.images, inputs.intrinsics, inputs.out, options)
     print(f"localized {c['localized']} of {c['queries']} queries ({c['failed']} failed), median "
           f"{c['median_inliers']:.0f} inliers; poses {c['poses']}, log {c['log']}")
     return 0
 
 
-def cmd_evaluate_localization(args) -> int:
+def cmd_evaluate_localization(args, o) -> int:
     from colmap_cd.tools.localize import evaluate_localization
     names = None
-    if args.names:
-        names = {line.split()[0] for line in Path(args.names).read_text().splitlines()
+    if o.names:
+        names = {line.split()[0] for line in Path(o.names).read_text().splitlines()
                  if line.strip() and not line.startswith("#")}
-    r = evaluate_localization(args.poses, args.gt, names)
-    if args.json:
+    r = evaluate_localization(o.poses, o.gt, names)
+    if o.json:
         print(json.dumps(r, indent=1))
         return 0
     print(f"{r['localized']} of {r['queries']} queries localized")
@@ -437,12 +615,9 @@ def cmd_evaluate_localization(args) -> int:
     return 0
 
 
-def cmd_run(args) -> int:
-    from colmap_cd.tools.run import BatchOptions, run_batch
-    result = run_batch(_workspace(args), BatchOptions(
-        images=args.images, poses=args.poses, intrinsics=args.intrinsics, batch=args.batch, config=args.config,
-        semantics=args.semantics, export=args.export, remap=args.remap, overwrite=args.overwrite,
-        num_workers=args.num_workers, executor=args.executor, scheduler=args.scheduler, progress=not args.quiet))
+def cmd_run(args, options) -> int:
+    from colmap_cd.tools.run import run_batch
+    result = run_batch(_workspace(args), options)
     s = result["summary"]
     print(f"batch {result['batch']}: {s['queries']} queries, {s['pairs']} pairs, {s['aligned']} aligned, "
           f"{s['masks']} with masks, {s['master_masks']} master masks, {s['points_changed']} changed 3D points "
@@ -456,14 +631,14 @@ def cmd_run(args) -> int:
     return 0
 
 
-def cmd_runs(args) -> int:
+def cmd_runs(args, options) -> int:
     from colmap_cd.colmap.workspace import open_workspace
     store, _ = open_workspace(_workspace(args), readonly=True, full_model=False)
     try:
         runs = store.runs()
     finally:
         store.close()
-    if args.json:
+    if options.json:
         print(json.dumps(runs, indent=1))
         return 0
     print("| run | stage | status | started | finished | options |\n|---|---|---|---|---|---|")
@@ -473,9 +648,8 @@ def cmd_runs(args) -> int:
     return 0
 
 
-def cmd_release(args) -> int:
+def cmd_release(args, options) -> int:
     from colmap_cd.tools import releases
-    options = releases.ReleaseOptions(**given_options(args), progress=not args.quiet)
     c = releases.main(_workspace(args), options)
     folder = releases.current_folder(_workspace(args))
     if c.get("nothing_changed"):
@@ -487,10 +661,10 @@ def cmd_release(args) -> int:
     return 0
 
 
-def cmd_versions(args) -> int:
+def cmd_versions(args, options) -> int:
     from colmap_cd.tools import releases
     rows = releases.versions(_workspace(args))
-    if args.json:
+    if options.json:
         print(json.dumps(rows, indent=1))
         return 0
     print("| version | status | from | created | images | 3D points | removed | added | stored bytes |")
@@ -503,53 +677,50 @@ def cmd_versions(args) -> int:
     return 0
 
 
-def cmd_diff(args) -> int:
+def cmd_diff(args, o) -> int:
     from colmap_cd.tools import releases
-    d = releases.diff(_workspace(args), args.a, args.b)
-    if args.json:
+    d = releases.diff(_workspace(args), o.a, o.b)
+    if o.json:
         print(json.dumps(d, indent=1))
         return 0
-    print(f"from version {args.a} to {args.b}:")
+    print(f"from version {o.a} to {o.b}:")
     for what in ("points3D", "images"):
         print(f"  {what:<9} {len(d[what]['removed'])} removed, {len(d[what]['added'])} added, "
               f"{len(d[what]['changed'])} changed")
     return 0
 
 
-def cmd_checkout(args) -> int:
+def cmd_checkout(args, o) -> int:
     from colmap_cd.tools import releases
-    release = releases.checkout(_workspace(args), args.version, args.out, args.overwrite)
+    release = releases.checkout(_workspace(args), o.version, o.out, o.overwrite)
     counts = release.manifest["counts"] if release is not None else None
     what = (f"{counts['images']} images, {counts['points3D']} 3D points, checksums as released" if counts
             else "the workspace's own model")
-    print(f"{args.out}: map version {args.version} ({what})")
+    print(f"{o.out}: map version {o.version} ({what})")
     return 0
 
 
-def cmd_rollback(args) -> int:
+def cmd_rollback(args, o) -> int:
     from colmap_cd.tools import releases
-    withdrawn = releases.rollback(_workspace(args), args.version)
-    print(f"map version {args.version} is current again; withdrawn: "
+    withdrawn = releases.rollback(_workspace(args), o.version)
+    print(f"map version {o.version} is current again; withdrawn: "
           f"{', '.join(map(str, withdrawn)) or 'none'} (kept: 'colmap-cd versions' lists them)")
     return 0
 
 
-def cmd_watch(args) -> int:
-    from colmap_cd.tools.watch import WatchOptions, watch
-    options = WatchOptions(once=args.once, interval_s=args.interval, config=args.config, semantics=args.semantics,
-                           release_every=args.release_every, release_when_changed=args.release_when_changed,
-                           num_workers=args.num_workers, progress=not args.quiet)
-    watch(_workspace(args), args.inbox, options, report=lambda line: print(line, flush=True))
+def cmd_watch(args, inbox, options) -> int:
+    from colmap_cd.tools.watch import watch
+    watch(_workspace(args), inbox.inbox, options, report=lambda line: print(line, flush=True))
     return 0
 
 
-def cmd_evaluate_masks(args) -> int:
+def cmd_evaluate_masks(args, o) -> int:
     from colmap_cd.tools.evaluate import evaluate_masks, ground_truth
-    gt = ground_truth(args.gt).masks
+    gt = ground_truth(o.gt).masks
     if gt is None:
-        raise InputError(f"{args.gt}: no change masks there (change_masks/ or *.png)")
-    result = evaluate_masks(_workspace(args), gt, args.side, args.masks, args.region, args.per)
-    if args.json:
+        raise InputError("no change masks there (change_masks/ or *.png)", path=o.gt)
+    result = evaluate_masks(_workspace(args), gt, o.side, o.masks, o.region, o.per)
+    if o.json:
         print(json.dumps(result.as_dict(), indent=1))
         return 0
     unit = "pairs" if result.masks == "pair" else "map images"
@@ -562,13 +733,13 @@ def cmd_evaluate_masks(args) -> int:
     return 0
 
 
-def cmd_evaluate_points(args) -> int:
+def cmd_evaluate_points(args, o) -> int:
     from colmap_cd.tools.evaluate import POINT_SOURCES, evaluate_points, ground_truth
-    gt = ground_truth(args.gt).points
+    gt = ground_truth(o.gt).points
     if gt is None:
-        raise InputError(f"{args.gt}: no points3D_state.txt there")
+        raise InputError("no points3D_state.txt there", path=o.gt)
     result = evaluate_points(_workspace(args), gt)
-    if args.json:
+    if o.json:
         print(json.dumps(result, indent=1))
         return 0
     print(f"changed 3D points: {result['points_changed_truth']} of {result['points_scored']} scored points "
@@ -580,9 +751,9 @@ def cmd_evaluate_points(args) -> int:
     return 0
 
 
-def cmd_demo(args) -> int:
+def cmd_demo(args, options) -> int:
     from colmap_cd.tools.demo import run_demo
-    result = run_demo(args.output, num_workers=args.num_workers, progress=not args.quiet)
+    result = run_demo(options)
     m, s = result["metrics"], result["batch"]["summary"]
     points = m["changed_points"]
     print(f"demo: {s['queries']} queries, {s['aligned']} of {s['pairs']} pairs aligned, {s['master_masks']} master "
@@ -597,297 +768,32 @@ def cmd_demo(args) -> int:
     return 0
 
 
-def cmd_synth(args) -> int:
-    from colmap_cd.tools.synth.build import SynthOptions, build_dataset
+def cmd_synth(args, target, options) -> int:
+    from colmap_cd.tools.synth.build import build_dataset
     started = time.time()
-    summary = build_dataset(args.output, SynthOptions(
-        seed=args.seed, size=args.size, preset=args.preset, map_k1=args.map_k1, rebuilt=args.rebuilt,
-        batches=args.batches, num_workers=args.num_workers,
-        overwrite=args.overwrite, progress=not args.quiet))
-    print(f"{args.output}: {summary['num_map_images']} map images, {summary['num_queries']} queries, "
+    summary = build_dataset(target.output, options)
+    print(f"{target.output}: {summary['num_map_images']} map images, {summary['num_queries']} queries, "
           f"{summary['num_points3D']} 3D points ({summary['points3D_state_counts']['changed']} changed), "
           f"median {summary['median_verified_matches_per_map_pair']:.0f} verified matches per map pair, "
           f"{time.time() - started:.1f} s")
     return 0
 
 
-def _add_workers_arg(p: argparse.ArgumentParser):
-    p.add_argument("--workers", dest="num_workers", type=int, default=0,
-                   help="worker processes on this machine (default: 0, every core)")
-
-
-def _kernel_options(args):
-    """compare's options of the detect kernel: compare's defaults < the flags given."""
-    from colmap_cd.tools.compare import compare_options
-    return compare_options(**given_options(args), progress=not args.quiet)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    from colmap_cd.kernel.alignment import AlignOptions
-    from colmap_cd.kernel.pair_inputs import DetectOptions
-    from colmap_cd.stages.evidence import SIGNIFICANT_FRACTION
-    from colmap_cd.tools.compare import ALIGN_MODES, COMPARE_DEFAULTS
-    from colmap_cd.tools.localize import LocalizeOptions
-    parser = Parser(prog="colmap-cd", description=__doc__.split("\n\n")[0].split(": ", 1)[1],
-                    epilog="Each command's own flags: colmap-cd COMMAND --help. Exit status: 0 done, 1 the "
-                           "workspace cannot be written, 2 bad input or a missing earlier stage, 130 interrupted.")
-    parser.add_argument("--version", action="version", version=f"colmap_cd {__version__}")
-    common = Parser(add_help=False)
-    common.add_argument("--quiet", action="store_true", help="no progress bars or info messages")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=Parser)
-
-    # In the order a user meets them: set up, the pipeline (registry order), results, tools.
-    p = sub.add_parser("init", parents=[common], help="validate a COLMAP workspace and create the cd_ tables")
-    _add_workspace_args(p)
-    p.add_argument("--extraction-options", type=Path, metavar="FILE.json",
-                   help="the SIFT options the map was extracted with, as JSON (default: COLMAP's defaults)")
-    p.add_argument("--upgrade", action="store_true",
-                   help="upgrade a database from before COLMAP 3.12 (rigs and frames) first, keeping a backup")
-    p.set_defaults(func=cmd_init, parser=p)
-
-    p = sub.add_parser("queries", help="manage query batches (queries add)")
-    qsub = p.add_subparsers(dest="queries_command", required=True, metavar="add", parser_class=Parser)
-    p = qsub.add_parser("add", parents=[common], help="ingest a batch of query images with their VPS poses")
-    _add_workspace_args(p)
-    p.add_argument("--images", type=Path, required=True, metavar="DIR", help="folder the query names are relative to")
-    p.add_argument("--poses", type=Path, required=True,
-                   help="poses file 'name qw qx qy qz tx ty tz' (cam_from_world, hloc's format) or a COLMAP "
-                        "model folder")
-    p.add_argument("--intrinsics", type=Path, help="queries_with_intrinsics.txt (name MODEL W H params...)")
-    p.add_argument("--batch", help="batch name (default: a UTC timestamp)")
-    p.add_argument("--num-threads", type=int, default=-1,
-                   help="SIFT extraction threads (default: -1, every core)")
-    p.set_defaults(func=cmd_queries_add, parser=p)
-
-    p = sub.add_parser("run", parents=[common], help="initialise if needed, ingest a batch and run every stage on it")
-    _add_workspace_args(p)
-    p.add_argument("--images", type=Path, required=True, metavar="DIR", help="folder the query names are relative to")
-    p.add_argument("--poses", type=Path, required=True, help="VPS poses (hloc's format) or a COLMAP model folder")
-    p.add_argument("--intrinsics", type=Path, help="queries_with_intrinsics.txt")
-    p.add_argument("--batch", help="batch name (default: a UTC timestamp)")
-    p.add_argument("--semantics", metavar="BACKEND",
-                   help="detect's semantic backend: none, geometry, labels:DIR or torchscript:PATH (default: none)")
-    p.add_argument("--config", type=Path, metavar="FILE.toml",
-                   help="stage options, a table per stage with the flags as keys: [align] min-inliers = 80")
-    p.add_argument("--export", type=Path, metavar="OUT", help="also export the filtered model to this folder")
-    p.add_argument("--remap", type=Path, metavar="OUT", help="also re-map the changed areas into this model folder")
-    p.add_argument("--overwrite", action="store_true", help="replace existing --export and --remap folders")
-    _add_workers_arg(p)
-    p.add_argument("--executor", choices=("local", "dask"), default="local",
-                   help="where the parallel stages' work units run (default: local)")
-    p.add_argument("--scheduler", default="", metavar="tcp://HOST:8786",
-                   help="with --executor dask: the scheduler's address")
-    p.set_defaults(func=cmd_run, parser=p)
-
-    for spec in registry.STAGES:
-        _add_stage_parser(sub, spec, common)
-
-    p = sub.add_parser("changes", parents=[common], help="3D point states and significantly changed map images")
-    _add_workspace_args(p)
-    p.add_argument("--format", choices=["text", "csv", "json"], default="text",
-                   help="text (a table), csv (one row per image or point) or json (both lists) (default: text)")
-    p.add_argument("--list", choices=["images", "points"], default="images",
-                   help="what text and csv list (default: images)")
-    p.add_argument("--state", choices=["changed", "unchanged", "unknown", "all"], default="changed",
-                   help="the 3D points listed, by state (default: changed)")
-    p.add_argument("--significant", type=float, default=SIGNIFICANT_FRACTION,
-                   help="share of an image's 3D-backed features that makes it significantly changed "
-                        f"(default: {SIGNIFICANT_FRACTION:g})")
-    p.set_defaults(func=cmd_changes, parser=p)
-
-    p = sub.add_parser("status", parents=[common], help="counts of map and query images and of the cd_ tables")
-    _add_workspace_args(p)
-    p.set_defaults(func=cmd_status, parser=p)
-
-    p = sub.add_parser("runs", parents=[common], help="the recorded runs and the options each ran with")
-    _add_workspace_args(p)
-    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    p.set_defaults(func=cmd_runs, parser=p)
-
-    p = sub.add_parser("watch", parents=[common], help="process the batches dropped in an inbox as they arrive "
-                                                       "(run on each, releases as asked)")
-    _add_workspace_args(p)
-    p.add_argument("inbox", type=Path, metavar="INBOX",
-                   help="folder of batches: INBOX/NAME/{images/, poses.txt, intrinsics.txt}, complete once "
-                        "INBOX/NAME/READY exists")
-    p.add_argument("--once", action="store_true", help="process the ready batches and exit (for cron)")
-    p.add_argument("--interval", type=float, default=10.0, metavar="SECONDS",
-                   help="seconds between looks at the inbox (default: 10)")
-    p.add_argument("--config", type=Path, metavar="FILE.toml", help="run's options, a table per stage")
-    p.add_argument("--semantics", metavar="BACKEND", help="detect's semantics for every batch")
-    p.add_argument("--release-every", type=int, default=0, metavar="N",
-                   help="release a map version after every N batches (default: 0, not by count)")
-    p.add_argument("--release-when-changed", type=float, default=0.0, metavar="FRACTION",
-                   help="release when this share of the map's 3D points would change against the current "
-                        "version (default: 0, off)")
-    _add_workers_arg(p)
-    p.set_defaults(func=cmd_watch, parser=p)
-
-    from colmap_cd.tools.releases import ReleaseOptions
-    p = sub.add_parser("release", parents=[common],
-                       help="the next version of the map: the filtered model (re-mapped with --remap), its manifest "
-                            "and changelog, in WS/releases/current")
-    _add_workspace_args(p)
-    add_options(p, ReleaseOptions, skip=EXECUTOR_FIELDS)
-    p.set_defaults(func=cmd_release, parser=p)
-
-    p = sub.add_parser("versions", parents=[common], help="the map's versions, the current one marked")
-    _add_workspace_args(p)
-    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    p.set_defaults(func=cmd_versions, parser=p)
-
-    p = sub.add_parser("diff", parents=[common], help="3D points and images removed, added and changed between "
-                                                      "two map versions")
-    _add_workspace_args(p)
-    p.add_argument("a", type=int, metavar="A", help="a version (0: the workspace's model)")
-    p.add_argument("b", type=int, metavar="B", help="another version")
-    p.add_argument("--json", action="store_true", help="print the ids and image names as JSON")
-    p.set_defaults(func=cmd_diff, parser=p)
-
-    p = sub.add_parser("checkout", parents=[common], help="write a map version as a COLMAP model, as released")
-    _add_workspace_args(p)
-    p.add_argument("version", type=int, metavar="VERSION", help="the version (0: the workspace's model)")
-    p.add_argument("out", type=Path, metavar="OUT", help="model folder to write")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
-    p.set_defaults(func=cmd_checkout, parser=p)
-
-    p = sub.add_parser("rollback", parents=[common], help="make an earlier map version current again (the later "
-                                                          "ones are kept, withdrawn)")
-    _add_workspace_args(p)
-    p.add_argument("version", type=int, metavar="VERSION", help="the version to serve again (0: the workspace's model)")
-    p.set_defaults(func=cmd_rollback, parser=p)
-
-    p = sub.add_parser("report", parents=[common], help="a static HTML report of the workspace")
-    _add_workspace_args(p)
-    p.add_argument("--out", type=Path, required=True, help="report folder (index.html and its images)")
-    p.add_argument("--gt", type=Path, metavar="DIR",
-                   help="ground truth: synth's gt/ folder (change_masks/, points3D_state.txt), its change_masks/ "
-                        "folder, or a points3D_state.txt file")
-    p.add_argument("--localization", action="append", metavar="LABEL=RESULTS",
-                   help="a 'colmap-cd localize' results file to tabulate (repeatable)")
-    p.add_argument("--localization-gt", type=Path, help="true poses of the localised images")
-    p.add_argument("--per-page", type=_positive_int, default=25, help="pairs or master masks per page (default: 25)")
-    p.add_argument("--thumb-width", type=_positive_int, default=240, help="thumbnail width, px (default: 240)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing report folder")
-    _add_workers_arg(p)
-    p.set_defaults(func=cmd_report, parser=p)
-
-    p = sub.add_parser("evaluate", help="evaluate results against ground truth (masks, points, localization)")
-    esub = p.add_subparsers(dest="evaluate_command", required=True, metavar="WHAT", parser_class=Parser)
-    p = esub.add_parser("masks", parents=[common], help="fwIOU, mIOU, F1 of pair or master change masks")
-    _add_workspace_args(p)
-    p.add_argument("--gt", type=Path, required=True, metavar="DIR",
-                   help="ground truth: synth's gt/ folder, or its change_masks/ folder (<image name>.png)")
-    p.add_argument("--side", choices=["map", "query"], default="map",
-                   help="which image of each pair is scored (default: map)")
-    p.add_argument("--masks", choices=["pair", "master"], default="pair", help="which masks (default: pair)")
-    p.add_argument("--region", choices=["common", "full"], default="common",
-                   help="pixels scored: the pairs' common area, or every pixel (default: common)")
-    p.add_argument("--per", choices=["pair", "image"], default="pair",
-                   help="pool every mask (pair) or weigh every image once (image) (default: pair)")
-    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    p.set_defaults(func=cmd_evaluate_masks, parser=p)
-    p = esub.add_parser("points", parents=[common], help="precision, recall, F1 of the changed 3D points")
-    _add_workspace_args(p)
-    p.add_argument("--gt", type=Path, required=True, metavar="PATH",
-                   help="ground truth: synth's gt/ folder, or a points3D_state.txt file (point3D_id state ...)")
-    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    p.set_defaults(func=cmd_evaluate_points, parser=p)
-    p = esub.add_parser("localization", parents=[common], help="the paper's localisation table")
-    p.add_argument("--poses", type=Path, required=True, help="poses written by 'colmap-cd localize'")
-    p.add_argument("--gt", type=Path, required=True, help="true poses, hloc's format (cam_from_world)")
-    p.add_argument("--names", type=Path, help="only these queries (one name per line)")
-    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    p.set_defaults(func=cmd_evaluate_localization, parser=p)
-
-    p = sub.add_parser("localize", parents=[common], help="localise query images against a COLMAP model")
-    p.add_argument("--model", type=Path, required=True, help="COLMAP model to localise against (e.g. a filtered one)")
-    p.add_argument("--database", type=Path, required=True, help="the workspace's database.db (features, descriptors)")
-    p.add_argument("--images", type=Path, required=True, metavar="DIR", help="folder the query names are relative to")
-    p.add_argument("--intrinsics", type=Path, required=True, help="queries_with_intrinsics.txt")
-    p.add_argument("--out", type=Path, required=True, help="poses file to write (hloc's format); the log goes "
-                   "beside it")
-    add_options(p, LocalizeOptions, skip=EXECUTOR_FIELDS[1:])
-    p.set_defaults(func=cmd_localize, parser=p)
-
-    p = sub.add_parser("compare", parents=[common],
-                       help="change mask of one photo against another of the same place (no workspace)")
-    p.add_argument("image_a", type=Path, metavar="A", help="the image whose change mask is written")
-    p.add_argument("image_b", type=Path, metavar="B", help="the other image")
-    p.add_argument("--out", type=Path, required=True, help="change mask of A (.png, 255 = changed)")
-    p.add_argument("--align", choices=ALIGN_MODES, default="auto",
-                   help="homography between the images (QMALIGN's 5-DOF/8-DOF, auto: the better), or identity for "
-                        "pairs aligned already (default: auto)")
-    p.add_argument("--min-inliers", type=int, default=AlignOptions.min_inliers,
-                   help=f"alignment inliers needed (default: {AlignOptions.min_inliers})")
-    p.add_argument("--overlay", type=Path, help="also write A blended with B warped, changes in red")
-    p.add_argument("--gt", type=Path, metavar="MASK.png", help="a ground-truth mask of A: print F1, precision, recall")
-    add_options(p, DetectOptions, skip=NEEDS_MAP + EXECUTOR_FIELDS + ("batch_size",),
-                defaults=COMPARE_DEFAULTS,
-                title="change detection (the detect kernel)")
-    p.set_defaults(func=cmd_compare, parser=p)
-
-    p = sub.add_parser("demo", parents=[common], help="the whole mission on the sample street, with its report")
-    p.add_argument("output", type=Path, nargs="?", default=Path("sample_reconstructions/street_small"), metavar="DIR",
-                   help="the sample street's folder, built when missing (default: %(default)s)")
-    _add_workers_arg(p)
-    p.set_defaults(func=cmd_demo, parser=p)
-
-    p = sub.add_parser("synth", parents=[common], help="build the synthetic street sample with its ground truth")
-    p.add_argument("output", type=Path, metavar="DIR", help="folder to build it in")
-    p.add_argument("--seed", type=int, default=0, help="random seed of the scene, its changes and queries (default: 0)")
-    p.add_argument("--size", choices=["small", "medium"], default="small", help="street length (default: small)")
-    p.add_argument("--preset", choices=["default", "hard"], default="default",
-                   help="hard: cast shadows that move between t0 and t1, a harsher light, each query's own "
-                        "phone camera, exposure, white balance, motion blur and JPEG quality, and a "
-                        "SIMPLE_RADIAL map camera (k1 -0.08) (default: default)")
-    p.add_argument("--rebuilt", choices=["facade", "modern"], default="facade",
-                   help="how the rebuilt facade is rebuilt: facade (a new front of the same kind, floors where "
-                        "they were) or modern (glass and panels, nothing where it was) (default: facade)")
-    p.add_argument("--map-k1", type=float,
-                   help="radial distortion of the map camera: SIMPLE_RADIAL with this k1 (e.g. -0.12, "
-                        "barrel); 0 keeps SIMPLE_PINHOLE (default: 0, or -0.08 with --preset hard). "
-                        "Queries stay pinhole")
-    p.add_argument("--batches", type=int, default=0, metavar="N",
-                   help="the queries arrive in N batches (batches/001 ..., each a watch inbox batch) while the "
-                        "changes happen: some from the first batch, some later, one undone; gt/batches/NNN/ has "
-                        "each batch's points3D_state.txt (default: 0, one queries/ batch after every change)")
-    _add_workers_arg(p)
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
-    p.set_defaults(func=cmd_synth, parser=p)
-    return parser
-
-
 # The errors of a workspace that cannot take more writes: a full disk or quota, a read-only
 # filesystem, no permission.
 STORAGE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EPERM}
-SQLITE_STORAGE_ERRORS = ("database or disk is full", "attempt to write a readonly database", "disk I/O error")
 
 
 def _storage_error(e: Exception, args) -> str | None:
     """The one-line message of a storage error, None for other errors."""
-    if isinstance(e, OSError) and e.errno in STORAGE_ERRNOS:
-        where = e.filename or getattr(args, "workspace", "")
-        reason = e.strerror
-    elif isinstance(e, sqlite3.OperationalError) and any(m in str(e) for m in SQLITE_STORAGE_ERRORS):
-        where = getattr(args, "database", None) or Path(getattr(args, "workspace", "")) / "database.db"
-        reason = str(e)
+    if isinstance(e, StorageError):
+        where, reason = e.path, e.message
+    elif isinstance(e, OSError) and e.errno in STORAGE_ERRNOS:
+        where, reason = e.filename or getattr(args, "workspace", ""), e.strerror
     else:
         return None
     return (f"{where}: {reason}; the database keeps what was committed before (each batch of results is "
             "one transaction): free space or make the workspace writable, and run again")
-
-
-def _parse(parser: argparse.ArgumentParser, argv):
-    """Parse; an unknown flag is reported by the command it was given to, with its usage (and
-    the new name of a renamed flag)."""
-    args, extra = parser.parse_known_args(argv)
-    if extra:
-        command = getattr(args, "parser", parser)
-        renamed = [f"{flag} is now {RENAMED_FLAGS[flag]}" for flag in (e.split("=")[0] for e in extra)
-                   if flag in RENAMED_FLAGS]
-        command.error("; ".join(renamed) if renamed else f"unrecognized arguments: {' '.join(extra)}")
-    return args
 
 
 def _quiet_closed_pipe() -> int:
@@ -899,21 +805,22 @@ def _quiet_closed_pipe() -> int:
 
 
 def main(argv=None) -> int:
-    parser = build_parser()
-    args = _parse(parser, argv)
+    args = _parse(argv)
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
                         format="%(levelname)s: %(message)s")
     # COLMAP's own INFO/WARNING log lines are progress chatter here; errors still show.
     import pycolmap
     pycolmap.logging.minloglevel = pycolmap.logging.ERROR
     try:
-        status = args.func(args)
+        command = args.command_spec
+        options = command.options(args)
+        status = globals()[command.run](args, *options)
         sys.stdout.flush()  # a closed pipe shows here, not at exit, where it would be a traceback
         return status
     except InputError as e:
         print(f"colmap-cd: error: {e}", file=sys.stderr)
         return EXIT_INPUT
-    except (OSError, sqlite3.OperationalError) as e:
+    except (OSError, StorageError) as e:
         if isinstance(e, BrokenPipeError):
             return _quiet_closed_pipe()
         message = _storage_error(e, args)

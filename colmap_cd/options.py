@@ -15,16 +15,53 @@ EXECUTORS = ("local", "dask")
 
 
 def option(default=MISSING, help: str = "", *, unit: str = "", choices: tuple = (), flag: str = "",
-           runtime: bool = False, cli: bool = True, factory=MISSING, metavar: str = ""):
+           runtime: bool = False, cli: bool = True, factory=MISSING, metavar: str = "", positional: bool = False,
+           repeat: bool = False, needs_map: bool = False, required: bool = False):
     """A field of an options class with what the command line and the docs show of it: its help,
     unit and choices, its flag (default ``--`` and the field's name with dashes; also the key
     of its TOML option), and whether it only changes how a run goes, not its results
-    (``runtime``: not compared between runs). ``cli=False``: no flag (set by the command)."""
+    (``runtime``: not compared between runs). ``cli=False``: no flag (set by the command).
+    No default, or ``required``: the command line requires it (``required`` keeps a default for
+    classes that inherit defaulted fields; ``check`` refuses it). ``positional``: an argument, not a flag;
+    ``repeat``: a flag given once per value (a tuple); ``needs_map``: it needs a workspace's 3D
+    points (``compare``, which has none, shows no flag for it)."""
     metadata = {"help": help, "unit": unit, "choices": tuple(choices), "flag": flag, "runtime": runtime,
-                "cli": cli, "metavar": metavar}
+                "cli": cli, "metavar": metavar, "positional": positional, "repeat": repeat, "needs_map": needs_map,
+                "required": required}
     if factory is not MISSING:
         return field(default_factory=factory, metadata=metadata)
     return field(default=default, metadata=metadata)
+
+
+def option_of(cls, name: str):
+    """The field ``name`` of the options class ``cls`` again, for another class that takes the
+    same value (declared once: its default, help and flag)."""
+    f = cls.__dataclass_fields__[name]
+    if f.default_factory is not MISSING:
+        return field(default_factory=f.default_factory, metadata=f.metadata)
+    return field(default=f.default, metadata=f.metadata)
+
+
+# Fields that several options classes share, declared once.
+def workers_option():
+    return option(0, "worker processes on this machine; 0: every core", flag="--workers", runtime=True)
+
+
+def executor_option():
+    return option("local", "where work units run: local, a process pool here; dask, the workers of a "
+                  "dask.distributed cluster", choices=EXECUTORS, runtime=True)
+
+
+def scheduler_option():
+    return option("", "with --executor dask: the scheduler's address", metavar="tcp://HOST:8786", runtime=True)
+
+
+def progress_option():
+    return option(True, runtime=True, cli=False)  # --quiet turns it off
+
+
+def json_option():
+    return option(False, "print JSON instead of a table")
 
 
 def field_flag(f) -> str:
@@ -41,30 +78,15 @@ def resolved_spec(spec: str) -> str:
     return spec
 
 
-@dataclass
-class StageOptions:
-    """Base of the stages' options. Fields with ``runtime`` metadata do not change results, so
-    they are not compared between runs. Values are checked at construction (``check``)."""
-
-    num_workers: int = option(0, "worker processes on this machine; 0: every core", flag="--workers",
-                              runtime=True)
-    write_batch: int = option(64, "results written per transaction", runtime=True)
-    progress: bool = option(True, runtime=True, cli=False)  # --quiet turns it off
-    executor: str = option("local", "where work units run: local, a process pool here; dask, the workers of a "
-                           "dask.distributed cluster", choices=EXECUTORS, runtime=True)
-    scheduler: str = option("", "with --executor dask: the scheduler's address", metavar="tcp://HOST:8786",
-                            runtime=True)
+class Options:
+    """Base of every command's options: values are checked at construction (``check``), and a
+    bad one is an input error naming its flag."""
 
     def __post_init__(self):
-        self.require("num_workers", self.num_workers >= 0, "must be at least 0 (0: every core)")
-        self.require("write_batch", self.write_batch >= 1, "must be at least 1")
-        self.require("executor", self.executor in EXECUTORS, f"must be one of {', '.join(EXECUTORS)}")
-        self.require("scheduler", self.executor != "dask" or bool(self.scheduler),
-                     "is needed with --executor dask (the address dask-scheduler prints, tcp://host:8786)")
         self.check()
 
     def check(self) -> None:
-        """Stage-specific checks (``self.require``); the base has none."""
+        """The class's checks (``self.require``); the base has none."""
 
     @classmethod
     def flag(cls, name: str) -> str:
@@ -74,7 +96,31 @@ class StageOptions:
 
     def require(self, name: str, ok: bool, rule: str) -> None:
         if not ok:
-            raise InputError(f"{self.flag(name)} {rule}, got {getattr(self, name)!r}")
+            raise InputError(f"{rule}, got {getattr(self, name)!r}", flag=self.flag(name))
+
+    def check_executor(self) -> None:
+        """The checks of the shared worker and executor fields, for the classes that have them."""
+        self.require("num_workers", self.num_workers >= 0, "must be at least 0 (0: every core)")
+        self.require("executor", self.executor in EXECUTORS, f"must be one of {', '.join(EXECUTORS)}")
+        self.require("scheduler", self.executor != "dask" or bool(self.scheduler),
+                     "is needed with --executor dask (the address dask-scheduler prints, tcp://host:8786)")
+
+
+@dataclass
+class StageOptions(Options):
+    """Base of the stages' options. Fields with ``runtime`` metadata do not change results, so
+    they are not compared between runs."""
+
+    num_workers: int = workers_option()
+    write_batch: int = option(64, "results written per transaction", runtime=True)
+    progress: bool = progress_option()
+    executor: str = executor_option()
+    scheduler: str = scheduler_option()
+
+    def __post_init__(self):
+        self.check_executor()
+        self.require("write_batch", self.write_batch >= 1, "must be at least 1")
+        self.check()
 
     def result_options(self) -> dict:
         """The options that decide the results, JSON-ready (as recorded in cd_runs)."""

@@ -52,7 +52,7 @@ def reference() -> str:
     for name, summary, parser in _subcommands(build_parser(), ""):
         out.append(f"\n## `colmap-cd {name}`\n\n{summary}\n\n| flag | what it is |\n|---|---|")
         for action in parser._actions:
-            if action.dest in ("help", "quiet", "parser") or action.help == argparse.SUPPRESS:
+            if action.dest in ("help", "quiet") or action.help == argparse.SUPPRESS:
                 continue
             text = (action.help or "").replace("|", "\\|").replace("\n", " ")
             if action.required:

@@ -190,7 +190,8 @@ def test_every_option_of_every_command_has_help_with_its_default():
         for action in sub._actions:
             if not action.option_strings or action.dest in ("help",):
                 continue
-            if not action.help or (action.dest.startswith("option:") and "default" not in action.help):
+            if not action.help or (action.dest.startswith("option:") and not action.required
+                                   and "default" not in action.help):
                 missing.append(f"{name} {action.option_strings[0]}")
     assert not missing, missing
 

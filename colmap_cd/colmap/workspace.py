@@ -29,6 +29,7 @@ from colmap_cd.db.store import COLMAP_TABLES, SCHEMA_VERSION, Store
 from colmap_cd.db.upgrade import legacy_summary, upgrade_database
 from colmap_cd.errors import InputError
 from colmap_cd.formats import SUPPORTED_CAMERA_MODELS, validate_image_name
+from colmap_cd.options import Options, option
 
 log = logging.getLogger(__name__)
 
@@ -224,6 +225,14 @@ def open_workspace(ws: Workspace, require_init: bool = True, readonly: bool = Fa
         store.close()
         raise
     return store, model
+
+
+@dataclass
+class InitOptions(Options):
+    extraction_options: Path | None = option(None, "the SIFT options the map was extracted with, as JSON; none: "
+                                             "COLMAP's defaults", metavar="FILE.json")
+    upgrade: bool = option(False, "upgrade a database from before COLMAP 3.12 (rigs and frames) first, keeping a "
+                           "backup")
 
 
 def init_workspace(ws: Workspace, extraction_options: dict | None = None, upgrade: bool = False) -> dict:

@@ -8,6 +8,7 @@ workspace's database attached behind it, so reads of other tables go to the work
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sqlite3
@@ -76,6 +77,7 @@ def set_staging_value(store: Store, key: str, value) -> None:
         store.conn.execute("UPDATE cd_staging SET value = ? WHERE key = ?", (json.dumps(value, sort_keys=True), key))
 
 
+@contextlib.contextmanager
 def staging_attached(store: Store, path: Path):
     """The staging database attached as ``staged`` for the block (SQLite attaches and
     detaches only outside a transaction)."""

@@ -28,7 +28,7 @@ class DetectOptions(StageOptions):
     descriptor_factor: float = option(1.2, "detected test: unchanged below this times the pair's median "
                                       "nearest-neighbour descriptor distance")
     min_depth_m: float = option(3.0, "map keypoints whose 3D point is closer to the camera are ignored; 0: off",
-                                unit="m")
+                                unit="m", needs_map=True)
     # A change seen only in the other image (new texture on a blank wall) has no keypoints here.
     cross_votes: bool = option(True, "the other image's keypoints, warped, vote in this image's segments too")
     combine_sides: bool = option(True, "each side's mask also takes the other side's, warped")
@@ -64,30 +64,31 @@ class DetectOptions(StageOptions):
                                       unit="grey levels")
     # H is one plane; kiosks, signs and poles stand in front of it.
     parallax: bool = option(True, "map keypoints go where the query's VPS pose projects their 3D points "
-                            "(shifted by the pair's median offset from H), not where H takes them")
+                            "(shifted by the pair's median offset from H), not where H takes them", needs_map=True)
     query_parallax: bool = option(True, "with parallax, query keypoints move by the median parallax error of "
-                                  "the map keypoints around them")
-    query_parallax_px: float = option(20.0, "radius of those map keypoints", unit="px")
+                                  "the map keypoints around them", needs_map=True)
+    query_parallax_px: float = option(20.0, "radius of those map keypoints", unit="px", needs_map=True)
     skip_occluded: bool = option(True, "keypoints where the other image shows an occluder (car, tree, person) "
                                  "are ignored")
     # A pair the change broke is the strongest evidence of all (pose_probe.py).
     probe_rejected: bool = option(True, "pairs align rejected vote too: map keypoints projected by the query's VPS "
-                                  "pose and tested there")
+                                  "pose and tested there", needs_map=True)
     probe_search_px: float = option(24.0, "rejected pairs: descriptor matches within this of the projections "
-                                    "correct the pose", unit="px")
-    probe_min_matches: int = option(10, "rejected pairs: matches needed for that correction")
-    probe_guided_search_px: float = option(4.0, "rejected pairs: the guided test's search step", unit="px")
+                                    "correct the pose", unit="px", needs_map=True)
+    probe_min_matches: int = option(10, "rejected pairs: matches needed for that correction", needs_map=True)
+    probe_guided_search_px: float = option(4.0, "rejected pairs: the guided test's search step", unit="px",
+                                           needs_map=True)
     probe_segment_ratio: float = option(0.45, "rejected pairs: share of a segment's votes that must be changed for "
-                                        "the segment to be")
+                                        "the segment to change", needs_map=True)
     probe_margin_px: float = option(16.0, "rejected pairs: projections this close to the query's border are not "
-                                    "judged", unit="px")
+                                    "judged", unit="px", needs_map=True)
     probe_max_distance_m: float = option(1.0, "rejected pairs are probed only when their camera centres are at most "
-                                         "this far apart (the paper's gates)", unit="m")
+                                         "this far apart (the paper's gates)", unit="m", needs_map=True)
     probe_max_angle_deg: float = option(float(np.degrees(0.2)), "and their optical axes at most this far apart",
-                                        unit="degrees")
+                                        unit="degrees", needs_map=True)
     # A pair seen from further round is rejected for that alone, and SIFT does not carry across it.
     probe_max_view_angle_deg: float = option(20.0, "rejected pairs: map points whose viewing rays from the two "
-                                             "cameras are further apart are not judged", unit="degrees")
+                                             "cameras are further apart are not judged", unit="degrees", needs_map=True)
     # The pixel options above were tuned on 640 to 1024 pixel photos (working_size.py).
     working_size: int = option(1024, "images longer than this are judged at this size, their masks given back at "
                                "theirs; the pixel options are in its pixels; 0: every image at its own size",

@@ -70,7 +70,7 @@ from colmap_cd.colmap.map_geometry import MapGeometry, keypoint_images, map_geom
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError, MissingStageError
-from colmap_cd.options import StageOptions, option
+from colmap_cd.options import Options, StageOptions, option
 from colmap_cd.stages.aggregate import marked_points
 from colmap_cd.stages.stage import rows_digest, run_stage
 
@@ -78,6 +78,16 @@ log = logging.getLogger(__name__)
 
 SIGNIFICANT_FRACTION = 0.05  # the paper: an image changed in 5 % of its 3D-backed features
 STATES = ("changed", "unchanged", "unknown")
+
+
+@dataclass
+class ChangesOptions(Options):
+    format: str = option("text", "text (a table), csv (one row per image or point) or json (both lists)",
+                         choices=("text", "csv", "json"))
+    list: str = option("images", "what text and csv list", choices=("images", "points"))
+    state: str = option("changed", "the 3D points listed, by state", choices=(*STATES, "all"))
+    significant: float = option(SIGNIFICANT_FRACTION, "share of an image's 3D-backed features that makes it "
+                                "significantly changed", metavar="FRACTION")
 
 
 class PointChange(NamedTuple):

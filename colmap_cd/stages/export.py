@@ -33,7 +33,7 @@ INCLUDE = ("points", "direct", "all")
 
 @dataclass
 class ExportOptions(StageOptions):
-    output: str = option("", "model folder to write", flag="--out", metavar="OUT")
+    output: str = option("", "model folder to write", flag="--out", required=True, metavar="OUT")
     include: str = option("points", "what to remove: points (every observation of the changed 3D points), or the "
                           "paper's marked observations: direct (inside master masks) or all (direct and indirect)",
                           choices=INCLUDE)

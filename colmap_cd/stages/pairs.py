@@ -55,7 +55,7 @@ class PairOptions(StageOptions):
     min_share: float = option(0.2, "covisibility: and at least this share of the map image's 3D points")
     # 3: castle-P30 F1 0.921 against 0.877 at 10, fountain-P11 the same (benchmarks/README.md).
     max_pairs: int = option(3, "covisibility: pairs per query, the largest shares first")
-    batch: str | None = option(None, "only the queries of this batch (default: all)")
+    batch: str | None = option(None, "only the queries of this batch; none: all")
 
     def check(self):
         self.require("max_distance_m", self.max_distance_m >= 0, "must be at least 0")

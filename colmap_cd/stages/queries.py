@@ -34,6 +34,7 @@ from colmap_cd.formats import (
     rotation_to_qvec,
     validate_image_name,
 )
+from colmap_cd.options import Options, option, progress_option
 
 log = logging.getLogger(__name__)
 
@@ -55,13 +56,15 @@ class QueryRecord:
 
 
 @dataclass
-class QueryBatchOptions:
-    images: Path  # folder the query names are relative to
-    poses: Path  # hloc result file, or a COLMAP model folder
-    intrinsics: Path | None = None  # queries_with_intrinsics.txt; None: infer from the images
-    batch: str | None = None  # default: a UTC timestamp
-    num_threads: int = -1
-    progress: bool = True
+class QueryBatchOptions(Options):
+    images: Path = option(help="folder the query names are relative to", metavar="DIR")
+    poses: Path = option(help="poses file 'name qw qx qy qz tx ty tz' (cam_from_world, hloc's format) or a "
+                         "COLMAP model folder", metavar="PATH")
+    intrinsics: Path | None = option(None, "queries_with_intrinsics.txt (name MODEL W H params...); none: read "
+                                     "from the images", metavar="FILE")
+    batch: str | None = option(None, "batch name; none: a UTC timestamp", metavar="NAME")
+    num_threads: int = option(-1, "SIFT extraction threads; -1: every core", runtime=True)
+    progress: bool = progress_option()
 
 
 @dataclass

@@ -66,8 +66,8 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class RemapOptions(StageOptions):
-    output: str = option("", "model folder to write", flag="--out", metavar="OUT")
-    images: str | None = option(None, "folder of the query images (default: as recorded at ingestion)",
+    output: str = option("", "model folder to write", flag="--out", required=True, metavar="OUT")
+    images: str | None = option(None, "folder of the query images; none: as recorded at ingestion",
                                 metavar="DIR")
     significant_fraction: float = option(SIGNIFICANT_FRACTION, "share of a map image's 3D-backed features that "
                                          "makes it significantly changed", flag="--significant")

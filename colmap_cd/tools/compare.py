@@ -34,12 +34,25 @@ from colmap_cd.kernel.pair_inputs import DetectOptions, SideInputs
 from colmap_cd.kernel.segmentation.semantic import excluded_ids, semantic_backend
 from colmap_cd.kernel.segmentation.visual import segment_backend
 from colmap_cd.kernel.working_size import homography_to_photo, mask_to_photo, resized, working_size_of
+from colmap_cd.options import Options, option, option_of
 
 ALIGN_MODES = ("auto", "5dof", "8dof", "identity")
 # DetectOptions fields whose defaults differ for compare. Descriptors at the frames' own octaves:
 # with the search, TSUNAMI's F1 was 0.573 at 0 and 0.562 at detect's 0.5. The density was chosen
 # on the synthetic streets' seed 0 and the planted posters of fountain-P11 (compare_sets.py).
 COMPARE_DEFAULTS = {"guided_search_px": 4.0, "guided_octave_shift": 0.0, "segment_min_density": 0.5}
+
+
+@dataclass
+class CompareOptions(Options):
+    image_a: Path = option(help="the image whose change mask is written", positional=True, metavar="A")
+    image_b: Path = option(help="the other image", positional=True, metavar="B")
+    out: Path = option(help="change mask of A (.png, 255 = changed)", metavar="MASK.png")
+    align: str = option("auto", "homography between the images (QMALIGN's 5-DOF/8-DOF, auto: the better), or "
+                        "identity for pairs aligned already", choices=ALIGN_MODES)
+    min_inliers: int = option_of(AlignOptions, "min_inliers")
+    overlay: Path | None = option(None, "also write A blended with B warped, changes in red", metavar="FILE")
+    gt: Path | None = option(None, "a ground-truth mask of A: print F1, precision, recall", metavar="MASK.png")
 
 
 def compare_options(**kw) -> DetectOptions:

@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from colmap_cd.colmap.workspace import Workspace, init_workspace
+from colmap_cd.options import Options, option, progress_option, workers_option
 from colmap_cd.tools.evaluate import evaluate_masks, evaluate_points
 from colmap_cd.tools.localize import LocalizeOptions, evaluate_localization, localize
 from colmap_cd.tools.report import ReportOptions, write_report
@@ -26,10 +28,19 @@ log = logging.getLogger(__name__)
 MAPS = {"original": "sparse/0", "filtered": "filtered", "re-mapped": "merged"}
 
 
-def run_demo(out: Path, num_workers: int = 0, progress: bool = True) -> dict:
-    """Run the demo in ``out``; returns {"report", "seconds", "batch", "metrics", "localization"}."""
+@dataclass
+class DemoOptions(Options):
+    output: Path = option(Path("sample_reconstructions/street_small"), "the sample street's folder, built when "
+                          "missing", positional=True, metavar="DIR")
+    num_workers: int = workers_option()
+    progress: bool = progress_option()
+
+
+def run_demo(options: DemoOptions) -> dict:
+    """Run the demo in ``options.output``; returns {"report", "seconds", "batch", "metrics",
+    "localization"}."""
     started = time.perf_counter()
-    out = Path(out)
+    out, num_workers, progress = Path(options.output), options.num_workers, options.progress
     if not (out / "summary.json").is_file():
         log.info("building the sample street in %s", out)
         build_dataset(out, SynthOptions(seed=0, size="small", num_workers=num_workers, progress=progress))
@@ -52,7 +63,7 @@ def run_demo(out: Path, num_workers: int = 0, progress: bool = True) -> dict:
         localize(ws.root / folder, ws.database, loc / "images", loc / "intrinsics.txt", poses,
                  LocalizeOptions(num_workers=num_workers, progress=progress))
         localization[label] = evaluate_localization(poses, loc / "poses_true.txt")
-        results.append((label, poses))
+        results.append(f"{label}={poses}")
     report = write_report(ws, ReportOptions(out=out / "report", gt=gt, localization=tuple(results),
                                             localization_gt=loc / "poses_true.txt", overwrite=True,
                                             progress=progress))

@@ -28,6 +28,7 @@ from colmap_cd.errors import InputError
 from colmap_cd.formats import validate_image_name
 from colmap_cd.kernel.lens import ImageTransfer, lenses_by_image
 from colmap_cd.kernel.metrics import confusion, scores
+from colmap_cd.options import Options, json_option, option
 from colmap_cd.stages.aggregate import master_masks
 from colmap_cd.stages.detect import pair_masks
 from colmap_cd.stages.evidence import point_changes
@@ -90,8 +91,27 @@ def ground_truth(path: Path) -> GroundTruth:
     return GroundTruth(masks, points)
 
 
-def evaluate_masks(ws: Workspace, gt_dir: Path, side: str = "map", masks: str = "pair",
-                   region: str = "common", per: str = "pair") -> MaskEvaluation:
+@dataclass
+class EvaluateMasksOptions(Options):
+    gt: Path = option(help="ground truth: synth's gt/ folder, or its change_masks/ folder (<image name>.png)",
+                      metavar="DIR")
+    side: str = option("map", "which image of each pair is scored", choices=("map", "query"))
+    masks: str = option("pair", "which masks", choices=MASK_KINDS)
+    region: str = option("common", "pixels scored: the pairs' common area, or every pixel", choices=REGIONS)
+    per: str = option("pair", "pool every mask (pair) or weigh every image once (image)", choices=PER)
+    json: bool = json_option()
+
+
+@dataclass
+class EvaluatePointsOptions(Options):
+    gt: Path = option(help="ground truth: synth's gt/ folder, or a points3D_state.txt file (point3D_id state ...)",
+                      metavar="PATH")
+    json: bool = json_option()
+
+
+def evaluate_masks(ws: Workspace, gt_dir: Path, side: str = EvaluateMasksOptions.side,
+                   masks: str = EvaluateMasksOptions.masks, region: str = EvaluateMasksOptions.region,
+                   per: str = EvaluateMasksOptions.per) -> MaskEvaluation:
     for value, allowed, flag in ((side, ("map", "query"), "--side"), (masks, MASK_KINDS, "--masks"),
                                  (region, REGIONS, "--region"), (per, PER, "--per")):
         if value not in allowed:

@@ -34,7 +34,7 @@ from colmap_cd.colmap.workspace import read_model
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
 from colmap_cd.formats import read_intrinsics, read_poses, rotation_to_qvec
-from colmap_cd.options import StageOptions, option
+from colmap_cd.options import Options, StageOptions, json_option, option
 from colmap_cd.stages.describe import TorchScriptGlobal, VladModel, load_descriptors, retrieval_model
 from colmap_cd.stages.executors import LocalExecutor, WorkerState
 
@@ -52,8 +52,8 @@ class LocalizeOptions(StageOptions):
     ratio: float = option(0.8, "Lowe's ratio test")
     max_error_px: float = option(12.0, "PnP RANSAC threshold", unit="px")
     min_inliers: int = option(12, "PnP inliers a query needs; fewer: it failed")
-    global_backend: str | None = option(None, "torchscript:PATH when the map was described with one (default: the "
-                                        "database's backend)", flag="--global", metavar="BACKEND")
+    global_backend: str | None = option(None, "torchscript:PATH when the map was described with one; none: the "
+                                        "database's backend", flag="--global", metavar="BACKEND")
 
     def check(self):
         self.require("top_k", self.top_k >= 1, "must be at least 1")
@@ -217,6 +217,23 @@ def query_units(images: Path, entries, features: dict, describer) -> list[QueryU
         sift = np.frombuffer(d_blob, np.uint8).reshape(d_rows, d_cols)
         units.append(QueryUnit(e.name, e.camera(), keypoints, sift, describer(sift, images / e.name)))
     return units
+
+
+@dataclass
+class LocalizeInputs(Options):
+    model: Path = option(help="COLMAP model to localise against (e.g. a filtered one)", metavar="DIR")
+    database: Path = option(help="the workspace's database.db (features, descriptors)", metavar="FILE")
+    images: Path = option(help="folder the query names are relative to", metavar="DIR")
+    intrinsics: Path = option(help="queries_with_intrinsics.txt", metavar="FILE")
+    out: Path = option(help="poses file to write (hloc's format); the log goes beside it", metavar="FILE")
+
+
+@dataclass
+class EvaluateLocalizationOptions(Options):
+    poses: Path = option(help="poses written by 'colmap-cd localize'", metavar="FILE")
+    gt: Path = option(help="true poses, hloc's format (cam_from_world)", metavar="FILE")
+    names: Path | None = option(None, "only these queries (one name per line)", metavar="FILE")
+    json: bool = json_option()
 
 
 def localize(model_dir: Path, database: Path, images: Path, intrinsics: Path, out: Path,

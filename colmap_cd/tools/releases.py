@@ -39,9 +39,9 @@ from colmap_cd.colmap.outputs import folder_written_atomically
 from colmap_cd.colmap.workspace import Workspace, open_workspace, read_model, workspace_lock
 from colmap_cd.db.store import Store, utc_now
 from colmap_cd.errors import InputError, MissingStageError
-from colmap_cd.options import StageOptions, option
+from colmap_cd.options import Options, StageOptions, json_option, option
 from colmap_cd.stages.evidence import point_changes, significant_images
-from colmap_cd.stages.export import changed_points
+from colmap_cd.stages.export import ExportOptions, changed_points
 from colmap_cd.stages.stage import run_stage
 
 log = logging.getLogger(__name__)
@@ -68,12 +68,36 @@ def current_folder(ws: Workspace) -> Path:
 @dataclass
 class ReleaseOptions(StageOptions):
     remap: bool = option(False, "re-map the changed areas by SfM and merge them (remap's defaults) before releasing")
-    # export's default, chosen on the sample's seed 0 (benchmarks/README.md, "Issue 22").
-    min_confidence: float = option(0.9, "the confidence of change a 3D point needs to be left out (with --remap: "
-                                        "remap leaves out the points evidence marked changed)")
+    min_confidence: float = option(ExportOptions.min_confidence, "the confidence of change a 3D point needs to be "
+                                   "left out (with --remap: remap leaves out the points evidence marked changed)")
 
     def check(self):
         self.require("min_confidence", 0 < self.min_confidence < 1, "must be in (0, 1)")
+
+
+@dataclass
+class VersionsOptions(Options):
+    json: bool = json_option()
+
+
+@dataclass
+class DiffOptions(Options):
+    a: int = option(help="a version (0: the workspace's model)", positional=True, metavar="A")
+    b: int = option(help="another version", positional=True, metavar="B")
+    json: bool = option(False, "print the ids and image names as JSON")
+
+
+@dataclass
+class CheckoutOptions(Options):
+    version: int = option(help="the version (0: the workspace's model)", positional=True, metavar="VERSION")
+    out: Path = option(help="model folder to write", positional=True, metavar="OUT")
+    overwrite: bool = option(False, "replace an existing OUT")
+
+
+@dataclass
+class RollbackOptions(Options):
+    version: int = option(help="the version to serve again (0: the workspace's model)", positional=True,
+                          metavar="VERSION")
 
 
 def main(ws: Workspace, options: ReleaseOptions) -> dict:

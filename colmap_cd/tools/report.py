@@ -35,6 +35,7 @@ from colmap_cd.kernel.homography import transfer
 from colmap_cd.kernel.lens import ImageTransfer, lenses_by_image
 from colmap_cd.kernel.matching import mutual_ratio_matches
 from colmap_cd.kernel.metrics import confusion, scores
+from colmap_cd.options import Options, option, progress_option, workers_option
 from colmap_cd.registry import PIPELINE_ORDER
 from colmap_cd.stages.aggregate import master_masks
 from colmap_cd.stages.align import alignments
@@ -49,16 +50,22 @@ STATE_COLOURS = {"changed": (0, 0, 255), "unchanged": (0, 200, 0), "no 3D point"
 
 
 @dataclass
-class ReportOptions:
-    out: Path
-    gt: Path | None = None  # colmap-cd synth's gt/ layout: change_masks/*.png, points3D_state.txt
-    localization: tuple = ()  # ((label, poses file written by colmap-cd localize), ...)
-    localization_gt: Path | None = None  # true poses of the localised images
-    per_page: int = 25
-    thumb_width: int = 240
-    overwrite: bool = False
-    num_workers: int = 0  # 0: every core
-    progress: bool = True
+class ReportOptions(Options):
+    out: Path = option(help="report folder (index.html and its images)", metavar="DIR")
+    gt: Path | None = option(None, "ground truth: synth's gt/ folder (change_masks/, points3D_state.txt), its "
+                             "change_masks/ folder, or a points3D_state.txt file", metavar="PATH")
+    localization: tuple = option((), "a 'colmap-cd localize' results file to tabulate, as LABEL=RESULTS", repeat=True,
+                                 metavar="LABEL=RESULTS")
+    localization_gt: Path | None = option(None, "true poses of the localised images", metavar="FILE")
+    per_page: int = option(25, "pairs or master masks per page")
+    thumb_width: int = option(240, "thumbnail width", unit="px")
+    overwrite: bool = option(False, "replace an existing report folder")
+    num_workers: int = workers_option()
+    progress: bool = progress_option()
+
+    def check(self):
+        self.require("per_page", self.per_page >= 1, "must be at least 1")
+        self.require("thumb_width", self.thumb_width >= 1, "must be at least 1")
 
 
 def parse_localization(specs, gt: Path | None) -> tuple:
@@ -365,7 +372,7 @@ def write_report(ws: Workspace, options: ReportOptions) -> dict:
     truth = ground_truth(options.gt) if options.gt is not None else None
     gt_masks, gt_points = (truth.masks, truth.points) if truth is not None else (None, None)
     localization = [(label, evaluate_localization(path, options.localization_gt))
-                    for label, path in options.localization]
+                    for label, path in parse_localization(options.localization, options.localization_gt)]
 
     store, model = open_workspace(ws, readonly=True)
     try:

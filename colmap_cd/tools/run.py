@@ -22,7 +22,17 @@ from colmap_cd.colmap.outputs import check_output_folder
 from colmap_cd.colmap.workspace import Workspace, init_workspace, workspace_lock
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
-from colmap_cd.options import field_flag
+from colmap_cd.options import (
+    Options,
+    executor_option,
+    field_flag,
+    json_option,
+    option,
+    option_of,
+    progress_option,
+    scheduler_option,
+    workers_option,
+)
 from colmap_cd.stages.aggregate import master_mask_pair_counts
 from colmap_cd.stages.queries import QueryBatchOptions, add_queries
 
@@ -38,20 +48,30 @@ COMMAND_KEYS = ("progress", "output", "overwrite")
 
 
 @dataclass
-class BatchOptions:
-    images: Path
-    poses: Path
-    intrinsics: Path | None = None
-    batch: str | None = None
-    config: Path | None = None
-    semantics: str | None = None  # overrides [detect] semantics
-    export: Path | None = None
-    remap: Path | None = None
-    overwrite: bool = False  # replace existing export and remap folders
-    num_workers: int = 0
-    executor: str = "local"  # or "dask", with scheduler: the executor of the parallel stages
-    scheduler: str = ""
-    progress: bool = True
+class BatchOptions(Options):
+    images: Path = option_of(QueryBatchOptions, "images")
+    poses: Path = option_of(QueryBatchOptions, "poses")
+    intrinsics: Path | None = option_of(QueryBatchOptions, "intrinsics")
+    batch: str | None = option_of(QueryBatchOptions, "batch")
+    config: Path | None = option(None, "stage options, a table per stage with the flags as keys: [align] "
+                                 "min-inliers = 80", metavar="FILE.toml")
+    semantics: str | None = option(None, "detect's semantic backend (overrides [detect] semantics): none, geometry, "
+                                   "labels:DIR or torchscript:PATH", metavar="BACKEND")
+    export: Path | None = option(None, "also export the filtered model to this folder", metavar="OUT")
+    remap: Path | None = option(None, "also re-map the changed areas into this model folder", metavar="OUT")
+    overwrite: bool = option(False, "replace existing --export and --remap folders")
+    num_workers: int = workers_option()
+    executor: str = executor_option()
+    scheduler: str = scheduler_option()
+    progress: bool = progress_option()
+
+    def check(self):
+        self.check_executor()
+
+
+@dataclass
+class RunsOptions(Options):
+    json: bool = json_option()
 
 
 def config_keys(cls) -> dict[str, str]:

@@ -35,6 +35,7 @@ from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
 from colmap_cd.formats import validate_image_name
+from colmap_cd.options import Options, executor_option, option, progress_option, scheduler_option, workers_option
 from colmap_cd.tools.run import BatchOptions, run_batch
 
 log = logging.getLogger(__name__)
@@ -49,23 +50,30 @@ class StopRequested(Exception):
 
 
 @dataclass
-class WatchOptions:
-    once: bool = False  # process what is ready, then return
-    interval_s: float = 10.0  # between looks at the inbox
-    config: Path | None = None  # run's --config
-    semantics: str | None = None
-    release_every: int = 0  # batches per release; 0: none by count
-    release_when_changed: float = 0.0  # release when this share of the map's points changed since the last; 0: off
-    num_workers: int = 0
-    progress: bool = True
+class WatchInbox(Options):
+    inbox: Path = option(help="folder of batches: INBOX/NAME/{images/, poses.txt, intrinsics.txt}, complete once "
+                         "INBOX/NAME/READY exists", positional=True, metavar="INBOX")
 
-    def __post_init__(self):
-        if self.interval_s <= 0:
-            raise InputError(f"--interval must be positive, got {self.interval_s:g}")
-        if self.release_every < 0:
-            raise InputError(f"--release-every must be at least 0, got {self.release_every}")
-        if not 0 <= self.release_when_changed < 1:
-            raise InputError(f"--release-when-changed must be in [0, 1), got {self.release_when_changed:g}")
+
+@dataclass
+class WatchOptions(Options):
+    once: bool = option(False, "process the ready batches and exit (for cron)")
+    interval_s: float = option(10.0, "between looks at the inbox", unit="s", flag="--interval")
+    config: Path | None = option(None, "run's options, a table per stage", metavar="FILE.toml")
+    semantics: str | None = option(None, "detect's semantics for every batch", metavar="BACKEND")
+    release_every: int = option(0, "release a map version after every N batches; 0: not by count", metavar="N")
+    release_when_changed: float = option(0.0, "release when this share of the map's 3D points would change against "
+                                         "the current version; 0: off", metavar="FRACTION")
+    num_workers: int = workers_option()
+    executor: str = executor_option()
+    scheduler: str = scheduler_option()
+    progress: bool = progress_option()
+
+    def check(self):
+        self.check_executor()
+        self.require("interval_s", self.interval_s > 0, "must be positive")
+        self.require("release_every", self.release_every >= 0, "must be at least 0")
+        self.require("release_when_changed", 0 <= self.release_when_changed < 1, "must be in [0, 1)")
 
 
 def ready_batches(inbox: Path) -> list[Path]:
@@ -164,7 +172,8 @@ def _process(ws: Workspace, inbox: Path, folder: Path, options: WatchOptions, ch
         result = run_batch(ws, BatchOptions(images=_kept_images(ws, folder), poses=folder / "poses.txt",
                                             intrinsics=intrinsics if intrinsics.is_file() else None, batch=name,
                                             config=options.config, semantics=options.semantics,
-                                            num_workers=options.num_workers, progress=options.progress),
+                                            num_workers=options.num_workers, executor=options.executor,
+                                            scheduler=options.scheduler, progress=options.progress),
                            before_stage=check_stop)
     except InputError as e:
         shutil.rmtree(ws.root / QUERIES / folder.name, ignore_errors=True)

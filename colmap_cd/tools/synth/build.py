@@ -22,6 +22,7 @@ from colmap_cd.colmap.outputs import check_output_folder, folder_written_atomica
 from colmap_cd.errors import InputError
 from colmap_cd.formats import write_intrinsics, write_poses
 from colmap_cd.kernel.segmentation.ade20k import ADE20K_ID
+from colmap_cd.options import Options, option, progress_option, workers_option
 from colmap_cd.stages.executors import LocalExecutor, WorkerState
 from colmap_cd.tools.synth import cameras as cams
 from colmap_cd.tools.synth.render import pixel_rays, ray_cast, shade, sun_visibility
@@ -39,16 +40,28 @@ PATCH_CONTENT_STEP = 100_000
 
 
 @dataclass
-class SynthOptions:
-    seed: int = 0
-    size: str = "small"
-    preset: str = "default"  # default | hard (shadows, phones' cameras and photometry, distortion)
-    map_k1: float | None = None  # radial distortion of the map camera (SIMPLE_RADIAL); None: the preset's
-    rebuilt: str = "facade"  # scene.REBUILT: how the rebuilt facade is rebuilt
-    batches: int = 0  # >= 2: the queries arrive in this many batches as the changes happen (timeline.py)
-    num_workers: int = 0  # 0 = all cores
-    overwrite: bool = False
-    progress: bool = True
+class SynthTarget(Options):
+    output: Path = option(help="folder to build it in", positional=True, metavar="DIR")
+
+
+@dataclass
+class SynthOptions(Options):
+    seed: int = option(0, "random seed of the scene, its changes and queries")
+    size: str = option("small", "street length", choices=tuple(SIZES))
+    preset: str = option("default", "hard: cast shadows that move between t0 and t1, a harsher light, each query's "
+                         "own phone camera, exposure, white balance, motion blur and JPEG quality, and a "
+                         "SIMPLE_RADIAL map camera (k1 -0.08)", choices=PRESETS)
+    map_k1: float | None = option(None, "radial distortion of the map camera: SIMPLE_RADIAL with this k1 (e.g. "
+                                  "-0.12, barrel); 0 keeps SIMPLE_PINHOLE; none: 0, or -0.08 with --preset hard. "
+                                  "Queries stay pinhole", metavar="K1")
+    rebuilt: str = option("facade", "how the rebuilt facade is rebuilt: facade (a new front of the same kind, floors "
+                          "where they were) or modern (glass and panels, nothing where it was)", choices=REBUILT)
+    batches: int = option(0, "the queries arrive in N batches (batches/001 ..., each a watch inbox batch) while the "
+                          "changes happen: some from the first batch, some later, one undone; gt/batches/NNN/ has "
+                          "each batch's points3D_state.txt; 0: one queries/ batch after every change", metavar="N")
+    num_workers: int = workers_option()
+    overwrite: bool = option(False, "replace an existing output folder")
+    progress: bool = progress_option()
 
 
 def _content(layer, quads, time: int, active: frozenset | None = None) -> np.ndarray:
