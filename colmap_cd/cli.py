@@ -287,7 +287,7 @@ def _merge(config: dict, given: dict) -> dict:
 
 def stage_options_from_args(name: str, args):
     """A stage's options: its defaults < its table in --config < the flags given."""
-    from colmap_cd.tools.run import read_config, stage_options
+    from colmap_cd.config import read_config, stage_options
     config = read_config(args.config) if getattr(args, "config", None) else {}
     values = _merge(config.get(name, {}), given_options(args))
     return stage_options(name, {name: values}, {"progress": not args.quiet})
@@ -808,9 +808,11 @@ def main(argv=None) -> int:
     args = _parse(argv)
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
                         format="%(levelname)s: %(message)s")
-    # COLMAP's own INFO/WARNING log lines are progress chatter here; errors still show.
-    import pycolmap
-    pycolmap.logging.minloglevel = pycolmap.logging.ERROR
+    # COLMAP's own INFO/WARNING log lines are progress chatter here; errors still show. glog reads
+    # GLOG_minloglevel when pycolmap loads (here and in workers); one loaded already is told.
+    os.environ.setdefault("GLOG_minloglevel", "2")
+    if "pycolmap" in sys.modules:
+        sys.modules["pycolmap"].logging.minloglevel = sys.modules["pycolmap"].logging.ERROR
     try:
         command = args.command_spec
         options = command.options(args)

@@ -29,11 +29,11 @@ def _parser_of(command: cli.Command) -> argparse.ArgumentParser:
 
 
 def _value(action, kind):
-    if kind == int:
+    if kind is int:
         return "3"
-    if kind == float:
+    if kind is float:
         return "0.5"
-    return "/tmp/x" if kind == Path else "b"
+    return "/tmp/x" if kind is Path else "b"
 
 
 def _base_argv(command: cli.Command, parser) -> list[str]:

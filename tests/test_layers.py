@@ -14,7 +14,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "colmap_cd"
 # Lowest first: a module may import its own layer and those before it.
 LAYERS = ("base", "kernel", "db", "colmap", "stages", "tools", "cli")
 BASE = {"colmap_cd", "colmap_cd.errors", "colmap_cd.options", "colmap_cd.formats", "colmap_cd.registry",
-        "colmap_cd.sql"}
+        "colmap_cd.config", "colmap_cd.sql"}
 
 
 def _module_name(path: Path) -> str:

@@ -6,10 +6,11 @@ import pytest
 from helpers import cd_rows
 
 from colmap_cd.cli import main as cli
+from colmap_cd.config import read_config, stage_options
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
 from colmap_cd.stages.evidence import point_changes
-from colmap_cd.tools.run import BatchOptions, read_config, run_batch, stage_options
+from colmap_cd.tools.run import BatchOptions, run_batch
 
 
 def _config(tmp_path, text):

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
-from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from colmap_cd.db.store import Store
@@ -119,6 +118,7 @@ def feature_agreement(image_dir: Path, images: list[tuple[str, np.ndarray, np.nd
     descriptors lies within MATCHED_TOLERANCE_PX: found again as a query's feature would be),
     "matchable" (that share at least MIN_MATCHED), "extractor" (what re-extracted)}.
     """
+    from scipy.spatial import cKDTree
     extracted = extract_sift(image_dir, [name for name, _, _ in images], options, num_threads, progress=False)
     total = within = same = matched = 0
     for name, stored_kp, stored_desc in images:

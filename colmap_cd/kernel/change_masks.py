@@ -46,7 +46,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 
 from colmap_cd.kernel.guided import guided_unchanged
 from colmap_cd.kernel.keypoint_states import CHANGED, IGNORED, UNCHANGED, IgnoredBecause
@@ -75,6 +74,7 @@ def classify_keypoints(kp: np.ndarray, desc: np.ndarray, other_kp_warped: np.nda
     A keypoint is unchanged when some keypoint of the other image, warped into this image,
     lies within radius_px and its descriptor is no farther than ``threshold`` (L2).
     """
+    from scipy.spatial import cKDTree
     unchanged = np.zeros(len(kp), bool)
     idx = np.nonzero(candidate)[0]
     if len(idx) == 0 or len(other_kp_warped) == 0:
@@ -360,6 +360,7 @@ def query_placed_by_neighbours(query_kp: np.ndarray, transferred: np.ndarray, ma
     position to ``map_from_query.points(map_kp_in_query)``, not to where it is (map_kp). Each query
     keypoint gets the median of that error over the map keypoints within ``query_parallax_px`` of
     it in the query (at least 3), where they are placed by their points; H's placement elsewhere."""
+    from scipy.spatial import cKDTree
     moved = np.any(map_kp_in_query != map_kp_by_H, axis=1) & np.all(np.isfinite(map_kp_in_query), axis=1)
     if moved.sum() < 3 or len(query_kp) == 0:
         return transferred

@@ -27,7 +27,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.optimize import least_squares
 
 MIN_SAMPLE_5DOF = 3
 
@@ -282,6 +281,7 @@ def _refine(params, inliers, xq, yq, xt, yt, thr2, max_rounds: int = 20):
 
 def _polish(params, xq, yq, xt, yt):
     """Minimise the transfer error sum over (a, b, c, d, e) by Levenberg-Marquardt."""
+    from scipy.optimize import least_squares
     def residuals(p):
         w = p[4] * xq + 1.0
         return np.concatenate([(p[0] * xq + p[1]) / w - xt, (p[2] * yq + p[3]) / w - yt])

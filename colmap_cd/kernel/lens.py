@@ -17,7 +17,6 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pycolmap
-from numba import njit
 
 from colmap_cd.kernel.homography import footprint, transfer, warp_image
 
@@ -129,53 +128,6 @@ def _transfer_in_front(H: np.ndarray, points: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
-def _bilinear(lattice: np.ndarray, step: int, h: int, w: int) -> np.ndarray:
-    """(h, w, 2) float64 values at pixel indices (r, c) from (hl, wl, 2) values at indices
-    (step i, step j), bilinearly; a cell with a non-finite node is inf."""
-    out = np.empty((h, w, 2))
-    hl, wl = lattice.shape[0], lattice.shape[1]
-    for r in range(h):
-        i = min(r // step, hl - 2)
-        fy = r / step - i
-        for c in range(w):
-            j = min(c // step, wl - 2)
-            fx = c / step - j
-            for d in range(2):
-                v = ((lattice[i, j, d] * (1 - fx) + lattice[i, j + 1, d] * fx) * (1 - fy)
-                     + (lattice[i + 1, j, d] * (1 - fx) + lattice[i + 1, j + 1, d] * fx) * fy)
-                out[r, c, d] = v
-            if not (np.isfinite(out[r, c, 0]) and np.isfinite(out[r, c, 1])):
-                out[r, c, 0] = np.inf
-                out[r, c, 1] = np.inf
-    return out
-
-
-@njit(cache=True)
-def _remap_of(coords: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """cv2.remap's (h, w) float32 x and y maps of (h, w, 2) source pixels: OpenCV's raster is
-    COLMAP's pixels - 0.5, and pixels without a source (inf) sample far outside."""
-    h, w = coords.shape[0], coords.shape[1]
-    map_x, map_y = np.empty((h, w), np.float32), np.empty((h, w), np.float32)
-    for r in range(h):
-        for c in range(w):
-            x, y = coords[r, c, 0], coords[r, c, 1]
-            map_x[r, c] = x - 0.5 if np.isfinite(x) else -1e6
-            map_y[r, c] = y - 0.5 if np.isfinite(y) else -1e6
-    return map_x, map_y
-
-
-@njit(cache=True)
-def _inside(coords: np.ndarray, w: float, h: float) -> np.ndarray:
-    """(h', w') bool: the (h', w', 2) source pixels that fall in a w x h source image."""
-    out = np.empty((coords.shape[0], coords.shape[1]), np.bool_)
-    for r in range(coords.shape[0]):
-        for c in range(coords.shape[1]):
-            x, y = coords[r, c, 0], coords[r, c, 1]
-            out[r, c] = x >= 0 and x < w and y >= 0 and y < h
-    return out
-
-
 class ImageTransfer:
     """target_from_source between two images' own pixels: the source lens undistorts, H (3, 3)
     takes source pinhole pixels to target pinhole pixels, the target lens distorts. A lens of
@@ -218,8 +170,8 @@ class ImageTransfer:
         With a distorted lens the map is computed exactly on a lattice of every
         ``LATTICE_PX``-th pixel centre and interpolated bilinearly in between: the map is smooth
         (a homography and a low-order polynomial), so the interpolation is off by less than
-        0.01 px (k1 = -0.12 at 4 px), and a sixteenth of the pixels go through the lens. Pixels next to a
-        lattice node without a source get none either.
+        0.01 px (k1 = -0.12 at 4 px), and a sixteenth of the pixels go through the lens. Pixels next
+        to a lattice node without a source get none either.
         """
         key = tuple(int(v) for v in target_size)
         if key not in self._source_coords:
@@ -233,21 +185,24 @@ class ImageTransfer:
             if self.source is not None:
                 p = self.source.to_image(p)
             lattice = np.where(np.isfinite(p), p, np.nan).reshape(len(rows), len(cols), 2)
-            self._source_coords[key] = _bilinear(lattice, LATTICE_PX, h, w)
+            from colmap_cd.kernel import lens_loops
+            self._source_coords[key] = lens_loops.bilinear(lattice, LATTICE_PX, h, w)
         return self._source_coords[key]
 
     def _remap_maps(self, target_size) -> tuple[np.ndarray, np.ndarray]:
         """cv2.remap's (h, w) float32 x and y maps of source_coords, kept for every warp."""
         key = tuple(int(v) for v in target_size)
         if key not in self._maps:
-            self._maps[key] = _remap_of(self.source_coords(target_size))
+            from colmap_cd.kernel import lens_loops
+            self._maps[key] = lens_loops.remap_of(self.source_coords(target_size))
         return self._maps[key]
 
     def footprint(self, source_size, target_size) -> np.ndarray:
         """(h, w) bool: where the source image of size (w', h') lands in the target image."""
         if self.plain:
             return footprint(self.H, source_size, target_size)
-        return _inside(self.source_coords(target_size), float(source_size[0]), float(source_size[1]))
+        from colmap_cd.kernel import lens_loops
+        return lens_loops.inside(self.source_coords(target_size), float(source_size[0]), float(source_size[1]))
 
     def warp(self, image: np.ndarray, target_size, nearest: bool = False) -> np.ndarray:
         """The source image (h', w'[, c]) resampled into the target's raster of size (w, h);

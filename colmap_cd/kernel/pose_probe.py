@@ -37,7 +37,6 @@ from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 
 from colmap_cd.kernel.change_masks import (
     DetectOptions,
@@ -90,6 +89,7 @@ def _pose_offset(map_desc: np.ndarray, projected: np.ndarray, query_kp: np.ndarr
                  radius_px: float) -> tuple[np.ndarray, int]:
     """(2,) median of (query keypoint - projection) over the ratio-test matches within radius_px,
     and their number."""
+    from scipy.spatial import cKDTree
     if len(query_kp) < 2 or len(projected) == 0:
         return np.zeros(2), 0
     tree = cKDTree(query_kp)

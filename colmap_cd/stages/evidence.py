@@ -64,7 +64,6 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from colmap_cd.colmap.map_geometry import MapGeometry, keypoint_images, map_geometry
 from colmap_cd.colmap.workspace import Workspace
@@ -250,6 +249,7 @@ def from_neighbours(xyz: np.ndarray, log_odds: np.ndarray, judged: np.ndarray, p
     """For the points not judged: (indices into xyz (K,), log-odds (K,)) of those with at least
     min_neighbours judged points within radius_m: the prior plus those points' mean (log-odds -
     prior). xyz (N, 3) world positions, log_odds (N,) (read where judged), judged (N,) bool."""
+    from scipy.spatial import cKDTree
     inside, outside = np.nonzero(judged)[0], np.nonzero(~judged)[0]
     if radius_m <= 0 or len(inside) == 0 or len(outside) == 0:
         return np.zeros(0, np.int64), np.zeros(0)

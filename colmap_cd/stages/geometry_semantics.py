@@ -30,8 +30,6 @@ from __future__ import annotations
 
 import numpy as np
 import pycolmap
-from scipy.ndimage import minimum_filter
-from scipy.spatial import cKDTree
 
 from colmap_cd.errors import InputError
 from colmap_cd.kernel.lens import Lens, lenses_by_image
@@ -68,6 +66,7 @@ class GeometrySemantics:
             return cls(read_model(ws.sparse), store)
 
     def __init__(self, model: pycolmap.Reconstruction, store):
+        from scipy.spatial import cKDTree
         self.up = up_direction(model)
         self.xyz = np.array([p.xyz for p in model.points3D.values()]).reshape(-1, 3)
         if len(self.xyz) < MIN_LOCAL_POINTS:
@@ -113,6 +112,7 @@ def label_map(lens: Lens, R: np.ndarray, t: np.ndarray, up: np.ndarray, ground: 
               structure: np.ndarray) -> np.ndarray:
     """(h, w) uint8 ADE20K ids (road, sky, building) of a camera at cam_from_world (R, t) with
     the ground plane up . X = ground and structure points (K, 3) above it."""
+    from scipy.ndimage import minimum_filter
     w, h = lens.size
     rows, cols = -(-h // CELL_PX), -(-w // CELL_PX)
     # Nearest structure depth per cell (a z-buffer of the points), inf where none.

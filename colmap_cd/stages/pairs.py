@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import pycolmap
-from scipy.spatial import cKDTree
 
 from colmap_cd.colmap.map_geometry import MapGeometry, keypoint_images, map_geometry
 from colmap_cd.colmap.workspace import Workspace
@@ -87,6 +86,7 @@ def select_pairs(map_centres, map_axes, query_centres, query_axes, max_distance_
     Returns (query_index (P,), map_index (P,), distance_m (P,), angle_rad (P,)) sorted by
     (query_index, map_index).
     """
+    from scipy.spatial import cKDTree
     map_centres, map_axes = np.asarray(map_centres, np.float64), np.asarray(map_axes, np.float64)
     query_centres, query_axes = np.asarray(query_centres, np.float64), np.asarray(query_axes, np.float64)
     if len(map_centres) == 0 or len(query_centres) == 0:
@@ -161,6 +161,7 @@ def covisible_pairs(geometry: MapGeometry, queries: list[QueryView], max_depth_m
     Returns (query_index (P,), map_index (P,) into geometry.image_ids, shared points (P,))
     sorted by (query_index, map_index).
     """
+    from scipy.spatial import cKDTree
     xyz = np.asarray(geometry.point_xyz)
     poses = np.asarray(geometry.cam_from_world)
     map_centres, _ = centres_and_axes(poses[:, :, :3], poses[:, :, 3])
@@ -255,6 +256,7 @@ def _covisible(ws: Workspace, store, map_ids, query_ids, query_R, query_t, optio
 
 def _hint_no_pairs(map_c, map_a, query_R, query_t, options: PairOptions) -> None:
     """Say why no query found a pair: poses given as world_from_cam, or the selection too tight."""
+    from scipy.spatial import cKDTree
     R_inv = np.transpose(query_R, (0, 2, 1))
     inverted_c, inverted_a = centres_and_axes(R_inv, -np.einsum("nij,nj->ni", R_inv, query_t))
     if len(select_pairs(map_c, map_a, inverted_c, inverted_a, options.max_distance_m, options.max_angle_rad)[0]):

@@ -33,7 +33,6 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
@@ -139,6 +138,7 @@ def indirect_marks(observations: list[ImageObservations], chosen: np.ndarray, ma
     chosen (N,): master index per image (-1: none). One k-d tree per master, built when first
     needed.
     """
+    from scipy.spatial import cKDTree
     trees: dict[int, tuple[cKDTree, np.ndarray] | None] = {}
     out = []
     empty = (np.zeros(0, np.int64), np.zeros(0))

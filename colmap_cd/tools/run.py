@@ -11,7 +11,6 @@ recorded in cd_runs (``colmap-cd runs WS``).
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
 from dataclasses import dataclass
@@ -20,12 +19,11 @@ from pathlib import Path
 from colmap_cd import registry
 from colmap_cd.colmap.outputs import check_output_folder
 from colmap_cd.colmap.workspace import Workspace, init_workspace, workspace_lock
+from colmap_cd.config import read_config, stage_options
 from colmap_cd.db.store import Store
-from colmap_cd.errors import InputError
 from colmap_cd.options import (
     Options,
     executor_option,
-    field_flag,
     json_option,
     option,
     option_of,
@@ -33,18 +31,11 @@ from colmap_cd.options import (
     scheduler_option,
     workers_option,
 )
-from colmap_cd.stages.aggregate import master_mask_pair_counts
 from colmap_cd.stages.queries import QueryBatchOptions, add_queries
 
 log = logging.getLogger(__name__)
 
-try:
-    import tomllib
-except ImportError:  # Python 3.10
-    import tomli as tomllib
 
-#: Options the commands set themselves, not a config file.
-COMMAND_KEYS = ("progress", "output", "overwrite")
 
 
 @dataclass
@@ -72,53 +63,6 @@ class BatchOptions(Options):
 @dataclass
 class RunsOptions(Options):
     json: bool = json_option()
-
-
-def config_keys(cls) -> dict[str, str]:
-    """{TOML key: field name} of an options class: each field's flag without its dashes,
-    with dashes or underscores (``max-error-px`` or ``max_error_px``)."""
-    out = {}
-    for f in dataclasses.fields(cls):
-        if f.name in COMMAND_KEYS or not f.metadata.get("cli", True):
-            continue
-        key = field_flag(f).lstrip("-")
-        out[key] = out[key.replace("-", "_")] = f.name
-    return out
-
-
-def read_config(path: Path) -> dict[str, dict]:
-    """{stage: {field: value}} from a TOML file; unknown tables or keys are an InputError
-    naming them."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such config file")
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise InputError(f"{path}: not valid TOML ({e})") from None
-    out = {}
-    for stage, table in data.items():
-        if stage not in registry.BY_NAME:
-            raise InputError(f"{path}: unknown table [{stage}] (one of {', '.join(registry.BY_NAME)})")
-        if not isinstance(table, dict):
-            raise InputError(f"{path}: [{stage}] must be a table of options")
-        keys = config_keys(registry.spec(stage).options_class)
-        unknown = sorted(set(table) - set(keys))
-        if unknown:
-            known = sorted(k for k in keys if "_" not in k or k.replace("_", "-") not in keys)
-            raise InputError(f"{path}: [{stage}] has unknown option {unknown[0]!r} (known: {', '.join(known)})")
-        out[stage] = {keys[k]: v for k, v in table.items()}
-    return out
-
-
-def stage_options(stage: str, config: dict, overrides: dict) -> object:
-    """The options of one stage: dataclass defaults < config table < overrides."""
-    cls = registry.spec(stage).options_class
-    values = {**config.get(stage, {}), **overrides}
-    try:
-        return cls(**values)
-    except TypeError as e:
-        raise InputError(f"[{stage}]: {e}") from None
 
 
 def run_batch(ws: Workspace, options: BatchOptions, before_stage=None) -> dict:
@@ -175,7 +119,7 @@ def _run_batch(ws: Workspace, options: BatchOptions, before_stage=None) -> dict:
     with Store(ws.database, readonly=True) as store:
         pairs = store.pairs()
         status = [p.status for p in pairs]
-        masters = len(master_mask_pair_counts(store))
+        masters = store.count_rows("cd_master_masks")
         num_queries = len(store.query_image_ids())
         ids = store.image_ids_by_name()
         batch_ids = {ids[name] for name in result.added + result.skipped if name in ids}

@@ -19,7 +19,6 @@ import cv2
 import numpy as np
 
 from colmap_cd.errors import InputError
-from colmap_cd.kernel.segmentation.felzenszwalb import felzenszwalb
 from colmap_cd.options import option
 
 
@@ -72,6 +71,7 @@ class Superpixels:
 
     def predict(self, image: np.ndarray) -> np.ndarray:
         """(h, w) int32 segment ids of a BGR image."""
+        from colmap_cd.kernel.segmentation.felzenszwalb import felzenszwalb
         o = self.options
         if self.method == "felzenszwalb-opencv":
             segmenter = self.graph_segmentation(o.felzenszwalb_sigma, o.felzenszwalb_scale, o.felzenszwalb_min_size)
