@@ -64,13 +64,12 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from colmap_cd.colmap.map_geometry import MapGeometry, keypoint_images, map_geometry
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError, MissingStageError
-from colmap_cd.options import StageOptions, option
+from colmap_cd.options import Options, StageOptions, option
 from colmap_cd.stages.aggregate import marked_points
 from colmap_cd.stages.stage import rows_digest, run_stage
 
@@ -78,6 +77,16 @@ log = logging.getLogger(__name__)
 
 SIGNIFICANT_FRACTION = 0.05  # the paper: an image changed in 5 % of its 3D-backed features
 STATES = ("changed", "unchanged", "unknown")
+
+
+@dataclass
+class ChangesOptions(Options):
+    format: str = option("text", "text (a table), csv (one row per image or point) or json (both lists)",
+                         choices=("text", "csv", "json"))
+    list: str = option("images", "what text and csv list", choices=("images", "points"))
+    state: str = option("changed", "the 3D points listed, by state", choices=(*STATES, "all"))
+    significant: float = option(SIGNIFICANT_FRACTION, "share of an image's 3D-backed features that makes it "
+                                "significantly changed", metavar="FRACTION")
 
 
 class PointChange(NamedTuple):
@@ -240,6 +249,7 @@ def from_neighbours(xyz: np.ndarray, log_odds: np.ndarray, judged: np.ndarray, p
     """For the points not judged: (indices into xyz (K,), log-odds (K,)) of those with at least
     min_neighbours judged points within radius_m: the prior plus those points' mean (log-odds -
     prior). xyz (N, 3) world positions, log_odds (N,) (read where judged), judged (N,) bool."""
+    from scipy.spatial import cKDTree
     inside, outside = np.nonzero(judged)[0], np.nonzero(~judged)[0]
     if radius_m <= 0 or len(inside) == 0 or len(outside) == 0:
         return np.zeros(0, np.int64), np.zeros(0)
