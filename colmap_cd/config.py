@@ -36,22 +36,22 @@ def read_config(path: Path) -> dict[str, dict]:
     naming them."""
     path = Path(path)
     if not path.is_file():
-        raise InputError(f"{path}: no such config file")
+        raise InputError("no such config file", path=path)
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise InputError(f"{path}: not valid TOML ({e})") from None
+        raise InputError(f"not valid TOML ({e})", path=path) from None
     out = {}
     for stage, table in data.items():
         if stage not in registry.BY_NAME:
-            raise InputError(f"{path}: unknown table [{stage}] (one of {', '.join(registry.BY_NAME)})")
+            raise InputError(f"unknown table [{stage}] (one of {', '.join(registry.BY_NAME)})", path=path)
         if not isinstance(table, dict):
-            raise InputError(f"{path}: [{stage}] must be a table of options")
+            raise InputError(f"[{stage}] must be a table of options", path=path)
         keys = config_keys(registry.spec(stage).options_class)
         unknown = sorted(set(table) - set(keys))
         if unknown:
             known = sorted(k for k in keys if "_" not in k or k.replace("_", "-") not in keys)
-            raise InputError(f"{path}: [{stage}] has unknown option {unknown[0]!r} (known: {', '.join(known)})")
+            raise InputError(f"[{stage}] has unknown option {unknown[0]!r} (known: {', '.join(known)})", path=path)
         out[stage] = {keys[k]: v for k, v in table.items()}
     return out
 

@@ -60,25 +60,25 @@ def validate_image_name(name: str, where: str) -> str:
     """Image names are relative POSIX paths inside an image folder: no '..', not absolute, no
     control characters."""
     if not name:
-        raise InputError(f"{where}: empty image name")
+        raise InputError("empty image name", path=where)
     if any(ord(c) < 32 or ord(c) == 127 for c in name):  # a NUL byte ends the name for C code
-        raise InputError(f"{where}: image name {name!r} contains a control character (NUL, tab, ...)")
+        raise InputError(f"image name {name!r} contains a control character (NUL, tab, ...)", path=where)
     posix, windows = PurePosixPath(name), PureWindowsPath(name)
     if posix.is_absolute() or windows.is_absolute() or windows.drive or "\\" in name:
-        raise InputError(f"{where}: image name {name!r} is an absolute path")
+        raise InputError(f"image name {name!r} is an absolute path", path=where)
     if ".." in posix.parts:
-        raise InputError(f"{where}: image name {name!r} escapes the image folder ('..')")
+        raise InputError(f"image name {name!r} escapes the image folder ('..')", path=where)
     return name
 
 
 def _lines(path: Path):
     path = Path(path)
     if not path.is_file():
-        raise InputError(f"{path}: no such file")
+        raise InputError("no such file", path=path)
     try:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as e:
-        raise InputError(f"{path}: not a UTF-8 text file ({e.reason})") from None
+        raise InputError(f"not a UTF-8 text file ({e.reason})", path=path) from None
     for number, raw in enumerate(text.splitlines(), start=1):
         line = raw.strip()
         if line and not line.startswith("#"):
@@ -90,9 +90,9 @@ def _numbers(fields, where: str, what: str) -> np.ndarray:
         values = np.array([float(f) for f in fields], dtype=np.float64)
     except ValueError:
         bad = next(f for f in fields if not _is_float(f))
-        raise InputError(f"{where}: {what}: {bad!r} is not a number") from None
+        raise InputError(f"{what}: {bad!r} is not a number", path=where) from None
     if not np.all(np.isfinite(values)):
-        raise InputError(f"{where}: {what}: non-finite value (NaN or inf)")
+        raise InputError(f"{what}: non-finite value (NaN or inf)", path=where)
     return values
 
 
@@ -107,7 +107,7 @@ def _is_float(text: str) -> bool:
 def _check_unique(name: str, seen: dict, where: str, line: int):
     """``where`` is the file:line of the entry being checked."""
     if name in seen:
-        raise InputError(f"{where}: duplicate image name {name!r} (first on line {seen[name]})")
+        raise InputError(f"duplicate image name {name!r} (first on line {seen[name]})", path=where)
     seen[name] = line
 
 
@@ -117,19 +117,19 @@ def read_poses(path: Path) -> list[PoseEntry]:
     for number, fields in _lines(path):
         where = f"{path}:{number}"
         if len(fields) != 8:
-            raise InputError(f"{where}: expected 8 fields 'name qw qx qy qz tx ty tz', got {len(fields)}")
+            raise InputError(f"expected 8 fields 'name qw qx qy qz tx ty tz', got {len(fields)}", path=where)
         name = validate_image_name(fields[0], where)
         values = _numbers(fields[1:], where, "pose")
         q = values[:4]
         with np.errstate(over="ignore"):  # a huge quaternion has norm inf, refused below
             norm = float(np.linalg.norm(q))
         if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
-            raise InputError(f"{where}: quaternion norm {norm:.6f} is not 1 (tolerance "
-                             f"{QUATERNION_NORM_TOLERANCE:g})")
+            raise InputError(f"quaternion norm {norm:.6f} is not 1 (tolerance "
+                             f"{QUATERNION_NORM_TOLERANCE:g})", path=where)
         _check_unique(name, seen, where, number)
         entries.append(PoseEntry(name, q / norm, values[4:], number))
     if not entries:
-        raise InputError(f"{path}: no poses in file")
+        raise InputError("no poses in file", path=path)
     return entries
 
 
@@ -139,31 +139,31 @@ def read_intrinsics(path: Path) -> list[IntrinsicsEntry]:
     for number, fields in _lines(path):
         where = f"{path}:{number}"
         if len(fields) < 5:
-            raise InputError(f"{where}: expected 'name MODEL WIDTH HEIGHT params...', got {len(fields)} fields")
+            raise InputError(f"expected 'name MODEL WIDTH HEIGHT params...', got {len(fields)} fields", path=where)
         name = validate_image_name(fields[0], where)
         model = fields[1]
         if model not in pycolmap.CameraModelId.__members__ or model == "INVALID":
-            raise InputError(f"{where}: unknown camera model {model!r}")
+            raise InputError(f"unknown camera model {model!r}", path=where)
         if model not in SUPPORTED_CAMERA_MODELS:
-            raise InputError(f"{where}: camera model {model} is not supported "
-                             f"(supported: {', '.join(SUPPORTED_CAMERA_MODELS)})")
+            raise InputError(f"camera model {model} is not supported "
+                             f"(supported: {', '.join(SUPPORTED_CAMERA_MODELS)})", path=where)
         try:
             width, height = int(fields[2]), int(fields[3])
         except ValueError:
-            raise InputError(f"{where}: width and height must be integers, got "
-                             f"{fields[2]!r} {fields[3]!r}") from None
+            raise InputError(f"width and height must be integers, got "
+                             f"{fields[2]!r} {fields[3]!r}", path=where) from None
         if width <= 0 or height <= 0:
-            raise InputError(f"{where}: width and height must be positive, got {width} {height}")
+            raise InputError(f"width and height must be positive, got {width} {height}", path=where)
         if width * height > MAX_IMAGE_PIXELS:
-            raise InputError(f"{where}: a {width}x{height} camera has more than {MAX_IMAGE_PIXELS:,} pixels")
+            raise InputError(f"a {width}x{height} camera has more than {MAX_IMAGE_PIXELS:,} pixels", path=where)
         params = _numbers(fields[4:], where, "camera parameters")
         expected = len(pycolmap.Camera.create_from_model_name(0, model, 1.0, width, height).params)
         if len(params) != expected:
-            raise InputError(f"{where}: camera model {model} takes {expected} parameters, got {len(params)}")
+            raise InputError(f"camera model {model} takes {expected} parameters, got {len(params)}", path=where)
         _check_unique(name, seen, where, number)
         entries.append(IntrinsicsEntry(name, model, width, height, params, number))
     if not entries:
-        raise InputError(f"{path}: no intrinsics in file")
+        raise InputError("no intrinsics in file", path=path)
     return entries
 
 

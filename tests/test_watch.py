@@ -60,7 +60,9 @@ def test_watch_once_processes_the_ready_batches_in_order_and_sets_the_bad_one_as
     # Eight queries mark no point at the release's confidence: the release finds nothing to do.
     assert lines[3] == "release: the map has not changed since version 0"
     assert sorted(p.name for p in (inbox / "done").iterdir()) == ["b1", "b2"]
-    assert "non-finite" in (inbox / "failed" / "bad.error.txt").read_text()
+    error = (inbox / "failed" / "bad.error.txt").read_text()
+    # It names the poses file where it is now, in failed/.
+    assert "non-finite" in error and error.startswith(str(inbox / "failed" / "bad" / "poses.txt")), error
     assert (inbox / "unfinished").is_dir()
     assert _state(map_copy)["batches"] == ["b1", "b2"]
     # The workspace keeps the batches' images: it reads them again once the batches left the inbox.

@@ -81,12 +81,12 @@ def extract_sift(image_dir: Path, names: list[str], options: pycolmap.FeatureExt
             ids = scratch.image_ids_by_name()
             missing = [n for n in names if n not in ids]
             if missing:
-                raise InputError(f"{image_dir / missing[0]}: COLMAP could not read this image")
+                raise InputError("COLMAP could not read this image", path=image_dir / missing[0])
             rows = scratch.feature_rows([ids[n] for n in names])
             for name in names:
                 keypoints, descriptors = rows[ids[name]]
                 if keypoints is None or descriptors is None:
-                    raise InputError(f"{image_dir / name}: COLMAP extracted no features")
+                    raise InputError("COLMAP extracted no features", path=image_dir / name)
                 out[name] = (keypoints, descriptors)
     return out
 

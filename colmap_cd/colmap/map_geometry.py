@@ -184,7 +184,7 @@ def map_geometry(cache_root: Path, model_dir: Path) -> MapGeometry:
             os.replace(staging, folder)
         except (struct.error, ValueError) as e:  # a file cut short, or not as its headers say
             shutil.rmtree(staging, ignore_errors=True)
-            raise InputError(f"{model_dir}: cannot read the COLMAP model ({e})") from None
+            raise InputError(f"cannot read the COLMAP model ({e})", path=model_dir) from None
         except OSError as e:  # a full disk: nothing half-built stays, and the error names the folder
             shutil.rmtree(staging, ignore_errors=True)
             if e.filename is None:

@@ -34,7 +34,7 @@ def folder_written_atomically(out: Path, overwrite: bool):
     out = Path(out)
     check_output_folder(out, overwrite)
     if not out.parent.is_dir():
-        raise InputError(f"{out.parent}: no such folder")
+        raise InputError("no such folder", path=out.parent)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
         yield tmp

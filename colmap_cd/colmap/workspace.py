@@ -90,8 +90,8 @@ def workspace_lock(ws: Workspace):
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         os.close(fd)
-        raise InputError(f"{ws.database}: another colmap-cd process is working on this workspace; run again "
-                         "when it has finished") from None
+        raise InputError("another colmap-cd process is working on this workspace; run again "
+                         "when it has finished", path=ws.database) from None
     _LOCKS[key] = [fd, 1]
     try:
         yield
@@ -110,10 +110,10 @@ def forget_inherited_locks() -> None:
 
 def _check_model_folder(path: Path) -> None:
     if not path.is_dir():
-        raise InputError(f"{path}: no such model folder")
+        raise InputError("no such model folder", path=path)
     for stem in MODEL_FILES:
         if not ((path / f"{stem}.bin").is_file() or (path / f"{stem}.txt").is_file()):
-            raise InputError(f"{path}: not a COLMAP model ({stem}.bin or {stem}.txt is missing)")
+            raise InputError(f"not a COLMAP model ({stem}.bin or {stem}.txt is missing)", path=path)
 
 
 def read_model(path: Path) -> pycolmap.Reconstruction:
@@ -124,7 +124,7 @@ def read_model(path: Path) -> pycolmap.Reconstruction:
         return pycolmap.Reconstruction(path)
     except Exception as e:  # pycolmap raises plain RuntimeError/ValueError on corrupt files
         first_line = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
-        raise InputError(f"{path}: cannot read the COLMAP model ({first_line})") from None
+        raise InputError(f"cannot read the COLMAP model ({first_line})", path=path) from None
 
 
 def read_model_headers(path: Path) -> ModelHeaders:
@@ -136,7 +136,7 @@ def read_model_headers(path: Path) -> ModelHeaders:
     try:
         headers = read_headers(path)
     except (ValueError, OSError) as e:
-        raise InputError(f"{path}: cannot read the COLMAP model ({e})") from None
+        raise InputError(f"cannot read the COLMAP model ({e})", path=path) from None
     return headers if headers is not None else headers_of(read_model(path))
 
 
@@ -145,14 +145,14 @@ def check_colmap_database(store: Store, root: Path | None = None):
     legacy = legacy_summary(store) if missing else None
     if legacy is not None:
         raise InputError(
-            f"{store.path}: a COLMAP database from before 3.12 ({legacy['images']} images, {legacy['cameras']} "
+            f"a COLMAP database from before 3.12 ({legacy['images']} images, {legacy['cameras']} "
             f"cameras, no rigs or frames); run 'colmap-cd init {root or store.path.parent} --upgrade' to upgrade "
-            "it as COLMAP 3.12+ does (a backup copy is kept)")
+            "it as COLMAP 3.12+ does (a backup copy is kept)", path=store.path)
     if missing:
-        raise InputError(f"{store.path}: not a COLMAP (>= 3.12) database: missing tables "
-                         f"{', '.join(sorted(missing))}")
+        raise InputError(f"not a COLMAP (>= 3.12) database: missing tables "
+                         f"{', '.join(sorted(missing))}", path=store.path)
     if store.user_version() <= 0:
-        raise InputError(f"{store.path}: not a COLMAP database (user_version is 0)")
+        raise InputError("not a COLMAP database (user_version is 0)", path=store.path)
 
 
 def validate(ws: Workspace, store: Store, model: ModelHeaders) -> dict:
@@ -164,9 +164,9 @@ def validate(ws: Workspace, store: Store, model: ModelHeaders) -> dict:
     descriptor_counts = store.descriptor_counts()
     cameras = store.cameras()
     if not ws.images.is_dir():
-        raise InputError(f"{ws.images}: no such image folder")
+        raise InputError("no such image folder", path=ws.images)
     if not model.images:
-        raise InputError(f"{ws.sparse}: the model has no registered images")
+        raise InputError("the model has no registered images", path=ws.sparse)
     for image_id, image in sorted(model.images.items()):
         where = f"{ws.sparse}: image {image_id} {image.name!r}"
         db_image = db_images.get(image_id)
@@ -185,15 +185,15 @@ def validate(ws: Workspace, store: Store, model: ModelHeaders) -> dict:
                 "descriptors in features.h5 and writes only keypoints); extract the map's features with COLMAP's "
                 "feature_extractor, or write the SIFT descriptors into the database's descriptors table")
         if not ws.image_file(image.name).is_file():
-            raise InputError(f"{where}: image file {ws.image_file(image.name)} is missing")
+            raise InputError(f"image file {ws.image_file(image.name)} is missing", path=where)
     for camera_id in sorted({img.camera_id for img in model.images.values()}):
         if camera_id not in model.camera_models:
-            raise InputError(f"{ws.sparse}: image of camera {camera_id}, which the model does not have")
+            raise InputError(f"image of camera {camera_id}, which the model does not have", path=ws.sparse)
         if model.camera_models[camera_id] not in SUPPORTED_CAMERA_MODELS:
-            raise InputError(f"{ws.sparse}: camera {camera_id} uses model {model.camera_models[camera_id]}, which "
-                             f"is not supported (supported: {', '.join(SUPPORTED_CAMERA_MODELS)})")
+            raise InputError(f"camera {camera_id} uses model {model.camera_models[camera_id]}, which "
+                             f"is not supported (supported: {', '.join(SUPPORTED_CAMERA_MODELS)})", path=ws.sparse)
         if camera_id not in cameras:
-            raise InputError(f"{ws.sparse}: camera {camera_id} is not in {ws.database}")
+            raise InputError(f"camera {camera_id} is not in {ws.database}", path=ws.sparse)
     return {"map_images": len(model.images), "points3D": model.num_points3D,
             "cameras": len({img.camera_id for img in model.images.values()})}
 
@@ -214,13 +214,13 @@ def open_workspace(ws: Workspace, require_init: bool = True, readonly: bool = Fa
             validate(ws, store, model)
         version = store.schema_version()
         if require_init and version is None:
-            raise InputError(f"{ws.database}: no cd_ tables; run 'colmap-cd init {ws.root}' first")
+            raise InputError(f"no cd_ tables; run 'colmap-cd init {ws.root}' first", path=ws.database)
         if require_init and version > SCHEMA_VERSION:
-            raise InputError(f"{ws.database}: cd_ schema version {version} is newer than this colmap_cd "
-                             f"supports ({SCHEMA_VERSION}); upgrade colmap_cd")
+            raise InputError(f"cd_ schema version {version} is newer than this colmap_cd "
+                             f"supports ({SCHEMA_VERSION}); upgrade colmap_cd", path=ws.database)
         if require_init and version < SCHEMA_VERSION:
-            raise InputError(f"{ws.database}: cd_ schema version {version} is older than this colmap_cd's "
-                             f"({SCHEMA_VERSION}); run 'colmap-cd init {ws.root}' to migrate it")
+            raise InputError(f"cd_ schema version {version} is older than this colmap_cd's "
+                             f"({SCHEMA_VERSION}); run 'colmap-cd init {ws.root}' to migrate it", path=ws.database)
     except BaseException:
         store.close()
         raise
@@ -270,8 +270,8 @@ def _init_workspace(ws: Workspace, extraction_options: dict | None, upgrade: boo
         if store.schema_version() is not None and extraction_options is not None:
             recorded = json.loads(store.meta().get("feature_extraction", "{}"))
             if recorded != options:
-                raise InputError(f"{ws.database}: already initialised with other feature "
-                                 f"extraction options ({json.dumps(recorded, sort_keys=True)})")
+                raise InputError(f"already initialised with other feature "
+                                 f"extraction options ({json.dumps(recorded, sort_keys=True)})", path=ws.database)
         meta = {"feature_extraction": json.dumps(options, sort_keys=True), "created_by": f"colmap_cd {__version__}"}
         if agreement is not None:
             meta["feature_agreement"] = json.dumps(agreement, sort_keys=True)
@@ -311,5 +311,5 @@ class ImageReader:
             path = self.ws.image_file(name)
         image = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if image is None:
-            raise InputError(f"{path}: missing or unreadable image")
+            raise InputError("missing or unreadable image", path=path)
         return image, name

@@ -18,8 +18,8 @@ def create_or_migrate_schema(store: Store, meta: dict[str, str]) -> str:
     'current'. A newer schema than this toolkit knows is refused."""
     found = store.schema_version()
     if found is not None and found > SCHEMA_VERSION:
-        raise InputError(f"{store.path}: cd_ schema version {found} is newer than this "
-                         f"colmap_cd ({__version__}) supports ({SCHEMA_VERSION}); upgrade colmap_cd")
+        raise InputError(f"cd_ schema version {found} is newer than this "
+                         f"colmap_cd ({__version__}) supports ({SCHEMA_VERSION}); upgrade colmap_cd", path=store.path)
     if found == SCHEMA_VERSION:
         return "current"
     with store.transaction():
@@ -31,8 +31,8 @@ def create_or_migrate_schema(store: Store, meta: dict[str, str]) -> str:
             for version in range(found + 1, SCHEMA_VERSION + 1):
                 script = SQL_DIR / "migrations" / f"{version}.sql"
                 if not script.is_file():
-                    raise InputError(f"{store.path}: no migration from cd_ schema version "
-                                     f"{version - 1} to {version} ({script} is missing)")
+                    raise InputError(f"no migration from cd_ schema version "
+                                     f"{version - 1} to {version} ({script} is missing)", path=store.path)
                 _execute_script(store.conn, script.read_text())
         store.set_meta("schema_version", str(SCHEMA_VERSION))
         store.set_meta("toolkit_version", __version__)

@@ -115,7 +115,7 @@ class Store:
     def __init__(self, path: Path, readonly: bool = False):
         self.path = Path(path)
         if not self.path.is_file():
-            raise InputError(f"{self.path}: no such database")
+            raise InputError("no such database", path=self.path)
         uri = f"file:{self.path}?mode={'ro' if readonly else 'rw'}"
         if os.statvfs(self.path).f_flag & os.ST_RDONLY:
             if not readonly:
@@ -131,7 +131,7 @@ class Store:
                                         check_same_thread=not readonly)
             self.conn.execute("SELECT count(*) FROM sqlite_master").fetchone()
         except sqlite3.DatabaseError as e:
-            raise InputError(f"{self.path}: not an SQLite database ({e})") from None
+            raise InputError(f"not an SQLite database ({e})", path=self.path) from None
         self._in_transaction = False
 
     def close(self):
@@ -241,7 +241,7 @@ class Store:
             return None
         row = self.conn.execute("SELECT value FROM cd_meta WHERE key = 'schema_version'").fetchone()
         if row is None:
-            raise InputError(f"{self.path}: cd_meta has no schema_version")
+            raise InputError("cd_meta has no schema_version", path=self.path)
         return int(row[0])
 
     def set_meta(self, key: str, value: str):

@@ -70,7 +70,7 @@ def upgrade_database(database: Path) -> dict:
     database = Path(database)
     with Store(database, readonly=True) as store:
         if legacy_summary(store) is None:
-            raise InputError(f"{database}: not a COLMAP database from before 3.12 (nothing to upgrade)")
+            raise InputError("not a COLMAP database from before 3.12 (nothing to upgrade)", path=database)
         present = store.tables()
         columns = {t: store.columns(t) for t in CHECKED_TABLES if t in present}
         columns.update({t: cols for t, cols in CHECKED_COLUMNS.items() if t in present})

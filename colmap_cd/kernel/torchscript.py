@@ -19,7 +19,7 @@ from colmap_cd.errors import InputError
 def load_torchscript(path: Path):
     path = Path(path)
     if not path.is_file():
-        raise InputError(f"{path}: no such TorchScript model")
+        raise InputError("no such TorchScript model", path=path)
     try:
         import torch
     except ImportError:
@@ -29,7 +29,7 @@ def load_torchscript(path: Path):
             warnings.simplefilter("ignore", DeprecationWarning)
             model = torch.jit.load(str(path), map_location="cpu")
     except Exception as e:  # torch raises RuntimeError/ValueError with long messages
-        raise InputError(f"{path}: not a TorchScript model ({str(e).strip().splitlines()[0]})") from None
+        raise InputError(f"not a TorchScript model ({str(e).strip().splitlines()[0]})", path=path) from None
     model.eval()
     return model
 

@@ -38,7 +38,7 @@ from colmap_cd.db.store import Store, utc_now
 from colmap_cd.errors import InputError
 from colmap_cd.options import StageOptions, option, resolved_spec
 from colmap_cd.stages.executors import WorkerState
-from colmap_cd.stages.stage import run_stage
+from colmap_cd.stages.stage import require_stage, run_stage
 
 
 @dataclass
@@ -190,11 +190,11 @@ class TorchScriptGlobal:
         out = [None] * len(images_bgr)
         for group, result, _ in forward_by_size(self.model, images_bgr, self.input_size):
             if result.ndim != 2 or result.shape[0] != len(group):
-                raise InputError(f"{self.path}: expected ({len(group)}, D) global descriptors, "
-                                 f"got {tuple(result.shape)}")
+                raise InputError(f"expected ({len(group)}, D) global descriptors, "
+                                 f"got {tuple(result.shape)}", path=self.path)
             values = result.float().numpy()
             if not np.all(np.isfinite(values)):
-                raise InputError(f"{self.path}: the model returned non-finite descriptors")
+                raise InputError("the model returned non-finite descriptors", path=self.path)
             for i, v in zip(group, values):
                 out[i] = _l2(v)
         return out
@@ -262,15 +262,18 @@ def main(ws: Workspace, options: DescribeOptions) -> dict:
     return run_stage(ws, "describe", options, body, identity={"backend_identity": spec})
 
 
-def load_descriptors(store: Store, spec: str | None = None) -> tuple[str, dict[int, np.ndarray]]:
+def load_descriptors(store: Store, spec: str | None = None,
+                     by: str = "localize") -> tuple[str, dict[int, np.ndarray]]:
     """(backend spec, image_id -> (d,) descriptor) of the workspace's global descriptors; with
-    spec None, the backend they were all computed with (an error when there is none or mixed)."""
+    spec None, the backend they were all computed with (an error when there is none or mixed).
+    ``by``: the command that needs them, for the error without them."""
     specs = global_descriptor_backends(store)
     if spec is None:
         if not specs:
-            raise InputError(f"{store.path}: no global descriptors; run 'colmap-cd describe' first")
+            require_stage(store, by, "describe")
+            raise InputError("no global descriptors (describe found no map image)", path=store.path)
         if len(specs) > 1:
-            raise InputError(f"{store.path}: global descriptors of several backends ({', '.join(specs)})")
+            raise InputError(f"global descriptors of several backends ({', '.join(specs)})", path=store.path)
         spec = specs[0]
     return spec, global_descriptors(store, spec)
 

@@ -68,10 +68,10 @@ import numpy as np
 from colmap_cd.colmap.map_geometry import MapGeometry, keypoint_images, map_geometry
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
-from colmap_cd.errors import InputError, MissingStageError
+from colmap_cd.errors import InputError
 from colmap_cd.options import Options, StageOptions, option
 from colmap_cd.stages.aggregate import marked_points
-from colmap_cd.stages.stage import rows_digest, run_stage
+from colmap_cd.stages.stage import require_stage, rows_digest, run_stage
 
 log = logging.getLogger(__name__)
 
@@ -368,8 +368,7 @@ def summarise_changes(ws: Workspace, significant_fraction: float = SIGNIFICANT_F
     store, read = open_workspace(ws, readonly=True, full_model=model is None)
     model = read if model is None else model
     try:
-        if store.results_options("evidence") is None:
-            raise MissingStageError(f"{ws.database}: no 3D point states yet; run 'colmap-cd evidence' first")
+        require_stage(store, "changes", "evidence")
         stale = store.last_finished_run_options("evidence", {}).get("inputs") != inputs_digest(store)
         rows = point_changes(store)
     finally:

@@ -20,11 +20,11 @@ from pathlib import Path
 from colmap_cd.colmap.models import filter_model, observations_of, write_model_atomically
 from colmap_cd.colmap.outputs import check_output_folder
 from colmap_cd.colmap.workspace import Workspace
-from colmap_cd.errors import InputError, MissingStageError
+from colmap_cd.errors import InputError
 from colmap_cd.options import StageOptions, option
 from colmap_cd.stages.aggregate import observation_changes
 from colmap_cd.stages.evidence import point_changes
-from colmap_cd.stages.stage import run_stage
+from colmap_cd.stages.stage import require_stage, run_stage
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +58,7 @@ def main(ws: Workspace, options: ExportOptions) -> dict:
     """Write the filtered model to ``options.output``; returns the counts (also in cd_runs)."""
     out = Path(options.output)
     if out.resolve() == Path(ws.sparse).resolve():
-        raise InputError(f"{out}: refusing to overwrite the workspace's own model")
+        raise InputError("refusing to overwrite the workspace's own model", path=out)
     check_output_folder(out, options.overwrite)
 
     def body(ctx):
@@ -69,9 +69,7 @@ def main(ws: Workspace, options: ExportOptions) -> dict:
             marked = observations_of(model, points)
             ctx.counts["points_changed"] = len(points)
         else:
-            if store.results_options("aggregate") is None:
-                raise MissingStageError(f"{ws.database}: export --include {options.include} needs the results of "
-                                        "aggregate, and there are none; run 'colmap-cd aggregate' first")
+            require_stage(store, f"export --include {options.include}", "aggregate")
             sources = ("direct",) if options.include == "direct" else ("direct", "indirect")
             if options.include == "all" and store.results_options("propagate") is None:
                 log.warning("no change propagation yet: only the observations inside master masks (direct) are "

@@ -99,7 +99,7 @@ class GeometrySemantics:
         lens: Lens = self.lenses[image_id]
         w, h = lens.size
         if image.shape[:2] != (h, w):
-            raise InputError(f"{name}: the image is {image.shape[1]}x{image.shape[0]}, its camera {w}x{h}")
+            raise InputError(f"the image is {image.shape[1]}x{image.shape[0]}, its camera {w}x{h}", path=name)
         centre = -R.T @ t
         ground = self.ground_height(centre)
         if observed is None:  # a query: the map's points around its pose

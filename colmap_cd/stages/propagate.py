@@ -225,11 +225,11 @@ def main(ws: Workspace, options: PropagateOptions) -> dict:
         map_ids = sorted(model.reg_image_ids())
         marks = []  # (image_id, point2D_idx, point3D_id, distance, master_image_id)
         if options.indirect:
-            spec, descriptors = load_descriptors(store)
+            spec, descriptors = load_descriptors(store, by="propagate")
             missing = [i for i in map_ids if i not in descriptors]
             if missing:
-                raise InputError(f"{ws.database}: {len(missing)} map images have no {spec} descriptor "
-                                 f"(first: image {missing[0]}); run 'colmap-cd describe'")
+                raise InputError(f"{len(missing)} map images have no {spec} descriptor "
+                                 f"(first: image {missing[0]}); run 'colmap-cd describe'", path=ws.database)
             _, axes = map_centres_and_axes(ctx.headers, map_ids)
             axis_of = dict(zip(map_ids, axes))
             master_ids = sorted(masters)

@@ -87,7 +87,7 @@ def _poses_from_model(path: Path) -> tuple[list[PoseEntry], dict[str, Intrinsics
                                np.asarray(pose.translation, dtype=np.float64), image_id))
         cam = model.cameras[image.camera_id]
         if cam.model.name not in SUPPORTED_CAMERA_MODELS:
-            raise InputError(f"{path}: camera {cam.camera_id} uses unsupported model {cam.model.name}")
+            raise InputError(f"camera {cam.camera_id} uses unsupported model {cam.model.name}", path=path)
         intrinsics[name] = IntrinsicsEntry(name, cam.model.name, cam.width, cam.height,
                                            np.asarray(cam.params, dtype=np.float64), image_id)
     return poses, intrinsics
@@ -98,7 +98,7 @@ def _image_size(path: Path) -> tuple[int, int]:
     is larger than MAX_IMAGE_PIXELS. The size is read from the header before anything is
     decoded, so a 20,000 x 20,000 image is refused without allocating it."""
     if not path.is_file():
-        raise InputError(f"{path}: no such image")
+        raise InputError("no such image", path=path)
     try:
         with warnings.catch_warnings():  # PIL warns above 89 M pixels; the limit here is ours
             warnings.simplefilter("ignore", PIL.Image.DecompressionBombWarning)
@@ -107,14 +107,14 @@ def _image_size(path: Path) -> tuple[int, int]:
     except PIL.Image.DecompressionBombError:
         width = height = None  # above PIL's own limit, which is above ours
     except (PIL.UnidentifiedImageError, OSError, ValueError, SyntaxError):
-        raise InputError(f"{path}: cannot decode image (corrupt or not an image)") from None
+        raise InputError("cannot decode image (corrupt or not an image)", path=path) from None
     if width is None or width * height > MAX_IMAGE_PIXELS:
         size = "" if width is None else f" ({width}x{height})"
-        raise InputError(f"{path}: the image{size} has more than {MAX_IMAGE_PIXELS:,} pixels; downscale it first")
+        raise InputError(f"the image{size} has more than {MAX_IMAGE_PIXELS:,} pixels; downscale it first", path=path)
     data = np.fromfile(path, dtype=np.uint8)
     image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if image is None:
-        raise InputError(f"{path}: cannot decode image (corrupt or not an image)")
+        raise InputError("cannot decode image (corrupt or not an image)", path=path)
     return image.shape[1], image.shape[0]
 
 
@@ -128,7 +128,7 @@ def add_queries(ws: Workspace, options: QueryBatchOptions) -> QueryBatchResult:
 def _add_queries(ws: Workspace, options: QueryBatchOptions) -> QueryBatchResult:
     images_dir = Path(options.images)
     if not images_dir.is_dir():
-        raise InputError(f"{images_dir}: no such image folder")
+        raise InputError("no such image folder", path=images_dir)
     poses_path = Path(options.poses)
     if poses_path.is_dir():
         poses, model_intrinsics = _poses_from_model(poses_path)
@@ -150,13 +150,13 @@ def _add_queries(ws: Workspace, options: QueryBatchOptions) -> QueryBatchResult:
         for entry in poses:
             where = f"{poses_path}:{entry.line}" if not poses_path.is_dir() else f"{poses_path}: image {entry.name!r}"
             if entry.name in map_names:
-                raise InputError(f"{where}: query {entry.name!r} has the name of a map image")
+                raise InputError(f"query {entry.name!r} has the name of a map image", path=where)
             if entry.name in ingested:
                 result.skipped.append(entry.name)
                 continue
             if entry.name in existing:
-                raise InputError(f"{where}: {entry.name!r} is already an image of {ws.database} "
-                                 "that is neither a map image nor a query")
+                raise InputError(f"{entry.name!r} is already an image of {ws.database} "
+                                 "that is neither a map image nor a query", path=where)
             new.append(entry)
 
         cameras = {}
@@ -168,11 +168,11 @@ def _add_queries(ws: Workspace, options: QueryBatchOptions) -> QueryBatchResult:
                 if (intr.width, intr.height) != (width, height):
                     src = (f"{options.intrinsics}:{intr.line}" if options.intrinsics is not None
                            else f"{poses_path}: camera of {entry.name!r}")
-                    raise InputError(f"{src}: intrinsics say {intr.width}x{intr.height} but "
-                                     f"{path} is {width}x{height}")
+                    raise InputError(f"intrinsics say {intr.width}x{intr.height} but "
+                                     f"{path} is {width}x{height}", path=src)
                 cameras[entry.name] = (intr.camera(), True)
             elif options.intrinsics is not None:
-                raise InputError(f"{options.intrinsics}: no intrinsics for query {entry.name!r}")
+                raise InputError(f"no intrinsics for query {entry.name!r}", path=options.intrinsics)
             else:
                 cameras[entry.name] = (pycolmap.infer_camera_from_image(path), False)
                 result.inferred_cameras.append(entry.name)

@@ -477,7 +477,7 @@ def _query_paths(store: Store, queries: list[int], images: str | None, ws: Works
     for q in queries:
         path = (Path(images) if images else Path(dirs[q])) / validate_image_name(names[q].name, str(ws.database))
         if not path.is_file():
-            raise InputError(f"{path}: query image of the changed area is missing (pass --images)")
+            raise InputError("query image of the changed area is missing (pass --images)", path=path)
         paths[q] = path
     return paths
 

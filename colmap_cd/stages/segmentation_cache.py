@@ -49,7 +49,7 @@ class SegmentationCache:
             if value.min() < 0 or value.max() > 65535:
                 value = np.unique(value, return_inverse=True)[1].reshape(value.shape)
             if value.max() > 65535:
-                raise InputError(f"{self.spec}: more than 65,536 segments in image {image_id}")
+                raise InputError(f"more than 65,536 segments in image {image_id}", path=self.spec)
         ok, png = cv2.imencode(".png", value if value.dtype == np.uint8 else value.astype(np.uint16))
         if not ok:
             raise RuntimeError(f"{self.spec}: image {image_id}'s segmentation could not be encoded as PNG")

@@ -159,15 +159,20 @@ def run_stage(ws: Workspace, stage: str, options: StageOptions, body: Callable[[
         return _run_stage(ws, stage, options, body, identity, skip_unchanged)
 
 
+def require_stage(store: Store, by: str, needed: str) -> None:
+    """A MissingStageError when the stage ``needed`` (of the registry) has no results: what
+    ``by`` names (a command, or what it was asked for) needs them. Every "run X first" is this."""
+    if store.results_options(registry.spec(needed).name) is None:
+        cleared = store.last_finished_run_options(needed) is not None
+        raise MissingStageError(f"{by} needs the results of {needed}, and there are none"
+                                + (" (a later run upstream replaced them)" if cleared else "")
+                                + f"; run 'colmap-cd {needed}' first", path=store.path)
+
+
 def require_results(store: Store, stage: str) -> None:
     """A MissingStageError naming the first stage ``stage`` requires that has no results."""
     for name in registry.spec(stage).requires if stage in registry.BY_NAME else ():
-        if store.results_options(name) is None:
-            cleared = store.last_finished_run_options(name) is not None
-            raise MissingStageError(
-                f"{store.path}: {stage} needs the results of {name}, and there are none"
-                + (" (a later run upstream replaced them)" if cleared else "")
-                + f"; run 'colmap-cd {name}' first")
+        require_stage(store, stage, name)
 
 
 def _run_stage(ws, stage, options, body, identity, skip_unchanged) -> dict:

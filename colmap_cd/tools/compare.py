@@ -79,10 +79,10 @@ def read_image(path: Path) -> np.ndarray:
     """(h, w, 3) uint8 BGR; InputError naming the file when it is missing or not an image."""
     path = Path(path)
     if not path.is_file():
-        raise InputError(f"{path}: no such image")
+        raise InputError("no such image", path=path)
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
-        raise InputError(f"{path}: not a readable image")
+        raise InputError("not a readable image", path=path)
     return image
 
 
@@ -185,13 +185,13 @@ def write_image_atomically(path: Path, image: np.ndarray) -> None:
     left behind; InputError when the folder does not exist or the format is unknown."""
     path = Path(path)
     if not path.parent.is_dir():
-        raise InputError(f"{path.parent}: no such output folder")
+        raise InputError("no such output folder", path=path.parent)
     if path.suffix.lower() not in (".png", ".jpg", ".jpeg"):
-        raise InputError(f"{path}: the output must be .png, .jpg or .jpeg")
+        raise InputError("the output must be .png, .jpg or .jpeg", path=path)
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
     try:
         if not cv2.imwrite(str(tmp), image):
-            raise InputError(f"{path}: could not be written")
+            raise InputError("could not be written", path=path)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)

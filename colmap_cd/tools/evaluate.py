@@ -32,6 +32,7 @@ from colmap_cd.options import Options, json_option, option
 from colmap_cd.stages.aggregate import master_masks
 from colmap_cd.stages.detect import pair_masks
 from colmap_cd.stages.evidence import point_changes
+from colmap_cd.stages.stage import require_stage
 
 POINT_SOURCES = ("direct", "indirect", "pairs", "neighbours")  # cd_point_changes.source
 
@@ -61,9 +62,9 @@ def _ground_truth(gt_dir: Path, name: str, shape) -> np.ndarray:
     path = gt_dir / Path(validate_image_name(name, str(gt_dir))).with_suffix(".png")
     gt = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
     if gt is None:
-        raise InputError(f"{path}: missing or unreadable ground-truth mask")
+        raise InputError("missing or unreadable ground-truth mask", path=path)
     if gt.shape != shape:
-        raise InputError(f"{path}: ground truth is {gt.shape[1]}x{gt.shape[0]}, the mask {shape[1]}x{shape[0]}")
+        raise InputError(f"ground truth is {gt.shape[1]}x{gt.shape[0]}, the mask {shape[1]}x{shape[0]}", path=path)
     return gt
 
 
@@ -82,12 +83,12 @@ def ground_truth(path: Path) -> GroundTruth:
     if path.is_file():
         return GroundTruth(None, path)
     if not path.is_dir():
-        raise InputError(f"{path}: no such ground-truth file or folder")
+        raise InputError("no such ground-truth file or folder", path=path)
     masks = path / "change_masks" if (path / "change_masks").is_dir() else (
         path if any(path.glob("*.png")) else None)
     points = path / "points3D_state.txt" if (path / "points3D_state.txt").is_file() else None
     if masks is None and points is None:
-        raise InputError(f"{path}: neither change masks (change_masks/ or *.png) nor points3D_state.txt")
+        raise InputError("neither change masks (change_masks/ or *.png) nor points3D_state.txt", path=path)
     return GroundTruth(masks, points)
 
 
@@ -120,7 +121,7 @@ def evaluate_masks(ws: Workspace, gt_dir: Path, side: str = EvaluateMasksOptions
         raise InputError("master masks are map-side only (--side map)")
     gt_dir = Path(gt_dir)
     if not gt_dir.is_dir():
-        raise InputError(f"{gt_dir}: no such ground-truth folder")
+        raise InputError("no such ground-truth folder", path=gt_dir)
     store, _ = open_workspace(ws, readonly=True, full_model=False)
     try:
         images, cameras = store.images(), store.cameras()
@@ -138,14 +139,16 @@ def evaluate_masks(ws: Workspace, gt_dir: Path, side: str = EvaluateMasksOptions
     units = []  # (image id, prediction, valid pixels or None)
     if masks == "pair":
         if not pair_rows:
-            raise InputError(f"{ws.database}: no {side}-side pair masks; run 'colmap-cd detect' first")
+            require_stage(store, "evaluate masks", "detect")
+            raise InputError(f"no {side}-side pair masks (no pair was detected)", path=ws.database)
         for _, query_id, map_id, H, mask in pair_rows:
             this, other, Hs = (map_id, query_id, H) if side == "map" else (query_id, map_id, np.linalg.inv(H))
             valid = common_area(this, other, Hs, mask.shape) if region == "common" else None
             units.append((this, mask, valid))
     else:
         if not master_rows:
-            raise InputError(f"{ws.database}: no master masks; run 'colmap-cd aggregate' first")
+            require_stage(store, "evaluate masks --masks master", "aggregate")
+            raise InputError("no master masks (no map image had enough detected pairs)", path=ws.database)
         areas = defaultdict(lambda: None)
         if region == "common":
             for _, query_id, map_id, H, mask in pair_rows:
@@ -177,18 +180,18 @@ def read_point_states(path: Path) -> dict[int, str]:
     """point3D_id -> changed / unchanged / nuisance from a points3D_state.txt file."""
     path = Path(path)
     if not path.is_file():
-        raise InputError(f"{path}: no such file")
+        raise InputError("no such file", path=path)
     states = {}
     for number, line in enumerate(path.read_text().splitlines(), start=1):
         fields = line.split()
         if not fields or fields[0].startswith("#"):
             continue
         if len(fields) < 2 or not fields[0].isdigit() or fields[1] not in GT_STATES:
-            raise InputError(f"{path}:{number}: expected 'point3D_id state ...' with state one of "
-                             f"{', '.join(GT_STATES)}")
+            raise InputError(f"expected 'point3D_id state ...' with state one of "
+                             f"{', '.join(GT_STATES)}", path=path, line=number)
         states[int(fields[0])] = fields[1]
     if not states:
-        raise InputError(f"{path}: no point states in file")
+        raise InputError("no point states in file", path=path)
     return states
 
 
@@ -216,8 +219,8 @@ def evaluate_points(ws: Workspace, gt_file: Path, model=None) -> dict:
         store.close()
     missing = set(model.point3D_ids()) - set(truth)
     if missing:
-        raise InputError(f"{gt_file}: no state for {len(missing)} 3D points of the model "
-                         f"(first: {min(missing)}); is it the ground truth of this map?")
+        raise InputError(f"no state for {len(missing)} 3D points of the model "
+                         f"(first: {min(missing)}); is it the ground truth of this map?", path=gt_file)
     scored = {p for p, s in truth.items() if s != "nuisance"}
     changed = {p for p, s in truth.items() if s == "changed"}
     by_source = defaultdict(set)

@@ -98,7 +98,7 @@ class MapIndex(WorkerState):
             descriptors = {**descriptors, **{i: vlad.describe(self.store.descriptors(i)) for i in missing}}
         self.image_ids = np.array(sorted(i for i in self.model.reg_image_ids() if i in descriptors), np.int64)
         if len(self.image_ids) == 0:
-            raise InputError(f"{database}: no global descriptors for the images of {model_dir}")
+            raise InputError(f"no global descriptors for the images of {model_dir}", path=database)
         self.global_descriptors = np.stack([descriptors[i] for i in self.image_ids])
         self.features = {}
 
@@ -178,22 +178,22 @@ def _query_describer(store: Store, spec: str, options: LocalizeOptions):
     if spec.startswith("vlad:"):
         blob = retrieval_model(store, spec)
         if blob is None:
-            raise InputError(f"{store.path}: no VLAD model stored for {spec}; run 'colmap-cd describe'")
+            raise InputError(f"no VLAD model stored for {spec}; run 'colmap-cd describe'", path=store.path)
         model = VladModel.from_bytes(blob)
         return lambda sift, path: model.describe(sift)
     if not (options.global_backend or "").startswith("torchscript:"):
-        raise InputError(f"{store.path}: map images are described by {spec}; pass --global torchscript:PATH "
-                         "with that model")
+        raise InputError(f"map images are described by {spec}; pass --global torchscript:PATH "
+                         "with that model", path=store.path)
     # The spec names the input size the map images were described at (describe.TorchScriptGlobal).
     input_size = int(spec.rpartition("input_size=")[2]) if "input_size=" in spec else 640
     network = TorchScriptGlobal(Path(options.global_backend.partition(":")[2]), input_size)
     if network.spec != spec:
-        raise InputError(f"{options.global_backend}: not the model the map was described with ({spec})")
+        raise InputError(f"not the model the map was described with ({spec})", path=options.global_backend)
 
     def describe(sift, path):
         image = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if image is None:
-            raise InputError(f"{path}: missing or unreadable image")
+            raise InputError("missing or unreadable image", path=path)
         return network.describe_batch([image])[0]
     return describe
 
@@ -242,12 +242,12 @@ def localize(model_dir: Path, database: Path, images: Path, intrinsics: Path, ou
     relative to ``images``) against the model; write poses and log. Returns counts."""
     images, out = Path(images), Path(out)
     if not images.is_dir():
-        raise InputError(f"{images}: no such image folder")
+        raise InputError("no such image folder", path=images)
     entries = read_intrinsics(Path(intrinsics))
     with Store(database, readonly=True) as store:
         meta = store.meta() if store.schema_version() is not None else {}
         if "feature_extraction" not in meta:
-            raise InputError(f"{database}: no cd_ tables; run 'colmap-cd init' and 'colmap-cd describe' first")
+            raise InputError("no cd_ tables; run 'colmap-cd init' and 'colmap-cd describe' first", path=database)
         spec = options.global_backend if (options.global_backend or "").startswith("vlad") else None
         spec, _ = load_descriptors(store, spec)
         describer = _query_describer(store, spec, options)
@@ -293,11 +293,11 @@ def write_results(out: Path, rows: list[dict]) -> None:
 def read_log(path: Path) -> dict[str, dict]:
     path = Path(path)
     if not path.is_file():
-        raise InputError(f"{path}: no such localisation log (written beside the poses by 'colmap-cd localize')")
+        raise InputError("no such localisation log (written beside the poses by 'colmap-cd localize')", path=path)
     with open(path, newline="") as f:
         reader = csv.DictReader(f, delimiter="\t")
         if tuple(reader.fieldnames or ()) != LOG_COLUMNS:
-            raise InputError(f"{path}: not a colmap-cd localisation log (columns {reader.fieldnames})")
+            raise InputError(f"not a colmap-cd localisation log (columns {reader.fieldnames})", path=path)
         return {r["name"]: r for r in reader}
 
 
@@ -316,7 +316,7 @@ def evaluate_localization(poses: Path, gt: Path, names: set[str] | None = None) 
     if names is not None:
         unknown = sorted(set(names) - set(truth))
         if unknown:
-            raise InputError(f"{gt}: no true pose for {unknown[0]!r}")
+            raise InputError(f"no true pose for {unknown[0]!r}", path=gt)
         truth = {n: truth[n] for n in sorted(names)}
     estimated = {e.name: e for e in read_poses(Path(poses))} if Path(poses).stat().st_size else {}
     log = read_log(log_path(poses))
@@ -324,7 +324,7 @@ def evaluate_localization(poses: Path, gt: Path, names: set[str] | None = None) 
     dist, rot, inliers, seconds = [], [], [], []
     for name, e in truth.items():
         if name not in log:
-            raise InputError(f"{log_path(poses)}: query {name!r} of the ground truth is not in the log")
+            raise InputError(f"query {name!r} of the ground truth is not in the log", path=log_path(poses))
         inliers.append(int(log[name]["num_inliers"]))
         seconds.append(float(log[name]["seconds"]))
         if name in estimated:

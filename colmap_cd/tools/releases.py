@@ -38,11 +38,11 @@ from colmap_cd.colmap.models import filter_model, observations_of
 from colmap_cd.colmap.outputs import folder_written_atomically
 from colmap_cd.colmap.workspace import Workspace, open_workspace, read_model, workspace_lock
 from colmap_cd.db.store import Store, utc_now
-from colmap_cd.errors import InputError, MissingStageError
+from colmap_cd.errors import InputError
 from colmap_cd.options import Options, StageOptions, json_option, option
 from colmap_cd.stages.evidence import point_changes, significant_images
 from colmap_cd.stages.export import ExportOptions, changed_points
-from colmap_cd.stages.stage import run_stage
+from colmap_cd.stages.stage import require_stage, run_stage
 
 log = logging.getLogger(__name__)
 
@@ -121,9 +121,7 @@ def main(ws: Workspace, options: ReleaseOptions) -> dict:
 
 
 def _require_evidence(ws: Workspace, store: Store) -> None:
-    if store.results_options("evidence") is None:
-        raise MissingStageError(f"{ws.database}: release needs the results of evidence, and there are none; "
-                                "run 'colmap-cd evidence' first")
+    require_stage(store, "release", "evidence")
 
 
 def _release(ctx, options: ReleaseOptions, remapped: dict | None, merged: Path | None) -> None:
@@ -181,7 +179,7 @@ def version_records(store: Store, base: dict, version: int) -> dict:
     by_version = {r.version: r for r in read_releases(store)}
     if version != 0 and version not in by_version:
         known = ", ".join(str(v) for v in sorted(by_version)) or "none"
-        raise InputError(f"{store.path}: no map version {version} (versions: 0, the workspace's model; {known})")
+        raise InputError(f"no map version {version} (versions: 0, the workspace's model; {known})", path=store.path)
     chain = []
     while version != 0:
         chain.append(version)
@@ -228,16 +226,16 @@ def write_version(store: Store, base: dict, version: int, out: Path, overwrite: 
     release = next((r for r in read_releases(store) if r.version == version), None)
     records = version_records(store, base, version)
     if release is not None and records_digest(records) != release.manifest["records_digest"]:
-        raise InputError(f"{store.path}: map version {version} does not rebuild as released (the stored changes "
-                         "do not give its records' digest)")
+        raise InputError(f"map version {version} does not rebuild as released (the stored changes "
+                         "do not give its records' digest)", path=store.path)
     model = records_model(records)
     with folder_written_atomically(out, overwrite) as tmp:
         model.write_binary(str(tmp))
         if release is not None:
             written = {f: hashlib.sha256((tmp / f).read_bytes()).hexdigest() for f in release.manifest["checksums"]}
             if written != release.manifest["checksums"]:
-                raise InputError(f"{store.path}: map version {version} rebuilt into other model files than the "
-                                 "released ones (checksums differ)")
+                raise InputError(f"map version {version} rebuilt into other model files than the "
+                                 "released ones (checksums differ)", path=store.path)
             (tmp / "manifest.json").write_text(json.dumps({**release.manifest, "created_at": release.created_at,
                                                            "status": release.status}, indent=1, sort_keys=True) + "\n")
             (tmp / "changelog.json").write_text(json.dumps(release.changelog, indent=1, sort_keys=True) + "\n")
@@ -269,15 +267,15 @@ def _base_records(ws: Workspace, store: Store, model: pycolmap.Reconstruction | 
     base = model_records(model if model is not None else read_model(ws.sparse))
     releases = read_releases(store)
     if releases and releases[0].manifest["base"]["records_digest"] != records_digest(base):
-        raise InputError(f"{ws.sparse}: the workspace's model is not the one the map versions were released from "
-                         "(its records' digest differs); its versions cannot be rebuilt")
+        raise InputError("the workspace's model is not the one the map versions were released from "
+                         "(its records' digest differs); its versions cannot be rebuilt", path=ws.sparse)
     return base
 
 
 def checkout(ws: Workspace, version: int, out: Path, overwrite: bool = False) -> Release | None:
     """Write map version ``version`` as a COLMAP model folder ``out``."""
     if Path(out).resolve() == Path(ws.sparse).resolve():
-        raise InputError(f"{out}: refusing to overwrite the workspace's own model")
+        raise InputError("refusing to overwrite the workspace's own model", path=out)
     store, _ = open_workspace(ws, readonly=True, full_model=False)
     try:
         return write_version(store, _base_records(ws, store), version, Path(out), overwrite)
@@ -292,8 +290,8 @@ def rollback(ws: Workspace, version: int) -> list[int]:
         try:
             current = current_release(store)
             if version >= current:
-                raise InputError(f"{ws.root}: map version {version} is not older than the current one ({current}); "
-                                 "rollback goes back to an earlier version")
+                raise InputError(f"map version {version} is not older than the current one ({current}); "
+                                 "rollback goes back to an earlier version", path=ws.root)
             base = _base_records(ws, store)
             version_records(store, base, version)  # it exists
             with store.transaction():

@@ -76,12 +76,12 @@ def parse_localization(specs, gt: Path | None) -> tuple:
         if not sep or not label or not path:
             raise InputError(f"--localization {spec!r}: expected LABEL=RESULTS.txt")
         if not Path(path).is_file():
-            raise InputError(f"{path}: no such localisation results file")
+            raise InputError("no such localisation results file", path=path)
         out.append((label, Path(path)))
     if out and gt is None:
         raise InputError("--localization needs --localization-gt (the true poses)")
     if gt is not None and not Path(gt).is_file():
-        raise InputError(f"{gt}: no such true poses file")
+        raise InputError("no such true poses file", path=gt)
     return tuple(out)
 
 
@@ -368,7 +368,7 @@ def write_report(ws: Workspace, options: ReportOptions) -> dict:
     out = Path(options.out)
     check_output_folder(out, options.overwrite)
     if not out.parent.is_dir():
-        raise InputError(f"{out.parent}: no such folder")
+        raise InputError("no such folder", path=out.parent)
     truth = ground_truth(options.gt) if options.gt is not None else None
     gt_masks, gt_points = (truth.masks, truth.points) if truth is not None else (None, None)
     localization = [(label, evaluate_localization(path, options.localization_gt))

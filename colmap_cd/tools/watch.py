@@ -111,7 +111,7 @@ class _WatcherLock:
             fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(self.fd)
-            raise InputError(f"{self.path}: another watcher is running on this workspace") from None
+            raise InputError("another watcher is running on this workspace", path=self.path) from None
         return self
 
     def __exit__(self, *exc):
@@ -123,9 +123,9 @@ def watch(ws: Workspace, inbox: Path, options: WatchOptions, report=print) -> in
     ``report`` gets one line per batch. Returns the number of batches done."""
     inbox = Path(inbox)
     if not inbox.is_dir():
-        raise InputError(f"{inbox}: no such inbox folder")
+        raise InputError("no such inbox folder", path=inbox)
     if not Path(ws.database).is_file():
-        raise InputError(f"{ws.database}: no such database")
+        raise InputError("no such database", path=ws.database)
     stop = {"asked": False}
 
     def on_term(signum, frame):
@@ -178,8 +178,10 @@ def _process(ws: Workspace, inbox: Path, folder: Path, options: WatchOptions, ch
     except InputError as e:
         shutil.rmtree(ws.root / QUERIES / folder.name, ignore_errors=True)
         target = _moved(folder, inbox / FAILED)
-        (target.parent / f"{target.name}.error.txt").write_text(f"{e}\n")
-        report(f"{folder.name}: failed ({e}) -> {target}")
+        # The error names the batch's files where they were; they are in failed/ now.
+        message = str(e).replace(f"{folder}{os.sep}", f"{target}{os.sep}")
+        (target.parent / f"{target.name}.error.txt").write_text(f"{message}\n")
+        report(f"{folder.name}: failed ({message}) -> {target}")
         return False
     _moved(folder, inbox / DONE)
     s = result["summary"]
@@ -198,7 +200,7 @@ def _kept_images(ws: Workspace, folder: Path) -> Path:
         return kept
     source = folder / "images"
     if not source.is_dir():
-        raise InputError(f"{source}: no such image folder")
+        raise InputError("no such image folder", path=source)
     partial = kept.parent.parent / f".{folder.name}.partial"
     shutil.rmtree(partial, ignore_errors=True)
     shutil.copytree(source, partial / "images", copy_function=_link_or_copy)

@@ -58,7 +58,7 @@ class LabelMaps:
     def __init__(self, folder: Path):
         self.folder = Path(folder)
         if not self.folder.is_dir():
-            raise InputError(f"{self.folder}: no such label map folder")
+            raise InputError("no such label map folder", path=self.folder)
         self.spec = f"labels:{self.folder.resolve()}"  # one folder, however it was spelt
 
     def path(self, name: str) -> Path:
@@ -80,12 +80,12 @@ class LabelMaps:
         # Checked first: OpenCV logs its own warning line for a file that is not there.
         labels = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
         if labels is None:
-            raise InputError(f"{path}: missing or unreadable label map")
+            raise InputError("missing or unreadable label map", path=path)
         if labels.ndim != 2 or labels.dtype != np.uint8:
-            raise InputError(f"{path}: label maps must be single-channel uint8, got {labels.dtype} {labels.shape}")
+            raise InputError(f"label maps must be single-channel uint8, got {labels.dtype} {labels.shape}", path=path)
         if labels.shape != image.shape[:2]:
-            raise InputError(f"{path}: label map is {labels.shape[1]}x{labels.shape[0]}, the image "
-                             f"{image.shape[1]}x{image.shape[0]}")
+            raise InputError(f"label map is {labels.shape[1]}x{labels.shape[0]}, the image "
+                             f"{image.shape[1]}x{image.shape[0]}", path=path)
         return labels
 
 
@@ -114,7 +114,8 @@ class TorchScriptSemantics:
         out = [None] * len(images)
         for group, logits, (h, w) in forward_by_size(self.model, images, self.input_size):
             if logits.ndim != 4 or logits.shape[:2] != (len(group), 150):
-                raise InputError(f"{self.path}: expected ({len(group)}, 150, h, w) logits, got {tuple(logits.shape)}")
+                raise InputError(f"expected ({len(group)}, 150, h, w) logits, got {tuple(logits.shape)}",
+                                 path=self.path)
             logits = torch.nn.functional.interpolate(logits, size=(h, w), mode="bilinear", align_corners=False)
             for i, labels in zip(group, logits.argmax(1).to(torch.uint8).numpy()):
                 out[i] = labels

@@ -108,8 +108,8 @@ class TorchScriptSegments:
             if seg.ndim == 4:
                 seg = seg.argmax(1)
             if seg.ndim != 3 or seg.shape[0] != len(group):
-                raise InputError(f"{self.path}: expected ({len(group)}, h, w) segment ids or ({len(group)}, K, h, w) "
-                                 f"scores, got {tuple(seg.shape)}")
+                raise InputError(f"expected ({len(group)}, h, w) segment ids or ({len(group)}, K, h, w) "
+                                 f"scores, got {tuple(seg.shape)}", path=self.path)
             for i, ids in zip(group, seg.to(torch.int32).numpy()):
                 out[i] = cv2.resize(ids, (w, h), interpolation=cv2.INTER_NEAREST)
         return out
