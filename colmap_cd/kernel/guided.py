@@ -6,7 +6,6 @@ to unrelated positions), optionally over a 3 x 3 search around it.
 
 from __future__ import annotations
 
-import threading
 from dataclasses import dataclass
 
 import cv2
@@ -14,9 +13,6 @@ import numpy as np
 
 from colmap_cd.kernel.lens import ImageTransfer
 from colmap_cd.kernel.pair_inputs import DetectOptions, SideInputs
-
-# One OpenCV SIFT per thread: a dask worker runs several work units at once, one per thread.
-_THREAD = threading.local()
 
 
 def _sift_at(gray: np.ndarray, frames: np.ndarray, octave_shift: float = 0.0) -> np.ndarray:
@@ -31,9 +27,7 @@ def _sift_at(gray: np.ndarray, frames: np.ndarray, octave_shift: float = 0.0) ->
     layer (blurred up to 2^octave_shift times more than the frame's scale), where the
     descriptor's window has a quarter of the pixels (its cost grows with sigma^2 in an octave).
     """
-    sift = getattr(_THREAD, "sift", None)
-    if sift is None:
-        sift = _THREAD.sift = cv2.SIFT_create()
+    sift = cv2.SIFT_create()  # 0.4 us: one per call, nothing shared between threads
     out = np.zeros((len(frames), 128), np.float32)
     if len(frames) == 0:
         return out

@@ -16,6 +16,7 @@ import sys
 import threading
 import uuid
 from dataclasses import dataclass
+from functools import partial
 from typing import Callable, Iterator
 
 from threadpoolctl import threadpool_limits
@@ -51,9 +52,6 @@ class LocalExecutor:
     """Forked processes on this machine (the parent's imports and read-only state come along),
     ``num_workers`` of them (0: every core); with one worker, or few items, this process."""
 
-    # The one worker slot of a process: (task, state, BLAS limiter), set by _start.
-    _slot: tuple | None = None
-
     def __init__(self, num_workers: int = 0):
         self.num_workers = num_workers or os.cpu_count() or 1
 
@@ -61,17 +59,17 @@ class LocalExecutor:
             unit: str = "item", desc: str = "", chunksize: int = 2) -> Iterator:
         """Yield ``task(state, item)`` for every item, in any order, with a progress bar."""
         use_pool = self.num_workers > 1 and len(items) >= MIN_ITEMS_FOR_POOL
-        pool = None
+        pool, slot = None, None
         bar = tqdm(total=len(items), desc=desc, unit=unit, disable=not progress)
         try:
             if use_pool:
+                key = uuid.uuid4().hex
                 pool = multiprocessing.get_context("fork").Pool(
-                    self.num_workers, initializer=LocalExecutor._start_pool_worker,
-                    initargs=(task, make_state, os.getpid()))
-                results = pool.imap_unordered(LocalExecutor._run_unit, items, chunksize=chunksize)
+                    self.num_workers, initializer=_start_pool_worker, initargs=(key, task, make_state, os.getpid()))
+                results = pool.imap_unordered(partial(_run_pool_unit, key), items, chunksize=chunksize)
             else:
-                LocalExecutor._start(task, make_state, False)
-                results = map(LocalExecutor._run_unit, items)
+                slot = _WorkerSlot.start(task, make_state, single_threaded=False)
+                results = map(slot.run, items)
             for result in results:
                 bar.update(1)
                 yield result
@@ -83,51 +81,65 @@ class LocalExecutor:
             bar.close()
             if pool is not None:  # an error or an interrupt: stop the workers
                 pool.terminate()
-            LocalExecutor._stop()
+            if slot is not None:
+                slot.close()
 
-    @staticmethod
-    def _start(task: Callable, make_state: Callable[[], WorkerState], single_threaded: bool) -> None:
-        # One BLAS thread per process when the processes already use every core; kept for the
-        # worker's life (the limiter restores the old limits when collected).
+
+@dataclass
+class _WorkerSlot:
+    """One map()'s task and the state a worker built for it (or the error building it raised,
+    raised from each work unit instead: an initialiser that raises makes a pool start new
+    workers for ever), with the BLAS limiter kept for the worker's life."""
+
+    task: Callable
+    state: WorkerState | Exception
+    limiter: object = None
+
+    @classmethod
+    def start(cls, task: Callable, make_state: Callable[[], WorkerState], single_threaded: bool) -> "_WorkerSlot":
+        # One BLAS thread per process when the processes already use every core (the limiter
+        # restores the old limits when collected).
         limiter = threadpool_limits(1) if single_threaded else None
         try:
             state = make_state()
         except Exception as e:  # noqa: BLE001
-            # Raised from each work unit instead: an initialiser that raises makes a pool start
-            # new workers for ever.
             state = e
-        LocalExecutor._slot = (task, state, limiter)
+        return cls(task, state, limiter)
 
-    @staticmethod
-    def _start_pool_worker(task: Callable, make_state: Callable[[], WorkerState], parent_pid: int) -> None:
-        # pycolmap installs glog's failure handler, which prints a stack trace on SIGTERM; the
-        # pool terminates its workers with SIGTERM after an error, and the user should see only
-        # the error. Ctrl-C reaches the whole process group: the driver stops the pool, and a
-        # worker would only print its own traceback.
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        forget_inherited_locks()
-        # The kernel kills this worker when its parent dies (Linux): a pool's workers would
-        # otherwise go on with their queue after the driver was killed.
-        if sys.platform.startswith("linux"):
-            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
-        if os.getppid() != parent_pid:  # the parent died before prctl
-            os._exit(1)
-        LocalExecutor._start(task, make_state, True)
+    def run(self, item):
+        if isinstance(self.state, Exception):
+            raise self.state
+        return self.task(self.state, item)
 
-    @staticmethod
-    def _run_unit(item):
-        task, state, _ = LocalExecutor._slot
-        if isinstance(state, Exception):
-            raise state
-        return task(state, item)
+    def close(self) -> None:
+        if isinstance(self.state, WorkerState):
+            self.state.close()
 
-    @staticmethod
-    def _stop() -> None:
-        slot = LocalExecutor._slot
-        if slot is not None and isinstance(slot[1], WorkerState):
-            slot[1].close()
-        LocalExecutor._slot = None
+
+# In a pool's worker process: its slot for each map() it serves, by the map's key (a worker
+# process serves one pool, and a pool one map).
+_POOL_SLOTS: dict[str, _WorkerSlot] = {}
+
+
+def _start_pool_worker(key: str, task: Callable, make_state: Callable[[], WorkerState], parent_pid: int) -> None:
+    # pycolmap installs glog's failure handler, which prints a stack trace on SIGTERM; the
+    # pool terminates its workers with SIGTERM after an error, and the user should see only
+    # the error. Ctrl-C reaches the whole process group: the driver stops the pool, and a
+    # worker would only print its own traceback.
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    forget_inherited_locks()
+    # The kernel kills this worker when its parent dies (Linux): a pool's workers would
+    # otherwise go on with their queue after the driver was killed.
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() != parent_pid:  # the parent died before prctl
+        os._exit(1)
+    _POOL_SLOTS[key] = _WorkerSlot.start(task, make_state, single_threaded=True)
+
+
+def _run_pool_unit(key: str, item):
+    return _POOL_SLOTS[key].run(item)
 
 
 @dataclass
