@@ -14,7 +14,7 @@ import os
 import sqlite3
 from pathlib import Path
 
-from colmap_cd.db.store import RESETS, RESULT_SETS, Store
+from colmap_cd.db.store import RESETS, RESULT_SETS, Store, storage_faults
 
 
 def create_staging(store: Store, path: Path, tables: dict[str, list], resets: list[str], header: dict) -> None:
@@ -25,27 +25,28 @@ def create_staging(store: Store, path: Path, tables: dict[str, list], resets: li
     path = Path(path)
     partial_path = path.with_name(path.name + ".part")
     partial_path.unlink(missing_ok=True)
-    conn = sqlite3.connect(partial_path, isolation_level=None)
-    try:
-        conn.execute("ATTACH DATABASE ? AS ws", (str(store.path),))
-        conn.execute("BEGIN")
-        conn.execute("CREATE TABLE cd_staging (key TEXT PRIMARY KEY NOT NULL, value TEXT NOT NULL)")
-        conn.executemany("INSERT INTO cd_staging VALUES (?, ?)",
-                         [(k, json.dumps(v, sort_keys=True)) for k, v in header.items()])
-        for table, replaced in tables.items():
-            for (sql,) in store.conn.execute("SELECT sql FROM sqlite_master WHERE tbl_name = ? AND sql IS NOT NULL"
-                                            " ORDER BY type DESC", (table,)):
-                conn.execute(sql)
-            if None in replaced:
-                continue
-            keep = " AND ".join(f"NOT ({c})" for c in replaced) or "1"
-            conn.execute(f"INSERT INTO main.{table} SELECT * FROM ws.{table} WHERE {keep}")  # noqa: S608
-        for name in resets:
-            table, _, _, assign, where = RESETS[name]
-            conn.execute(f"UPDATE main.{table} SET {assign} WHERE {where}")  # noqa: S608
-        conn.execute("COMMIT")
-    finally:
-        conn.close()
+    with storage_faults(store.path):
+        conn = sqlite3.connect(partial_path, isolation_level=None)
+        try:
+            conn.execute("ATTACH DATABASE ? AS ws", (str(store.path),))
+            conn.execute("BEGIN")
+            conn.execute("CREATE TABLE cd_staging (key TEXT PRIMARY KEY NOT NULL, value TEXT NOT NULL)")
+            conn.executemany("INSERT INTO cd_staging VALUES (?, ?)",
+                             [(k, json.dumps(v, sort_keys=True)) for k, v in header.items()])
+            for table, replaced in tables.items():
+                for (sql,) in store.conn.execute("SELECT sql FROM sqlite_master WHERE tbl_name = ? AND sql IS NOT NULL"
+                                                " ORDER BY type DESC", (table,)):
+                    conn.execute(sql)
+                if None in replaced:
+                    continue
+                keep = " AND ".join(f"NOT ({c})" for c in replaced) or "1"
+                conn.execute(f"INSERT INTO main.{table} SELECT * FROM ws.{table} WHERE {keep}")  # noqa: S608
+            for name in resets:
+                table, _, _, assign, where = RESETS[name]
+                conn.execute(f"UPDATE main.{table} SET {assign} WHERE {where}")  # noqa: S608
+            conn.execute("COMMIT")
+        finally:
+            conn.close()
     os.replace(partial_path, path)
 
 

@@ -24,7 +24,7 @@ from typing import NamedTuple
 import numpy as np
 import pycolmap
 
-from colmap_cd.errors import InputError
+from colmap_cd.errors import InputError, StorageError
 from colmap_cd.kernel.poses import quaternions_to_rotations
 
 SCHEMA_VERSION = 4
@@ -60,6 +60,25 @@ RESETS = {
                       "status IN ('aligned', 'rejected')"),
     "pairs_detected": ("cd_pairs", "pair_id", ("status",), "status = 'aligned'", "status = 'detected'"),
 }
+
+
+# SQLite's result codes of a database that cannot take more writes (a full disk or quota, a
+# read-only file, an I/O error); Python 3.10's sqlite3 names no codes, only the messages.
+STORAGE_CODES = ("SQLITE_FULL", "SQLITE_READONLY", "SQLITE_IOERR")
+STORAGE_MESSAGES = ("database or disk is full", "attempt to write a readonly database", "disk I/O error")
+
+
+@contextlib.contextmanager
+def storage_faults(path: Path):
+    """SQLite's errors of a database that cannot take more writes raised as StorageError
+    naming ``path`` (the workspace's database); any other error as it is."""
+    try:
+        yield
+    except sqlite3.OperationalError as e:
+        name = getattr(e, "sqlite_errorname", "") or ""
+        if name.startswith(STORAGE_CODES) or (not name and any(m in str(e) for m in STORAGE_MESSAGES)):
+            raise StorageError(str(e), path=path) from e
+        raise
 
 
 def utc_now() -> str:
@@ -153,17 +172,18 @@ class Store:
         if self._in_transaction:
             yield
             return
-        self.conn.execute("BEGIN IMMEDIATE")
-        self._in_transaction = True
-        try:
-            yield
-        except BaseException:
-            self._rollback()
-            raise
-        else:
-            self.conn.execute("COMMIT")
-        finally:
-            self._in_transaction = False
+        with storage_faults(self.path):
+            self.conn.execute("BEGIN IMMEDIATE")
+            self._in_transaction = True
+            try:
+                yield
+            except BaseException:
+                self._rollback()
+                raise
+            else:
+                self.conn.execute("COMMIT")
+            finally:
+                self._in_transaction = False
 
     # --- COLMAP's tables -------------------------------------------------------------------
 

@@ -52,7 +52,7 @@ import pycolmap
 from colmap_cd.colmap.models import filter_model, observations_of, write_model_atomically
 from colmap_cd.colmap.outputs import check_output_folder
 from colmap_cd.colmap.workspace import Workspace
-from colmap_cd.db.store import CAMERA_SENSOR, Store
+from colmap_cd.db.store import CAMERA_SENSOR, Store, storage_faults
 from colmap_cd.errors import DegenerateError, InputError
 from colmap_cd.formats import validate_image_name
 from colmap_cd.kernel.matching import mutual_ratio_matches
@@ -487,25 +487,26 @@ def copy_images_to(store: Store, database: Path, image_ids) -> None:
     one): their cameras, rigs, frames, keypoints and descriptors (remap's scratch database)."""
     ids = sorted({int(i) for i in image_ids})
     marks = ",".join("?" * len(ids))
-    store.conn.execute("ATTACH DATABASE ? AS scratch", (str(database),))
-    try:
-        store.conn.execute("BEGIN")
-        frames = f"SELECT frame_id FROM frame_data WHERE data_id IN ({marks}) AND sensor_type = {CAMERA_SENSOR}"
-        rigs = f"SELECT rig_id FROM frames WHERE frame_id IN ({frames})"
-        for table, where in (
-                ("cameras", f"camera_id IN (SELECT camera_id FROM images WHERE image_id IN ({marks}))"),
-                ("rigs", f"rig_id IN ({rigs})"), ("rig_sensors", f"rig_id IN ({rigs})"),
-                ("frames", f"frame_id IN ({frames})"), ("frame_data", f"frame_id IN ({frames})"),
-                ("images", f"image_id IN ({marks})"), ("keypoints", f"image_id IN ({marks})"),
-                ("descriptors", f"image_id IN ({marks})")):
-            # Named columns: a database upgraded from before COLMAP 3.12 keeps its old column
-            # order and extra columns (images.prior_qw, ...), the scratch database has 3.12's.
-            cols = ", ".join(r[1] for r in store.conn.execute(f"PRAGMA scratch.table_info({table})"))
-            store.conn.execute(f"INSERT INTO scratch.{table} ({cols}) SELECT {cols} FROM main.{table}"  # noqa: S608
-                               f" WHERE {where}", ids * (where.count("?") // len(ids)))
-        store.conn.execute("COMMIT")
-    except BaseException:
-        store._rollback()
-        raise
-    finally:
-        store.conn.execute("DETACH DATABASE scratch")
+    with storage_faults(Path(database)):
+        store.conn.execute("ATTACH DATABASE ? AS scratch", (str(database),))
+        try:
+            store.conn.execute("BEGIN")
+            frames = f"SELECT frame_id FROM frame_data WHERE data_id IN ({marks}) AND sensor_type = {CAMERA_SENSOR}"
+            rigs = f"SELECT rig_id FROM frames WHERE frame_id IN ({frames})"
+            for table, where in (
+                    ("cameras", f"camera_id IN (SELECT camera_id FROM images WHERE image_id IN ({marks}))"),
+                    ("rigs", f"rig_id IN ({rigs})"), ("rig_sensors", f"rig_id IN ({rigs})"),
+                    ("frames", f"frame_id IN ({frames})"), ("frame_data", f"frame_id IN ({frames})"),
+                    ("images", f"image_id IN ({marks})"), ("keypoints", f"image_id IN ({marks})"),
+                    ("descriptors", f"image_id IN ({marks})")):
+                # Named columns: a database upgraded from before COLMAP 3.12 keeps its old column
+                # order and extra columns (images.prior_qw, ...), the scratch database has 3.12's.
+                cols = ", ".join(r[1] for r in store.conn.execute(f"PRAGMA scratch.table_info({table})"))
+                store.conn.execute(f"INSERT INTO scratch.{table} ({cols}) SELECT {cols} FROM main.{table}"  # noqa: S608
+                                   f" WHERE {where}", ids * (where.count("?") // len(ids)))
+            store.conn.execute("COMMIT")
+        except BaseException:
+            store._rollback()
+            raise
+        finally:
+            store.conn.execute("DETACH DATABASE scratch")
