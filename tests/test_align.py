@@ -1,7 +1,6 @@
 """QMALIGN on the sample street: alignments checked against the scene's geometry, reasons for
 rejections, re-runs, option changes and resuming an interrupted run."""
 
-import json
 
 import numpy as np
 import pytest
@@ -82,10 +81,9 @@ def test_interrupted_run_resumes_where_it_stopped(aligned_street, copy_workspace
     done = [p for p, (status, _) in partial.items() if status != "selected"]
     assert len(done) == 64  # four full batches of 16 were committed
     with Store(ws.database) as s:
-        stage, status, counts = s.conn.execute(
-            "SELECT stage, status, counts FROM cd_runs ORDER BY run_id DESC LIMIT 1").fetchone()
-    counts = json.loads(counts)
-    assert (stage, status) == ("align", "failed") and counts["aligned"] + counts["rejected"] == 64
+        last = s.runs()[-1]
+    counts = last["counts"]
+    assert (last["stage"], last["status"]) == ("align", "failed") and counts["aligned"] + counts["rejected"] == 64
     monkeypatch.setattr(align, "align_features", real)
     counts = align.main(ws, AlignOptions(progress=False, num_workers=1))
     assert counts["pairs"] == len(reference) - 64

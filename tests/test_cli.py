@@ -88,7 +88,7 @@ def test_pairs_align_and_detect_commands_do_the_work(aligned_street, copy_worksp
     probed = f"; {rejected} rejected pairs probed by their VPS poses" if rejected else ""
     assert code == 0 and out.strip() == f"detected changes in {aligned} of {aligned} aligned pairs to do{probed}"
     with Store(ws.database) as s:
-        assert len(s.conn.execute("SELECT * FROM cd_probes").fetchall()) == rejected
+        assert s.count_rows("cd_probes") == rejected
     code, out, err = _run(capsys, "align", ws.root, "--min-inliers", "2", "--quiet")
     assert code == 2 and err.strip() == "colmap-cd: error: --min-inliers must be at least 4, got 2"
     with pytest.raises(SystemExit) as e:

@@ -9,6 +9,7 @@ from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
 from colmap_cd.options import StageOptions, option
 from colmap_cd.registry import downstream
+from colmap_cd.stages.aggregate import observation_changes
 from colmap_cd.stages.executors import WorkerState
 from colmap_cd.stages.stage import invalidate, run_stage
 
@@ -46,9 +47,7 @@ def test_dependency_chain():
 def _table_counts(ws):
     with Store(ws.database) as s:
         counts = s.table_counts()
-        counts["direct"], counts["indirect"] = (s.conn.execute(
-            "SELECT count(*) FROM cd_observation_changes WHERE source = ?", (src,)).fetchone()[0]
-            for src in ("direct", "indirect"))
+        counts["direct"], counts["indirect"] = (len(observation_changes(s, src)) for src in ("direct", "indirect"))
         counts["detected"] = len(s.pairs("detected"))
     return counts
 

@@ -75,7 +75,7 @@ def test_an_interrupted_align_with_other_options_keeps_detect_and_resumes(propag
                 "SELECT * FROM cd_master_masks", "SELECT * FROM cd_point_changes")
     assert query_rows(ws.database, compared) == query_rows(reference.database, compared)
     with Store(ws.database) as s:
-        assert not s.conn.execute("SELECT count(*) FROM cd_feature_votes").fetchone()[0]  # replaced: cleared
+        assert not s.count_rows("cd_feature_votes")  # replaced: cleared
         assert s.results_options("detect") is None and s.results_options("align")["min_inliers"] == 81
 
 
@@ -155,7 +155,7 @@ def test_ctrl_c_is_exit_130_without_worker_tracebacks(aligned_street, copy_works
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline:  # until the workers have detected a first batch of pairs
         with Store(ws.database, readonly=True) as s:
-            if s.conn.execute("SELECT count(*) FROM cd_pair_masks").fetchone()[0]:
+            if s.count_rows("cd_pair_masks"):
                 break
         time.sleep(0.1)
     assert proc.poll() is None  # about 120 pairs are left to do
