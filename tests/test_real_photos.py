@@ -30,11 +30,11 @@ def test_the_defaults_find_a_poster_on_real_photos_the_papers_gates_miss(fountai
     row = one_set(DATA, "fountain-P11", work, 3, None, subset=SUBSET)
     assert (row["map"], row["queries"], row["registered"]) == (5, 2, 5) and row["localized"] == 2
     assert row["vps_error_m"] < 0.1  # the localiser on real photos: centimetres
-    # Measured with co-visibility (max 10 pairs): 7 pairs, 7 aligned, 601 changed points; P / R
-    # 0.980 / 0.970, 0.41 % of the points marked on the unchanged photos (the benchmark's 7 / 4
-    # split: 0.998 / 0.980, 0.02 %).
-    assert row["aligned"] >= 2 and row["changed_points"] > 100
-    assert row["precision"] >= 0.8 and row["recall"] >= 0.6
+    # Measured with the defaults (2026-12-20): 6 pairs aligned, 613 changed points, P / R 0.980 /
+    # 0.966, 0.40 % of the points marked on the unchanged photos, 0 of 229 car points (the
+    # benchmark's 7 / 4 split: 0.998 / 0.971, 0.02 %).
+    assert row["aligned"] >= 2 and row["changed_points"] > 500
+    assert row["precision"] >= 0.93 and row["recall"] >= 0.92
     assert row["unchanged_marked"] < 0.01
     if row["car_points"]:  # a parked car in one query is not a change of the map
         assert row["car_marked"] < 0.1
