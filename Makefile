@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 SAMPLE := sample_reconstructions/street_small
 
-.PHONY: install demo test check benchmark clean-sample
+.PHONY: install demo test check durations benchmark clean-sample
 
 install: $(STAMP)
 
@@ -23,13 +23,19 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/colmap-cd demo $(SAMPLE)
 
+# Every test; the slowest 25 durations at the end.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=25
 
-# The inner loop: the linter, unit tests and one small end-to-end batch, a few minutes on 2 cores.
+# The inner loop: the linter, the tests that are fast by tests/durations.json and one small
+# end-to-end batch.
 check: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q -m "not slow"
+
+# Measure every test and shared fixture again (what marks tests slow): tests/durations.json.
+durations: $(STAMP)
+	$(BIN)/python -m pytest -q --record-durations tests/durations.json
 
 benchmark: $(STAMP)
 	$(BIN)/python benchmarks/bench_pairs.py

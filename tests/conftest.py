@@ -1,6 +1,8 @@
 """Shared fixtures: the synthetic street is built once per test session."""
 
+import json
 import shutil
+import time
 from pathlib import Path
 
 import cv2  # noqa: F401  (before pycolmap: see colmap_cd/__init__.py)
@@ -140,12 +142,57 @@ def colmap_model_analyzer(path: Path) -> dict:
             for key in ("Cameras", "Images", "Registered images", "Points", "Observations")}
 
 
-# The fast tier (`make check`): tests that need none of the built street's workspaces, and the
-# ones marked `check` (one small end-to-end batch). Everything else is also marked `slow`.
+# The fast tier (`make check`) from measured time: a test is `slow` when its own time and the
+# set-up of the shared (session or module) fixtures it needs, as tests/durations.json records
+# them (`make durations` writes it), come to more than SLOW_S; a test the file does not know yet
+# is slow when it needs a street. Tests marked `check` (one small end-to-end batch) run anyway.
+DURATIONS = Path(__file__).with_name("durations.json")
+SLOW_S = 10.0
 STREET_FIXTURES = {"street", "aligned_street", "detected_street", "propagated_street", "remapped_street"}
 
 
+def pytest_addoption(parser):
+    parser.addoption("--record-durations", metavar="FILE", help="write each test's and each shared fixture's "
+                     "measured seconds to FILE (tests/durations.json: what marks tests slow)")
+
+
 def pytest_collection_modifyitems(config, items):
+    measured = json.loads(DURATIONS.read_text()) if DURATIONS.is_file() else {"tests": {}, "fixtures": {}}
     for item in items:
-        if STREET_FIXTURES & set(item.fixturenames) and not item.get_closest_marker("check"):
+        if item.get_closest_marker("check"):
+            continue
+        own = measured["tests"].get(item.nodeid)
+        if own is None:
+            slow = bool(STREET_FIXTURES & set(item.fixturenames))
+        else:
+            slow = own + sum(measured["fixtures"].get(f, 0.0) for f in item.fixturenames) > SLOW_S
+        if slow:
             item.add_marker(pytest.mark.slow)
+
+
+class _Recorder:
+    """Each test's call time and each shared fixture's set-up time, written at the end."""
+
+    def __init__(self, path: Path):
+        self.path, self.tests, self.fixtures = path, {}, {}
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_fixture_setup(self, fixturedef, request):
+        started = time.perf_counter()
+        yield
+        if fixturedef.scope in ("session", "module"):
+            self.fixtures[fixturedef.argname] = round(time.perf_counter() - started, 2)
+
+    def pytest_runtest_logreport(self, report):
+        if report.when == "call":
+            self.tests[report.nodeid] = round(report.duration, 2)
+
+    def pytest_sessionfinish(self, session):
+        self.path.write_text(json.dumps({"tests": dict(sorted(self.tests.items())),
+                                         "fixtures": dict(sorted(self.fixtures.items()))}, indent=1) + "\n")
+
+
+def pytest_configure(config):
+    path = config.getoption("--record-durations")
+    if path:
+        config.pluginmanager.register(_Recorder(Path(path)), "colmap_cd_durations")
