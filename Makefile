@@ -23,19 +23,20 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/colmap-cd demo $(SAMPLE)
 
-# Every test; the slowest 25 durations at the end.
+# Every test, in two processes (pytest-xdist) that share the built street; the slowest 25
+# durations at the end.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q --durations=25
+	$(BIN)/python -m pytest -q -n 2 --durations=25
 
 # The inner loop: the linter, the tests that are fast by tests/durations.json and one small
 # end-to-end batch.
 check: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -n 2 -m "not slow"
 
 # Measure every test and shared fixture again (what marks tests slow): tests/durations.json.
 durations: $(STAMP)
-	$(BIN)/python -m pytest -q --record-durations tests/durations.json
+	$(BIN)/python -m pytest -q -n 2 --record-durations tests/durations.json
 
 benchmark: $(STAMP)
 	$(BIN)/python benchmarks/bench_pairs.py

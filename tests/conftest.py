@@ -1,6 +1,9 @@
-"""Shared fixtures: the synthetic street is built once per test session."""
+"""Shared fixtures: the synthetic street and its workspaces are built once per test run, by the
+first process that needs them (``make test`` runs two, pytest-xdist's workers): the others wait
+for it and read the same folders."""
 
 import json
+import os
 import shutil
 import time
 from pathlib import Path
@@ -8,6 +11,7 @@ from pathlib import Path
 import cv2  # noqa: F401  (before pycolmap: see colmap_cd/__init__.py)
 import pycolmap
 import pytest
+from filelock import FileLock
 
 from colmap_cd.colmap.workspace import Workspace, init_workspace
 from colmap_cd.tools.synth.build import SynthOptions, build_dataset
@@ -15,12 +19,25 @@ from colmap_cd.tools.synth.build import SynthOptions, build_dataset
 pycolmap.logging.minloglevel = pycolmap.logging.ERROR
 
 
+def built_once(tmp_path_factory, name: str, build) -> Path:
+    """The folder ``name``, made by ``build(folder)`` once per test run: under pytest-xdist the
+    first worker builds it (behind a file lock) and the others reuse it; read only."""
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base  # one run's workers share it
+    folder, done = shared / f"built_{name}", shared / f"built_{name}.done"
+    with FileLock(str(shared / f"built_{name}.lock")):
+        if not done.exists():
+            shutil.rmtree(folder, ignore_errors=True)
+            build(folder)
+            done.touch()
+    return folder
+
+
 @pytest.fixture(scope="session")
 def street(tmp_path_factory) -> Path:
     """The small sample street (seed 0), built once; tests must not modify it."""
-    out = tmp_path_factory.mktemp("street") / "small"
-    build_dataset(out, SynthOptions(seed=0, size="small", progress=False))
-    return out
+    return built_once(tmp_path_factory, "street", lambda out: build_dataset(
+        out, SynthOptions(seed=0, size="small", progress=False)))
 
 
 @pytest.fixture
@@ -63,15 +80,15 @@ def aligned_street(street, tmp_path_factory) -> Workspace:
     from colmap_cd.stages import align, pairs
     from colmap_cd.stages.queries import QueryBatchOptions, add_queries
 
-    root = tmp_path_factory.mktemp("aligned") / "ws"
-    shutil.copytree(street / "map", root)
-    ws = Workspace.at(root)
-    init_workspace(ws)
-    add_queries(ws, QueryBatchOptions(street / "queries" / "images", street / "queries" / "poses.txt",
-                                      street / "queries" / "intrinsics.txt", batch="all", progress=False))
-    pairs.main(ws, pairs.PairOptions())
-    align.main(ws, align.AlignOptions(progress=False))
-    return ws
+    def build(root):
+        shutil.copytree(street / "map", root)
+        ws = Workspace.at(root)
+        init_workspace(ws)
+        add_queries(ws, QueryBatchOptions(street / "queries" / "images", street / "queries" / "poses.txt",
+                                          street / "queries" / "intrinsics.txt", batch="all", progress=False))
+        pairs.main(ws, pairs.PairOptions())
+        align.main(ws, align.AlignOptions(progress=False))
+    return Workspace.at(built_once(tmp_path_factory, "aligned", build))
 
 
 @pytest.fixture
@@ -92,11 +109,11 @@ def detected_street(aligned_street, street, tmp_path_factory) -> Workspace:
     """aligned_street copied, with change detection run (label-map semantics); read only."""
     from colmap_cd.stages import detect
 
-    root = tmp_path_factory.mktemp("detected") / "ws"
-    shutil.copytree(aligned_street.root, root)
-    ws = Workspace.at(root)
-    detect.main(ws, detect.DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}", progress=False))
-    return ws
+    def build(root):
+        shutil.copytree(aligned_street.root, root)
+        detect.main(Workspace.at(root), detect.DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}",
+                                                             progress=False))
+    return Workspace.at(built_once(tmp_path_factory, "detected", build))
 
 
 @pytest.fixture(scope="session")
@@ -105,14 +122,14 @@ def propagated_street(detected_street, tmp_path_factory) -> Workspace:
     default options: every 3D point's state; read only."""
     from colmap_cd.stages import aggregate, describe, evidence, propagate
 
-    root = tmp_path_factory.mktemp("propagated") / "ws"
-    shutil.copytree(detected_street.root, root)
-    ws = Workspace.at(root)
-    aggregate.main(ws, aggregate.AggregateOptions(progress=False))
-    describe.main(ws, describe.DescribeOptions(progress=False))
-    propagate.main(ws, propagate.PropagateOptions(progress=False))
-    evidence.main(ws, evidence.EvidenceOptions(progress=False))
-    return ws
+    def build(root):
+        shutil.copytree(detected_street.root, root)
+        ws = Workspace.at(root)
+        aggregate.main(ws, aggregate.AggregateOptions(progress=False))
+        describe.main(ws, describe.DescribeOptions(progress=False))
+        propagate.main(ws, propagate.PropagateOptions(progress=False))
+        evidence.main(ws, evidence.EvidenceOptions(progress=False))
+    return Workspace.at(built_once(tmp_path_factory, "propagated", build))
 
 
 @pytest.fixture(scope="session")
@@ -121,12 +138,12 @@ def remapped_street(propagated_street, tmp_path_factory) -> Workspace:
     areas re-mapped into WS/merged (default options), both through the command line; read only."""
     from colmap_cd.cli import main as cli
 
-    root = tmp_path_factory.mktemp("remapped") / "ws"
-    shutil.copytree(propagated_street.root, root)
-    for command in ("export", "remap"):
-        out = root / ("filtered" if command == "export" else "merged")
-        assert cli([command, str(root), "--out", str(out), "--quiet"]) == 0, command
-    return Workspace.at(root)
+    def build(root):
+        shutil.copytree(propagated_street.root, root)
+        for command in ("export", "remap"):
+            out = root / ("filtered" if command == "export" else "merged")
+            assert cli([command, str(root), "--out", str(out), "--quiet"]) == 0, command
+    return Workspace.at(built_once(tmp_path_factory, "remapped", build))
 
 
 def colmap_model_analyzer(path: Path) -> dict:
@@ -188,6 +205,14 @@ class _Recorder:
             self.tests[report.nodeid] = round(report.duration, 2)
 
     def pytest_sessionfinish(self, session):
+        worker = os.environ.get("PYTEST_XDIST_WORKER")
+        if worker:  # a worker's fixtures; its tests' reports reach the controller, which writes
+            self.path.with_name(f"{self.path.name}.{worker}").write_text(json.dumps(self.fixtures))
+            return
+        for part in self.path.parent.glob(f"{self.path.name}.gw*"):
+            for name, seconds in json.loads(part.read_text()).items():  # the worker that built it
+                self.fixtures[name] = max(seconds, self.fixtures.get(name, 0.0))
+            part.unlink()
         self.path.write_text(json.dumps({"tests": dict(sorted(self.tests.items())),
                                          "fixtures": dict(sorted(self.fixtures.items()))}, indent=1) + "\n")
 

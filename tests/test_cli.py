@@ -10,7 +10,8 @@ import pytest
 from helpers import keep_first_pairs, sparse_checksums
 
 from colmap_cd.cli import main
-from colmap_cd.db.store import SCHEMA_VERSION, Store
+from colmap_cd.db.schema import SCHEMA_VERSION
+from colmap_cd.db.store import Store
 
 
 def _run(capsys, *argv):

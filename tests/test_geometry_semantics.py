@@ -11,6 +11,7 @@ from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
 from colmap_cd.kernel.segmentation.ade20k import ADE20K_ID
 from colmap_cd.kernel.segmentation.semantic import semantic_backend
+from colmap_cd.stages.geometry_semantics import GeometrySemantics
 from colmap_cd.tools.evaluate import evaluate_masks
 
 
@@ -20,7 +21,7 @@ def _image(ws, street: Path, name: str) -> np.ndarray:
 
 
 def test_geometry_labels_find_the_ground_and_spare_the_facades(aligned_street, street):
-    backend = semantic_backend("geometry", aligned_street)
+    backend = semantic_backend("geometry", GeometrySemantics.from_workspace(aligned_street))
     assert np.allclose(backend.up, [0, 0, 1], atol=0.01)  # the street's z is up
     with Store(aligned_street.database, readonly=True) as s:
         query_names = {s.images()[int(i)].name for i in s.query_poses()[0]}
@@ -36,8 +37,8 @@ def test_geometry_labels_find_the_ground_and_spare_the_facades(aligned_street, s
                              ("building", truth == ADE20K_ID["building"])):
             counts[kind] += [(excluded & pixels).sum(), pixels.sum()]
     # Measured on seed 0: 97.8 % of the road and pavement labelled road, 5.1 % of the facades.
-    assert counts["ground"][0] / counts["ground"][1] > 0.9
-    assert counts["building"][0] / counts["building"][1] < 0.12
+    assert counts["ground"][0] / counts["ground"][1] > 0.93
+    assert counts["building"][0] / counts["building"][1] < 0.10
 
 
 def test_detect_with_geometry_semantics(aligned_street, street, copy_workspace):
@@ -46,7 +47,7 @@ def test_detect_with_geometry_semantics(aligned_street, street, copy_workspace):
     ws = copy_workspace(aligned_street)
     assert main(["detect", str(ws.root), "--semantics", "geometry", "--quiet"]) == 0
     f1 = evaluate_masks(ws, street / "gt" / "change_masks", region="full").pooled["F1"]
-    assert f1 > 0.40
+    assert f1 > 0.42
     with Store(ws.database, readonly=True) as s:
         assert s.last_finished_run_options("detect")["semantics_backend"] == "geometry"
 
@@ -60,4 +61,5 @@ def test_geometry_needs_a_workspace_and_poses(aligned_street, street, tmp_path, 
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "geometry" in err[0] and not (tmp_path / "mask.png").exists()
     with pytest.raises(InputError, match="has no pose"):
-        semantic_backend("geometry", aligned_street).predict("not_an_image.jpg", cv2.imread(image))
+        backend = semantic_backend("geometry", GeometrySemantics.from_workspace(aligned_street))
+        backend.predict("not_an_image.jpg", cv2.imread(image))

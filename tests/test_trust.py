@@ -306,8 +306,9 @@ def test_a_wheel_carries_the_schema_and_runs_init_and_a_stage(map_copy, tmp_path
     import sysconfig
     env = {"PYTHONPATH": f"{site}:{sysconfig.get_paths()['purelib']}:{sysconfig.get_paths()['platlib']}",
            "PATH": "/usr/bin:/bin"}
-    where = subprocess.run([sys.executable, "-S", "-c", "import colmap_cd.db.store as s; print(s.__file__, s.SQL_DIR)"],
-                           env=env, capture_output=True, text=True, check=True, cwd=tmp_path).stdout
+    code = "import colmap_cd.db.schema as s; print(s.__file__, s.SQL_DIR)"
+    where = subprocess.run([sys.executable, "-S", "-c", code], env=env, capture_output=True, text=True, check=True,
+                           cwd=tmp_path).stdout
     assert where.startswith(str(site)) and f"{site}/colmap_cd/sql" in where
     for argv in (["init", str(map_copy.root)], ["pairs", str(map_copy.root)]):
         done = subprocess.run([sys.executable, "-S", "-m", "colmap_cd.cli", *argv, "--quiet"], env=env,

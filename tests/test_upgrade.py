@@ -12,7 +12,8 @@ from helpers import assert_only_appended, colmap_rows, query_batch_near
 
 from colmap_cd.cli import main
 from colmap_cd.colmap.workspace import Workspace
-from colmap_cd.db.store import SCHEMA_VERSION, Store
+from colmap_cd.db.schema import SCHEMA_VERSION
+from colmap_cd.db.store import Store
 from colmap_cd.stages import align, detect, pairs
 from colmap_cd.stages.queries import QueryBatchOptions, add_queries
 

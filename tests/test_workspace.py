@@ -11,8 +11,10 @@ import pytest
 from helpers import cd_rows, colmap_rows, sparse_checksums
 
 from colmap_cd.colmap.workspace import Workspace, init_workspace, open_workspace
+from colmap_cd.db import schema as schema_module
 from colmap_cd.db import store as store_module
-from colmap_cd.db.store import CD_TABLES, SCHEMA_VERSION, Store
+from colmap_cd.db.schema import SCHEMA_VERSION
+from colmap_cd.db.store import CD_TABLES, Store
 from colmap_cd.errors import InputError
 
 
@@ -94,12 +96,12 @@ def test_newer_schema_is_refused(map_copy):
 def test_older_schema_is_migrated(map_copy, tmp_path, monkeypatch):
     init_workspace(map_copy)
     sql = tmp_path / "sql"
-    shutil.copytree(store_module.SQL_DIR, sql)
+    shutil.copytree(schema_module.SQL_DIR, sql)
     (sql / "migrations").mkdir(exist_ok=True)
     (sql / "migrations" / f"{SCHEMA_VERSION + 1}.sql").write_text(
         "-- test migration\nALTER TABLE cd_queries ADD COLUMN device TEXT;\n")
-    monkeypatch.setattr(store_module, "SQL_DIR", sql)
-    monkeypatch.setattr(store_module, "SCHEMA_VERSION", SCHEMA_VERSION + 1)
+    monkeypatch.setattr(schema_module, "SQL_DIR", sql)
+    monkeypatch.setattr(schema_module, "SCHEMA_VERSION", SCHEMA_VERSION + 1)
     assert init_workspace(map_copy)["schema"] == "migrated"
     with Store(map_copy.database) as s:
         assert s.schema_version() == SCHEMA_VERSION + 1
@@ -118,7 +120,7 @@ def test_version_1_database_migrates_to_the_current_tables(street, workspace, tm
         extraction = s.meta()["feature_extraction"]
     with Store(old_ws.database) as s:
         with s.transaction():
-            store_module._execute_script(s.conn, v1.read_text())
+            schema_module._execute_script(s.conn, v1.read_text())
             s.set_meta("schema_version", "1")
             s.set_meta("feature_extraction", extraction)
     with pytest.raises(InputError, match="cd_ schema version 1 is older .* run 'colmap-cd init"):
@@ -134,7 +136,7 @@ def test_version_1_database_migrates_to_the_current_tables(street, workspace, tm
 def test_missing_migration_is_an_error_and_writes_nothing(map_copy, monkeypatch):
     init_workspace(map_copy)
     before = cd_rows(map_copy.database)
-    monkeypatch.setattr(store_module, "SCHEMA_VERSION", SCHEMA_VERSION + 1)
+    monkeypatch.setattr(schema_module, "SCHEMA_VERSION", SCHEMA_VERSION + 1)
     with pytest.raises(InputError, match="no migration from cd_ schema version"):
         init_workspace(map_copy)
     assert cd_rows(map_copy.database) == before

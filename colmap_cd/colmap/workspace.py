@@ -24,8 +24,8 @@ import pycolmap
 from colmap_cd import __version__
 from colmap_cd.colmap.features import extraction_options_from_dict, extraction_options_to_dict, feature_agreement
 from colmap_cd.colmap.map_geometry import ModelHeaders, headers_of, read_headers
-from colmap_cd.db.schema import create_or_migrate_schema
-from colmap_cd.db.store import COLMAP_TABLES, SCHEMA_VERSION, Store
+from colmap_cd.db.schema import SCHEMA_VERSION, create_or_migrate_schema
+from colmap_cd.db.store import COLMAP_TABLES, Store
 from colmap_cd.db.upgrade import legacy_summary, upgrade_database
 from colmap_cd.errors import InputError
 from colmap_cd.formats import SUPPORTED_CAMERA_MODELS, validate_image_name

@@ -7,10 +7,11 @@ import importlib.resources
 import sqlite3
 
 from colmap_cd import __version__
-from colmap_cd.db.store import SCHEMA_VERSION, Store
+from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
 
 SQL_DIR = importlib.resources.files("colmap_cd.sql")  # sql/ of the repository (pyproject.toml)
+SCHEMA_VERSION = 4
 
 
 def create_or_migrate_schema(store: Store, meta: dict[str, str]) -> str:

@@ -27,8 +27,6 @@ import pycolmap
 from colmap_cd.errors import InputError, StorageError
 from colmap_cd.kernel.poses import quaternions_to_rotations
 
-SCHEMA_VERSION = 4
-
 #: Tables every COLMAP (>= 3.12, pycolmap 4) database has.
 COLMAP_TABLES = frozenset({"cameras", "images", "keypoints", "descriptors", "matches",
                            "two_view_geometries", "rigs", "rig_sensors", "frames", "frame_data"})
