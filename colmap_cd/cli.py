@@ -370,75 +370,29 @@ def cmd_stage(args, options) -> int:
     if counts.get("skipped"):
         print(f"{stage}: nothing changed since its last run")
         return 0
-    for line in SUMMARIES[stage](counts, options):
+    for line in registry.spec(stage).load().summary(counts, options):
         print(line)
     return 0
 
 
-def _pairs_summary(c, o):
-    gates = f"within {o.max_distance_m:g} m and {o.max_angle_deg:.4g} degrees"
-    how = {"gates": gates, "covisibility": "by co-visibility",
-           "hybrid": f"({c.get('queries_with_gated_pairs', 0)} queries {gates}, the others by co-visibility)"}
-    yield (f"{c['pairs_found']} pairs {how[o.selection]} for {c['queries_with_pairs']} of {c['queries']} queries, "
-           f"{c['pairs_added']} new")
 
 
-def _align_summary(c, o):
-    yield f"aligned {c['aligned']}, rejected {c['rejected']} of {c['pairs']} pairs to do"
 
 
-def _detect_summary(c, o):
-    if not c["pairs"] and not c.get("rejected_pairs"):
-        yield "every aligned pair has its change masks already: nothing to do"
-        return
-    probed = f"; {c['probed']} rejected pairs probed by their VPS poses" if c.get("rejected_pairs") else ""
-    yield f"detected changes in {c['detected']} of {c['pairs']} aligned pairs to do{probed}"
 
 
-def _aggregate_summary(c, o):
-    yield (f"{c['master_masks']} master masks ({c['map_images']} map images to do, "
-           f"{c['images_below_min_pairs']} with fewer than {o.min_pairs} detected pairs), "
-           f"{c['observations_changed']} observations marked changed")
 
 
-def _describe_summary(c, o):
-    yield f"described {c['described']} of {c['map_images']} map images ({c['backend']})"
 
 
-def _propagate_summary(c, o):
-    if not c["master_images"]:
-        yield "no master masks: nothing propagated"
-        return
-    yield (f"{c['observations_indirect']} observations marked indirectly in {c.get('images_marked_indirect', 0)} map "
-           f"images from {c['master_images']} master images ({c['observations_direct']} direct)")
 
 
-def _evidence_summary(c, o):
-    dropped = f", batches {', '.join(c['dropped_batches'])} left out" if c["dropped_batches"] else ""
-    yield (f"{c['points_changed']} changed, {c['points_unchanged']} unchanged and {c['points_unknown']} unknown 3D "
-           f"points from {c['votes']} votes ({c['votes_of_probes']} of rejected pairs) of {c['batches']} batches"
-           f"{dropped}; {c['significant_images']} map images significantly changed")
 
 
-def _export_summary(c, o):
-    yield (f"{o.output}: {c['points3D_after']} 3D points ({c['points3D_removed']} removed), "
-           f"{c['observations_after']} observations ({c['observations_removed']} removed: "
-           f"{c['observations_marked']} marked {c['include']}, the rest on deleted points)")
 
 
-def _remap_summary(c, o):
-    if not c["remapped"]:
-        yield f"nothing to re-map: {c['nothing_to_remap']}; {o.output} not written"
-        return
-    yield (f"{o.output}: {c['new_images']} query images of {c['sites']} sites ({c['area_queries']} in the changed "
-           f"area of {c['changed_map_images']} map images) merged with {c['new_points3D']} new 3D points, "
-           f"{c['map_points_tied']} map points tied; camera centres {c['median_centre_error_to_vps_after_ba_m']:.3f} m "
-           f"from their VPS positions (median); {c['sub_models_dropped']} sub-models dropped")
 
 
-SUMMARIES = {"pairs": _pairs_summary, "align": _align_summary, "detect": _detect_summary,
-             "aggregate": _aggregate_summary, "describe": _describe_summary, "propagate": _propagate_summary,
-             "evidence": _evidence_summary, "export": _export_summary, "remap": _remap_summary}
 
 
 def cmd_init(args, options) -> int:

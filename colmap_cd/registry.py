@@ -1,8 +1,9 @@
 """The stages, each declared once: what ``run``, the command line, the TOML config, invalidation,
 the "run X first" messages and the report's stage order are derived from.
 
-A declaration names its module (``colmap_cd.stages.<module>``, holding ``main(ws, options)`` and the
-options class) instead of importing it, so that the skeleton (``stage.py``) reads the
+A declaration names its module (``colmap_cd.stages.<module>``, holding ``main(ws, options)``, the
+options class and ``summary(counts, options)``, the lines its command prints) instead of
+importing it, so that the skeleton (``stage.py``) and the command line read the
 dependencies without importing every stage and its libraries.
 """
 

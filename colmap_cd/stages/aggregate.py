@@ -22,7 +22,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple
+from typing import Iterator, NamedTuple
 
 import cv2
 import numpy as np
@@ -147,6 +147,13 @@ def write_master_masks(ctx, store: Store, results: list[MasterMask]) -> None:
     record_master_masks(store, results, ctx.options.threshold)
     ctx.counts["master_masks"] += len(results)
     ctx.counts["observations_changed"] += sum(len(r.point2D_idx) for r in results)
+
+
+def summary(c: dict, o) -> Iterator[str]:
+    """What the command prints of a run's counts ``c`` with options ``o``: its lines."""
+    yield (f"{c['master_masks']} master masks ({c['map_images']} map images to do, "
+           f"{c['images_below_min_pairs']} with fewer than {o.min_pairs} detected pairs), "
+           f"{c['observations_changed']} observations marked changed")
 
 
 def main(ws: Workspace, options: AggregateOptions) -> dict:

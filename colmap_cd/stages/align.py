@@ -13,6 +13,8 @@ one transaction each, so an interrupted run resumes with the pairs still ``selec
 
 from __future__ import annotations
 
+from typing import Iterator
+
 import numpy as np
 
 from colmap_cd.colmap.workspace import Workspace
@@ -61,6 +63,11 @@ def write_alignments(ctx, store: Store, results: list) -> None:
     record_alignments(store, results)
     for _, result in results:
         ctx.counts[result.status] += 1
+
+
+def summary(c: dict, o) -> Iterator[str]:
+    """What the command prints of a run's counts ``c`` with options ``o``: its lines."""
+    yield f"aligned {c['aligned']}, rejected {c['rejected']} of {c['pairs']} pairs to do"
 
 
 def main(ws: Workspace, options: AlignOptions) -> dict:

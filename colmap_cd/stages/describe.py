@@ -28,6 +28,7 @@ from __future__ import annotations
 import io
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import cv2
 import numpy as np
@@ -222,6 +223,11 @@ def write_descriptors(ctx, store: Store, results: list) -> None:
     """Write a batch of describe_image results (the VLAD backend's)."""
     write_global_descriptors(store, vlad_spec(ctx.options), results)
     ctx.counts["described"] += len(results)
+
+
+def summary(c: dict, o) -> Iterator[str]:
+    """What the command prints of a run's counts ``c`` with options ``o``: its lines."""
+    yield f"described {c['described']} of {c['map_images']} map images ({c['backend']})"
 
 
 def main(ws: Workspace, options: DescribeOptions) -> dict:

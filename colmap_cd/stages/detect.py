@@ -13,7 +13,7 @@ import json
 from dataclasses import replace
 from functools import partial
 from pathlib import Path
-from typing import NamedTuple
+from typing import Iterator, NamedTuple
 
 import cv2
 import numpy as np
@@ -164,6 +164,15 @@ def write_detections(ctx, store: Store, results: list) -> None:
     probed = sum(r[2] is None for r in results)
     ctx.counts["detected"] += len(results) - probed
     ctx.counts["probed"] += probed
+
+
+def summary(c: dict, o) -> Iterator[str]:
+    """What the command prints of a run's counts ``c`` with options ``o``: its lines."""
+    if not c["pairs"] and not c.get("rejected_pairs"):
+        yield "every aligned pair has its change masks already: nothing to do"
+        return
+    probed = f"; {c['probed']} rejected pairs probed by their VPS poses" if c.get("rejected_pairs") else ""
+    yield f"detected changes in {c['detected']} of {c['pairs']} aligned pairs to do{probed}"
 
 
 def main(ws: Workspace, options: DetectOptions) -> dict:

@@ -61,7 +61,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Iterator, NamedTuple
 
 import numpy as np
 
@@ -295,6 +295,14 @@ def significant_images(ws: Workspace, changed_points, fraction: float = SIGNIFIC
 def inputs_digest(store: Store) -> str:
     """What evidence reads besides the model: the votes, the batches and the observation marks."""
     return rows_digest(evidence_inputs_summary(store))
+
+
+def summary(c: dict, o) -> Iterator[str]:
+    """What the command prints of a run's counts ``c`` with options ``o``: its lines."""
+    dropped = f", batches {', '.join(c['dropped_batches'])} left out" if c["dropped_batches"] else ""
+    yield (f"{c['points_changed']} changed, {c['points_unchanged']} unchanged and {c['points_unknown']} unknown 3D "
+           f"points from {c['votes']} votes ({c['votes_of_probes']} of rejected pairs) of {c['batches']} batches"
+           f"{dropped}; {c['significant_images']} map images significantly changed")
 
 
 def main(ws: Workspace, options: EvidenceOptions) -> dict:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 from colmap_cd.colmap.models import filter_model, observations_of, write_model_atomically
 from colmap_cd.colmap.outputs import check_output_folder
@@ -52,6 +53,13 @@ class ExportOptions(StageOptions):
 def changed_points(store, min_confidence: float) -> set[int]:
     """The 3D points whose fused confidence of change is at least ``min_confidence``."""
     return {r.point3D_id for r in point_changes(store) if (r.confidence or 0) >= min_confidence}
+
+
+def summary(c: dict, o) -> Iterator[str]:
+    """What the command prints of a run's counts ``c`` with options ``o``: its lines."""
+    yield (f"{o.output}: {c['points3D_after']} 3D points ({c['points3D_removed']} removed), "
+           f"{c['observations_after']} observations ({c['observations_removed']} removed: "
+           f"{c['observations_marked']} marked {c['include']}, the rest on deleted points)")
 
 
 def main(ws: Workspace, options: ExportOptions) -> dict:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Iterator
 
 import numpy as np
 import pycolmap
@@ -200,6 +201,15 @@ def covisible_pairs(geometry: MapGeometry, queries: list[QueryView], max_depth_m
         empty = np.zeros(0, np.int64)
         return empty, empty, empty
     return np.concatenate(out_q), np.concatenate(out_m), np.concatenate(out_n)
+
+
+def summary(c: dict, o) -> Iterator[str]:
+    """What the command prints of a run's counts ``c`` with options ``o``: its lines."""
+    gates = f"within {o.max_distance_m:g} m and {o.max_angle_deg:.4g} degrees"
+    how = {"gates": gates, "covisibility": "by co-visibility",
+           "hybrid": f"({c.get('queries_with_gated_pairs', 0)} queries {gates}, the others by co-visibility)"}
+    yield (f"{c['pairs_found']} pairs {how[o.selection]} for {c['queries_with_pairs']} of {c['queries']} queries, "
+           f"{c['pairs_added']} new")
 
 
 def main(ws: Workspace, options: PairOptions) -> dict:

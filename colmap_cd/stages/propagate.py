@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Iterator
 
 import numpy as np
 
@@ -204,6 +205,15 @@ def master_verdicts(model, master_row: dict) -> MasterVerdicts:
 def inputs_digest(store: Store) -> str:
     """What propagate reads besides the model: master masks, direct marks and descriptors."""
     return rows_digest(propagate_inputs_summary(store))
+
+
+def summary(c: dict, o) -> Iterator[str]:
+    """What the command prints of a run's counts ``c`` with options ``o``: its lines."""
+    if not c["master_images"]:
+        yield "no master masks: nothing propagated"
+        return
+    yield (f"{c['observations_indirect']} observations marked indirectly in {c.get('images_marked_indirect', 0)} map "
+           f"images from {c['master_images']} master images ({c['observations_direct']} direct)")
 
 
 def main(ws: Workspace, options: PropagateOptions) -> dict:

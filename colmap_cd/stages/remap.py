@@ -45,6 +45,7 @@ import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import pycolmap
@@ -396,6 +397,17 @@ def _tie_to_map(rec, store: Store, new_ids, paired_map_images: dict[int, list[in
                 tied.discard(map_point)
                 tied.add(merged)
     return tied
+
+
+def summary(c: dict, o) -> Iterator[str]:
+    """What the command prints of a run's counts ``c`` with options ``o``: its lines."""
+    if not c["remapped"]:
+        yield f"nothing to re-map: {c['nothing_to_remap']}; {o.output} not written"
+        return
+    yield (f"{o.output}: {c['new_images']} query images of {c['sites']} sites ({c['area_queries']} in the changed "
+           f"area of {c['changed_map_images']} map images) merged with {c['new_points3D']} new 3D points, "
+           f"{c['map_points_tied']} map points tied; camera centres {c['median_centre_error_to_vps_after_ba_m']:.3f} m "
+           f"from their VPS positions (median); {c['sub_models_dropped']} sub-models dropped")
 
 
 def main(ws: Workspace, options: RemapOptions) -> dict:
