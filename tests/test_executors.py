@@ -39,28 +39,31 @@ def test_executor_options_are_checked():
         StageOptions(executor="spark")
 
 
-def test_every_parallel_stage_on_dask_writes_what_the_local_pool_writes(cluster, street, propagated_street,
-                                                                         tmp_path):
-    root = tmp_path / "ws"
-    shutil.copytree(street / "map", root)
-    ws = Workspace.at(root)
-    init_workspace(ws)
-    add_queries(ws, QueryBatchOptions(street / "queries" / "images", street / "queries" / "poses.txt",
-                                      street / "queries" / "intrinsics.txt", batch="all", progress=False))
-    on_dask = {"executor": "dask", "scheduler": cluster.scheduler_address, "progress": False}
-    pairs.main(ws, pairs.PairOptions(progress=False))
-    counts = align.main(ws, align.AlignOptions(**on_dask))
-    assert counts["aligned"] > 50
-    detect.main(ws, detect.DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}", **on_dask))
-    aggregate.main(ws, aggregate.AggregateOptions(**on_dask))
-    describe.main(ws, describe.DescribeOptions(**on_dask))
-    propagate.main(ws, propagate.PropagateOptions(progress=False))
-    evidence.main(ws, evidence.EvidenceOptions(progress=False))
-
-    on_dask_rows, local_rows = _result_rows(ws.database), _result_rows(propagated_street.database)
+def test_every_parallel_stage_on_dask_writes_what_the_local_pool_writes(cluster, street, query_subset, tmp_path):
+    """A batch of 24 queries through every stage, on the local pool and on dask: the same rows
+    (pairs need 400 inliers, so that some are rejected and probed; master masks are made of 2
+    pairs, so that the batch makes some)."""
+    images, poses, intrinsics = query_subset(24)
+    rows = {}
+    for name, executor in (("local", {"num_workers": 2}),
+                           ("dask", {"executor": "dask", "scheduler": cluster.scheduler_address})):
+        ws = Workspace.at(tmp_path / name)
+        shutil.copytree(street / "map", ws.root)
+        init_workspace(ws)
+        add_queries(ws, QueryBatchOptions(images, poses, intrinsics, batch="b", progress=False))
+        run = {"progress": False, **executor}
+        pairs.main(ws, pairs.PairOptions(progress=False))
+        counts = align.main(ws, align.AlignOptions(min_inliers=400, **run))
+        assert counts["aligned"] > 8 and counts["rejected"] > 2, counts
+        detect.main(ws, detect.DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}", **run))
+        aggregate.main(ws, aggregate.AggregateOptions(min_pairs=2, **run))
+        describe.main(ws, describe.DescribeOptions(**run))
+        propagate.main(ws, propagate.PropagateOptions(progress=False))
+        evidence.main(ws, evidence.EvidenceOptions(progress=False))
+        rows[name] = _result_rows(ws.database)
     for table in RESULT_TABLES:
-        assert on_dask_rows[table], table
-        assert on_dask_rows[table] == local_rows[table], f"{table} differs between the dask and local executors"
+        assert rows["dask"][table], table
+        assert rows["dask"][table] == rows["local"][table], f"{table} differs between the dask and local executors"
     # The workers' states (read-only connections) were closed when each stage ended.
     from distributed import Client
     with Client(cluster.scheduler_address) as client:
