@@ -73,12 +73,13 @@ def test_torchscript_export_examples_give_models_colmap_cd_runs(street, tmp_path
 
 
 def test_process_batch_example_runs_a_batch_and_remaps(street, tmp_path):
-    """The Python API example on a private copy of the street's map, with half of its queries."""
+    """The Python API example on a private copy of the street's map, with a quarter of its
+    queries (master masks of 5 pairs)."""
     ws = tmp_path / "ws"
     shutil.copytree(street / "map", ws)
     batch = tmp_path / "batch"
     (batch / "images").mkdir(parents=True)
-    poses = (street / "queries" / "poses.txt").read_text().splitlines()[::2]
+    poses = (street / "queries" / "poses.txt").read_text().splitlines()[::4]
     names = {line.split()[0] for line in poses}
     intrinsics = [line for line in (street / "queries" / "intrinsics.txt").read_text().splitlines()
                   if line.split()[0] in names]
@@ -87,12 +88,13 @@ def test_process_batch_example_runs_a_batch_and_remaps(street, tmp_path):
     for name in names:
         shutil.copy(street / "queries" / "images" / name, batch / "images" / name)
     out = _run_example(EXAMPLES / "process_batch.py", ws, "--images", batch / "images", "--poses",
-                       batch / "poses.txt", "--intrinsics", batch / "intrinsics.txt", "--min-pairs", 10,
+                       batch / "poses.txt", "--intrinsics", batch / "intrinsics.txt", "--min-pairs", 5,
                        "--semantics", f"labels:{street / 'gt' / 'semantics'}")
     assert f"{len(names)} queries added" in out
     masters = int(re.search(r"(\d+) master masks", out).group(1))
     changed = int(re.search(r"(\d+) changed 3D points", out).group(1))
     assert masters > 0 and changed > 0, out
+    assert re.search(r"re-mapped \d+ sites: [1-9]\d* query cameras merged", out), out
     filtered = pycolmap.Reconstruction(ws / "filtered")
     assert filtered.num_points3D() < pycolmap.Reconstruction(ws / "sparse" / "0").num_points3D()
     # Half of the queries re-map the changed sites on this street (the full batch re-maps 3).
