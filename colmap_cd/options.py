@@ -106,6 +106,19 @@ class Options:
                      "is needed with --executor dask (the address dask-scheduler prints, tcp://host:8786)")
 
 
+@dataclass(kw_only=True)
+class RunsStages(Options):
+    """Options of a command that runs the stages (run, watch): where their work units run."""
+
+    num_workers: int = workers_option()
+    executor: str = executor_option()
+    scheduler: str = scheduler_option()
+    progress: bool = progress_option()
+
+    def check(self):
+        self.check_executor()
+
+
 @dataclass
 class StageOptions(Options):
     """Base of the stages' options. Fields with ``runtime`` metadata do not change results, so

@@ -21,16 +21,7 @@ from colmap_cd.colmap.outputs import check_output_folder
 from colmap_cd.colmap.workspace import Workspace, init_workspace, workspace_lock
 from colmap_cd.config import read_config, stage_options
 from colmap_cd.db.store import Store
-from colmap_cd.options import (
-    Options,
-    executor_option,
-    json_option,
-    option,
-    option_of,
-    progress_option,
-    scheduler_option,
-    workers_option,
-)
+from colmap_cd.options import Options, RunsStages, json_option, option, option_of
 from colmap_cd.stages.queries import QueryBatchOptions, add_queries
 
 log = logging.getLogger(__name__)
@@ -39,7 +30,7 @@ log = logging.getLogger(__name__)
 
 
 @dataclass
-class BatchOptions(Options):
+class BatchOptions(RunsStages):
     images: Path = option_of(QueryBatchOptions, "images")
     poses: Path = option_of(QueryBatchOptions, "poses")
     intrinsics: Path | None = option_of(QueryBatchOptions, "intrinsics")
@@ -51,13 +42,6 @@ class BatchOptions(Options):
     export: Path | None = option(None, "also export the filtered model to this folder", metavar="OUT")
     remap: Path | None = option(None, "also re-map the changed areas into this model folder", metavar="OUT")
     overwrite: bool = option(False, "replace existing --export and --remap folders")
-    num_workers: int = workers_option()
-    executor: str = executor_option()
-    scheduler: str = scheduler_option()
-    progress: bool = progress_option()
-
-    def check(self):
-        self.check_executor()
 
 
 @dataclass
