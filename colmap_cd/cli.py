@@ -104,7 +104,7 @@ def _load(path: str):
 
 
 def _stage_command(s: registry.StageSpec) -> Command:
-    return Command(s.name, s.summary, "cmd_stage", (Flags(f"colmap_cd.stages.{s.module}:{s.options}",
+    return Command(s.name, s.summary, "cmd_stage", (Flags(f"{s.module_path}:{s.options}",
                                                           skip=() if s.parallel else EXECUTOR_FIELDS),),
                    stage=s.name)
 

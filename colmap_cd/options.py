@@ -1,6 +1,6 @@
 """Options classes and their fields: what the command line, the TOML config and the docs show of
 each field (``option``; the command line is generated from them, ``cli.add_options``), and the
-base every stage's options share (``StageOptions``: workers, executor, progress)."""
+bases the stages' options share (``ExecutorOptions``, ``StageOptions``: workers, executor, progress)."""
 
 from __future__ import annotations
 
@@ -47,15 +47,6 @@ def workers_option():
     return option(0, "worker processes on this machine; 0: every core", flag="--workers", runtime=True)
 
 
-def executor_option():
-    return option("local", "where work units run: local, a process pool here; dask, the workers of a "
-                  "dask.distributed cluster", choices=EXECUTORS, runtime=True)
-
-
-def scheduler_option():
-    return option("", "with --executor dask: the scheduler's address", metavar="tcp://HOST:8786", runtime=True)
-
-
 def progress_option():
     return option(True, runtime=True, cli=False)  # --quiet turns it off
 
@@ -98,42 +89,37 @@ class Options:
         if not ok:
             raise InputError(f"{rule}, got {getattr(self, name)!r}", flag=self.flag(name))
 
-    def check_executor(self) -> None:
-        """The checks of the shared worker and executor fields, for the classes that have them."""
+
+@dataclass(kw_only=True)
+class ExecutorOptions(Options):
+    """Where work units run: the base of the stages' options and of the commands that run the
+    stages (run, watch). Its fields are keyword-only, so subclasses may add required ones."""
+
+    num_workers: int = workers_option()
+    executor: str = option("local", "where work units run: local, a process pool here; dask, the workers of a "
+                           "dask.distributed cluster", choices=EXECUTORS, runtime=True)
+    scheduler: str = option("", "with --executor dask: the scheduler's address", metavar="tcp://HOST:8786",
+                            runtime=True)
+    progress: bool = progress_option()
+
+    def __post_init__(self):
         self.require("num_workers", self.num_workers >= 0, "must be at least 0 (0: every core)")
         self.require("executor", self.executor in EXECUTORS, f"must be one of {', '.join(EXECUTORS)}")
         self.require("scheduler", self.executor != "dask" or bool(self.scheduler),
                      "is needed with --executor dask (the address dask-scheduler prints, tcp://host:8786)")
-
-
-@dataclass(kw_only=True)
-class RunsStages(Options):
-    """Options of a command that runs the stages (run, watch): where their work units run."""
-
-    num_workers: int = workers_option()
-    executor: str = executor_option()
-    scheduler: str = scheduler_option()
-    progress: bool = progress_option()
-
-    def check(self):
-        self.check_executor()
+        self.check()
 
 
 @dataclass
-class StageOptions(Options):
+class StageOptions(ExecutorOptions):
     """Base of the stages' options. Fields with ``runtime`` metadata do not change results, so
     they are not compared between runs."""
 
-    num_workers: int = workers_option()
     write_batch: int = option(64, "results written per transaction", runtime=True)
-    progress: bool = progress_option()
-    executor: str = executor_option()
-    scheduler: str = scheduler_option()
 
     def __post_init__(self):
-        self.check_executor()
         self.require("write_batch", self.write_batch >= 1, "must be at least 1")
-        self.check()
+        super().__post_init__()
 
     def result_options(self) -> dict:
         """The options that decide the results, JSON-ready (as recorded in cd_runs)."""

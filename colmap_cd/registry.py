@@ -53,8 +53,12 @@ class StageSpec:
     def __post_init__(self):
         assert self.parallel == bool(self.task and self.worker and self.write), self.name
 
+    @property
+    def module_path(self) -> str:
+        return f"colmap_cd.stages.{self.module}"
+
     def load(self):
-        return importlib.import_module(f"colmap_cd.stages.{self.module}")
+        return importlib.import_module(self.module_path)
 
     @property
     def options_class(self):

@@ -21,7 +21,7 @@ from colmap_cd.colmap.outputs import check_output_folder
 from colmap_cd.colmap.workspace import Workspace, init_workspace, workspace_lock
 from colmap_cd.config import read_config, stage_options
 from colmap_cd.db.store import Store
-from colmap_cd.options import Options, RunsStages, json_option, option, option_of
+from colmap_cd.options import ExecutorOptions, Options, json_option, option, option_of
 from colmap_cd.stages.queries import QueryBatchOptions, add_queries
 
 log = logging.getLogger(__name__)
@@ -30,7 +30,7 @@ log = logging.getLogger(__name__)
 
 
 @dataclass
-class BatchOptions(RunsStages):
+class BatchOptions(ExecutorOptions):
     images: Path = option_of(QueryBatchOptions, "images")
     poses: Path = option_of(QueryBatchOptions, "poses")
     intrinsics: Path | None = option_of(QueryBatchOptions, "intrinsics")

@@ -35,7 +35,7 @@ from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
 from colmap_cd.formats import validate_image_name
-from colmap_cd.options import Options, RunsStages, option
+from colmap_cd.options import ExecutorOptions, Options, option
 from colmap_cd.tools.run import BatchOptions, run_batch
 
 log = logging.getLogger(__name__)
@@ -56,7 +56,7 @@ class WatchInbox(Options):
 
 
 @dataclass
-class WatchOptions(RunsStages):
+class WatchOptions(ExecutorOptions):
     once: bool = option(False, "process the ready batches and exit (for cron)")
     interval_s: float = option(10.0, "between looks at the inbox", unit="s", flag="--interval")
     config: Path | None = option(None, "run's options, a table per stage", metavar="FILE.toml")
@@ -66,7 +66,6 @@ class WatchOptions(RunsStages):
                                          "the current version; 0: off", metavar="FRACTION")
 
     def check(self):
-        super().check()
         self.require("interval_s", self.interval_s > 0, "must be positive")
         self.require("release_every", self.release_every >= 0, "must be at least 0")
         self.require("release_when_changed", 0 <= self.release_when_changed < 1, "must be in [0, 1)")
