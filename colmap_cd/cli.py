@@ -713,7 +713,8 @@ def cmd_demo(args, options) -> int:
     print(f"demo: {s['queries']} queries, {s['aligned']} of {s['pairs']} pairs aligned, {s['master_masks']} master "
           f"masks, {s['points_changed']} changed 3D points "
           f"({s['points_changed_direct']} in master masks), {s['significant_images']} significantly changed map images")
-    print(f"change masks F1: pairs (map side) {m['pair_masks_map_F1']:.3f}, master masks {m['master_masks_F1']:.3f}; "
+    master = "none" if m["master_masks_F1"] is None else f"{m['master_masks_F1']:.3f}"
+    print(f"change masks F1: pairs (map side) {m['pair_masks_map_F1']:.3f}, master masks {master}; "
           f"changed 3D points precision {points['precision']:.3f}, recall {points['recall']:.3f}")
     print("| map | localised | median inliers | median error (m) |\n|---|---|---|---|")
     for label, r in result["localization"].items():

@@ -12,9 +12,10 @@ import cv2  # noqa: F401  (before pycolmap: see colmap_cd/__init__.py)
 import pycolmap
 import pytest
 from filelock import FileLock
+from helpers import QUARTER
 
 from colmap_cd.colmap.workspace import Workspace, init_workspace
-from colmap_cd.tools.synth.build import SynthOptions, build_dataset
+from colmap_cd.tools.synth.workspaces import sample_street, sample_workspace, write_query_batch
 
 pycolmap.logging.minloglevel = pycolmap.logging.ERROR
 
@@ -36,8 +37,7 @@ def built_once(tmp_path_factory, name: str, build) -> Path:
 @pytest.fixture(scope="session")
 def street(tmp_path_factory) -> Path:
     """The small sample street (seed 0), built once; tests must not modify it."""
-    return built_once(tmp_path_factory, "street", lambda out: build_dataset(
-        out, SynthOptions(seed=0, size="small", progress=False)))
+    return built_once(tmp_path_factory, "street", sample_street)
 
 
 @pytest.fixture
@@ -59,36 +59,8 @@ def workspace(map_copy) -> Workspace:
 def query_subset(street, tmp_path):
     """A batch of the street's first ``n`` queries: (images dir, poses file, intrinsics file)."""
     def make(n=6, start=0, name="subset"):
-        folder = tmp_path / name
-        folder.mkdir()
-        poses = (street / "queries" / "poses.txt").read_text().splitlines()[start:start + n]
-        intr = (street / "queries" / "intrinsics.txt").read_text().splitlines()[start:start + n]
-        (folder / "poses.txt").write_text("\n".join(poses) + "\n")
-        (folder / "intrinsics.txt").write_text("\n".join(intr) + "\n")
-        images = folder / "images"
-        images.mkdir()
-        for line in poses:
-            shutil.copy(street / "queries" / "images" / line.split()[0], images)
-        return images, folder / "poses.txt", folder / "intrinsics.txt"
+        return write_query_batch(street, tmp_path / name, slice(start, start + n))
     return make
-
-
-@pytest.fixture(scope="session")
-def aligned_street(street, tmp_path_factory) -> Workspace:
-    """The street's map with all its queries ingested, paired and aligned (default options),
-    built once; tests must not modify it (copy it with ``copy_workspace``)."""
-    from colmap_cd.stages import align, pairs
-    from colmap_cd.stages.queries import QueryBatchOptions, add_queries
-
-    def build(root):
-        shutil.copytree(street / "map", root)
-        ws = Workspace.at(root)
-        init_workspace(ws)
-        add_queries(ws, QueryBatchOptions(street / "queries" / "images", street / "queries" / "poses.txt",
-                                          street / "queries" / "intrinsics.txt", batch="all", progress=False))
-        pairs.main(ws, pairs.PairOptions())
-        align.main(ws, align.AlignOptions(progress=False))
-    return Workspace.at(built_once(tmp_path_factory, "aligned", build))
 
 
 @pytest.fixture
@@ -104,46 +76,89 @@ def copy_workspace(tmp_path):
     return copy
 
 
+def _chain(tmp_path_factory, name, street, stages, base=None, **kwargs) -> Workspace:
+    return Workspace.at(built_once(tmp_path_factory, name, lambda root: sample_workspace(
+        root, street, stages, base=base, **kwargs)))
+
+
+# The street's workspaces, each built once from the one before and read only (copy one with
+# copy_workspace to change it): default options, label-map semantics.
 @pytest.fixture(scope="session")
-def detected_street(aligned_street, street, tmp_path_factory) -> Workspace:
-    """aligned_street copied, with change detection run (label-map semantics); read only."""
-    from colmap_cd.stages import detect
-
-    def build(root):
-        shutil.copytree(aligned_street.root, root)
-        detect.main(Workspace.at(root), detect.DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}",
-                                                             progress=False))
-    return Workspace.at(built_once(tmp_path_factory, "detected", build))
-
-
-@pytest.fixture(scope="session")
-def propagated_street(detected_street, tmp_path_factory) -> Workspace:
-    """detected_street copied, with aggregate, describe (VLAD), propagate and evidence run with
-    default options: every 3D point's state; read only."""
-    from colmap_cd.stages import aggregate, describe, evidence, propagate
-
-    def build(root):
-        shutil.copytree(detected_street.root, root)
-        ws = Workspace.at(root)
-        aggregate.main(ws, aggregate.AggregateOptions(progress=False))
-        describe.main(ws, describe.DescribeOptions(progress=False))
-        propagate.main(ws, propagate.PropagateOptions(progress=False))
-        evidence.main(ws, evidence.EvidenceOptions(progress=False))
-    return Workspace.at(built_once(tmp_path_factory, "propagated", build))
+def aligned_street(street, tmp_path_factory) -> Workspace:
+    """The street's map with all its queries ingested (batch "all"), paired and aligned."""
+    return _chain(tmp_path_factory, "aligned", street, ("pairs", "align"), batch="all")
 
 
 @pytest.fixture(scope="session")
-def remapped_street(propagated_street, tmp_path_factory) -> Workspace:
-    """propagated_street copied, with the filtered map exported to WS/filtered and the changed
-    areas re-mapped into WS/merged (default options), both through the command line; read only."""
-    from colmap_cd.cli import main as cli
+def detected_street(aligned_street, street, tmp_path_factory) -> Workspace:
+    """aligned_street with change detection run."""
+    return _chain(tmp_path_factory, "detected", street, ("detect",), base=aligned_street)
 
-    def build(root):
-        shutil.copytree(propagated_street.root, root)
-        for command in ("export", "remap"):
-            out = root / ("filtered" if command == "export" else "merged")
-            assert cli([command, str(root), "--out", str(out), "--quiet"]) == 0, command
-    return Workspace.at(built_once(tmp_path_factory, "remapped", build))
+
+@pytest.fixture(scope="session")
+def propagated_street(detected_street, street, tmp_path_factory) -> Workspace:
+    """detected_street with aggregate, describe (VLAD), propagate and evidence run: every 3D
+    point's state."""
+    return _chain(tmp_path_factory, "propagated", street, ("aggregate", "describe", "propagate", "evidence"),
+                  base=detected_street)
+
+
+@pytest.fixture(scope="session")
+def quarter_street(street, tmp_path_factory) -> Path:
+    """The sample street with every fourth of its queries (its map, ground truth and held-out
+    images whole): what the tests that run a stage again and again or re-map use; read only."""
+    def build(out):
+        for sub in ("map", "gt", "localization"):
+            shutil.copytree(street / sub, out / sub)
+        shutil.copy(street / "summary.json", out)
+        write_query_batch(street, out / "queries", QUARTER)
+    return built_once(tmp_path_factory, "quarter", build)
+
+
+@pytest.fixture(scope="session")
+def quarter_aligned(quarter_street, tmp_path_factory) -> Workspace:
+    """The quarter street's map with its queries (batch "quarter"), paired and aligned."""
+    return _chain(tmp_path_factory, "quarter_aligned", quarter_street, ("pairs", "align"), batch="quarter")
+
+
+@pytest.fixture(scope="session")
+def quarter_detected(quarter_aligned, quarter_street, tmp_path_factory) -> Workspace:
+    """quarter_aligned with change detection run."""
+    return _chain(tmp_path_factory, "quarter_detected", quarter_street, ("detect",), base=quarter_aligned)
+
+
+@pytest.fixture(scope="session")
+def quarter_propagated(quarter_detected, quarter_street, tmp_path_factory) -> Workspace:
+    """quarter_detected with aggregate (master masks of 5 pairs: a quarter of the queries gives
+    few map images 20), describe, propagate and evidence run."""
+    return _chain(tmp_path_factory, "quarter_propagated", quarter_street,
+                  ("aggregate", "describe", "propagate", "evidence"), base=quarter_detected,
+                  options={"aggregate": {"min_pairs": 5}})
+
+
+@pytest.fixture(scope="session")
+def quarter_demo(quarter_street, tmp_path_factory) -> Path:
+    """``colmap-cd demo`` run on a copy of quarter_street with master masks of 5 pairs (its stdout
+    in OUT/demo.out): OUT/map holds its batch run with export (WS/filtered) and re-mapping
+    (WS/merged), OUT/report its report."""
+    import subprocess
+    import sys
+
+    def build(out):
+        shutil.copytree(quarter_street, out)
+        (out / "demo.toml").write_text("[aggregate]\nmin-pairs = 5\n")  # as quarter_propagated
+        proc = subprocess.run([sys.executable, "-m", "colmap_cd.cli", "demo", str(out), "--config",
+                               str(out / "demo.toml"), "--workers", "2", "--quiet"], capture_output=True, text=True)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        (out / "demo.out").write_text(proc.stdout)
+    return built_once(tmp_path_factory, "quarter_demo", build)
+
+
+@pytest.fixture(scope="session")
+def remapped_street(quarter_demo) -> Workspace:
+    """The quarter street's map after the demo's ``run``: every stage, the filtered map in
+    WS/filtered and the changed areas re-mapped into WS/merged (default options); read only."""
+    return Workspace.at(quarter_demo / "map")
 
 
 def colmap_model_analyzer(path: Path) -> dict:
@@ -165,7 +180,8 @@ def colmap_model_analyzer(path: Path) -> dict:
 # is slow when it needs a street. Tests marked `check` (one small end-to-end batch) run anyway.
 DURATIONS = Path(__file__).with_name("durations.json")
 SLOW_S = 10.0
-STREET_FIXTURES = {"street", "aligned_street", "detected_street", "propagated_street", "remapped_street"}
+STREET_FIXTURES = {"street", "aligned_street", "detected_street", "propagated_street", "remapped_street",
+                   "quarter_street", "quarter_demo", "quarter_aligned", "quarter_detected", "quarter_propagated"}
 
 
 def pytest_addoption(parser):

@@ -102,3 +102,6 @@ def keep_first_pairs(ws, n: int = 16, redo: str = "align"):
             s.conn.execute(f"DELETE FROM {table} WHERE pair_id NOT IN "
                            f"(SELECT pair_id FROM cd_pairs ORDER BY pair_id LIMIT {n})")
         invalidate(s, redo)
+
+
+QUARTER = slice(None, None, 4)  # every fourth query of the street: 47 of 186, along the whole street

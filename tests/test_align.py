@@ -55,8 +55,8 @@ def test_rerun_does_nothing(aligned_street, copy_workspace):
     assert {k: v for k, v in after.items() if k != "cd_runs"} == {k: v for k, v in before.items() if k != "cd_runs"}
 
 
-def test_changed_options_realign_every_pair(aligned_street, copy_workspace):
-    ws = copy_workspace(aligned_street)
+def test_changed_options_realign_every_pair(quarter_aligned, copy_workspace):
+    ws = copy_workspace(quarter_aligned)
     before = _status(ws)
     counts = align.main(ws, AlignOptions(min_inliers=550, progress=False, num_workers=2))
     assert counts["pairs"] == len(before)
@@ -67,26 +67,26 @@ def test_changed_options_realign_every_pair(aligned_street, copy_workspace):
         assert all(r["num_inliers"] >= 550 for r in alignments(s))
 
 
-def test_interrupted_run_resumes_where_it_stopped(aligned_street, copy_workspace, monkeypatch):
-    ws = copy_workspace(aligned_street)
+def test_interrupted_run_resumes_where_it_stopped(quarter_aligned, copy_workspace, monkeypatch):
+    ws = copy_workspace(quarter_aligned)
     reference = _status(ws)
     with Store(ws.database) as s:
         with s.transaction():
             invalidate(s, "align")
     real = align.align_features
-    monkeypatch.setattr(align, "align_features", interrupted_after(real, 70))
+    monkeypatch.setattr(align, "align_features", interrupted_after(real, 30))
     with pytest.raises(KeyboardInterrupt):
-        align.main(ws, AlignOptions(progress=False, num_workers=1, write_batch=16))
+        align.main(ws, AlignOptions(progress=False, num_workers=1, write_batch=8))
     partial = _status(ws)
     done = [p for p, (status, _) in partial.items() if status != "selected"]
-    assert len(done) == 64  # four full batches of 16 were committed
+    assert len(done) == 24  # three full batches of 8 were committed
     with Store(ws.database) as s:
         last = s.runs()[-1]
     counts = last["counts"]
-    assert (last["stage"], last["status"]) == ("align", "failed") and counts["aligned"] + counts["rejected"] == 64
+    assert (last["stage"], last["status"]) == ("align", "failed") and counts["aligned"] + counts["rejected"] == 24
     monkeypatch.setattr(align, "align_features", real)
     counts = align.main(ws, AlignOptions(progress=False, num_workers=1))
-    assert counts["pairs"] == len(reference) - 64
+    assert counts["pairs"] == len(reference) - 24
     assert _status(ws) == reference
 
 

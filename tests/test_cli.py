@@ -2,7 +2,6 @@
 
 import json
 import re
-import shutil
 import subprocess
 import sys
 
@@ -113,18 +112,19 @@ def test_detect_and_evaluate_commands(detected_street, street, copy_workspace, c
     assert code == 2 and err.strip() == "colmap-cd: error: --batch-size must be at least 1, got 0"
 
 
-def test_demo_command_runs_the_mission_on_the_sample(street, tmp_path):
-    out = tmp_path / "demo"
-    shutil.copytree(street, out)  # the session's sample street, so the demo does not build it again
-    proc = subprocess.run([sys.executable, "-m", "colmap_cd.cli", "demo", str(out), "--workers", "2", "--quiet"],
-                          capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stderr
-    lines = proc.stdout.splitlines()
+def test_demo_command_runs_the_mission_on_the_sample(quarter_demo):
+    """The demo (run by the fixture, the command line in a process of its own) on the sample's
+    map with every fourth query."""
+    out = quarter_demo
+    text = (out / "demo.out").read_text()
+    lines = text.splitlines()
+    assert re.match(r"demo: 47 queries, \d+ of \d+ pairs aligned, [1-9]\d* master masks, [1-9]\d* changed 3D points",
+                    lines[0]), lines[0]
     pairs_f1, master_f1, precision, recall = map(float, re.search(
         r"pairs \(map side\) ([\d.]+), master masks ([\d.]+); changed 3D points precision ([\d.]+), recall ([\d.]+)",
-        proc.stdout).groups())
-    # Near the figures in benchmarks/README.md (0.849, 0.887, 0.988 / 0.924).
-    assert pairs_f1 >= 0.83 and master_f1 >= 0.87 and precision >= 0.97 and recall >= 0.91
+        text).groups())
+    # Measured: 0.850, 0.890; 0.967 / 0.787 (the whole batch: 0.843, 0.888; 0.988 / 0.923).
+    assert pairs_f1 >= 0.80 and master_f1 >= 0.84 and precision >= 0.92 and recall >= 0.74
     rows = {line.split(" | ")[0].strip("| "): line for line in lines
             if re.match(r"\| (original|filtered|re-mapped) ", line)}
     assert sorted(rows) == ["filtered", "original", "re-mapped"]

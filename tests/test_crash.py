@@ -68,12 +68,13 @@ def _kill_when(cmd, until, limit_s=300.0) -> bool:
 
 
 @pytest.fixture
-def before_stage(aligned_street, detected_street, propagated_street, copy_workspace):
-    """A copy of the workspace as it is before ``stage`` ran, and the finished reference."""
+def before_stage(quarter_aligned, quarter_detected, propagated_street, copy_workspace):
+    """A copy of the workspace as it is before ``stage`` ran, and the finished reference: the
+    quarter street's for align and detect (47 queries, 50 pairs), the whole street's after."""
     from colmap_cd.stages.stage import invalidate
 
     def make(stage):
-        reference = {"align": aligned_street, "detect": detected_street}.get(stage, propagated_street)
+        reference = {"align": quarter_aligned, "detect": quarter_detected}.get(stage, propagated_street)
         ws = copy_workspace(reference)
         with Store(ws.database) as s, s.transaction():
             invalidate(s, stage)

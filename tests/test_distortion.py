@@ -2,25 +2,24 @@
 camera (k1 = -0.12, queries pinhole as phones deliver them) gives as many aligned pairs and as
 good masks as the same street with its pinhole map camera."""
 
-import shutil
 
 import numpy as np
 import pycolmap
 import pytest
+from helpers import QUARTER
 
-from colmap_cd.colmap.workspace import Workspace, init_workspace
+from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
 from colmap_cd.kernel.homography import transfer
 from colmap_cd.kernel.lens import ImageTransfer, Lens
-from colmap_cd.stages import align, detect, pairs
 from colmap_cd.stages.align import alignments
 from colmap_cd.stages.detect import pair_masks
-from colmap_cd.stages.queries import QueryBatchOptions, add_queries
 from colmap_cd.tools.evaluate import evaluate_masks
 from colmap_cd.tools.synth.build import SynthOptions, build_dataset
 from colmap_cd.tools.synth.cameras import View
 from colmap_cd.tools.synth.geometry import facade_correspondences, pair_transfer_errors
 from colmap_cd.tools.synth.scene import build_scene
+from colmap_cd.tools.synth.workspaces import sample_workspace, write_query_batch
 
 K1 = -0.12
 
@@ -34,17 +33,12 @@ def distorted_street(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def distorted_detected(distorted_street, tmp_path_factory) -> Workspace:
-    """The distorted street's map with all queries, paired, aligned and detected as detected_street."""
-    root = tmp_path_factory.mktemp("distorted_ws") / "ws"
-    shutil.copytree(distorted_street / "map", root)
-    ws = Workspace.at(root)
-    init_workspace(ws)
-    q = distorted_street / "queries"
-    add_queries(ws, QueryBatchOptions(q / "images", q / "poses.txt", q / "intrinsics.txt", batch="all", progress=False))
-    pairs.main(ws, pairs.PairOptions())
-    align.main(ws, align.AlignOptions(progress=False))
-    detect.main(ws, detect.DetectOptions(semantics=f"labels:{distorted_street / 'gt' / 'semantics'}", progress=False))
-    return ws
+    """The distorted street's map with every fourth query, paired, aligned and detected as
+    quarter_detected."""
+    root = tmp_path_factory.mktemp("distorted_ws")
+    batch = write_query_batch(distorted_street, root / "quarter", QUARTER)
+    return sample_workspace(root / "ws", distorted_street, ("pairs", "align", "detect"), batch="quarter",
+                            queries=batch)
 
 
 def test_the_distorted_street_is_rendered_through_its_camera(distorted_street, street):
@@ -71,12 +65,12 @@ def test_the_distorted_street_is_rendered_through_its_camera(distorted_street, s
     assert np.abs(transfer(np.eye(3), pq) - pm).max() > 20
 
 
-def test_a_distorted_map_aligns_and_detects_as_the_pinhole_map(distorted_detected, distorted_street, detected_street,
+def test_a_distorted_map_aligns_and_detects_as_the_pinhole_map(distorted_detected, distorted_street, quarter_detected,
                                                                street):
     with Store(distorted_detected.database, readonly=True) as s:
         aligned = len(alignments(s))
         masks = pair_masks(s, "map")
-    with Store(detected_street.database, readonly=True) as s:
+    with Store(quarter_detected.database, readonly=True) as s:
         aligned_pinhole = len(alignments(s))
     assert aligned >= 0.95 * aligned_pinhole
     # H holds between pinhole pixels: the true transfer error of the aligned pairs stays sub-pixel.
@@ -86,5 +80,5 @@ def test_a_distorted_map_aligns_and_detects_as_the_pinhole_map(distorted_detecte
     assert masks and all(mask.shape == (480, 640) for *_, mask in masks)
     for region in ("common", "full"):
         f1 = evaluate_masks(distorted_detected, distorted_street / "gt" / "change_masks", region=region).pooled["F1"]
-        f1_pinhole = evaluate_masks(detected_street, street / "gt" / "change_masks", region=region).pooled["F1"]
+        f1_pinhole = evaluate_masks(quarter_detected, street / "gt" / "change_masks", region=region).pooled["F1"]
         assert f1 >= f1_pinhole - 0.03, region

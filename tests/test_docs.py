@@ -72,24 +72,17 @@ def test_torchscript_export_examples_give_models_colmap_cd_runs(street, tmp_path
     assert np.allclose([np.linalg.norm(d) for d in descriptors], 1.0)
 
 
-def test_process_batch_example_runs_a_batch_and_remaps(street, tmp_path):
+def test_process_batch_example_runs_a_batch_and_remaps(quarter_street, tmp_path):
     """The Python API example on a private copy of the street's map, with a quarter of its
     queries (master masks of 5 pairs)."""
     ws = tmp_path / "ws"
-    shutil.copytree(street / "map", ws)
-    batch = tmp_path / "batch"
-    (batch / "images").mkdir(parents=True)
-    poses = (street / "queries" / "poses.txt").read_text().splitlines()[::4]
-    names = {line.split()[0] for line in poses}
-    intrinsics = [line for line in (street / "queries" / "intrinsics.txt").read_text().splitlines()
-                  if line.split()[0] in names]
-    (batch / "poses.txt").write_text("\n".join(poses) + "\n")
-    (batch / "intrinsics.txt").write_text("\n".join(intrinsics) + "\n")
-    for name in names:
-        shutil.copy(street / "queries" / "images" / name, batch / "images" / name)
-    out = _run_example(EXAMPLES / "process_batch.py", ws, "--images", batch / "images", "--poses",
-                       batch / "poses.txt", "--intrinsics", batch / "intrinsics.txt", "--min-pairs", 5,
-                       "--semantics", f"labels:{street / 'gt' / 'semantics'}")
+    shutil.copytree(quarter_street / "map", ws)
+    q = quarter_street / "queries"
+    images, poses, intrinsics = q / "images", q / "poses.txt", q / "intrinsics.txt"
+    names = {p.name for p in images.iterdir()}
+    out = _run_example(EXAMPLES / "process_batch.py", ws, "--images", images, "--poses", poses,
+                       "--intrinsics", intrinsics, "--min-pairs", 5,
+                       "--semantics", f"labels:{quarter_street / 'gt' / 'semantics'}")
     assert f"{len(names)} queries added" in out
     masters = int(re.search(r"(\d+) master masks", out).group(1))
     changed = int(re.search(r"(\d+) changed 3D points", out).group(1))

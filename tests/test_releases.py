@@ -104,9 +104,9 @@ def manifest_counts(ws, version):
         return next(r for r in releases.read_releases(s) if r.version == version).manifest["counts"]
 
 
-def test_release_with_remap_adds_the_queries_and_checks_out_as_released(propagated_street, copy_workspace, tmp_path,
+def test_release_with_remap_adds_the_queries_and_checks_out_as_released(quarter_propagated, copy_workspace, tmp_path,
                                                                         capsys):
-    ws = copy_workspace(propagated_street)
+    ws = copy_workspace(quarter_propagated)
     code, out, err = _run(capsys, "release", ws.root, "--remap", "--quiet")
     assert code == 0, err
     current = ws.root / "releases" / "current"

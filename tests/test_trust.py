@@ -51,12 +51,12 @@ def test_a_failed_detect_with_other_inputs_keeps_every_earlier_result(propagated
     assert not ws.database.with_name("database.db.detect-staging").exists()
 
 
-def test_an_interrupted_align_with_other_options_keeps_detect_and_resumes(propagated_street, copy_workspace,
+def test_an_interrupted_align_with_other_options_keeps_detect_and_resumes(quarter_propagated, copy_workspace,
                                                                           monkeypatch):
-    ws = copy_workspace(propagated_street)
+    ws = copy_workspace(quarter_propagated)
     before = query_rows(ws.database, RESULTS)
     real = align.align_features
-    monkeypatch.setattr(align, "align_features", interrupted_after(real, 40))
+    monkeypatch.setattr(align, "align_features", interrupted_after(real, 20))
     with pytest.raises(KeyboardInterrupt):
         align.main(ws, AlignOptions(min_inliers=81, num_workers=1, write_batch=8, progress=False))
     assert query_rows(ws.database, RESULTS) == before  # detect's votes and everything after are whole
@@ -66,10 +66,10 @@ def test_an_interrupted_align_with_other_options_keeps_detect_and_resumes(propag
         assert s.runs()[-1]["status"] == "failed"
     monkeypatch.setattr(align, "align_features", real)
     counts = align.main(ws, AlignOptions(min_inliers=81, num_workers=1, progress=False))
-    assert counts["pairs"] == len(before["SELECT * FROM cd_pairs"]) - 40  # resumed: 5 batches of 8 were staged
+    assert counts["pairs"] == len(before["SELECT * FROM cd_pairs"]) - 16  # resumed: 2 batches of 8 were staged
     assert not staging.exists()
     # The same alignments as one uninterrupted run with these options.
-    reference = copy_workspace(propagated_street)
+    reference = copy_workspace(quarter_propagated)
     align.main(reference, AlignOptions(min_inliers=81, num_workers=1, progress=False))
     compared = ("SELECT * FROM cd_pairs", "SELECT * FROM cd_alignments", "SELECT * FROM cd_feature_votes",
                 "SELECT * FROM cd_master_masks", "SELECT * FROM cd_point_changes")

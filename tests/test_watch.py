@@ -111,21 +111,31 @@ def test_a_second_watcher_refuses_and_sigterm_stops_between_stages(street, map_c
     assert ("b1: 4 queries" in out) or ("stopped by SIGTERM before" in out and (inbox / "b1").is_dir())
 
 
-@pytest.mark.parametrize("trial", range(3))
-def test_killed_at_a_random_moment_and_restarted_ends_as_uninterrupted(street, map_copy, copy_workspace, tmp_path,
-                                                                       trial):
-    reference_ws = copy_workspace(map_copy)
-    reference_inbox = _inbox(street, tmp_path / "reference")
-    watch(reference_ws, reference_inbox, WatchOptions(once=True, progress=False, num_workers=1), report=lambda _: None)
+@pytest.fixture(scope="module")
+def uninterrupted(street, tmp_path_factory):
+    """What one watcher that nobody stops makes of _inbox's batches on a copy of the street's
+    map: (its state, the seconds it took)."""
+    root = tmp_path_factory.mktemp("uninterrupted")
+    shutil.copytree(street / "map", root / "ws")
+    ws = Workspace.at(root / "ws")
+    started = time.monotonic()
+    watch(ws, _inbox(street, root), WatchOptions(once=True, progress=False, num_workers=1), report=lambda _: None)
+    return _state(ws), time.monotonic() - started
 
+
+@pytest.mark.parametrize("trial", range(3))
+def test_killed_at_a_random_moment_and_restarted_ends_as_uninterrupted(street, map_copy, uninterrupted, tmp_path,
+                                                                       trial):
+    reference, seconds = uninterrupted
     inbox = _inbox(street, tmp_path / "killed")
     proc = _watcher(map_copy, inbox, "--once")
-    time.sleep(random.Random(trial).uniform(1, 40))
+    # A moment within the work: the command's start (about a second) and the uninterrupted time.
+    time.sleep(random.Random(trial).uniform(1, 1 + seconds))
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=60)
     restarted = _watcher(map_copy, inbox, "--once")
     _, err = restarted.communicate(timeout=900)
     assert restarted.returncode == 0, err
-    assert _state(map_copy) == _state(reference_ws)
+    assert _state(map_copy) == reference
     assert sorted(p.name for p in (inbox / "done").iterdir()) == ["b1", "b2"]
     assert sorted(p.name for p in (inbox / "failed").iterdir()) == ["bad", "bad.error.txt"]

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from colmap_cd.colmap.workspace import Workspace, init_workspace
-from colmap_cd.options import Options, option, progress_option, workers_option
+from colmap_cd.options import Options, option, option_of, progress_option, workers_option
 from colmap_cd.tools.evaluate import evaluate_masks, evaluate_points
 from colmap_cd.tools.localize import LocalizeOptions, evaluate_localization, localize
 from colmap_cd.tools.report import ReportOptions, write_report
@@ -32,13 +32,14 @@ MAPS = {"original": "sparse/0", "filtered": "filtered", "re-mapped": "merged"}
 class DemoOptions(Options):
     output: Path = option(Path("sample_reconstructions/street_small"), "the sample street's folder, built when "
                           "missing", positional=True, metavar="DIR")
+    config: Path | None = option_of(BatchOptions, "config")
     num_workers: int = workers_option()
     progress: bool = progress_option()
 
 
 def run_demo(options: DemoOptions) -> dict:
     """Run the demo in ``options.output``; returns {"report", "seconds", "batch", "metrics",
-    "localization"}."""
+    "localization"} (metrics' master_masks_F1 is None when the batch formed no master mask)."""
     started = time.perf_counter()
     out, num_workers, progress = Path(options.output), options.num_workers, options.progress
     if not (out / "summary.json").is_file():
@@ -49,11 +50,12 @@ def run_demo(options: DemoOptions) -> dict:
     queries, gt = out / "queries", out / "gt"
     batch = run_batch(ws, BatchOptions(
         images=queries / "images", poses=queries / "poses.txt", intrinsics=queries / "intrinsics.txt",
-        batch="demo", semantics=f"labels:{gt / 'semantics'}", export=ws.root / MAPS["filtered"],
+        batch="demo", config=options.config, semantics=f"labels:{gt / 'semantics'}", export=ws.root / MAPS["filtered"],
         remap=ws.root / MAPS["re-mapped"], overwrite=True, num_workers=num_workers, progress=progress))
     metrics = {
         "pair_masks_map_F1": evaluate_masks(ws, gt / "change_masks").pooled["F1"],
-        "master_masks_F1": evaluate_masks(ws, gt / "change_masks", masks="master", region="full").pooled["F1"],
+        "master_masks_F1": (evaluate_masks(ws, gt / "change_masks", masks="master", region="full").pooled["F1"]
+                            if batch["summary"]["master_masks"] else None),
         "changed_points": evaluate_points(ws, gt / "points3D_state.txt")["all"],
     }
     loc = out / "localization"

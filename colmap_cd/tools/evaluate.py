@@ -127,6 +127,12 @@ def evaluate_masks(ws: Workspace, gt_dir: Path, side: str = EvaluateMasksOptions
         images, cameras = store.images(), store.cameras()
         pair_rows = pair_masks(store, "map" if masks == "master" else side)
         master_rows = master_masks(store) if masks == "master" else None
+        if masks == "pair" and not pair_rows:
+            require_stage(store, "evaluate masks", "detect")
+            raise InputError(f"no {side}-side pair masks (no pair was detected)", path=ws.database)
+        if masks == "master" and not master_rows:
+            require_stage(store, "evaluate masks --masks master", "aggregate")
+            raise InputError("no master masks (no map image had enough detected pairs)", path=ws.database)
     finally:
         store.close()
 
@@ -138,17 +144,11 @@ def evaluate_masks(ws: Workspace, gt_dir: Path, side: str = EvaluateMasksOptions
 
     units = []  # (image id, prediction, valid pixels or None)
     if masks == "pair":
-        if not pair_rows:
-            require_stage(store, "evaluate masks", "detect")
-            raise InputError(f"no {side}-side pair masks (no pair was detected)", path=ws.database)
         for _, query_id, map_id, H, mask in pair_rows:
             this, other, Hs = (map_id, query_id, H) if side == "map" else (query_id, map_id, np.linalg.inv(H))
             valid = common_area(this, other, Hs, mask.shape) if region == "common" else None
             units.append((this, mask, valid))
     else:
-        if not master_rows:
-            require_stage(store, "evaluate masks --masks master", "aggregate")
-            raise InputError("no master masks (no map image had enough detected pairs)", path=ws.database)
         areas = defaultdict(lambda: None)
         if region == "common":
             for _, query_id, map_id, H, mask in pair_rows:
