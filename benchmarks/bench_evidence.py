@@ -12,11 +12,11 @@ without a state of their own taking their neighbours' (``from_neighbours``, a k-
 the same fusion by dictionaries and loops (``brute_force_fuse``). Exits 1 when the two differ.
 """
 
-import argparse
 import sys
 import time
 from types import SimpleNamespace
 
+import harness
 import numpy as np
 
 from colmap_cd.stages.evidence import (
@@ -46,11 +46,12 @@ def synthetic_map(num_images: int, rng) -> SimpleNamespace:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--images", type=int, default=20_000)
-    parser.add_argument("--votes", type=int, default=10_000_000)
-    parser.add_argument("--batches", type=int, default=5)
-    args = parser.parse_args()
+    parser = harness.parser(__doc__)
+    parser.add_argument("--images", type=int, default=20_000, metavar="N", help="map images (default: 20000)")
+    parser.add_argument("--votes", type=int, default=10_000_000, metavar="N", help="votes (default: 10000000)")
+    parser.add_argument("--batches", type=int, default=5, metavar="N", help="batches (default: 5)")
+    args = harness.parse(parser)
+    results = harness.Results(__file__, args)
     rng = np.random.default_rng(0)
     geometry = synthetic_map(args.images, rng)
     n = args.votes
@@ -93,12 +94,13 @@ def main() -> int:
     print(f"{args.images:,} map images, {n:,} votes ({int(has.sum()):,} on 3D points), {args.batches} batches, "
           f"{len(fused.point_ids):,} points with votes ({int((states == 0).sum()):,} changed), "
           f"{len(near):,} more from their neighbours\n")
-    print("| step | seconds |\n|---|---|")
+    table = results.table("steps", [("step", "step", "{}"), ("seconds", "seconds", "{:.2f}")])
     for step, seconds in timings.items():
-        print(f"| {step} | {seconds:.2f} |")
-    print(f"| **evidence, vectorised (total)** | **{total:.2f}** |")
-    print(f"| brute force (dictionaries and loops), fusion only | {brute:.2f} |")
+        table.add(step=step, seconds=seconds)
+    table.add(step="**evidence, vectorised (total)**", seconds=total)
+    table.add(step="brute force (dictionaries and loops), fusion only", seconds=brute)
     print(f"\nsame log-odds as the brute force: {'yes' if same else 'NO'}")
+    results.write()
     return 0 if same else 1
 
 

@@ -2,30 +2,28 @@
 same algorithm) and OpenCV's (contrib's ximgproc), time per image and whether the segments are
 scikit-image's.
 
-    python benchmarks/bench_felzenszwalb.py [STREET] [--tsunami DIR] [--images N]
+    python benchmarks/bench_felzenszwalb.py [--work DIR] [--tsunami DIR] [--images N]
 
-On N map and query images of the small sample street (built in a temporary folder unless
-STREET is given; 640 x 480) and on the TSUNAMI dev pairs (1024 x 224) when present, at the
+On N map and query images of the small sample street (built in --work, reused when there;
+640 x 480) and on the TSUNAMI dev pairs (1024 x 224) when present, at the
 detector's parameters (scale 400, sigma 0.8, min size 400); one thread each (the stages run one
 image per worker). "Same segments" counts images segmented into the same regions as by
 scikit-image (whatever their numbering), "same ids" those with scikit-image's ids at every pixel.
 """
 
-import argparse
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import cv2
+import harness
 import numpy as np
-from sample_workspace import sample_street
 from skimage.segmentation import felzenszwalb as skimage_felzenszwalb
 
 from colmap_cd.kernel.segmentation.felzenszwalb import felzenszwalb
 
 SCALE, SIGMA, MIN_SIZE = 400, 0.8, 400
-DEFAULT_TSUNAMI = Path(__file__).resolve().parents[2] / "shared" / "data" / "tsunami_dev"
+DEFAULT_TSUNAMI = harness.SHARED_DATA / "tsunami_dev"
 
 
 def methods():
@@ -44,8 +42,8 @@ def same_partition(a: np.ndarray, b: np.ndarray) -> bool:
     return len(pairs) == len(np.unique(a)) == len(np.unique(b))
 
 
-def rows(label: str, images: list[np.ndarray]) -> bool:
-    """Print one table row per implementation; whether colmap_cd's gave scikit-image's ids on
+def rows(table: harness.Table, label: str, images: list[np.ndarray]) -> bool:
+    """One table row per implementation; whether colmap_cd's gave scikit-image's ids on
     every image."""
     reference, exact = None, True
     for name, segment in methods():
@@ -59,32 +57,35 @@ def rows(label: str, images: list[np.ndarray]) -> bool:
         ids = sum(np.array_equal(a, b) for a, b in zip(reference, segments))
         count = np.mean([len(np.unique(s)) for s in segments])
         h, w = images[0].shape[:2]
-        print(f"| {label} ({w}x{h}) | {name} | {seconds:.3f} | {base / seconds:.1f}x | {count:.0f} | "
-              f"{same}/{len(images)} | {ids}/{len(images)} |", flush=True)
+        table.add(images=f"{label} ({w}x{h})", implementation=name, seconds=seconds, speed_up=base / seconds,
+                  segments=count, same_segments=(same, len(images)), same_ids=(ids, len(images)))
         if name.startswith("colmap_cd"):
             exact = ids == len(images)
     return exact
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("street", nargs="?", type=Path)
-    parser.add_argument("--tsunami", type=Path, default=DEFAULT_TSUNAMI)
-    parser.add_argument("--images", type=int, default=30)
-    args = parser.parse_args()
+    parser = harness.parser(__doc__)
+    parser.add_argument("--tsunami", type=Path, default=DEFAULT_TSUNAMI, metavar="DIR",
+                        help="TSUNAMI pairs (default: ../shared/data/tsunami_dev)")
+    parser.add_argument("--images", type=int, default=30, metavar="N", help="street images (default: 30)")
+    args = harness.parse(parser)
+    results = harness.Results(__file__, args)
     cv2.setNumThreads(1)
-    with tempfile.TemporaryDirectory() as tmp:
-        street = sample_street(args.street, Path(tmp))
+    with harness.work_folder(args.work, "colmap_cd_felzenszwalb_") as work:
+        street = harness.sample_street(work / "street")
         paths = sorted((street / "map" / "images").glob("*.jpg"))[: args.images // 2]
         paths += sorted((street / "queries" / "images").glob("*.jpg"))[: args.images - len(paths)]
-        print("| images | implementation | s per image | speed-up | segments per image "
-              "| same segments as scikit-image's "
-              "| same ids |")
-        print("|---|---|---|---|---|---|---|")
-        exact = rows("sample street", [np.ascontiguousarray(cv2.imread(str(p))[..., ::-1]) for p in paths])
+        table = results.table("implementations", [
+            ("images", "images", "{}"), ("implementation", "implementation", "{}"),
+            ("seconds", "s per image", "{:.3f}"), ("speed_up", "speed-up", "{:.1f}x"),
+            ("segments", "segments per image", "{:.0f}"), ("same_segments", "same segments as scikit-image's", "{}/{}"),
+            ("same_ids", "same ids", "{}/{}")])
+        exact = rows(table, "sample street", [np.ascontiguousarray(cv2.imread(str(p))[..., ::-1]) for p in paths])
         tsunami = sorted(args.tsunami.glob("t[01]/*.jpg"))
         if tsunami:
-            exact &= rows("TSUNAMI dev", [np.ascontiguousarray(cv2.imread(str(p))[..., ::-1]) for p in tsunami])
+            exact &= rows(table, "TSUNAMI dev", [np.ascontiguousarray(cv2.imread(str(p))[..., ::-1]) for p in tsunami])
+    results.write()
     sys.exit(0 if exact else 1)  # colmap_cd's segments must be scikit-image's
 
 

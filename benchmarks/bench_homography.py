@@ -2,12 +2,13 @@
 cv2.findHomography on the same 2,000 matches (50 % outliers, 1 px noise), same iteration
 budget, in one run.
 
-    python benchmarks/bench_homography.py
+    python benchmarks/bench_homography.py [--results FILE.json]
 """
 
 import time
 
 import cv2
+import harness
 import numpy as np
 
 from colmap_cd.kernel.homography import params_to_H, ransac_5dof, transfer
@@ -38,6 +39,8 @@ def opencv_iterations(inlier_ratio, confidence, sample_size=4):
 
 
 def main():
+    args = harness.parse(harness.parser(__doc__))
+    results = harness.Results(__file__, args)
     cv2.setNumThreads(1)
     q, t = data(np.random.default_rng(0))
     # OpenCV refuses confidence 1 and stops adaptively, so the shared budget is the count its
@@ -54,8 +57,9 @@ def main():
     t8a, (_, m8a) = best(lambda: cv2.findHomography(q, t, cv2.RANSAC, 3.0))
     t8u, (_, m8u) = best(lambda: cv2.findHomography(q, t, cv2.USAC_MAGSAC, 3.0))
     print(f"{N} matches, 50 % outliers, 1 px noise; best of {REPEATS} runs; one thread")
-    print("| estimator | hypotheses | time (ms) | time vs OpenCV RANSAC, same budget | inliers |")
-    print("|---|---|---|---|---|")
+    table = results.table("estimators", [
+        ("estimator", "estimator", "{}"), ("hypotheses", "hypotheses", "{}"), ("ms", "time (ms)", "{:.2f}"),
+        ("vs_opencv", "time vs OpenCV RANSAC, same budget", "{:.2f}x"), ("inliers", "inliers", "{}")])
     rows = [
         ("cv2.findHomography RANSAC (8-DOF, C++)", budget, t8, int(m8.sum())),
         ("colmap_cd 5-DOF RANSAC, no refinement", r5.num_iterations, t5, int(r5.inliers.sum())),
@@ -66,7 +70,8 @@ def main():
         ("cv2.findHomography USAC_MAGSAC, default options", "adaptive", t8u, int(m8u.sum())),
     ]
     for name, its, secs, inl in rows:
-        print(f"| {name} | {its} | {1000 * secs:.2f} | {secs / t8:.2f}x | {inl} |")
+        table.add(estimator=name, hypotheses=its, ms=1000 * secs, vs_opencv=secs / t8, inliers=inl)
+    results.write()
 
 
 if __name__ == "__main__":

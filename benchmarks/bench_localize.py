@@ -2,9 +2,9 @@
 query features (today's ``localize``) against the exhaustive mutual matcher on every keypoint
 with the map's own extraction (the localiser before issue 24), in the same run.
 
-    python benchmarks/bench_localize.py WORK [WORK ...] [--workers 2]
+    python benchmarks/bench_localize.py FOLDER [FOLDER ...] [--workers N]
 
-Each WORK is a folder ``benchmarks/real_photos.py --work`` made for one set (``map_built/``,
+Each FOLDER is a folder ``benchmarks/real_photos.py --work`` made for one set (``map_built/``,
 ``queries_unchanged/images``, ``intrinsics.txt``; the true cameras come from the data set), or
 a sample street built by ``colmap-cd synth`` after a ``demo`` (``map/``, ``localization/``).
 Prints per folder and setting: queries localised, median error (cm) and rotation (degrees)
@@ -14,13 +14,12 @@ PnP (the log's column), and the whole command's wall time divided by the queries
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from functools import partial
 from pathlib import Path
 
-import cv2  # noqa: F401  (before pycolmap)
+import harness
 import numpy as np
 import pycolmap
 
@@ -117,20 +116,24 @@ def run(work: Path, setting: str, workers: int) -> dict:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("work", type=Path, nargs="+")
-    parser.add_argument("--workers", type=int, default=2)
-    args = parser.parse_args()
-    print("| folder | localiser | localised | median error (cm) / rotation (deg) | median inliers | extraction s/query "
-          "| matching + PnP s/query | wall s/query |")
-    print("|---|---|---|---|---|---|---|---|")
-    for work in args.work:
+    parser = harness.parser(__doc__)
+    parser.add_argument("folders", type=Path, nargs="+", metavar="FOLDER",
+                        help="a real_photos.py --work set folder or a sample street after a demo")
+    args = harness.parse(parser)
+    results = harness.Results(__file__, args)
+    table = results.table("localisers", [
+        ("folder", "folder", "{}"), ("localiser", "localiser", "{}"), ("localised", "localised", "{}/{}"),
+        ("error", "median error (cm) / rotation (deg)", "{:.1f} / {:.2f}"), ("inliers", "median inliers", "{:.0f}"),
+        ("extract_s", "extraction s/query", "{:.2f}"), ("match_pnp_s", "matching + PnP s/query", "{:.2f}"),
+        ("wall_s", "wall s/query", "{:.2f}")])
+    for work in args.folders:
         for setting, label in (("before", "exhaustive mutual, all keypoints, the map's extraction (before)"),
                                ("today", "FLANN on 3D-backed keypoints, 4096 features from octave 0 (today)")):
             r = run(work, setting, args.workers)
-            print(f"| {work.name} | {label} | {r['localized']}/{r['queries']} | {r['error_cm']:.1f} / "
-                  f"{r['rotation_deg']:.2f} | {r['inliers']:.0f} | {r['extract_s']:.2f} | {r['match_pnp_s']:.2f} | "
-                  f"{r['wall_s']:.2f} |", flush=True)
+            table.add(folder=work.name, localiser=label, localised=(r["localized"], r["queries"]),
+                      error=(r["error_cm"], r["rotation_deg"]), inliers=r["inliers"], extract_s=r["extract_s"],
+                      match_pnp_s=r["match_pnp_s"], wall_s=r["wall_s"])
+    results.write()
     return 0
 
 

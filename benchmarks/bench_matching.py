@@ -1,7 +1,7 @@
 """colmap_cd's descriptor matching against the libraries': COLMAP's own SIFT matcher and OpenCV's
 brute-force matcher, on the sample street's query-map pairs.
 
-    python benchmarks/bench_matching.py [--work DIR] [--pairs 60]
+    python benchmarks/bench_matching.py [--work DIR] [--pairs 60] [--results FILE.json]
 
 Builds (or reuses, under --work) the small street, ingests its queries and selects pairs, then
 for the first --pairs pairs (the database's descriptors, as align reads them):
@@ -14,15 +14,13 @@ for the first --pairs pairs (the database's descriptors, as align reads them):
      ``scipy.spatial.cKDTree``: seconds per pair and the largest difference of the result.
 """
 
-import argparse
 import sys
 import time
-from pathlib import Path
 
 import cv2
+import harness
 import numpy as np
 import pycolmap
-from sample_workspace import built_street, ingested_workspace, work_folder
 from scipy.spatial import cKDTree
 from threadpoolctl import threadpool_limits
 
@@ -30,7 +28,6 @@ from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
 from colmap_cd.kernel.change_masks import median_nn_distance
 from colmap_cd.kernel.matching import mutual_ratio_matches
-from colmap_cd.stages import pairs
 
 RATIO = 0.8
 
@@ -71,25 +68,23 @@ def timed(fn, items):
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--work", type=Path, help="keep the street here (default: a temporary folder)")
-    parser.add_argument("--pairs", type=int, default=60)
-    args = parser.parse_args()
-    pycolmap.logging.minloglevel = pycolmap.logging.ERROR
-    with work_folder(args.work, "colmap_cd_matching_") as work:
-        street = built_street(work, "street_s0", seed=0)
+    parser = harness.parser(__doc__)
+    parser.add_argument("--pairs", type=int, default=60, metavar="N", help="pairs matched (default: 60)")
+    args = harness.parse(parser)
+    results = harness.Results(__file__, args)
+    with harness.work_folder(args.work, "colmap_cd_matching_") as work:
+        street = harness.sample_street(work / "street_s0", seed=0)
         root = work / "ws_matching"
-        ws = Workspace.at(root) if root.exists() else ingested_workspace(street, root)
-        pairs.main(ws, pairs.PairOptions())
+        ws = Workspace.at(root) if root.exists() else harness.sample_workspace(root, street, ("pairs",))
         with Store(ws.database, readonly=True) as store:
-            chosen = store.conn.execute("SELECT query_image_id, map_image_id FROM cd_pairs ORDER BY pair_id LIMIT ?",
-                                        (args.pairs,)).fetchall()
-            items = [(store.descriptors(q), store.descriptors(m)) for q, m in chosen]
+            chosen = sorted(store.pairs(), key=lambda p: p.pair_id)[:args.pairs]
+            items = [(store.descriptors(p.query_image_id), store.descriptors(p.map_image_id)) for p in chosen]
         sizes = np.array([(len(a), len(b)) for a, b in items])
         print(f"{len(items)} pairs of the small street, {sizes[:, 0].mean():.0f} query x {sizes[:, 1].mean():.0f} "
               f"map descriptors on average")
-        print("| matcher | threads | s per pair | matches | shared with numpy's |")
-        print("|---|---|---|---|---|")
+        table = results.table("matchers", [
+            ("matcher", "matcher", "{}"), ("threads", "threads", "{}"), ("seconds", "s per pair", "{:.4f}"),
+            ("matches", "matches", "{}"), ("shared", "shared with numpy's", "{}")])
         reference = None
         for threads in (1, 0):
             with threadpool_limits(threads or None):
@@ -103,10 +98,11 @@ def main():
                     sets = [set(map(tuple, o.tolist())) for o in out]
                     reference = reference or sets
                     shared = sum(len(s & r) for s, r in zip(sets, reference))
-                    print(f"| {label} | {threads or 'all'} | {seconds:.4f} | {sum(map(len, sets))} | {shared} |",
-                          flush=True)
-        print("\n| median nearest-neighbour distance | threads | s per pair | largest difference |")
-        print("|---|---|---|---|")
+                    table.add(matcher=label, threads=threads or "all", seconds=seconds, matches=sum(map(len, sets)),
+                              shared=shared)
+        nearest = results.table("nearest", [
+            ("method", "median nearest-neighbour distance", "{}"), ("threads", "threads", "{}"),
+            ("seconds", "s per pair", "{:.4f}"), ("difference", "largest difference", "{:.2g}")])
         for threads in (1, 0):
             with threadpool_limits(threads or None):
                 cv2.setNumThreads(threads or -1)
@@ -122,8 +118,8 @@ def main():
                     seconds, out = timed(fn, items)
                     values = values if values is not None else np.array(out)
                     error = np.abs(np.array(out) - values).max()
-                    print(f"| {label} | {threads or 'all'} | {seconds:.4f} | {error:.2g} |",
-                          flush=True)
+                    nearest.add(method=label, threads=threads or "all", seconds=seconds, difference=error)
+    results.write()
     sys.exit(0)
 
 

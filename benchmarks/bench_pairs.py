@@ -12,6 +12,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import sys  # noqa: E402
 import time  # noqa: E402
 
+import harness  # noqa: E402
 import numpy as np  # noqa: E402
 
 from colmap_cd.stages.pairs import brute_force_pairs, select_pairs  # noqa: E402
@@ -39,6 +40,8 @@ def best_of(fn, repeats=5):
 
 
 def main():
+    args = harness.parse(harness.parser(__doc__))
+    results = harness.Results(__file__, args)
     rng = np.random.default_rng(0)
     length = NUM_MAP * 0.3
     map_c, map_a = street_poses(rng, NUM_MAP, length)
@@ -48,10 +51,11 @@ def main():
     same = {(int(a), int(b)) for a, b in zip(*fast[:2])} == {(int(a), int(b)) for a, b in zip(*slow[:2])}
     print(f"map poses {NUM_MAP}, query poses {NUM_QUERY}, street {length / 1000:.1f} km, "
           f"pairs {len(fast[0])}, identical results: {same}")
-    print("| method | time (s, best of runs) | speed-up |")
-    print("|---|---|---|")
-    print(f"| brute force numpy (all {NUM_MAP * NUM_QUERY / 1e6:.1f} M pairs) | {t_brute:.3f} | 1.0 |")
-    print(f"| k-d tree + exact test (colmap_cd) | {t_tree:.4f} | {t_brute / t_tree:.0f}x |")
+    table = results.table("methods", [("method", "method", "{}"), ("seconds", "time (s, best of runs)", "{:.4f}"),
+                                      ("speed_up", "speed-up", "{:.0f}x")])
+    table.add(method=f"brute force numpy (all {NUM_MAP * NUM_QUERY / 1e6:.1f} M pairs)", seconds=t_brute, speed_up=1.0)
+    table.add(method="k-d tree + exact test (colmap_cd)", seconds=t_tree, speed_up=t_brute / t_tree)
+    results.write()
     return 0 if same else 1
 
 

@@ -11,10 +11,10 @@ k-d tree per master) against plain loops over masters and full distance matrices
 both mark the same observations, and prints one table.
 """
 
-import argparse
 import sys
 import time
 
+import harness
 import numpy as np
 from threadpoolctl import threadpool_limits
 
@@ -62,11 +62,12 @@ def synthetic_map(num_images: int, num_masters: int, points_per_image: int, seed
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--images", type=int, default=20000)
-    parser.add_argument("--masters", type=int, default=400)
-    parser.add_argument("--points", type=int, default=300)
-    args = parser.parse_args()
+    parser = harness.parser(__doc__)
+    parser.add_argument("--images", type=int, default=20000, metavar="N", help="map images (default: 20000)")
+    parser.add_argument("--masters", type=int, default=400, metavar="N", help="master images (default: 400)")
+    parser.add_argument("--points", type=int, default=300, metavar="N", help="3D points per image (default: 300)")
+    args = harness.parse(parser)
+    results = harness.Results(__file__, args)
     descriptors, axes, observations, masters, verdicts, others = synthetic_map(args.images, args.masters, args.points)
     options = PropagateOptions()
     obs = [observations[i] for i in others]
@@ -89,10 +90,12 @@ def main():
           f"{args.points} 3D points per image; one core")
     print(f"{int((chosen >= 0).sum())} images found a master; {marked} observations marked changed; "
           f"results identical: {same}")
-    print("| method | time (s) | of which choosing masters (s) | speed-up |\n|---|---|---|---|")
+    table = results.table("methods", [("method", "method", "{}"), ("seconds", "time (s)", "{:.2f}"),
+                                      ("choose_s", "of which choosing masters (s)", "{:.2f}"),
+                                      ("speed_up", "speed-up", "{:.1f}x")])
     for name, seconds, choose in rows:
-        print(f"| {name} | {seconds:.2f} | {'' if choose is None else f'{choose:.2f}'} | "
-              f"{rows[0][1] / seconds:.1f}x |")
+        table.add(method=name, seconds=seconds, choose_s=choose, speed_up=rows[0][1] / seconds)
+    results.write()
     return 0 if same else 1
 
 

@@ -1,6 +1,6 @@
 """TorchScript semantic backend: images per second, one image per forward pass against batches.
 
-    python benchmarks/bench_torchscript.py [--images N] [--threads T]
+    python benchmarks/bench_torchscript.py [--images N] [--threads T] [--results FILE.json]
 
 Scripts a small fully convolutional network (4 strided 3x3 convolutions, 150 ADE20K logits at
 1/16 resolution; random weights — the speed, not the labels, is measured), saves it, loads it
@@ -8,13 +8,12 @@ through colmap_cd's ``torchscript:PATH`` backend, and labels N 640x480 images wi
 ``predict`` (one forward pass each, the baseline) and ``predict_batch`` at several batch sizes.
 """
 
-import argparse
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-import cv2  # noqa: F401  (before pycolmap, which colmap_cd imports)
+import harness
 import numpy as np
 import torch
 
@@ -35,7 +34,7 @@ class SmallFCN(torch.nn.Module):
         return self.head(self.body(x))
 
 
-def run(num_images: int, threads: int):
+def run(num_images: int, threads: int, results: harness.Results) -> int:
     torch.manual_seed(0)
     torch.set_num_threads(threads)
     rng = np.random.default_rng(0)
@@ -48,9 +47,11 @@ def run(num_images: int, threads: int):
         t0 = time.perf_counter()
         reference = [backend.predict("x", image) for image in images]
         single = time.perf_counter() - t0
-        print(f"| mode | images/s | vs one per pass |  ({num_images} images 640x480, input 512 px, {threads} threads)")
-        print("|---|---|---|")
-        print(f"| one image per forward pass (predict) | {num_images / single:.1f} | 1.00x |")
+        print(f"{num_images} images 640x480, input 512 px, {threads} threads")
+        table = results.table("modes", [("mode", "mode", "{}"), ("images_per_s", "images/s", "{:.1f}"),
+                                        ("speed_up", "vs one per pass", "{:.2f}x"), ("same", "same labels", "{}")])
+        table.add(mode="one image per forward pass (predict)", images_per_s=num_images / single, speed_up=1.0,
+                  same="yes")
         differ = False
         for batch in (2, 4, 8):
             t0 = time.perf_counter()
@@ -60,14 +61,15 @@ def run(num_images: int, threads: int):
             elapsed = time.perf_counter() - t0
             same = all((a == b).mean() > 0.999 for a, b in zip(labels, reference))
             differ |= not same
-            print(f"| batches of {batch} (predict_batch) | {num_images / elapsed:.1f} | {single / elapsed:.2f}x |"
-                  + ("" if same else " labels differ from predict!"))
+            table.add(mode=f"batches of {batch} (predict_batch)", images_per_s=num_images / elapsed,
+                      speed_up=single / elapsed, same="yes" if same else "NO")
+    results.write()
     return 1 if differ else 0
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--images", type=int, default=32)
-    parser.add_argument("--threads", type=int, default=2)
-    args = parser.parse_args()
-    sys.exit(run(args.images, args.threads))
+    parser = harness.parser(__doc__)
+    parser.add_argument("--images", type=int, default=32, metavar="N", help="images labelled (default: 32)")
+    parser.add_argument("--threads", type=int, default=2, metavar="T", help="torch threads (default: 2)")
+    args = harness.parse(parser)
+    sys.exit(run(args.images, args.threads, harness.Results(__file__, args)))

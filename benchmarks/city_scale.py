@@ -17,7 +17,6 @@ benchmark's process), RSS and PSS: forked workers share the driver's pages, whic
 once per process and PSS splits.
 """
 
-import argparse
 import shutil
 import sqlite3
 import subprocess
@@ -25,10 +24,10 @@ import sys
 import time
 from pathlib import Path
 
+import harness
 import psutil
 from city_workspace import build_city
 from executors import peak_tree_memory
-from sample_workspace import built_street, work_folder
 
 CONFIGURATIONS = (("local", 1), ("local", 2), ("dask", 1), ("dask", 2))
 
@@ -45,15 +44,19 @@ def batch_files(city: Path, first: int, count: int, name: str) -> tuple[Path, Pa
 
 
 class Table:
-    def __init__(self):
-        print("| map | batch | queries | pairs done before | step | executor, workers | pairs | s | s/pair | "
-              "peak memory RSS / PSS (GiB) |")
-        print("|---|---|---|---|---|---|---|---|---|---|")
+    """The steps' table: a row per step of a batch."""
+
+    def __init__(self, results: harness.Results):
+        self.table = results.table("steps", [
+            ("map", "map", "{}"), ("batch", "batch", "{}"), ("queries", "queries", "{}"),
+            ("before", "pairs done before", "{}"), ("step", "step", "{}"), ("executor", "executor, workers", "{}"),
+            ("pairs", "pairs", "{}"), ("seconds", "s", "{:.1f}"), ("s_per_pair", "s/pair", "{:.3f}"),
+            ("peak_gib", "peak memory RSS / PSS (GiB)", "{:.2f} / {:.2f}")])
 
     def row(self, where, batch, num_queries, before, step, executor, count, seconds, peak):
-        per_pair = f"{seconds / count:.3f}" if count else ""
-        print(f"| {where} | {batch} | {num_queries} | {before} | {step} | {executor} | {count} | {seconds:.1f} | "
-              f"{per_pair} | {peak['rss'] / 2**30:.2f} / {peak['pss'] / 2**30:.2f} |", flush=True)
+        self.table.add(map=where, batch=batch, queries=num_queries, before=before, step=step, executor=executor,
+                       pairs=count, seconds=seconds, s_per_pair=seconds / count if count else None,
+                       peak_gib=(peak["rss"] / 2**30, peak["pss"] / 2**30))
 
 
 def colmap_cd(*args) -> tuple[float, dict]:
@@ -109,14 +112,14 @@ def run_batch(table: Table, where: str, ws: Path, images: Path, poses: Path, int
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--work", type=Path, help="keep the street and the city here (default: a temporary folder)")
-    parser.add_argument("--map-images", type=int, default=17_652)
-    parser.add_argument("--queries", type=int, default=1_945)
-    args = parser.parse_args()
+    parser = harness.parser(__doc__)
+    parser.add_argument("--map-images", type=int, default=17_652, metavar="N", help="map images (default: 17652)")
+    parser.add_argument("--queries", type=int, default=1_945, metavar="N", help="queries (default: 1945)")
+    args = harness.parse(parser)
+    results = harness.Results(__file__, args)
 
-    with work_folder(args.work, "colmap_cd_city_") as work:
-        street = built_street(work, "street_small_s0", seed=0)
+    with harness.work_folder(args.work, "colmap_cd_city_") as work:
+        street = harness.sample_street(work / "street_small_s0", seed=0)
         city = work / "city"
         start = time.perf_counter()
         figures = build_city(street, city, args.map_images, args.queries)
@@ -124,7 +127,7 @@ def main():
         print(f"city: {figures['map_images']} map images in {figures['blocks']} blocks, {figures['points3D']} points, "
               f"{figures['observations']} observations, database {figures['database_bytes'] / 2**30:.1f} GiB; "
               f"queries in {figures['query_blocks']} blocks; built in {seconds:.0f} s; {psutil.cpu_count()} cores\n")
-        table = Table()
+        table = Table(results)
 
         # The baseline: the first batch on the street's own map.
         small = work / "ws_street"
@@ -150,6 +153,7 @@ def main():
         run_batch(table, "city", ws, city / "queries" / "images", poses, intrinsics, city / "semantics",
                   "rest", "local", 2)
         print(f"\n{count(ws, 'cd_pair_masks', 'DISTINCT pair_id')} pairs with masks in the city's database")
+    results.write()
     sys.exit(0)
 
 

@@ -26,13 +26,12 @@ and the maps (``--work``; they are built when missing: a few minutes each).
 
 from __future__ import annotations
 
-import argparse
 import sys
-import tempfile
 import time
 from pathlib import Path
 
-import cv2  # noqa: F401  (before pycolmap)
+import cv2
+import harness
 import numpy as np
 import pycolmap
 
@@ -47,7 +46,7 @@ from colmap_cd.tools.synth.build import SynthOptions, build_dataset
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import real_photos  # noqa: E402
 
-TSUNAMI = Path(__file__).resolve().parents[2] / "shared" / "data" / "tsunami_dev"
+TSUNAMI = harness.SHARED_DATA / "tsunami_dev"
 GATE_M, GATE_RAD = 1.0, 0.2
 DIFF_THRESHOLDS = np.round(np.arange(0.0, 2.01, 0.1), 2)  # as compare_tsunami.py
 
@@ -127,17 +126,22 @@ def scored(a, b, gt, options, align):
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--work", type=Path)
-    parser.add_argument("--candidates", nargs="+", default=list(CANDIDATES), choices=list(CANDIDATES))
-    parser.add_argument("--pairs-per-street", type=int, default=24)
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--tsunami", type=Path, default=TSUNAMI)
-    parser.add_argument("--strecha", type=Path, default=real_photos.DATA)
+    parser = harness.parser(__doc__, seeds=(0, 1, 2))
+    parser.add_argument("--candidates", nargs="+", default=list(CANDIDATES), choices=list(CANDIDATES),
+                        metavar="NAME", help="the candidates (default: all)")
+    parser.add_argument("--pairs-per-street", type=int, default=24, metavar="N", help="pairs per street (default: 24)")
+    parser.add_argument("--tsunami", type=Path, default=TSUNAMI, metavar="DIR",
+                        help="TSUNAMI pairs (default: ../shared/data/tsunami_dev)")
+    parser.add_argument("--strecha", type=Path, default=real_photos.DATA, metavar="DIR",
+                        help="Strecha's sets (default: ../shared/data/strecha_dev)")
     parser.add_argument("--tsunami-only", action="store_true", help="only the TSUNAMI rows (no streets, no maps)")
-    args = parser.parse_args()
-    work = args.work or Path(tempfile.mkdtemp(prefix="compare_sets_"))
-    work.mkdir(parents=True, exist_ok=True)
+    args = harness.parse(parser)
+    results = harness.Results(__file__, args)
+    with harness.work_folder(args.work, "compare_sets_") as work:
+        return run(args, work, results)
+
+
+def run(args, work: Path, results: harness.Results) -> int:
 
     sets: dict[str, list] = {}
     for preset in () if args.tsunami_only else ("default", "hard"):
@@ -156,8 +160,9 @@ def main() -> int:
                 cv2.imread(str(args.tsunami / "mask" / f"{n}.png"), cv2.IMREAD_GRAYSCALE))
                for n in sorted(p.stem for p in (args.tsunami / "t0").glob("*.jpg"))]
     print(", ".join([f"{k}: {len(v)} pairs" for k, v in sets.items()] + [f"TSUNAMI: {len(tsunami)} pairs"]) + "\n")
-    print("| candidate | " + "".join(f"{k}: F1 (P / R) | " for k in sets) + "TSUNAMI F1 (per pair) | s/pair |")
-    print("|---|" + "---|" * (len(sets) + 2))
+    table = results.table("candidates", [("candidate", "candidate", "{}")]
+                          + [(f"set_{i}", f"{k}: F1 (P / R)", "{}") for i, k in enumerate(sets)]
+                          + [("tsunami", "TSUNAMI F1 (per pair)", "{}"), ("s_per_pair", "s/pair", "{:.2f}")])
     tsunami_confusions = {}
     for label in args.candidates:
         options = compare_options(**CANDIDATES[label])
@@ -183,10 +188,9 @@ def main() -> int:
         per_pair = [confusion(gt, compare_images(a, b, options, align="identity").mask) for a, b, gt in tsunami]
         tsunami_confusions[label] = per_pair
         f1 = [scores(c)["F1"] for c in per_pair]
-        print(f"| {label} | " + "".join(f"{c} | " for c in cells) +
-              f"{scores(sum(per_pair))['F1']:.3f} ({' / '.join(f'{x:.3f}' for x in f1)}) | "
-              f"{f'{seconds / count:.2f}' if count else ''} |",
-              flush=True)
+        table.add(candidate=label, **{f"set_{i}": c for i, c in enumerate(cells)},
+                  tsunami=f"{scores(sum(per_pair))['F1']:.3f} ({' / '.join(f'{x:.3f}' for x in f1)})",
+                  s_per_pair=seconds / count if count else None)
     # The baselines on the same pairs: marking every pixel, and image differencing with its
     # threshold chosen on all three pairs (its best) or, left out, on the other two.
     every_pixel = [confusion(gt, np.full_like(gt, 255)) for _, _, gt in tsunami]
@@ -200,6 +204,13 @@ def main() -> int:
     f1, held = leave_one_out(tsunami_confusions)
     print(f"TSUNAMI leave-one-out (the candidate best on the other two pairs, on each): pooled F1 {f1:.3f}; "
           + ", ".join(f"pair {i}: {k} {scores(c)['F1']:.3f}" for i, (k, c) in enumerate(held)))
+    baselines = results.table("tsunami", [("method", "TSUNAMI", "{}"), ("F1", "pooled F1", "{:.3f}")])
+    baselines.add(method="every pixel changed", F1=scores(sum(every_pixel))["F1"])
+    baselines.add(method=f"image differencing at its best threshold ({best_t:g})",
+                  F1=scores(sum(by_threshold[best_t]))["F1"])
+    baselines.add(method="image differencing, threshold left out", F1=leave_one_out(by_threshold)[0])
+    baselines.add(method="compare, the candidate best on the other pairs (leave-one-out)", F1=f1)
+    results.write()
     return 0
 
 
@@ -214,5 +225,4 @@ def leave_one_out(confusions: dict) -> tuple[float, list]:
 
 
 if __name__ == "__main__":
-    pycolmap.logging.minloglevel = pycolmap.logging.ERROR
     sys.exit(main())

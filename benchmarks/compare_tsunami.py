@@ -1,6 +1,6 @@
 """`compare` on real street photo pairs against image differencing and marking every pixel changed.
 
-    python benchmarks/compare_tsunami.py [DATA_DIR]
+    python benchmarks/compare_tsunami.py [DATA_DIR] [--results FILE.json]
 
 DATA_DIR (default ../shared/data/tsunami_dev) holds t0/NAME.jpg, t1/NAME.jpg and mask/NAME.png
 (255 = changed), the layout of the TSUNAMI subset of the Panoramic Change Detection dataset
@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import cv2
+import harness
 import numpy as np
 
 from colmap_cd.kernel.metrics import confusion, scores
@@ -35,7 +36,7 @@ def load_pairs(root: Path):
         yield name, read_image(root / "t0" / f"{name}.jpg"), read_image(root / "t1" / f"{name}.jpg"), gt
 
 
-def main(root: Path):
+def main(root: Path, results: harness.Results):
     pairs = list(load_pairs(root))
     methods = {
         "compare (default: guided descriptor test)": compare_options(),
@@ -67,15 +68,18 @@ def main(root: Path):
     rows.append(("every pixel changed", scores(sum(cs)), [scores(c)["F1"] for c in cs], None))
 
     print(f"{len(pairs)} pairs from {root}, pooled over pairs\n")
-    print("| method | F1 | precision | recall | F1 per pair | s/pair |")
-    print("|---|---|---|---|---|---|")
+    table = results.table("methods", [
+        ("method", "method", "{}"), ("F1", "F1", "{:.3f}"), ("precision", "precision", "{:.3f}"),
+        ("recall", "recall", "{:.3f}"), ("F1_per_pair", "F1 per pair", "{}"), ("s_per_pair", "s/pair", "{:.2f}")])
     for label, s, per_pair, sec in rows:
-        print(f"| {label} | {s['F1']:.3f} | {s['precision']:.3f} | {s['recall']:.3f} | "
-              f"{' / '.join(f'{f:.3f}' for f in per_pair)} | {'' if sec is None else f'{sec:.2f}'} |")
+        table.add(method=label, F1=s["F1"], precision=s["precision"], recall=s["recall"],
+                  F1_per_pair=" / ".join(f"{f:.3f}" for f in per_pair), s_per_pair=sec)
+    results.write()
 
 
 if __name__ == "__main__":
-    import pycolmap
-    pycolmap.logging.minloglevel = pycolmap.logging.ERROR
-    default = Path(__file__).resolve().parents[2] / "shared" / "data" / "tsunami_dev"
-    main(Path(sys.argv[1]) if len(sys.argv) > 1 else default)
+    parser = harness.parser(__doc__)
+    parser.add_argument("data", type=Path, nargs="?", default=harness.SHARED_DATA / "tsunami_dev", metavar="DATA_DIR",
+                        help="t0/, t1/ and mask/ of TSUNAMI pairs (default: ../shared/data/tsunami_dev)")
+    args = harness.parse(parser)
+    main(args.data, harness.Results(__file__, args))

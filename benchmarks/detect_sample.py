@@ -1,42 +1,33 @@
 """Change detection on the sample street: the paper's metrics and an ablation, plus timing.
 
-    python benchmarks/detect_sample.py [STREET_DIR] [--num-workers N]
+    python benchmarks/detect_sample.py [--work DIR] [--workers N]
 
-Builds (or takes) the small sample street, ingests its queries, pairs and aligns them, then runs
-`detect` with the default options and ablations (no semantics, no visual segmentation —
-keypoint disks only —, no depth filter, one-way votes), each on a fresh copy, and prints map- and query-side
-fwIOU / mIOU / F1 (pooled over pairs) and the time per pair with segmentations computed
-(uncached) and read from the cache.
+Builds the small sample street (seed 0) in --work (reused when there), ingests its queries,
+pairs and aligns them, then runs `detect` with the default options and ablations (no semantics,
+no visual segmentation — keypoint disks only —, no depth filter, one-way votes), each on a fresh
+copy, and prints map- and query-side fwIOU / mIOU / F1 (pooled over pairs) and the time per
+pair with segmentations computed (uncached) and read from the cache.
 """
 
 import shutil
-import tempfile
 import time
-from pathlib import Path
 
-import cv2  # noqa: F401  (before pycolmap)
-from sample_workspace import ingested_workspace, run_from_command_line, sample_street
+import harness
 
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
-from colmap_cd.stages import align, detect, pairs
+from colmap_cd.stages import detect
 from colmap_cd.stages.stage import invalidate
 from colmap_cd.tools.evaluate import evaluate_masks
 
 
-def prepare(street: Path, root: Path) -> Workspace:
-    """The street's map with its queries ingested, paired and aligned."""
-    ws = ingested_workspace(street, root)
-    pairs.main(ws, pairs.PairOptions())
-    align.main(ws, align.AlignOptions(progress=False))
-    return ws
-
-
-def run(street: Path | None, num_workers: int):
-    tmp = Path(tempfile.mkdtemp(prefix="colmap_cd_detect_"))
-    try:
-        street = sample_street(street, tmp)
-        base = prepare(street, tmp / "base")
+def main() -> None:
+    args = harness.parse(harness.parser(__doc__))
+    results, num_workers = harness.Results(__file__, args), args.workers
+    with harness.work_folder(args.work, "colmap_cd_detect_") as tmp:
+        street = harness.sample_street(tmp / "street")
+        shutil.rmtree(tmp / "base", ignore_errors=True)
+        base = harness.sample_workspace(tmp / "base", street, ("pairs", "align"), num_workers=num_workers)
         labels = f"labels:{street / 'gt' / 'semantics'}"
         configs = [
             ("default (label-map semantics, Felzenszwalb segments, depth filter, guided test)", dict(semantics=labels)),
@@ -48,9 +39,12 @@ def run(street: Path | None, num_workers: int):
             ("one-way: own keypoints only, masks not combined", dict(semantics=labels, cross_votes=False,
                                                                      combine_sides=False)),
         ]
-        print("| configuration | map fwIOU | map mIOU | map F1 | query fwIOU | query mIOU | query F1 "
-              "| s/pair uncached | s/pair cached |")
-        print("|---|---|---|---|---|---|---|---|---|")
+        table = results.table("configurations", [
+            ("configuration", "configuration", "{}"), ("map_fwIOU", "map fwIOU", "{:.3f}"),
+            ("map_mIOU", "map mIOU", "{:.3f}"), ("map_F1", "map F1", "{:.3f}"),
+            ("query_fwIOU", "query fwIOU", "{:.3f}"), ("query_mIOU", "query mIOU", "{:.3f}"),
+            ("query_F1", "query F1", "{:.3f}"), ("s_per_pair_uncached", "s/pair uncached", "{:.2f}"),
+            ("s_per_pair_cached", "s/pair cached", "{:.2f}")])
         for name, kw in configs:
             ws = Workspace.at(tmp / f"ws_{len(name)}")
             if ws.root.exists():
@@ -68,14 +62,14 @@ def run(street: Path | None, num_workers: int):
             cached = (time.perf_counter() - t0) / max(counts["pairs"], 1)
             m = evaluate_masks(ws, street / "gt" / "change_masks", "map").pooled
             q = evaluate_masks(ws, street / "gt" / "change_masks", "query").pooled
-            print(f"| {name} | {m['fwIOU']:.3f} | {m['mIOU']:.3f} | {m['F1']:.3f} | {q['fwIOU']:.3f} | "
-                  f"{q['mIOU']:.3f} | {q['F1']:.3f} | {uncached:.2f} | {cached:.2f} |", flush=True)
+            table.add(configuration=name, map_fwIOU=m["fwIOU"], map_mIOU=m["mIOU"], map_F1=m["F1"],
+                      query_fwIOU=q["fwIOU"], query_mIOU=q["mIOU"], query_F1=q["F1"], s_per_pair_uncached=uncached,
+                      s_per_pair_cached=cached)
             shutil.rmtree(ws.root)
         print(f"({counts['pairs']} aligned pairs, 640x480, {num_workers or 'all'} worker processes; "
               "times are wall-clock per pair for the whole stage)")
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    results.write()
 
 
 if __name__ == "__main__":
-    run_from_command_line(run, __doc__)
+    main()

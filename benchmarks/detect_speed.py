@@ -1,20 +1,19 @@
 """How long QMCHANGE takes per pair, segmentations included, against one OpenCV SIFT extraction
 on an image of the same scene, and where the time goes.
 
-    python benchmarks/detect_speed.py [--seed 0] [--work DIR] [--num-workers 2] [--profile-pairs 40]
+    python benchmarks/detect_speed.py [--seed 0] [--work DIR] [--workers N] [--profile-pairs 40]
 
 Builds (or reuses, under --work) the small street with ``--preset hard`` (640 x 480 images, a
 distorted map camera), ingests its queries, runs pairs and align once, then times, in this run:
   - OpenCV SIFT (``cv2.SIFT_create().detectAndCompute``, default threads) on 40 of its images,
     the median of 3 rounds;
-  - the detect stage (label-map semantics) with --num-workers workers: from scratch, again with
+  - the detect stage (label-map semantics) with --workers workers: from scratch, again with
     every segmentation cached, and from scratch with OpenCV's Felzenszwalb; wall time per aligned
     pair, its ratio to one SIFT extraction, and map-side F1 over the full image;
   - a profile of --profile-pairs pairs in one process (OpenCV single-threaded, nothing cached):
     the share of each part of the stage.
 """
 
-import argparse
 import cProfile
 import pstats
 import shutil
@@ -23,8 +22,7 @@ import time
 from pathlib import Path
 
 import cv2
-import pycolmap
-from sample_workspace import built_street, ingested_workspace, work_folder
+import harness
 
 from colmap_cd.colmap.map_geometry import map_geometry
 from colmap_cd.colmap.workspace import Workspace
@@ -108,19 +106,17 @@ def profile(base: Workspace, street: Path, count: int, tmp: Path) -> tuple[float
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--work", type=Path, help="keep the street here (default: a temporary folder)")
-    parser.add_argument("--num-workers", type=int, default=2)
-    parser.add_argument("--profile-pairs", type=int, default=40)
-    args = parser.parse_args()
-    pycolmap.logging.minloglevel = pycolmap.logging.ERROR
-    with work_folder(args.work, "colmap_cd_speed_") as work:
-        street = built_street(work, f"street_hard_s{args.seed}", seed=args.seed, preset="hard")
-        base = ingested_workspace(street, work / "ws_speed_base") if not (work / "ws_speed_base").exists() \
+    parser = harness.parser(__doc__)
+    parser.add_argument("--seed", type=int, default=0, help="the hard street's seed (default: 0)")
+    parser.add_argument("--profile-pairs", type=int, default=40, metavar="N", help="pairs profiled (default: 40)")
+    args = harness.parse(parser)
+    results = harness.Results(__file__, args)
+    with harness.work_folder(args.work, "colmap_cd_speed_") as work:
+        street = harness.sample_street(work / f"street_hard_s{args.seed}", seed=args.seed, preset="hard")
+        base = harness.ingested_workspace(street, work / "ws_speed_base") if not (work / "ws_speed_base").exists() \
             else Workspace.at(work / "ws_speed_base")
         pairs.main(base, pairs.PairOptions())
-        align.main(base, align.AlignOptions(num_workers=args.num_workers, progress=False))
+        align.main(base, align.AlignOptions(num_workers=args.workers, progress=False))
         with Store(base.database, readonly=True) as store:
             num_pairs = len(aligned_pairs_with_H(store))
             num_images = len({i for _, q, m, _ in aligned_pairs_with_H(store) for i in (q, m)})
@@ -129,19 +125,21 @@ def main():
                 ("detect, segmentations cached", True, {}),
                 ("detect --segments felzenszwalb-opencv, from scratch", False, dict(segments="felzenszwalb-opencv"))]
         print(f"hard street seed {args.seed}: {num_pairs} aligned pairs, {num_images} images, "
-              f"{args.num_workers} workers; one OpenCV SIFT extraction: {sift:.3f} s")
-        print("| run | s per pair | x one SIFT extraction | map F1 full |")
-        print("|---|---|---|---|")
+              f"{args.workers or 'all'} workers; one OpenCV SIFT extraction: {sift:.3f} s")
+        table = results.table("runs", [("run", "run", "{}"), ("s_per_pair", "s per pair", "{:.3f}"),
+                                       ("x_sift", "x one SIFT extraction", "{:.1f}"),
+                                       ("map_F1", "map F1 full", "{:.3f}")])
         for label, keep, kw in runs:
-            seconds, f1 = timed_detect(base, work / "ws_speed_run", street, keep, num_workers=args.num_workers, **kw)
-            print(f"| {label} | {seconds / num_pairs:.3f} | {seconds / num_pairs / sift:.1f} | {f1:.3f} |", flush=True)
+            seconds, f1 = timed_detect(base, work / "ws_speed_run", street, keep, num_workers=args.workers, **kw)
+            table.add(run=label, s_per_pair=seconds / num_pairs, x_sift=seconds / num_pairs / sift, map_F1=f1)
         per_pair, rows = profile(base, street, args.profile_pairs, work / "profile_cache")
-        print(f"\nprofile, one process, {args.profile_pairs} pairs: {per_pair:.3f} s per pair")
-        print("| part | s per pair | share |")
-        print("|---|---|---|")
+        parts = results.table("profile", [("part", "part", "{}"), ("s_per_pair", "s per pair", "{:.3f}"),
+                                          ("share", "share", "{:.0f} %")],
+                              title=f"profile, one process, {args.profile_pairs} pairs: {per_pair:.3f} s per pair")
         for label, seconds in rows:
-            print(f"| {label} | {seconds:.3f} | {100 * seconds / per_pair:.0f} % |")
+            parts.add(part=label, s_per_pair=seconds, share=100 * seconds / per_pair)
         shutil.rmtree(work / "profile_cache", ignore_errors=True)
+    results.write()
     sys.exit(0)
 
 

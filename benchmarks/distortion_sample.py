@@ -2,7 +2,7 @@
 a SIMPLE_RADIAL map camera, against the same street with a pinhole map camera and against the
 same distorted map with its distortion ignored, in one run.
 
-    python benchmarks/distortion_sample.py [--seeds 0 1 2] [--k1 -0.12] [--work DIR] [--num-workers N]
+    python benchmarks/distortion_sample.py [--seeds 0 1 2] [--k1 -0.12] [--work DIR] [--workers N]
 
 For each seed, builds (or reuses, under --work) the small street twice, once with the pinhole
 map camera and once with ``synth --map-k1 K1`` (queries are pinhole in both), ingests the
@@ -19,12 +19,11 @@ import sys
 import time
 from pathlib import Path
 
-import cv2  # noqa: F401  (before pycolmap)
+import harness
 import numpy as np
 import pycolmap
-from sample_workspace import built_street, ingested_workspace, seeds_parser, work_folder
 
-from colmap_cd.stages import align, detect, pairs
+from colmap_cd.db.store import Store
 from colmap_cd.tools.evaluate import evaluate_masks
 from colmap_cd.tools.synth.geometry import pair_transfer_errors
 
@@ -49,12 +48,11 @@ def measure(street_dir: Path, root: Path, num_workers: int, ignore_distortion: b
         shutil.copytree(street_dir, copy, ignore=shutil.ignore_patterns("report"))
         declare_pinhole(copy / "map" / "database.db")
         street_dir = copy
-    ws = ingested_workspace(street_dir, root)
-    pairs.main(ws, pairs.PairOptions())
+    ws = harness.sample_workspace(root, street_dir, ("pairs",))
     t0 = time.perf_counter()
-    aligned = align.main(ws, align.AlignOptions(num_workers=num_workers, progress=False))["aligned"]
-    detect.main(ws, detect.DetectOptions(semantics=f"labels:{street_dir / 'gt' / 'semantics'}",
-                                         num_workers=num_workers, progress=False))
+    harness.sample_workspace(root, street_dir, ("align", "detect"), base=ws, num_workers=num_workers)
+    with Store(ws.database, readonly=True) as s:
+        aligned = len(s.pairs("detected"))
     seconds = (time.perf_counter() - t0) / max(aligned, 1)
     errors = list(pair_transfer_errors(street_dir, ws).values())
     gt = street_dir / "gt" / "change_masks"
@@ -66,25 +64,29 @@ def measure(street_dir: Path, root: Path, num_workers: int, ignore_distortion: b
 
 
 def main():
-    parser = seeds_parser(__doc__)
-    parser.add_argument("--k1", type=float, default=-0.12)
-    args = parser.parse_args()
-    pycolmap.logging.minloglevel = pycolmap.logging.ERROR
+    parser = harness.parser(__doc__, seeds=(0, 1, 2))
+    parser.add_argument("--k1", type=float, default=-0.12, help="the map camera's k1 (default: -0.12)")
+    args = harness.parse(parser)
+    results = harness.Results(__file__, args)
     print(f"small street, map camera SIMPLE_RADIAL k1 = {args.k1:g} against SIMPLE_PINHOLE (f = 520), "
-          f"queries pinhole; label-map semantics; {args.num_workers or 'all'} workers")
-    print("| seed | map camera | aligned pairs | median true transfer error (px) | map F1 common | map F1 full "
-          "| query F1 full | align + detect s/pair |")
-    print("|---|---|---|---|---|---|---|---|")
-    with work_folder(args.work, "colmap_cd_distortion_") as work:
+          f"queries pinhole; label-map semantics; {args.workers or 'all'} workers")
+    table = results.table("cameras", [
+        ("seed", "seed", "{}"), ("camera", "map camera", "{}"), ("aligned", "aligned pairs", "{}"),
+        ("error_px", "median true transfer error (px)", "{:.2f}"), ("map_F1_common", "map F1 common", "{:.3f}"),
+        ("map_F1_full", "map F1 full", "{:.3f}"), ("query_F1_full", "query F1 full", "{:.3f}"),
+        ("s_per_pair", "align + detect s/pair", "{:.2f}")])
+    with harness.work_folder(args.work, "colmap_cd_distortion_") as work:
         for seed in args.seeds:
-            pinhole = built_street(work, f"street_s{seed}_k0", seed=seed, map_k1=0.0)
-            distorted = built_street(work, f"street_s{seed}_k{args.k1:g}", seed=seed, map_k1=args.k1)
+            pinhole = harness.sample_street(work / f"street_s{seed}_k0", seed=seed, map_k1=0.0)
+            distorted = harness.sample_street(work / f"street_s{seed}_k{args.k1:g}", seed=seed, map_k1=args.k1)
             for label, street_dir, ignore in (("pinhole", pinhole, False),
                                               ("SIMPLE_RADIAL, distortion ignored", distorted, True),
                                               ("SIMPLE_RADIAL (colmap_cd)", distorted, False)):
-                r = measure(street_dir, work / f"ws_s{seed}_{len(label)}", args.num_workers, ignore)
-                print(f"| {seed} | {label} | {r['aligned']} | {r['error']:.2f} | {r['map_common']:.3f} | "
-                      f"{r['map_full']:.3f} | {r['query_full']:.3f} | {r['seconds']:.2f} |", flush=True)
+                r = measure(street_dir, work / f"ws_s{seed}_{len(label)}", args.workers, ignore)
+                table.add(seed=seed, camera=label, aligned=r["aligned"], error_px=r["error"],
+                          map_F1_common=r["map_common"], map_F1_full=r["map_full"], query_F1_full=r["query_full"],
+                          s_per_pair=r["seconds"])
+    results.write()
     sys.exit(0)
 
 

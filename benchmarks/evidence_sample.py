@@ -19,15 +19,13 @@ Exits 1 when the stored log-odds of a row differ from a brute-force fusion of th
 again (for its options; the run column is then that stage's time).
 """
 
-import argparse
 import json
 import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
-import cv2  # noqa: F401  (before pycolmap)
+import harness
 import numpy as np
 
 from colmap_cd.colmap.map_geometry import MapGeometry, map_geometry
@@ -45,15 +43,12 @@ from colmap_cd.stages.evidence import (
 )
 from colmap_cd.tools.evaluate import evaluate_masks, evaluate_points, read_point_states
 from colmap_cd.tools.run import BatchOptions, run_batch
-from colmap_cd.tools.synth.build import SynthOptions, build_dataset
 
 
 def street_and_workspace(work: Path, preset: str, rebuilt: str, seed: int, workers: int,
                          reuse: bool = False) -> tuple[Path, Workspace, float]:
-    street = work / f"{preset}_{rebuilt}_{seed}"
-    if not (street / "summary.json").is_file():
-        build_dataset(street, SynthOptions(seed=seed, preset=preset, rebuilt=rebuilt, num_workers=workers,
-                                           progress=False, overwrite=True))
+    street = harness.sample_street(work / f"{preset}_{rebuilt}_{seed}", seed=seed, preset=preset, rebuilt=rebuilt,
+                                   num_workers=workers)
     ws = Workspace.at(work / f"{preset}_{rebuilt}_{seed}_ws")
     if reuse and _ran(ws):  # only the evidence stage again, with this checkout's defaults
         started = time.perf_counter()
@@ -138,19 +133,26 @@ def scores(predicted: set, changed: set) -> tuple[float, float]:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--presets", nargs="+", default=["default", "hard"])
-    parser.add_argument("--rebuilt", nargs="+", default=["facade", "modern"])
-    parser.add_argument("--work", type=Path)
-    parser.add_argument("--workers", type=int, default=0)
+    parser = harness.parser(__doc__, seeds=(0, 1, 2))
+    parser.add_argument("--presets", nargs="+", default=["default", "hard"], help="(default: default hard)")
+    parser.add_argument("--rebuilt", nargs="+", default=["facade", "modern"], help="(default: facade modern)")
     parser.add_argument("--reuse", action="store_true", help="score the workspaces in --work as they are")
-    args = parser.parse_args()
-    work = args.work or Path(tempfile.mkdtemp(prefix="evidence_sample_"))
-    work.mkdir(parents=True, exist_ok=True)
-    print("| preset | rebuilt | seed | aligned / rejected | pair F1 | master F1 | fused P / R | paper path P / R | "
-          "rebuilt facade R fused / paper | run s |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    args = harness.parse(parser)
+    results = harness.Results(__file__, args)
+    with harness.work_folder(args.work, "evidence_sample_") as work:
+        ok = run(args, work, results)
+    results.write()
+    return 0 if ok else 1
+
+
+def run(args, work: Path, results: harness.Results) -> bool:
+    table = results.table("streets", [
+        ("preset", "preset", "{}"), ("rebuilt", "rebuilt", "{}"), ("seed", "seed", "{}"),
+        ("aligned", "aligned / rejected", "{} / {}"), ("pair_F1", "pair F1", "{:.3f}"),
+        ("master_F1", "master F1", "{:.3f}"), ("fused_PR", "fused P / R", "{:.3f} / {:.3f}"),
+        ("paper_PR", "paper path P / R", "{:.3f} / {:.3f}"),
+        ("rebuilt_R", "rebuilt facade R fused / paper", "{:.3f} / {:.3f} ({})"), ("run_s", "run s", "{:.0f}"),
+        ("fusion", "fusion = brute force", "{}")])
     ok = True
     for preset in args.presets:
         for rebuilt in args.rebuilt:
@@ -174,12 +176,14 @@ def main() -> int:
                              if masters else float("nan"))
                 same = fused_matches_brute_force(ws, geometry)
                 ok &= same
-                print(f"| {preset} | {rebuilt} | {seed} | {status.count('detected')} / {status.count('rejected')} | "
-                      f"{pair_f1:.3f} | {master_f1:.3f} | {points['precision']:.3f} / {points['recall']:.3f} | "
-                      f"{paper_p:.3f} / {paper_r:.3f} | {scores(fused, rebuilt_changed)[1]:.3f} / "
-                      f"{scores(paper, rebuilt_changed)[1]:.3f} ({len(rebuilt_changed)}) | {seconds:.0f} |"
-                      + ("" if same else " FUSION DIFFERS FROM BRUTE FORCE"), flush=True)
-    return 0 if ok else 1
+                table.add(preset=preset, rebuilt=rebuilt, seed=seed,
+                          aligned=(status.count("detected"), status.count("rejected")), pair_F1=pair_f1,
+                          master_F1=master_f1, fused_PR=(points["precision"], points["recall"]),
+                          paper_PR=(paper_p, paper_r),
+                          rebuilt_R=(scores(fused, rebuilt_changed)[1], scores(paper, rebuilt_changed)[1],
+                                     len(rebuilt_changed)),
+                          run_s=seconds, fusion="yes" if same else "NO")
+    return ok
 
 
 if __name__ == "__main__":

@@ -11,7 +11,6 @@ process tree (driver, pool or dask workers; RSS and PSS, sampled every 50 ms). A
 whole `colmap-cd run` of the batch (2 local workers) for its peak memory (--run-only: just that).
 """
 
-import argparse
 import shutil
 import sqlite3
 import sys
@@ -20,11 +19,11 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+import harness
 import psutil
-import pycolmap
-from sample_workspace import built_street, ingested_workspace, work_folder
 
-from colmap_cd.colmap.workspace import Workspace
+from colmap_cd.colmap.workspace import Workspace, init_workspace
+from colmap_cd.db.store import Store
 from colmap_cd.stages import align, detect, pairs
 from colmap_cd.tools.run import BatchOptions, run_batch
 
@@ -88,26 +87,27 @@ def timed_stages(base: Workspace, root: Path, street: Path, executor: dict) -> t
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--work", type=Path, help="keep the street here (default: a temporary folder)")
-    parser.add_argument("--size", default="small", choices=("small", "medium"))
+    parser = harness.parser(__doc__)
+    parser.add_argument("--size", default="small", choices=("small", "medium"), help="the street (default: small)")
     parser.add_argument("--run-only", action="store_true", help="only the peak memory of `run`")
-    args = parser.parse_args()
-    pycolmap.logging.minloglevel = pycolmap.logging.ERROR
+    args = harness.parse(parser)
+    results = harness.Results(__file__, args)
     from distributed import LocalCluster
 
-    with work_folder(args.work, "colmap_cd_executors_") as work:
-        street = built_street(work, f"street_{args.size}_s0", seed=0, size=args.size)
+    with harness.work_folder(args.work, "colmap_cd_executors_") as work:
+        street = harness.sample_street(work / f"street_{args.size}_s0", seed=0, size=args.size)
         base_root = work / f"ws_executors_{args.size}"
-        base = Workspace.at(base_root) if base_root.exists() else ingested_workspace(street, base_root)
+        base = Workspace.at(base_root) if base_root.exists() else harness.ingested_workspace(street, base_root)
         pairs.main(base, pairs.PairOptions(progress=False))
-        with sqlite3.connect(base.database) as conn:
-            num_pairs = conn.execute("SELECT count(*) FROM cd_pairs").fetchone()[0]
+        with Store(base.database, readonly=True) as store:
+            num_pairs = len(store.pairs())
         print(f"{args.size} street seed 0: {num_pairs} pairs selected; {psutil.cpu_count()} cores")
-        if not args.run_only:
-            print("| executor | workers | align s/pair | detect s/pair | align + detect s | speed-up | "
-                  "same results | peak memory, process tree: RSS / PSS |")
-            print("|---|---|---|---|---|---|---|---|")
+        table = None if args.run_only else results.table("executors", [
+            ("executor", "executor", "{}"), ("workers", "workers", "{}"),
+            ("align_s_per_pair", "align s/pair", "{:.3f}"),
+            ("detect_s_per_pair", "detect s/pair", "{:.3f}"), ("seconds", "align + detect s", "{:.1f}"),
+            ("speed_up", "speed-up", "{:.2f}x"), ("same", "same results", "{}"),
+            ("peak_gib", "peak memory, process tree: RSS / PSS", "{:.2f} / {:.2f} GiB")])
         reference, baseline, differ = None, None, False
         for executor, workers in () if args.run_only else (("local", 1), ("local", 2), ("dask", 1), ("dask", 2)):
             if executor == "local":
@@ -124,14 +124,13 @@ def main():
             reference = reference or result
             differ |= result != reference
             baseline = baseline or a + d
-            print(f"| {executor} | {workers} | {a / num_pairs:.3f} | {d / num_pairs:.3f} | {a + d:.1f} | "
-                  f"{baseline / (a + d):.2f}x | {'yes' if result == reference else 'NO'} | "
-                  f"{peak['rss'] / 2**30:.2f} / {peak['pss'] / 2**30:.2f} GiB |", flush=True)
+            table.add(executor=executor, workers=workers, align_s_per_pair=a / num_pairs,
+                      detect_s_per_pair=d / num_pairs, seconds=a + d, speed_up=baseline / (a + d),
+                      same="yes" if result == reference else "NO", peak_gib=(peak["rss"] / 2**30, peak["pss"] / 2**30))
 
         run_root = work / "ws_executors_run"
         shutil.rmtree(run_root, ignore_errors=True)
         shutil.copytree(street / "map", run_root)
-        from colmap_cd.colmap.workspace import init_workspace
         init_workspace(Workspace.at(run_root))
         with peak_tree_memory() as peak:
             start = time.perf_counter()
@@ -139,9 +138,12 @@ def main():
                 street / "queries" / "images", street / "queries" / "poses.txt", street / "queries" / "intrinsics.txt",
                 batch="bench", semantics=f"labels:{street / 'gt' / 'semantics'}", num_workers=2, progress=False))
             seconds = time.perf_counter() - start
-        print(f"\n`colmap-cd run` of the batch, 2 local workers: {seconds:.1f} s, peak memory of the process tree "
-              f"RSS {peak['rss'] / 2**30:.2f} GiB, PSS {peak['pss'] / 2**30:.2f} GiB")
+        run = results.table("run", [("command", "command", "{}"), ("seconds", "s", "{:.1f}"),
+                                    ("peak_gib", "peak memory of the process tree: RSS / PSS", "{:.2f} / {:.2f} GiB")])
+        run.add(command="`colmap-cd run` of the batch, 2 local workers", seconds=seconds,
+                peak_gib=(peak["rss"] / 2**30, peak["pss"] / 2**30))
         shutil.rmtree(run_root)
+    results.write()
     sys.exit(1 if differ else 0)  # a result that differs between the executors fails the benchmark
 
 

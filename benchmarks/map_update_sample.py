@@ -1,7 +1,7 @@
 """Local map update on sample streets: the paper's VPS table (All 3D against Unchanged 3D, and
 against the re-mapped map), and how well re-mapping places the new cameras.
 
-    python benchmarks/map_update_sample.py [--seeds 0 1 2] [--work DIR] [--num-workers N]
+    python benchmarks/map_update_sample.py [--seeds 0 1 2] [--work DIR] [--workers N]
 
 For each seed: the street's detected workspace (as benchmarks/propagate_sample.py builds it,
 reused from --work), aggregate, describe and propagate with the defaults, `export` (the
@@ -12,13 +12,12 @@ their pixels changed in the ground truth), the share of 3D points removed, and t
 the merged map's new camera centres to the queries' true positions.
 """
 
-import argparse
 import shutil
-import tempfile
 import time
 from pathlib import Path
 
 import cv2
+import harness
 import numpy as np
 import pycolmap
 from propagate_sample import detected_workspace, run_qmpost
@@ -41,22 +40,22 @@ def looking_at_changes(street: Path, fraction: float = 0.05) -> set[str]:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--work", type=Path, help="keep the built streets and workspaces here")
-    parser.add_argument("--num-workers", type=int, default=0)
-    args = parser.parse_args()
-    pycolmap.logging.minloglevel = pycolmap.logging.ERROR
-    work = args.work or Path(tempfile.mkdtemp(prefix="colmap_cd_update_"))
-    work.mkdir(parents=True, exist_ok=True)
+    args = harness.parse(harness.parser(__doc__, seeds=(0, 1, 2)))
+    results = harness.Results(__file__, args)
+    with harness.work_folder(args.work, "colmap_cd_update_") as work:
+        run(args, work, results)
+    results.write()
+
+
+def run(args, work: Path, results: harness.Results) -> None:
     rows, placement = [], []
     for seed in args.seeds:
-        street, base, _ = detected_workspace(seed, work, args.num_workers)
+        street, base, _ = detected_workspace(seed, work, args.workers)
         ws = Workspace.at(work / f"update_{seed}")
         if ws.root.exists():
             shutil.rmtree(ws.root)
         shutil.copytree(base.root, ws.root)
-        run_qmpost(ws, args.num_workers, {}, {}, {})
+        run_qmpost(ws, args.workers, {}, {}, {})
         t0 = time.perf_counter()
         exported = export.main(ws, export.ExportOptions(output=str(ws.root / "filtered"), progress=False))
         t_export = time.perf_counter() - t0
@@ -75,29 +74,33 @@ def main():
                                  ("re-mapped (merged)", ws.root / "merged")):
             poses = ws.root / f"loc_{label.split()[0]}.txt"
             localize(model_dir, ws.database, loc / "images", loc / "intrinsics.txt", poses,
-                     LocalizeOptions(num_workers=args.num_workers, progress=False))
+                     LocalizeOptions(num_workers=args.workers, progress=False))
             for subset, names in (("all", None), ("looking at changes", changed)):
                 if names is not None and not names:
                     continue
                 rows.append((seed, label, subset, evaluate_localization(poses, loc / "poses_true.txt", names)))
-    print("| seed | map | queries | n | median inliers | median error (m) | 0-1 m | 1-3 m | > 3 m | "
-          "median rotation (deg) | s/query |\n|---|---|---|---|---|---|---|---|---|---|---|")
+    table = results.table("localisation", [
+        ("seed", "seed", "{}"), ("map", "map", "{}"), ("queries", "queries", "{}"), ("n", "n", "{}"),
+        ("median_inliers", "median inliers", "{:.0f}"), ("median_error_m", "median error (m)", "{:.4f}"),
+        ("within_1m", "0-1 m", "{:.0f} %"), ("within_1_3m", "1-3 m", "{:.0f} %"), ("beyond_3m", "> 3 m", "{:.0f} %"),
+        ("median_rotation_deg", "median rotation (deg)", "{:.3f}"), ("s_per_query", "s/query", "{:.2f}")])
     for seed, label, subset, r in rows:
-        print(f"| {seed} | {label} | {subset} | {r['queries']} | {r['median_inliers']:.0f} | "
-              f"{r['median_error_m']:.4f} | "
-              f"{100 * r['within_1m']:.0f} % | {100 * r['within_1_3m']:.0f} % | {100 * r['beyond_3m']:.0f} % | "
-              f"{r['median_rotation_deg']:.3f} | {r['seconds_per_query']:.2f} |")
-    print("\n| seed | 3D points removed by export | changed map images | sites | queries merged | map points tied | "
-          "new camera centre to true position, median / max (m) | export s | remap s |\n"
-          "|---|---|---|---|---|---|---|---|---|")
+        table.add(seed=seed, map=label, queries=subset, n=r["queries"], median_inliers=r["median_inliers"],
+                  median_error_m=r["median_error_m"], within_1m=100 * r["within_1m"],
+                  within_1_3m=100 * r["within_1_3m"], beyond_3m=100 * r["beyond_3m"],
+                  median_rotation_deg=r["median_rotation_deg"], s_per_query=r["seconds_per_query"])
+    table = results.table("update", [
+        ("seed", "seed", "{}"), ("removed", "3D points removed by export", "{} of {} ({:.1f} %)"),
+        ("changed_images", "changed map images", "{}"), ("sites", "sites", "{}"),
+        ("merged", "queries merged", "{} of {}"), ("tied", "map points tied", "{}"),
+        ("centre_error_m", "new camera centre to true position, median / max (m)", "{:.4f} / {:.4f}"),
+        ("export_s", "export s", "{:.1f}"), ("remap_s", "remap s", "{:.0f}")])
     for seed, m, errors, e, t_export, t_remap in placement:
         share = e["points3D_removed"] / e["points3D_before"]
-        print(f"| {seed} | {e['points3D_removed']} of {e['points3D_before']} ({100 * share:.1f} %) | "
-              f"{m['changed_map_images']} | {m['sites']} | {m['new_images']} of {m['area_queries']} | "
-              f"{m['map_points_tied']} | {np.median(errors):.4f} / {np.max(errors):.4f} | {t_export:.1f} | "
-              f"{t_remap:.0f} |")
-    if args.work is None:
-        shutil.rmtree(work, ignore_errors=True)
+        table.add(seed=seed, removed=(e["points3D_removed"], e["points3D_before"], 100 * share),
+                  changed_images=m["changed_map_images"], sites=m["sites"], merged=(m["new_images"], m["area_queries"]),
+                  tied=m["map_points_tied"], centre_error_m=(float(np.median(errors)), float(np.max(errors))),
+                  export_s=t_export, remap_s=t_remap)
 
 
 if __name__ == "__main__":

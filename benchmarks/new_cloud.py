@@ -2,7 +2,7 @@
 against building a new point cloud from the same queries and comparing point clouds, same
 machine, one run.
 
-    python benchmarks/new_cloud.py [STREET_DIR] [--num-workers N] [--matchers spatial [exhaustive]]
+    python benchmarks/new_cloud.py [--work DIR] [--workers N] [--matchers spatial [exhaustive]]
 
 Both start from the queries' SIFT features, extracted once by `queries add` (neither time
 includes them). colmap_cd: pairs, align, detect, aggregate, describe and propagate
@@ -18,24 +18,23 @@ precision, recall and F1 against the street's ground truth, nuisance points left
 `colmap-cd evaluate points` scores them.
 """
 
-import argparse
 import os
 import shutil
 import sqlite3
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
+import harness
 import numpy as np
 import pycolmap
-from sample_workspace import ingested_workspace, sample_street
 from scipy.spatial import cKDTree
 
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
 from colmap_cd.stages import aggregate, align, describe, detect, evidence, pairs, propagate
+from colmap_cd.stages.align import alignments
 from colmap_cd.tools.evaluate import evaluate_points, read_point_states
 
 RADII_M = (0.1, 0.2, 0.3, 0.5, 0.75, 1.0)
@@ -184,46 +183,49 @@ def ours(ws: Workspace, street: Path, num_workers: int) -> dict:
         start = time.perf_counter()
         run()
         times[name] = time.perf_counter() - start
-    with sqlite3.connect(f"file:{ws.database}?mode=ro", uri=True) as conn:
-        num_pairs = conn.execute("SELECT count(*) FROM cd_alignments").fetchone()[0]
+    with Store(ws.database, readonly=True) as store:
+        num_pairs = len(alignments(store))
     return {"times": times, "pairs": num_pairs, **evaluate_points(ws, street / "gt" / "points3D_state.txt")["all"]}
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("street", type=Path, nargs="?", help="a fresh 'colmap-cd synth' output (default: build one)")
-    parser.add_argument("--num-workers", type=int, default=0)
-    parser.add_argument("--matchers", nargs="+", choices=sorted(MATCHERS), default=["spatial"])
-    args = parser.parse_args()
-    pycolmap.logging.minloglevel = pycolmap.logging.ERROR
-    with tempfile.TemporaryDirectory(prefix="colmap_cd_new_cloud_") as tmp:
-        tmp = Path(tmp)
-        street = sample_street(args.street, tmp)
-        ws = ingested_workspace(street, tmp / "ws")
+    parser = harness.parser(__doc__)
+    parser.add_argument("--matchers", nargs="+", choices=sorted(MATCHERS), default=["spatial"],
+                        help="COLMAP's matchers for the new cloud (default: spatial)")
+    args = harness.parse(parser)
+    results = harness.Results(__file__, args)
+    with harness.work_folder(args.work, "colmap_cd_new_cloud_") as tmp:
+        street = harness.sample_street(tmp / "street")
+        for old in ("ws", *(f"alternative_{m}" for m in MATCHERS)):
+            shutil.rmtree(tmp / old, ignore_errors=True)
+        ws = harness.ingested_workspace(street, tmp / "ws")
         with Store(ws.database, readonly=True) as store:
             num_queries = len(store.query_poses()[0])
-        mine = ours(ws, street, args.num_workers or os.cpu_count())
+        mine = ours(ws, street, args.workers or os.cpu_count())
         t = mine["times"]
         ours_s = sum(t.values())
         print(f"{num_queries} queries of the sample street; SIFT extracted once for both, not timed; "
               f"{os.cpu_count()} cores")
-        print("| method | what it runs | pairs | time (s) | vs colmap_cd | changed points P / R | F1 |")
-        print("|---|---|---|---|---|---|---|")
-        print(f"| colmap_cd | pairs {t['pairs']:.1f} + align {t['align']:.1f} + detect {t['detect']:.1f} + aggregate "
-              f"{t['aggregate']:.1f} + describe {t['describe']:.1f} + propagate {t['propagate']:.1f} s | "
-              f"{mine['pairs']} query-map aligned | {ours_s:.1f} | 1.00x | "
-              f"{mine['precision']:.3f} / {mine['recall']:.3f} | {mine['F1']:.3f} |", flush=True)
+        table = results.table("methods", [
+            ("method", "method", "{}"), ("runs", "what it runs", "{}"), ("pairs", "pairs", "{}"),
+            ("seconds", "time (s)", "{:.1f}"), ("vs", "vs colmap_cd", "{:.2f}x"),
+            ("PR", "changed points P / R", "{:.3f} / {:.3f}"), ("F1", "F1", "{:.3f}")])
+        table.add(method="colmap_cd", runs=f"pairs {t['pairs']:.1f} + align {t['align']:.1f} + detect "
+                  f"{t['detect']:.1f} + aggregate {t['aggregate']:.1f} + describe {t['describe']:.1f} + propagate "
+                  f"{t['propagate']:.1f} s", pairs=f"{mine['pairs']} query-map aligned", seconds=ours_s, vs=1.0,
+                  PR=(mine["precision"], mine["recall"]), F1=mine["F1"])
         for matcher in args.matchers:
             work = tmp / f"alternative_{matcher}"
             work.mkdir()
             alt = new_cloud(ws, street, work, matcher)
             shutil.rmtree(work)
             alt_s = alt["match_s"] + alt["triangulate_s"] + alt["compare_s"]
-            print(f"| new cloud (COLMAP 3.8 {MATCHERS[matcher][0]}) | matching {alt['match_s']:.1f} + "
-                  f"point_triangulator {alt['triangulate_s']:.1f} + comparison {alt['compare_s']:.1f} s; "
-                  f"{alt['points']} new points, r = {alt['radius']} m (best) | {alt['tried']} query-query "
-                  f"({alt['verified']} verified) | {alt_s:.1f} | {alt_s / ours_s:.2f}x | "
-                  f"{alt['precision']:.3f} / {alt['recall']:.3f} | {alt['F1']:.3f} |", flush=True)
+            table.add(method=f"new cloud (COLMAP 3.8 {MATCHERS[matcher][0]})",
+                      runs=f"matching {alt['match_s']:.1f} + point_triangulator {alt['triangulate_s']:.1f} + "
+                      f"comparison {alt['compare_s']:.1f} s; {alt['points']} new points, r = {alt['radius']} m (best)",
+                      pairs=f"{alt['tried']} query-query ({alt['verified']} verified)", seconds=alt_s,
+                      vs=alt_s / ours_s, PR=(alt["precision"], alt["recall"]), F1=alt["F1"])
+    results.write()
     sys.exit(0)
 
 

@@ -6,20 +6,18 @@
 For each preset and seed, builds the small street (kept in --work) and runs ``colmap-cd run``
 on its query batch with label-map semantics, as the demo does, once per selection: the gates,
 hybrid (the gates, co-visibility for the queries they leave without a pair) and co-visibility
-alone with each ``--max-pairs`` (none: ``--max-pairs`` with no value). Prints pairs selected and aligned,
-pair-mask F1 (map side, common area), master-mask F1 (full image), changed 3D points
+alone with each ``--max-pairs`` (none: ``--max-pairs`` with no value). Prints pairs selected and
+aligned, pair-mask F1 (map side, common area), master-mask F1 (full image), changed 3D points
 precision / recall, and the time of the run and of its detect stage.
 """
 
-import argparse
 import shutil
 import sys
-import tempfile
 import time
 from datetime import datetime
 from pathlib import Path
 
-import cv2  # noqa: F401  (before pycolmap)
+import harness
 
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
@@ -27,15 +25,6 @@ from colmap_cd.stages.aggregate import master_mask_pair_counts
 from colmap_cd.stages.pairs import PairOptions
 from colmap_cd.tools.evaluate import evaluate_masks, evaluate_points
 from colmap_cd.tools.run import BatchOptions, run_batch
-from colmap_cd.tools.synth.build import SynthOptions, build_dataset
-
-
-def street(work: Path, preset: str, seed: int, workers: int) -> Path:
-    folder = work / f"{preset}_{seed}"
-    if not (folder / "summary.json").is_file():
-        build_dataset(folder, SynthOptions(seed=seed, preset=preset, num_workers=workers, progress=False,
-                                           overwrite=True))
-    return folder
 
 
 def run_with(folder: Path, work: Path, label: str, pairs: dict, workers: int) -> dict:
@@ -66,32 +55,38 @@ def run_with(folder: Path, work: Path, label: str, pairs: dict, workers: int) ->
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
-    parser.add_argument("--presets", nargs="+", default=["default"])
-    parser.add_argument("--max-pairs", type=int, nargs="*", default=[10, 3])
-    parser.add_argument("--work", type=Path)
-    parser.add_argument("--workers", type=int, default=0)
-    args = parser.parse_args()
-    work = args.work or Path(tempfile.mkdtemp(prefix="pairs_sample_"))
-    work.mkdir(parents=True, exist_ok=True)
+    parser = harness.parser(__doc__, seeds=(0,))
+    parser.add_argument("--presets", nargs="+", default=["default"], help="the streets' presets (default: default)")
+    parser.add_argument("--max-pairs", type=int, nargs="*", default=[10, 3], metavar="N",
+                        help="co-visibility's --max-pairs (default: 10 3)")
+    args = harness.parse(parser)
+    results = harness.Results(__file__, args)
+    with harness.work_folder(args.work, "pairs_sample_") as work:
+        run(args, work, results)
+    results.write()
+    return 0
+
+
+def run(args, work: Path, results: harness.Results) -> None:
     settings = [("gates", {"selection": "gates"}), ("hybrid (default)", {"selection": "hybrid"})]
     settings += [(f"covisibility, max {n}", {"selection": "covisibility", "max_pairs": n}) for n in args.max_pairs]
     for _, options in settings:
         PairOptions(**options).check()
-    print("| preset | seed | selection | pairs / aligned | pair F1 | master F1 | changed points P / R | run s | "
-          "detect s |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    table = results.table("selections", [
+        ("preset", "preset", "{}"), ("seed", "seed", "{}"), ("selection", "selection", "{}"),
+        ("pairs", "pairs / aligned", "{} / {}"), ("pair_F1", "pair F1", "{:.3f}"), ("master_F1", "master F1", "{:.3f}"),
+        ("PR", "changed points P / R", "{:.3f} / {:.3f}"), ("run_s", "run s", "{:.0f}"),
+        ("detect_s", "detect s", "{:.0f}")])
     for preset in args.presets:
         for seed in args.seeds:
-            folder = street(work, preset, seed, args.workers)
+            folder = harness.sample_street(work / f"{preset}_{seed}", seed=seed, preset=preset,
+                                           num_workers=args.workers)
             for label, options in settings:
                 name = label.split(" (")[0].replace(", max ", "").replace(" ", "")
                 r = run_with(folder, work, name, options, args.workers)
-                print(f"| {preset} | {seed} | {label} | {r['pairs']} / {r['aligned']} | {r['pair_f1']:.3f} | "
-                      f"{r['master_f1']:.3f} | {r['precision']:.3f} / {r['recall']:.3f} | {r['run_s']:.0f} | "
-                      f"{r['detect_s']:.0f} |", flush=True)
-    return 0
+                table.add(preset=preset, seed=seed, selection=label, pairs=(r["pairs"], r["aligned"]),
+                          pair_F1=r["pair_f1"], master_F1=r["master_f1"], PR=(r["precision"], r["recall"]),
+                          run_s=r["run_s"], detect_s=r["detect_s"])
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """QMPOST on sample streets: master masks, changed 3D points, ablations, timings, and the
 calibration of rho for VLAD.
 
-    python benchmarks/propagate_sample.py [--seeds 0 1 2] [--work DIR] [--num-workers N]
+    python benchmarks/propagate_sample.py [--seeds 0 1 2] [--work DIR] [--workers N] [--ablations]
 
 For each seed, builds the small street (`colmap-cd synth --seed S`), ingests its queries and
 runs pairs, align and detect with label-map semantics (kept in --work, so a second run starts
@@ -11,17 +11,14 @@ changed-point precision / recall / F1 (direct, indirect, all) and the time of ea
 Seed 0 is the one the defaults were chosen on; the others are held out.
 """
 
-import argparse
 import json
 import shutil
-import tempfile
 import time
 from pathlib import Path
 
-import cv2  # noqa: F401  (before pycolmap)
+import harness
 import numpy as np
 import pycolmap
-from sample_workspace import ingested_workspace
 
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
@@ -30,7 +27,6 @@ from colmap_cd.stages.aggregate import master_masks
 from colmap_cd.stages.describe import global_descriptor_backends, global_descriptors
 from colmap_cd.stages.stage import invalidate
 from colmap_cd.tools.evaluate import evaluate_masks, evaluate_points
-from colmap_cd.tools.synth.build import SynthOptions, build_dataset
 
 # (label, detect, aggregate, describe, propagate options changed from the defaults)
 DEFAULTS = ("defaults (min-pairs 20, rho 0.25, radius 1 m, nearest verdict)", {}, {}, {}, {})
@@ -52,18 +48,16 @@ ABLATIONS = [
 
 
 def detected_workspace(seed: int, work: Path, num_workers: int) -> tuple[Path, Workspace, dict]:
-    street = work / f"street_{seed}"
+    street = harness.sample_street(work / f"street_{seed}", seed=seed)
     ws = Workspace.at(work / f"detected_{seed}")
     times = {}
-    if not (street / "summary.json").is_file():
-        build_dataset(street, SynthOptions(seed=seed, size="small", progress=False, overwrite=True))
     # The cache is kept while detect's defaults are the ones it was made with.
     made_with = json.dumps(detect.DetectOptions().result_options(), sort_keys=True)
     done = ws.root / "done"
     if not done.is_file() or done.read_text() != made_with:
         if ws.root.exists():
             shutil.rmtree(ws.root)
-        ws = ingested_workspace(street, ws.root)
+        ws = harness.ingested_workspace(street, ws.root)
         pairs.main(ws, pairs.PairOptions(progress=False))
         align.main(ws, align.AlignOptions(num_workers=num_workers, progress=False))
         t0 = time.perf_counter()
@@ -112,21 +106,26 @@ def rho_calibration(ws: Workspace) -> list[tuple]:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--work", type=Path, help="keep the built streets and detected workspaces here")
-    parser.add_argument("--num-workers", type=int, default=0)
-    parser.add_argument("--ablations", action="store_true", help="run every ablation (default: seed 0 only)")
-    args = parser.parse_args()
-    pycolmap.logging.minloglevel = pycolmap.logging.ERROR
-    work = args.work or Path(tempfile.mkdtemp(prefix="colmap_cd_qmpost_"))
-    work.mkdir(parents=True, exist_ok=True)
-    header = ("| seed | configuration | master images | master F1 full | master F1 common | points P | points R | "
-              "points F1 | direct P / R | indirect P / R | aggregate s | describe s | propagate s |")
-    print(header + "\n|" + "---|" * (header.count("|") - 1))
+    parser = harness.parser(__doc__, seeds=(0, 1, 2))
+    parser.add_argument("--ablations", action="store_true", help="every ablation on every seed (default: seed 0 only)")
+    args = harness.parse(parser)
+    results = harness.Results(__file__, args)
+    with harness.work_folder(args.work, "colmap_cd_qmpost_") as work:
+        run(args, work, results)
+    results.write()
+
+
+def run(args, work: Path, results: harness.Results) -> None:
+    table = results.table("configurations", [
+        ("seed", "seed", "{}"), ("configuration", "configuration", "{}"), ("masters", "master images", "{}"),
+        ("master_F1_full", "master F1 full", "{:.3f}"), ("master_F1_common", "master F1 common", "{:.3f}"),
+        ("points_P", "points P", "{:.3f}"), ("points_R", "points R", "{:.3f}"), ("points_F1", "points F1", "{:.3f}"),
+        ("direct_PR", "direct P / R", "{:.3f} / {:.3f}"), ("indirect_PR", "indirect P / R", "{:.3f} / {:.3f}"),
+        ("aggregate_s", "aggregate s", "{:.1f}"), ("describe_s", "describe s", "{:.1f}"),
+        ("propagate_s", "propagate s", "{:.1f}")])
     calibrations = {}
     for seed in args.seeds:
-        street, base, _ = detected_workspace(seed, work, args.num_workers)
+        street, base, _ = detected_workspace(seed, work, args.workers)
         configs = ABLATIONS if (seed == args.seeds[0] or args.ablations) else [DEFAULTS, PAPER_MATCH]
         for name, det, agg, desc, prop in configs:
             ws = Workspace.at(work / f"qmpost_{seed}")
@@ -137,8 +136,8 @@ def main():
                 with Store(ws.database) as s, s.transaction():
                     invalidate(s, "detect")
                 detect.main(ws, detect.DetectOptions(semantics=f"labels:{street / 'gt' / 'semantics'}",
-                                                     num_workers=args.num_workers, progress=False, **det))
-            result = run_qmpost(ws, args.num_workers, agg, desc, prop)
+                                                     num_workers=args.workers, progress=False, **det))
+            result = run_qmpost(ws, args.workers, agg, desc, prop)
             gt = street / "gt"
             full = evaluate_masks(ws, gt / "change_masks", masks="master", region="full").pooled
             common = evaluate_masks(ws, gt / "change_masks", masks="master", region="common").pooled
@@ -146,20 +145,21 @@ def main():
             t = result["times"]
             with Store(ws.database) as s:
                 masters = len(master_masks(s))
-            print(f"| {seed} | {name} | {masters} | {full['F1']:.3f} | {common['F1']:.3f} | "
-                  f"{pts['all']['precision']:.3f} | {pts['all']['recall']:.3f} | {pts['all']['F1']:.3f} | "
-                  f"{pts['direct']['precision']:.3f} / {pts['direct']['recall']:.3f} | "
-                  f"{pts['indirect']['precision']:.3f} / {pts['indirect']['recall']:.3f} | "
-                  f"{t['aggregate']:.1f} | {t['describe']:.1f} | {t['propagate']:.1f} |", flush=True)
+            table.add(seed=seed, configuration=name, masters=masters, master_F1_full=full["F1"],
+                      master_F1_common=common["F1"], points_P=pts["all"]["precision"], points_R=pts["all"]["recall"],
+                      points_F1=pts["all"]["F1"], direct_PR=(pts["direct"]["precision"], pts["direct"]["recall"]),
+                      indirect_PR=(pts["indirect"]["precision"], pts["indirect"]["recall"]),
+                      aggregate_s=t["aggregate"], describe_s=t["describe"], propagate_s=t["propagate"])
             if not (det or agg or desc or prop):
                 calibrations[seed] = rho_calibration(ws)
-    print("\nrho calibration for vlad: share of facing map-image pairs (axes within 0.4 rad) with similarity >= rho")
-    print("| seed | rho | co-visible pairs | unrelated pairs |\n|---|---|---|---|")
+    rho = results.table("rho", [("seed", "seed", "{}"), ("rho", "rho", "{:.2f}"),
+                                ("covisible", "co-visible pairs", "{:.2f}"),
+                                ("unrelated", "unrelated pairs", "{:.3f}")],
+                        title="rho calibration for vlad: share of facing map-image pairs (axes within 0.4 rad) with "
+                              "similarity >= rho")
     for seed, rows in calibrations.items():
-        for rho, cov, unrel in rows:
-            print(f"| {seed} | {rho:.2f} | {cov:.2f} | {unrel:.3f} |")
-    if args.work is None:
-        shutil.rmtree(work, ignore_errors=True)
+        for value, cov, unrel in rows:
+            rho.add(seed=seed, rho=value, covisible=cov, unrelated=unrel)
 
 
 if __name__ == "__main__":

@@ -37,7 +37,6 @@ rest, e.g. with another ``--config``.
 
 from __future__ import annotations
 
-import argparse
 import os
 import shutil
 import subprocess
@@ -49,6 +48,7 @@ from datetime import datetime
 from pathlib import Path
 
 import cv2
+import harness
 import numpy as np
 import pycolmap
 
@@ -62,7 +62,7 @@ from colmap_cd.tools.localize import pose_errors
 from colmap_cd.tools.synth import textures
 
 # The data set beside the repository (../shared/data/strecha_dev), or where $STRECHA_DEV says.
-DATA = Path(os.environ.get("STRECHA_DEV", Path(__file__).resolve().parents[2] / "shared" / "data" / "strecha_dev"))
+DATA = Path(os.environ.get("STRECHA_DEV", harness.SHARED_DATA / "strecha_dev"))
 SIZE = (1024, 683)  # the photos' size in the data set
 ORIGINAL_WIDTH = 3072
 PLANE_TOLERANCE_M = 0.05
@@ -373,34 +373,43 @@ def one_set(data: Path, name: str, work: Path, query_every: int, config: Path | 
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--sets", nargs="+", default=["castle-P30", "fountain-P11"])
-    parser.add_argument("--data", type=Path, default=DATA)
-    parser.add_argument("--work", type=Path)
-    parser.add_argument("--query-every", type=int, default=3, help="every n-th photo is a query (default: 3)")
+    parser = harness.parser(__doc__)
+    parser.add_argument("--sets", nargs="+", default=["castle-P30", "fountain-P11"],
+                        help="Strecha's sets (default: castle-P30 fountain-P11)")
+    parser.add_argument("--data", type=Path, default=DATA, metavar="DIR",
+                        help="the strecha_dev data set (default: ../shared/data/strecha_dev)")
+    parser.add_argument("--query-every", type=int, default=3, metavar="N",
+                        help="every n-th photo is a query (default: 3)")
     parser.add_argument("--config", type=Path, help="a run --config file (default: every default)")
     parser.add_argument("--reuse", action="store_true", help="keep the maps --work holds, redo the rest")
     parser.add_argument("--query-scale", type=int, default=1,
                         help="queries upscaled this many times (3: 3072 x 2049, a phone's size; default: 1)")
-    args = parser.parse_args()
+    args = harness.parse(parser)
     if not args.data.is_dir():
         print(f"{args.data}: no such folder (the strecha_dev data set)", file=sys.stderr)
         return 2
+    results = harness.Results(__file__, args)
     work = args.work or Path(tempfile.mkdtemp(prefix="real_photos_"))
-    print("| set | photos map / queries (registered) | localised, VPS error | pairs / aligned | changed points "
-          "(GT) | P / R / F1 | unchanged photos: points marked | map s | localize s/query | run s | "
-          "ingest / align / detect s | run peak MB | car: points behind it marked |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    table = results.table("sets", [
+        ("set", "set", "{}"), ("photos", "photos map / queries (registered)", "{} / {} ({})"),
+        ("localised", "localised, VPS error", "{}, {:.1f} cm"), ("pairs", "pairs / aligned", "{} / {}"),
+        ("changed", "changed points (GT)", "{}"), ("PRF", "P / R / F1", "{:.3f} / {:.3f} / {:.3f}"),
+        ("unchanged_marked", "unchanged photos: points marked", "{:.2f} %"), ("map_s", "map s", "{:.0f}"),
+        ("localize_s", "localize s/query", "{:.1f}"), ("run_s", "run s", "{:.0f}"),
+        ("stage_s", "ingest / align / detect s", "{:.0f} / {:.0f} / {:.0f}"), ("peak_mb", "run peak MB", "{:.0f}"),
+        ("car", "car: points behind it marked", "{:.1f} % of {}")])
     for name in args.sets:
         PEAK_MB.clear()
         r = one_set(args.data, name, work, args.query_every, args.config, args.reuse, query_scale=args.query_scale)
         stages = r["stage_s"]
-        print(f"| {r['set']} | {r['map']} / {r['queries']} ({r['registered']}) | {r['localized']}, "
-              f"{100 * r['vps_error_m']:.1f} cm | {r['pairs']} / {r['aligned']} | {r['changed_points']} | "
-              f"{r['precision']:.3f} / {r['recall']:.3f} / {r['f1']:.3f} | {100 * r['unchanged_marked']:.2f} % | "
-              f"{r['map_s']:.0f} | {r['localize_s_per_query']:.1f} | {r['run_s']:.0f} | "
-              f"{stages['ingest']:.0f} / {stages.get('align', 0):.0f} / {stages.get('detect', 0):.0f} | "
-              f"{r['run_peak_mb']:.0f} | {100 * r['car_marked']:.1f} % of {r['car_points']} |", flush=True)
+        table.add(set=r["set"], photos=(r["map"], r["queries"], r["registered"]),
+                  localised=(r["localized"], 100 * r["vps_error_m"]), pairs=(r["pairs"], r["aligned"]),
+                  changed=r["changed_points"], PRF=(r["precision"], r["recall"], r["f1"]),
+                  unchanged_marked=100 * r["unchanged_marked"], map_s=r["map_s"],
+                  localize_s=r["localize_s_per_query"], run_s=r["run_s"],
+                  stage_s=(stages["ingest"], stages.get("align", 0), stages.get("detect", 0)),
+                  peak_mb=r["run_peak_mb"], car=(100 * r["car_marked"], r["car_points"]))
+    results.write()
     return 0
 
 

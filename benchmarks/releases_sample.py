@@ -16,15 +16,13 @@ batch's run, of the release and of the checkout.
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
-import cv2  # noqa: F401  (before pycolmap)
+import harness
 
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
@@ -32,7 +30,6 @@ from colmap_cd.tools import releases
 from colmap_cd.tools.evaluate import evaluate_points
 from colmap_cd.tools.releases import release_change_bytes
 from colmap_cd.tools.run import BatchOptions, run_batch
-from colmap_cd.tools.synth.build import SynthOptions, build_dataset
 
 
 def batch_folders(street: Path, work: Path, count: int) -> list[Path]:
@@ -59,27 +56,32 @@ def files_digest(folder: Path) -> dict[str, str]:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--batches", type=int, default=5)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--preset", default="default")
-    parser.add_argument("--remap-last", action="store_true")
-    parser.add_argument("--work", type=Path)
-    parser.add_argument("--workers", type=int, default=0)
-    args = parser.parse_args()
-    work = args.work or Path(tempfile.mkdtemp(prefix="releases_sample_"))
-    work.mkdir(parents=True, exist_ok=True)
-    street = work / f"{args.preset}_{args.seed}"
-    if not (street / "summary.json").is_file():
-        build_dataset(street, SynthOptions(seed=args.seed, preset=args.preset, num_workers=args.workers,
-                                           progress=False, overwrite=True))
+    parser = harness.parser(__doc__)
+    parser.add_argument("--batches", type=int, default=5, metavar="N", help="batches of the queries (default: 5)")
+    parser.add_argument("--seed", type=int, default=0, help="the street's seed (default: 0)")
+    parser.add_argument("--preset", default="default", help="the street's preset (default: default)")
+    parser.add_argument("--remap-last", action="store_true", help="the last release re-maps (release --remap)")
+    args = harness.parse(parser)
+    results = harness.Results(__file__, args)
+    with harness.work_folder(args.work, "releases_sample_") as work:
+        run(args, work, results)
+    results.write()
+    return 0
+
+
+def run(args, work: Path, results: harness.Results) -> None:
+    street = harness.sample_street(work / f"{args.preset}_{args.seed}", seed=args.seed, preset=args.preset,
+                                   num_workers=args.workers)
     ws = Workspace.at(work / "ws")
     shutil.rmtree(ws.root, ignore_errors=True)
     shutil.copytree(street / "map", ws.root)
     gt = street / "gt"
-    print("| version | batches | points removed / added | changed points P / R | stored bytes | model bytes "
-          "(whole) | stored / whole | run s | release s | checkout s | checkout = release |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    table = results.table("versions", [
+        ("version", "version", "{}"), ("batch", "batches", "{}"), ("points", "points removed / added", "{}"),
+        ("PR", "changed points P / R", "{:.3f} / {:.3f}"), ("stored_bytes", "stored bytes", "{:,}"),
+        ("model_bytes", "model bytes (whole)", "{:,}"), ("stored_share", "stored / whole", "{:.1f} %"),
+        ("run_s", "run s", "{:.0f}"), ("release_s", "release s", "{:.1f}"), ("checkout_s", "checkout s", "{:.1f}"),
+        ("same", "checkout = release", "{}")])
     released = {}
     folders = batch_folders(street, work, args.batches)
     for k, folder in enumerate(folders):
@@ -93,7 +95,8 @@ def main() -> int:
                                                            progress=False))
         release_s = time.perf_counter() - started
         if counts.get("nothing_changed"):
-            print(f"| (none) | {folder.name} | the map did not change | | | | | {run_s:.0f} | {release_s:.1f} | | |")
+            table.add(version="(none)", batch=folder.name, points="the map did not change", run_s=run_s,
+                      release_s=release_s)
             continue
         version = counts["version"]
         points = evaluate_points(ws, gt / "points3D_state.txt")["all"]
@@ -105,17 +108,17 @@ def main() -> int:
         out = work / "checkout"
         releases.checkout(ws, version, out, overwrite=True)
         checkout_s = time.perf_counter() - started
-        print(f"| {version} | {folder.name} | {counts['points3D_removed']} / {counts['points3D_added']} | "
-              f"{points['precision']:.3f} / {points['recall']:.3f} | {stored:,} | {whole:,} | "
-              f"{100 * stored / whole:.1f} % | {run_s:.0f} | {release_s:.1f} | {checkout_s:.1f} | "
-              f"{files_digest(out) == released[version]} |", flush=True)
+        table.add(version=version, batch=folder.name,
+                  points=f"{counts['points3D_removed']} / {counts['points3D_added']}",
+                  PR=(points["precision"], points["recall"]), stored_bytes=stored, model_bytes=whole,
+                  stored_share=100 * stored / whole, run_s=run_s, release_s=release_s, checkout_s=checkout_s,
+                  same=files_digest(out) == released[version])
     # Every version again, after the last: the history rebuilds as it was released.
     same = []
     for version, digest in released.items():
         releases.checkout(ws, version, work / "checkout", overwrite=True)
         same.append(files_digest(work / "checkout") == digest)
     print(f"\nevery version checked out again after the last release equals what was released: {all(same)}")
-    return 0
 
 
 if __name__ == "__main__":

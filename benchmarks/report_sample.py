@@ -1,23 +1,23 @@
 """How fast the HTML report is written and how fast its pages open in a real browser, for 300 pairs.
 
-    python benchmarks/report_sample.py [STREET_DIR] [--num-workers N]
+    python benchmarks/report_sample.py [--work DIR] [--workers N]
 
-Builds (or takes) the small sample street and ingests its 186 queries twice (the second batch
-as renamed copies of the same images with the same poses), so pairing, alignment and detection
-give a workspace with about 300 detected pairs. Writes the report with 25 pairs a page (the
-default) and, as the baseline, with every pair on one page, and prints the time to write each
-and the time each page takes to open in headless Chromium: the page's own load event
-(``performance.now()``, recorded in ``data-load-ms``) and the whole browser run.
+Builds the small sample street (seed 0) in --work (reused when there) and ingests its 186
+queries twice (the second batch as renamed copies of the same images with the same poses), so
+pairing, alignment and detection give a workspace with about 300 detected pairs. Writes the
+report with 25 pairs a page (the default) and, as the baseline, with every pair on one page, and
+prints the time to write each and the time each page takes to open in headless Chromium: the
+page's own load event (``performance.now()``, recorded in ``data-load-ms``) and the whole
+browser run.
 """
 
 import re
 import shutil
 import subprocess
-import tempfile
 import time
 from pathlib import Path
 
-from sample_workspace import ingested_workspace, run_from_command_line, sample_street
+import harness
 
 from colmap_cd.stages import aggregate, align, detect, pairs, queries
 from colmap_cd.tools.report import ReportOptions, write_report
@@ -58,11 +58,14 @@ def open_in_chromium(page: Path) -> tuple[float, float, int, int]:
     return value["load-ms"], wall, value["images-loaded"], value["images-total"]
 
 
-def run(street: Path | None, num_workers: int):
-    tmp = Path(tempfile.mkdtemp(prefix="colmap_cd_report_"))
-    try:
-        street = sample_street(street, tmp)
-        ws = ingested_workspace(street, tmp / "ws")
+def main() -> None:
+    args = harness.parse(harness.parser(__doc__))
+    results, num_workers = harness.Results(__file__, args), args.workers
+    with harness.work_folder(args.work, "colmap_cd_report_") as tmp:
+        street = harness.sample_street(tmp / "street")
+        for old in ("ws", "again", "report_25", "report_10000"):
+            shutil.rmtree(tmp / old, ignore_errors=True)
+        ws = harness.ingested_workspace(street, tmp / "ws")
         images, poses, intrinsics, gt = second_batch(street, tmp / "again")
         queries.add_queries(ws, queries.QueryBatchOptions(images, poses, intrinsics, batch="again", progress=False))
         pairs.main(ws, pairs.PairOptions())
@@ -70,8 +73,11 @@ def run(street: Path | None, num_workers: int):
         detect.main(ws, detect.DetectOptions(semantics=f"labels:{gt / 'semantics'}",
                                              num_workers=num_workers, progress=False))
         aggregate.main(ws, aggregate.AggregateOptions(num_workers=num_workers, progress=False))
-        print("| report | pairs | pages | write s | s/pair | page | images | load event ms | browser s |")
-        print("|---|---|---|---|---|---|---|---|---|")
+        table = results.table("pages", [
+            ("report", "report", "{}"), ("pairs", "pairs", "{}"), ("pages", "pages", "{}"),
+            ("write_s", "write s", "{:.1f}"), ("s_per_pair", "s/pair", "{:.3f}"), ("page", "page", "{}"),
+            ("images", "images", "{}/{}"), ("load_event_ms", "load event ms", "{}"),
+            ("browser_s", "browser s", "{:.2f}")])
         for label, per_page in (("25 pairs a page (default)", 25), ("every pair on one page (baseline)", 10000)):
             out = tmp / f"report_{per_page}"
             started = time.perf_counter()
@@ -80,11 +86,11 @@ def run(street: Path | None, num_workers: int):
             seconds = time.perf_counter() - started
             for page in ("index.html", "pairs-001.html", "masters-001.html"):
                 load_ms, wall, loaded, total = open_in_chromium(out / page)
-                print(f"| {label} | {result['pairs']} | {result['pages']} | {seconds:.1f} | "
-                      f"{seconds / result['pairs']:.3f} | {page} | {loaded}/{total} | {load_ms} | {wall:.2f} |")
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+                table.add(report=label, pairs=result["pairs"], pages=result["pages"], write_s=seconds,
+                          s_per_pair=seconds / result["pairs"], page=page, images=(loaded, total),
+                          load_event_ms=load_ms, browser_s=wall)
+    results.write()
 
 
 if __name__ == "__main__":
-    run_from_command_line(run, __doc__)
+    main()

@@ -17,17 +17,16 @@ batch) against a few versions (0: the map as built).
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import shutil
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import cv2  # noqa: F401  (before pycolmap)
+import harness
 import numpy as np
 import pycolmap
 
@@ -38,7 +37,6 @@ from colmap_cd.tools import releases
 from colmap_cd.tools.evaluate import evaluate_points, read_point_states
 from colmap_cd.tools.localize import LocalizeOptions, evaluate_localization, localize
 from colmap_cd.tools.releases import release_change_bytes
-from colmap_cd.tools.synth.build import SynthOptions, build_dataset
 
 
 def undone_points(street: Path) -> set[int]:
@@ -64,22 +62,27 @@ def watch_once(ws: Workspace, inbox: Path, street: Path, release_every: int, wor
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--size", default="medium")
-    parser.add_argument("--batches", type=int, default=24)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--release-every", type=int, default=4)
+    parser = harness.parser(__doc__)
+    parser.add_argument("--size", default="medium", help="the street's size (default: medium)")
+    parser.add_argument("--batches", type=int, default=24, metavar="N", help="batches (default: 24)")
+    parser.add_argument("--seed", type=int, default=0, help="the street's seed (default: 0)")
+    parser.add_argument("--release-every", type=int, default=4, metavar="N",
+                        help="watch's --release-every (default: 4)")
     parser.add_argument("--localize", default="0,1,3,6", help="versions to localise against (0: the map as built)")
-    parser.add_argument("--work", type=Path)
-    parser.add_argument("--workers", type=int, default=0)
     parser.add_argument("--config", type=Path, help="run's TOML options for every batch (e.g. [evidence] batch-switch)")
-    args = parser.parse_args()
-    work = args.work or Path(tempfile.mkdtemp(prefix="timeline_sample_"))
-    work.mkdir(parents=True, exist_ok=True)
-    street = work / f"{args.size}_{args.seed}_batches{args.batches}"
-    if not (street / "summary.json").is_file():
-        build_dataset(street, SynthOptions(seed=args.seed, size=args.size, batches=args.batches,
-                                           num_workers=args.workers, progress=False, overwrite=True))
+    args = harness.parse(parser)
+    if args.results is None:
+        args.results = harness.RESULTS / f"timeline_sample_seed{args.seed}.json"
+    results = harness.Results(__file__, args)
+    with harness.work_folder(args.work, "timeline_sample_") as work:
+        run(args, work, results)
+    results.write()
+    return 0
+
+
+def run(args, work: Path, results: harness.Results) -> None:
+    street = harness.sample_street(work / f"{args.size}_{args.seed}_batches{args.batches}", seed=args.seed,
+                                   size=args.size, batches=args.batches, num_workers=args.workers)
     ws = Workspace.at(work / "ws")
     inbox = work / "inbox"
     for folder in (ws.root, inbox):
@@ -94,9 +97,12 @@ def main() -> int:
     timeline = json.loads((street / "gt" / "timeline.json").read_text())
     print(f"{street.name}: {num_points:,} 3D points, model {whole_copy:,} bytes; {len(undone)} points of the undone "
           f"change (undone at batch {[c['undone_batch'] for c in timeline['changes'] if c['undone_batch']][0]})\n")
-    print("| batch | changes in effect | queries | pairs aligned | watch s | changed points (GT) | P / R | "
-          "undone change's points marked | release | stored bytes | stored / whole |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    table = results.table("batches", [
+        ("batch", "batch", "{}"), ("in_effect", "changes in effect", "{} of {}"), ("queries", "queries", "{}"),
+        ("aligned", "pairs aligned", "{}"), ("watch_s", "watch s", "{:.0f}"),
+        ("changed", "changed points (GT)", "{:,}"),
+        ("PR", "P / R", "{:.3f} / {:.3f}"), ("undone_marked", "undone change's points marked", "{:.0%}"),
+        ("release", "release", "{}"), ("stored", "stored bytes", "{}"), ("ratio", "stored / whole", "{}")])
     totals = {"seconds": [], "stored": []}
     for b in range(1, args.batches + 1):
         name = f"{b:03d}"
@@ -124,16 +130,19 @@ def main() -> int:
             totals["stored"].append(stored_bytes)
             release = f"v{version}: -{release.split()[3]} / +{release.split()[7]}"
         totals["seconds"].append(seconds)
-        print(f"| {b} | {in_effect} of {len(timeline['changes'])} | {queries} | {aligned} | {seconds:.0f} | "
-              f"{num_true:,} | {points['precision']:.3f} / {points['recall']:.3f} | "
-              f"{len(undone & marked) / max(len(undone), 1):.0%} | {release or ''} | {stored} | {ratio} |", flush=True)
+        table.add(batch=b, in_effect=(in_effect, len(timeline["changes"])), queries=queries, aligned=aligned,
+                  watch_s=seconds, changed=num_true, PR=(points["precision"], points["recall"]),
+                  undone_marked=len(undone & marked) / max(len(undone), 1), release=release or "", stored=stored,
+                  ratio=ratio)
     print(f"\nwatch: median {np.median(totals['seconds']):.0f} s per batch, {sum(totals['seconds']) / 60:.1f} min in "
           f"all; {len(totals['stored'])} versions store {sum(totals['stored']):,} bytes, "
           f"{len(totals['stored'])} whole copies {len(totals['stored']) * whole_copy:,}")
 
     loc = street / "localization"
-    print("\n| map | localised | median inliers | median error (m) | 0-1 m | median rotation (deg) |")
-    print("|---|---|---|---|---|---|")
+    maps = results.table("localisation", [
+        ("map", "map", "{}"), ("localised", "localised", "{}/{}"), ("median_inliers", "median inliers", "{:.0f}"),
+        ("median_error_m", "median error (m)", "{:.3f}"), ("within_1m", "0-1 m", "{:.0%}"),
+        ("median_rotation_deg", "median rotation (deg)", "{:.2f}")])
     versions = [int(v) for v in args.localize.split(",")]
     available = {v["version"] for v in releases.versions(ws)}
     for version in versions:
@@ -148,10 +157,10 @@ def main() -> int:
         localize(model, ws.database, loc / "images", loc / "intrinsics.txt", poses,
                  LocalizeOptions(num_workers=args.workers, progress=False))
         r = evaluate_localization(poses, loc / "poses_true.txt")
-        print(f"| {'the map as built' if version == 0 else f'version {version}'} | {r['localized']}/{r['queries']} | "
-              f"{r['median_inliers']:.0f} | {r['median_error_m']:.3f} | {r['within_1m']:.0%} | "
-              f"{r['median_rotation_deg']:.2f} |", flush=True)
-    return 0
+        maps.add(map="the map as built" if version == 0 else f"version {version}",
+                 localised=(r["localized"], r["queries"]), median_inliers=r["median_inliers"],
+                 median_error_m=r["median_error_m"], within_1m=r["within_1m"],
+                 median_rotation_deg=r["median_rotation_deg"])
 
 
 if __name__ == "__main__":

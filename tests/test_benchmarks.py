@@ -1,0 +1,52 @@
+"""The benchmarks share one command line and one results format (benchmarks/harness.py): every
+script starts and shows the shared flags, and a table written through the harness reads back as
+the JSON rows scripts/bench_tables.py renders."""
+
+import contextlib
+import io
+import json
+import runpy
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCHMARKS = ROOT / "benchmarks"
+MODULES = {"harness.py", "city_workspace.py"}  # imported by the scripts, not run
+SCRIPTS = sorted(p.name for p in BENCHMARKS.glob("*.py") if p.name not in MODULES)
+
+
+@pytest.fixture
+def on_path(monkeypatch):
+    monkeypatch.syspath_prepend(str(BENCHMARKS))
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_every_benchmark_takes_the_shared_flags(script, on_path, monkeypatch):
+    if script == "bench_torchscript.py":
+        pytest.importorskip("torch")
+    monkeypatch.setattr(sys, "argv", [script, "--help"])
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), pytest.raises(SystemExit) as done:
+        runpy.run_path(str(BENCHMARKS / script), run_name="__main__")
+    assert done.value.code == 0
+    text = out.getvalue()
+    assert all(flag in text for flag in ("--work DIR", "--workers N", "--results FILE.json")), text
+
+
+def test_results_are_json_rows_with_the_machine(on_path, tmp_path, capsys):
+    import harness
+    args = harness.parse(harness.parser("A benchmark.\n\nMore.", seeds=(0, 1)),
+                         ["--seeds", "1", "--results", str(tmp_path / "b.json")])
+    results = harness.Results("benchmarks/b.py", args)
+    table = results.table("t", [("seed", "seed", "{}"), ("pr", "P / R", "{:.3f} / {:.3f}"), ("s", "s", "{:.1f}")])
+    table.add(seed=1, pr=(0.9876, 0.5), s=float("nan"))
+    printed = capsys.readouterr().out.splitlines()
+    assert printed == ["| seed | P / R | s |", "|---|---|---|", "| 1 | 0.988 / 0.500 | - |"]
+    with pytest.raises(KeyError):
+        table.add(nosuch=1)
+    data = json.loads(results.write().read_text())
+    assert data["benchmark"] == "b" and data["args"]["seeds"] == [1]
+    assert data["tables"]["t"]["rows"] == [{"seed": 1, "pr": [0.9876, 0.5], "s": None}]
+    assert data["machine"]["cores"] >= 1 and data["machine"]["date"] and "pycolmap" in data["machine"]["packages"]
