@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 SAMPLE := sample_reconstructions/street_small
 
-.PHONY: install demo test check durations benchmark clean-sample
+.PHONY: install demo test check durations benchmark bench-tables clean-sample
 
 install: $(STAMP)
 
@@ -38,6 +38,8 @@ check: $(STAMP)
 durations: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --record-durations tests/durations.json
 
+# Every benchmark (hours: city_scale and timeline_sample are the long ones); each writes its
+# table to benchmarks/results/NAME.json, and bench-tables puts them into the READMEs.
 benchmark: $(STAMP)
 	$(BIN)/python benchmarks/bench_pairs.py
 	$(BIN)/python benchmarks/bench_homography.py
@@ -68,6 +70,11 @@ benchmark: $(STAMP)
 	$(BIN)/python benchmarks/releases_sample.py --remap-last
 	$(BIN)/python benchmarks/timeline_sample.py --work $(SAMPLE)/timeline
 	$(BIN)/python benchmarks/timeline_sample.py --work $(SAMPLE)/timeline --seed 1
+	$(MAKE) bench-tables
+
+# benchmarks/README.md's current tables and the README's Results table from benchmarks/results/.
+bench-tables: $(STAMP)
+	$(BIN)/python scripts/bench_tables.py
 
 clean-sample:
 	rm -rf $(SAMPLE)

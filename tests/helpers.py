@@ -2,11 +2,12 @@
 
 import hashlib
 import shutil
-import sqlite3
 from pathlib import Path
 
 import numpy as np
 import pycolmap
+
+from colmap_cd.db.store import Store
 
 COLMAP_TABLES = ("cameras", "images", "keypoints", "descriptors", "matches", "two_view_geometries",
                  "rigs", "rig_sensors", "frames", "frame_data", "pose_priors")
@@ -18,17 +19,9 @@ def sparse_checksums(sparse: Path) -> dict[str, str]:
 
 def colmap_rows(db_path: Path) -> dict[str, dict]:
     """Every row of COLMAP's tables, keyed by its first column (a hash of the row)."""
-    conn = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
-    try:
-        out = {}
-        for table in COLMAP_TABLES:
-            rows = {}
-            for row in conn.execute(f"SELECT * FROM {table}"):
-                rows[(row[0], hashlib.sha256(repr(row[1:]).encode()).hexdigest())] = True
-            out[table] = rows
-        return out
-    finally:
-        conn.close()
+    with Store(db_path, readonly=True) as store:
+        return {table: {(row[0], hashlib.sha256(repr(row[1:]).encode()).hexdigest()): True
+                        for row in store.table_rows(table)} for table in COLMAP_TABLES}
 
 
 def assert_only_appended(before: dict, after: dict):
@@ -39,21 +32,15 @@ def assert_only_appended(before: dict, after: dict):
 
 
 def cd_rows(db_path: Path) -> dict[str, list]:
-    conn = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
-    try:
-        tables = [r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table' AND name LIKE 'cd_%'")]
-        return {t: sorted(map(repr, conn.execute(f"SELECT * FROM {t}"))) for t in tables}
-    finally:
-        conn.close()
+    """Every row of every cd_ table (as reprs): {table: rows}."""
+    with Store(db_path, readonly=True) as store:
+        return {t: [repr(r) for r in store.table_rows(t)] for t in sorted(store.tables()) if t.startswith("cd_")}
 
 
-def query_rows(db_path: Path, queries) -> dict[str, list]:
-    """{query: its rows, sorted as reprs} of each SQL query, for comparing two databases."""
-    conn = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
-    try:
-        return {q: sorted(map(repr, conn.execute(q))) for q in queries}
-    finally:
-        conn.close()
+def table_rows(db_path: Path, tables) -> dict[str, list]:
+    """{table: its rows, sorted, as reprs} of each table named, for comparing two databases."""
+    with Store(db_path, readonly=True) as store:
+        return {t: [repr(r) for r in store.table_rows(t)] for t in tables}
 
 
 def query_batch_near(street: Path, map_names, out: Path, max_distance_m: float = 0.8, limit: int = 12) -> Path:

@@ -46,7 +46,8 @@ def test_compare_finds_the_change_between_a_map_image_and_a_query(street, aligne
     assert cv2.imread(str(overlay)).shape[:2] == gt.shape
     f1 = scores(confusion(gt, mask))["F1"]
     every_pixel = scores(confusion(gt, np.full_like(gt, 255)))["F1"]
-    assert f1 > 0.6 and f1 > every_pixel + 0.2, (f1, every_pixel)
+    # Measured on seed 0: F1 0.762 against 0.249 for every pixel marked.
+    assert f1 > 0.71 and f1 > every_pixel + 0.45, (f1, every_pixel)
 
 
 def test_an_image_against_itself_has_no_change(street):

@@ -2,15 +2,15 @@
 database, and the next run finishes the rest with the results of an uninterrupted run."""
 
 import signal
-import sqlite3
 import subprocess
 import sys
 import time
 
 import pytest
-from helpers import query_rows
+from helpers import table_rows
 
 from colmap_cd.db.store import Store
+from colmap_cd.stages.aggregate import observation_changes
 
 # Runs one stage on the workspace argv[2] with 2 worker processes and small write batches (so a
 # kill lands between many commits); the options decide nothing else than the defaults.
@@ -35,18 +35,26 @@ RESULTS = {"align": "cd_alignments", "detect": "cd_pair_masks", "aggregate": "cd
            "propagate": "cd_observation_changes"}
 # What each stage's results are compared on after the resumed run (what it and the stages
 # before it wrote; the reference also holds what later stages wrote).
-COMPARED = {"align": ("SELECT * FROM cd_pairs", "SELECT * FROM cd_alignments"),
-            "detect": ("SELECT * FROM cd_pairs", "SELECT * FROM cd_pair_masks"),
-            "aggregate": ("SELECT * FROM cd_master_masks", "SELECT * FROM cd_feature_votes",
-                          "SELECT * FROM cd_observation_changes WHERE source = 'direct'"),
-            "propagate": ("SELECT * FROM cd_observation_changes",)}
+COMPARED = {"align": ("cd_pairs", "cd_alignments"), "detect": ("cd_pairs", "cd_pair_masks"),
+            "aggregate": ("cd_master_masks", "cd_feature_votes"), "propagate": ("cd_observation_changes",)}
 
-def _count(db, sql) -> int:
-    conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=30)
-    try:
-        return int(conn.execute(sql).fetchone()[0])
-    finally:
-        conn.close()
+
+def _compared(db, stage) -> dict:
+    rows = table_rows(db, COMPARED[stage])
+    if stage == "aggregate":  # and the direct marks it wrote (propagate's indirect ones are cleared)
+        with Store(db, readonly=True) as s:
+            rows["direct"] = sorted(map(repr, observation_changes(s, "direct")))
+    return rows
+
+
+def _count(db, table) -> int:
+    with Store(db, readonly=True) as s:
+        return s.count_rows(table)
+
+
+def _running(db, stage) -> bool:
+    with Store(db, readonly=True) as s:
+        return any(r["stage"] == stage and r["status"] == "running" for r in s.runs())
 
 
 def _kill_when(cmd, until, limit_s=300.0) -> bool:
@@ -90,26 +98,26 @@ def before_stage(quarter_aligned, quarter_detected, propagated_street, copy_work
 def test_a_stage_killed_midway_resumes_to_the_uninterrupted_result(stage, when, before_stage, street):
     ws, reference = before_stage(stage)
     db = ws.database
-    total = _count(reference.database, f"SELECT count(*) FROM {RESULTS[stage]}")
+    total = _count(reference.database, RESULTS[stage])
     assert total > 4
     target = {"started": None, "first": 1, "half": total // 2}[when]
 
     def until():
         if target is None:
-            return _count(db, f"SELECT count(*) FROM cd_runs WHERE stage = '{stage}' AND status = 'running'") > 0
-        return _count(db, f"SELECT count(*) FROM {RESULTS[stage]}") >= target
+            return _running(db, stage)
+        return _count(db, RESULTS[stage]) >= target
 
     cmd = [sys.executable, "-c", RUN_STAGE, stage, str(ws.root), str(street / "gt" / "semantics")]
     assert _kill_when(cmd, until), f"{stage} finished before the kill point {when!r}"
-    written = _count(db, f"SELECT count(*) FROM {RESULTS[stage]}")
+    written = _count(db, RESULTS[stage])
     assert written < total
     with Store(db, readonly=True) as s:
-        assert s.conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+        assert s.integrity_check() == "ok"
 
     # The next run (the killed run's worker processes died with it: the lock is free).
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
-    assert query_rows(db, COMPARED[stage]) == query_rows(reference.database, COMPARED[stage])
+    assert _compared(db, stage) == _compared(reference.database, stage)
     with Store(db, readonly=True) as s:
         runs = [r for r in s.runs() if r["stage"] == stage]
         # The killed run is recorded failed (interrupted) by the next one.

@@ -86,8 +86,9 @@ def test_describe_separates_covisible_map_images(propagated_street):
     facing = (axes @ axes.T)[iu] > np.cos(0.4)
     covisible = S[iu][(shared[iu] > 0.1) & facing]
     unrelated = S[iu][(shared[iu] == 0) & facing]
-    # Measured on seed 0: co-visible median 0.63, unrelated 95th percentile 0.20.
-    assert np.median(covisible) > 0.4 and np.percentile(unrelated, 95) < 0.25
+    # Measured on seed 0: co-visible median 0.63, unrelated 95th percentile 0.16 (the rho of 0.25
+    # propagate takes is the bound).
+    assert np.median(covisible) > 0.58 and np.percentile(unrelated, 95) < 0.25
 
 
 def test_describe_rerun_and_changed_options(propagated_street, copy_workspace):

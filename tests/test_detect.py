@@ -1,6 +1,8 @@
 """QMCHANGE on the sample street: masks and votes stored, idempotent, measured against the
 ground truth."""
 
+from collections import Counter
+
 import cv2
 import numpy as np
 import pycolmap
@@ -17,7 +19,7 @@ from colmap_cd.kernel.lens import ImageTransfer, Lens
 from colmap_cd.kernel.pair_inputs import DetectOptions, SideInputs
 from colmap_cd.kernel.segmentation.ade20k import ADE20K_ID
 from colmap_cd.stages import detect
-from colmap_cd.stages.detect import pair_masks
+from colmap_cd.stages.detect import mask_fractions, pair_masks, probes, votes
 from colmap_cd.tools.evaluate import evaluate_masks
 
 SIZE = (200, 100)  # (w, h)
@@ -215,12 +217,13 @@ def test_every_aligned_pair_gets_two_masks_and_votes(detected_street):
     with Store(detected_street.database) as s:
         detected = s.pairs("detected")
         assert detected and not s.pairs("aligned")
-        masks = s.conn.execute("SELECT pair_id, side, changed_fraction FROM cd_pair_masks").fetchall()
-        votes = dict(s.conn.execute("SELECT state, count(*) FROM cd_feature_votes GROUP BY state").fetchall())
-        reasons = {r[0] for r in s.conn.execute("SELECT DISTINCT reason FROM cd_feature_votes WHERE state = 'ignored'")}
+        masks = mask_fractions(s)
+        all_votes = votes(s)
         map_masks = pair_masks(s, "map")
+    states = Counter(v.state for v in all_votes)
+    reasons = {v.reason for v in all_votes if v.state == "ignored"}
     assert len(masks) == 2 * len(detected)
-    assert votes["changed"] > 1000 and votes["unchanged"] > 1000
+    assert states["changed"] > 1000 and states["unchanged"] > 1000
     assert {"no 3D point", "outside common area", "excluded class"} <= reasons
     for _, _, _, H, mask in map_masks:
         assert mask.shape == (480, 640) and set(np.unique(mask)) <= {0, 255}
@@ -239,10 +242,8 @@ def test_masks_follow_the_ground_truth(detected_street, street):
 
 def test_unchanged_map_image_has_little_change(detected_street):
     with Store(detected_street.database) as s:
-        ids = s.image_ids_by_name()
-        fractions = [f for (f,) in s.conn.execute(
-            "SELECT m.changed_fraction FROM cd_pair_masks m JOIN cd_pairs p USING (pair_id)"
-            " WHERE m.side = 'map' AND p.map_image_id = ?", (ids["map_0002_R.jpg"],))]
+        image_id = s.image_ids_by_name()["map_0002_R.jpg"]
+        fractions = [m.changed_fraction for m in mask_fractions(s) if m.side == "map" and m.map_image_id == image_id]
     assert len(fractions) >= 20
     assert np.median(fractions) < 0.02
 
@@ -379,10 +380,10 @@ def test_only_rejected_pairs_within_the_gates_are_probed(aligned_street, copy_wo
     counts = detect.main(ws, DetectOptions(progress=False, num_workers=1))
     assert counts["rejected_pairs"] == counts["probed"] == 2
     with Store(ws.database, readonly=True) as s:
-        probed = [r[0] for r in s.conn.execute("SELECT pair_id FROM cd_probes ORDER BY pair_id")]
-        voted = {r[0] for r in s.conn.execute("SELECT DISTINCT pair_id FROM cd_feature_votes")}
+        probed = [p.pair_id for p in probes(s)]
+        voted = {v.pair_id for v in votes(s)}
     assert probed == rejected[1:] and voted == set(rejected[1:])
     # Wider gates probe it too.
     counts = detect.main(ws, DetectOptions(progress=False, num_workers=1, probe_max_distance_m=2.0))
     with Store(ws.database, readonly=True) as s:
-        assert [r[0] for r in s.conn.execute("SELECT pair_id FROM cd_probes ORDER BY pair_id")] == rejected
+        assert [p.pair_id for p in probes(s)] == rejected

@@ -226,10 +226,10 @@ def test_changed_points_on_the_sample(propagated_street, street):
     # Measured on seed 0 (benchmarks/README.md, "Issue 22"): precision 0.988, recall 0.924;
     # the master masks' path alone gave 0.993 / 0.455.
     assert result["all"]["precision"] >= 0.97 and result["all"]["recall"] >= 0.90
-    # By source on seed 0: 636 in master masks, 40 propagated, 433 from the pairs alone, 327 from
-    # their neighbours (nuisance points included).
-    assert result["direct"]["predicted"] > 500 and result["pairs"]["predicted"] > 300
-    assert result["neighbours"]["predicted"] > 200 and result["neighbours"]["precision"] >= 0.9
+    # By source on seed 0: 619 in master masks, 37 propagated, 453 from the pairs alone, 299 from
+    # their neighbours (nuisance points included), those at precision 0.960.
+    assert result["direct"]["predicted"] > 580 and result["pairs"]["predicted"] > 420
+    assert result["neighbours"]["predicted"] > 270 and result["neighbours"]["precision"] >= 0.91
     states = read_point_states(street / "gt" / "points3D_state.txt")
     assert result["nuisance_left_out"] == list(states.values()).count("nuisance") > 0
 

@@ -4,7 +4,7 @@ loopback and write exactly what the local process pool writes."""
 import shutil
 
 import pytest
-from helpers import query_rows
+from helpers import table_rows
 
 from colmap_cd.cli import main
 from colmap_cd.colmap.workspace import Workspace, init_workspace
@@ -28,8 +28,7 @@ def cluster():
 
 
 def _result_rows(db_path) -> dict[str, list]:
-    rows = query_rows(db_path, [f"SELECT * FROM {t}" for t in RESULT_TABLES])
-    return {t: rows[f"SELECT * FROM {t}"] for t in RESULT_TABLES}
+    return table_rows(db_path, RESULT_TABLES)
 
 
 def test_executor_options_are_checked():

@@ -47,7 +47,7 @@ def test_detect_with_geometry_semantics(aligned_street, street, copy_workspace):
     ws = copy_workspace(aligned_street)
     assert main(["detect", str(ws.root), "--semantics", "geometry", "--quiet"]) == 0
     f1 = evaluate_masks(ws, street / "gt" / "change_masks", region="full").pooled["F1"]
-    assert f1 > 0.42
+    assert f1 > 0.43
     with Store(ws.database, readonly=True) as s:
         assert s.last_finished_run_options("detect")["semantics_backend"] == "geometry"
 

@@ -45,15 +45,21 @@ def test_batch_is_ingested_as_colmap_images(workspace, query_subset):
             assert frame.rig_id == db.read_rig_with_sensor(camera.sensor_id).rig_id
     finally:
         db.close()
-    with Store(workspace.database) as s:
-        rows = s.conn.execute("SELECT images.name, batch, qw, qx, qy, qz, tx, ty, tz, added_at "
-                              "FROM cd_queries JOIN images USING (image_id)").fetchall()
-    by_name = {r[0]: r for r in rows}
+    by_name = _query_rows(workspace)
     for line in poses.read_text().splitlines():
         name, *values = line.split()
-        assert by_name[name][1] == "monday"
-        np.testing.assert_allclose(by_name[name][2:9], [float(v) for v in values], atol=1e-9)
-        assert by_name[name][9].endswith("+00:00")
+        row = by_name[name]
+        assert row["batch"] == "monday"
+        np.testing.assert_allclose([row[k] for k in ("qw", "qx", "qy", "qz", "tx", "ty", "tz")],
+                                   [float(v) for v in values], atol=1e-9)
+        assert row["added_at"].endswith("+00:00")
+
+
+def _query_rows(ws) -> dict[str, dict]:
+    """cd_queries' rows as the store reads them, by image name."""
+    with Store(ws.database, readonly=True) as s:
+        images, columns = s.images(), s.columns("cd_queries")
+        return {images[r["image_id"]].name: r for r in (dict(zip(columns, row)) for row in s.table_rows("cd_queries"))}
 
 
 def test_re_adding_skips_what_is_already_there(workspace, query_subset):
@@ -117,12 +123,10 @@ def test_poses_from_a_colmap_model_folder(workspace, query_subset, tmp_path):
     rec.write(model)
     result = _add(workspace, images, model)
     assert len(result.added) == 3 and not result.inferred_cameras
-    with Store(workspace.database) as s:
-        q = s.conn.execute("SELECT qw, tx FROM cd_queries JOIN images USING (image_id) WHERE name = ?",
-                           (read_poses(poses)[0].name,)).fetchone()
     expected = read_poses(poses)[0]
-    assert abs(q[0]) == pytest.approx(abs(expected.qvec[0]), abs=1e-9)
-    assert q[1] == pytest.approx(expected.tvec[0], abs=1e-9)
+    q = _query_rows(workspace)[expected.name]
+    assert abs(q["qw"]) == pytest.approx(abs(expected.qvec[0]), abs=1e-9)
+    assert q["tx"] == pytest.approx(expected.tvec[0], abs=1e-9)
 
 
 def _expect_failure_and_nothing_written(ws, images, poses, intrinsics, message):

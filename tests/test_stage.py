@@ -160,7 +160,7 @@ def test_a_second_process_on_one_workspace_is_refused_until_the_first_is_gone(al
     assert main(["pairs", str(ws.root), "--quiet"]) == 0  # a stage that writes, and takes no time
     with Store(ws.database, readonly=True) as s:
         assert s.runs()[-1]["stage"] == "pairs" and s.runs()[-1]["status"] == "finished"
-        assert s.conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+        assert s.integrity_check() == "ok"
     # Within one process the lock is re-entrant (run holds it over its stages).
     with workspace_lock(ws), workspace_lock(ws):
         pass

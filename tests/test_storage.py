@@ -4,7 +4,6 @@ exit status 1, a database that still opens and passes PRAGMA integrity_check, an
 read-only bind mount), so these tests need root; they are skipped without it."""
 
 import shutil
-import sqlite3
 import subprocess
 import uuid
 from pathlib import Path
@@ -14,6 +13,8 @@ import pytest
 from colmap_cd.cli import main
 from colmap_cd.colmap.map_geometry import map_geometry
 from colmap_cd.colmap.workspace import Workspace
+from colmap_cd.db.store import Store
+from colmap_cd.stages.detect import mask_fractions
 
 
 def _mount(*args) -> bool:
@@ -48,21 +49,14 @@ def _disk_nearly_full(mounts, tmp_path, source: Workspace, free_kib: int) -> Wor
 
 
 def _integrity(db: Path) -> str:
-    conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
-    try:
-        return conn.execute("PRAGMA integrity_check").fetchone()[0]
-    finally:
-        conn.close()
+    with Store(db, readonly=True) as s:
+        return s.integrity_check()
 
 
 def _pair_counts(db: Path) -> tuple[int, int]:
     """(pairs with status detected, pairs with masks)."""
-    conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
-    try:
-        return (conn.execute("SELECT count(*) FROM cd_pairs WHERE status = 'detected'").fetchone()[0],
-                conn.execute("SELECT count(DISTINCT pair_id) FROM cd_pair_masks").fetchone()[0])
-    finally:
-        conn.close()
+    with Store(db, readonly=True) as s:
+        return len(s.pairs("detected")), len({m.pair_id for m in mask_fractions(s)})
 
 
 def _error_line(capsys) -> str:

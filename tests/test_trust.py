@@ -13,7 +13,7 @@ import time
 import cv2
 import numpy as np
 import pytest
-from helpers import cd_rows, interrupted_after, keep_first_pairs, query_rows
+from helpers import cd_rows, interrupted_after, keep_first_pairs, table_rows
 
 from colmap_cd.cli import main as cli
 from colmap_cd.db.store import Store
@@ -22,9 +22,8 @@ from colmap_cd.kernel.segmentation.semantic import excluded_ids
 from colmap_cd.stages import align, detect
 from colmap_cd.stages.align import AlignOptions
 
-RESULTS = ("SELECT * FROM cd_pairs", "SELECT * FROM cd_alignments", "SELECT * FROM cd_pair_masks",
-           "SELECT * FROM cd_feature_votes", "SELECT * FROM cd_master_masks", "SELECT * FROM cd_observation_changes",
-           "SELECT * FROM cd_point_changes", "SELECT * FROM cd_global_descriptors")
+RESULTS = ("cd_pairs", "cd_alignments", "cd_pair_masks", "cd_feature_votes", "cd_master_masks",
+           "cd_observation_changes", "cd_point_changes", "cd_global_descriptors")
 
 
 def _labels_with_one_wrong_size(street, tmp_path):
@@ -38,13 +37,13 @@ def _labels_with_one_wrong_size(street, tmp_path):
 def test_a_failed_detect_with_other_inputs_keeps_every_earlier_result(propagated_street, copy_workspace, street,
                                                                       tmp_path, capsys):
     ws = copy_workspace(propagated_street)
-    before = query_rows(ws.database, RESULTS)
-    assert before["SELECT * FROM cd_feature_votes"]
+    before = table_rows(ws.database, RESULTS)
+    assert before["cd_feature_votes"]
     labels, victim = _labels_with_one_wrong_size(street, tmp_path)
     assert cli(["detect", str(ws.root), "--semantics", f"labels:{labels}", "--workers", "1", "--quiet"]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"colmap-cd: error: {victim}: label map is 64x48") and err.count("\n") == 1
-    assert query_rows(ws.database, RESULTS) == before
+    assert table_rows(ws.database, RESULTS) == before
     with Store(ws.database) as s:
         run = s.runs()[-1]
     assert (run["stage"], run["status"]) == ("detect", "failed") and "label map is 64x48" in run["counts"]["error"]
@@ -54,26 +53,25 @@ def test_a_failed_detect_with_other_inputs_keeps_every_earlier_result(propagated
 def test_an_interrupted_align_with_other_options_keeps_detect_and_resumes(quarter_propagated, copy_workspace,
                                                                           monkeypatch):
     ws = copy_workspace(quarter_propagated)
-    before = query_rows(ws.database, RESULTS)
+    before = table_rows(ws.database, RESULTS)
     real = align.align_features
     monkeypatch.setattr(align, "align_features", interrupted_after(real, 20))
     with pytest.raises(KeyboardInterrupt):
         align.main(ws, AlignOptions(min_inliers=81, num_workers=1, write_batch=8, progress=False))
-    assert query_rows(ws.database, RESULTS) == before  # detect's votes and everything after are whole
+    assert table_rows(ws.database, RESULTS) == before  # detect's votes and everything after are whole
     staging = ws.database.with_name("database.db.align-staging")
     assert staging.is_file()
     with Store(ws.database) as s:
         assert s.runs()[-1]["status"] == "failed"
     monkeypatch.setattr(align, "align_features", real)
     counts = align.main(ws, AlignOptions(min_inliers=81, num_workers=1, progress=False))
-    assert counts["pairs"] == len(before["SELECT * FROM cd_pairs"]) - 16  # resumed: 2 batches of 8 were staged
+    assert counts["pairs"] == len(before["cd_pairs"]) - 16  # resumed: 2 batches of 8 were staged
     assert not staging.exists()
     # The same alignments as one uninterrupted run with these options.
     reference = copy_workspace(quarter_propagated)
     align.main(reference, AlignOptions(min_inliers=81, num_workers=1, progress=False))
-    compared = ("SELECT * FROM cd_pairs", "SELECT * FROM cd_alignments", "SELECT * FROM cd_feature_votes",
-                "SELECT * FROM cd_master_masks", "SELECT * FROM cd_point_changes")
-    assert query_rows(ws.database, compared) == query_rows(reference.database, compared)
+    compared = ("cd_pairs", "cd_alignments", "cd_feature_votes", "cd_master_masks", "cd_point_changes")
+    assert table_rows(ws.database, compared) == table_rows(reference.database, compared)
     with Store(ws.database) as s:
         assert not s.count_rows("cd_feature_votes")  # replaced: cleared
         assert s.results_options("detect") is None and s.results_options("align")["min_inliers"] == 81

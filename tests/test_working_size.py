@@ -14,7 +14,7 @@ from colmap_cd.db.store import Store
 from colmap_cd.kernel.lens import Lens
 from colmap_cd.kernel.working_size import rescaled_lens, working_size_of
 from colmap_cd.stages import detect
-from colmap_cd.stages.detect import aligned_pairs_with_H, feature_votes, pair_mask
+from colmap_cd.stages.detect import aligned_pairs_with_H, feature_votes, pair_mask, probes
 from colmap_cd.stages.evidence import judged_votes
 from colmap_cd.tools.compare import compare_images, compare_options
 
@@ -111,8 +111,7 @@ def test_detect_gives_large_queries_the_masks_and_votes_of_their_working_size(al
         assert votes_a["probe"].sum() > 0
         for key in votes_a:
             np.testing.assert_array_equal(votes_b[key], votes_a[key])
-        probes = "SELECT pair_id, num_candidates, num_matched, offset_x, offset_y FROM cd_probes ORDER BY pair_id"
-        probes_a, probes_b = a.conn.execute(probes).fetchall(), b.conn.execute(probes).fetchall()
+        probes_a, probes_b = probes(a), probes(b)
         assert len(probes_a) == 2 and [p[:3] for p in probes_b] == [p[:3] for p in probes_a]
         # The probe's pose correction is in the query's own pixels.
         np.testing.assert_allclose([p[3:] for p in probes_b], [[2 * v for v in p[3:]] for p in probes_a])

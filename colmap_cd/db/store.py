@@ -197,6 +197,14 @@ class Store:
     def count_rows(self, table: str) -> int:
         return int(self.conn.execute(f"SELECT count(*) FROM {table}").fetchone()[0])  # noqa: S608
 
+    def table_rows(self, table: str) -> list[tuple]:
+        """Every row of a table, sorted: what two workspaces are compared on."""
+        return sorted(self.conn.execute(f"SELECT * FROM {table}"), key=repr)  # noqa: S608
+
+    def integrity_check(self) -> str:
+        """SQLite's ``PRAGMA integrity_check``: "ok", or what is wrong."""
+        return "\n".join(r[0] for r in self.conn.execute("PRAGMA integrity_check"))
+
     def rows_digest(self, table: str, columns: list[str]) -> str:
         """SHA-256 over the table's rows (those columns, in rowid order): whether rows changed."""
         digest = hashlib.sha256()

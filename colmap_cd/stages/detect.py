@@ -59,6 +59,34 @@ class PairMask(NamedTuple):
     mask: np.ndarray  # (h, w) uint8 0/255
 
 
+class MaskFraction(NamedTuple):
+    """How much of one side of a detected pair its mask marks."""
+
+    pair_id: int
+    map_image_id: int
+    side: str  # "map" or "query"
+    changed_fraction: float  # share of the image's pixels marked changed
+
+
+class Vote(NamedTuple):
+    """One keypoint's verdict in a detected (or probed) pair, the map image's side."""
+
+    pair_id: int
+    point2D_idx: int
+    state: str  # changed, unchanged or ignored
+    reason: str | None  # why it was ignored
+
+
+class Probe(NamedTuple):
+    """How a rejected pair was probed by its query's VPS pose."""
+
+    pair_id: int
+    num_candidates: int  # map keypoints tested
+    num_matched: int  # descriptor matches that corrected the pose (0: not corrected)
+    offset_x: float  # the correction, query pixels
+    offset_y: float
+
+
 class RejectedPair(NamedTuple):
     """A rejected pair detect probes by the query's VPS pose (no homography)."""
 
@@ -276,6 +304,25 @@ def feature_votes(store: Store, pair_id: int) -> list[tuple]:
     """(point2D_idx, state, reason) of the map image's keypoints in one detected pair."""
     return store.conn.execute("SELECT point2D_idx, state, reason FROM cd_feature_votes WHERE pair_id = ?"
                               " ORDER BY point2D_idx", (int(pair_id),)).fetchall()
+
+
+def mask_fractions(store: Store) -> list[MaskFraction]:
+    """Every pair mask's changed share, by pair and side (the masks themselves not decoded)."""
+    return [MaskFraction(*r) for r in store.conn.execute(
+        "SELECT m.pair_id, p.map_image_id, m.side, m.changed_fraction FROM cd_pair_masks m JOIN cd_pairs p"
+        " USING (pair_id) ORDER BY m.pair_id, m.side")]
+
+
+def votes(store: Store) -> list[Vote]:
+    """Every keypoint vote of every detected or probed pair, by pair and keypoint."""
+    return [Vote(*r) for r in store.conn.execute(
+        "SELECT pair_id, point2D_idx, state, reason FROM cd_feature_votes ORDER BY pair_id, point2D_idx")]
+
+
+def probes(store: Store) -> list[Probe]:
+    """The rejected pairs detect probed, by pair id."""
+    return [Probe(*r) for r in store.conn.execute(
+        "SELECT pair_id, num_candidates, num_matched, offset_x, offset_y FROM cd_probes ORDER BY pair_id")]
 
 
 def detected_image_ids(store: Store) -> set[int]:
