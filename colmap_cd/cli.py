@@ -770,6 +770,12 @@ def main(argv=None) -> int:
         sys.modules["pycolmap"].logging.minloglevel = sys.modules["pycolmap"].logging.ERROR
     try:
         command = args.command_spec
+        if command.workspace:
+            # Every workspace command starts by opening WS's database: a wrong WS, the commonest
+            # mistake, is told before the stages and their libraries load.
+            database = Path(args.database or Path(args.workspace) / "database.db")
+            if not database.is_file():
+                raise InputError("no such database", path=database)
         options = command.options(args)
         status = globals()[command.run](args, *options)
         sys.stdout.flush()  # a closed pipe shows here, not at exit, where it would be a traceback

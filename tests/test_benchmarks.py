@@ -50,3 +50,24 @@ def test_results_are_json_rows_with_the_machine(on_path, tmp_path, capsys):
     assert data["benchmark"] == "b" and data["args"]["seeds"] == [1]
     assert data["tables"]["t"]["rows"] == [{"seed": 1, "pr": [0.9876, 0.5], "s": None}]
     assert data["machine"]["cores"] >= 1 and data["machine"]["date"] and "pycolmap" in data["machine"]["packages"]
+
+
+def test_tables_are_written_from_the_files_and_a_hand_edit_is_found(on_path, tmp_path, monkeypatch):
+    import harness
+    monkeypatch.syspath_prepend(str(ROOT / "scripts"))
+    import bench_tables
+    args = harness.parse(harness.parser("A benchmark."), ["--results", str(tmp_path / "b.json")])
+    results = harness.Results("benchmarks/b.py", args)
+    table = results.table("t", [("seed", "seed", "{}"), ("f1", "F1", "{:.3f}")])
+    for seed, f1 in ((0, 0.8431), (1, 0.9)):
+        table.add(seed=seed, f1=f1)
+    results.write()
+    files = bench_tables.Results(tmp_path)
+    doc = ("intro\n<!-- results: b.json t seed=0 -->\n| seed | F1 |\n|---|---|\n| 0 | 0.850 |\n"
+           "<!-- /results -->\nafter\n")
+    written = bench_tables.rewrite(doc, files)
+    assert "| 0 | 0.843 |" in written and "| 1 |" not in written and "0.850" not in written
+    assert written.startswith("intro\n") and written.endswith("<!-- /results -->\nafter\n")
+    assert bench_tables.rewrite(written, files) == written  # what --check compares
+    with pytest.raises(SystemExit, match="no such results file"):
+        bench_tables.rewrite("<!-- results: nosuch.json t -->\n<!-- /results -->\n", files)

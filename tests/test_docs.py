@@ -105,6 +105,21 @@ def test_the_command_reference_is_current():
         "run: .venv/bin/python scripts/cli_reference.py"
 
 
+def test_the_readmes_figures_are_the_benchmarks_results():
+    """README.md's Results table and benchmarks/README.md's current tables are what
+    scripts/bench_tables.py makes of benchmarks/results/*.json, and every marked table has its file."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        import bench_tables
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    results = bench_tables.Results()
+    for doc in bench_tables.DOCUMENTS:
+        text = doc.read_text()
+        assert bench_tables.MARKER.search(text), doc
+        assert bench_tables.rewrite(text, results) == text, f"{doc}: run make bench-tables"
+
+
 def _walkthrough() -> str:
     """The command block of docs/your-own-map.md, as written."""
     text = (ROOT / "docs" / "your-own-map.md").read_text()
