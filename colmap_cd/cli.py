@@ -508,7 +508,7 @@ def cmd_report(args, options) -> int:
 def cmd_changes(args, o) -> int:
     import csv
 
-    from colmap_cd.stages.evidence import STATES, summarise_changes
+    from colmap_cd.stages.evidence import STATES, summarise_changes, write_states_ply
     states = STATES if o.state == "all" else (o.state,)
     result = summarise_changes(_workspace(args), o.significant, states=states)
     if result["stale"]:
@@ -516,6 +516,10 @@ def cmd_changes(args, o) -> int:
                     "'colmap-cd evidence'")
     if o.format == "json":
         print(json.dumps(result, indent=1))
+        return 0
+    if o.format == "ply":
+        write_states_ply(o.out, result["points"])
+        print(f"{o.out}: {len(result['points'])} 3D points ({', '.join(states)}), coloured by state")
         return 0
     rows = result[o.list]
     if o.format == "csv":

@@ -11,6 +11,7 @@ Blank lines and lines starting with ``#`` are skipped. Every error names the fil
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath, PureWindowsPath
 
@@ -193,3 +194,30 @@ def write_intrinsics(path: Path, entries) -> None:
             params = " ".join(f"{p:.12g}" for p in cam["params"])
             f.write(f"{name} {cam['model']} {cam['width']} {cam['height']} {params}\n")
 
+
+def write_ply_points(path: Path, xyz: np.ndarray, rgb: np.ndarray, scalars: dict[str, np.ndarray]) -> None:
+    """A binary little-endian PLY point cloud: ``xyz`` (N, 3) world coordinates as doubles,
+    ``rgb`` (N, 3) uint8 as red, green, blue, and one vertex property per ``scalars`` item
+    ((N,) arrays; floats as float, integers as int). Open3D, CloudCompare and MeshLab read it.
+    Written beside ``path`` and renamed into place, so a failed write leaves what was there."""
+    path = Path(path)
+    xyz, rgb = np.asarray(xyz, np.float64).reshape(-1, 3), np.asarray(rgb, np.uint8).reshape(-1, 3)
+    kinds = {name: ("f4", "float") if np.asarray(v).dtype.kind == "f" else ("i4", "int") for name, v in scalars.items()}
+    vertex = np.empty(len(xyz), dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("red", "u1"), ("green", "u1"),
+                                       ("blue", "u1"), *((name, "<" + k[0]) for name, k in kinds.items())])
+    vertex["x"], vertex["y"], vertex["z"] = xyz.T
+    vertex["red"], vertex["green"], vertex["blue"] = rgb.T
+    for name, values in scalars.items():
+        vertex[name] = values
+    header = ["ply", "format binary_little_endian 1.0", "comment colmap_cd point states", f"element vertex {len(xyz)}",
+              "property double x", "property double y", "property double z", "property uchar red",
+              "property uchar green", "property uchar blue", *(f"property {k[1]} {name}" for name, k in kinds.items()),
+              "end_header"]
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(("\n".join(header) + "\n").encode("ascii"))
+            f.write(vertex.tobytes())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)

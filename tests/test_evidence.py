@@ -19,6 +19,8 @@ from colmap_cd.kernel.segmentation.visual import segment_backend
 from colmap_cd.stages import evidence
 from colmap_cd.stages.detect import DetectOptions, DetectWorker
 from colmap_cd.stages.evidence import (
+    STATE_RGB,
+    STATES,
     EvidenceOptions,
     brute_force_fuse,
     from_neighbours,
@@ -254,6 +256,36 @@ def test_changes_command_prints_states_and_confidence(propagated_street, capsys)
     table = capsys.readouterr().out.splitlines()
     assert table[1].startswith("| point3D_id |") and len(table) == s["points_unknown"] + 3
     assert all(" unknown | 0." in row for row in table[3:])
+
+
+def test_changes_as_a_point_cloud_open3d_reads(propagated_street, tmp_path, capsys):
+    """changes --format ply: every point with a state, in its state's colour, with its
+    confidence, state and id as properties; Open3D reads the points, colours and properties."""
+    import open3d as o3d
+    root, out = str(propagated_street.root), tmp_path / "states.ply"
+    assert cli(["changes", root, "--format", "json", "--state", "all"]) == 0
+    points = {p["point3D_id"]: p for p in json.loads(capsys.readouterr().out)["points"]}
+    assert cli(["changes", root, "--format", "ply", "--out", str(out), "--state", "all"]) == 0
+    assert capsys.readouterr().out.startswith(f"{out}: {len(points)} 3D points (changed, unchanged, unknown)")
+    cloud = o3d.io.read_point_cloud(str(out))
+    assert len(cloud.points) == len(points) > 1000 and cloud.has_colors()
+    tensor = o3d.t.io.read_point_cloud(str(out)).point
+    ids = tensor["point3D_id"].numpy().ravel()
+    confidence, state = tensor["confidence"].numpy().ravel(), tensor["state"].numpy().ravel()
+    xyz, rgb = np.asarray(cloud.points), np.round(255 * np.asarray(cloud.colors)).astype(int)
+    for k in (0, len(ids) // 2, len(ids) - 1):
+        p = points[int(ids[k])]
+        np.testing.assert_allclose(xyz[k], (p["x"], p["y"], p["z"]), atol=1e-6)
+        assert STATES[state[k]] == p["state"] and tuple(rgb[k]) == STATE_RGB[p["state"]]
+        assert confidence[k] == pytest.approx(p["confidence"], abs=1e-6)
+    assert sorted(ids.tolist()) == sorted(points)
+    # --out belongs to ply alone, and a ply goes to a file.
+    for argv in (["--format", "ply"], ["--format", "csv", "--out", str(tmp_path / "x.ply")],
+                 ["--format", "ply", "--out", str(tmp_path / "nosuch" / "x.ply")]):
+        assert cli(["changes", root, *argv]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("colmap-cd: error:") and err.count("\n") == 1, err
+    assert not (tmp_path / "x.ply").exists()
 
 
 def test_rerun_is_skipped_until_votes_change(propagated_street, copy_workspace):

@@ -92,6 +92,8 @@ def test_every_flag_changes_the_options_it_feeds(command):
         changed = _changed(action, _default_of(command, action.dest))
         if action.dest.endswith(":executor"):
             changed += ["--scheduler", "tcp://h:8786"]  # dask needs its scheduler
+        if command.name == "changes" and changed[0] == "--out":
+            changed += ["--format", "ply"]  # the file ply writes
         after = cli.command_options(base + changed)
         assert after != before, (command.name, action.option_strings)
 

@@ -61,6 +61,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Iterator, NamedTuple
 
 import numpy as np
@@ -77,16 +78,27 @@ log = logging.getLogger(__name__)
 
 SIGNIFICANT_FRACTION = 0.05  # the paper: an image changed in 5 % of its 3D-backed features
 STATES = ("changed", "unchanged", "unknown")
+#: A state's colour in point clouds (changes --format ply), as the report's top view draws it.
+STATE_RGB = {"changed": (255, 0, 0), "unchanged": (44, 160, 44), "unknown": (148, 103, 189)}
 
 
 @dataclass
 class ChangesOptions(Options):
-    format: str = option("text", "text (a table), csv (one row per image or point) or json (both lists)",
-                         choices=("text", "csv", "json"))
+    format: str = option("text", "text (a table), csv (one row per image or point), json (both lists) or ply "
+                         "(the points, coloured by state, into --out)", choices=("text", "csv", "json", "ply"))
+    out: Path | None = option(None, "the file --format ply writes", metavar="FILE.ply")
     list: str = option("images", "what text and csv list", choices=("images", "points"))
     state: str = option("changed", "the 3D points listed, by state", choices=(*STATES, "all"))
     significant: float = option(SIGNIFICANT_FRACTION, "share of an image's 3D-backed features that makes it "
                                 "significantly changed", metavar="FRACTION")
+
+    def check(self) -> None:
+        if self.format == "ply" and self.out is None:
+            raise InputError("--format ply writes a file: name it with --out FILE.ply")
+        if self.format != "ply" and self.out is not None:
+            raise InputError(f"--out is for --format ply (--format {self.format} prints)")
+        if self.out is not None and not Path(self.out).parent.is_dir():
+            raise InputError("no such folder for --out", path=Path(self.out).parent)
 
 
 class PointChange(NamedTuple):
@@ -400,6 +412,16 @@ def summarise_changes(ws: Workspace, significant_fraction: float = SIGNIFICANT_F
                         "points_unknown": by_state["unknown"],
                         "points_changed_direct": sum(r.state == "changed" and r.source == "direct" for r in rows),
                         "points_changed_indirect": sum(r.state == "changed" and r.source == "indirect" for r in rows)}}
+
+
+def write_states_ply(path: Path, points: list[dict]) -> None:
+    """The points of ``summarise_changes`` as a binary PLY: xyz, their state's colour
+    (STATE_RGB), ``confidence`` (P(changed)), ``state`` (its index in STATES) and ``point3D_id``."""
+    from colmap_cd.formats import write_ply_points
+    write_ply_points(path, [(p["x"], p["y"], p["z"]) for p in points], [STATE_RGB[p["state"]] for p in points],
+                     {"confidence": np.array([p["confidence"] for p in points], np.float32),
+                      "state": np.array([STATES.index(p["state"]) for p in points], np.int32),
+                      "point3D_id": np.array([p["point3D_id"] for p in points], np.int64)})
 
 
 def judged_votes(store: Store) -> dict[str, np.ndarray]:
