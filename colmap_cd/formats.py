@@ -168,6 +168,29 @@ def read_intrinsics(path: Path) -> list[IntrinsicsEntry]:
     return entries
 
 
+def read_pairs(path: Path) -> list[tuple[int, str, str]]:
+    """An hloc pairs file (``pairs-*.txt``: two image names a line, the query's first in hloc's
+    localisation pairs; blank lines and ``#`` comments skipped): (line number, name, name)."""
+    out = []
+    for number, fields in _lines(path):
+        if len(fields) != 2:
+            raise InputError(f"expected two image names, got {len(fields)} fields", path=path, line=number)
+        out.append((number, validate_image_name(fields[0], f"{path}:{number}"),
+                    validate_image_name(fields[1], f"{path}:{number}")))
+    return out
+
+
+def write_pairs(path: Path, pairs) -> None:
+    """``(name, name)`` pairs as an hloc pairs file, written beside ``path`` and renamed in."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        tmp.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def rotation_to_qvec(R: np.ndarray) -> np.ndarray:
     """(3, 3) rotation -> (4,) quaternion w, x, y, z with w >= 0."""
     xyzw = pycolmap.Rotation3d(np.asarray(R, dtype=np.float64)).quat

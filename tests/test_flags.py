@@ -62,6 +62,8 @@ def _changed(action, default):
         return [flag, str(default * 0.9 if default and 0 < default < 1 else (default or 0) + 0.5)]
     if action.type is Path:
         return [flag, "/tmp/elsewhere"]
+    if flag == "--from":  # pairs: a file that is there
+        return [flag, __file__]
     if action.type is cli._comma_list:
         return [flag, "sky"]
     return [flag, "a=b" if action.metavar == "LABEL=RESULTS" else "tcp://h:1" if "HOST" in str(action.metavar)

@@ -1,5 +1,7 @@
 """QMGIPS pair selection: the k-d tree selection equals brute force, thresholds included."""
 
+import shutil
+
 import numpy as np
 import pycolmap
 import pytest
@@ -97,6 +99,44 @@ def test_batch_option_restricts_queries(workspace, query_subset):
     assert one["queries"] == 5
     with pytest.raises(InputError, match=r"--batch nope: no such batch in .* \(batches: one, two\)"):
         main(workspace, PairOptions(batch="nope"))
+
+
+def test_hloc_pairs_files_in_and_out(workspace, query_subset, tmp_path, capsys):
+    """pairs --export writes hloc's pairs file (query, map image a line); --from takes one made
+    elsewhere instead of selecting: either order, comments and blank lines skipped; a name the
+    workspace does not know, or two map images, is one line naming the file's line."""
+    from colmap_cd.cli import main as cli
+    add_queries(workspace, QueryBatchOptions(*query_subset(8), batch="b", progress=False))
+    other = workspace.root.parent / "other"  # the same queries, no pairs yet
+    shutil.copytree(workspace.root, other)
+    selected = tmp_path / "pairs-selected.txt"
+    assert cli(["pairs", str(workspace.root), "--export", str(selected)]) == 0
+    assert capsys.readouterr().out.splitlines()[-1] == f"{len(selected.read_text().splitlines())} pairs written to " \
+        f"{selected}"
+    with Store(workspace.database, readonly=True) as s:
+        images, pairs = s.images(), s.pairs()
+        expected = {(images[p.query_image_id].name, images[p.map_image_id].name) for p in pairs}
+    lines = selected.read_text().splitlines()
+    assert len(lines) == len(pairs) >= 8 and {tuple(line.split()) for line in lines} == expected
+    assert all(line.startswith("query_") for line in lines)
+
+    given = tmp_path / "pairs-given.txt"
+    first, second, *rest = lines
+    given.write_text("# from retrieval\n" + first + "\n\n" + " ".join(second.split()[::-1]) + "\n")
+    assert cli(["pairs", str(other), "--from", str(given), "--quiet"]) == 0
+    assert capsys.readouterr().out.startswith(f"2 pairs from {given} for ")
+    with Store(other / "database.db", readonly=True) as s:
+        assert {(images[p.query_image_id].name, images[p.map_image_id].name) for p in s.pairs()} == {
+            tuple(first.split()), tuple(second.split())}
+    for bad, message in (("query_0000.jpg nosuch.jpg", "5: unknown image 'nosuch.jpg'"),
+                         ("map_0001_L.jpg map_0002_L.jpg", "5: 'map_0001_L.jpg' and 'map_0002_L.jpg' are not a query"),
+                         ("query_0000.jpg", "5: expected two image names, got 1 fields")):
+        (tmp_path / "bad.txt").write_text(given.read_text() + bad + "\n")
+        assert cli(["pairs", str(other), "--from", str(tmp_path / "bad.txt")]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"colmap-cd: error: {tmp_path / 'bad.txt'}:{message}") and err.count("\n") == 1, err
+    assert cli(["pairs", str(other), "--from", str(tmp_path / "nosuch.txt")]) == 2
+    assert "no such pairs file" in capsys.readouterr().err
 
 
 def _look_at(centre, target):

@@ -9,12 +9,16 @@ pairs, thresholds included.
 Co-visibility (``covisible_pairs``): the map images that see the 3D points inside the query's
 frustum alike, judged per point; it pairs sparse captures and turned cameras the gates refuse.
 ``hybrid`` takes the gates' pairs and co-visibility's for the queries the gates leave alone.
+
+hloc's pairs files: ``--from`` takes the pairs made elsewhere (retrieval, a covisibility list)
+instead of selecting, ``--export`` writes the workspace's pairs for hloc's matchers.
 """
 
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Iterator
 
 import numpy as np
@@ -24,6 +28,7 @@ from colmap_cd.colmap.map_geometry import MapGeometry, keypoint_images, map_geom
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
+from colmap_cd.formats import read_pairs, write_pairs
 from colmap_cd.kernel.lens import camera_from_db
 from colmap_cd.kernel.poses import centres_and_axes, map_centres_and_axes
 from colmap_cd.options import StageOptions, option
@@ -56,6 +61,11 @@ class PairOptions(StageOptions):
     # 3: castle-P30 F1 0.921 against 0.877 at 10, fountain-P11 the same (benchmarks/README.md).
     max_pairs: int = option(3, "covisibility: pairs per query, the largest shares first")
     batch: str | None = option(None, "only the queries of this batch; none: all")
+    from_file: str | None = option(None, "take the pairs from an hloc pairs file instead of selecting them (a "
+                                    "query's and a map image's name a line, either first)", flag="--from",
+                                    metavar="FILE")
+    export_to: str | None = option(None, "also write the workspace's pairs (of --batch) as an hloc pairs file, "
+                                    "the query first", flag="--export", metavar="FILE", runtime=True)
 
     def check(self):
         self.require("max_distance_m", self.max_distance_m >= 0, "must be at least 0")
@@ -66,6 +76,10 @@ class PairOptions(StageOptions):
         self.require("min_points", self.min_points >= 1, "must be at least 1")
         self.require("min_share", 0 <= self.min_share <= 1, "must be in [0, 1]")
         self.require("max_pairs", self.max_pairs >= 1, "must be at least 1")
+        if self.from_file is not None and not Path(self.from_file).is_file():
+            raise InputError("no such pairs file", path=self.from_file, flag="--from")
+        if self.export_to is not None and not Path(self.export_to).parent.is_dir():
+            raise InputError("no such folder for --export", path=Path(self.export_to).parent)
 
     @property
     def max_angle_rad(self) -> float:
@@ -208,8 +222,11 @@ def summary(c: dict, o) -> Iterator[str]:
     gates = f"within {o.max_distance_m:g} m and {o.max_angle_deg:.4g} degrees"
     how = {"gates": gates, "covisibility": "by co-visibility",
            "hybrid": f"({c.get('queries_with_gated_pairs', 0)} queries {gates}, the others by co-visibility)"}
-    yield (f"{c['pairs_found']} pairs {how[o.selection]} for {c['queries_with_pairs']} of {c['queries']} queries, "
+    how = f"from {o.from_file}" if o.from_file is not None else how[o.selection]
+    yield (f"{c['pairs_found']} pairs {how} for {c['queries_with_pairs']} of {c['queries']} queries, "
            f"{c['pairs_added']} new")
+    if "pairs_exported" in c:
+        yield f"{c['pairs_exported']} pairs written to {o.export_to}"
 
 
 def main(ws: Workspace, options: PairOptions) -> dict:
@@ -228,16 +245,18 @@ def main(ws: Workspace, options: PairOptions) -> dict:
             log.warning("no query images in the workspace yet: run 'colmap-cd queries add' first")
         query_c, query_a = centres_and_axes(query_R, query_t)
         qi = mi = np.zeros(0, np.int64)
-        if options.selection in ("gates", "hybrid"):
+        if options.from_file is not None:
+            qi, mi = _pairs_from_file(store, options, query_ids, map_ids)
+        elif options.selection in ("gates", "hybrid"):
             qi, mi, _, _ = select_pairs(map_c, map_a, query_c, query_a, options.max_distance_m, options.max_angle_rad)
         gated = len(np.unique(qi))
-        if options.selection in ("covisibility", "hybrid"):
+        if options.from_file is None and options.selection in ("covisibility", "hybrid"):
             alone = np.setdiff1d(np.arange(len(query_ids)), qi)
             cq, cm = _covisible(ws, store, map_ids, query_ids[alone], query_R[alone], query_t[alone], options)
             qi, mi = np.concatenate([qi, alone[cq]]), np.concatenate([mi, cm])
             order = np.lexsort((mi, qi))
             qi, mi = qi[order], mi[order]
-        if len(query_ids) and not len(qi):
+        if len(query_ids) and not len(qi) and options.from_file is None:
             _hint_no_pairs(map_c, map_a, query_R, query_t, options)
         distance, angle = _distance_and_angle(map_c, map_a, query_c, query_a, qi, mi)
         with store.transaction():
@@ -245,8 +264,51 @@ def main(ws: Workspace, options: PairOptions) -> dict:
         ctx.counts.update(queries=len(query_ids), map_images=len(map_ids), pairs_found=int(len(qi)),
                           pairs_added=added, queries_with_pairs=int(len(np.unique(qi))),
                           queries_with_gated_pairs=gated)
+        if options.export_to is not None:
+            ctx.counts["pairs_exported"] = export_pairs(store, options.export_to, set(map(int, query_ids)))
 
     return run_stage(ws, "pairs", options, body)
+
+
+def _pairs_from_file(store: Store, options: PairOptions, query_ids, map_ids) -> tuple[np.ndarray, np.ndarray]:
+    """The pairs of ``options.from_file``: (index into query_ids (P,), index into map_ids (P,)),
+    by query then map image. Each line names one query (of --batch, when given) and one
+    registered map image, in either order; anything else is an InputError naming its line."""
+    path = options.from_file
+    ids_by_name = store.image_ids_by_name()
+    query_index = {int(q): n for n, q in enumerate(query_ids)}
+    map_index = {int(m): n for n, m in enumerate(map_ids)}
+    other_queries = store.query_image_ids() - set(query_index)
+    qi, mi = [], []
+    for line, a, b in read_pairs(path):
+        for name in (a, b):
+            if name not in ids_by_name:
+                raise InputError(f"unknown image {name!r}: neither a query nor a map image of {store.path}",
+                                 path=path, line=line)
+        ia, ib = ids_by_name[a], ids_by_name[b]
+        if ia in query_index and ib in map_index:
+            q, m = ia, ib
+        elif ib in query_index and ia in map_index:
+            q, m = ib, ia
+        else:
+            batch = f" of batch {options.batch}" if options.batch is not None and {ia, ib} & other_queries else ""
+            raise InputError(f"{a!r} and {b!r} are not a query{batch} and a registered map image", path=path,
+                             line=line)
+        qi.append(query_index[q])
+        mi.append(map_index[m])
+    qi, mi = np.array(qi, np.int64), np.array(mi, np.int64)
+    order = np.lexsort((mi, qi))
+    return qi[order], mi[order]
+
+
+def export_pairs(store: Store, path: Path, query_ids: set[int]) -> int:
+    """Write the workspace's pairs of these queries as an hloc pairs file (query name, map image
+    name a line, by pair id); returns how many."""
+    images = store.images()
+    rows = [(images[p.query_image_id].name, images[p.map_image_id].name)
+            for p in sorted(store.pairs(), key=lambda p: p.pair_id) if p.query_image_id in query_ids]
+    write_pairs(path, rows)
+    return len(rows)
 
 
 def _covisible(ws: Workspace, store, map_ids, query_ids, query_R, query_t, options: PairOptions):
