@@ -62,7 +62,7 @@ def _changed(action, default):
         return [flag, str(default * 0.9 if default and 0 < default < 1 else (default or 0) + 0.5)]
     if action.type is Path:
         return [flag, "/tmp/elsewhere"]
-    if flag == "--from":  # pairs: a file that is there
+    if flag in ("--from", "--pairs"):  # pairs files: one that is there
         return [flag, __file__]
     if action.type is cli._comma_list:
         return [flag, "sky"]

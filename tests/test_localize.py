@@ -47,6 +47,44 @@ def test_evaluate_localization_through_the_command_line(localized_full, street, 
     assert float(lines[3].split("|")[3]) < 0.01  # median error, metres
 
 
+def test_retrieval_pairs_made_elsewhere_need_no_global_descriptors(workspace, street, tmp_path, capsys):
+    """localize --pairs: an hloc pairs file (here each held-out image and its 3 nearest map
+    cameras by the true poses) replaces retrieval, on a workspace never described; a query the
+    file leaves out fails with the reason, a line naming neither a query nor a map image is one
+    line naming it."""
+    from colmap_cd.formats import read_poses
+    from colmap_cd.kernel.poses import quaternions_to_rotations
+    loc = street / "localization"
+    model = pycolmap.Reconstruction(workspace.sparse)
+    names = [im.name for im in model.images.values()]
+    centres = np.array([model.images[i].projection_center() for i in model.images])
+    truth = read_poses(loc / "poses_true.txt")
+    lines = []
+    for e in truth[1:]:  # the first held-out image gets no pair
+        centre = -quaternions_to_rotations(e.qvec)[0].T @ e.tvec
+        lines += [f"{e.name} {names[k]}" for k in np.argsort(np.linalg.norm(centres - centre, axis=1))[:3]]
+    pairs = tmp_path / "pairs-loc.txt"
+    pairs.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "poses.txt"
+    argv = ["localize", "--model", str(workspace.sparse), "--database", str(workspace.database), "--images",
+            str(loc / "images"), "--intrinsics", str(loc / "intrinsics.txt"), "--out", str(out), "--quiet"]
+    assert cli([*argv, "--pairs", str(pairs)]) == 0
+    assert "localized 11 of 12 queries (1 failed)" in capsys.readouterr().out
+    log = {line.split("\t")[0]: line.split("\t") for line in log_path(out).read_text().splitlines()[1:]}
+    assert log[truth[0].name][1:4] == ["failed", "no pair given", "0"]
+    assert all(log[e.name][3] == "3" for e in truth[1:])
+    r = evaluate_localization(out, loc / "poses_true.txt", {e.name for e in truth[1:]})
+    # Measured on seed 0: 4 mm median, as with retrieval against the full map.
+    assert r["localized"] == 11 and r["median_error_m"] < 0.01
+    # Without --pairs this workspace has no global descriptors to retrieve by.
+    assert cli(argv) == 2 and "describe" in capsys.readouterr().err
+    pairs.write_text(lines[0] + "\nmap_0001_L.jpg map_0002_L.jpg\n")
+    assert cli([*argv, "--pairs", str(pairs)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"colmap-cd: error: {pairs}:2: 'map_0001_L.jpg' and 'map_0002_L.jpg' are not a query")
+    assert err.count("\n") == 1
+
+
 def test_a_map_without_points_fails_every_query_and_lists_it(propagated_street, street, tmp_path, capsys):
     empty = pycolmap.Reconstruction(propagated_street.sparse)
     for point_id in list(empty.point3D_ids()):

@@ -4,7 +4,8 @@ the paper's localisation table (``colmap-cd evaluate localization``).
 Per query image, as hloc's pipeline does with COLMAP's own parts:
   1. SIFT with the map's extraction options (COLMAP's extractor, cd_meta.feature_extraction);
   2. retrieval of the ``top_k`` map images by global descriptor (the ``describe`` backend the
-     database holds: VLAD with the map's codebook and whitening, or the TorchScript network);
+     database holds: VLAD with the map's codebook and whitening, or the TorchScript network),
+     or the map images of retrieval pairs made elsewhere (``--pairs``, an hloc pairs file);
   3. matching against the keypoints of each retrieved map image that observe a 3D point *of
      the given model* (a filtered model localises with its remaining points only): OpenCV's
      FLANN (randomised k-d trees, seeded, built once per map image) gives each query keypoint
@@ -54,6 +55,9 @@ class LocalizeOptions(StageOptions):
     min_inliers: int = option(12, "PnP inliers a query needs; fewer: it failed")
     global_backend: str | None = option(None, "torchscript:PATH when the map was described with one; none: the "
                                         "database's backend", flag="--global", metavar="BACKEND")
+    pairs: str | None = option(None, "retrieval pairs made elsewhere instead of retrieving (an hloc pairs file: a "
+                               "query's name and a map image's name a line); no global descriptors needed",
+                               metavar="FILE")
 
     def check(self):
         self.require("top_k", self.top_k >= 1, "must be at least 1")
@@ -61,6 +65,8 @@ class LocalizeOptions(StageOptions):
         self.require("ratio", 0 < self.ratio <= 1, "must be in (0, 1]")
         self.require("max_error_px", self.max_error_px > 0, "must be positive")
         self.require("min_inliers", self.min_inliers >= 4, "must be at least 4")
+        if self.pairs is not None and not Path(self.pairs).is_file():
+            raise InputError("no such pairs file", path=self.pairs, flag="--pairs")
 
 
 def log_path(poses: Path) -> Path:
@@ -76,7 +82,8 @@ class QueryUnit:
     camera: pycolmap.Camera
     keypoints: np.ndarray  # (N, 2) pixels
     descriptors: np.ndarray  # (N, 128) uint8
-    global_descriptor: np.ndarray  # (d,) unit
+    global_descriptor: np.ndarray | None  # (d,) unit; None with given pairs
+    retrieved: tuple[int, ...] | None = None  # the map images of its given pairs (--pairs)
 
 
 class MapIndex(WorkerState):
@@ -85,10 +92,14 @@ class MapIndex(WorkerState):
 
     CACHE_IMAGES = 128
 
-    def __init__(self, model_dir: Path, database: Path, backend: str, options: LocalizeOptions):
+    def __init__(self, model_dir: Path, database: Path, backend: str | None, options: LocalizeOptions):
         self.store = Store(database, readonly=True)
         self.model = read_model(model_dir)
         self.options = options
+        self.features = {}
+        if backend is None:  # the queries bring their retrieval (--pairs)
+            self.image_ids, self.global_descriptors = np.array(sorted(self.model.reg_image_ids()), np.int64), None
+            return
         _, descriptors = load_descriptors(self.store, backend)
         # Images of the model that describe did not see (the queries a remap merged in) are
         # described here from their SIFT when the backend is VLAD.
@@ -100,7 +111,6 @@ class MapIndex(WorkerState):
         if len(self.image_ids) == 0:
             raise InputError(f"no global descriptors for the images of {model_dir}", path=database)
         self.global_descriptors = np.stack([descriptors[i] for i in self.image_ids])
-        self.features = {}
 
     def map_features(self, image_id: int):
         """(FLANN index over the descriptors (M, 128) of the image's keypoints with a 3D point in
@@ -142,9 +152,12 @@ def localize_query(index: MapIndex, q: QueryUnit) -> dict:
     localised."""
     started = time.perf_counter()
     o = index.options
-    k = min(o.top_k, len(index.image_ids))
-    similarity = index.global_descriptors @ q.global_descriptor
-    retrieved = index.image_ids[np.argsort(-similarity, kind="stable")[:k]]
+    if q.retrieved is not None:
+        retrieved, k = q.retrieved, len(q.retrieved)
+    else:
+        k = min(o.top_k, len(index.image_ids))
+        similarity = index.global_descriptors @ q.global_descriptor
+        retrieved = index.image_ids[np.argsort(-similarity, kind="stable")[:k]]
     points2D, points3D = [], []
     for image_id in retrieved:
         flann, xyz = index.map_features(int(image_id))
@@ -153,7 +166,9 @@ def localize_query(index: MapIndex, q: QueryUnit) -> dict:
         points3D.append(xyz[map_rows])
     row = {"name": q.name, "status": "failed", "reason": None, "num_retrieved": int(k),
            "num_matches_2d3d": int(sum(len(p) for p in points2D)), "num_inliers": 0}
-    if row["num_matches_2d3d"] < 4:
+    if not k:
+        row["reason"] = "no pair given"
+    elif row["num_matches_2d3d"] < 4:
         row["reason"] = f"{row['num_matches_2d3d']} 2D-3D matches"
     else:
         estimation = pycolmap.AbsolutePoseEstimationOptions()
@@ -208,15 +223,40 @@ def query_extraction(map_extraction: str, options: LocalizeOptions | None) -> py
     return extraction
 
 
-def query_units(images: Path, entries, features: dict, describer) -> list[QueryUnit]:
-    """QueryUnits of intrinsics ``entries`` from extract_sift's ``features`` and a describer."""
+def query_units(images: Path, entries, features: dict, describer, retrieved: dict | None = None) -> list[QueryUnit]:
+    """QueryUnits of intrinsics ``entries`` from extract_sift's ``features`` and a describer;
+    with ``retrieved`` ({query name: map image ids}, given pairs) no global descriptors."""
     units = []
     for e in entries:
         (rows, cols, kp_blob), (_, d_rows, d_cols, d_blob) = features[e.name]
         keypoints = np.frombuffer(kp_blob, np.float32).reshape(rows, cols)[:, :2].astype(np.float64)
         sift = np.frombuffer(d_blob, np.uint8).reshape(d_rows, d_cols)
-        units.append(QueryUnit(e.name, e.camera(), keypoints, sift, describer(sift, images / e.name)))
+        if retrieved is None:
+            units.append(QueryUnit(e.name, e.camera(), keypoints, sift, describer(sift, images / e.name)))
+        else:
+            units.append(QueryUnit(e.name, e.camera(), keypoints, sift, None, tuple(retrieved.get(e.name, ()))))
     return units
+
+
+def given_pairs(path: Path, query_names, model) -> dict[str, list[int]]:
+    """{query name: the model's image ids paired with it} from an hloc pairs file, in the file's
+    order; each line names a query of ``query_names`` and a registered image of ``model``, in
+    either order, or it is an InputError naming the line."""
+    from colmap_cd.formats import read_pairs
+    queries = set(query_names)
+    images = {model.images[i].name: i for i in model.reg_image_ids()}
+    out: dict[str, list[int]] = {}
+    for line, a, b in read_pairs(path):
+        if a in queries and b in images:
+            query, image = a, b
+        elif b in queries and a in images:
+            query, image = b, a
+        else:
+            raise InputError(f"{a!r} and {b!r} are not a query of the intrinsics file and a registered image of "
+                             "the model", path=path, line=line)
+        if images[image] not in out.setdefault(query, []):
+            out[query].append(images[image])
+    return out
 
 
 @dataclass
@@ -248,13 +288,16 @@ def localize(model_dir: Path, database: Path, images: Path, intrinsics: Path, ou
         meta = store.meta() if store.schema_version() is not None else {}
         if "feature_extraction" not in meta:
             raise InputError("no cd_ tables; run 'colmap-cd init' and 'colmap-cd describe' first", path=database)
-        spec = options.global_backend if (options.global_backend or "").startswith("vlad") else None
-        spec, _ = load_descriptors(store, spec)
-        describer = _query_describer(store, spec, options)
+        spec = describer = None
+        if options.pairs is None:
+            spec = options.global_backend if (options.global_backend or "").startswith("vlad") else None
+            spec, _ = load_descriptors(store, spec)
+            describer = _query_describer(store, spec, options)
         extraction = query_extraction(meta["feature_extraction"], options)
-    read_model(model_dir)  # a bad model folder fails here, before the features are extracted
+    model = read_model(model_dir)  # a bad model folder fails here, before the features are extracted
+    retrieved = None if options.pairs is None else given_pairs(Path(options.pairs), [e.name for e in entries], model)
     features = extract_sift(images, [e.name for e in entries], extraction, progress=options.progress)
-    units = query_units(images, entries, features, describer)
+    units = query_units(images, entries, features, describer, retrieved)
     log = {}
     index = partial(MapIndex, Path(model_dir), Path(database), spec, options)
     for row in LocalExecutor(options.num_workers).map(units, localize_query, index, options.progress, unit="query",
