@@ -650,7 +650,7 @@ def cmd_diff(args, o) -> int:
 
 def cmd_checkout(args, o) -> int:
     from colmap_cd.tools import releases
-    release = releases.checkout(_workspace(args), o.version, o.out, o.overwrite)
+    release = releases.checkout(_workspace(args), o.version, o.out, o.overwrite, o.text)
     counts = release.manifest["counts"] if release is not None else None
     what = (f"{counts['images']} images, {counts['points3D']} 3D points, checksums as released" if counts
             else "the workspace's own model")

@@ -81,6 +81,13 @@ def test_release_checkout_diff_and_rollback(propagated_street, copy_workspace, t
     assert _run(capsys, "checkout", ws.root, 0, tmp_path / "v0")[0] == 0
     assert (records_digest(model_records(pycolmap.Reconstruction(tmp_path / "v0")))
             == records_digest(model_records(pycolmap.Reconstruction(ws.sparse))))
+    # --text: the same version as COLMAP's text model, checked against the released checksums.
+    code, out, err = _run(capsys, "checkout", ws.root, 2, tmp_path / "v2_text", "--text")
+    assert code == 0 and "checksums as released" in out, err
+    assert {p.name for p in (tmp_path / "v2_text").iterdir()} >= {"cameras.txt", "images.txt", "points3D.txt"}
+    assert not list((tmp_path / "v2_text").glob("*.bin"))
+    assert (records_digest(model_records(pycolmap.Reconstruction(tmp_path / "v2_text")))
+            == records_digest(model_records(pycolmap.Reconstruction(tmp_path / "v2"))))
 
     code, out, _ = _run(capsys, "rollback", ws.root, "1")
     assert code == 0 and "withdrawn: 2" in out

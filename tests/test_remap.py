@@ -106,6 +106,18 @@ def test_remap_refuses_to_overwrite_before_any_work(remapped_street, capsys):
     assert sorted(p.name for p in (remapped_street.root / "merged").iterdir()) == before
 
 
+def test_remap_writes_a_text_model_with_text(remapped_street, copy_workspace, tmp_path, capsys):
+    """remap --text writes COLMAP's text model: the map with the re-mapped queries (SfM's
+    threads may register a camera more or fewer than the binary run's)."""
+    ws = copy_workspace(remapped_street)
+    out = tmp_path / "merged_text"
+    assert cli(["remap", str(ws.root), "--out", str(out), "--text", "--quiet"]) == 0, capsys.readouterr().err
+    assert {p.name for p in out.iterdir()} == {"cameras.txt", "images.txt", "points3D.txt", "rigs.txt", "frames.txt"}
+    text, binary = pycolmap.Reconstruction(out), pycolmap.Reconstruction(ws.root / "merged")
+    assert abs(text.num_reg_images() - binary.num_reg_images()) <= 3 and text.num_reg_images() > 48 + 20
+    assert text.num_points3D() > 0.9 * binary.num_points3D()
+
+
 def test_nothing_to_remap_is_no_error_and_writes_nothing(propagated_street, copy_workspace, tmp_path):
     ws = copy_workspace(propagated_street)
     out = tmp_path / "merged"

@@ -58,8 +58,9 @@ from colmap_cd.errors import DegenerateError, InputError
 from colmap_cd.formats import validate_image_name
 from colmap_cd.kernel.matching import mutual_ratio_matches
 from colmap_cd.kernel.poses import centres_and_axes
-from colmap_cd.options import StageOptions, option
+from colmap_cd.options import StageOptions, option, option_of
 from colmap_cd.stages.evidence import SIGNIFICANT_FRACTION, point_changes, significant_images
+from colmap_cd.stages.export import ExportOptions
 from colmap_cd.stages.stage import run_stage
 
 log = logging.getLogger(__name__)
@@ -90,6 +91,7 @@ class RemapOptions(StageOptions):
                                      unit="px")
     tie_max_distance_m: float = option(0.1, "and within this distance", unit="m")
     overwrite: bool = option(False, "replace an existing OUT")
+    text: bool = option_of(ExportOptions, "text")
     seed: int = option(0, "random seed of the RANSAC")
 
     @property
@@ -478,7 +480,7 @@ def main(ws: Workspace, options: RemapOptions) -> dict:
             median_centre_error_to_vps_after_ba_m=float(np.median(after)),
             points3D_filtered=filter_counts["points3D_after"], points3D_merged=filtered.num_points3D(),
             images_merged=filtered.num_reg_images(), output=str(out), remapped=True, **merge_counts)
-        write_model_atomically(filtered, out, options.overwrite)
+        write_model_atomically(filtered, out, options.overwrite, options.text)
 
     return run_stage(ws, "remap", options, body)
 

@@ -39,7 +39,7 @@ from colmap_cd.colmap.outputs import folder_written_atomically
 from colmap_cd.colmap.workspace import Workspace, open_workspace, read_model, workspace_lock
 from colmap_cd.db.store import Store, utc_now
 from colmap_cd.errors import InputError
-from colmap_cd.options import Options, StageOptions, json_option, option
+from colmap_cd.options import Options, StageOptions, json_option, option, option_of
 from colmap_cd.stages.evidence import point_changes, significant_images
 from colmap_cd.stages.export import ExportOptions, changed_points
 from colmap_cd.stages.stage import require_stage, run_stage
@@ -92,6 +92,7 @@ class CheckoutOptions(Options):
     version: int = option(help="the version (0: the workspace's model)", positional=True, metavar="VERSION")
     out: Path = option(help="model folder to write", positional=True, metavar="OUT")
     overwrite: bool = option(False, "replace an existing OUT")
+    text: bool = option_of(ExportOptions, "text")
 
 
 @dataclass
@@ -220,9 +221,11 @@ def model_checksums(model: pycolmap.Reconstruction) -> dict[str, str]:
                 if (Path(tmp) / f).is_file()}
 
 
-def write_version(store: Store, base: dict, version: int, out: Path, overwrite: bool) -> Release | None:
-    """Version ``version`` rebuilt into ``out`` (its model, and its manifest.json and
-    changelog.json unless it is 0), checked against its manifest; returns its release."""
+def write_version(store: Store, base: dict, version: int, out: Path, overwrite: bool,
+                  text: bool = False) -> Release | None:
+    """Version ``version`` rebuilt into ``out`` (its model, binary or ``text``, and its
+    manifest.json and changelog.json unless it is 0), checked against its manifest (the
+    checksums are the binary files'); returns its release."""
     release = next((r for r in read_releases(store) if r.version == version), None)
     records = version_records(store, base, version)
     if release is not None and records_digest(records) != release.manifest["records_digest"]:
@@ -230,10 +233,14 @@ def write_version(store: Store, base: dict, version: int, out: Path, overwrite: 
                          "do not give its records' digest)", path=store.path)
     model = records_model(records)
     with folder_written_atomically(out, overwrite) as tmp:
-        model.write_binary(str(tmp))
+        if text:
+            model.write_text(str(tmp))
+        else:
+            model.write_binary(str(tmp))
         if release is not None:
-            written = {f: hashlib.sha256((tmp / f).read_bytes()).hexdigest() for f in release.manifest["checksums"]}
-            if written != release.manifest["checksums"]:
+            written = (model_checksums(model) if text else
+                       {f: hashlib.sha256((tmp / f).read_bytes()).hexdigest() for f in release.manifest["checksums"]})
+            if {f: written.get(f) for f in release.manifest["checksums"]} != release.manifest["checksums"]:
                 raise InputError(f"map version {version} rebuilt into other model files than the "
                                  "released ones (checksums differ)", path=store.path)
             (tmp / "manifest.json").write_text(json.dumps({**release.manifest, "created_at": release.created_at,
@@ -272,13 +279,13 @@ def _base_records(ws: Workspace, store: Store, model: pycolmap.Reconstruction | 
     return base
 
 
-def checkout(ws: Workspace, version: int, out: Path, overwrite: bool = False) -> Release | None:
-    """Write map version ``version`` as a COLMAP model folder ``out``."""
+def checkout(ws: Workspace, version: int, out: Path, overwrite: bool = False, text: bool = False) -> Release | None:
+    """Write map version ``version`` as a COLMAP model folder ``out`` (binary, or ``text``)."""
     if Path(out).resolve() == Path(ws.sparse).resolve():
         raise InputError("refusing to overwrite the workspace's own model", path=out)
     store, _ = open_workspace(ws, readonly=True, full_model=False)
     try:
-        return write_version(store, _base_records(ws, store), version, Path(out), overwrite)
+        return write_version(store, _base_records(ws, store), version, Path(out), overwrite, text)
     finally:
         store.close()
 
