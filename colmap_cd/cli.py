@@ -396,17 +396,8 @@ def cmd_stage(args, options) -> int:
 
 
 def cmd_init(args, options) -> int:
-    from colmap_cd.colmap.workspace import init_workspace
-    extraction = None
-    if options.extraction_options:
-        path = options.extraction_options
-        try:
-            extraction = json.loads(Path(path).read_text())
-        except FileNotFoundError:
-            raise InputError("no such file", path=path) from None
-        except json.JSONDecodeError as e:
-            raise InputError(f"not valid JSON ({e})", path=path) from None
-    summary = init_workspace(_workspace(args), extraction, upgrade=options.upgrade)
+    from colmap_cd import api
+    summary = api.init(_workspace(args), options)
     if summary["upgraded"]:
         u = summary["upgraded"]
         print(f"{args.workspace}: upgraded the pre-3.12 database as COLMAP 3.12+ does ({u['rigs']} trivial rigs, "
@@ -442,57 +433,26 @@ def cmd_queries_add(args, options) -> int:
 
 
 def cmd_status(args) -> int:
-    from colmap_cd.colmap.workspace import open_workspace
-    store, headers = open_workspace(_workspace(args), readonly=True, full_model=False)
-    try:
-        counts = store.table_counts()
-        num_queries = len(store.query_image_ids())
-        print(f"workspace      {args.workspace}")
-        print(f"map images     {len(headers.images)}")
-        print(f"query images   {num_queries}")
-        print(f"3D points      {headers.num_points3D}")
-        for table, n in counts.items():
-            print(f"{table:<22} {n}")
-    finally:
-        store.close()
+    from colmap_cd import api
+    st = api.status(_workspace(args))
+    print(f"workspace      {args.workspace}")
+    print(f"map images     {st['map_images']}")
+    print(f"query images   {st['query_images']}")
+    print(f"3D points      {st['points3D']}")
+    for table, n in st["tables"].items():
+        print(f"{table:<22} {n}")
     return 0
 
 
 def cmd_compare(args, o, kernel) -> int:
-    import cv2
-
-    from colmap_cd.kernel.alignment import AlignOptions
-    from colmap_cd.kernel.metrics import confusion, scores
-    from colmap_cd.kernel.segmentation.semantic import semantic_backend
-    from colmap_cd.kernel.segmentation.visual import segment_backend
-    from colmap_cd.tools.compare import compare_images, overlay, read_image, write_image_atomically
-    a, b = read_image(o.image_a), read_image(o.image_b)
-    gt = None
-    if o.gt is not None:
-        gt = cv2.imread(str(o.gt), cv2.IMREAD_GRAYSCALE)
-        if gt is None:
-            raise InputError("missing or unreadable ground-truth mask", path=o.gt)
-        if gt.shape != a.shape[:2]:
-            raise InputError(f"ground truth is {gt.shape[1]}x{gt.shape[0]}, {o.image_a} is {a.shape[1]}x{a.shape[0]}",
-                             path=o.gt)
-    for out in (o.out, o.overlay):
-        if out is not None and not out.parent.is_dir():
-            raise InputError("no such output folder", path=out.parent)
-    align_options = None if o.align == "identity" else AlignOptions(model=o.align, min_inliers=o.min_inliers)
-    result = compare_images(a, b, kernel, align=o.align, align_options=align_options,
-                            semantics=semantic_backend(kernel.semantics),
-                            segments=segment_backend(kernel.segments, kernel.superpixels),
-                            names=(o.image_a.name, o.image_b.name))
-    write_image_atomically(o.out, result.mask)
-    if o.overlay is not None:
-        write_image_atomically(o.overlay, overlay(a, b, result.a_from_b, result.mask))
-    aligned = "identity" if result.num_inliers is None else f"{result.alignment}, {result.num_inliers} inliers"
-    print(f"{o.out}: {100 * result.changed_fraction:.1f} % of {o.image_a.name} changed "
-          f"(alignment {aligned}; keypoints changed/unchanged A {result.num_changed[0]}/{result.num_unchanged[0]}"
-          f" of {result.num_keypoints[0]}, B {result.num_changed[1]}/{result.num_unchanged[1]} of "
-          f"{result.num_keypoints[1]})")
-    if gt is not None:
-        s = scores(confusion(gt, result.mask))
+    from colmap_cd import api
+    r = api.compare(o, kernel)
+    aligned = "identity" if r["num_inliers"] is None else f"{r['alignment']}, {r['num_inliers']} inliers"
+    (ka, kb), (ca, cb), (ua, ub) = r["num_keypoints"], r["num_changed"], r["num_unchanged"]
+    print(f"{o.out}: {100 * r['changed_fraction']:.1f} % of {o.image_a.name} changed (alignment {aligned}; "
+          f"keypoints changed/unchanged A {ca}/{ua} of {ka}, B {cb}/{ub} of {kb})")
+    if "scores" in r:
+        s = r["scores"]
         print(f"against {o.gt}: F1 {s['F1']:.3f}, precision {s['precision']:.3f}, recall {s['recall']:.3f}")
     return 0
 

@@ -94,6 +94,25 @@ def test_process_batch_example_runs_a_batch_and_remaps(quarter_street, tmp_path)
     assert re.search(r"^re-mapped [1-9]\d* sites: [1-9]\d* query cameras merged$", out, re.M), out
 
 
+def test_the_api_is_documented_and_its_example_is_the_tested_one():
+    """Every name of colmap_cd.api.__all__ is there and in docs/api.md, each function has a
+    docstring and a command, and api.md's example is the code of examples/process_batch.py that
+    test_process_batch_example_runs_a_batch_and_remaps runs."""
+    import colmap_cd
+    from colmap_cd import api
+    doc = (ROOT / "docs" / "api.md").read_text()
+    assert "api" in colmap_cd.__all__
+    for name in api.__all__:
+        value = getattr(api, name)
+        if callable(value) and not isinstance(value, type):
+            assert value.__doc__ and f"`api.{name}(" in doc, name
+    commands = {c.name for c in __import__("colmap_cd.cli", fromlist=["COMMANDS"]).COMMANDS}
+    documented = set(re.findall(r"^\| `api\.\w+\([^`]*\)` \| `([^`]+)` \|", doc, re.M))
+    assert documented == commands, commands ^ documented
+    example = re.search(r"```python\n(def process_batch.*?)```", doc, re.S).group(1)
+    assert example in (EXAMPLES / "process_batch.py").read_text()
+
+
 def test_the_command_reference_is_current():
     """docs/cli-reference.md is what scripts/cli_reference.py writes from today's parser."""
     sys.path.insert(0, str(ROOT / "scripts"))

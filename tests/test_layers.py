@@ -12,7 +12,7 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "colmap_cd"
 # Lowest first: a module may import its own layer and those before it.
-LAYERS = ("base", "kernel", "db", "colmap", "stages", "tools", "cli")
+LAYERS = ("base", "kernel", "db", "colmap", "stages", "tools", "api", "cli")
 BASE = {"colmap_cd", "colmap_cd.errors", "colmap_cd.options", "colmap_cd.formats", "colmap_cd.registry",
         "colmap_cd.config", "colmap_cd.sql"}
 
@@ -25,8 +25,8 @@ def _module_name(path: Path) -> str:
 def _layer(module: str) -> str:
     if module in BASE:
         return "base"
-    if module == "colmap_cd.cli":
-        return "cli"
+    if module in ("colmap_cd.api", "colmap_cd.cli"):
+        return module.split(".")[1]
     return module.split(".")[1]
 
 

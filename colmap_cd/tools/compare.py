@@ -195,3 +195,38 @@ def write_image_atomically(path: Path, image: np.ndarray) -> None:
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def compare_files(o: CompareOptions, kernel: DetectOptions) -> dict:
+    """``colmap-cd compare``: image A against image B with the detect kernel's ``kernel``
+    options; A's change mask written to o.out (and A with B warped onto it, changes in red, to
+    o.overlay). Returns what the command prints: {"out", "changed_fraction", "alignment",
+    "num_inliers", "num_keypoints", "num_changed", "num_unchanged"} and, with o.gt, "scores"
+    (F1, precision, recall, ... against that mask)."""
+    from colmap_cd.kernel.metrics import confusion, scores
+    a, b = read_image(o.image_a), read_image(o.image_b)
+    gt = None
+    if o.gt is not None:
+        gt = cv2.imread(str(o.gt), cv2.IMREAD_GRAYSCALE)
+        if gt is None:
+            raise InputError("missing or unreadable ground-truth mask", path=o.gt)
+        if gt.shape != a.shape[:2]:
+            raise InputError(f"ground truth is {gt.shape[1]}x{gt.shape[0]}, {o.image_a} is {a.shape[1]}x{a.shape[0]}",
+                             path=o.gt)
+    for out in (o.out, o.overlay):
+        if out is not None and not Path(out).parent.is_dir():
+            raise InputError("no such output folder", path=Path(out).parent)
+    align_options = None if o.align == "identity" else AlignOptions(model=o.align, min_inliers=o.min_inliers)
+    result = compare_images(a, b, kernel, align=o.align, align_options=align_options,
+                            semantics=semantic_backend(kernel.semantics),
+                            segments=segment_backend(kernel.segments, kernel.superpixels),
+                            names=(Path(o.image_a).name, Path(o.image_b).name))
+    write_image_atomically(Path(o.out), result.mask)
+    if o.overlay is not None:
+        write_image_atomically(Path(o.overlay), overlay(a, b, result.a_from_b, result.mask))
+    out = {"out": str(o.out), "changed_fraction": result.changed_fraction, "alignment": result.alignment,
+           "num_inliers": result.num_inliers, "num_keypoints": list(result.num_keypoints),
+           "num_changed": list(result.num_changed), "num_unchanged": list(result.num_unchanged)}
+    if gt is not None:
+        out["scores"] = scores(confusion(gt, result.mask))
+    return out
