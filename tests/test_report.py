@@ -1,5 +1,6 @@
 """colmap-cd report: the HTML report, rendered in a real browser (Debian's headless Chromium)."""
 
+import json
 import re
 import shutil
 import subprocess
@@ -54,9 +55,21 @@ def test_report_pages_load_every_image_in_chromium(propagated_street, street, lo
         assert total > 0 and loaded == total, (page, loaded, total)
         if page == "index.html":
             for heading in ("Results", "Stages", "Change masks against ground truth",
-                            "Changed 3D points against ground truth", "Localisation", "Top view"):
+                            "Changed 3D points against ground truth", "Localisation", "Map view", "Top view"):
                 assert f"<h2>{heading}" in dom, heading
             assert "full map" in dom and dom.count("<table") >= 6
+            # The map view drew (nearly) every 3D point of the map, from data inside the page.
+            drawn = int(re.search(r'data-map-points="(\d+)"', body).group(1))
+            view = json.loads(re.search(r'<script type="?application/json"? id="?mapdata"?>(.*?)</script>',
+                                        (out / page).read_text(), re.S).group(1))
+            assert 0.9 * len(view["points"]) <= drawn <= len(view["points"]) and drawn > 1000
+            assert {s for *_, s, _, _, _, _ in view["points"]} >= {-1, 0, 1}
+            # A click on a map camera lists its pairs: each link is a pair's block on its page.
+            links = [link for camera in view["cameras"] for _, link in camera[6]]
+            assert links and len(view["queries"]) == 186
+            for link in links[::25]:
+                target, anchor = link.split("#")
+                assert f"id={anchor}>" in (out / target).read_text(), link
     shot = tmp_path / "index.png"
     _chromium("--window-size=1200,2000", f"--screenshot={shot}", (out / "index.html").as_uri())
     image = cv2.imread(str(shot))

@@ -40,7 +40,7 @@ from colmap_cd.registry import PIPELINE_ORDER
 from colmap_cd.stages.aggregate import master_masks
 from colmap_cd.stages.align import alignments
 from colmap_cd.stages.detect import feature_votes, pair_mask
-from colmap_cd.stages.evidence import STATES, summarise_changes
+from colmap_cd.stages.evidence import STATE_RGB, STATES, summarise_changes
 from colmap_cd.stages.executors import LocalExecutor, WorkerState
 from colmap_cd.tools.evaluate import evaluate_masks, evaluate_points, ground_truth
 from colmap_cd.tools.localize import evaluate_localization
@@ -205,6 +205,53 @@ def render_pair(worker: PairPanels, item) -> tuple[int, tuple[str, list]]:
 POINT_COLOURS = {"unchanged": "tab:green", "unknown": "tab:purple", "changed": "red"}  # drawn in this order
 
 
+def ground_plane(model) -> tuple[list, np.ndarray, np.ndarray, np.ndarray]:
+    """The map seen from above: (registered images, their centres (I, 3) and viewing directions
+    (I, 3) in the world, plane (3, 2)). ``xyz @ plane`` puts world points on the ground plane,
+    the one orthogonal to the cameras' mean up direction: x to the right of the mean view, y
+    along it (metres)."""
+    images = [model.images[i] for i in sorted(model.reg_image_ids())]
+    poses = [im.cam_from_world() for im in images]
+    centres = np.array([p.inverse().translation for p in poses]).reshape(-1, 3)
+    ups = np.array([-p.rotation.matrix()[1] for p in poses])  # camera -y in world
+    forwards = np.array([p.rotation.matrix()[2] for p in poses]).reshape(-1, 3)
+    up = ups.mean(0)
+    up /= np.linalg.norm(up)
+    # In-plane axes: the mean viewing direction's ground part, and the up x it.
+    f = forwards.mean(0) - up * (forwards.mean(0) @ up)
+    if np.linalg.norm(f) < 1e-6:
+        f = np.cross(up, [1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.cross(up, [0.0, 1.0, 0.0])
+    e1 = f / np.linalg.norm(f)
+    e2 = np.cross(up, e1)
+    return images, centres, forwards, np.stack([e2, e1], axis=1)
+
+
+def map_view_data(model, points: list[dict], query_names: list[str], query_centres: np.ndarray,
+                  significant: set, pairs_by_map: dict[int, list]) -> dict:
+    """What the report's interactive map view draws, on the ground plane (metres): every 3D
+    point [x, y, state index (-1: no votes), confidence, votes changed, votes total, id], the map
+    cameras [x, y, dx, dy, name, significant, their pairs [query name, link]], the queries
+    [x, y, name]."""
+    images, centres, forwards, plane = ground_plane(model)
+    judged = {p["point3D_id"]: p for p in points}
+    rows = []
+    for point_id, point in model.points3D.items():
+        x, y = point.xyz @ plane
+        p = judged.get(int(point_id))
+        rows.append([round(float(x), 3), round(float(y), 3), -1 if p is None else STATES.index(p["state"]),
+                     None if p is None else round(float(p["confidence"]), 3),
+                     None if p is None else p["votes_changed"], None if p is None else p["votes_total"],
+                     int(point_id)])
+    c2, d2 = centres @ plane, forwards @ plane
+    cameras = [[round(float(c[0]), 3), round(float(c[1]), 3), round(float(d[0]), 3), round(float(d[1]), 3),
+                im.name, im.image_id in significant, pairs_by_map.get(im.image_id, [])]
+               for im, c, d in zip(images, c2, d2)]
+    q2 = query_centres @ plane if len(query_centres) else np.zeros((0, 2))
+    queries = [[round(float(q[0]), 3), round(float(q[1]), 3), name] for q, name in zip(q2, query_names)]
+    return {"states": list(STATES), "colours": [list(STATE_RGB[s]) for s in STATES], "points": rows,
+            "cameras": cameras, "queries": queries}
+
+
 def top_view(model, point_states: dict, query_centres: np.ndarray, significant: set, path: Path) -> None:
     """A matplotlib top view of the map: 3D points coloured by state (point_states: point3D_id
     -> changed / unchanged / unknown; grey without votes), map cameras (significantly changed
@@ -214,20 +261,7 @@ def top_view(model, point_states: dict, query_centres: np.ndarray, significant: 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    images = [model.images[i] for i in sorted(model.reg_image_ids())]
-    poses = [im.cam_from_world() for im in images]
-    centres = np.array([p.inverse().translation for p in poses]).reshape(-1, 3)
-    ups = np.array([-p.rotation.matrix()[1] for p in poses])  # camera -y in world
-    forwards = np.array([p.rotation.matrix()[2] for p in poses])
-    up = ups.mean(0)
-    up /= np.linalg.norm(up)
-    # In-plane axes: the mean viewing direction's ground part, and the up x it.
-    f = forwards.mean(0) - up * (forwards.mean(0) @ up)
-    if np.linalg.norm(f) < 1e-6:
-        f = np.cross(up, [1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.cross(up, [0.0, 1.0, 0.0])
-    e1 = f / np.linalg.norm(f)
-    e2 = np.cross(up, e1)
-    plane = np.stack([e2, e1], axis=1)  # (3, 2): x to the right of the mean view, y along it
+    images, centres, forwards, plane = ground_plane(model)
 
     ids = np.array(list(model.points3D.keys()))
     xyz = np.array([model.points3D[i].xyz for i in ids]).reshape(-1, 3)
@@ -278,13 +312,70 @@ td,th{border:1px solid #ccc;padding:3px 8px;text-align:left}th{background:#f0f0f
 .row{display:flex;flex-wrap:wrap;gap:8px;margin-bottom:6px}
 figure{margin:0}figcaption{font-size:12px;color:#555}img{display:block;background:#eee}
 .broken{outline:3px solid red}nav a{margin-right:.6em}
-.key span{display:inline-block;width:10px;height:10px;margin:0 3px}"""
+.key span{display:inline-block;width:10px;height:10px;margin:0 3px}
+.mapview{display:flex;gap:12px;align-items:flex-start}#mapview{border:1px solid #ccc;cursor:grab}
+#mappairs{max-width:300px;font-size:13px}#maptip{position:absolute;display:none;background:#ffe;
+border:1px solid #999;padding:2px 6px;font-size:12px;pointer-events:none}"""
 # Each page records whether its images loaded (data-images-loaded / -total on <body>, broken
 # ones outlined in red), so a reader, or a test in a real browser, sees a missing file at once.
 CHECK_IMAGES = """<script>window.addEventListener('load',function(){var all=document.images,ok=0;
 for(var i=0;i<all.length;i++){if(all[i].complete&&all[i].naturalWidth>0){ok++}else{all[i].className+=' broken'}}
 document.body.setAttribute('data-images-total',all.length);document.body.setAttribute('data-images-loaded',ok);
 document.body.setAttribute('data-load-ms',Math.round(performance.now()));});</script>"""
+
+
+# The index's interactive map view: the data is written into the page (it works offline), drawn
+# on a canvas from above; wheel zooms, drag pans, hover names a point or camera, a click on a map
+# camera lists its pairs with links to their pages. Once drawn, <body data-map-points=N> says how
+# many points it drew.
+MAP_VIEW = """<div class=mapview><canvas id=mapview width=960 height=640></canvas><div id=mappairs>
+<p>Wheel: zoom; drag: pan; hover: a point's id, state, confidence and votes; click a map camera
+(blue): its pairs.</p></div></div><div id=maptip></div>
+<script>(function(){
+var D=JSON.parse(document.getElementById('mapdata').textContent),cv=document.getElementById('mapview'),
+g=cv.getContext('2d'),tip=document.getElementById('maptip'),side=document.getElementById('mappairs'),
+P=D.points,C=D.cameras,Q=D.queries,W=cv.width,H=cv.height;
+function q(a,f){var b=a.slice().sort(function(x,y){return x-y});return b.length?b[Math.floor(f*(b.length-1))]:0}
+var xs=C.map(function(c){return c[0]}).concat(P.map(function(p){return p[0]})),
+ys=C.map(function(c){return c[1]}).concat(P.map(function(p){return p[1]}));
+var x0=q(xs,.01),x1=q(xs,.99),y0=q(ys,.01),y1=q(ys,.99),cx=(x0+x1)/2,cy=(y0+y1)/2,
+k=0.9*Math.min(W/Math.max(x1-x0,1),H/Math.max(y1-y0,1));
+function X(x){return (x-cx)*k+W/2}function Y(y){return H/2-(y-cy)*k}
+function colour(s){return s<0?'rgb(160,160,160)':'rgb('+D.colours[s].join(',')+')'}
+function draw(){g.fillStyle='#fff';g.fillRect(0,0,W,H);var n=0;
+[-1,1,2,0].forEach(function(s){g.fillStyle=colour(s);P.forEach(function(p){if(p[2]!==s)return;
+var u=X(p[0]),v=Y(p[1]);if(u<0||v<0||u>W||v>H)return;var r=s===0?2.5:1.5;g.fillRect(u-r/2,v-r/2,r,r);n++})});
+C.forEach(function(c){var u=X(c[0]),v=Y(c[1]);g.strokeStyle='#1f77b4';g.beginPath();g.moveTo(u,v);
+g.lineTo(u+12*c[2],v-12*c[3]);g.stroke();g.fillStyle='#1f77b4';g.beginPath();g.arc(u,v,3.5,0,7);g.fill();
+if(c[5]){g.strokeStyle='red';g.beginPath();g.arc(u,v,8,0,7);g.stroke()}});
+g.strokeStyle='#ff7f0e';Q.forEach(function(c){var u=X(c[0]),v=Y(c[1]);g.beginPath();g.moveTo(u-3,v-3);
+g.lineTo(u+3,v+3);g.moveTo(u+3,v-3);g.lineTo(u-3,v+3);g.stroke()});
+document.body.setAttribute('data-map-points',n)}
+function nearest(list,u,v,d){var best=null,bd=d*d;list.forEach(function(p){var du=X(p[0])-u,dv=Y(p[1])-v,
+e=du*du+dv*dv;if(e<bd){bd=e;best=p}});return best}
+var drag=null;cv.addEventListener('wheel',function(e){e.preventDefault();var r=cv.getBoundingClientRect(),
+u=e.clientX-r.left,v=e.clientY-r.top,x=(u-W/2)/k+cx,y=(H/2-v)/k+cy,f=e.deltaY<0?1.25:0.8;k*=f;
+cx=x-(u-W/2)/k;cy=y-(H/2-v)/k;draw()});
+cv.addEventListener('mousedown',function(e){drag=[e.clientX,e.clientY,cx,cy]});
+window.addEventListener('mouseup',function(){drag=null});
+cv.addEventListener('mousemove',function(e){var r=cv.getBoundingClientRect(),u=e.clientX-r.left,v=e.clientY-r.top;
+if(drag){cx=drag[2]-(e.clientX-drag[0])/k;cy=drag[3]+(e.clientY-drag[1])/k;draw();return}
+var c=nearest(C,u,v,6),p=c?null:nearest(P,u,v,5),t='';
+if(c){t='map image '+c[4]+(c[5]?' (significantly changed)':'')+': '+c[6].length+' pairs'}
+else if(p){t='3D point '+p[6]+': '+(p[2]<0?'no votes':D.states[p[2]]+', confidence '+p[3]+', votes changed '
++p[4]+' of '+p[5])}
+tip.textContent=t;tip.style.display=t?'block':'none';tip.style.left=(e.pageX+12)+'px';tip.style.top=(e.pageY+12)+'px'});
+cv.addEventListener('click',function(e){var r=cv.getBoundingClientRect(),c=nearest(C,e.clientX-r.left,
+e.clientY-r.top,8);if(!c)return;side.innerHTML='';var h=document.createElement('p');h.textContent=c[4]+': '+
+c[6].length+' detected pairs';side.appendChild(h);c[6].forEach(function(pr){var a=document.createElement('a');
+a.href=pr[1];a.textContent=pr[0];side.appendChild(a);side.appendChild(document.createElement('br'))})});
+draw()})();</script>"""
+
+
+def _map_view(data: dict) -> str:
+    """The interactive map view with its data (map_view_data) in the page."""
+    payload = json.dumps(data, separators=(",", ":")).replace("</", "<\\/")
+    return f"<script type=application/json id=mapdata>{payload}</script>{MAP_VIEW}"
 
 
 def _page(title: str, nav: str, body: str) -> str:
@@ -508,6 +599,16 @@ def _write(ws, store, model, w: _Writer, options: ReportOptions, gt_masks, gt_po
     top_view(model, {p["point3D_id"]: p["state"] for p in changes["points"]} if changes else {}, query_centres,
              significant, top)
     top_image = cv2.imread(str(top))
+    pairs_by_map: dict[int, list] = {}
+    for p in detected:
+        pairs_by_map.setdefault(p.map_image_id, []).append([names[p.query_image_id],
+                                                            f"{page_of[p.pair_id]}#p{p.pair_id}"])
+    query_order, _, _ = store.query_poses()
+    view = map_view_data(model, changes["points"] if changes else [], [names[int(i)] for i in query_order],
+                         query_centres, significant, pairs_by_map)
+    sections.append("<h2>Map view</h2><p>3D points by state (changed red, unknown purple, unchanged green, "
+                    "no votes grey), map cameras (blue, significantly changed ones ringed red), queries "
+                    "(orange).</p>" + _map_view(view))
     sections.append("<h2>Top view</h2>" + _img("img/top_view.png", top_image,
                                                "3D points by state (changed red, unknown purple, unchanged green, "
                                                "no votes grey), map cameras, queries"))
