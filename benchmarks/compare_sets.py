@@ -135,10 +135,7 @@ def main() -> int:
     parser.add_argument("--strecha", type=Path, default=real_photos.DATA, metavar="DIR",
                         help="Strecha's sets (default: ../shared/data/strecha_dev)")
     parser.add_argument("--tsunami-only", action="store_true", help="only the TSUNAMI rows (no streets, no maps)")
-    args = harness.parse(parser)
-    results = harness.Results(__file__, args)
-    with harness.work_folder(args.work, "compare_sets_") as work:
-        return run(args, work, results)
+    return harness.main(__file__, parser, run)
 
 
 def run(args, work: Path, results: harness.Results) -> int:

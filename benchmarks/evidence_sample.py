@@ -137,15 +137,10 @@ def main() -> int:
     parser.add_argument("--presets", nargs="+", default=["default", "hard"], help="(default: default hard)")
     parser.add_argument("--rebuilt", nargs="+", default=["facade", "modern"], help="(default: facade modern)")
     parser.add_argument("--reuse", action="store_true", help="score the workspaces in --work as they are")
-    args = harness.parse(parser)
-    results = harness.Results(__file__, args)
-    with harness.work_folder(args.work, "evidence_sample_") as work:
-        ok = run(args, work, results)
-    results.write()
-    return 0 if ok else 1
+    return harness.main(__file__, parser, run)
 
 
-def run(args, work: Path, results: harness.Results) -> bool:
+def run(args, work: Path, results: harness.Results) -> int:
     table = results.table("streets", [
         ("preset", "preset", "{}"), ("rebuilt", "rebuilt", "{}"), ("seed", "seed", "{}"),
         ("aligned", "aligned / rejected", "{} / {}"), ("pair_F1", "pair F1", "{:.3f}"),
@@ -183,7 +178,7 @@ def run(args, work: Path, results: harness.Results) -> bool:
                           rebuilt_R=(scores(fused, rebuilt_changed)[1], scores(paper, rebuilt_changed)[1],
                                      len(rebuilt_changed)),
                           run_s=seconds, fusion="yes" if same else "NO")
-    return ok
+    return 0 if ok else 1  # a fusion that differs from the brute force fails the benchmark
 
 
 if __name__ == "__main__":

@@ -32,8 +32,8 @@ import pycolmap
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.tools.synth.workspaces import sample_street, sample_workspace, write_query_batch
 
-__all__ = ["RESULTS", "SHARED_DATA", "Results", "Table", "machine", "parser", "sample_street", "sample_workspace",
-           "ingested_workspace", "work_folder", "write_query_batch"]
+__all__ = ["RESULTS", "SHARED_DATA", "Results", "Table", "machine", "main", "parse", "parser", "sample_street",
+           "sample_workspace", "ingested_workspace", "work_folder", "write_query_batch"]
 
 RESULTS = Path(__file__).with_name("results")
 #: The real data sets beside the checkout (../shared/data: TSUNAMI, Strecha), read where they are.
@@ -64,6 +64,21 @@ def parse(p: argparse.ArgumentParser, argv=None) -> argparse.Namespace:
     args = p.parse_args(argv)
     pycolmap.logging.minloglevel = pycolmap.logging.ERROR
     return args
+
+
+def main(script: str, parser: argparse.ArgumentParser, run, name=None) -> int:
+    """A benchmark's whole command: parse, then ``run(args, work, results)`` in --work (or a
+    temporary folder) and write its results, as benchmarks/results/<name>.json (``name(args)``,
+    default the script's name, for benchmarks whose options make another file). Returns run's
+    exit status (None: 0)."""
+    args = parse(parser)
+    if args.results is None and name is not None:
+        args.results = RESULTS / f"{name(args)}.json"
+    results = Results(script, args)
+    with work_folder(args.work, f"colmap_cd_{Path(script).stem}_") as work:
+        status = run(args, work, results)
+    results.write()
+    return status or 0
 
 
 @contextmanager

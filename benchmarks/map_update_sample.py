@@ -13,6 +13,7 @@ the merged map's new camera centres to the queries' true positions.
 """
 
 import shutil
+import sys
 import time
 from pathlib import Path
 
@@ -39,12 +40,8 @@ def looking_at_changes(street: Path, fraction: float = 0.05) -> set[str]:
     return names
 
 
-def main():
-    args = harness.parse(harness.parser(__doc__, seeds=(0, 1, 2)))
-    results = harness.Results(__file__, args)
-    with harness.work_folder(args.work, "colmap_cd_update_") as work:
-        run(args, work, results)
-    results.write()
+def main() -> int:
+    return harness.main(__file__, harness.parser(__doc__, seeds=(0, 1, 2)), run)
 
 
 def run(args, work: Path, results: harness.Results) -> None:
@@ -104,4 +101,4 @@ def run(args, work: Path, results: harness.Results) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -59,12 +59,7 @@ def main() -> int:
     parser.add_argument("--presets", nargs="+", default=["default"], help="the streets' presets (default: default)")
     parser.add_argument("--max-pairs", type=int, nargs="*", default=[10, 3], metavar="N",
                         help="co-visibility's --max-pairs (default: 10 3)")
-    args = harness.parse(parser)
-    results = harness.Results(__file__, args)
-    with harness.work_folder(args.work, "pairs_sample_") as work:
-        run(args, work, results)
-    results.write()
-    return 0
+    return harness.main(__file__, parser, run)
 
 
 def run(args, work: Path, results: harness.Results) -> None:

@@ -13,6 +13,7 @@ Seed 0 is the one the defaults were chosen on; the others are held out.
 
 import json
 import shutil
+import sys
 import time
 from pathlib import Path
 
@@ -105,14 +106,10 @@ def rho_calibration(ws: Workspace) -> list[tuple]:
             for rho in (0.05, 0.15, 0.25, 0.35, 0.5)]
 
 
-def main():
+def main() -> int:
     parser = harness.parser(__doc__, seeds=(0, 1, 2))
     parser.add_argument("--ablations", action="store_true", help="every ablation on every seed (default: seed 0 only)")
-    args = harness.parse(parser)
-    results = harness.Results(__file__, args)
-    with harness.work_folder(args.work, "colmap_cd_qmpost_") as work:
-        run(args, work, results)
-    results.write()
+    return harness.main(__file__, parser, run)
 
 
 def run(args, work: Path, results: harness.Results) -> None:
@@ -163,4 +160,4 @@ def run(args, work: Path, results: harness.Results) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

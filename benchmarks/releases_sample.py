@@ -61,12 +61,7 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=0, help="the street's seed (default: 0)")
     parser.add_argument("--preset", default="default", help="the street's preset (default: default)")
     parser.add_argument("--remap-last", action="store_true", help="the last release re-maps (release --remap)")
-    args = harness.parse(parser)
-    results = harness.Results(__file__, args)
-    with harness.work_folder(args.work, "releases_sample_") as work:
-        run(args, work, results)
-    results.write()
-    return 0
+    return harness.main(__file__, parser, run)
 
 
 def run(args, work: Path, results: harness.Results) -> None:

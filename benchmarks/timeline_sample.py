@@ -70,14 +70,7 @@ def main() -> int:
                         help="watch's --release-every (default: 4)")
     parser.add_argument("--localize", default="0,1,3,6", help="versions to localise against (0: the map as built)")
     parser.add_argument("--config", type=Path, help="run's TOML options for every batch (e.g. [evidence] batch-switch)")
-    args = harness.parse(parser)
-    if args.results is None:
-        args.results = harness.RESULTS / f"timeline_sample_seed{args.seed}.json"
-    results = harness.Results(__file__, args)
-    with harness.work_folder(args.work, "timeline_sample_") as work:
-        run(args, work, results)
-    results.write()
-    return 0
+    return harness.main(__file__, parser, run, name=lambda args: f"timeline_sample_seed{args.seed}")
 
 
 def run(args, work: Path, results: harness.Results) -> None:
