@@ -36,10 +36,10 @@ from colmap_cd.tools.evaluate import evaluate_masks
 # Profile rows: (label, functions whose cumulative time the row is). Rows are disjoint.
 PARTS = [
     ("segmentation (Felzenszwalb)", [("visual.py", "predict")]),
-    ("guided test: SIFT descriptors at frames", [("detect.py", "_sift_at")]),
+    ("guided test: SIFT descriptors at frames", [("guided.py", "_sift_at")]),
     ("transfers through the lenses (footprints, warps)", [("lens.py", "footprint"), ("lens.py", "warp")]),
-    ("same-structure test", [("detect.py", "same_structure")]),
-    ("clean_mask (blobs, holes)", [("detect.py", "clean_mask")]),
+    ("same-structure test", [("change_masks.py", "same_structure")]),
+    ("clean_mask (blobs, holes)", [("change_masks.py", "clean_mask")]),
 ]
 
 
