@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
-from tqdm import tqdm
 
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
@@ -69,6 +68,7 @@ def extract_sift(image_dir: Path, names: list[str], options: pycolmap.FeatureExt
     out = {}
     with tempfile.TemporaryDirectory(prefix="colmap_cd_sift_") as tmp:
         db_path = Path(tmp) / "features.db"
+        from tqdm import tqdm  # here: a command that fails first need not load it
         bar = tqdm(total=len(names), desc="extract SIFT", unit="img", disable=not progress)
         for start in range(0, len(names), CHUNK):
             chunk = names[start:start + CHUNK]

@@ -22,7 +22,6 @@ import numpy as np
 import pycolmap
 
 from colmap_cd import __version__
-from colmap_cd.colmap.features import extraction_options_from_dict, extraction_options_to_dict, feature_agreement
 from colmap_cd.colmap.map_geometry import ModelHeaders, headers_of, read_headers
 from colmap_cd.db.schema import SCHEMA_VERSION, create_or_migrate_schema
 from colmap_cd.db.store import COLMAP_TABLES, Store
@@ -262,6 +261,7 @@ def _init_workspace(ws: Workspace, extraction_options: dict | None, upgrade: boo
         check_colmap_database(store, ws.root)
         model = read_model_headers(ws.sparse)
         summary = validate(ws, store, model)
+        from colmap_cd.colmap.features import extraction_options_from_dict, extraction_options_to_dict
         extraction = extraction_options_from_dict(extraction_options or {})
         options = extraction_options_to_dict(extraction)
         agreement = None
@@ -292,6 +292,7 @@ def map_feature_agreement(ws: Workspace, store: Store, model: ModelHeaders,
     ids = sorted(model.images)
     picked = [ids[i] for i in np.unique(np.linspace(0, len(ids) - 1, min(num_images, len(ids))).round().astype(int))]
     images = [(model.images[i].name, store.keypoints(i), store.descriptors(i)) for i in picked]
+    from colmap_cd.colmap.features import feature_agreement
     return feature_agreement(ws.images, images, options)
 
 

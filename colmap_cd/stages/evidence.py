@@ -71,7 +71,6 @@ from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
 from colmap_cd.options import Options, StageOptions, option
-from colmap_cd.stages.aggregate import marked_points
 from colmap_cd.stages.stage import require_stage, rows_digest, run_stage
 
 log = logging.getLogger(__name__)
@@ -356,6 +355,7 @@ def main(ws: Workspace, options: EvidenceOptions) -> dict:
         rows_at = np.nonzero(source != "")[0]
         state = states_of(log_odds[rows_at], options.min_confidence)
         confidence = confidence_of(log_odds[rows_at])
+        from colmap_cd.stages.aggregate import marked_points  # here: changes and export need not load detect
         marked = marked_points(store)
         rows = [(int(ids[k]), int(s == 0), marked.get(int(ids[k]), source[k]), int(votes_changed[k]),
                  int(votes_total[k]), STATES[s], float(log_odds[k]), float(cf))

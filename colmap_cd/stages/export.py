@@ -23,7 +23,6 @@ from colmap_cd.colmap.outputs import check_output_folder
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.errors import InputError
 from colmap_cd.options import StageOptions, option
-from colmap_cd.stages.aggregate import observation_changes
 from colmap_cd.stages.evidence import point_changes
 from colmap_cd.stages.stage import require_stage, run_stage
 
@@ -82,6 +81,7 @@ def main(ws: Workspace, options: ExportOptions) -> dict:
             if options.include == "all" and store.results_options("propagate") is None:
                 log.warning("no change propagation yet: only the observations inside master masks (direct) are "
                             "removed; run 'colmap-cd describe' and 'colmap-cd propagate' for the rest")
+            from colmap_cd.stages.aggregate import observation_changes  # the paper's paths only
             marked = [(image_id, idx) for source in sources for image_id, idx, _ in observation_changes(store, source)]
         ctx.counts.update(filter_model(model, marked), include=options.include, output=str(out))
         write_model_atomically(model, out, options.overwrite, options.text)
