@@ -94,10 +94,19 @@ def headline(r: Results) -> list[tuple[str, str, str]]:
     hard = street("fused_PR", "hard")
     real = {row["set"]: row for row in r.rows("real_photos.json", "sets")[1]}
     mu = "map_update_sample.json"
-    loc = {row["map"]: row for row in r.rows(mu, "localisation", {"seed": "0", "queries": "all"})[1]}
-    changed = {row["map"]: row for row in r.rows(mu, "localisation", {"seed": "0", "queries": "looking at changes"})[1]}
+    maps = ("All 3D", "Unchanged 3D (filtered)", "re-mapped (merged)")
+
+    def localisation(seed, queries):
+        return {row["map"]: row for row in r.rows(mu, "localisation", {"seed": str(seed), "queries": queries})[1]}
+
+    def inliers(seed):
+        loc = localisation(seed, "all")
+        return " / ".join(f"{loc[m]['median_inliers']:.0f}" for m in maps)
+
+    def gain(seed):
+        changed = localisation(seed, "looking at changes")
+        return f"{changed[maps[2]]['median_inliers'] / changed[maps[1]]['median_inliers']:.1f}×"
     update = {row["seed"]: row for row in r.rows(mu, "update")[1]}
-    gain = changed["re-mapped (merged)"]["median_inliers"] / changed["Unchanged 3D (filtered)"]["median_inliers"]
     tsunami = {row["method"]: row for row in r.rows("compare_tsunami.json", "methods")[1]}
     default = next(v for k, v in tsunami.items() if k.startswith("compare (default"))
     differencing = next(v for k, v in tsunami.items() if k.startswith("image differencing"))
@@ -112,13 +121,12 @@ def headline(r: Results) -> list[tuple[str, str, str]]:
         ("3D points removed by `export` (the changed ones)", f"{update[0]['removed'][2]:.1f} %",
          " / ".join(f"{update[s]['removed'][2]:.1f} %" for s in (1, 2))),
         ("localisation of the 12 held-out images, median inliers: original / filtered / re-mapped map",
-         " / ".join(f"{loc[m]['median_inliers']:.0f}" for m in ("All 3D", "Unchanged 3D (filtered)",
-                                                                "re-mapped (merged)")), ""),
+         inliers(0), f"{inliers(1)}, {inliers(2)}"),
         ("re-mapped queries' camera centres from their true positions (median)",
          f"{1000 * update[0]['centre_error_m'][0]:.1f} mm",
          " / ".join(f"{1000 * update[s]['centre_error_m'][0]:.1f}" for s in (1, 2)) + " mm"),
         ("inliers of localisation images looking at changes, re-mapped against filtered map",
-         f"{gain:.1f}×", ""),
+         gain(0), f"{gain(1)} / {gain(2)}"),
         ("`detect` per 640 × 480 pair from scratch (hard preset, 2 cores)",
          f"{speed['s_per_pair']:.3f} s ({speed['x_sift']:.1f} × one OpenCV SIFT extraction)", ""),
         (f"TSUNAMI's three real pairs, `compare` F1 (image differencing at its best threshold "
