@@ -468,18 +468,17 @@ def cmd_report(args, options) -> int:
 def cmd_changes(args, o) -> int:
     import csv
 
-    from colmap_cd.stages.evidence import STATES, summarise_changes, write_states_ply
-    states = STATES if o.state == "all" else (o.state,)
-    result = summarise_changes(_workspace(args), o.significant, states=states)
+    from colmap_cd import api
+    result = api.changes(_workspace(args), o)
     if result["stale"]:
         log.warning("votes, batches or master masks changed since the 3D point states were fused: run "
                     "'colmap-cd evidence'")
     if o.format == "json":
         print(json.dumps(result, indent=1))
         return 0
-    if o.format == "ply":
-        write_states_ply(o.out, result["points"])
-        print(f"{o.out}: {len(result['points'])} 3D points ({', '.join(states)}), coloured by state")
+    if o.format == "ply":  # api.changes wrote it
+        states = "changed, unchanged, unknown" if o.state == "all" else o.state
+        print(f"{o.out}: {len(result['points'])} 3D points ({states}), coloured by state")
         return 0
     rows = result[o.list]
     if o.format == "csv":
@@ -507,20 +506,16 @@ def cmd_changes(args, o) -> int:
 
 
 def cmd_localize(args, inputs, options) -> int:
-    from colmap_cd.tools.localize import localize
-    c = localize(inputs.model, inputs.database, inputs.images, inputs.intrinsics, inputs.out, options)
+    from colmap_cd import api
+    c = api.localize(inputs, options)
     print(f"localized {c['localized']} of {c['queries']} queries ({c['failed']} failed), median "
           f"{c['median_inliers']:.0f} inliers; poses {c['poses']}, log {c['log']}")
     return 0
 
 
 def cmd_evaluate_localization(args, o) -> int:
-    from colmap_cd.tools.localize import evaluate_localization
-    names = None
-    if o.names:
-        names = {line.split()[0] for line in Path(o.names).read_text().splitlines()
-                 if line.strip() and not line.startswith("#")}
-    r = evaluate_localization(o.poses, o.gt, names)
+    from colmap_cd import api
+    r = api.evaluate_localization(o.poses, o.gt, o.names)
     if o.json:
         print(json.dumps(r, indent=1))
         return 0
@@ -550,12 +545,8 @@ def cmd_run(args, options) -> int:
 
 
 def cmd_runs(args, options) -> int:
-    from colmap_cd.colmap.workspace import open_workspace
-    store, _ = open_workspace(_workspace(args), readonly=True, full_model=False)
-    try:
-        runs = store.runs()
-    finally:
-        store.close()
+    from colmap_cd import api
+    runs = api.runs(_workspace(args))
     if options.json:
         print(json.dumps(runs, indent=1))
         return 0
@@ -633,30 +624,25 @@ def cmd_watch(args, inbox, options) -> int:
 
 
 def cmd_evaluate_masks(args, o) -> int:
-    from colmap_cd.tools.evaluate import evaluate_masks, ground_truth
-    gt = ground_truth(o.gt).masks
-    if gt is None:
-        raise InputError("no change masks there (change_masks/ or *.png)", path=o.gt)
-    result = evaluate_masks(_workspace(args), gt, o.side, o.masks, o.region, o.per)
+    from colmap_cd import api
+    r = api.evaluate_masks(_workspace(args), o)
     if o.json:
-        print(json.dumps(result.as_dict(), indent=1))
+        print(json.dumps(r, indent=1))
         return 0
-    unit = "pairs" if result.masks == "pair" else "map images"
-    print(f"{result.side}-side {result.masks} masks: {result.num_masks} masks of {result.num_images} images, "
-          f"{result.region} region, pooled per {result.per}")
+    unit = "pairs" if r["masks"] == "pair" else "map images"
+    print(f"{r['side']}-side {r['masks']} masks: {r['num_masks']} masks of {r['num_images']} images, "
+          f"{r['region']} region, pooled per {r['per']}")
     print("| | fwIOU | mIOU | F1 | precision | recall |\n|---|---|---|---|---|---|")
-    for label, sc in (("pooled", result.pooled), (f"mean over {unit}", result.mean)):
+    for label, sc in (("pooled", r["pooled"]), (f"mean over {unit}", r["mean_over_masks"])):
         print(f"| {label} | {sc['fwIOU']:.3f} | {sc['mIOU']:.3f} | {sc['F1']:.3f} | "
               f"{sc['precision']:.3f} | {sc['recall']:.3f} |")
     return 0
 
 
 def cmd_evaluate_points(args, o) -> int:
-    from colmap_cd.tools.evaluate import POINT_SOURCES, evaluate_points, ground_truth
-    gt = ground_truth(o.gt).points
-    if gt is None:
-        raise InputError("no points3D_state.txt there", path=o.gt)
-    result = evaluate_points(_workspace(args), gt)
+    from colmap_cd import api
+    from colmap_cd.tools.evaluate import POINT_SOURCES
+    result = api.evaluate_points(_workspace(args), o.gt)
     if o.json:
         print(json.dumps(result, indent=1))
         return 0

@@ -11,6 +11,7 @@ Blank lines and lines starting with ``#`` are skipped. Every error names the fil
 
 from __future__ import annotations
 
+import contextlib
 import os
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath, PureWindowsPath
@@ -168,6 +169,19 @@ def read_intrinsics(path: Path) -> list[IntrinsicsEntry]:
     return entries
 
 
+@contextlib.contextmanager
+def file_replaced(path: Path):
+    """Yield a temporary path beside ``path`` to write; when the block returns it takes
+    ``path``'s place in one rename, and when it raises ``path`` is as it was."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def read_pairs(path: Path) -> list[tuple[int, str, str]]:
     """An hloc pairs file (``pairs-*.txt``: two image names a line, the query's first in hloc's
     localisation pairs; blank lines and ``#`` comments skipped): (line number, name, name)."""
@@ -180,15 +194,20 @@ def read_pairs(path: Path) -> list[tuple[int, str, str]]:
     return out
 
 
+def query_first(a, b, is_query, is_map):
+    """A pairs file's line (a, b) as (query, map image), whichever it names first; None when it
+    is not one of each."""
+    if is_query(a) and is_map(b):
+        return a, b
+    if is_query(b) and is_map(a):
+        return b, a
+    return None
+
+
 def write_pairs(path: Path, pairs) -> None:
     """``(name, name)`` pairs as an hloc pairs file, written beside ``path`` and renamed in."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
+    with file_replaced(path) as tmp:
         tmp.write_text("".join(f"{a} {b}\n" for a, b in pairs))
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def rotation_to_qvec(R: np.ndarray) -> np.ndarray:
@@ -236,11 +255,6 @@ def write_ply_points(path: Path, xyz: np.ndarray, rgb: np.ndarray, scalars: dict
               "property double x", "property double y", "property double z", "property uchar red",
               "property uchar green", "property uchar blue", *(f"property {k[1]} {name}" for name, k in kinds.items()),
               "end_header"]
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(("\n".join(header) + "\n").encode("ascii"))
-            f.write(vertex.tobytes())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with file_replaced(path) as tmp, open(tmp, "wb") as f:
+        f.write(("\n".join(header) + "\n").encode("ascii"))
+        f.write(vertex.tobytes())

@@ -28,7 +28,7 @@ from colmap_cd.colmap.map_geometry import MapGeometry, keypoint_images, map_geom
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
-from colmap_cd.formats import read_pairs, write_pairs
+from colmap_cd.formats import query_first, read_pairs, write_pairs
 from colmap_cd.kernel.lens import camera_from_db
 from colmap_cd.kernel.poses import centres_and_axes, map_centres_and_axes
 from colmap_cd.options import StageOptions, option
@@ -286,14 +286,12 @@ def _pairs_from_file(store: Store, options: PairOptions, query_ids, map_ids) -> 
                 raise InputError(f"unknown image {name!r}: neither a query nor a map image of {store.path}",
                                  path=path, line=line)
         ia, ib = ids_by_name[a], ids_by_name[b]
-        if ia in query_index and ib in map_index:
-            q, m = ia, ib
-        elif ib in query_index and ia in map_index:
-            q, m = ib, ia
-        else:
+        oriented = query_first(ia, ib, query_index.__contains__, map_index.__contains__)
+        if oriented is None:
             batch = f" of batch {options.batch}" if options.batch is not None and {ia, ib} & other_queries else ""
             raise InputError(f"{a!r} and {b!r} are not a query{batch} and a registered map image", path=path,
                              line=line)
+        q, m = oriented
         qi.append(query_index[q])
         mi.append(map_index[m])
     qi, mi = np.array(qi, np.int64), np.array(mi, np.int64)

@@ -242,18 +242,16 @@ def given_pairs(path: Path, query_names, model) -> dict[str, list[int]]:
     """{query name: the model's image ids paired with it} from an hloc pairs file, in the file's
     order; each line names a query of ``query_names`` and a registered image of ``model``, in
     either order, or it is an InputError naming the line."""
-    from colmap_cd.formats import read_pairs
+    from colmap_cd.formats import query_first, read_pairs
     queries = set(query_names)
     images = {model.images[i].name: i for i in model.reg_image_ids()}
     out: dict[str, list[int]] = {}
     for line, a, b in read_pairs(path):
-        if a in queries and b in images:
-            query, image = a, b
-        elif b in queries and a in images:
-            query, image = b, a
-        else:
+        oriented = query_first(a, b, queries.__contains__, images.__contains__)
+        if oriented is None:
             raise InputError(f"{a!r} and {b!r} are not a query of the intrinsics file and a registered image of "
                              "the model", path=path, line=line)
+        query, image = oriented
         if images[image] not in out.setdefault(query, []):
             out[query].append(images[image])
     return out
