@@ -138,7 +138,8 @@ def init(workspace, options: InitOptions | None = None) -> dict:
             raise InputError("no such file", path=path) from None
         except json.JSONDecodeError as e:
             raise InputError(f"not valid JSON ({e})", path=path) from None
-    return init_workspace(_ws(workspace), extraction, upgrade=options.upgrade)
+    return init_workspace(_ws(workspace), extraction, upgrade=options.upgrade, sift_view=options.sift_view,
+                          progress=options.progress)
 
 
 def status(workspace) -> dict:

@@ -402,6 +402,17 @@ def cmd_init(args, options) -> int:
         u = summary["upgraded"]
         print(f"{args.workspace}: upgraded the pre-3.12 database as COLMAP 3.12+ does ({u['rigs']} trivial rigs, "
               f"{u['frames']} trivial frames); the original is kept as {u['backup']}")
+    if summary["database_created"]:
+        c = summary["database_created"]
+        print(f"{args.workspace}: no database; wrote {c['path']} from the model ({c['cameras']} cameras, "
+              f"{c['images']} images, their points2D as keypoints)")
+    view = summary["sift_view"]
+    if view is not None:
+        why = f" ({summary['sift_view_reason']})" if summary["sift_view_reason"] else ""
+        print(f"{args.workspace}: SIFT view of the map{why}: {view['keypoints']} keypoints, "
+              f"{100 * view['share_seen']:.1f} % of its {view['points3D']} 3D points seen "
+              f"({view['observations_tied']} of {view['observations']} observations tied, median reprojection "
+              f"error {view['median_reprojection_px']} px)")
     agreement = summary["feature_agreement"]
     if agreement is not None:
         print(f"{args.workspace}: {agreement['images']} map images re-extracted as queries will be: "
@@ -723,8 +734,10 @@ def main(argv=None) -> int:
         if command.workspace:
             # Every workspace command starts by opening WS's database: a wrong WS, the commonest
             # mistake, is told before the stages and their libraries load.
+            # init writes a database for a model folder that has none.
             database = Path(args.database or Path(args.workspace) / "database.db")
-            if not database.is_file():
+            sparse = Path(args.sparse or Path(args.workspace) / "sparse" / "0")
+            if not database.is_file() and not (command.run == "cmd_init" and sparse.is_dir()):
                 raise InputError("no such database", path=database)
         options = command.options(args)
         status = globals()[command.run](args, *options)

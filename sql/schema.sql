@@ -162,3 +162,14 @@ CREATE TABLE IF NOT EXISTS cd_release_changes (
     payload  BLOB,              -- zlib: the record (set), "idx:point3D_id ..." (point_ids); NULL (remove)
     PRIMARY KEY (version, file, key)
 );
+
+-- The SIFT view of a map whose own features are not SIFT as queries are described (init,
+-- sift_view.py): per registered map image, SIFT extracted with the map's options, each keypoint
+-- tied to the model's observation it stands for. Empty: the map's own features are the view.
+CREATE TABLE IF NOT EXISTS cd_map_features (
+    image_id     INTEGER PRIMARY KEY NOT NULL REFERENCES images(image_id),
+    rows         INTEGER NOT NULL,  -- keypoints
+    keypoints    BLOB    NOT NULL,  -- float32 (rows, 6), COLMAP's layout (x, y, a11, a12, a21, a22)
+    descriptors  BLOB    NOT NULL,  -- uint8 (rows, 128), COLMAP's SIFT
+    point2D_idx  BLOB    NOT NULL   -- int32 (rows,): the model's point2D of this image it stands for, -1 none
+);

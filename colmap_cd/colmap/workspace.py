@@ -14,6 +14,8 @@ import fcntl
 import json
 import logging
 import os
+import shutil
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,12 +25,13 @@ import pycolmap
 
 from colmap_cd import __version__
 from colmap_cd.colmap.map_geometry import ModelHeaders, headers_of, read_headers
+from colmap_cd.colmap.sift_view import MIN_COVERAGE, extract_view, reason_for_view
 from colmap_cd.db.schema import SCHEMA_VERSION, create_or_migrate_schema
 from colmap_cd.db.store import COLMAP_TABLES, Store
 from colmap_cd.db.upgrade import legacy_summary, upgrade_database
 from colmap_cd.errors import InputError
 from colmap_cd.formats import SUPPORTED_CAMERA_MODELS, validate_image_name
-from colmap_cd.options import Options, option
+from colmap_cd.options import Options, option, progress_option
 
 log = logging.getLogger(__name__)
 
@@ -154,13 +157,15 @@ def check_colmap_database(store: Store, root: Path | None = None):
         raise InputError("not a COLMAP database (user_version is 0)", path=store.path)
 
 
-def validate(ws: Workspace, store: Store, model: ModelHeaders) -> dict:
+def validate(ws: Workspace, store: Store, model: ModelHeaders, features: bool = True) -> dict:
     """Check that the database, the model and the image folder describe the same map.
-    Raises InputError on the first inconsistency; returns a summary."""
+    Raises InputError on the first inconsistency; returns a summary. ``features``: check too
+    that the map's features can be compared with queries' SIFT (its own SIFT descriptors, or a
+    SIFT view built by init)."""
     check_colmap_database(store, ws.root)
     db_images = store.images()
     counts = store.keypoint_counts()
-    descriptor_counts = store.descriptor_counts()
+    descriptors = store.descriptor_shapes()
     cameras = store.cameras()
     if not ws.images.is_dir():
         raise InputError("no such image folder", path=ws.images)
@@ -177,12 +182,9 @@ def validate(ws: Workspace, store: Store, model: ModelHeaders) -> dict:
         if n_db != image.num_points2D:
             raise InputError(f"{where} has {image.num_points2D} points2D but {n_db} keypoints in "
                              f"{ws.database}")
-        if descriptor_counts.get(image_id, 0) != n_db:
-            raise InputError(
-                f"{where} has {n_db} keypoints but {descriptor_counts.get(image_id, 0)} descriptors in {ws.database}: "
-                "colmap_cd compares the map's SIFT descriptors, which it reads from the database (hloc keeps its "
-                "descriptors in features.h5 and writes only keypoints); extract the map's features with COLMAP's "
-                "feature_extractor, or write the SIFT descriptors into the database's descriptors table")
+        n_descriptors = descriptors.get(image_id, (0, 0))[0]
+        if n_descriptors not in (0, n_db):
+            raise InputError(f"{where} has {n_db} keypoints but {n_descriptors} descriptors in {ws.database}")
         if not ws.image_file(image.name).is_file():
             raise InputError(f"image file {ws.image_file(image.name)} is missing", path=where)
     for camera_id in sorted({img.camera_id for img in model.images.values()}):
@@ -193,6 +195,11 @@ def validate(ws: Workspace, store: Store, model: ModelHeaders) -> dict:
                              f"is not supported (supported: {', '.join(SUPPORTED_CAMERA_MODELS)})", path=ws.sparse)
         if camera_id not in cameras:
             raise InputError(f"camera {camera_id} is not in {ws.database}", path=ws.sparse)
+    if features and not store.has_sift_view():
+        reason = reason_for_view(store, sorted(model.images))
+        if reason is not None:
+            raise InputError(f"the map's features cannot be compared with queries' SIFT: {reason}; run "
+                             f"'colmap-cd init {ws.root}' to build its SIFT view", path=ws.database)
     return {"map_images": len(model.images), "points3D": model.num_points3D,
             "cameras": len({img.camera_id for img in model.images.values()})}
 
@@ -226,28 +233,45 @@ def open_workspace(ws: Workspace, require_init: bool = True, readonly: bool = Fa
     return store, model
 
 
+SIFT_VIEW = ("auto", "always", "never")
+
+
 @dataclass
 class InitOptions(Options):
     extraction_options: Path | None = option(None, "the SIFT options the map was extracted with, as JSON; none: "
                                              "COLMAP's defaults", metavar="FILE.json")
     upgrade: bool = option(False, "upgrade a database from before COLMAP 3.12 (rigs and frames) first, keeping a "
                            "backup")
+    sift_view: str = option("auto", "build the map's own SIFT view, tied to its 3D points: auto (when its database "
+                            "has no SIFT descriptors, or there is no database), always, or never", choices=SIFT_VIEW)
+    progress: bool = progress_option()
+
+    def check(self):
+        self.require("sift_view", self.sift_view in SIFT_VIEW, f"must be one of {', '.join(SIFT_VIEW)}")
 
 
-def init_workspace(ws: Workspace, extraction_options: dict | None = None, upgrade: bool = False) -> dict:
+def init_workspace(ws: Workspace, extraction_options: dict | None = None, upgrade: bool = False,
+                   sift_view: str = "auto", progress: bool = True) -> dict:
     """Validate the workspace and create (or migrate) its cd_ tables. Re-running is a no-op.
 
     ``extraction_options``: the SIFT options the map's features were extracted with (as in
     features.extraction_options_to_dict); default COLMAP's. Recorded in cd_meta so that
     queries are extracted the same way. ``upgrade``: upgrade a database from before COLMAP 3.12
     first (colmap_cd.db.upgrade, a backup copy kept); without it such a database is an InputError
-    that says so.
+    that says so. ``sift_view`` (SIFT_VIEW): when to build the map's SIFT view (sift_view.py);
+    a model folder without a database first gets one made from the model (database_from_model).
     """
+    created = None
+    if not Path(ws.database).exists() and sift_view != "never":
+        created = database_from_model(ws)
     with workspace_lock(ws):
-        return _init_workspace(ws, extraction_options, upgrade)
+        summary = _init_workspace(ws, extraction_options, upgrade, sift_view, progress)
+    summary["database_created"] = created
+    return summary
 
 
-def _init_workspace(ws: Workspace, extraction_options: dict | None, upgrade: bool) -> dict:
+def _init_workspace(ws: Workspace, extraction_options: dict | None, upgrade: bool, sift_view: str,
+                    progress: bool) -> dict:
     upgraded = None
     if upgrade:
         with ws.open_store() as store:
@@ -260,12 +284,17 @@ def _init_workspace(ws: Workspace, extraction_options: dict | None, upgrade: boo
     try:
         check_colmap_database(store, ws.root)
         model = read_model_headers(ws.sparse)
-        summary = validate(ws, store, model)
+        summary = validate(ws, store, model, features=False)
+        reason = reason_for_view(store, sorted(model.images))
+        if reason is not None and sift_view == "never":
+            raise InputError(f"the map's features cannot be compared with queries' SIFT: {reason}; "
+                             "init --sift-view auto builds its SIFT view", path=ws.database)
+        view = store.has_sift_view() or sift_view == "always" or reason is not None
         from colmap_cd.colmap.features import extraction_options_from_dict, extraction_options_to_dict
         extraction = extraction_options_from_dict(extraction_options or {})
         options = extraction_options_to_dict(extraction)
         agreement = None
-        if store.schema_version() is None:
+        if store.schema_version() is None and not view:
             agreement = map_feature_agreement(ws, store, model, extraction)
         if store.schema_version() is not None and extraction_options is not None:
             recorded = json.loads(store.meta().get("feature_extraction", "{}"))
@@ -276,13 +305,64 @@ def _init_workspace(ws: Workspace, extraction_options: dict | None, upgrade: boo
         if agreement is not None:
             meta["feature_agreement"] = json.dumps(agreement, sort_keys=True)
         state = create_or_migrate_schema(store, meta)
+        coverage = None
+        if view and not store.has_sift_view():
+            extraction = extraction_options_from_dict(json.loads(store.meta()["feature_extraction"]))
+            log.info("building the map's SIFT view%s", f" ({reason})" if reason else "")
+            coverage = extract_view(ws, store, read_model(ws.sparse), extraction, progress)
+            if coverage["share_seen"] < MIN_COVERAGE:
+                log.warning("the SIFT view covers only %.1f %% of the map's 3D points: changes of the others are "
+                            "judged from their neighbours'", 100 * coverage["share_seen"])
+        elif store.has_sift_view():
+            coverage = json.loads(store.meta()["sift_view"])
         summary["schema"] = state
         summary["schema_version"] = store.schema_version()
         summary["upgraded"] = upgraded
         summary["feature_agreement"] = agreement
+        summary["sift_view"] = coverage
+        summary["sift_view_reason"] = reason
         return summary
     finally:
         store.close()
+
+
+def database_from_model(ws: Workspace) -> dict:
+    """Write a COLMAP database for a model folder that has none: its cameras, rigs, frames and
+    images with their ids, and each image's points2D as its keypoints (what hloc writes, without
+    descriptors). Checked first (the model, the image files); written beside and linked into
+    place, so nothing is half-written and an existing database is never replaced. Returns counts."""
+    model = read_model(ws.sparse)
+    if not ws.images.is_dir():
+        raise InputError("no such image folder", path=ws.images)
+    for image_id in model.reg_image_ids():
+        path = ws.image_file(model.images[image_id].name)
+        if not path.is_file():
+            raise InputError(f"image file {path} of the model's image {image_id} is missing", path=ws.sparse)
+    target = Path(ws.database)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    scratch = Path(tempfile.mkdtemp(dir=target.parent, prefix=".database-"))
+    try:
+        db = pycolmap.Database.open(str(scratch / "database.db"))
+        try:
+            for camera in model.cameras.values():
+                db.write_camera(camera, use_camera_id=True)
+            for rig in model.rigs.values():
+                db.write_rig(rig, use_rig_id=True)
+            for frame in model.frames.values():
+                db.write_frame(frame, use_frame_id=True)
+            for image in model.images.values():
+                db.write_image(image, use_image_id=True)
+                db.write_keypoints(image.image_id, np.array([p.xy for p in image.points2D], np.float32).reshape(-1, 2))
+        finally:
+            db.close()
+        try:
+            os.link(scratch / "database.db", target)
+        except FileExistsError:
+            raise InputError("a database appeared while init wrote one; run init again", path=target) from None
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    log.info("wrote %s from the model: %d cameras, %d images", target, len(model.cameras), len(model.images))
+    return {"path": str(target), "cameras": len(model.cameras), "images": len(model.images)}
 
 
 def map_feature_agreement(ws: Workspace, store: Store, model: ModelHeaders,

@@ -33,7 +33,7 @@ COLMAP_TABLES = frozenset({"cameras", "images", "keypoints", "descriptors", "mat
 CD_TABLES = ("cd_meta", "cd_queries", "cd_pairs", "cd_alignments", "cd_pair_masks",
              "cd_feature_votes", "cd_master_masks", "cd_global_descriptors", "cd_retrieval_models",
              "cd_observation_changes", "cd_point_changes", "cd_runs", "cd_probes", "cd_point_evidence",
-             "cd_releases", "cd_release_changes")
+             "cd_releases", "cd_release_changes", "cd_map_features")
 CAMERA_SENSOR = int(pycolmap.SensorType.CAMERA.value)
 
 #: The results a stage writes, by name (registry.StageSpec.results): (table, the condition of
@@ -150,6 +150,7 @@ class Store:
         except sqlite3.DatabaseError as e:
             raise InputError(f"not an SQLite database ({e})", path=self.path) from None
         self._in_transaction = False
+        self._sift_view = None  # has_sift_view(), read once
 
     def close(self):
         self.conn.close()
@@ -231,8 +232,9 @@ class Store:
     def keypoint_counts(self) -> dict[int, int]:
         return dict(self.conn.execute("SELECT image_id, rows FROM keypoints"))
 
-    def descriptor_counts(self) -> dict[int, int]:
-        return dict(self.conn.execute("SELECT image_id, rows FROM descriptors"))
+    def descriptor_shapes(self) -> dict[int, tuple[int, int]]:
+        """image_id -> (rows, cols) of its row in COLMAP's descriptors table."""
+        return {i: (r, c) for i, r, c in self.conn.execute("SELECT image_id, rows, cols FROM descriptors")}
 
     def _feature_blob(self, table: str, image_id: int, dtype, empty_cols: int) -> np.ndarray:
         row = self.conn.execute(f"SELECT rows, cols, data FROM {table} WHERE image_id = ?", (image_id,)).fetchone()
@@ -241,13 +243,52 @@ class Store:
         rows, cols, data = row
         return np.frombuffer(data, dtype=dtype).reshape(rows, cols)
 
-    def keypoints(self, image_id: int) -> np.ndarray:
-        """(N, cols) float32 keypoints of an image, COLMAP's layout (x, y, a11, a12, a21, a22)."""
+    def has_sift_view(self) -> bool:
+        """Whether the map's features are a finished SIFT view (cd_map_features and cd_meta's
+        ``sift_view``, sift_view.py) rather than the database's own keypoints and descriptors."""
+        if self._sift_view is None:
+            self._sift_view = "cd_meta" in self.tables() and self.conn.execute(
+                "SELECT 1 FROM cd_meta WHERE key = 'sift_view'").fetchone() is not None
+        return self._sift_view
+
+    def forget_sift_view(self) -> None:
+        """Read has_sift_view() again (after the view was written)."""
+        self._sift_view = None
+
+    def _view_blob(self, column: str, image_id: int, dtype, cols: int, complete: bool = True) -> np.ndarray | None:
+        if not (self.has_sift_view() if complete else "cd_map_features" in self.tables()):
+            return None
+        row = self.conn.execute(f"SELECT rows, {column} FROM cd_map_features WHERE image_id = ?",  # noqa: S608
+                                (image_id,)).fetchone()
+        return None if row is None else np.frombuffer(row[1], dtype=dtype).reshape(row[0], cols)
+
+    def view_keypoints(self, image_id: int) -> np.ndarray | None:
+        """(N, 6) float32: the image's SIFT view keypoints written so far (None: none)."""
+        return self._view_blob("keypoints", image_id, np.float32, 6, complete=False)
+
+    def database_keypoints(self, image_id: int) -> np.ndarray:
+        """(N, cols) float32: the image's keypoints in COLMAP's keypoints table, whatever the view."""
         return self._feature_blob("keypoints", image_id, np.float32, 6)
 
+    def keypoints(self, image_id: int) -> np.ndarray:
+        """(N, cols) float32 keypoints of an image, COLMAP's layout (x, y, a11, a12, a21, a22):
+        for a map image of a SIFT view, the view's (cd_map_features)."""
+        view = self._view_blob("keypoints", image_id, np.float32, 6)
+        return view if view is not None else self._feature_blob("keypoints", image_id, np.float32, 6)
+
     def descriptors(self, image_id: int) -> np.ndarray:
-        """(N, 128) uint8 descriptors of an image."""
-        return self._feature_blob("descriptors", image_id, np.uint8, 128)
+        """(N, 128) uint8 SIFT descriptors of an image: for a map image of a SIFT view, the view's."""
+        view = self._view_blob("descriptors", image_id, np.uint8, 128)
+        return view if view is not None else self._feature_blob("descriptors", image_id, np.uint8, 128)
+
+    def view_point2D_idx(self, complete: bool = True) -> dict[int, np.ndarray]:
+        """The SIFT view's map images: image_id -> (N,) int32, the model's point2D each of its
+        keypoints stands for (-1 none); empty without a finished view (``complete=False``: the
+        rows written so far)."""
+        if not (self.has_sift_view() if complete else "cd_map_features" in self.tables()):
+            return {}
+        return {i: np.frombuffer(blob, np.int32).reshape(rows) for i, rows, blob in self.conn.execute(
+            "SELECT image_id, rows, point2D_idx FROM cd_map_features")}
 
     def feature_rows(self, image_ids) -> dict[int, tuple]:
         """Raw (keypoints row, descriptors row) of images, for the no-modification checks."""

@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from colmap_cd.colmap.map_geometry import MapGeometry, map_geometry
+from colmap_cd.colmap.sift_view import stage_model_dir
 from colmap_cd.colmap.workspace import ImageReader, Workspace
 from colmap_cd.db.blobs import decode_homography, decode_image, encode_image
 from colmap_cd.db.store import Store
@@ -166,7 +167,7 @@ def main(ws: Workspace, options: AggregateOptions) -> dict:
         todo = sorted(i for i, n in detected.items() if n >= options.min_pairs and done.get(i) != n)
         ctx.counts.update(map_images=len(todo), master_masks=0, observations_changed=0,
                           images_below_min_pairs=sum(1 for n in detected.values() if n < options.min_pairs))
-        geometry = map_geometry(ws.root / "cd_cache", ws.sparse).folder
+        geometry = map_geometry(ws.root / "cd_cache", stage_model_dir(ws, store)).folder
         ctx.map_units(todo, ws, options, geometry)
 
     return run_stage(ws, "aggregate", options, body)

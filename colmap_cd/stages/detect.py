@@ -20,6 +20,7 @@ import numpy as np
 import pycolmap
 
 from colmap_cd.colmap.map_geometry import MapGeometry, map_geometry
+from colmap_cd.colmap.sift_view import stage_model_dir
 from colmap_cd.colmap.workspace import ImageReader, Workspace
 from colmap_cd.db.blobs import decode_homography, decode_image, encode_image
 from colmap_cd.db.store import Store
@@ -225,7 +226,7 @@ def main(ws: Workspace, options: DetectOptions) -> dict:
         image_ids = sorted({i for _, query_id, map_id, _ in todo for i in (query_id, map_id)})
         precompute_batched(ws, ctx.store, {"semantics": semantics, "segments": segments}, image_ids,
                            options.batch_size, options.progress, options.working_size)
-        geometry = map_geometry(ws.root / "cd_cache", ws.sparse).folder
+        geometry = map_geometry(ws.root / "cd_cache", stage_model_dir(ws, ctx.store)).folder
         ctx.map_units(todo, ws, options, semantics, segments, geometry)
 
     def identity(store: Store) -> dict:

@@ -67,6 +67,7 @@ from typing import Iterator, NamedTuple
 import numpy as np
 
 from colmap_cd.colmap.map_geometry import MapGeometry, keypoint_images, map_geometry
+from colmap_cd.colmap.sift_view import stage_model_dir
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
@@ -293,10 +294,11 @@ def image_shares(geometry: MapGeometry, changed_points: np.ndarray) -> tuple[np.
             np.bincount(image_of[changed], minlength=n))
 
 
-def significant_images(ws: Workspace, changed_points, fraction: float = SIGNIFICANT_FRACTION) -> dict[int, tuple]:
+def significant_images(ws: Workspace, model_dir: Path, changed_points,
+                       fraction: float = SIGNIFICANT_FRACTION) -> dict[int, tuple]:
     """Registered image id -> (3D-backed features, of those on changed_points, share, share >=
-    fraction), from the workspace model's cached arrays."""
-    image_ids, backed, on_changed = image_shares(map_geometry(ws.root / "cd_cache", ws.sparse),
+    fraction), from the cached arrays of the model in model_dir (sift_view.stage_model_dir)."""
+    image_ids, backed, on_changed = image_shares(map_geometry(ws.root / "cd_cache", model_dir),
                                                  np.fromiter(changed_points, np.int64))
     share = np.divide(on_changed, backed, out=np.zeros(len(backed)), where=backed > 0)
     return {int(i): (int(b), int(c), float(f), bool(f >= fraction))
@@ -325,7 +327,8 @@ def main(ws: Workspace, options: EvidenceOptions) -> dict:
         if unknown:
             raise InputError(f"--drop-batch: no batch {unknown[0]!r} in {ws.database} (batches: "
                              f"{', '.join(batches) or 'none'})")
-        geometry = MapGeometry(map_geometry(ws.root / "cd_cache", ws.sparse).folder)
+        model_dir = stage_model_dir(ws, store)
+        geometry = MapGeometry(map_geometry(ws.root / "cd_cache", model_dir).folder)
         votes = judged_votes(store)
         points = vote_points(geometry, votes["map_image_id"], votes["point2D_idx"])
         llr = options.vote_llrs()[vote_kinds(votes["changed"], votes["in_mask"], votes["probe"])]
@@ -365,7 +368,7 @@ def main(ws: Workspace, options: EvidenceOptions) -> dict:
                         fused_all.batch_changed, fused_all.batch_unchanged)]
         with store.transaction():
             write_point_states(store, rows, evidence)
-        significant = sum(s[3] for s in significant_images(ws, ids[rows_at][state == 0]).values())
+        significant = sum(s[3] for s in significant_images(ws, model_dir, ids[rows_at][state == 0]).values())
         ctx.counts.update(votes=int(has.sum()), votes_of_probes=int((has & votes["probe"]).sum()),
                           votes_dropped=int((has & dropped).sum()), batches=len(batches),
                           dropped_batches=list(options.drop_batches), points_with_votes=len(fused.point_ids),
@@ -391,9 +394,11 @@ def summarise_changes(ws: Workspace, significant_fraction: float = SIGNIFICANT_F
         require_stage(store, "changes", "evidence")
         stale = store.last_finished_run_options("evidence", {}).get("inputs") != inputs_digest(store)
         rows = point_changes(store)
+        model_dir = stage_model_dir(ws, store)
     finally:
         store.close()
-    shares = significant_images(ws, (r.point3D_id for r in rows if r.state == "changed"), significant_fraction)
+    changed = (r.point3D_id for r in rows if r.state == "changed")
+    shares = significant_images(ws, model_dir, changed, significant_fraction)
     images = [{"image_id": image_id, "name": model.images[image_id].name, "features_3d": backed, "changed": on_changed,
                "fraction": fraction, "significant": significant}
               for image_id, (backed, on_changed, fraction, significant) in sorted(shares.items())]

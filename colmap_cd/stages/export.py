@@ -6,9 +6,10 @@ The exported model is the workspace's model without its changed 3D points: by de
 observation-level paths remove the observations marked changed in cd_observation_changes
 instead (``"direct"``: only those a master mask marked; ``"all"``: direct and indirect). A 3D
 point left with fewer than 2 observations is deleted, as COLMAP deletes it. Cameras, images,
-poses and every other observation are kept, so a localiser that
-matches against the model's tracks sees only the unchanged structure. The model is written to
-a temporary folder beside ``out`` and renamed; the workspace's own model is never touched.
+poses and every other observation are kept, so a localiser that matches against the model's
+tracks sees only the unchanged structure. A map with a SIFT view (sift_view.py) has its own model
+filtered: a marked view keypoint is the observation it stands for. The model is written to a
+temporary folder beside ``out`` and renamed; the workspace's own model is never touched.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from typing import Iterator
 
 from colmap_cd.colmap.models import filter_model, observations_of, write_model_atomically
 from colmap_cd.colmap.outputs import check_output_folder
+from colmap_cd.colmap.sift_view import model_observations
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.errors import InputError
 from colmap_cd.options import StageOptions, option
@@ -70,7 +72,7 @@ def main(ws: Workspace, options: ExportOptions) -> dict:
 
     def body(ctx):
         store = ctx.store
-        model = ctx.model
+        model = ctx.input_model
         if options.include == "points":
             points = changed_points(store, options.min_confidence)
             marked = observations_of(model, points)
@@ -82,7 +84,8 @@ def main(ws: Workspace, options: ExportOptions) -> dict:
                 log.warning("no change propagation yet: only the observations inside master masks (direct) are "
                             "removed; run 'colmap-cd describe' and 'colmap-cd propagate' for the rest")
             from colmap_cd.stages.aggregate import observation_changes  # the paper's paths only
-            marked = [(image_id, idx) for source in sources for image_id, idx, _ in observation_changes(store, source)]
+            marked = model_observations(store, [(image_id, idx) for source in sources
+                                                for image_id, idx, _ in observation_changes(store, source)])
         ctx.counts.update(filter_model(model, marked), include=options.include, output=str(out))
         write_model_atomically(model, out, options.overwrite, options.text)
 

@@ -60,10 +60,11 @@ class GeometrySemantics:
 
     @classmethod
     def from_workspace(cls, ws) -> GeometrySemantics:
+        from colmap_cd.colmap.sift_view import stage_model_dir
         from colmap_cd.colmap.workspace import read_model
         from colmap_cd.db.store import Store
         with Store(ws.database, readonly=True) as store:
-            return cls(read_model(ws.sparse), store)
+            return cls(read_model(stage_model_dir(ws, store)), store)
 
     def __init__(self, model: pycolmap.Reconstruction, store):
         from scipy.spatial import cKDTree

@@ -25,6 +25,7 @@ import numpy as np
 import pycolmap
 
 from colmap_cd.colmap.map_geometry import MapGeometry, keypoint_images, map_geometry
+from colmap_cd.colmap.sift_view import stage_model_dir
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
@@ -316,7 +317,7 @@ def _covisible(ws: Workspace, store, map_ids, query_ids, query_R, query_t, optio
     images, cameras = store.images(), store.cameras()
     views = [QueryView(R, t, camera_from_db(cameras[images[int(i)].camera_id]))
              for i, R, t in zip(query_ids, query_R, query_t)]
-    geometry = map_geometry(ws.root / "cd_cache", ws.sparse)
+    geometry = map_geometry(ws.root / "cd_cache", stage_model_dir(ws, store))
     qi, k, _ = covisible_pairs(geometry, views, options.max_depth_m, float(np.radians(options.max_view_angle_deg)),
                                options.max_scale, options.min_points, options.min_share, options.max_pairs)
     # cd_pairs rows are by map image id; the geometry's images are the model's registered ones.

@@ -52,6 +52,7 @@ import pycolmap
 
 from colmap_cd.colmap.models import filter_model, observations_of, write_model_atomically
 from colmap_cd.colmap.outputs import check_output_folder
+from colmap_cd.colmap.sift_view import stage_model_dir
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import CAMERA_SENSOR, Store, storage_faults
 from colmap_cd.errors import DegenerateError, InputError
@@ -207,7 +208,8 @@ def icp_refine(source: np.ndarray, target: np.ndarray, cameras: np.ndarray, max_
 
 def changed_area(ws: Workspace, store: Store, fraction: float) -> tuple[list[int], list[int]]:
     """(significantly changed map image ids, query image ids paired with them)."""
-    shares = significant_images(ws, (r.point3D_id for r in point_changes(store, changed_only=True)), fraction)
+    changed_points = (r.point3D_id for r in point_changes(store, changed_only=True))
+    shares = significant_images(ws, stage_model_dir(ws, store), changed_points, fraction)
     changed = sorted(i for i, share in shares.items() if share[3])
     changed_set = set(changed)
     queries = sorted({q for q, m in store.pair_image_ids() if m in changed_set})
@@ -357,8 +359,10 @@ def _tie_to_map(rec, store: Store, new_ids, paired_map_images: dict[int, list[in
     to a keypoint of a paired map image whose 3D point is still in the map and reprojects
     within max_error_px. A keypoint without a 3D point joins the map point's track; one whose
     sub-model point lies within max_distance_m of the map point has its point merged into the
-    map point, which keeps the map's position. Returns the ids of the map points now tied."""
+    map point, which keeps the map's position. A map keypoint of a SIFT view stands for the
+    model's point2D its cd_map_features row names. Returns the ids of the map points now tied."""
     new = set(new_ids)
+    view = store.view_point2D_idx()
     tied = set()
     map_descriptors = {}  # one map image is paired with many new images
     for image_id in new_ids:
@@ -375,7 +379,8 @@ def _tie_to_map(rec, store: Store, new_ids, paired_map_images: dict[int, list[in
                 map_descriptors[map_id] = store.descriptors(map_id)
             matches, _ = mutual_ratio_matches(descriptors, map_descriptors[map_id])
             for i, j in matches.tolist():
-                if not map_image.points2D[j].has_point3D():
+                j = int(view[map_id][j]) if map_id in view else j
+                if j < 0 or not map_image.points2D[j].has_point3D():
                     continue
                 map_point = map_image.points2D[j].point3D_id
                 xyz = rec.points3D[map_point].xyz.copy()
@@ -459,7 +464,7 @@ def main(ws: Workspace, options: RemapOptions) -> dict:
                                               f"({len(queries)} query images) registered {options.min_images} "
                                               "cameras that agree with their VPS positions")
             return
-        filtered = pycolmap.Reconstruction(model)
+        filtered = pycolmap.Reconstruction(ctx.input_model)
         filter_counts = filter_model(filtered, observations_of(filtered, changed_points))
         paired = {}
         for query_id, map_id in store.pair_image_ids():

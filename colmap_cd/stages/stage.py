@@ -31,6 +31,7 @@ from typing import Callable
 
 from colmap_cd import registry
 from colmap_cd.colmap.map_geometry import ModelHeaders
+from colmap_cd.colmap.sift_view import stage_model_dir
 from colmap_cd.colmap.workspace import Workspace, open_workspace, read_model, workspace_lock
 from colmap_cd.db.staging import (
     adopt_staging,
@@ -100,13 +101,26 @@ class StageContext:
     spec: registry.StageSpec | None = None  # None for a stage outside the registry (tests)
     _model: object = None
 
+    _input_model: object = None
+
     @property
     def model(self):
-        """The map's pycolmap Reconstruction, read on first use: stages that need only the
-        headers never pay for it (2.2 GB on a city's map)."""
+        """The map's pycolmap Reconstruction whose points2D the map keypoints the stages read
+        index (the SIFT view's model when the map has one, sift_view.py), read on first use:
+        stages that need only the headers never pay for it (2.2 GB on a city's map)."""
         if self._model is None:
-            self._model = read_model(self.ws.sparse)
+            self._model = read_model(stage_model_dir(self.ws, self.store))
         return self._model
+
+    @property
+    def input_model(self):
+        """The workspace's own model (ws.sparse), what export and releases filter: ``model``
+        itself without a SIFT view."""
+        if not self.store.has_sift_view():
+            return self.model
+        if self._input_model is None:
+            self._input_model = read_model(self.ws.sparse)
+        return self._input_model
 
     def map_units(self, items: list, *worker_args) -> None:
         """Run the stage's declared work units (``registry.StageSpec``): ``task(worker, item)``

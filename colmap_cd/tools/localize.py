@@ -97,6 +97,7 @@ class MapIndex(WorkerState):
         self.model = read_model(model_dir)
         self.options = options
         self.features = {}
+        self.view = self.store.view_point2D_idx()  # the map's SIFT view, when it has one
         if backend is None:  # the queries bring their retrieval (--pairs)
             self.image_ids, self.global_descriptors = np.array(sorted(self.model.reg_image_ids()), np.int64), None
             return
@@ -114,13 +115,21 @@ class MapIndex(WorkerState):
 
     def map_features(self, image_id: int):
         """(FLANN index over the descriptors (M, 128) of the image's keypoints with a 3D point in
-        this model, their world positions (M, 3))."""
+        this model, their world positions (M, 3)). A map image of a SIFT view: its view keypoints
+        whose observation (cd_map_features.point2D_idx) has a 3D point in this model."""
         if image_id not in self.features:
             if len(self.features) >= self.CACHE_IMAGES:
                 self.features.pop(next(iter(self.features)))
             image = self.model.images[image_id]
-            idx = np.asarray(image.get_observation_point2D_idxs(), np.int64)
-            xyz = np.array([self.model.points3D[image.points2D[i].point3D_id].xyz for i in idx]).reshape(-1, 3)
+            if image_id in self.view:
+                stands_for = self.view[image_id]
+                idx = np.array([k for k, p in enumerate(stands_for.tolist())
+                                if 0 <= p < image.num_points2D() and image.points2D[p].has_point3D()], np.int64)
+                point_ids = [image.points2D[int(stands_for[k])].point3D_id for k in idx]
+            else:
+                idx = np.asarray(image.get_observation_point2D_idxs(), np.int64)
+                point_ids = [image.points2D[i].point3D_id for i in idx]
+            xyz = np.array([self.model.points3D[p].xyz for p in point_ids]).reshape(-1, 3)
             descriptors = np.ascontiguousarray(self.store.descriptors(image_id)[idx], np.float32)
             index = None
             if len(idx) >= 2:

@@ -36,6 +36,7 @@ from colmap_cd import __version__
 from colmap_cd.colmap.model_records import Change, apply, delta, model_records, records_digest, records_model
 from colmap_cd.colmap.models import filter_model, observations_of
 from colmap_cd.colmap.outputs import folder_written_atomically
+from colmap_cd.colmap.sift_view import stage_model_dir
 from colmap_cd.colmap.workspace import Workspace, open_workspace, read_model, workspace_lock
 from colmap_cd.db.store import Store, utc_now
 from colmap_cd.errors import InputError
@@ -128,14 +129,14 @@ def _require_evidence(ws: Workspace, store: Store) -> None:
 def _release(ctx, options: ReleaseOptions, remapped: dict | None, merged: Path | None) -> None:
     ws, store = ctx.ws, ctx.store
     _require_evidence(ws, store)
-    base = _base_records(ws, store, ctx.model)
+    base = _base_records(ws, store, ctx.input_model)
     parent = current_release(store)
     parent_records = version_records(store, base, parent)
     if remapped is not None and remapped.get("remapped"):
         new_model = pycolmap.Reconstruction(str(merged))
         points = {r.point3D_id for r in point_changes(store, changed_only=True)}
     else:
-        new_model = pycolmap.Reconstruction(ctx.model)
+        new_model = pycolmap.Reconstruction(ctx.input_model)
         points = changed_points(store, options.min_confidence)
         filter_model(new_model, observations_of(new_model, points))
     changes = delta(parent_records, model_records(new_model))
@@ -145,8 +146,8 @@ def _release(ctx, options: ReleaseOptions, remapped: dict | None, merged: Path |
         return
     records = apply(parent_records, changes)
     version = max([r.version for r in read_releases(store)], default=0) + 1
-    significant = significant_images(ws, points)
-    names = {i: image.name for i, image in ctx.model.images.items()}
+    significant = significant_images(ws, stage_model_dir(ws, store), points)
+    names = {i: image.name for i, image in ctx.input_model.images.items()}
     remap_counts = {k: remapped[k] for k in ("remapped", "sites", "sub_models", "registered_queries",
                                              "nothing_to_remap") if k in remapped} if remapped is not None else None
     changelog = {**changelog_between(parent_records, records), "parent": parent,

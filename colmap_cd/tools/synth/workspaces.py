@@ -38,13 +38,15 @@ def write_query_batch(street: Path, folder: Path, lines: slice = slice(None)) ->
 
 def sample_workspace(root: Path, street: Path, stages: tuple[str, ...] = (), *, base: Workspace | None = None,
                      batch: str = "sample", queries: tuple[Path, Path, Path] | None = None,
-                     options: dict[str, dict] | None = None, num_workers: int = 0) -> Workspace:
+                     options: dict[str, dict] | None = None, num_workers: int = 0,
+                     map_dir: Path | None = None) -> Workspace:
     """A workspace at ``root`` with ``stages`` run in their order, with their default options
     but for ``options`` ({stage: {field: value}}) and detect's label-map semantics from the
     street's ground truth. Without ``base``: a copy of the street's map, initialised, with the
     batch ``queries`` ((images, poses, intrinsics); the street's whole batch by default) added
     as ``batch``; with ``base``: a copy of that workspace (``base`` itself when it is at
-    ``root``), the stages run on from there."""
+    ``root``), the stages run on from there. ``map_dir``: another map of the street's images
+    to copy instead of its own (synth/variants.py)."""
     from colmap_cd.stages.queries import QueryBatchOptions, add_queries
 
     root, street = Path(root), Path(street)
@@ -53,9 +55,9 @@ def sample_workspace(root: Path, street: Path, stages: tuple[str, ...] = (), *, 
             shutil.copytree(base.root, root)
         ws = Workspace.at(root)
     else:
-        shutil.copytree(street / "map", root)
+        shutil.copytree(map_dir or street / "map", root)
         ws = Workspace.at(root)
-        init_workspace(ws)
+        init_workspace(ws, progress=False)
         images, poses, intrinsics = queries or (street / "queries" / "images", street / "queries" / "poses.txt",
                                                 street / "queries" / "intrinsics.txt")
         add_queries(ws, QueryBatchOptions(images, poses, intrinsics, batch=batch, progress=False))

@@ -1,0 +1,254 @@
+"""A SIFT view of a map whose own features are not SIFT as queries are described.
+
+colmap_cd compares a query's SIFT with its paired map images' and reads which 3D point each map
+keypoint sees. A map made by hloc (keypoints in the database, SuperPoint, DISK or SIFT
+descriptors in features.h5), a model folder without a database, or a database of other keypoints
+(ORB, AKAZE written as COLMAP keypoints) gives no SIFT to compare with. ``init`` then builds the
+map's SIFT view: SIFT extracted from every registered map image with the options queries are
+extracted with, each keypoint tied to the model's observation (a point2D with a 3D point) nearest
+to it, mutual nearest within ``ASSOCIATION_RADIUS_PX``. Its rows are cd_map_features; COLMAP's
+rows and the model are never changed.
+
+The stages read the view through ``Store.keypoints`` / ``Store.descriptors`` (the view's rows for
+its map images) and the view model (``stage_model_dir``): the workspace's model with each map
+image's points2D replaced by its SIFT keypoints, each carrying the 3D point of the observation it
+stands for; the same cameras, poses, 3D point ids and positions (a point no SIFT keypoint stands
+for keeps its place with an empty track, and takes its neighbours' state in ``evidence``). It is
+built from the model and the rows into ``WS/cd_cache/sift_view/<key>/`` when first needed.
+
+``export`` and releases filter the workspace's own model: a 3D point has one id in both, and an
+observation marked in the view is the model's point2D its keypoint stands for
+(``model_observations``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from colmap_cd.colmap.map_geometry import model_key
+from colmap_cd.db.store import Store
+from colmap_cd.errors import InputError
+
+log = logging.getLogger(__name__)
+
+SIFT_DIM = 128  # a COLMAP SIFT descriptor's bytes
+# A SIFT keypoint stands for an observation this close in the image (pixels). The same SIFT finds
+# its own keypoints again at 0 px; another detector's corners lie a few pixels from SIFT's blob
+# centres on the same structure (benchmarks/README.md, "Issue 33").
+ASSOCIATION_RADIUS_PX = 3.0
+# Breaks ties between keypoints at one place (SIFT's orientations of one blob) by their shape:
+# this many pixels per unit of COLMAP's affine shape (a11, a12, a21, a22).
+SHAPE_WEIGHT = 0.05
+ASSOCIATION_ROUNDS = 4
+MIN_COVERAGE = 0.5  # below this share of 3D points with a SIFT observation init warns
+CHUNK = 32  # map images extracted and written per transaction (init resumes from the last)
+
+
+def reason_for_view(store: Store, image_ids) -> str | None:
+    """Why the database's own features of the map images ``image_ids`` cannot be compared with
+    queries' SIFT (None when they can): no descriptors, or descriptors that are not SIFT's."""
+    shapes = store.descriptor_shapes()
+    counts = store.keypoint_counts()
+    missing = [i for i in image_ids if shapes.get(i, (0, 0))[0] == 0 and counts.get(i, 0) > 0]
+    if missing:
+        return f"{len(missing)} of its {len(image_ids)} registered images have keypoints but no descriptors"
+    widths = sorted({shapes[i][1] for i in image_ids if i in shapes} - {SIFT_DIM})
+    if widths:
+        return f"its descriptors are {widths[0]} values long, not SIFT's {SIFT_DIM}"
+    return None
+
+
+def associate(sift: np.ndarray, observed: np.ndarray, radius_px: float = ASSOCIATION_RADIUS_PX) -> np.ndarray:
+    """For each SIFT keypoint the row of ``observed`` it stands for, -1 none: mutual nearest
+    neighbours within ``radius_px``. sift (N, 2 or 6) and observed (M, 2 or 6) in COLMAP's
+    keypoint layout, pixels; with 6 columns on both sides the affine shape breaks ties."""
+    out = np.full(len(sift), -1, np.int32)
+    if len(sift) == 0 or len(observed) == 0:
+        return out
+    from scipy.spatial import cKDTree
+    cols = 6 if sift.shape[1] >= 6 and observed.shape[1] >= 6 else 2
+    scale = np.array([1.0, 1.0] + [SHAPE_WEIGHT] * (cols - 2))
+    a, b = np.asarray(sift[:, :cols], np.float64) * scale, np.asarray(observed[:, :cols], np.float64) * scale
+    free_a, free_b = np.arange(len(a)), np.arange(len(b))
+    # Rounds of mutual nearest neighbours among the keypoints and observations left: keypoints at
+    # one place (SIFT's orientations of one blob) tie, and each round settles one of them.
+    for _ in range(ASSOCIATION_ROUNDS):
+        if not len(free_a) or not len(free_b):
+            break
+        distance, nearest = cKDTree(b[free_b]).query(a[free_a], distance_upper_bound=radius_px)
+        _, back = cKDTree(a[free_a]).query(b[free_b])
+        rows = np.nonzero(np.isfinite(distance))[0]
+        rows = rows[np.linalg.norm(a[free_a[rows], :2] - b[free_b[nearest[rows]], :2], axis=1) <= radius_px]
+        mutual = rows[back[nearest[rows]] == rows]
+        if not len(mutual):
+            break
+        out[free_a[mutual]] = free_b[nearest[mutual]]
+        free_a = np.setdiff1d(free_a, free_a[mutual])
+        free_b = np.setdiff1d(free_b, free_b[nearest[mutual]])
+    return out
+
+
+def extract_view(ws, store: Store, model: pycolmap.Reconstruction, options: pycolmap.FeatureExtractionOptions,
+                 progress: bool = True) -> dict:
+    """Extract and tie the SIFT view of every registered map image not in cd_map_features yet,
+    CHUNK images a transaction (a killed init resumes), then record its coverage in cd_meta
+    (``sift_view``, the key the view is known by). Returns the coverage (``coverage``)."""
+    from tqdm import tqdm
+
+    from colmap_cd.colmap.features import extract_sift
+    done = set(store.view_point2D_idx(complete=False))
+    todo = [int(i) for i in sorted(model.reg_image_ids()) if int(i) not in done]
+    bar = tqdm(total=len(todo), desc="SIFT view", unit="img", disable=not progress)
+    for start in range(0, len(todo), CHUNK):
+        chunk = todo[start:start + CHUNK]
+        extracted = extract_sift(ws.images, [model.images[i].name for i in chunk], options, progress=False)
+        rows = []
+        for image_id in chunk:
+            image = model.images[image_id]
+            (n, cols, kp_blob), (_, _, _, desc_blob) = extracted[image.name]
+            keypoints = np.frombuffer(kp_blob, np.float32).reshape(n, cols)
+            idx = np.array(image.get_observation_point2D_idxs(), np.int64)
+            own = store.database_keypoints(image_id)
+            observed = own[idx] if len(own) == image.num_points2D() else \
+                np.array([image.points2D[i].xy for i in idx], np.float64).reshape(-1, 2)
+            tied = associate(keypoints, observed)
+            point2D_idx = np.where(tied >= 0, idx[np.maximum(tied, 0)] if len(idx) else -1, -1).astype(np.int32)
+            rows.append((image_id, n, _keypoints6(keypoints).tobytes(), desc_blob, point2D_idx.tobytes()))
+        with store.transaction():
+            store.conn.executemany("INSERT OR REPLACE INTO cd_map_features (image_id, rows, keypoints, descriptors, "
+                                   "point2D_idx) VALUES (?, ?, ?, ?, ?)", rows)
+        bar.update(len(chunk))
+    bar.close()
+    summary = coverage(model, store)
+    with store.transaction():
+        store.set_meta("sift_view", json.dumps(summary, sort_keys=True))
+    store.forget_sift_view()
+    return summary
+
+
+def _keypoints6(keypoints: np.ndarray) -> np.ndarray:
+    """(N, 6) float32 keypoints in COLMAP's layout, from 2, 4 or 6 columns."""
+    if keypoints.shape[1] == 6:
+        return np.ascontiguousarray(keypoints, np.float32)
+    out = np.zeros((len(keypoints), 6), np.float32)
+    out[:, :2] = keypoints[:, :2]
+    out[:, 2] = out[:, 5] = 1.0
+    return out
+
+
+def coverage(model: pycolmap.Reconstruction, store: Store) -> dict:
+    """How well the SIFT view covers the map: {"points3D", "points_seen" (with at least one SIFT
+    keypoint standing for an observation), "share_seen", "points_seen_twice", "observations"
+    (the model's), "observations_tied", "keypoints" (the view's), "median_offset_px" (from the
+    keypoint to its observation), "median_reprojection_px" / "mean_reprojection_px" (of its 3D
+    point through the model's camera)}."""
+    seen = {}
+    offsets, errors = [], []
+    keypoints = 0
+    for image_id, point2D_idx in store.view_point2D_idx(complete=False).items():
+        image = model.images[image_id]
+        camera = model.cameras[image.camera_id]
+        sift = store.view_keypoints(image_id)
+        keypoints += len(sift)
+        rows = np.nonzero(point2D_idx >= 0)[0]
+        if not len(rows):
+            continue
+        ids = np.array([image.points2D[int(p)].point3D_id for p in point2D_idx[rows]], np.int64)
+        xy = np.array([image.points2D[int(p)].xy for p in point2D_idx[rows]], np.float64)
+        offsets.append(np.linalg.norm(sift[rows, :2] - xy, axis=1))
+        xyz = np.array([model.points3D[int(p)].xyz for p in ids])
+        projected = camera.img_from_cam(image.cam_from_world() * xyz)
+        errors.append(np.linalg.norm(np.asarray(projected, np.float64) - sift[rows, :2], axis=1))
+        for p in ids.tolist():
+            seen[p] = seen.get(p, 0) + 1
+    offsets = np.concatenate(offsets) if offsets else np.zeros(0)
+    errors = np.concatenate(errors) if errors else np.zeros(0)
+    points = model.num_points3D()
+    return {"points3D": points, "points_seen": len(seen), "share_seen": round(len(seen) / max(points, 1), 4),
+            "points_seen_twice": sum(1 for n in seen.values() if n >= 2),
+            "observations": int(model.compute_num_observations()), "observations_tied": len(offsets),
+            "keypoints": keypoints, "radius_px": ASSOCIATION_RADIUS_PX,
+            "median_offset_px": round(float(np.median(offsets)), 3) if len(offsets) else None,
+            "median_reprojection_px": round(float(np.median(errors)), 3) if len(errors) else None,
+            "mean_reprojection_px": round(float(np.mean(errors)), 3) if len(errors) else None}
+
+
+def view_model(model: pycolmap.Reconstruction, store: Store) -> pycolmap.Reconstruction:
+    """The model with its registered images' points2D replaced by their SIFT view, each keypoint
+    carrying the 3D point of the observation it stands for (module docstring)."""
+    view = pycolmap.Reconstruction()
+    for camera in model.cameras.values():
+        view.add_camera_with_trivial_rig(camera)
+    point2D_idx = store.view_point2D_idx()
+    for image_id in sorted(model.reg_image_ids()):
+        image = model.images[image_id]
+        if image_id not in point2D_idx:
+            raise InputError(f"map image {image.name!r} has no SIFT view; run 'colmap-cd init' again",
+                             path=store.path)
+        xy = store.keypoints(image_id)[:, :2].astype(np.float64)
+        view.add_image_with_trivial_frame(pycolmap.Image(name=image.name, keypoints=xy, camera_id=image.camera_id,
+                                                         image_id=image_id), image.cam_from_world())
+    for point_id, point in model.points3D.items():
+        copy = pycolmap.Point3D()
+        copy.xyz, copy.color = point.xyz, point.color
+        view.add_point3D_with_id(point_id, copy)
+    for image_id, idx in point2D_idx.items():
+        if image_id not in model.images:
+            continue
+        image = model.images[image_id]
+        for k in np.nonzero(idx >= 0)[0].tolist():
+            point2D = image.points2D[int(idx[k])]
+            if point2D.has_point3D():
+                view.add_observation(point2D.point3D_id, pycolmap.TrackElement(image_id, k))
+    return view
+
+
+def stage_model_dir(ws, store: Store) -> Path:
+    """The model folder whose points2D the map keypoints the stages read index: the view model
+    (built under WS/cd_cache/sift_view/ when missing or stale) when the map has a SIFT view,
+    else the workspace's model."""
+    if not store.has_sift_view():
+        return Path(ws.sparse)
+    parent = Path(ws.root) / "cd_cache" / "sift_view"
+    view = hashlib.sha1(store.meta()["sift_view"].encode()).hexdigest()[:8]
+    key = f"{model_key(ws.sparse)}-{view}"
+    folder = parent / key
+    if not (folder / "points3D.bin").is_file():
+        parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(dir=parent, prefix=".building-"))
+        try:
+            view_model(pycolmap.Reconstruction(str(ws.sparse)), store).write_binary(str(staging))
+            os.replace(staging, folder)
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
+        for other in parent.iterdir():
+            if other != folder and not other.name.startswith("."):
+                shutil.rmtree(other, ignore_errors=True)
+    return folder
+
+
+def model_observations(store: Store, marks) -> list[tuple[int, int]]:
+    """Observations (image_id, point2D_idx) of map keypoints as the stages index them, as the
+    workspace's model indexes them: the point2D each view keypoint stands for (unchanged without
+    a SIFT view)."""
+    point2D_idx = store.view_point2D_idx()
+    if not point2D_idx:
+        return [(int(i), int(k)) for i, k in marks]
+    out = []
+    for image_id, k in marks:
+        idx = point2D_idx.get(int(image_id))
+        if idx is None:  # a query merged by remap: its own keypoints
+            out.append((int(image_id), int(k)))
+        elif idx[int(k)] >= 0:
+            out.append((int(image_id), int(idx[int(k)])))
+    return out

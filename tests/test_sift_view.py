@@ -1,0 +1,141 @@
+"""Maps whose features are not COLMAP's SIFT: init builds their SIFT view (colmap/sift_view.py)
+and the stages run on it unchanged: a database without descriptors (as hloc writes), a model
+folder without a database, and a map whose 3D points hang on ORB keypoints
+(tools/synth/variants.py), each against the sample's own SIFT map on the quarter street."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pycolmap
+import pytest
+from helpers import sparse_checksums
+
+from colmap_cd.colmap.sift_view import associate
+from colmap_cd.colmap.workspace import Workspace, init_workspace
+from colmap_cd.db.store import Store
+from colmap_cd.errors import InputError
+from colmap_cd.stages.export import ExportOptions
+from colmap_cd.stages.export import main as export
+from colmap_cd.tools.evaluate import evaluate_points
+from colmap_cd.tools.synth.variants import model_folder, orb_map, without_descriptors
+from colmap_cd.tools.synth.workspaces import sample_workspace
+
+STAGES = ("pairs", "align", "detect", "aggregate", "describe", "propagate", "evidence")
+OPTIONS = {"aggregate": {"min_pairs": 5}}  # as quarter_propagated
+
+
+def cli(*args):
+    return subprocess.run([sys.executable, "-m", "colmap_cd.cli", *map(str, args)], capture_output=True, text=True)
+
+
+def test_associate_ties_each_observation_to_one_keypoint_within_the_radius():
+    observed = np.array([[10.0, 10.0], [50.0, 50.0], [80.0, 20.0]])
+    # Two keypoints at one place (two orientations of one blob), one 2 px off, one far.
+    sift = np.array([[10.0, 10.0], [10.0, 10.0], [52.0, 50.0], [200.0, 200.0], [80.0, 24.0]])
+    tied = associate(sift, observed, radius_px=3.0)
+    assert sorted(tied[:2].tolist()) == [-1, 0]  # one of the two, never both
+    assert tied[2:].tolist() == [1, -1, -1]  # 4 px is beyond the radius
+    assert (associate(sift, observed[:0]) == -1).all() and len(associate(sift[:0], observed)) == 0
+
+
+def _points(ws, gt):
+    result = evaluate_points(ws, gt)["all"]
+    return result["precision"], result["recall"]
+
+
+@pytest.fixture(scope="module")
+def sift_figures(quarter_propagated, quarter_street):
+    return _points(quarter_propagated, quarter_street / "gt")
+
+
+def test_a_map_without_descriptors_gets_the_maps_own_sift_back(quarter_street, quarter_propagated, sift_figures,
+                                                               tmp_path):
+    variant = without_descriptors(quarter_street / "map", tmp_path / "hloc_map")
+    before = sparse_checksums(variant / "sparse" / "0")
+    ws = sample_workspace(tmp_path / "ws", quarter_street, STAGES, batch="quarter", options=OPTIONS,
+                          map_dir=variant)
+    with Store(ws.database, readonly=True) as view, Store(quarter_propagated.database, readonly=True) as sift:
+        assert view.has_sift_view() and not sift.has_sift_view()
+        assert view.descriptor_shapes() == {}  # COLMAP's rows untouched: still none
+        for image_id in (1, 24, 48):
+            assert np.array_equal(view.keypoints(image_id), sift.keypoints(image_id))
+            assert np.array_equal(view.descriptors(image_id), sift.descriptors(image_id))
+        coverage = view.meta()["sift_view"]
+    assert '"share_seen": 1.0' in coverage
+    precision, recall = _points(ws, quarter_street / "gt")
+    assert abs(precision - sift_figures[0]) <= 0.03 and abs(recall - sift_figures[1]) <= 0.03
+    assert sparse_checksums(variant / "sparse" / "0") == before
+
+
+def test_a_model_folder_without_a_database_runs_as_the_sift_map(quarter_street, sift_figures, tmp_path):
+    variant = model_folder(quarter_street / "map", tmp_path / "export", text=True)
+    out = cli("init", variant)
+    assert out.returncode == 0, out.stderr
+    assert "no database; wrote" in out.stdout and "SIFT view of the map" in out.stdout
+    ws = sample_workspace(tmp_path / "ws", quarter_street, STAGES, batch="quarter", options=OPTIONS,
+                          map_dir=variant)
+    precision, recall = _points(ws, quarter_street / "gt")
+    assert abs(precision - sift_figures[0]) <= 0.03 and abs(recall - sift_figures[1]) <= 0.03
+
+
+@pytest.fixture(scope="module")
+def orb_workspace(quarter_street, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("orb")
+    variant = folder / "orb_map"
+    counts = orb_map(quarter_street / "map", variant, quarter_street / "gt", num_threads=1)
+    assert counts["points3D"] > 5000
+    return sample_workspace(folder / "ws", quarter_street, STAGES, batch="quarter", options=OPTIONS,
+                            map_dir=variant)
+
+
+def test_a_map_on_orb_keypoints_finds_the_changed_points_of_its_own_model(orb_workspace, sift_figures, tmp_path):
+    ws = orb_workspace
+    with Store(ws.database, readonly=True) as store:
+        assert store.descriptor_shapes()[1][1] == 32  # ORB's, left as they were
+        assert store.has_sift_view()
+    precision, recall = _points(ws, ws.root / "gt_points3D_state.txt")
+    assert abs(precision - sift_figures[0]) <= 0.03 and abs(recall - sift_figures[1]) <= 0.03
+    # export filters the map's own model: its ORB keypoints, its points.
+    counts = export(ws, ExportOptions(output=str(tmp_path / "filtered"), progress=False))
+    own = pycolmap.Reconstruction(ws.sparse)
+    filtered = pycolmap.Reconstruction(tmp_path / "filtered")
+    assert {i: im.num_points2D() for i, im in filtered.images.items()} == \
+        {i: im.num_points2D() for i, im in own.images.items()}
+    assert counts["points3D_removed"] > 0.5 * counts["points_changed"]
+    assert set(filtered.point3D_ids()) <= set(own.point3D_ids())
+
+
+def test_localize_matches_queries_against_the_views_points(orb_workspace, quarter_street, tmp_path):
+    ws = orb_workspace
+    out = cli("localize", "--model", ws.sparse, "--database", ws.database, "--images", quarter_street / "localization" / "images",
+              "--intrinsics", quarter_street / "localization" / "intrinsics.txt", "--out", tmp_path / "poses.txt")
+    assert out.returncode == 0, out.stderr
+    out = cli("evaluate", "localization", "--poses", tmp_path / "poses.txt", "--gt",
+              quarter_street / "localization" / "poses_true.txt", "--json")
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    print(result)
+    assert result["localized"] >= 10 and result["median_error_m"] < 0.1  # of the 12 held-out images
+
+
+def test_bad_maps_are_one_line_errors_and_write_nothing(quarter_street, tmp_path):
+    variant = model_folder(quarter_street / "map", tmp_path / "no_images")
+    (variant / "images" / "map_0007_R.jpg").unlink()
+    out = cli("init", variant)
+    assert out.returncode == 2 and "map_0007_R.jpg" in out.stderr and "is missing" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+    assert not (variant / "database.db").exists() and not list(variant.glob(".database-*"))
+    hloc = without_descriptors(quarter_street / "map", tmp_path / "hloc")
+    out = cli("init", hloc, "--sift-view", "never")
+    assert out.returncode == 2 and "has keypoints but no descriptors" in out.stderr
+    with pytest.raises(InputError, match="run 'colmap-cd init .*' to build its SIFT view"):
+        from colmap_cd.colmap.workspace import open_workspace
+        with Store(hloc / "database.db") as store:
+            from colmap_cd.db.schema import create_or_migrate_schema
+            create_or_migrate_schema(store, {})  # cd_ tables without the view: as a killed init leaves them
+        open_workspace(Workspace.at(hloc))
+    init_workspace(Workspace.at(hloc), progress=False)  # init again builds the view
+    with Store(hloc / "database.db", readonly=True) as store:
+        assert store.has_sift_view()
