@@ -170,8 +170,12 @@ def test_sqlite_database_that_is_not_colmaps(tmp_path, map_copy):
 
 
 def test_missing_database_and_model(tmp_path, map_copy):
+    # Without a database init writes one from the model (test_sift_view), unless told not to.
     with pytest.raises(InputError, match="no such database"):
-        init_workspace(Workspace.at(map_copy.root, database=tmp_path / "none.db"))
+        init_workspace(Workspace.at(map_copy.root, database=tmp_path / "none.db"), sift_view="never")
+    with pytest.raises(InputError, match="no such model folder"):
+        init_workspace(Workspace.at(map_copy.root, database=tmp_path / "none.db", sparse=tmp_path / "none"))
+    assert not (tmp_path / "none.db").exists()
     with pytest.raises(InputError, match="no such model folder"):
         init_workspace(Workspace.at(map_copy.root, sparse=tmp_path / "none"))
     (map_copy.sparse / "points3D.bin").unlink()

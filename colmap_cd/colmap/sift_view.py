@@ -44,7 +44,7 @@ SIFT_DIM = 128  # a COLMAP SIFT descriptor's bytes
 # A SIFT keypoint stands for an observation this close in the image (pixels). The same SIFT finds
 # its own keypoints again at 0 px; another detector's corners lie a few pixels from SIFT's blob
 # centres on the same structure (benchmarks/README.md, "Issue 33").
-ASSOCIATION_RADIUS_PX = 3.0
+ASSOCIATION_RADIUS_PX = 6.0
 # Breaks ties between keypoints at one place (SIFT's orientations of one blob) by their shape:
 # this many pixels per unit of COLMAP's affine shape (a11, a12, a21, a22).
 SHAPE_WEIGHT = 0.05
