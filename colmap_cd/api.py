@@ -139,7 +139,7 @@ def init(workspace, options: InitOptions | None = None) -> dict:
         except json.JSONDecodeError as e:
             raise InputError(f"not valid JSON ({e})", path=path) from None
     return init_workspace(_ws(workspace), extraction, upgrade=options.upgrade, sift_view=options.sift_view,
-                          progress=options.progress)
+                          progress=options.progress, features=options.features)
 
 
 def status(workspace) -> dict:

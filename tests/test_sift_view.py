@@ -6,6 +6,7 @@ folder without a database, and a map whose 3D points hang on ORB keypoints
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pycolmap
@@ -120,6 +121,45 @@ def test_localize_matches_queries_against_the_views_points(orb_workspace, quarte
     result = json.loads(out.stdout)
     print(result)
     assert result["localized"] >= 10 and result["median_error_m"] < 0.1  # of the 12 held-out images
+
+
+def _hloc_features(map_dir: Path, out: Path) -> Path:
+    """The map's SIFT in hloc's features.h5 layout (its ``sift`` configuration): a group per image
+    with keypoints (N, 2), pixel centres at 0, and descriptors (128, N) float16, rootsift."""
+    import h5py
+    model = pycolmap.Reconstruction(map_dir / "sparse" / "0")
+    with Store(map_dir / "database.db", readonly=True) as store, h5py.File(out, "w") as h5:
+        for image_id in model.reg_image_ids():
+            group = h5.create_group(model.images[image_id].name)
+            group["keypoints"] = store.keypoints(image_id)[:, :2] - 0.5
+            group["descriptors"] = (store.descriptors(image_id).astype(np.float32) / 512).T.astype(np.float16)
+    return out
+
+
+def test_hlocs_sift_features_h5_is_read_not_extracted_again(quarter_street, tmp_path):
+    h5 = _hloc_features(quarter_street / "map", tmp_path / "feats-sift.h5")
+    variant = without_descriptors(quarter_street / "map", tmp_path / "hloc")
+    out = cli("init", variant, "--features", h5)
+    assert out.returncode == 0, out.stderr
+    assert "SIFT view of the map" in out.stdout and "re-extracted as queries will be" in out.stdout
+    with Store(variant / "database.db", readonly=True) as view, \
+            Store(quarter_street / "map" / "database.db", readonly=True) as sift:
+        for image_id in pycolmap.Reconstruction(variant / "sparse" / "0").reg_image_ids():
+            assert np.array_equal(view.keypoints(image_id), sift.keypoints(image_id))
+            assert np.array_equal(view.descriptors(image_id), sift.descriptors(image_id))
+        assert json.loads(view.meta()["sift_view"])["share_seen"] == 1.0
+    # Not this map's features, or not SIFT: one line, exit 2.
+    other = without_descriptors(quarter_street / "map", tmp_path / "other")
+    import h5py
+    with h5py.File(h5, "a") as f:
+        name = sorted(f)[0]
+        del f[name]["keypoints"]
+        f[name]["keypoints"] = np.zeros((5, 2), np.float32)
+    out = cli("init", other, "--features", h5)
+    assert out.returncode == 2 and f"the keypoints of {name!r} are not the database's" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+    out = cli("init", other, "--features", tmp_path / "missing.h5")
+    assert out.returncode == 2 and "no such file" in out.stderr
 
 
 def test_bad_maps_are_one_line_errors_and_write_nothing(quarter_street, tmp_path):

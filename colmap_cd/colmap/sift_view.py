@@ -16,6 +16,11 @@ stands for; the same cameras, poses, 3D point ids and positions (a point no SIFT
 for keeps its place with an empty track, and takes its neighbours' state in ``evidence``). It is
 built from the model and the rows into ``WS/cd_cache/sift_view/<key>/`` when first needed.
 
+An hloc map made with hloc's ``sift`` configuration holds SIFT in its ``features.h5``: with
+``init --features FILE.h5`` those keypoints (hloc's, the database's less 0.5 px) and descriptors
+(float, (128, N) per image, rootsift as COLMAP's L1_ROOT) become the view as they are, each
+keypoint standing for its own point2D (``view_from_h5``).
+
 ``export`` and releases filter the workspace's own model: a 3D point has one id in both, and an
 observation marked in the view is the model's point2D its keypoint stands for
 (``model_observations``).
@@ -135,6 +140,58 @@ def extract_view(ws, store: Store, model: pycolmap.Reconstruction, options: pyco
     return summary
 
 
+H5_KEYPOINT_TOLERANCE_PX = 0.01  # features.h5's keypoints + 0.5 against the database's
+
+
+def read_h5_view(store: Store, model: pycolmap.Reconstruction, path: Path) -> list[tuple]:
+    """The SIFT view's cd_map_features rows from hloc's features.h5 (module docstring): every
+    registered map image's group (its name), its keypoints checked against the database's, its
+    descriptors as COLMAP's uint8 (min(255, round(512 x)), as COLMAP converts float SIFT).
+    InputError for a file that is not hloc's SIFT of this map; nothing is written."""
+    import h5py
+    path = Path(path)
+    try:
+        h5 = h5py.File(path, "r")
+    except FileNotFoundError:
+        raise InputError("no such file", path=path) from None
+    except OSError as e:
+        raise InputError(f"not an HDF5 file ({e})", path=path) from None
+    rows = []
+    with h5:
+        for image_id in sorted(model.reg_image_ids()):
+            name = model.images[image_id].name
+            group = h5.get(name)
+            if group is None or "keypoints" not in group or "descriptors" not in group:
+                raise InputError(f"no keypoints and descriptors for the map image {name!r}", path=path)
+            keypoints = np.asarray(group["keypoints"], np.float64).reshape(-1, 2) + 0.5  # COLMAP's pixel centres
+            descriptors = np.asarray(group["descriptors"], np.float32)
+            if descriptors.ndim != 2 or descriptors.shape[0] != SIFT_DIM:
+                raise InputError(f"{name!r} has descriptors of shape {descriptors.shape}, not SIFT's ({SIFT_DIM}, N): "
+                                 "init without --features builds a SIFT view", path=path)
+            own = store.database_keypoints(image_id)
+            if len(own) != len(keypoints) or len(keypoints) != descriptors.shape[1] or (
+                    len(own) and np.abs(own[:, :2] - keypoints).max() > H5_KEYPOINT_TOLERANCE_PX):
+                raise InputError(f"the keypoints of {name!r} are not the database's ({len(keypoints)} in the file, "
+                                 f"{len(own)} in {store.path})", path=path)
+            uint8 = np.minimum(255, np.round(512 * np.maximum(descriptors.T, 0))).astype(np.uint8)
+            n = len(own)
+            rows.append((image_id, n, _keypoints6(own).tobytes(), np.ascontiguousarray(uint8).tobytes(),
+                         np.arange(n, dtype=np.int32).tobytes()))
+    return rows
+
+
+def write_h5_view(store: Store, model: pycolmap.Reconstruction, rows: list[tuple], path: Path) -> dict:
+    """Write read_h5_view's rows in one transaction, then the coverage as extract_view does."""
+    with store.transaction():
+        store.conn.executemany("INSERT OR REPLACE INTO cd_map_features (image_id, rows, keypoints, descriptors, "
+                               "point2D_idx) VALUES (?, ?, ?, ?, ?)", rows)
+    summary = dict(coverage(model, store), source=str(path))
+    with store.transaction():
+        store.set_meta("sift_view", json.dumps(summary, sort_keys=True))
+    store.forget_sift_view()
+    return summary
+
+
 def _keypoints6(keypoints: np.ndarray) -> np.ndarray:
     """(N, 6) float32 keypoints in COLMAP's layout, from 2, 4 or 6 columns."""
     if keypoints.shape[1] == 6:
@@ -159,7 +216,8 @@ def coverage(model: pycolmap.Reconstruction, store: Store) -> dict:
         camera = model.cameras[image.camera_id]
         sift = store.view_keypoints(image_id)
         keypoints += len(sift)
-        rows = np.nonzero(point2D_idx >= 0)[0]
+        rows = np.array([k for k, p in enumerate(point2D_idx.tolist())
+                         if p >= 0 and image.points2D[p].has_point3D()], np.int64)
         if not len(rows):
             continue
         ids = np.array([image.points2D[int(p)].point3D_id for p in point2D_idx[rows]], np.int64)

@@ -25,7 +25,7 @@ import pycolmap
 
 from colmap_cd import __version__
 from colmap_cd.colmap.map_geometry import ModelHeaders, headers_of, read_headers
-from colmap_cd.colmap.sift_view import MIN_COVERAGE, extract_view, reason_for_view
+from colmap_cd.colmap.sift_view import MIN_COVERAGE, extract_view, read_h5_view, reason_for_view, write_h5_view
 from colmap_cd.db.schema import SCHEMA_VERSION, create_or_migrate_schema
 from colmap_cd.db.store import COLMAP_TABLES, Store
 from colmap_cd.db.upgrade import legacy_summary, upgrade_database
@@ -244,6 +244,9 @@ class InitOptions(Options):
                            "backup")
     sift_view: str = option("auto", "build the map's own SIFT view, tied to its 3D points: auto (when its database "
                             "has no SIFT descriptors, or there is no database), always, or never", choices=SIFT_VIEW)
+    features: Path | None = option(None, "hloc's features.h5 of the map, when it holds SIFT (hloc's sift "
+                                   "configuration): its keypoints and descriptors become the map's SIFT view, not "
+                                   "extracted again", metavar="FILE.h5")
     progress: bool = progress_option()
 
     def check(self):
@@ -251,7 +254,7 @@ class InitOptions(Options):
 
 
 def init_workspace(ws: Workspace, extraction_options: dict | None = None, upgrade: bool = False,
-                   sift_view: str = "auto", progress: bool = True) -> dict:
+                   sift_view: str = "auto", progress: bool = True, features: Path | None = None) -> dict:
     """Validate the workspace and create (or migrate) its cd_ tables. Re-running is a no-op.
 
     ``extraction_options``: the SIFT options the map's features were extracted with (as in
@@ -260,18 +263,19 @@ def init_workspace(ws: Workspace, extraction_options: dict | None = None, upgrad
     first (colmap_cd.db.upgrade, a backup copy kept); without it such a database is an InputError
     that says so. ``sift_view`` (SIFT_VIEW): when to build the map's SIFT view (sift_view.py);
     a model folder without a database first gets one made from the model (database_from_model).
+    ``features``: hloc's features.h5 holding the map's SIFT, read as its view (sift_view.view_from_h5).
     """
     created = None
     if not Path(ws.database).exists() and sift_view != "never":
         created = database_from_model(ws)
     with workspace_lock(ws):
-        summary = _init_workspace(ws, extraction_options, upgrade, sift_view, progress)
+        summary = _init_workspace(ws, extraction_options, upgrade, sift_view, progress, features)
     summary["database_created"] = created
     return summary
 
 
 def _init_workspace(ws: Workspace, extraction_options: dict | None, upgrade: bool, sift_view: str,
-                    progress: bool) -> dict:
+                    progress: bool, features: Path | None) -> dict:
     upgraded = None
     if upgrade:
         with ws.open_store() as store:
@@ -286,10 +290,12 @@ def _init_workspace(ws: Workspace, extraction_options: dict | None, upgrade: boo
         model = read_model_headers(ws.sparse)
         summary = validate(ws, store, model, features=False)
         reason = reason_for_view(store, sorted(model.images))
+        if features is not None and sift_view == "never":
+            raise InputError("--features makes the map's SIFT view: it cannot go with --sift-view never")
         if reason is not None and sift_view == "never":
             raise InputError(f"the map's features cannot be compared with queries' SIFT: {reason}; "
                              "init --sift-view auto builds its SIFT view", path=ws.database)
-        view = store.has_sift_view() or sift_view == "always" or reason is not None
+        view = store.has_sift_view() or sift_view == "always" or reason is not None or features is not None
         from colmap_cd.colmap.features import extraction_options_from_dict, extraction_options_to_dict
         extraction = extraction_options_from_dict(extraction_options or {})
         options = extraction_options_to_dict(extraction)
@@ -304,9 +310,19 @@ def _init_workspace(ws: Workspace, extraction_options: dict | None, upgrade: boo
         meta = {"feature_extraction": json.dumps(options, sort_keys=True), "created_by": f"colmap_cd {__version__}"}
         if agreement is not None:
             meta["feature_agreement"] = json.dumps(agreement, sort_keys=True)
+        h5_rows = full_model = None
+        if features is not None and not store.has_sift_view():  # read and checked before anything is written
+            full_model = read_model(ws.sparse)
+            h5_rows = read_h5_view(store, full_model, features)
         state = create_or_migrate_schema(store, meta)
         coverage = None
-        if view and not store.has_sift_view():
+        if h5_rows is not None:
+            coverage = write_h5_view(store, full_model, h5_rows, features)
+            # hloc's SIFT is not COLMAP's extractor: whether queries will find its keypoints again.
+            agreement = map_feature_agreement(ws, store, model, extraction)
+            with store.transaction():
+                store.set_meta("feature_agreement", json.dumps(agreement, sort_keys=True))
+        elif view and not store.has_sift_view():
             extraction = extraction_options_from_dict(json.loads(store.meta()["feature_extraction"]))
             log.info("building the map's SIFT view%s", f" ({reason})" if reason else "")
             coverage = extract_view(ws, store, read_model(ws.sparse), extraction, progress)
