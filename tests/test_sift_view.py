@@ -17,6 +17,8 @@ from colmap_cd.colmap.sift_view import associate
 from colmap_cd.colmap.workspace import Workspace, init_workspace
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
+from colmap_cd.stages.evidence import EvidenceOptions, point_changes
+from colmap_cd.stages.evidence import main as evidence_main
 from colmap_cd.stages.export import ExportOptions
 from colmap_cd.stages.export import main as export
 from colmap_cd.tools.evaluate import evaluate_points
@@ -51,12 +53,20 @@ def sift_figures(quarter_propagated, quarter_street):
     return _points(quarter_propagated, quarter_street / "gt" / "points3D_state.txt")
 
 
-def test_a_map_without_descriptors_gets_the_maps_own_sift_back(quarter_street, quarter_propagated, sift_figures,
-                                                               tmp_path):
-    variant = without_descriptors(quarter_street / "map", tmp_path / "hloc_map")
+@pytest.fixture(scope="module")
+def hloc_workspace(quarter_street, tmp_path_factory):
+    """The quarter street's map without descriptors (as hloc writes it) through the chain."""
+    folder = tmp_path_factory.mktemp("hloc")
+    variant = without_descriptors(quarter_street / "map", folder / "hloc_map")
     before = sparse_checksums(variant / "sparse" / "0")
-    ws = sample_workspace(tmp_path / "ws", quarter_street, STAGES, batch="quarter", options=OPTIONS,
-                          map_dir=variant)
+    ws = sample_workspace(folder / "ws", quarter_street, STAGES, batch="quarter", options=OPTIONS, map_dir=variant)
+    assert sparse_checksums(ws.sparse) == before
+    return ws
+
+
+def test_a_map_without_descriptors_gets_the_maps_own_sift_back(hloc_workspace, quarter_street, quarter_propagated,
+                                                               sift_figures):
+    ws = hloc_workspace
     with Store(ws.database, readonly=True) as view, Store(quarter_propagated.database, readonly=True) as sift:
         assert view.has_sift_view() and not sift.has_sift_view()
         map_ids = set(pycolmap.Reconstruction(ws.sparse).reg_image_ids())
@@ -64,11 +74,9 @@ def test_a_map_without_descriptors_gets_the_maps_own_sift_back(quarter_street, q
         for image_id in (1, 24, 48):
             assert np.array_equal(view.keypoints(image_id), sift.keypoints(image_id))
             assert np.array_equal(view.descriptors(image_id), sift.descriptors(image_id))
-        coverage = view.meta()["sift_view"]
-    assert '"share_seen": 1.0' in coverage
+        assert json.loads(view.meta()["sift_view"])["share_seen"] == 1.0
     precision, recall = _points(ws, quarter_street / "gt" / "points3D_state.txt")
     assert abs(precision - sift_figures[0]) <= 0.03 and abs(recall - sift_figures[1]) <= 0.03
-    assert sparse_checksums(variant / "sparse" / "0") == before
 
 
 def test_a_model_folder_without_a_database_runs_as_the_sift_map(quarter_street, sift_figures, tmp_path):
@@ -107,6 +115,23 @@ def test_a_map_on_orb_keypoints_finds_the_changed_points_of_its_own_model(orb_wo
         {i: im.num_points2D() for i, im in own.images.items()}
     assert counts["points3D_removed"] > 0.5 * counts["points_changed"]
     assert set(filtered.point3D_ids()) <= set(own.point3D_ids())
+
+
+def test_a_run_that_replaces_results_reads_the_view_as_the_first(orb_workspace, copy_workspace):
+    """A second run of a stage computes in a staging database with the workspace's attached
+    behind it: it reads the view there too (not the ORB model's keypoints), and a run back at
+    the first options gives the first states."""
+    ws = copy_workspace(orb_workspace)
+
+    def changed():
+        with Store(ws.database, readonly=True) as store:
+            return {r.point3D_id for r in point_changes(store, changed_only=True)}
+    first = changed()
+    assert len(first) > 500
+    evidence_main(ws, EvidenceOptions(prior_log_odds=-0.3, progress=False))
+    assert changed() != first
+    evidence_main(ws, EvidenceOptions(progress=False))
+    assert changed() == first
 
 
 def test_localize_matches_queries_against_the_views_points(orb_workspace, quarter_street, tmp_path):

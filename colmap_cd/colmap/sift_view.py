@@ -270,6 +270,41 @@ def view_model(model: pycolmap.Reconstruction, store: Store) -> pycolmap.Reconst
     return view
 
 
+def extra_ties(ws, store: Store, radius_px: float = ASSOCIATION_RADIUS_PX):
+    """The model's observations no view keypoint stands for, each with the view keypoint nearest
+    to it within ``radius_px`` in its image (which stands for another observation, or none):
+    (image_ids (E,), keypoint rows (E,), point3D_ids (E,)), or None without a view. Another
+    detector puts several observations beside one SIFT keypoint; a keypoint stands for one of
+    them, and what its votes say counts for the others too (``evidence``)."""
+    point2D_idx = store.view_point2D_idx()
+    if not point2D_idx:
+        return None
+    from scipy.spatial import cKDTree
+
+    from colmap_cd.colmap.map_geometry import MapGeometry, map_geometry
+    # Its own cache folder: map_geometry keeps one model per folder, and the stages' is the view's.
+    own = MapGeometry(map_geometry(Path(ws.root) / "cd_cache" / "input_model", ws.sparse).folder)
+    registered = set(np.asarray(own.image_ids).tolist())
+    images, rows, points = [], [], []
+    for image_id in sorted(point2D_idx):
+        if image_id not in registered:
+            continue
+        stands_for = point2D_idx[image_id]
+        _, xy, ids, _ = own.image(image_id)
+        untied = np.setdiff1d(np.nonzero(ids >= 0)[0], stands_for[stands_for >= 0])
+        keypoints = store.keypoints(image_id)[:, :2]
+        if not len(untied) or not len(keypoints):
+            continue
+        distance, nearest = cKDTree(keypoints).query(xy[untied], distance_upper_bound=radius_px)
+        near = np.isfinite(distance)
+        images.append(np.full(int(near.sum()), image_id, np.int64))
+        rows.append(nearest[near].astype(np.int64))
+        points.append(ids[untied[near]].astype(np.int64))
+    if not images:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return np.concatenate(images), np.concatenate(rows), np.concatenate(points)
+
+
 def stage_model_dir(ws, store: Store) -> Path:
     """The model folder whose points2D the map keypoints the stages read index: the view model
     (built under WS/cd_cache/sift_view/ when missing or stale) when the map has a SIFT view,

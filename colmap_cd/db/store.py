@@ -247,16 +247,25 @@ class Store:
         """Whether the map's features are a finished SIFT view (cd_map_features and cd_meta's
         ``sift_view``, sift_view.py) rather than the database's own keypoints and descriptors."""
         if self._sift_view is None:
-            self._sift_view = "cd_meta" in self.tables() and self.conn.execute(
+            self._sift_view = self._readable("cd_meta") and self.conn.execute(
                 "SELECT 1 FROM cd_meta WHERE key = 'sift_view'").fetchone() is not None
         return self._sift_view
+
+    def _readable(self, table: str) -> bool:
+        """Whether ``table`` can be read: in this database or one attached behind it (a
+        staging database reads the workspace's tables so)."""
+        try:
+            self.conn.execute(f"SELECT 1 FROM {table} LIMIT 0")  # noqa: S608
+        except sqlite3.OperationalError:
+            return False
+        return True
 
     def forget_sift_view(self) -> None:
         """Read has_sift_view() again (after the view was written)."""
         self._sift_view = None
 
     def _view_blob(self, column: str, image_id: int, dtype, cols: int, complete: bool = True) -> np.ndarray | None:
-        if not (self.has_sift_view() if complete else "cd_map_features" in self.tables()):
+        if not (self.has_sift_view() if complete else self._readable("cd_map_features")):
             return None
         row = self.conn.execute(f"SELECT rows, {column} FROM cd_map_features WHERE image_id = ?",  # noqa: S608
                                 (image_id,)).fetchone()
@@ -285,7 +294,7 @@ class Store:
         """The SIFT view's map images: image_id -> (N,) int32, the model's point2D each of its
         keypoints stands for (-1 none); empty without a finished view (``complete=False``: the
         rows written so far)."""
-        if not (self.has_sift_view() if complete else "cd_map_features" in self.tables()):
+        if not (self.has_sift_view() if complete else self._readable("cd_map_features")):
             return {}
         return {i: np.frombuffer(blob, np.int32).reshape(rows) for i, rows, blob in self.conn.execute(
             "SELECT image_id, rows, point2D_idx FROM cd_map_features")}

@@ -67,7 +67,7 @@ from typing import Iterator, NamedTuple
 import numpy as np
 
 from colmap_cd.colmap.map_geometry import MapGeometry, keypoint_images, map_geometry
-from colmap_cd.colmap.sift_view import stage_model_dir
+from colmap_cd.colmap.sift_view import extra_ties, stage_model_dir
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
@@ -331,6 +331,9 @@ def main(ws: Workspace, options: EvidenceOptions) -> dict:
         geometry = MapGeometry(map_geometry(ws.root / "cd_cache", model_dir).folder)
         votes = judged_votes(store)
         points = vote_points(geometry, votes["map_image_id"], votes["point2D_idx"])
+        extra = extra_ties(ws, store)
+        if extra is not None:  # a SIFT view: a keypoint's votes count for the observations beside it too
+            votes, points = with_extra_ties(votes, points, *extra)
         llr = options.vote_llrs()[vote_kinds(votes["changed"], votes["in_mask"], votes["probe"])]
         has = points >= 0
         fused_all = fuse(points[has], votes["map_image_id"][has], votes["batch"][has], llr[has], votes["changed"][has],
@@ -429,6 +432,26 @@ def write_states_ply(path: Path, points: list[dict]) -> None:
                       "point3D_id": np.array([p["point3D_id"] for p in points], np.int64)})
 
 
+def with_extra_ties(votes: dict[str, np.ndarray], points: np.ndarray, image_ids: np.ndarray, rows: np.ndarray,
+                    point_ids: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """``votes`` (judged_votes) and their ``points`` (V,) with a copy of every vote on a map
+    keypoint for each extra 3D point that keypoint is tied to (sift_view.extra_ties: (E,) image
+    ids, keypoint rows, point ids); the copies after the originals."""
+    if not len(image_ids):
+        return votes, points
+    stride = int(max(rows.max(), votes["point2D_idx"].max(initial=0))) + 1
+    extra_key = image_ids * stride + rows
+    order = np.argsort(extra_key, kind="stable")
+    extra_key, extra_points = extra_key[order], point_ids[order]
+    key = votes["map_image_id"] * stride + votes["point2D_idx"]
+    lo, hi = np.searchsorted(extra_key, key, "left"), np.searchsorted(extra_key, key, "right")
+    copies = np.repeat(np.arange(len(key)), hi - lo)
+    offsets = np.arange(len(copies)) - np.repeat(np.cumsum(hi - lo) - (hi - lo), hi - lo)
+    added = extra_points[np.repeat(lo, hi - lo) + offsets]
+    return ({name: np.concatenate([column, column[copies]]) for name, column in votes.items()},
+            np.concatenate([points, added]))
+
+
 def judged_votes(store: Store) -> dict[str, np.ndarray]:
     """Every changed or unchanged vote, as arrays of one length V: pair_id, map_image_id,
     point2D_idx, changed (bool), in_mask (bool), probe (bool: of a rejected pair) and batch
@@ -457,7 +480,8 @@ def evidence_inputs_summary(store: Store) -> list[tuple]:
                                " ORDER BY batch").fetchall()
     rows += store.conn.execute("SELECT 'marks', image_id, source, count(*) FROM cd_observation_changes"
                                " GROUP BY image_id, source ORDER BY image_id, source").fetchall()
-    rows += store.conn.execute("SELECT key, value FROM cd_meta WHERE key = 'invalidations'").fetchall()
+    rows += store.conn.execute("SELECT key, value FROM cd_meta WHERE key IN ('invalidations', 'sift_view')"
+                               " ORDER BY key").fetchall()
     return rows
 
 
