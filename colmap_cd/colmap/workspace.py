@@ -323,7 +323,8 @@ def _init_workspace(ws: Workspace, extraction_options: dict | None, upgrade: boo
             with store.transaction():
                 store.set_meta("feature_agreement", json.dumps(agreement, sort_keys=True))
         elif view and not store.has_sift_view():
-            extraction = extraction_options_from_dict(json.loads(store.meta()["feature_extraction"]))
+            recorded = store.meta().get("feature_extraction")  # the options the map's tables were made with
+            extraction = extraction_options_from_dict(json.loads(recorded)) if recorded else extraction
             log.info("building the map's SIFT view%s", f" ({reason})" if reason else "")
             coverage = extract_view(ws, store, read_model(ws.sparse), extraction, progress)
             if coverage["share_seen"] < MIN_COVERAGE:
