@@ -174,29 +174,38 @@ def keypoint_images(geometry: MapGeometry) -> np.ndarray:
 def map_geometry(cache_root: Path, model_dir: Path) -> MapGeometry:
     """The MapGeometry of the model in model_dir, built under cache_root/map_geometry/ unless
     already there; other models' folders there are removed."""
-    parent = Path(cache_root) / "map_geometry"
-    folder = parent / model_key(model_dir)
-    if not (folder / "point_xyz.npy").is_file():
-        parent.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(dir=parent, prefix=".building-"))
-        try:
-            _build(staging, Path(model_dir))
-            os.replace(staging, folder)
-        except (struct.error, ValueError) as e:  # a file cut short, or not as its headers say
-            shutil.rmtree(staging, ignore_errors=True)
-            raise InputError(f"cannot read the COLMAP model ({e})", path=model_dir) from None
-        except OSError as e:  # a full disk: nothing half-built stays, and the error names the folder
-            shutil.rmtree(staging, ignore_errors=True)
-            if e.filename is None:
-                raise OSError(e.errno, e.strerror, str(folder)) from None
-            raise
-        except BaseException:
-            shutil.rmtree(staging, ignore_errors=True)
-            raise
-        for other in parent.iterdir():
-            if other != folder and not other.name.startswith("."):
-                shutil.rmtree(other, ignore_errors=True)
+    folder = Path(cache_root) / "map_geometry" / model_key(model_dir)
+    try:
+        cached_folder(folder, lambda staging: _build(staging, Path(model_dir)), "point_xyz.npy")
+    except (struct.error, ValueError) as e:  # a file cut short, or not as its headers say
+        raise InputError(f"cannot read the COLMAP model ({e})", path=model_dir) from None
+    except OSError as e:  # a full disk: nothing half-built stays, and the error names the folder
+        if e.filename is None:
+            raise OSError(e.errno, e.strerror, str(folder)) from None
+        raise
     return MapGeometry(folder)
+
+
+def cached_folder(folder: Path, build, last_file: str) -> Path:
+    """``folder`` of a cache, made by ``build(staging)`` in a folder beside it and renamed unless
+    it holds ``last_file`` already; the other keys' folders beside it are removed then. Nothing
+    half-built stays when build fails."""
+    folder = Path(folder)
+    if (folder / last_file).is_file():
+        return folder
+    parent = folder.parent
+    parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(dir=parent, prefix=".building-"))
+    try:
+        build(staging)
+        os.replace(staging, folder)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    for other in parent.iterdir():
+        if other != folder and not other.name.startswith("."):
+            shutil.rmtree(other, ignore_errors=True)
+    return folder
 
 
 def _build(out: Path, model_dir: Path) -> None:

@@ -31,15 +31,12 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import pycolmap
 
-from colmap_cd.colmap.map_geometry import model_key
+from colmap_cd.colmap.map_geometry import cached_folder, model_key
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
 
@@ -311,23 +308,10 @@ def stage_model_dir(ws, store: Store) -> Path:
     else the workspace's model."""
     if not store.has_sift_view():
         return Path(ws.sparse)
-    parent = Path(ws.root) / "cd_cache" / "sift_view"
     view = hashlib.sha1(store.meta()["sift_view"].encode()).hexdigest()[:8]
-    key = f"{model_key(ws.sparse)}-{view}"
-    folder = parent / key
-    if not (folder / "points3D.bin").is_file():
-        parent.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(dir=parent, prefix=".building-"))
-        try:
-            view_model(pycolmap.Reconstruction(str(ws.sparse)), store).write_binary(str(staging))
-            os.replace(staging, folder)
-        except BaseException:
-            shutil.rmtree(staging, ignore_errors=True)
-            raise
-        for other in parent.iterdir():
-            if other != folder and not other.name.startswith("."):
-                shutil.rmtree(other, ignore_errors=True)
-    return folder
+    folder = Path(ws.root) / "cd_cache" / "sift_view" / f"{model_key(ws.sparse)}-{view}"
+    return cached_folder(folder, lambda staging: view_model(pycolmap.Reconstruction(str(ws.sparse)), store)
+                         .write_binary(str(staging)), "points3D.bin")
 
 
 def model_observations(store: Store, marks) -> list[tuple[int, int]]:
