@@ -7,7 +7,8 @@ descriptors in features.h5), a model folder without a database, or a database of
 map's SIFT view: SIFT extracted from every registered map image with the options queries are
 extracted with, each keypoint tied to the model's observation (a point2D with a 3D point) nearest
 to it, mutual nearest within ``ASSOCIATION_RADIUS_PX``. Its rows are cd_map_features; COLMAP's
-rows and the model are never changed.
+rows and the model are never changed. An observation no keypoint stands for takes the votes of the
+keypoint nearest to it within the same radius (``extra_ties``, read by ``evidence``).
 
 The stages read the view through ``Store.keypoints`` / ``Store.descriptors`` (the view's rows for
 its map images) and the view model (``stage_model_dir``): the workspace's model with each map
