@@ -2,7 +2,7 @@
 with the defaults, against a planted change with exact ground truth (issue 24).
 
     python benchmarks/real_photos.py [--sets castle-P30 fountain-P11] [--data DIR] [--work DIR]
-        [--query-every 3] [--config FILE.toml]
+        [--query-every 3] [--config FILE.toml] [--map-variant sift|folder]
 
 For each set (``--data``: ../shared/data/strecha_dev beside the repository, or $STRECHA_DEV),
 as a user with COLMAP's command line would:
@@ -32,7 +32,9 @@ run's peak memory (its largest process). ``--query-scale 3`` sends the queries a
 a phone's size, upscaled from the data set's photos (bicubic; the originals are not here):
 the map stays at 1024 x 683. The work folder keeps every workspace (``--work``; a
 temporary folder otherwise); ``--reuse`` keeps the maps it holds (``map_built``) and redoes the
-rest, e.g. with another ``--config``.
+rest, e.g. with another ``--config``. ``--map-variant folder`` gives colmap_cd the map as a model
+folder (text) with its images and no database, as many exports ship: init writes its database
+and its SIFT view (issue 33; results in real_photos_folder.json).
 """
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ from colmap_cd.stages.evidence import point_changes
 from colmap_cd.tools.evaluate import evaluate_points
 from colmap_cd.tools.localize import pose_errors
 from colmap_cd.tools.synth import textures
+from colmap_cd.tools.synth.variants import model_folder
 
 # The data set beside the repository (../shared/data/strecha_dev), or where $STRECHA_DEV says.
 DATA = Path(os.environ.get("STRECHA_DEV", harness.SHARED_DATA / "strecha_dev"))
@@ -280,10 +283,26 @@ def stage_seconds(ws: Workspace, since: float) -> dict[str, float]:
                 if r["status"] == "finished" and datetime.fromisoformat(r["started_at"]).timestamp() >= since - 1}
 
 
+MAP_VARIANTS = ("sift", "folder")
+
+
+def map_as(built: Path, out: Path, variant: str) -> None:
+    """The built map at ``out``: as it is (``sift``), or its images and model as text without a
+    database (``folder``), initialised (init writes the database and the map's SIFT view) and
+    described."""
+    if variant == "sift":
+        shutil.copytree(built, out, symlinks=True)
+        return
+    model_folder(built, out, text=True)
+    colmap_cd("init", out, "--quiet")
+    colmap_cd("describe", out, "--quiet")  # as build_map's: the VPS (localize) retrieves by it
+
+
 def one_set(data: Path, name: str, work: Path, query_every: int, config: Path | None, reuse: bool = False,
-            subset: list[str] | None = None, query_scale: int = 1) -> dict:
+            subset: list[str] | None = None, query_scale: int = 1, variant: str = "sift") -> dict:
     """One set's row (see the module's docstring); ``subset``: only these photos of it;
-    ``query_scale``: the queries are the photos upscaled this many times (bicubic)."""
+    ``query_scale``: the queries are the photos upscaled this many times (bicubic); ``variant``
+    (MAP_VARIANTS): the map as COLMAP built it, or as a model folder without a database."""
     photos = data / name / "images"
     names = sorted(p.name for p in photos.iterdir() if p.suffix == ".jpg" and (subset is None or p.name in subset))
     cameras = {n: read_true_camera(data / name / "gt_dense_cameras" / f"{n}.camera") for n in names}
@@ -298,7 +317,7 @@ def one_set(data: Path, name: str, work: Path, query_every: int, config: Path | 
         row["map_s"] = build_map(built, photos, map_names, cameras)
     for folder in ("map", "map_unchanged", "queries_unchanged", "queries_posters", "queries_car", "gt"):
         shutil.rmtree(root / folder, ignore_errors=True)
-    shutil.copytree(built, map_root, symlinks=True)
+    map_as(built, map_root, variant)
     model = pycolmap.Reconstruction(str(map_root / "sparse" / "0"))
     row["registered"] = model.num_reg_images()
 
@@ -347,7 +366,7 @@ def one_set(data: Path, name: str, work: Path, query_every: int, config: Path | 
     write_poses(root / "vps_localized.txt", [(n, quaternions_to_rotations(e.qvec)[0], e.tvec) for n, e in vps.items()])
 
     clean_root = root / "map_unchanged"
-    shutil.copytree(built, clean_root, symlinks=True)
+    map_as(built, clean_root, variant)
     run_started = time.time()
     row["run_s"] = run_batch(map_root, planted / "images", root / "vps_localized.txt", root / "intrinsics.txt",
                              "posters", config)
@@ -384,7 +403,12 @@ def main() -> int:
     parser.add_argument("--reuse", action="store_true", help="keep the maps --work holds, redo the rest")
     parser.add_argument("--query-scale", type=int, default=1,
                         help="queries upscaled this many times (3: 3072 x 2049, a phone's size; default: 1)")
+    parser.add_argument("--map-variant", choices=MAP_VARIANTS, default="sift",
+                        help="the map as COLMAP built it, or as a model folder without a database, whose SIFT "
+                             "view init builds (default: sift)")
     args = harness.parse(parser)
+    if args.results is None and args.map_variant != "sift":
+        args.results = harness.RESULTS / f"real_photos_{args.map_variant}.json"
     if not args.data.is_dir():
         print(f"{args.data}: no such folder (the strecha_dev data set)", file=sys.stderr)
         return 2
@@ -400,7 +424,8 @@ def main() -> int:
         ("car", "car: points behind it marked", "{:.1f} % of {}")])
     for name in args.sets:
         PEAK_MB.clear()
-        r = one_set(args.data, name, work, args.query_every, args.config, args.reuse, query_scale=args.query_scale)
+        r = one_set(args.data, name, work, args.query_every, args.config, args.reuse, query_scale=args.query_scale,
+                    variant=args.map_variant)
         stages = r["stage_s"]
         table.add(set=r["set"], photos=(r["map"], r["queries"], r["registered"]),
                   localised=(r["localized"], 100 * r["vps_error_m"]), pairs=(r["pairs"], r["aligned"]),

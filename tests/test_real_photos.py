@@ -41,4 +41,11 @@ def test_the_defaults_find_a_poster_on_real_photos_the_papers_gates_miss(fountai
     # The paper's gates on the same map and queries: no pair, nothing found.
     gates = one_set(DATA, "fountain-P11", work, 3, gates_config, reuse=True, subset=SUBSET)
     assert gates["pairs"] == 0 and gates["recall"] == 0.0
+    # The same map as a model folder without a database (issue 33): init writes the database and
+    # ties its own SIFT to COLMAP 3.8's keypoints by position; the poster is found as well.
+    folder = one_set(DATA, "fountain-P11", work, 3, None, reuse=True, subset=SUBSET, variant="folder")
+    print(folder)
+    assert folder["localized"] == 2 and folder["vps_error_m"] < 0.1
+    assert abs(folder["precision"] - row["precision"]) <= 0.03 and abs(folder["recall"] - row["recall"]) <= 0.03
+    assert folder["unchanged_marked"] < 0.01
     shutil.rmtree(work / "fountain-P11", ignore_errors=True)
