@@ -206,3 +206,22 @@ def test_bad_maps_are_one_line_errors_and_write_nothing(quarter_street, tmp_path
     init_workspace(Workspace.at(hloc), progress=False)  # init again builds the view
     with Store(hloc / "database.db", readonly=True) as store:
         assert store.has_sift_view()
+
+
+def test_remap_and_release_write_the_maps_own_model(orb_workspace, copy_workspace, tmp_path):
+    """remap merges the queries into the ORB map's own model, tied to its points through the
+    view; release --remap versions that model; the map images keep their ORB keypoints."""
+    from colmap_cd import api
+    ws = copy_workspace(orb_workspace)
+    own = pycolmap.Reconstruction(ws.sparse)
+    counts = api.remap(ws, api.RemapOptions(output=str(tmp_path / "remapped"), progress=False))
+    assert counts["remapped"] and counts["new_images"] >= 3 and counts["map_points_tied"] > 0
+    merged = pycolmap.Reconstruction(tmp_path / "remapped")
+    assert all(merged.images[i].num_points2D() == im.num_points2D() for i, im in own.images.items())
+    assert counts["median_centre_error_to_vps_after_ba_m"] < 0.2
+    released = api.release(ws, api.ReleaseOptions(remap=True, progress=False))
+    assert released["version"] == 1
+    api.checkout(ws, 1, tmp_path / "v1")
+    version = pycolmap.Reconstruction(tmp_path / "v1")
+    assert set(version.reg_image_ids()) == set(merged.reg_image_ids())
+    assert all(version.images[i].num_points2D() == im.num_points2D() for i, im in own.images.items())
