@@ -61,6 +61,14 @@ def test_release_checkout_diff_and_rollback(propagated_street, copy_workspace, t
 
     code, out, _ = _run(capsys, "release", ws.root, "--quiet")
     assert code == 0 and "has not changed since version 1: no new version" in out
+    # --text: the current folder as COLMAP's text model, the same version; back to binary after.
+    assert _run(capsys, "release", ws.root, "--text", "--quiet")[0] == 0
+    assert (current / "images.txt").is_file() and not list(current.glob("*.bin"))
+    assert json.loads((current / "manifest.json").read_text())["version"] == 1
+    assert (records_digest(model_records(pycolmap.Reconstruction(current)))
+            == records_digest(model_records(pycolmap.Reconstruction(tmp_path / "export"))))
+    assert _run(capsys, "release", ws.root, "--quiet")[0] == 0
+    assert _files(current) == v1
     # A lower confidence removes more points: version 2, against version 1.
     assert _run(capsys, "release", ws.root, "--min-confidence", "0.5", "--quiet")[0] == 0
     v2 = _files(current)

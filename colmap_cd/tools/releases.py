@@ -71,6 +71,8 @@ class ReleaseOptions(StageOptions):
     remap: bool = option(False, "re-map the changed areas by SfM and merge them (remap's defaults) before releasing")
     min_confidence: float = option(ExportOptions.min_confidence, "the confidence of change a 3D point needs to be "
                                    "left out (with --remap: remap leaves out the points evidence marked changed)")
+    text: bool = option(False, "write WS/releases/current as a text model (cameras.txt, images.txt, points3D.txt) "
+                        "instead of binary", runtime=True)
 
     def check(self):
         self.require("min_confidence", 0 < self.min_confidence < 1, "must be in (0, 1)")
@@ -142,7 +144,7 @@ def _release(ctx, options: ReleaseOptions, remapped: dict | None, merged: Path |
     changes = delta(parent_records, model_records(new_model))
     if not changes:
         ctx.counts.update(nothing_changed=True, current=parent)
-        publish(ws, store, base)
+        publish(ws, store, base, options.text)
         return
     records = apply(parent_records, changes)
     version = max([r.version for r in read_releases(store)], default=0) + 1
@@ -166,7 +168,7 @@ def _release(ctx, options: ReleaseOptions, remapped: dict | None, merged: Path |
     }
     with store.transaction():
         add_release(store, Release(version, parent, utc_now(), "released", manifest, changelog), changes)
-    publish(ws, store, base)
+    publish(ws, store, base, options.text)
     ctx.counts.update(version=version, parent=parent, changes=len(changes),
                       stored_bytes=release_change_bytes(store)[version],
                       points3D_removed=len(changelog["points3D"]["removed"]),
@@ -253,20 +255,23 @@ def write_version(store: Store, base: dict, version: int, out: Path, overwrite: 
 def published_version(ws: Workspace) -> int | None:
     """The version WS/releases/current holds (its manifest's), 0 for the base, None when absent."""
     folder = current_folder(ws)
-    if not (folder / "images.bin").is_file():
+    if not ((folder / "images.bin").is_file() or (folder / "images.txt").is_file()):
         return None
     manifest = folder / "manifest.json"
     return json.loads(manifest.read_text())["version"] if manifest.is_file() else 0
 
 
-def publish(ws: Workspace, store: Store, base: dict) -> None:
-    """WS/releases/current made the current version, unless it is already."""
+def publish(ws: Workspace, store: Store, base: dict, text: bool | None = None) -> None:
+    """WS/releases/current made the current version, unless it is already, as a text model or
+    binary (``text``; None: as the folder is now, binary when there is none)."""
     current = current_release(store)
     if current == 0 and not read_releases(store):
         return  # nothing released yet: a VPS serves the workspace's model
-    if published_version(ws) != current:
+    is_text = (current_folder(ws) / "images.txt").is_file()
+    text = is_text if text is None else text
+    if published_version(ws) != current or is_text != text:
         current_folder(ws).parent.mkdir(exist_ok=True)
-        write_version(store, base, current, current_folder(ws), overwrite=True)
+        write_version(store, base, current, current_folder(ws), overwrite=True, text=text)
         log.info("%s: map version %d", current_folder(ws), current)
 
 
