@@ -225,3 +225,18 @@ def test_remap_and_release_write_the_maps_own_model(orb_workspace, copy_workspac
     version = pycolmap.Reconstruction(tmp_path / "v1")
     assert set(version.reg_image_ids()) == set(merged.reg_image_ids())
     assert all(version.images[i].num_points2D() == im.num_points2D() for i, im in own.images.items())
+
+
+def test_watch_takes_batches_into_a_map_without_descriptors(quarter_street, tmp_path):
+    """watch on an hloc map nobody initialised: its first batch's run builds the view."""
+    from test_watch import _inbox
+
+    from colmap_cd.tools.watch import WatchOptions, watch
+    ws = Workspace.at(without_descriptors(quarter_street / "map", tmp_path / "hloc"))
+    inbox = _inbox(quarter_street, tmp_path, batches=((0, 4), (4, 4)), bad=False)
+    lines = []
+    assert watch(ws, inbox, WatchOptions(once=True, progress=False, num_workers=1), report=lines.append) == 2
+    assert [line.split(":")[0] for line in lines] == ["b1", "b2"]
+    with Store(ws.database, readonly=True) as store:
+        assert store.has_sift_view() and store.batches() == ["b1", "b2"]
+        assert any(p.status == "detected" for p in store.pairs())
