@@ -111,11 +111,14 @@ def headline(r: Results) -> list[tuple[str, str, str]]:
     default = next(v for k, v in tsunami.items() if k.startswith("compare (default"))
     differencing = next(v for k, v in tsunami.items() if k.startswith("image differencing"))
     speed = r.rows("detect_speed.json", "runs", {"run": "detect, from scratch"})[1][0]
+    orb = [r.cell("map_variants.json", "maps", "PR", map="orb", seed=s) for s in (0, 1, 2)]
     return [
         ("pair masks F1, map side, over the common area", pair[0], f"{pair[1]} / {pair[2]}"),
         ("master masks F1, full image", master[0], f"{master[1]} / {master[2]}"),
         ("changed 3D points precision / recall, every pair's evidence", fused[0], f"{fused[1]}, {fused[2]}"),
         ("the same on the hard preset (shadows, phones)", hard[0], f"{hard[1]}, {hard[2]}"),
+        ("the same on a map whose 3D points hang on ORB keypoints (init's SIFT view of it)", orb[0],
+         f"{orb[1]}, {orb[2]}"),
         ("real photos (Strecha's fountain-P11 / castle-P30, a COLMAP 3.8 map, a planted poster): changed points F1",
          " / ".join(f"{real[s]['PRF'][2]:.3f}" for s in ("fountain-P11", "castle-P30")), ""),
         ("3D points removed by `export` (the changed ones)", f"{update[0]['removed'][2]:.1f} %",
@@ -136,7 +139,7 @@ def headline(r: Results) -> list[tuple[str, str, str]]:
 
 
 HEADLINE_FILES = ("evidence_sample.json", "real_photos.json", "map_update_sample.json", "compare_tsunami.json",
-                  "detect_speed.json")
+                  "detect_speed.json", "map_variants.json")
 
 
 def render_headline(results: Results) -> str:
