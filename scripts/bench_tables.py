@@ -49,7 +49,13 @@ class Results:
 
     @staticmethod
     def command_for(name: str) -> str:
-        return f"python benchmarks/{name.split('.')[0]}.py"
+        """The benchmark that writes ``name``: its script, or for a file named after an option
+        (real_photos_folder.json: ``--map-variant folder``) the script it starts with."""
+        stem = name.split(".")[0]
+        while not (ROOT / "benchmarks" / f"{stem}.py").is_file() and "_" in stem:
+            stem = stem.rsplit("_", 1)[0]
+        suffix = "" if name.split(".")[0] == stem else " with the option its name says"
+        return f"python benchmarks/{stem}.py{suffix}"
 
     def rows(self, name: str, table: str, where: dict[str, str] | None = None) -> tuple[list, list[dict]]:
         data = self.file(name)

@@ -122,9 +122,10 @@ def test_a_database_with_keypoints_and_no_descriptors_is_one_line(map_copy, caps
     conn.execute("DELETE FROM descriptors")  # what hloc's import_features leaves
     conn.commit()
     conn.close()
-    assert cli(["init", str(map_copy.root)]) == 2
+    # init builds the map's SIFT view of such a map (test_sift_view); told not to, it says why.
+    assert cli(["init", str(map_copy.root), "--sift-view", "never"]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "keypoints but 0 descriptors" in err and "feature_extractor" in err
+    assert err.count("\n") == 1 and "keypoints but no descriptors" in err and "--sift-view auto" in err
 
 
 @pytest.mark.parametrize("command", [["status"], ["runs"], ["changes", "--format", "csv", "--list", "points"]])
