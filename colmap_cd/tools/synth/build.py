@@ -330,6 +330,12 @@ def _write_point_states(path: Path, states: dict[int, dict]) -> None:
             f.write(f"{pid} {s['state']} {s['changed']} {s['unchanged']} {s['nuisance']}\n")
 
 
+def write_model_truth(model: pycolmap.Reconstruction, gt_dir: Path, path: Path) -> None:
+    """points3D_state.txt of another model of the street's map images (synth/variants.py's),
+    from the street's label maps (``gt_dir``) as its own map's: every change in effect."""
+    _write_point_states(path, _point_states(_observations(model, gt_dir)))
+
+
 def build_dataset(out: Path, options: SynthOptions) -> dict:
     """Build the dataset into ``out`` (written beside it and swapped in whole)."""
     out = Path(out)

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 import pycolmap
 
-from colmap_cd.tools.synth.build import _observations, _point_states, _write_point_states
+from colmap_cd.tools.synth.build import write_model_truth
 
 ORB_FEATURES = 3000  # per image: about as many as SIFT finds on the street's photos (2,600)
 ORB_RATIO = 0.8
@@ -128,6 +128,6 @@ def orb_map(map_dir: Path, out: Path, gt_dir: Path, num_threads: int = -1) -> di
     options.num_threads = num_threads
     model = pycolmap.triangulate_points(rec, db_path, out / "images", sparse, options=options)
     model.write(str(sparse))
-    _write_point_states(out / "gt_points3D_state.txt", _point_states(_observations(model, gt_dir)))
+    write_model_truth(model, gt_dir, out / "gt_points3D_state.txt")
     return {"pairs": pairs, "verified": verified, "points3D": model.num_points3D(),
             "keypoints": int(sum(len(x) for x, _ in features.values()))}
