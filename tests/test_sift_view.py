@@ -206,6 +206,13 @@ def test_bad_maps_are_one_line_errors_and_write_nothing(quarter_street, tmp_path
     init_workspace(Workspace.at(hloc), progress=False)  # init again builds the view
     with Store(hloc / "database.db", readonly=True) as store:
         assert store.has_sift_view()
+    # The view belongs to the model it was built from: another model is refused, in one line.
+    model = pycolmap.Reconstruction(hloc / "sparse" / "0")
+    model.delete_point3D(min(model.point3D_ids()))
+    model.write(str(hloc / "sparse" / "0"))
+    out = cli("pairs", hloc)
+    assert out.returncode == 2 and "not the one init built the map's SIFT view from" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
 
 
 def test_remap_and_release_write_the_maps_own_model(orb_workspace, copy_workspace, tmp_path):

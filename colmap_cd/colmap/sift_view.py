@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from colmap_cd.colmap.map_geometry import cached_folder, model_key
+from colmap_cd.colmap.map_geometry import ModelHeaders, cached_folder, headers_of, model_key
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
 
@@ -131,7 +131,7 @@ def extract_view(ws, store: Store, model: pycolmap.Reconstruction, options: pyco
                                    "point2D_idx) VALUES (?, ?, ?, ?, ?)", rows)
         bar.update(len(chunk))
     bar.close()
-    summary = coverage(model, store)
+    summary = dict(coverage(model, store), model=model_digest(headers_of(model)))
     with store.transaction():
         store.set_meta("sift_view", json.dumps(summary, sort_keys=True))
     store.forget_sift_view()
@@ -183,11 +183,26 @@ def write_h5_view(store: Store, model: pycolmap.Reconstruction, rows: list[tuple
     with store.transaction():
         store.conn.executemany("INSERT OR REPLACE INTO cd_map_features (image_id, rows, keypoints, descriptors, "
                                "point2D_idx) VALUES (?, ?, ?, ?, ?)", rows)
-    summary = dict(coverage(model, store), source=str(path))
+    summary = dict(coverage(model, store), source=str(path), model=model_digest(headers_of(model)))
     with store.transaction():
         store.set_meta("sift_view", json.dumps(summary, sort_keys=True))
     store.forget_sift_view()
     return summary
+
+
+def model_digest(headers: ModelHeaders) -> str:
+    """What the view's rows depend on in the model: its registered images and their points2D
+    counts, and its number of 3D points (cd_meta ``sift_view``'s ``model``)."""
+    parts = [f"{i}:{headers.images[i].num_points2D}" for i in sorted(headers.images)] + [str(headers.num_points3D)]
+    return hashlib.sha1(" ".join(parts).encode()).hexdigest()[:16]
+
+
+def check_view_model(store: Store, headers: ModelHeaders) -> None:
+    """InputError when the model is not the one the SIFT view was built from."""
+    recorded = json.loads(store.meta()["sift_view"]).get("model")
+    if recorded is not None and recorded != model_digest(headers):
+        raise InputError("the model is not the one init built the map's SIFT view from (its images, keypoints or "
+                         "3D points differ): initialise a new workspace for it", path=store.path)
 
 
 def _keypoints6(keypoints: np.ndarray) -> np.ndarray:

@@ -25,7 +25,14 @@ import pycolmap
 
 from colmap_cd import __version__
 from colmap_cd.colmap.map_geometry import ModelHeaders, headers_of, read_headers
-from colmap_cd.colmap.sift_view import MIN_COVERAGE, extract_view, read_h5_view, reason_for_view, write_h5_view
+from colmap_cd.colmap.sift_view import (
+    MIN_COVERAGE,
+    check_view_model,
+    extract_view,
+    read_h5_view,
+    reason_for_view,
+    write_h5_view,
+)
 from colmap_cd.db.schema import SCHEMA_VERSION, create_or_migrate_schema
 from colmap_cd.db.store import COLMAP_TABLES, Store
 from colmap_cd.db.upgrade import legacy_summary, upgrade_database
@@ -195,7 +202,9 @@ def validate(ws: Workspace, store: Store, model: ModelHeaders, features: bool = 
                              f"is not supported (supported: {', '.join(SUPPORTED_CAMERA_MODELS)})", path=ws.sparse)
         if camera_id not in cameras:
             raise InputError(f"camera {camera_id} is not in {ws.database}", path=ws.sparse)
-    if features and not store.has_sift_view():
+    if store.has_sift_view():
+        check_view_model(store, model)
+    elif features:
         reason = reason_for_view(store, sorted(model.images))
         if reason is not None:
             raise InputError(f"the map's features cannot be compared with queries' SIFT: {reason}; run "
