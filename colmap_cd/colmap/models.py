@@ -1,4 +1,5 @@
-"""COLMAP models written by colmap_cd: the map without observations, written whole or not at all."""
+"""COLMAP models written by colmap_cd: the map without observations, written whole or not at all;
+a model's rows written into a COLMAP database."""
 
 from __future__ import annotations
 
@@ -41,3 +42,16 @@ def write_model_atomically(model: pycolmap.Reconstruction, out: Path, overwrite:
             model.write_text(tmp)
         else:
             model.write_binary(tmp)
+
+
+def write_model_rows(db: pycolmap.Database, model: pycolmap.Reconstruction) -> None:
+    """The model's cameras, rigs, frames and images into a COLMAP database, with their ids (no
+    keypoints: the caller writes what each image's features are)."""
+    for camera in model.cameras.values():
+        db.write_camera(camera, use_camera_id=True)
+    for rig in model.rigs.values():
+        db.write_rig(rig, use_rig_id=True)
+    for frame in model.frames.values():
+        db.write_frame(frame, use_frame_id=True)
+    for image in model.images.values():
+        db.write_image(image, use_image_id=True)

@@ -20,7 +20,7 @@ built from the model and the rows into ``WS/cd_cache/sift_view/<key>/`` when fir
 An hloc map made with hloc's ``sift`` configuration holds SIFT in its ``features.h5``: with
 ``init --features FILE.h5`` those keypoints (hloc's, the database's less 0.5 px) and descriptors
 (float, (128, N) per image, rootsift as COLMAP's L1_ROOT) become the view as they are, each
-keypoint standing for its own point2D (``view_from_h5``).
+keypoint standing for its own point2D (``read_h5_view``).
 
 ``export`` and releases filter the workspace's own model: a 3D point has one id in both, and an
 observation marked in the view is the model's point2D its keypoint stands for
@@ -31,17 +31,14 @@ from __future__ import annotations
 
 import hashlib
 import json
-import logging
 from pathlib import Path
 
 import numpy as np
 import pycolmap
 
-from colmap_cd.colmap.map_geometry import ModelHeaders, cached_folder, headers_of, model_key
+from colmap_cd.colmap.map_geometry import MapGeometry, ModelHeaders, cached_folder, headers_of, map_geometry, model_key
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
-
-log = logging.getLogger(__name__)
 
 SIFT_DIM = 128  # a COLMAP SIFT descriptor's bytes
 # A SIFT keypoint stands for an observation this close in the image (pixels). The same SIFT finds
@@ -120,22 +117,14 @@ def extract_view(ws, store: Store, model: pycolmap.Reconstruction, options: pyco
             (n, cols, kp_blob), (_, _, _, desc_blob) = extracted[image.name]
             keypoints = np.frombuffer(kp_blob, np.float32).reshape(n, cols)
             idx = np.array(image.get_observation_point2D_idxs(), np.int64)
-            own = store.database_keypoints(image_id)
-            observed = own[idx] if len(own) == image.num_points2D() else \
-                np.array([image.points2D[i].xy for i in idx], np.float64).reshape(-1, 2)
-            tied = associate(keypoints, observed)
+            # The database's keypoints are the model's points2D (validate), with their shapes when it has them.
+            tied = associate(keypoints, store.database_keypoints(image_id)[idx])
             point2D_idx = np.where(tied >= 0, idx[np.maximum(tied, 0)] if len(idx) else -1, -1).astype(np.int32)
             rows.append((image_id, n, _keypoints6(keypoints).tobytes(), desc_blob, point2D_idx.tobytes()))
-        with store.transaction():
-            store.conn.executemany("INSERT OR REPLACE INTO cd_map_features (image_id, rows, keypoints, descriptors, "
-                                   "point2D_idx) VALUES (?, ?, ?, ?, ?)", rows)
+        _insert_rows(store, rows)
         bar.update(len(chunk))
     bar.close()
-    summary = dict(coverage(model, store), model=model_digest(headers_of(model)))
-    with store.transaction():
-        store.set_meta("sift_view", json.dumps(summary, sort_keys=True))
-    store.forget_sift_view()
-    return summary
+    return _finish_view(store, model)
 
 
 H5_KEYPOINT_TOLERANCE_PX = 0.01  # features.h5's keypoints + 0.5 against the database's
@@ -180,10 +169,21 @@ def read_h5_view(store: Store, model: pycolmap.Reconstruction, path: Path) -> li
 
 def write_h5_view(store: Store, model: pycolmap.Reconstruction, rows: list[tuple], path: Path) -> dict:
     """Write read_h5_view's rows in one transaction, then the coverage as extract_view does."""
+    _insert_rows(store, rows)
+    return _finish_view(store, model, source=str(path))
+
+
+def _insert_rows(store: Store, rows: list[tuple]) -> None:
+    """cd_map_features rows (image_id, rows, keypoints, descriptors, point2D_idx), one transaction."""
     with store.transaction():
         store.conn.executemany("INSERT OR REPLACE INTO cd_map_features (image_id, rows, keypoints, descriptors, "
                                "point2D_idx) VALUES (?, ?, ?, ?, ?)", rows)
-    summary = dict(coverage(model, store), source=str(path), model=model_digest(headers_of(model)))
+
+
+def _finish_view(store: Store, model: pycolmap.Reconstruction, **extra) -> dict:
+    """Record the view finished: its coverage, ``extra`` and the model's digest as cd_meta
+    ``sift_view``; returns that summary."""
+    summary = dict(coverage(model, store), **extra, model=model_digest(headers_of(model)))
     with store.transaction():
         store.set_meta("sift_view", json.dumps(summary, sort_keys=True))
     store.forget_sift_view()
@@ -273,8 +273,6 @@ def view_model(model: pycolmap.Reconstruction, store: Store) -> pycolmap.Reconst
         copy.xyz, copy.color = point.xyz, point.color
         view.add_point3D_with_id(point_id, copy)
     for image_id, idx in point2D_idx.items():
-        if image_id not in model.images:
-            continue
         image = model.images[image_id]
         for k in np.nonzero(idx >= 0)[0].tolist():
             point2D = image.points2D[int(idx[k])]
@@ -293,8 +291,6 @@ def extra_ties(ws, store: Store, radius_px: float = ASSOCIATION_RADIUS_PX):
     if not point2D_idx:
         return None
     from scipy.spatial import cKDTree
-
-    from colmap_cd.colmap.map_geometry import MapGeometry, map_geometry
     # Its own cache folder: map_geometry keeps one model per folder, and the stages' is the view's.
     own = MapGeometry(map_geometry(Path(ws.root) / "cd_cache" / "input_model", ws.sparse).folder)
     registered = set(np.asarray(own.image_ids).tolist())
@@ -337,11 +333,5 @@ def model_observations(store: Store, marks) -> list[tuple[int, int]]:
     point2D_idx = store.view_point2D_idx()
     if not point2D_idx:
         return [(int(i), int(k)) for i, k in marks]
-    out = []
-    for image_id, k in marks:
-        idx = point2D_idx.get(int(image_id))
-        if idx is None:  # a query merged by remap: its own keypoints
-            out.append((int(image_id), int(k)))
-        elif idx[int(k)] >= 0:
-            out.append((int(image_id), int(idx[int(k)])))
-    return out
+    stands_for = [(int(i), int(point2D_idx[int(i)][int(k)])) for i, k in marks]  # marks are on map images
+    return [(i, p) for i, p in stands_for if p >= 0]

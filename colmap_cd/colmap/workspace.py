@@ -25,6 +25,7 @@ import pycolmap
 
 from colmap_cd import __version__
 from colmap_cd.colmap.map_geometry import ModelHeaders, headers_of, read_headers
+from colmap_cd.colmap.models import write_model_rows
 from colmap_cd.colmap.sift_view import (
     MIN_COVERAGE,
     check_view_model,
@@ -272,7 +273,7 @@ def init_workspace(ws: Workspace, extraction_options: dict | None = None, upgrad
     first (colmap_cd.db.upgrade, a backup copy kept); without it such a database is an InputError
     that says so. ``sift_view`` (SIFT_VIEW): when to build the map's SIFT view (sift_view.py);
     a model folder without a database first gets one made from the model (database_from_model).
-    ``features``: hloc's features.h5 holding the map's SIFT, read as its view (sift_view.view_from_h5).
+    ``features``: hloc's features.h5 holding the map's SIFT, read as its view (sift_view.read_h5_view).
     """
     created = None
     if not Path(ws.database).exists() and sift_view != "never":
@@ -370,14 +371,8 @@ def database_from_model(ws: Workspace) -> dict:
     try:
         db = pycolmap.Database.open(str(scratch / "database.db"))
         try:
-            for camera in model.cameras.values():
-                db.write_camera(camera, use_camera_id=True)
-            for rig in model.rigs.values():
-                db.write_rig(rig, use_rig_id=True)
-            for frame in model.frames.values():
-                db.write_frame(frame, use_frame_id=True)
+            write_model_rows(db, model)
             for image in model.images.values():
-                db.write_image(image, use_image_id=True)
                 db.write_keypoints(image.image_id, np.array([p.xy for p in image.points2D], np.float32).reshape(-1, 2))
         finally:
             db.close()

@@ -283,7 +283,7 @@ class Store:
         """(N, cols) float32 keypoints of an image, COLMAP's layout (x, y, a11, a12, a21, a22):
         for a map image of a SIFT view, the view's (cd_map_features)."""
         view = self._view_blob("keypoints", image_id, np.float32, 6)
-        return view if view is not None else self._feature_blob("keypoints", image_id, np.float32, 6)
+        return view if view is not None else self.database_keypoints(image_id)
 
     def descriptors(self, image_id: int) -> np.ndarray:
         """(N, 128) uint8 SIFT descriptors of an image: for a map image of a SIFT view, the view's."""

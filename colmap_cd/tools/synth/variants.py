@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 import pycolmap
 
+from colmap_cd.colmap.models import write_model_rows
 from colmap_cd.tools.synth.build import write_model_truth
 
 ORB_FEATURES = 3000  # per image: about as many as SIFT finds on the street's photos (2,600)
@@ -78,16 +79,11 @@ def orb_map(map_dir: Path, out: Path, gt_dir: Path, num_threads: int = -1) -> di
     db = pycolmap.Database.open(str(db_path))
     rec = pycolmap.Reconstruction()
     try:
+        write_model_rows(db, sift)
         for camera in sift.cameras.values():
-            db.write_camera(camera, use_camera_id=True)
             rec.add_camera_with_trivial_rig(camera)
-        for rig in sift.rigs.values():
-            db.write_rig(rig, use_rig_id=True)
-        for frame in sift.frames.values():
-            db.write_frame(frame, use_frame_id=True)
         for image_id in sorted(sift.reg_image_ids()):
             image = sift.images[image_id]
-            db.write_image(image, use_image_id=True)
             gray = cv2.imread(str(map_dir / "images" / image.name), cv2.IMREAD_GRAYSCALE)
             keypoints, descriptors = orb.detectAndCompute(gray, None)
             xy = np.array([k.pt for k in keypoints], np.float64).reshape(-1, 2) + 0.5  # COLMAP's pixel centres
