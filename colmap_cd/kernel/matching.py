@@ -7,66 +7,43 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-ROW_CHUNK = 2048  # query descriptors per distance block (bounds memory at ~8 MB per 1k map rows)
-
-
-def _two_nearest(dist2: np.ndarray, axis: int):
-    """Indices and squared distances of the two smallest entries along ``axis``."""
-    part = np.argpartition(dist2, 1, axis=axis)
-    i1 = np.take(part, [0], axis=axis)
-    i2 = np.take(part, [1], axis=axis)
-    d1 = np.take_along_axis(dist2, i1, axis=axis)
-    d2 = np.take_along_axis(dist2, i2, axis=axis)
-    swap = d2 < d1
-    i1, i2 = np.where(swap, i2, i1), np.where(swap, i1, i2)
-    d1, d2 = np.minimum(d1, d2), np.maximum(d1, d2)
-    return i1.squeeze(axis), d1.squeeze(axis), d2.squeeze(axis)
+ROW_CHUNK = 512  # query descriptors per product block (about 2 MB per 1k map descriptors)
 
 
 def mutual_ratio_matches(desc_query: np.ndarray, desc_map: np.ndarray, ratio: float = 0.8):
-    """Mutual nearest neighbours that pass the ratio test in both directions.
+    """Mutual nearest neighbours that pass the ratio test in both directions (exact, brute force).
 
     Args: desc_query (N, D), desc_map (M, D) descriptors (uint8 SIFT or float).
     Returns (matches (K, 2) int64 [query index, map index], distances (K,) float32 L2).
+
+    The products come from BLAS in blocks of ROW_CHUNK query rows; one compiled pass over each
+    block keeps the two nearest of every row and every column. For uint8 SIFT every product,
+    norm and squared distance is an integer below 2^24, so exact in float32 whatever the order of
+    the sums: the matches do not depend on the blocks or the BLAS.
     """
+    from colmap_cd.kernel.matching_loops import fold_two_nearest
+
     n, m = len(desc_query), len(desc_map)
     if n < 2 or m < 2:
         return np.zeros((0, 2), np.int64), np.zeros(0, np.float32)
     q = np.asarray(desc_query, np.float32)
-    t = np.asarray(desc_map, np.float32)
-    qn = (q * q).sum(1)
-    tn = (t * t).sum(1)
-    fwd_idx = np.empty(n, np.int64)
-    fwd_d1 = np.empty(n, np.float32)
-    fwd_d2 = np.empty(n, np.float32)
-    # Column-wise best two over all query rows, kept across chunks.
-    col_idx1 = np.zeros(m, np.int64)
+    t_columns = np.ascontiguousarray(np.asarray(desc_map, np.float32).T)
+    norms_query = (q * q).sum(1)
+    norms_map = (t_columns * t_columns).sum(0)
+    row_idx = np.empty(n, np.int64)
+    row_d1 = np.empty(n, np.float32)
+    row_d2 = np.empty(n, np.float32)
+    col_idx = np.zeros(m, np.int64)
     col_d1 = np.full(m, np.inf, np.float32)
     col_d2 = np.full(m, np.inf, np.float32)
     for start in range(0, n, ROW_CHUNK):
-        stop = min(start + ROW_CHUNK, n)
-        d = qn[start:stop, None] + tn[None, :] - 2.0 * (q[start:stop] @ t.T)
-        np.maximum(d, 0, out=d)
-        fwd_idx[start:stop], fwd_d1[start:stop], fwd_d2[start:stop] = _two_nearest(d, axis=1)
-        if stop - start >= 2:
-            ci, c1, c2 = _two_nearest(d, axis=0)
-        else:
-            ci, c1, c2 = np.zeros(m, np.int64), d[0], np.full(m, np.inf, np.float32)
-        ci = ci + start
-        better = c1 < col_d1
-        # The new second best is the best of: old best (if beaten), new second, old second.
-        new_d2 = np.where(better, np.minimum(col_d1, c2), np.minimum(col_d2, c1))
-        col_idx1 = np.where(better, ci, col_idx1)
-        col_d1 = np.where(better, c1, col_d1)
-        col_d2 = new_d2
-    r2 = ratio * ratio
-    fwd_ok = fwd_d1 < r2 * fwd_d2
-    bwd_ok = col_d1 < r2 * col_d2
+        products = q[start:start + ROW_CHUNK] @ t_columns
+        fold_two_nearest(products, norms_query, norms_map, start, row_idx, row_d1, row_d2, col_idx, col_d1, col_d2)
+    r2 = np.float32(ratio * ratio)
     qi = np.arange(n)
-    mutual = col_idx1[fwd_idx] == qi
-    keep = fwd_ok & mutual & bwd_ok[fwd_idx]
-    matches = np.stack([qi[keep], fwd_idx[keep]], axis=1)
-    return matches, np.sqrt(fwd_d1[keep]).astype(np.float32)
+    keep = (row_d1 < r2 * row_d2) & (col_idx[row_idx] == qi) & (col_d1 < r2 * col_d2)[row_idx]
+    matches = np.stack([qi[keep], row_idx[keep]], axis=1)
+    return matches, np.sqrt(row_d1[keep]).astype(np.float32)
 
 
 def epipolar_inliers(points_query: np.ndarray, points_map: np.ndarray, max_error_px: float = 3.0,
