@@ -7,6 +7,7 @@ import pycolmap
 import pytest
 from helpers import assert_only_appended, cd_rows, colmap_rows, sparse_checksums
 
+from colmap_cd.colmap.features import extract_sift, extraction_bytes, extraction_threads
 from colmap_cd.colmap.workspace import init_workspace
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
@@ -83,6 +84,32 @@ def test_query_features_equal_the_maps_for_the_same_image(workspace, tmp_path):
         ids = s.image_ids_by_name()
         np.testing.assert_array_equal(s.keypoints(ids["copy_of_map.jpg"]), s.keypoints(ids["map_0003_L.jpg"]))
         np.testing.assert_array_equal(s.descriptors(ids["copy_of_map.jpg"]), s.descriptors(ids["map_0003_L.jpg"]))
+
+
+def test_extraction_threads_fit_the_memory_budget(workspace, query_subset, monkeypatch):
+    """Large photos are extracted fewer at a time, with the same features."""
+    defaults = pycolmap.FeatureExtractionOptions()
+    phone = extraction_bytes(4000, 3000, defaults)
+    assert 2 * 2**30 < phone < 4 * 2**30  # a 4000 x 3000 photo's scale space, upsampled once
+    assert extraction_threads(-1, phone, 4.0) == 1 and extraction_threads(8, phone, 16.0) == 4
+    assert extraction_threads(2, extraction_bytes(640, 480, defaults), 4.0) == 2
+    used = []
+    real = pycolmap.extract_features
+
+    def spy(*args, extraction_options, **kwargs):
+        used.append(extraction_options.num_threads)
+        return real(*args, extraction_options=extraction_options, **kwargs)
+    monkeypatch.setattr(pycolmap, "extract_features", spy)
+    images, poses, intrinsics = query_subset(3)
+    features = {}
+    for budget in (4.0, 0.01):  # 0.01 GB holds no 640 x 480 scale space: one image at a time
+        extracted = extract_sift(images, sorted(p.name for p in images.iterdir()), defaults, 2, progress=False,
+                                 sizes={p.name: (640, 480) for p in images.iterdir()}, memory_gb=budget)
+        features[budget] = {name: (k[2], d[3]) for name, (k, d) in extracted.items()}
+    assert used == [2, 1]
+    assert features[4.0] == features[0.01]
+    with pytest.raises(InputError, match="extraction-memory-gb"):
+        QueryBatchOptions(images=images, poses=poses, extraction_memory_gb=0)
 
 
 def test_queries_use_the_extraction_options_recorded_at_init(map_copy, query_subset):

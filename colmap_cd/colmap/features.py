@@ -7,6 +7,7 @@ and the rows it writes are copied into the workspace database by the caller.
 
 from __future__ import annotations
 
+import os
 import tempfile
 from pathlib import Path
 
@@ -22,6 +23,11 @@ _SIFT_FIELDS = ("max_num_features", "first_octave", "num_octaves", "octave_resol
                 "max_num_orientations", "upright", "darkness_adaptivity", "domain_size_pooling",
                 "dsp_min_scale", "dsp_max_scale", "dsp_num_scales", "normalization")
 CHUNK = 16  # images per extract_features call (the progress bar's step)
+# COLMAP's CPU SIFT holds an image's scale space in float32, one image per thread: 46-72 bytes
+# per pixel of its first octave (the photo upsampled for first_octave -1) measured on 1024 x 683
+# and 4000 x 3000 photos (benchmarks/README.md, issue 35).
+SIFT_BYTES_PER_PIXEL = 72
+EXTRACTION_MEMORY_GB = 4.0  # what the images extracted at once may take, by default
 
 
 def extraction_options_to_dict(options: pycolmap.FeatureExtractionOptions) -> dict:
@@ -54,17 +60,36 @@ def extraction_options_from_dict(data: dict) -> pycolmap.FeatureExtractionOption
     return options
 
 
+def extraction_bytes(width: int, height: int, options: pycolmap.FeatureExtractionOptions) -> int:
+    """The memory COLMAP's CPU SIFT takes for one width x height image with ``options`` (its
+    max_image_size and first octave)."""
+    longest = max(width, height)
+    scale = min(1.0, options.max_image_size / longest) if options.max_image_size > 0 else 1.0
+    upsampled = 2.0 ** -min(options.sift.first_octave, 0)
+    return int(width * height * (scale * upsampled) ** 2 * SIFT_BYTES_PER_PIXEL)
+
+
+def extraction_threads(num_threads: int, image_bytes: int, memory_gb: float) -> int:
+    """Threads for images of ``image_bytes`` each (one image per thread) within ``memory_gb``:
+    ``num_threads`` (-1: every core) or fewer, at least one."""
+    threads = num_threads if num_threads > 0 else os.cpu_count() or 1
+    return max(1, min(threads, int(memory_gb * 2**30) // max(image_bytes, 1)))
+
+
 def extract_sift(image_dir: Path, names: list[str], options: pycolmap.FeatureExtractionOptions,
-                 num_threads: int = -1, progress: bool = True) -> dict[str, tuple]:
+                 num_threads: int = -1, progress: bool = True, sizes: dict[str, tuple[int, int]] | None = None,
+                 memory_gb: float = EXTRACTION_MEMORY_GB) -> dict[str, tuple]:
     """Extract SIFT for ``names`` (relative to image_dir) with COLMAP's extractor.
 
+    ``sizes`` (name -> (width, height)), when known, bound the memory: each chunk of images runs on
+    as many of ``num_threads`` threads as keep its largest images' scale spaces within ``memory_gb``
+    (a 4,000 x 3,000 photo takes about 3 GB at COLMAP's defaults).
     Returns name -> (keypoints (rows, cols, blob), descriptors (type, rows, cols, blob)) in
     COLMAP's database layout. Raises InputError for an image COLMAP cannot read.
     """
     if not names:
         return {}
     options = extraction_options_from_dict(extraction_options_to_dict(options))
-    options.num_threads = num_threads
     out = {}
     with tempfile.TemporaryDirectory(prefix="colmap_cd_sift_") as tmp:
         db_path = Path(tmp) / "features.db"
@@ -72,6 +97,9 @@ def extract_sift(image_dir: Path, names: list[str], options: pycolmap.FeatureExt
         bar = tqdm(total=len(names), desc="extract SIFT", unit="img", disable=not progress)
         for start in range(0, len(names), CHUNK):
             chunk = names[start:start + CHUNK]
+            largest = max((extraction_bytes(*sizes[n], options) for n in chunk if n in sizes), default=0) \
+                if sizes else 0
+            options.num_threads = extraction_threads(num_threads, largest, memory_gb) if largest else num_threads
             pycolmap.extract_features(db_path, image_dir, image_names=chunk,
                                       camera_mode=pycolmap.CameraMode.PER_IMAGE,
                                       extraction_options=options, device=pycolmap.Device.cpu)

@@ -110,7 +110,9 @@ def extract_view(ws, store: Store, model: pycolmap.Reconstruction, options: pyco
     bar = tqdm(total=len(todo), desc="SIFT view", unit="img", disable=not progress)
     for start in range(0, len(todo), CHUNK):
         chunk = todo[start:start + CHUNK]
-        extracted = extract_sift(ws.images, [model.images[i].name for i in chunk], options, progress=False)
+        names = [model.images[i].name for i in chunk]
+        sizes = {model.images[i].name: (model.images[i].camera.width, model.images[i].camera.height) for i in chunk}
+        extracted = extract_sift(ws.images, names, options, progress=False, sizes=sizes)
         rows = []
         for image_id in chunk:
             image = model.images[image_id]

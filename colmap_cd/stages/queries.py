@@ -20,7 +20,7 @@ import numpy as np
 import PIL.Image
 import pycolmap
 
-from colmap_cd.colmap.features import extract_sift, extraction_options_from_dict
+from colmap_cd.colmap.features import EXTRACTION_MEMORY_GB, extract_sift, extraction_options_from_dict
 from colmap_cd.colmap.workspace import Workspace, open_workspace, read_model, workspace_lock
 from colmap_cd.db.store import CAMERA_SENSOR, Store, utc_now
 from colmap_cd.errors import InputError
@@ -64,7 +64,13 @@ class QueryBatchOptions(Options):
                                      "from the images", metavar="FILE")
     batch: str | None = option(None, "batch name; none: a UTC timestamp", metavar="NAME")
     num_threads: int = option(-1, "SIFT extraction threads; -1: every core", runtime=True)
+    extraction_memory_gb: float = option(EXTRACTION_MEMORY_GB, "SIFT extracts fewer images at once when their "
+                                         "scale spaces would take more memory than this (a 4000 x 3000 photo "
+                                         "about 3 GB)", unit="GB", runtime=True)
     progress: bool = progress_option()
+
+    def check(self) -> None:
+        self.require("extraction_memory_gb", self.extraction_memory_gb > 0, "must be positive")
 
 
 @dataclass
@@ -182,8 +188,9 @@ def _add_queries(ws: Workspace, options: QueryBatchOptions) -> QueryBatchResult:
                         len(result.inferred_cameras))
 
         extraction = extraction_options_from_dict(json.loads(store.meta()["feature_extraction"]))
-        features = extract_sift(images_dir, [e.name for e in new], extraction,
-                                options.num_threads, options.progress)
+        sizes = {e.name: (cameras[e.name][0].width, cameras[e.name][0].height) for e in new}
+        features = extract_sift(images_dir, [e.name for e in new], extraction, options.num_threads,
+                                options.progress, sizes, options.extraction_memory_gb)
         added_at = utc_now()
         image_dir = str(images_dir.resolve())
         records = [QueryRecord(e.name, cameras[e.name][0], cameras[e.name][1], *features[e.name],

@@ -303,7 +303,8 @@ def localize(model_dir: Path, database: Path, images: Path, intrinsics: Path, ou
         extraction = query_extraction(meta["feature_extraction"], options)
     model = read_model(model_dir)  # a bad model folder fails here, before the features are extracted
     retrieved = None if options.pairs is None else given_pairs(Path(options.pairs), [e.name for e in entries], model)
-    features = extract_sift(images, [e.name for e in entries], extraction, progress=options.progress)
+    features = extract_sift(images, [e.name for e in entries], extraction, progress=options.progress,
+                            sizes={e.name: (e.width, e.height) for e in entries})
     units = query_units(images, entries, features, describer, retrieved)
     log = {}
     index = partial(MapIndex, Path(model_dir), Path(database), spec, options)
