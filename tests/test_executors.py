@@ -2,6 +2,7 @@
 loopback and write exactly what the local process pool writes."""
 
 import shutil
+import sqlite3
 
 import pytest
 from helpers import table_rows
@@ -40,8 +41,8 @@ def test_executor_options_are_checked():
 
 def test_every_parallel_stage_on_dask_writes_what_the_local_pool_writes(cluster, street, query_subset, tmp_path):
     """A batch of 24 queries through every stage, on the local pool and on dask: the same rows
-    (pairs need 400 inliers, so that some are rejected and probed; master masks are made of 2
-    pairs, so that the batch makes some)."""
+    (the queries' SIFT extracted here or on the workers; pairs need 400 inliers, so that some
+    are rejected and probed; master masks are made of 2 pairs, so that the batch makes some)."""
     images, poses, intrinsics = query_subset(24)
     rows = {}
     for name, executor in (("local", {"num_workers": 2}),
@@ -49,7 +50,7 @@ def test_every_parallel_stage_on_dask_writes_what_the_local_pool_writes(cluster,
         ws = Workspace.at(tmp_path / name)
         shutil.copytree(street / "map", ws.root)
         init_workspace(ws)
-        add_queries(ws, QueryBatchOptions(images, poses, intrinsics, batch="b", progress=False))
+        add_queries(ws, QueryBatchOptions(images, poses, intrinsics, batch="b", progress=False, **executor))
         run = {"progress": False, **executor}
         pairs.main(ws, pairs.PairOptions(progress=False))
         counts = align.main(ws, align.AlignOptions(min_inliers=400, **run))
@@ -60,7 +61,11 @@ def test_every_parallel_stage_on_dask_writes_what_the_local_pool_writes(cluster,
         propagate.main(ws, propagate.PropagateOptions(progress=False))
         evidence.main(ws, evidence.EvidenceOptions(progress=False))
         rows[name] = _result_rows(ws.database)
-    for table in RESULT_TABLES:
+        with sqlite3.connect(ws.database) as conn:
+            rows[name]["features"] = conn.execute(
+                "SELECT i.name, k.data, d.data FROM images i JOIN keypoints k USING (image_id)"
+                " JOIN descriptors d USING (image_id) ORDER BY i.name").fetchall()
+    for table in (*RESULT_TABLES, "features"):
         assert rows["dask"][table], table
         assert rows["dask"][table] == rows["local"][table], f"{table} differs between the dask and local executors"
     # The workers' states (read-only connections) were closed when each stage ended.

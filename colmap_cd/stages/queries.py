@@ -13,6 +13,7 @@ import json
 import logging
 import warnings
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -20,7 +21,12 @@ import numpy as np
 import PIL.Image
 import pycolmap
 
-from colmap_cd.colmap.features import EXTRACTION_MEMORY_GB, extract_sift, extraction_options_from_dict
+from colmap_cd.colmap.features import (
+    EXTRACTION_MEMORY_GB,
+    extract_sift,
+    extraction_options_from_dict,
+    extraction_options_to_dict,
+)
 from colmap_cd.colmap.workspace import Workspace, open_workspace, read_model, workspace_lock
 from colmap_cd.db.store import CAMERA_SENSOR, Store, utc_now
 from colmap_cd.errors import InputError
@@ -34,7 +40,8 @@ from colmap_cd.formats import (
     rotation_to_qvec,
     validate_image_name,
 )
-from colmap_cd.options import Options, option, progress_option
+from colmap_cd.options import ExecutorOptions, option
+from colmap_cd.stages.executors import WorkerState, executor_for
 
 log = logging.getLogger(__name__)
 
@@ -56,7 +63,10 @@ class QueryRecord:
 
 
 @dataclass
-class QueryBatchOptions(Options):
+class QueryBatchOptions(ExecutorOptions):
+    """A batch's files and how its SIFT is extracted: here on ``num_threads`` threads, or with
+    ``executor`` dask one image per work unit on the cluster's workers."""
+
     images: Path = option(help="folder the query names are relative to", metavar="DIR")
     poses: Path = option(help="poses file 'name qw qx qy qz tx ty tz' (cam_from_world, hloc's format) or a "
                          "COLMAP model folder", metavar="PATH")
@@ -67,7 +77,6 @@ class QueryBatchOptions(Options):
     extraction_memory_gb: float = option(EXTRACTION_MEMORY_GB, "SIFT extracts fewer images at once when their "
                                          "scale spaces would take more memory than this (a 4000 x 3000 photo "
                                          "about 3 GB)", unit="GB", runtime=True)
-    progress: bool = progress_option()
 
     def check(self) -> None:
         self.require("extraction_memory_gb", self.extraction_memory_gb > 0, "must be positive")
@@ -122,6 +131,28 @@ def _image_size(path: Path) -> tuple[int, int]:
     if image is None:
         raise InputError("cannot decode image (corrupt or not an image)", path=path)
     return image.shape[1], image.shape[0]
+
+
+class ExtractionWorker(WorkerState):
+    """What a worker extracting SIFT keeps: the image folder and the options (as a dict)."""
+
+    def __init__(self, image_dir: str, options: dict):
+        self.image_dir, self.options = Path(image_dir), extraction_options_from_dict(options)
+
+
+def extract_one(worker: ExtractionWorker, name: str) -> tuple[str, tuple]:
+    """One work unit: an image's SIFT rows (extract_sift's), on one thread."""
+    return name, extract_sift(worker.image_dir, [name], worker.options, 1, progress=False)[name]
+
+
+def extract_sift_on(executor, image_dir: Path, names: list[str], options: pycolmap.FeatureExtractionOptions,
+                    progress: bool = True) -> dict[str, tuple]:
+    """``extract_sift`` as work units on an executor (a dask cluster's workers: one image each,
+    one thread each, the images read where the workers see ``image_dir``); the same rows."""
+    state = partial(ExtractionWorker, str(Path(image_dir).resolve()), extraction_options_to_dict(options))
+    extracted = dict(executor.map(list(names), extract_one, state, progress, unit="img", desc="extract SIFT",
+                                  chunksize=1))
+    return {name: extracted[name] for name in names}
 
 
 def add_queries(ws: Workspace, options: QueryBatchOptions) -> QueryBatchResult:
@@ -189,8 +220,12 @@ def _add_queries(ws: Workspace, options: QueryBatchOptions) -> QueryBatchResult:
 
         extraction = extraction_options_from_dict(json.loads(store.meta()["feature_extraction"]))
         sizes = {e.name: (cameras[e.name][0].width, cameras[e.name][0].height) for e in new}
-        features = extract_sift(images_dir, [e.name for e in new], extraction, options.num_threads,
-                                options.progress, sizes, options.extraction_memory_gb)
+        names = [e.name for e in new]
+        if options.executor == "dask":
+            features = extract_sift_on(executor_for(options), images_dir, names, extraction, options.progress)
+        else:
+            features = extract_sift(images_dir, names, extraction, options.num_threads, options.progress, sizes,
+                                    options.extraction_memory_gb)
         added_at = utc_now()
         image_dir = str(images_dir.resolve())
         records = [QueryRecord(e.name, cameras[e.name][0], cameras[e.name][1], *features[e.name],

@@ -84,7 +84,7 @@ def _run_batch(ws: Workspace, options: BatchOptions, before_stage=None) -> dict:
         stages["init"] = ({"map_images": summary["map_images"]}, time.perf_counter() - started)
     started = time.perf_counter()
     result = add_queries(ws, QueryBatchOptions(options.images, options.poses, options.intrinsics, options.batch,
-                                               progress=options.progress))
+                                               progress=options.progress, **executor))
     stages["queries add"] = ({"added": len(result.added), "skipped": len(result.skipped)},
                              time.perf_counter() - started)
     for s in order:
