@@ -100,10 +100,11 @@ class RejectedPair(NamedTuple):
 class DetectWorker(WorkerState):
     """A worker's read-only connection, the map model's arrays (MapGeometry), its backends
     (built once by main() and inherited through fork, so a TorchScript model is loaded once; a
-    dask worker loads it from its file) and the inputs of recent map images, which recur
-    across pairs."""
+    dask worker loads it from its file) and the inputs of recent images, which recur across
+    pairs (a map image's in several batches' pairs, a query's in its two or three pairs)."""
 
     CACHE_MAP_IMAGES = 64
+    CACHE_QUERIES = 8
 
     def __init__(self, ws: Workspace, options: DetectOptions, semantics, segments, geometry: Path):
         self.store = Store(ws.database, readonly=True)
@@ -116,19 +117,20 @@ class DetectWorker(WorkerState):
         self.semantic_cache = SegmentationCache(ws.root, "semantics", semantics.spec)
         self.segment_cache = segment_cache(ws.root, segments, options.working_size)
         self.map_inputs: dict[int, SideInputs] = {}
+        self.query_inputs: dict[int, SideInputs] = {}
         self.lens = lenses_by_image(self.store.images(), self.store.cameras())
         ids, rotations, translations = self.store.query_poses()
         self.query_poses = {int(i): (R, t) for i, R, t in zip(ids, rotations, translations)}
 
     def side_inputs(self, image_id: int) -> SideInputs:
-        if image_id in self.map_inputs:
-            return self.map_inputs[image_id]
-        inputs = self._read(image_id)
-        if image_id in self.geometry:
-            if len(self.map_inputs) >= self.CACHE_MAP_IMAGES:
-                self.map_inputs.pop(next(iter(self.map_inputs)))
-            self.map_inputs[image_id] = inputs
-        return inputs
+        cache, size = ((self.map_inputs, self.CACHE_MAP_IMAGES) if image_id in self.geometry
+                       else (self.query_inputs, self.CACHE_QUERIES))
+        if image_id in cache:
+            return cache[image_id]
+        if len(cache) >= size:
+            cache.pop(next(iter(cache)))
+        cache[image_id] = self._read(image_id)
+        return cache[image_id]
 
     def _read(self, image_id: int) -> SideInputs:
         """The image's inputs in its working frame (working_size.py)."""
@@ -212,8 +214,8 @@ def main(ws: Workspace, options: DetectOptions) -> dict:
     segments = segment_backend(options.segments, options.superpixels)
 
     def body(ctx):
-        # By map image, 4 pairs a chunk (a map image has about 3): its pairs meet in one worker, which
-        # reads its inputs and describes its keypoints' own frames once.
+        # A map image's or a query's pairs meet in one worker, which reads its inputs and describes
+        # its keypoints' own frames once.
         todo = aligned_pairs_with_H(ctx.store)
         # Only pairs within the paper's gates were expected to align: one further apart is rejected
         # for its view alone, and its probe would read the view as change (benchmarks/README.md).
@@ -221,7 +223,7 @@ def main(ws: Workspace, options: DetectOptions) -> dict:
                                                       np.radians(options.probe_max_angle_deg))
                     if options.probe_rejected else [])
         ctx.counts.update(pairs=len(todo), detected=0, rejected_pairs=len(rejected), probed=0)
-        todo = sorted(todo + rejected, key=lambda p: (p.map_image_id, p.pair_id))
+        todo = work_order(todo + rejected)
         # Learned backends run here, in batches, so forked workers never run torch.
         image_ids = sorted({i for _, query_id, map_id, _ in todo for i in (query_id, map_id)})
         precompute_batched(ws, ctx.store, {"semantics": semantics, "segments": segments}, image_ids,
@@ -237,6 +239,16 @@ def main(ws: Workspace, options: DetectOptions) -> dict:
         return out
 
     return run_stage(ws, "detect", options, body, identity=identity)
+
+
+def work_order(todo: list[AlignedPair]) -> list[AlignedPair]:
+    """The pairs in the order the workers take them, 4 a chunk: by map image when map images
+    have more pairs each than queries (a street: a map image's 3 or 4), by query otherwise
+    (real photos: a query's 2 or 3), so that the image whose inputs recur meets in one worker."""
+    per_query = len(todo) / max(len({p.query_image_id for p in todo}), 1)
+    per_map = len(todo) / max(len({p.map_image_id for p in todo}), 1)
+    by = (lambda p: (p.query_image_id, p.pair_id)) if per_query > per_map else (lambda p: (p.map_image_id, p.pair_id))
+    return sorted(todo, key=by)
 
 
 def aligned_pairs_with_H(store: Store) -> list[AlignedPair]:
