@@ -59,6 +59,7 @@ benchmark: $(STAMP)
 	$(BIN)/python benchmarks/bench_matching.py
 	$(BIN)/python benchmarks/executors.py
 	$(BIN)/python benchmarks/new_cloud.py
+	$(BIN)/python benchmarks/throughput.py --work $(SAMPLE)/throughput
 	$(BIN)/python benchmarks/city_scale.py
 	$(BIN)/python benchmarks/staging.py
 	$(BIN)/python benchmarks/evidence_sample.py

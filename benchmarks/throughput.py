@@ -4,7 +4,8 @@ local process pool and a dask LocalCluster of one and two worker processes (issu
     python benchmarks/throughput.py [--work DIR] [--sets castle-P30 fountain-P11] [--seeds 0]
         [--large fountain-P11] [--executors local dask]
 
-Workloads, each run end to end (`colmap-cd run`, defaults, a fresh copy of the map each time):
+Workloads, each run end to end (`colmap-cd run`, defaults, a fresh copy of the map each time,
+initialised first) with ``--workers`` local workers (default: every core) and on dask:
   - a real-photo set of ``real_photos.py`` (Strecha's photos, a COLMAP 3.8 map, the batch with the
     planted poster, VPS poses from ``colmap-cd localize``; prepared by real_photos.py under
     WORK/real unless already there);
@@ -20,7 +21,10 @@ would need at that rate. Table ``steps`` (the local pool's run of each workload)
 beside its baseline, measured in the same run: ``queries add`` against pycolmap's own
 extraction of the same photos; ``align`` against OpenCV (its SIFT, brute-force k = 2 both ways
 with the ratio test, and a MAGSAC++ homography, on the same pairs, one process); ``detect``
-against one OpenCV SIFT extraction of a query photo.
+against one OpenCV SIFT extraction of a query photo. Table ``align_profile``: where align's
+time goes on those pairs (its kernel's parts, one process, one thread, as a pool worker runs
+it). On dask every stage's work units run on the cluster's workers, the queries' SIFT too; the
+driver reads the batch, selects pairs and writes.
 """
 
 from __future__ import annotations
@@ -319,7 +323,9 @@ def main() -> int:
             ("align", "align s/pair (OpenCV SIFT + BF k=2 + MAGSAC, keypoints)", "{:.3f} ({:.3f}, {:.0f})"),
             ("detect", "detect s/pair (one OpenCV SIFT extraction)", "{:.3f} ({:.3f})"),
             ("others", "the other stages s", "{:.1f}")]
-        configs = [("local", 2)] * ("local" in args.executors) + [("dask", 1), ("dask", 2)] * ("dask" in args.executors)
+        local = args.workers or os.cpu_count()
+        configs = [("local", local)] * ("local" in args.executors)
+        configs += [("dask", 1), ("dask", 2)] * ("dask" in args.executors)
         for load in loads:
             per_hour = {}
             for executor, workers in configs:
