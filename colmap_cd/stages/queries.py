@@ -64,8 +64,9 @@ class QueryRecord:
 
 @dataclass
 class QueryBatchOptions(ExecutorOptions):
-    """A batch's files and how its SIFT is extracted: here on ``num_threads`` threads, or with
-    ``executor`` dask one image per work unit on the cluster's workers."""
+    """A batch's files and how its SIFT is extracted: here on ``num_threads`` threads (-1: as many
+    as ``num_workers``, 0 every core), or with ``executor`` dask one image per work unit on the
+    cluster's workers."""
 
     images: Path = option(help="folder the query names are relative to", metavar="DIR")
     poses: Path = option(help="poses file 'name qw qx qy qz tx ty tz' (cam_from_world, hloc's format) or a "
@@ -73,7 +74,7 @@ class QueryBatchOptions(ExecutorOptions):
     intrinsics: Path | None = option(None, "queries_with_intrinsics.txt (name MODEL W H params...); none: read "
                                      "from the images", metavar="FILE")
     batch: str | None = option(None, "batch name; none: a UTC timestamp", metavar="NAME")
-    num_threads: int = option(-1, "SIFT extraction threads; -1: every core", runtime=True)
+    num_threads: int = option(-1, "SIFT extraction threads; -1: as many as --workers", runtime=True)
     extraction_memory_gb: float = option(EXTRACTION_MEMORY_GB, "SIFT extracts fewer images at once when their "
                                          "scale spaces would take more memory than this (a 4000 x 3000 photo "
                                          "about 3 GB)", unit="GB", runtime=True)
@@ -133,25 +134,35 @@ def _image_size(path: Path) -> tuple[int, int]:
     return image.shape[1], image.shape[0]
 
 
+# Images per work unit on a cluster: one extraction call costs about 0.1 s besides its images.
+MAX_IMAGES_PER_UNIT = 8
+
+
 class ExtractionWorker(WorkerState):
     """What a worker extracting SIFT keeps: the image folder and the options (as a dict)."""
 
     def __init__(self, image_dir: str, options: dict):
+        # COLMAP's INFO lines are chatter in a dask worker's log (the command line silences its own).
+        pycolmap.logging.minloglevel = pycolmap.logging.ERROR
         self.image_dir, self.options = Path(image_dir), extraction_options_from_dict(options)
 
 
-def extract_one(worker: ExtractionWorker, name: str) -> tuple[str, tuple]:
-    """One work unit: an image's SIFT rows (extract_sift's), on one thread."""
-    return name, extract_sift(worker.image_dir, [name], worker.options, 1, progress=False)[name]
+def extract_unit(worker: ExtractionWorker, names: list[str]) -> dict[str, tuple]:
+    """One work unit: the SIFT rows of a few images (extract_sift's), on one thread."""
+    return extract_sift(worker.image_dir, names, worker.options, 1, progress=False)
 
 
 def extract_sift_on(executor, image_dir: Path, names: list[str], options: pycolmap.FeatureExtractionOptions,
                     progress: bool = True) -> dict[str, tuple]:
-    """``extract_sift`` as work units on an executor (a dask cluster's workers: one image each,
-    one thread each, the images read where the workers see ``image_dir``); the same rows."""
+    """``extract_sift`` as work units on an executor (a dask cluster's workers: up to
+    MAX_IMAGES_PER_UNIT images each, at least 8 units when there are 8 images, one thread each;
+    the images read where the workers see ``image_dir``); the same rows."""
     state = partial(ExtractionWorker, str(Path(image_dir).resolve()), extraction_options_to_dict(options))
-    extracted = dict(executor.map(list(names), extract_one, state, progress, unit="img", desc="extract SIFT",
-                                  chunksize=1))
+    size = min(max(len(names) // 8, 1), MAX_IMAGES_PER_UNIT)
+    units = [names[i:i + size] for i in range(0, len(names), size)]
+    extracted = {}
+    for rows in executor.map(units, extract_unit, state, progress, unit="unit", desc="extract SIFT", chunksize=1):
+        extracted.update(rows)
     return {name: extracted[name] for name in names}
 
 
@@ -224,7 +235,9 @@ def _add_queries(ws: Workspace, options: QueryBatchOptions) -> QueryBatchResult:
         if options.executor == "dask":
             features = extract_sift_on(executor_for(options), images_dir, names, extraction, options.progress)
         else:
-            features = extract_sift(images_dir, names, extraction, options.num_threads, options.progress, sizes,
+            # --workers bounds the threads unless --num-threads says how many.
+            threads = options.num_threads if options.num_threads > 0 else options.num_workers or -1
+            features = extract_sift(images_dir, names, extraction, threads, options.progress, sizes,
                                     options.extraction_memory_gb)
         added_at = utc_now()
         image_dir = str(images_dir.resolve())
