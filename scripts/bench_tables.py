@@ -118,6 +118,7 @@ def headline(r: Results) -> list[tuple[str, str, str]]:
     differencing = next(v for k, v in tsunami.items() if k.startswith("image differencing"))
     speed = r.rows("detect_speed.json", "runs", {"run": "detect, from scratch"})[1][0]
     orb = [r.cell("map_variants.json", "maps", "PR", map="orb", seed=s) for s in (0, 1, 2)]
+    stream = {row["workload"]: row for row in r.rows("throughput.json", "runs", {"executor": "local"})[1]}
     return [
         ("pair masks F1, map side, over the common area", pair[0], f"{pair[1]} / {pair[2]}"),
         ("master masks F1, full image", master[0], f"{master[1]} / {master[2]}"),
@@ -136,6 +137,8 @@ def headline(r: Results) -> list[tuple[str, str, str]]:
          " / ".join(f"{1000 * update[s]['centre_error_m'][0]:.1f}" for s in (1, 2)) + " mm"),
         ("inliers of localisation images looking at changes, re-mapped against filtered map",
          gain(0), f"{gain(1)} / {gain(2)}"),
+        ("a real query end to end, `colmap-cd run` (fountain-P11 / castle-P30: 1024 × 683 photos, about 3 pairs "
+         "each, 2 cores)", " / ".join(f"{stream[s]['per_query']:.2f} s" for s in ("fountain-P11", "castle-P30")), ""),
         ("`detect` per 640 × 480 pair from scratch (hard preset, 2 cores)",
          f"{speed['s_per_pair']:.3f} s ({speed['x_sift']:.1f} × one OpenCV SIFT extraction)", ""),
         (f"TSUNAMI's three real pairs, `compare` F1 (image differencing at its best threshold "
@@ -145,7 +148,7 @@ def headline(r: Results) -> list[tuple[str, str, str]]:
 
 
 HEADLINE_FILES = ("evidence_sample.json", "real_photos.json", "map_update_sample.json", "compare_tsunami.json",
-                  "detect_speed.json", "map_variants.json")
+                  "detect_speed.json", "map_variants.json", "throughput.json")
 
 
 def render_headline(results: Results) -> str:
