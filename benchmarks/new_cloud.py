@@ -5,7 +5,7 @@ machine, one run.
     python benchmarks/new_cloud.py [--work DIR] [--workers N] [--matchers spatial [exhaustive]]
 
 Both start from the queries' SIFT features, extracted once by `queries add` (neither time
-includes them). colmap_cd: pairs, align, detect, aggregate, describe and propagate
+includes them). colmap_cd: pairs, align, detect, aggregate, describe, propagate and evidence
 (`colmap-cd run`'s stages, label-map semantics), changed points from cd_point_changes. The
 alternative, as a new user with VPS poses would run it with COLMAP (Debian's 3.8, on the CPU):
 a database of the queries (their cameras, keypoints and descriptors, their VPS camera centres
@@ -212,7 +212,8 @@ def main():
             ("PR", "changed points P / R", "{:.3f} / {:.3f}"), ("F1", "F1", "{:.3f}")])
         table.add(method="colmap_cd", runs=f"pairs {t['pairs']:.1f} + align {t['align']:.1f} + detect "
                   f"{t['detect']:.1f} + aggregate {t['aggregate']:.1f} + describe {t['describe']:.1f} + propagate "
-                  f"{t['propagate']:.1f} s", pairs=f"{mine['pairs']} query-map aligned", seconds=ours_s, vs=1.0,
+                  f"{t['propagate']:.1f} + evidence {t['evidence']:.1f} s", pairs=f"{mine['pairs']} query-map aligned",
+                  seconds=ours_s, vs=1.0,
                   PR=(mine["precision"], mine["recall"]), F1=mine["F1"])
         for matcher in args.matchers:
             work = tmp / f"alternative_{matcher}"
