@@ -14,7 +14,6 @@ whole `colmap-cd run` of the batch (2 local workers) for its peak memory (--run-
 import shutil
 import sqlite3
 import sys
-import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -37,27 +36,19 @@ def peak_tree_memory(include_self: bool = True):
     sizes (bytes). Forked workers share the driver's pages, which RSS counts in each process
     and PSS splits between them."""
     out = {"rss": 0, "pss": 0}
-    stop = threading.Event()
     me = psutil.Process()
 
     def sample():
-        while not stop.is_set():
-            rss = pss = 0
-            for p in [me] * include_self + me.children(recursive=True):
-                try:
-                    info = p.memory_full_info()
-                except psutil.Error:
-                    continue
-                rss, pss = rss + info.rss, pss + info.pss
-            out["rss"], out["pss"] = max(out["rss"], rss), max(out["pss"], pss)
-            stop.wait(0.05)
-    thread = threading.Thread(target=sample, daemon=True)
-    thread.start()
-    try:
+        rss = pss = 0
+        for p in [me] * include_self + me.children(recursive=True):
+            try:
+                info = p.memory_full_info()
+            except psutil.Error:
+                continue
+            rss, pss = rss + info.rss, pss + info.pss
+        out["rss"], out["pss"] = max(out["rss"], rss), max(out["pss"], pss)
+    with harness.sampled(sample):
         yield out
-    finally:
-        stop.set()
-        thread.join()
 
 
 def rows(db: Path) -> dict:

@@ -22,6 +22,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 from contextlib import contextmanager
 from importlib import metadata
 from pathlib import Path
@@ -33,7 +34,7 @@ from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.tools.synth.workspaces import sample_street, sample_workspace, write_query_batch
 
 __all__ = ["RESULTS", "SHARED_DATA", "Results", "Table", "machine", "main", "parse", "parser", "sample_street",
-           "sample_workspace", "ingested_workspace", "work_folder", "write_query_batch"]
+           "sample_workspace", "ingested_workspace", "sampled", "work_folder", "write_query_batch"]
 
 RESULTS = Path(__file__).with_name("results")
 #: The real data sets beside the checkout (../shared/data: TSUNAMI, Strecha), read where they are.
@@ -79,6 +80,25 @@ def main(script: str, parser: argparse.ArgumentParser, run, name=None) -> int:
         status = run(args, work, results)
     results.write()
     return status or 0
+
+
+@contextmanager
+def sampled(sample, period_s: float = 0.05):
+    """Call ``sample()`` every ``period_s`` seconds in a thread while the ``with`` block runs
+    (the benchmarks' memory samplers)."""
+    stop = threading.Event()
+
+    def loop():
+        while not stop.is_set():
+            sample()
+            stop.wait(period_s)
+    thread = threading.Thread(target=loop, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
 
 
 @contextmanager

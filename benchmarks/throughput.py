@@ -35,7 +35,6 @@ import shutil
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -116,31 +115,24 @@ def peak_memory(driver_pid: list, worker_pids: set):
     (bytes) of the process ``driver_pid[0]`` and of the largest of its descendants or of
     ``worker_pids`` (a cluster's worker processes), sampled every 50 ms."""
     out = {"driver": 0, "worker": 0}
-    stop = threading.Event()
 
     def sample():
-        while not stop.is_set():
-            if driver_pid:
-                try:
-                    driver = psutil.Process(driver_pid[0])
-                    out["driver"] = max(out["driver"], driver.memory_info().rss)
-                    workers = driver.children(recursive=True)
-                except psutil.Error:
-                    workers = []
-                workers += [psutil.Process(p) for p in worker_pids if psutil.pid_exists(p)]
-                for p in workers:
-                    try:
-                        out["worker"] = max(out["worker"], p.memory_info().rss)
-                    except psutil.Error:
-                        pass
-            stop.wait(0.05)
-    thread = threading.Thread(target=sample, daemon=True)
-    thread.start()
-    try:
+        if not driver_pid:
+            return
+        try:
+            driver = psutil.Process(driver_pid[0])
+            out["driver"] = max(out["driver"], driver.memory_info().rss)
+            workers = driver.children(recursive=True)
+        except psutil.Error:
+            workers = []
+        workers += [psutil.Process(p) for p in worker_pids if psutil.pid_exists(p)]
+        for p in workers:
+            try:
+                out["worker"] = max(out["worker"], p.memory_info().rss)
+            except psutil.Error:
+                pass
+    with harness.sampled(sample):
         yield out
-    finally:
-        stop.set()
-        thread.join()
 
 
 def stage_seconds(table: str) -> dict[str, float]:
