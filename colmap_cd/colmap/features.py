@@ -23,9 +23,9 @@ _SIFT_FIELDS = ("max_num_features", "first_octave", "num_octaves", "octave_resol
                 "max_num_orientations", "upright", "darkness_adaptivity", "domain_size_pooling",
                 "dsp_min_scale", "dsp_max_scale", "dsp_num_scales", "normalization")
 CHUNK = 16  # images per extract_features call (the progress bar's step)
-# COLMAP's CPU SIFT holds an image's scale space in float32, one image per thread: 46-72 bytes
-# per pixel of its first octave (the photo upsampled for first_octave -1) measured on 1024 x 683
-# and 4000 x 3000 photos (benchmarks/README.md, issue 35).
+# COLMAP's CPU SIFT holds an image's scale space in float32, one image per thread: per pixel of
+# its first octave (the photo upsampled for first_octave -1), 46 bytes measured on a 4000 x 3000
+# photo (2.3 GB) and 72 on a 1024 x 683 one (0.2 GB); the larger is the estimate.
 SIFT_BYTES_PER_PIXEL = 72
 EXTRACTION_MEMORY_GB = 4.0  # what the images extracted at once may take, by default
 
@@ -97,9 +97,8 @@ def extract_sift(image_dir: Path, names: list[str], options: pycolmap.FeatureExt
         bar = tqdm(total=len(names), desc="extract SIFT", unit="img", disable=not progress)
         for start in range(0, len(names), CHUNK):
             chunk = names[start:start + CHUNK]
-            largest = max((extraction_bytes(*sizes[n], options) for n in chunk if n in sizes), default=0) \
-                if sizes else 0
-            options.num_threads = extraction_threads(num_threads, largest, memory_gb) if largest else num_threads
+            largest = max((extraction_bytes(*sizes[n], options) for n in chunk if n in (sizes or {})), default=0)
+            options.num_threads = extraction_threads(num_threads, largest, memory_gb)
             pycolmap.extract_features(db_path, image_dir, image_names=chunk,
                                       camera_mode=pycolmap.CameraMode.PER_IMAGE,
                                       extraction_options=options, device=pycolmap.Device.cpu)

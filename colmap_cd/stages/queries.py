@@ -65,8 +65,8 @@ class QueryRecord:
 @dataclass
 class QueryBatchOptions(ExecutorOptions):
     """A batch's files and how its SIFT is extracted: here on ``num_threads`` threads (-1: as many
-    as ``num_workers``, 0 every core), or with ``executor`` dask one image per work unit on the
-    cluster's workers."""
+    as ``num_workers``, whose 0 is every core), or with ``executor`` dask a few images per work
+    unit on the cluster's workers."""
 
     images: Path = option(help="folder the query names are relative to", metavar="DIR")
     poses: Path = option(help="poses file 'name qw qx qy qz tx ty tz' (cam_from_world, hloc's format) or a "
@@ -230,11 +230,11 @@ def _add_queries(ws: Workspace, options: QueryBatchOptions) -> QueryBatchResult:
                         len(result.inferred_cameras))
 
         extraction = extraction_options_from_dict(json.loads(store.meta()["feature_extraction"]))
-        sizes = {e.name: (cameras[e.name][0].width, cameras[e.name][0].height) for e in new}
         names = [e.name for e in new]
         if options.executor == "dask":
             features = extract_sift_on(executor_for(options), images_dir, names, extraction, options.progress)
         else:
+            sizes = {e.name: (cameras[e.name][0].width, cameras[e.name][0].height) for e in new}
             # --workers bounds the threads unless --num-threads says how many.
             threads = options.num_threads if options.num_threads > 0 else options.num_workers or -1
             features = extract_sift(images_dir, names, extraction, threads, options.progress, sizes,
