@@ -111,16 +111,20 @@ def test_same_seed_same_dataset_through_the_command_line(street, tmp_path, capsy
     assert cli(["synth", str(again), "--seed", "0", "--size", "small", "--workers", "2", "--quiet"]) == 0
     # The counts are the street's own, not figures of one machine: the last bits of rendering
     # follow the CPU's SIMD, so another CPU draws a street with a few points more or fewer.
-    n_points = len(pycolmap.Reconstruction(street / "map" / "sparse" / "0").points3D)
-    n_changed = list(read_point_states(street / "gt" / "points3D_state.txt").values()).count("changed")
-    assert 12000 < n_points < 15000 and 1000 < n_changed < 2000
-    assert capsys.readouterr().out.startswith(
-        f"{again}: 48 map images, 186 queries, {n_points} 3D points ({n_changed} changed)")
+    out = capsys.readouterr().out
+    # Rendered and written inputs first: when they agree and the summary does not, COLMAP's
+    # part (extraction, matching, triangulation) is what differs.
     for sub in ("map/images", "queries/images", "localization/images", "gt/semantics", "gt/change_masks"):
         names = sorted(p.name for p in (street / sub).iterdir())
         assert names == sorted(p.name for p in (again / sub).iterdir())
         match, mismatch, errors = filecmp.cmpfiles(street / sub, again / sub, names, shallow=False)
         assert not mismatch and not errors, (sub, mismatch[:3])
+    # The counts are the street's own, not figures of one machine: the last bits of rendering
+    # follow the CPU's SIMD, so another CPU draws a street with a few points more or fewer.
+    n_points = len(pycolmap.Reconstruction(street / "map" / "sparse" / "0").points3D)
+    n_changed = list(read_point_states(street / "gt" / "points3D_state.txt").values()).count("changed")
+    assert 12000 < n_points < 15000 and 1000 < n_changed < 2000
+    assert out.startswith(f"{again}: 48 map images, 186 queries, {n_points} 3D points ({n_changed} changed)")
     for f in ("queries/poses.txt", "queries/intrinsics.txt", "localization/poses_true.txt",
               "gt/queries_poses_true.txt", "gt/points3D_state.txt", "gt/changes.json"):
         assert (street / f).read_bytes() == (again / f).read_bytes(), f

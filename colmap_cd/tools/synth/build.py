@@ -258,7 +258,9 @@ def _colmap_map(map_dir: Path, maps: list[cams.View], num_threads: int, seed: in
     sparse = map_dir / "sparse" / "0"
     sparse.mkdir(parents=True, exist_ok=True)
     options = pycolmap.IncrementalPipelineOptions()
-    options.num_threads = num_threads
+    # One thread: Ceres sums the bundle adjustment's cost over threads in whatever order they
+    # finish, so on a loaded machine two runs could keep a few points apart (0.7 s either way).
+    options.num_threads = 1
     options.random_seed = seed
     options.mapper.random_seed = seed
     options.triangulation.random_seed = seed
