@@ -79,6 +79,37 @@ def test_real_street_pairs_beat_image_differencing_and_all_changed():
     assert guided > detected + 0.1, (guided, detected)
 
 
+def _swap_f1(a, b, align):
+    """F1 of compare(A, B)'s mask against compare(B, A)'s warped into A, over the common area,
+    with both results."""
+    ab, ba = compare_images(a, b, align=align), compare_images(b, a, align=align)
+    h, w = a.shape[:2]
+    back = cv2.warpPerspective(ba.mask, ab.a_from_b, (w, h), flags=cv2.INTER_NEAREST)
+    common = cv2.warpPerspective(np.full(b.shape[:2], 255, np.uint8), ab.a_from_b, (w, h),
+                                 flags=cv2.INTER_NEAREST) > 0
+    return scores(confusion(ab.mask, back, common))["F1"], ab, back, common
+
+
+def test_the_same_masks_whichever_image_comes_first(street, aligned_street):
+    """A pair and its swap: each side's votes and segments are judged the same way round, and the
+    combined masks take both sides', so the two masks agree (F1 >= 0.9) and score alike."""
+    map_image, query_image, gt = _changed_pair(street, aligned_street)
+    a, b = cv2.imread(str(map_image)), cv2.imread(str(query_image))
+    f1, ab, back, common = _swap_f1(a, b, "auto")
+    assert ab.alignment in ("5dof", "8dof")
+    assert f1 >= 0.9, f1
+    one, other = (scores(confusion(gt, m, common))["F1"] for m in (ab.mask, back))
+    assert one > 0.7 and abs(one - other) < 0.03, (one, other)
+
+
+@pytest.mark.skipif(not TSUNAMI.is_dir(), reason="the TSUNAMI dev pairs are not beside the repository")
+def test_a_real_pair_gives_the_same_mask_whichever_image_comes_first():
+    path = sorted((TSUNAMI / "t0").glob("*.jpg"))[0]
+    a, b = cv2.imread(str(path)), cv2.imread(str(TSUNAMI / "t1" / path.name))
+    f1, ab, _, _ = _swap_f1(a, b, "identity")
+    assert ab.mask.any() and f1 >= 0.9, f1
+
+
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(street, tmp_path, capsys):
     images = sorted((street / "map" / "images").iterdir())
     corrupt = tmp_path / "corrupt.jpg"
