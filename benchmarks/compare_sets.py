@@ -51,20 +51,25 @@ GATE_M, GATE_RAD = 1.0, 0.2
 DIFF_THRESHOLDS = np.round(np.arange(0.0, 2.01, 0.1), 2)  # as compare_tsunami.py
 
 # name -> compare's options (DetectOptions fields) over compare's defaults; the first is the default.
-# The rows after the densities were measured with the density rule off, as they were tried.
+# The rows after it are issue 24's: segments judged by their own votes (BY_OWN_VOTES), the rows
+# after the densities with the density rule off, as they were tried.
+BY_OWN_VOTES = {"vote_blur_px": 0.0, "segment_change_ratio": 0.7, "guided_search_px": 4.0}
 CANDIDATES = {
-    "default (density 0.5)": {},
-    "density 0 (before)": {"segment_min_density": 0.0},
-    "density 0.25": {"segment_min_density": 0.25},
-    "density 0.75": {"segment_min_density": 0.75},
-    "density 1": {"segment_min_density": 1.0},
+    "default (votes smoothed 7 px, density 0.2, ratio 0.55, search 12 px)": {},
+    "the same, search 4 px": {"guided_search_px": 4.0},
+    "issue 24's default (own votes, density 0.5)": {**BY_OWN_VOTES, "segment_min_density": 0.5},
+    "density 0 (before issue 24)": {**BY_OWN_VOTES, "segment_min_density": 0.0},
+    "density 0.25": {**BY_OWN_VOTES, "segment_min_density": 0.25},
+    "density 0.75": {**BY_OWN_VOTES, "segment_min_density": 0.75},
+    "density 1": {**BY_OWN_VOTES, "segment_min_density": 1.0},
     "density 0, finer segments (scale 200, min 200 px)": {
-        "segment_min_density": 0.0,
+        **BY_OWN_VOTES, "segment_min_density": 0.0,
         "superpixels": SuperpixelOptions(felzenszwalb_scale=200, felzenszwalb_min_size=200)},
-    "density 0, segment ratio 0.8": {"segment_min_density": 0.0, "segment_change_ratio": 0.8},
-    "density 0, A's side only (no combined sides)": {"segment_min_density": 0.0, "combine_sides": False},
-    "density 0, no guided search (detect's)": {"segment_min_density": 0.0, "guided_search_px": 0.0},
-    "density 0, min votes 20": {"segment_min_density": 0.0, "min_segment_votes": 20},
+    "density 0, segment ratio 0.8": {**BY_OWN_VOTES, "segment_min_density": 0.0, "segment_change_ratio": 0.8},
+    "density 0, A's side only (no combined sides)": {**BY_OWN_VOTES, "segment_min_density": 0.0,
+                                                     "combine_sides": False},
+    "density 0, no guided search (detect's)": {**BY_OWN_VOTES, "segment_min_density": 0.0, "guided_search_px": 0.0},
+    "density 0, min votes 20": {**BY_OWN_VOTES, "segment_min_density": 0.0, "min_segment_votes": 20},
 }
 
 

@@ -147,3 +147,41 @@ def test_a_sparsely_voted_segment_is_not_judged_under_the_density_rule():
         area = changed_area((400, 300), points, changed, segments, DetectOptions(segment_min_density=density))
         assert area[:50, :50].all(), density
         assert area[100:, 100:].all() == wide_changes and area[100:, 100:].any() == wide_changes, density
+
+
+def test_smoothed_votes_judge_a_segment_by_the_votes_over_its_pixels():
+    """With vote_blur_px a segment is changed when the changed share of the smoothed votes,
+    averaged over its pixels, is above the ratio: a densely voted changed segment is; a wide one
+    with a few changed votes is not (its pixels far from them are sparse, so 0); a densely voted
+    segment whose votes are mostly unchanged is not either."""
+    from colmap_cd.kernel.change_masks import changed_area
+    from colmap_cd.kernel.pair_inputs import DetectOptions
+
+    segments = np.zeros((300, 400), np.int32)
+    segments[:60, :60], segments[:60, 300:360] = 1, 2
+    rng = np.random.default_rng(0)
+    wide = np.column_stack([rng.uniform(100, 400, 12), rng.uniform(80, 300, 12)])
+    changed_segment = np.column_stack([rng.uniform(0, 60, 60), rng.uniform(0, 60, 60)])
+    kept_segment = np.column_stack([rng.uniform(300, 360, 60), rng.uniform(0, 60, 60)])
+    points = np.vstack([wide, changed_segment, kept_segment])
+    changed = np.concatenate([np.ones(72, bool), np.arange(60) % 4 == 0])  # a quarter of the kept segment's
+    options = DetectOptions(vote_blur_px=7.0, segment_min_density=0.3, segment_change_ratio=0.55)
+    area = changed_area((400, 300), points, changed, segments, options)
+    assert area[:60, :60].all()
+    assert not area[:60, 300:360].any()
+    assert not area[100:, 100:].any()
+    # The segment's own counts (the rule without the blur) mark the wide segment: 12 of 12 changed.
+    assert changed_area((400, 300), points, changed, segments, DetectOptions(min_segment_votes=10))[100:, 100:].all()
+
+
+def test_segment_scales_are_numbers_from_the_command_line(street, tmp_path, capsys):
+    image = sorted((street / "map" / "images").iterdir())[0]
+    out = tmp_path / "mask.png"
+    code, _, err = _run(capsys, "compare", image, image, "--out", out, "--align", "identity",
+                        "--segment-scales", "100,1600", "--quiet")
+    assert code == 0, err
+    assert not cv2.imread(str(out), cv2.IMREAD_GRAYSCALE).any()
+    code, _, err = _run(capsys, "compare", image, image, "--out", tmp_path / "bad.png", "--align", "identity",
+                        "--segment-scales", "100,big", "--quiet")
+    assert code == 2 and "segment" in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "bad.png").exists()

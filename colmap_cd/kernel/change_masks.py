@@ -20,7 +20,9 @@ For each side of a pair (map image with H = map_from_query; query image with H^-
      keypoints warped into this image (a change seen only in the other image, such as new
      texture on what was a blank wall, has no keypoints here to vote for it);
   4. each visual segment with at least ``min_segment_votes`` votes is changed when the changed
-     share of its votes exceeds ``segment_change_ratio``. Without visual segments, disks of
+     share of its votes exceeds ``segment_change_ratio`` (with ``vote_blur_px``: when the mean
+     over its pixels of the votes' changed share, both smoothed, does; ``_smoothed_share``).
+     Without visual segments, disks of
      ``disk_radius_px`` around the changed votes are used. With ``structure_ncc`` a changed
      segment whose grey levels still correlate with the other image's is unchanged after all
      (``same_structure``: the light changed, not the surface);
@@ -202,9 +204,10 @@ def _votes(this: SideInputs, own: _Classified, warped: np.ndarray, other_states:
 
 
 def changed_area(size, points: np.ndarray, changed: np.ndarray, segments: np.ndarray | None,
-                 options: DetectOptions) -> np.ndarray:
+                 options: DetectOptions, more_segments: tuple = ()) -> np.ndarray:
     """(h, w) bool: the segments whose votes say changed (step 4); points (M, 2) pixels of this
-    image, changed (M,) bool. Without segments, disks around the changed votes."""
+    image, changed (M,) bool; more_segments: the image's segmentations at ``segment_scales``
+    (with ``vote_blur_px``). Without segments, disks around the changed votes."""
     w, h = size
     if segments is None:
         area = np.zeros((h, w), np.uint8)
@@ -214,6 +217,10 @@ def changed_area(size, points: np.ndarray, changed: np.ndarray, segments: np.nda
     rows, cols = _pixel_index(points, size)
     seg_ids = segments[rows, cols]
     n = int(segments.max()) + 1
+    if options.vote_blur_px > 0:
+        share = _smoothed_share(size, rows, cols, changed, seg_ids, segments, n, options)
+        return np.mean([segment_means(share, s) for s in (segments, *more_segments)], axis=0) > \
+            options.segment_change_ratio
     total = np.bincount(seg_ids, minlength=n)
     bad = np.bincount(seg_ids, weights=changed.astype(float), minlength=n)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -223,6 +230,36 @@ def changed_area(size, points: np.ndarray, changed: np.ndarray, segments: np.nda
         per_pixel = total.sum() / max(pixels[total > 0].sum(), 1)
         is_changed &= total >= options.segment_min_density * per_pixel * pixels
     return is_changed[segments]
+
+
+def _smoothed_share(size, rows: np.ndarray, cols: np.ndarray, changed: np.ndarray, seg_ids: np.ndarray,
+                    segments: np.ndarray, n: int, options: DetectOptions) -> np.ndarray:
+    """(h, w) float32: the votes' changed share at each pixel, both counts smoothed by a Gaussian
+    of ``vote_blur_px`` (votes at rows, cols; seg_ids their segments), 0 where the smoothed votes
+    per pixel are below ``segment_min_density`` times the image's (over the segments with votes).
+    Averaged over a segment's pixels (``segment_means``), a vote counts a few pixels around it, so
+    a segment's decision leans on its neighbours' votes near its border; a wide sparse segment (a
+    sky, a road) is mostly 0s and stays unchanged unless its votes cover it."""
+    w, h = size
+
+    def blurred(weights):
+        counts = np.zeros((h, w), np.float32)
+        np.add.at(counts, (rows, cols), weights)
+        return cv2.GaussianBlur(counts, (0, 0), options.vote_blur_px)
+    votes = blurred(np.ones(len(rows), np.float32))
+    changed_votes = blurred(changed.astype(np.float32))
+    pixels = np.bincount(segments.ravel(), minlength=n)
+    voted = np.bincount(seg_ids, minlength=n) > 0
+    per_pixel = len(rows) / max(int(pixels[voted].sum()), 1)
+    dense = votes >= options.segment_min_density * per_pixel
+    return np.where(dense, changed_votes / np.maximum(votes, 1e-12), 0.0).astype(np.float32)
+
+
+def segment_means(values: np.ndarray, segments: np.ndarray) -> np.ndarray:
+    """(h, w): each pixel's segment's mean of ``values`` (h, w) over its pixels."""
+    n = int(segments.max()) + 1
+    return (np.bincount(segments.ravel(), values.ravel(), n) / np.maximum(np.bincount(segments.ravel(), minlength=n),
+                                                                          1))[segments]
 
 
 def same_structure(gray: np.ndarray, other_here: np.ndarray, covered: np.ndarray, area: np.ndarray,
@@ -315,9 +352,10 @@ def detect_pair(map_image: SideInputs, query_image: SideInputs, map_from_query: 
         m.states[m.candidate & guided_m] = UNCHANGED
         q.states[q.candidate & guided_q] = UNCHANGED
     map_area = changed_area(map_image.size, *_votes(map_image, m, query_kp_in_map, q.states, options.cross_votes),
-                            map_image.segments, options)
+                            map_image.segments, options, map_image.more_segments)
     query_area = changed_area(query_image.size, *_votes(query_image, q, map_kp_in_query, m.states,
-                                                        options.cross_votes), query_image.segments, options)
+                                                        options.cross_votes), query_image.segments, options,
+                              query_image.more_segments)
     if options.structure_ncc > 0:
         map_area &= ~_same_structure_here(map_image, query_image, map_from_query, m.common, map_area, options)
         query_area &= ~_same_structure_here(query_image, map_image, query_from_map, q.common, query_area, options)

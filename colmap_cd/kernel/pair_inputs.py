@@ -39,6 +39,15 @@ class DetectOptions(StageOptions):
     # Clouds, glare and power lines give a sky a few changed keypoints over a wide segment.
     segment_min_density: float = option(0.0, "a segment is judged only when its votes per pixel are at least this "
                                         "share of the image's (over the segments with votes); 0: off")
+    # Without 3D points or semantics (compare), votes smoothed over a few pixels decide better
+    # than the segment's own counts (benchmarks/README.md, "Issue 36").
+    vote_blur_px: float = option(0.0, "segments judged by the changed share of the votes smoothed by a Gaussian of "
+                                 "this sigma, averaged over the segment's pixels (0 where the smoothed votes are "
+                                 "sparser than --segment-min-density times the image's); 0: by the segment's "
+                                 "own votes", unit="px")
+    segment_scales: tuple = option((), "with --vote-blur: the smoothed share is also averaged over the image's "
+                                   "Felzenszwalb segments at these scales (smallest segment: the scale, px), "
+                                   "and the means' mean decides", metavar="SCALE,SCALE,...")
     min_blob_px: int = option(400, "changed regions smaller than this are dropped", unit="px")
     max_hole_px: int = option(2000, "holes smaller than this in a changed region are filled", unit="px")
     disk_radius_px: int = option(20, "radius of the disk a changed keypoint marks without segments", unit="px")
@@ -107,6 +116,12 @@ class DetectOptions(StageOptions):
         self.require("min_segment_votes", self.min_segment_votes >= 1, "must be at least 1")
         self.require("segment_change_ratio", 0 <= self.segment_change_ratio < 1, "must be in [0, 1)")
         self.require("segment_min_density", self.segment_min_density >= 0, "must be at least 0")
+        self.require("vote_blur_px", self.vote_blur_px >= 0, "must be at least 0 (0: off)")
+        try:
+            self.segment_scales = tuple(float(v) for v in self.segment_scales)
+        except (TypeError, ValueError):
+            self.require("segment_scales", False, "must be numbers, e.g. 100,1600")
+        self.require("segment_scales", all(v > 0 for v in self.segment_scales), "must be positive")
         self.require("batch_size", self.batch_size >= 1, "must be at least 1")
         self.require("working_size", self.working_size == 0 or self.working_size >= 64, "must be 0 or at least 64")
         self.require("probe_search_px", self.probe_search_px > 0, "must be positive")
@@ -149,4 +164,6 @@ class SideInputs:
     # (w, h) of the photo when the side is judged at a working size (working_size.py): kp, size,
     # frames, rasters, lens and project are then the working frame's. None: the photo's own.
     photo_size: tuple | None = None
+    # (h, w) int32 segmentations at DetectOptions.segment_scales, from the same (working) image.
+    more_segments: tuple = ()
     centre: np.ndarray | None = None  # (3,) the camera's centre, world (map images)

@@ -30,7 +30,7 @@ from colmap_cd.kernel.lens import lenses_by_image
 from colmap_cd.kernel.pair_inputs import DetectOptions, SideInputs
 from colmap_cd.kernel.pose_probe import probe_options, probe_pair
 from colmap_cd.kernel.segmentation.semantic import excluded_ids, semantic_backend
-from colmap_cd.kernel.segmentation.visual import segment_backend
+from colmap_cd.kernel.segmentation.visual import segment_backend, segmentations_at
 from colmap_cd.kernel.working_size import homography_to_working, mask_to_photo, offset_to_photo, resized, to_working
 from colmap_cd.stages.executors import WorkerState
 from colmap_cd.stages.geometry_semantics import GeometrySemantics
@@ -157,7 +157,8 @@ class DetectWorker(WorkerState):
         image = resized(image, side.size)
         segments = self.segment_cache.get(image_id, lambda: self.segments.predict(image))
         gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
-        return replace(side, segments=segments, gray=gray)
+        more = segmentations_at(image, self.options.segment_scales, self.options.superpixels.felzenszwalb_sigma)
+        return replace(side, segments=segments, gray=gray, more_segments=more)
 
 
 def _project(cam_from_world: tuple, camera: pycolmap.Camera, xyz: np.ndarray) -> np.ndarray:

@@ -32,7 +32,7 @@ from colmap_cd.kernel.homography import warp_image
 from colmap_cd.kernel.keypoint_states import KeypointState
 from colmap_cd.kernel.pair_inputs import DetectOptions, SideInputs
 from colmap_cd.kernel.segmentation.semantic import excluded_ids, semantic_backend
-from colmap_cd.kernel.segmentation.visual import segment_backend
+from colmap_cd.kernel.segmentation.visual import segment_backend, segmentations_at
 from colmap_cd.kernel.working_size import homography_to_photo, mask_to_photo, resized, working_size_of
 from colmap_cd.options import Options, option, option_of
 
@@ -40,7 +40,8 @@ ALIGN_MODES = ("auto", "5dof", "8dof", "identity")
 # DetectOptions fields whose defaults differ for compare. Descriptors at the frames' own octaves:
 # with the search, TSUNAMI's F1 was 0.573 at 0 and 0.562 at detect's 0.5. The density was chosen
 # on the synthetic streets' seed 0 and the planted posters of fountain-P11 (compare_sets.py).
-COMPARE_DEFAULTS = {"guided_search_px": 4.0, "guided_octave_shift": 0.0, "segment_min_density": 0.5}
+COMPARE_DEFAULTS = {"guided_search_px": 12.0, "guided_octave_shift": 0.0, "vote_blur_px": 7.0,
+                    "segment_scales": (100.0, 1600.0), "segment_min_density": 0.2, "segment_change_ratio": 0.55}
 
 
 @dataclass
@@ -132,7 +133,8 @@ def compare_images(image_a: np.ndarray, image_b: np.ndarray, options: DetectOpti
             kp=keypoints[:, :2], desc=descriptors, has_3d=np.ones(n, bool), depth=np.full(n, np.inf),
             labels=resized(labels, size, labels=True) if labels is not None else None,
             segments=segments.predict(working), size=size, gray=cv2.cvtColor(working, cv2.COLOR_BGR2GRAY),
-            frames=keypoint_frames(keypoints), photo_size=photo_size if size != photo_size else None))
+            frames=keypoint_frames(keypoints), photo_size=photo_size if size != photo_size else None,
+            more_segments=segmentations_at(working, options.segment_scales, options.superpixels.felzenszwalb_sigma)))
     a, b = sides
     num_inliers = None
     if align == "identity":

@@ -83,6 +83,14 @@ class Superpixels:
         return slic(rgb, n_segments=o.slic_segments, compactness=o.slic_compactness, start_label=0).astype(np.int32)
 
 
+def segmentations_at(image: np.ndarray, scales: tuple, sigma: float) -> tuple:
+    """(h, w) int32 Felzenszwalb segments of a BGR image at each scale (DetectOptions.segment_scales),
+    its smallest segment as many pixels as the scale."""
+    from colmap_cd.kernel.segmentation.felzenszwalb import felzenszwalb
+    rgb = image[..., ::-1] if image.ndim == 3 else image
+    return tuple(felzenszwalb(rgb, scale, sigma, int(scale)) for scale in scales)
+
+
 class TorchScriptSegments:
     def __init__(self, path: Path, input_size: int = 512):
         from colmap_cd.kernel.torchscript import load_torchscript, model_spec
