@@ -44,10 +44,10 @@ CANDIDATES = {
     "issue 24's default (own votes, density 0.5, search 4 px)": {
         "vote_blur_px": 0.0, "segment_scales": (), "segment_min_density": 0.5, "segment_change_ratio": 0.7,
         "guided_search_px": 4.0},
+    "density 0.2, ratio 0.55": {"segment_min_density": 0.2, "segment_change_ratio": 0.55},
+    "density 0.5": {"segment_min_density": 0.5},
     "one segment scale (400)": {"segment_scales": ()},
     "search 4 px": {"guided_search_px": 4.0},
-    "ratio 0.6": {"segment_change_ratio": 0.6},
-    "density 0.3": {"segment_min_density": 0.3},
     "votes smoothed 10 px": {"vote_blur_px": 10.0},
 }
 

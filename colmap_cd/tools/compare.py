@@ -6,12 +6,14 @@ that are aligned already), and the QMCHANGE kernel (``change_masks.detect_pair``
 map's role and every keypoint treated as 3D-backed (no depth filter: there is no 3D). The result
 is A's combined change mask.
 
-Three defaults differ from detect's (``COMPARE_DEFAULTS``): the guided test searches 3 x 3
-positions 4 px apart, because one homography (or none) leaves off-plane structure a few pixels
-off, while detect places map keypoints by their 3D points; it samples descriptors at the frames'
-own octaves; and a segment is judged only where its votes are at least half as dense as the
-image's, because without semantics or 3D points a sky's or a bus's few changed keypoints would
-mark all of it. The figures behind them: benchmarks/README.md (``compare_sets.py``,
+Some defaults differ from detect's (``COMPARE_DEFAULTS``): the guided test searches 3 x 3
+positions 12 px apart, because one homography (or none) leaves off-plane structure off by
+pixels, while detect places map keypoints by their 3D points; it samples descriptors at the
+frames' own octaves; and a segment is judged by the votes smoothed over 7 px, their changed
+share averaged over its pixels at three segment scales and taken as 0 where the votes are
+sparse (``vote_blur_px``, ``segment_scales``, ``segment_min_density``), because without
+semantics or 3D points a sky's or a bus's few changed keypoints would mark all of a wide
+segment. The figures behind them: benchmarks/README.md (``compare_sets.py``,
 ``compare_tsunami.py``).
 """
 
@@ -38,10 +40,11 @@ from colmap_cd.options import Options, option, option_of
 
 ALIGN_MODES = ("auto", "5dof", "8dof", "identity")
 # DetectOptions fields whose defaults differ for compare. Descriptors at the frames' own octaves:
-# with the search, TSUNAMI's F1 was 0.573 at 0 and 0.562 at detect's 0.5. The density was chosen
-# on the synthetic streets' seed 0 and the planted posters of fountain-P11 (compare_sets.py).
+# with the search, TSUNAMI's F1 was 0.573 at 0 and 0.562 at detect's 0.5. The segment rule (votes
+# smoothed, three segment scales, density, ratio) and the search: TSUNAMI's even pairs, the
+# synthetic streets and the planted posters (compare_tsunami.py, compare_sets.py).
 COMPARE_DEFAULTS = {"guided_search_px": 12.0, "guided_octave_shift": 0.0, "vote_blur_px": 7.0,
-                    "segment_scales": (100.0, 1600.0), "segment_min_density": 0.2, "segment_change_ratio": 0.55}
+                    "segment_scales": (100.0, 1600.0), "segment_min_density": 0.3, "segment_change_ratio": 0.6}
 
 
 @dataclass
