@@ -13,8 +13,9 @@ frames' own octaves; and a segment is judged by the votes smoothed over 7 px, th
 share averaged over its pixels at three segment scales and taken as 0 where the votes are
 sparse (``vote_blur_px``, ``segment_scales``, ``segment_min_density``), because without
 semantics or 3D points a sky's or a bus's few changed keypoints would mark all of a wide
-segment. The figures behind them: benchmarks/README.md (``compare_sets.py``,
-``compare_tsunami.py``).
+segment. With a semantic backend (``--semantics``) the defaults are issue 24's
+(``COMPARE_DEFAULTS_WITH_SEMANTICS``): 4 px search, segments by their own votes, density 0.5.
+The figures behind them: benchmarks/README.md (``compare_sets.py``, ``compare_tsunami.py``).
 """
 
 from __future__ import annotations
@@ -45,6 +46,9 @@ ALIGN_MODES = ("auto", "5dof", "8dof", "identity")
 # synthetic streets and the planted posters (compare_tsunami.py, compare_sets.py).
 COMPARE_DEFAULTS = {"guided_search_px": 12.0, "guided_octave_shift": 0.0, "vote_blur_px": 7.0,
                     "segment_scales": (100.0, 1600.0), "segment_min_density": 0.3, "segment_change_ratio": 0.6}
+# With label maps the excluded classes keep skies and roads out and segments judged by their own
+# votes do better (the sample street's pairs with its label maps: F1 0.800 against 0.699).
+COMPARE_DEFAULTS_WITH_SEMANTICS = {"guided_search_px": 4.0, "guided_octave_shift": 0.0, "segment_min_density": 0.5}
 
 
 @dataclass
@@ -60,8 +64,10 @@ class CompareOptions(Options):
 
 
 def compare_options(**kw) -> DetectOptions:
-    """compare's kernel options: detect's defaults but COMPARE_DEFAULTS, then ``kw``."""
-    return DetectOptions(**{**COMPARE_DEFAULTS, **kw})
+    """compare's kernel options: detect's defaults but COMPARE_DEFAULTS (with a semantic backend in
+    ``kw``: COMPARE_DEFAULTS_WITH_SEMANTICS), then ``kw``."""
+    with_semantics = kw.get("semantics", "none") not in ("none", "", None)
+    return DetectOptions(**{**(COMPARE_DEFAULTS_WITH_SEMANTICS if with_semantics else COMPARE_DEFAULTS), **kw})
 
 
 @dataclass
