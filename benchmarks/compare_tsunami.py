@@ -109,10 +109,10 @@ def main(roots: list[Path], candidates: list[str], results: harness.Results):
                   F1_tuning=pooled(confusions, tuning), F1_held=pooled(confusions, held),
                   median_pair=float(np.median([scores(c)["F1"] for c in confusions])), s_per_pair=seconds)
 
-    by_candidate, default_masks = {}, None
+    by_candidate, candidate_seconds, default_masks = {}, {}, None
     for label in candidates:
         masks, confusions, seconds = run(compare_options(**CANDIDATES[label]))
-        by_candidate[label] = confusions
+        by_candidate[label], candidate_seconds[label] = confusions, seconds
         if label == "default":
             default_masks = masks
             add(methods, "method", "compare (default)", confusions, seconds)
@@ -129,9 +129,10 @@ def main(roots: list[Path], candidates: list[str], results: harness.Results):
     add(methods, "method", f"image differencing, threshold {best_t:g} tuned on these pairs", by_threshold[best_t])
     add(methods, "method", "every pixel changed", [confusion(gt, np.full_like(gt, 255)) for *_, gt in pairs])
 
-    table = results.table("candidates", [("candidate", "candidate", "{}")] + columns)
+    table = results.table("candidates", [("candidate", "candidate", "{}")] + columns
+                          + [("s_per_pair", "s/pair", "{:.2f}")])
     for label, confusions in by_candidate.items():
-        add(table, "candidate", label, confusions)
+        add(table, "candidate", label, confusions, candidate_seconds[label])
 
     held_out = results.table("held_out", [("protocol", "protocol", "{}"), ("chosen", "chosen", "{}"),
                                           ("F1", "F1 on the pairs not tuned on", "{:.3f}")])
@@ -170,4 +171,5 @@ if __name__ == "__main__":
     parser.add_argument("--candidates", nargs="+", default=list(CANDIDATES), choices=list(CANDIDATES),
                         help="the settings tried (default: all; the default first)")
     args = harness.parse(parser)
-    main(args.data, args.candidates, harness.Results(__file__, args))
+    roots, args.data = args.data, [str(root) for root in args.data]  # as the results file records them
+    main(roots, args.candidates, harness.Results(__file__, args))
