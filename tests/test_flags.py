@@ -64,8 +64,8 @@ def _changed(action, default):
         return [flag, "/tmp/elsewhere"]
     if flag in ("--from", "--pairs"):  # pairs files: one that is there
         return [flag, __file__]
-    if action.type is cli._comma_list:
-        return [flag, "sky"]
+    if action.type is cli._comma_list:  # class names, or numbers (--segment-scales)
+        return [flag, "250" if "SCALE" in str(action.metavar) else "sky"]
     return [flag, "a=b" if action.metavar == "LABEL=RESULTS" else "tcp://h:1" if "HOST" in str(action.metavar)
             else "torchscript:/tmp/m.pt" if flag == "--global" else "labels:/tmp" if action.metavar == "BACKEND"
             else "other"]

@@ -45,7 +45,7 @@ class DetectOptions(StageOptions):
                                  "this sigma, averaged over the segment's pixels (0 where the smoothed votes are "
                                  "sparser than --segment-min-density times the image's); 0: by the segment's "
                                  "own votes", unit="px")
-    segment_scales: tuple = option((), "with --vote-blur: the smoothed share is also averaged over the image's "
+    segment_scales: tuple = option((), "with --vote-blur-px: the smoothed share is also averaged over the image's "
                                    "Felzenszwalb segments at these scales (smallest segment: the scale, px), "
                                    "and the means' mean decides", metavar="SCALE,SCALE,...")
     min_blob_px: int = option(400, "changed regions smaller than this are dropped", unit="px")
