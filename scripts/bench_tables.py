@@ -141,9 +141,9 @@ def headline(r: Results) -> list[tuple[str, str, str]]:
          "each, 2 cores)", " / ".join(f"{stream[s]['per_query']:.2f} s" for s in ("fountain-P11", "castle-P30")), ""),
         ("`detect` per 640 × 480 pair from scratch (hard preset, 2 cores)",
          f"{speed['s_per_pair']:.3f} s ({speed['x_sift']:.1f} × one OpenCV SIFT extraction)", ""),
-        (f"TSUNAMI's real pairs, `compare` F1 on the 25 not tuned on (all 50: {default['F1']:.3f}; image "
-         f"differencing at its best threshold {differencing['F1_held']:.3f}, all changed "
-         f"{tsunami['every pixel changed']['F1_held']:.3f})", f"{default['F1_held']:.3f}", ""),
+        (f"TSUNAMI's real pairs, `compare` F1 on the 25 it was not tuned on (on them image differencing at its "
+         f"best threshold {differencing['F1_held']:.3f}, all changed {tsunami['every pixel changed']['F1_held']:.3f};"
+         f" all 50 pairs: {default['F1']:.3f})", f"{default['F1_held']:.3f}", ""),
     ]
 
 
