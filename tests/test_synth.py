@@ -109,8 +109,6 @@ def test_changed_points_lie_at_the_changes(street):
 def test_same_seed_same_dataset_through_the_command_line(street, tmp_path, capsys):
     again = tmp_path / "again"
     assert cli(["synth", str(again), "--seed", "0", "--size", "small", "--workers", "2", "--quiet"]) == 0
-    # The counts are the street's own, not figures of one machine: the last bits of rendering
-    # follow the CPU's SIMD, so another CPU draws a street with a few points more or fewer.
     out = capsys.readouterr().out
     # Rendered and written inputs first: when they agree and the summary does not, COLMAP's
     # part (extraction, matching, triangulation) is what differs.
