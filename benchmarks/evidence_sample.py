@@ -2,11 +2,12 @@
 paper's path through master masks.
 
     python benchmarks/evidence_sample.py [--seeds 0 1 2] [--presets default hard]
-        [--rebuilt facade modern] [--work DIR] [--workers N]
+        [--rebuilt facade modern] [--semantics labels geometry none] [--work DIR] [--workers N]
 
 For each preset, rebuilt facade (``synth --rebuilt``) and seed, builds the small street (kept
 in --work with its workspace, so a second run only scores), runs ``colmap-cd run`` on its query
-batch with the defaults and label-map semantics, as the demo does, and prints one row: pairs
+batch with the defaults and, for each ``--semantics`` (``labels``: the street's label maps, as
+the demo does; ``geometry``; ``none``: what users without label maps have), prints one row: pairs
 aligned and rejected, pair-mask F1 (map side) and master-mask F1 (full image), the changed 3D
 points' precision / recall of the fused states (``evidence``) and of the paper's path (a point
 changed when half its track is marked by a master mask or by propagation), and the recall of
@@ -45,11 +46,12 @@ from colmap_cd.tools.evaluate import evaluate_masks, evaluate_points, read_point
 from colmap_cd.tools.run import BatchOptions, run_batch
 
 
-def street_and_workspace(work: Path, preset: str, rebuilt: str, seed: int, workers: int,
+def street_and_workspace(work: Path, preset: str, rebuilt: str, seed: int, semantics: str, workers: int,
                          reuse: bool = False) -> tuple[Path, Workspace, float]:
     street = harness.sample_street(work / f"{preset}_{rebuilt}_{seed}", seed=seed, preset=preset, rebuilt=rebuilt,
                                    num_workers=workers)
-    ws = Workspace.at(work / f"{preset}_{rebuilt}_{seed}_ws")
+    ws = Workspace.at(work / (f"{preset}_{rebuilt}_{seed}_ws" if semantics == "labels"
+                              else f"{preset}_{rebuilt}_{seed}_{semantics}_ws"))
     if reuse and _ran(ws):  # only the evidence stage again, with this checkout's defaults
         started = time.perf_counter()
         evidence.main(ws, evidence.EvidenceOptions(progress=False))
@@ -59,9 +61,9 @@ def street_and_workspace(work: Path, preset: str, rebuilt: str, seed: int, worke
     shutil.copytree(street / "map", ws.root)
     q, gt = street / "queries", street / "gt"
     started = time.perf_counter()
+    backend = f"labels:{gt / 'semantics'}" if semantics == "labels" else semantics
     run_batch(ws, BatchOptions(images=q / "images", poses=q / "poses.txt", intrinsics=q / "intrinsics.txt",
-                               batch="sample", semantics=f"labels:{gt / 'semantics'}", num_workers=workers,
-                               progress=False))
+                               batch="sample", semantics=backend, num_workers=workers, progress=False))
     return street, ws, time.perf_counter() - started
 
 
@@ -136,13 +138,16 @@ def main() -> int:
     parser = harness.parser(__doc__, seeds=(0, 1, 2))
     parser.add_argument("--presets", nargs="+", default=["default", "hard"], help="(default: default hard)")
     parser.add_argument("--rebuilt", nargs="+", default=["facade", "modern"], help="(default: facade modern)")
+    parser.add_argument("--semantics", nargs="+", default=["labels"], choices=["labels", "geometry", "none"],
+                        help="label maps, geometry or none (default: labels)")
     parser.add_argument("--reuse", action="store_true", help="score the workspaces in --work as they are")
     return harness.main(__file__, parser, run)
 
 
 def run(args, work: Path, results: harness.Results) -> int:
     table = results.table("streets", [
-        ("preset", "preset", "{}"), ("rebuilt", "rebuilt", "{}"), ("seed", "seed", "{}"),
+        ("preset", "preset", "{}"), ("rebuilt", "rebuilt", "{}"), ("semantics", "semantics", "{}"),
+        ("seed", "seed", "{}"),
         ("aligned", "aligned / rejected", "{} / {}"), ("pair_F1", "pair F1", "{:.3f}"),
         ("master_F1", "master F1", "{:.3f}"), ("fused_PR", "fused P / R", "{:.3f} / {:.3f}"),
         ("paper_PR", "paper path P / R", "{:.3f} / {:.3f}"),
@@ -151,8 +156,9 @@ def run(args, work: Path, results: harness.Results) -> int:
     ok = True
     for preset in args.presets:
         for rebuilt in args.rebuilt:
-            for seed in args.seeds:
-                street, ws, seconds = street_and_workspace(work, preset, rebuilt, seed, args.workers, args.reuse)
+            for semantics, seed in ((m, seed) for m in args.semantics for seed in args.seeds):
+                street, ws, seconds = street_and_workspace(work, preset, rebuilt, seed, semantics, args.workers,
+                                                           args.reuse)
                 gt = street / "gt"
                 truth = read_point_states(gt / "points3D_state.txt")
                 scored = {p for p, s in truth.items() if s != "nuisance"}
@@ -171,7 +177,7 @@ def run(args, work: Path, results: harness.Results) -> int:
                              if masters else float("nan"))
                 same = fused_matches_brute_force(ws, geometry)
                 ok &= same
-                table.add(preset=preset, rebuilt=rebuilt, seed=seed,
+                table.add(preset=preset, rebuilt=rebuilt, semantics=semantics, seed=seed,
                           aligned=(status.count("detected"), status.count("rejected")), pair_F1=pair_f1,
                           master_F1=master_f1, fused_PR=(points["precision"], points["recall"]),
                           paper_PR=(paper_p, paper_r),

@@ -13,10 +13,11 @@ import pycolmap
 import pytest
 from helpers import sparse_checksums
 
-from colmap_cd.colmap.sift_view import associate
+from colmap_cd.colmap.sift_view import associate, extra_ties, stage_model_dir, untied_observations
 from colmap_cd.colmap.workspace import Workspace, init_workspace
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
+from colmap_cd.stages.detect import map_masks_of
 from colmap_cd.stages.evidence import EvidenceOptions, point_changes
 from colmap_cd.stages.evidence import main as evidence_main
 from colmap_cd.stages.export import ExportOptions
@@ -106,7 +107,8 @@ def test_a_map_on_orb_keypoints_finds_the_changed_points_of_its_own_model(orb_wo
         assert store.descriptor_shapes()[1][1] == 32  # ORB's, left as they were
         assert store.has_sift_view()
     precision, recall = _points(ws, ws.root / "gt_points3D_state.txt")
-    assert abs(precision - sift_figures[0]) <= 0.03 and abs(recall - sift_figures[1]) <= 0.03
+    # Its own points, its own ground truth: no worse than the SIFT map's by more than 0.03.
+    assert precision >= sift_figures[0] - 0.03 and recall >= sift_figures[1] - 0.03
     # export filters the map's own model: its ORB keypoints, its points.
     counts = export(ws, ExportOptions(output=str(tmp_path / "filtered"), progress=False))
     own = pycolmap.Reconstruction(ws.sparse)
@@ -115,6 +117,32 @@ def test_a_map_on_orb_keypoints_finds_the_changed_points_of_its_own_model(orb_wo
         {i: im.num_points2D() for i, im in own.images.items()}
     assert counts["points3D_removed"] > 0.5 * counts["points_changed"]
     assert set(filtered.point3D_ids()) <= set(own.point3D_ids())
+
+
+def test_observations_without_a_view_keypoint_are_judged_by_the_masks_over_them(orb_workspace):
+    """A 3D point no SIFT keypoint stands for, or lies near, in any of its images has no vote
+    of its own: the map-side masks of its images' aligned pairs judge it (one vote inside each,
+    none outside), as they judge the keypoints they cover."""
+    ws = orb_workspace
+    with Store(ws.database, readonly=True) as store:
+        untied = untied_observations(ws, store)
+        _, _, near_a_keypoint = extra_ties(store, untied)
+        view = pycolmap.Reconstruction(stage_model_dir(ws, store))
+        tied = {p for p, point in view.points3D.items() if point.track.length()}  # a view keypoint stands for it
+        covers = {}  # point -> map image -> aligned pairs whose map-side mask covers it
+        for image_id, xy, point_ids in untied:
+            for _, _, mask in map_masks_of(store, image_id):
+                inside = mask[xy[:, 1].astype(int), xy[:, 0].astype(int)] > 0
+                for p in point_ids[inside].tolist():
+                    covers.setdefault(p, {}).setdefault(image_id, 0)
+                    covers[p][image_id] += 1
+        rows = {r.point3D_id: r for r in point_changes(store)}
+    alone = set().union(*(set(p.tolist()) for _, _, p in untied)) - tied - set(near_a_keypoint.tolist())
+    # The default image cap counts 3 masks of one image; with the prior that makes it changed.
+    judged = [p for p in alone if max(covers.get(p, {0: 0}).values()) >= 3]
+    assert len(judged) >= 5
+    assert all(rows[p].source == "pairs" and rows[p].changed for p in judged)
+    assert all(p not in rows or rows[p].source != "pairs" for p in alone - set(covers))
 
 
 def test_a_run_that_replaces_results_reads_the_view_as_the_first(orb_workspace, copy_workspace):

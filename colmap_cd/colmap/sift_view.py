@@ -8,7 +8,8 @@ map's SIFT view: SIFT extracted from every registered map image with the options
 extracted with, each keypoint tied to the model's observation (a point2D with a 3D point) nearest
 to it, mutual nearest within ``ASSOCIATION_RADIUS_PX``. Its rows are cd_map_features; COLMAP's
 rows and the model are never changed. An observation no keypoint stands for takes the votes of the
-keypoint nearest to it within the same radius (``extra_ties``, read by ``evidence``).
+keypoint nearest to it within the same radius (``extra_ties``) and the masks of its image's
+aligned pairs (``untied_observations``; both read by ``evidence``).
 
 The stages read the view through ``Store.keypoints`` / ``Store.descriptors`` (the view's rows for
 its map images) and the view model (``stage_model_dir``): the workspace's model with each map
@@ -283,34 +284,44 @@ def view_model(model: pycolmap.Reconstruction, store: Store) -> pycolmap.Reconst
     return view
 
 
-def extra_ties(ws, store: Store, radius_px: float = ASSOCIATION_RADIUS_PX):
-    """The model's observations no view keypoint stands for, each with the view keypoint nearest
-    to it within ``radius_px`` in its image (which stands for another observation, or none):
-    (image_ids (E,), keypoint rows (E,), point3D_ids (E,)), or None without a view. Another
-    detector puts several observations beside one SIFT keypoint; a keypoint stands for one of
-    them, and what its votes say counts for the others too (``evidence``)."""
+def untied_observations(ws, store: Store):
+    """The model's observations no view keypoint stands for, per map image of the view:
+    [(image_id, xy (K, 2) float pixels, point3D_ids (K,) int64)], or None without a view."""
     point2D_idx = store.view_point2D_idx()
     if not point2D_idx:
         return None
-    from scipy.spatial import cKDTree
     # Its own cache folder: map_geometry keeps one model per folder, and the stages' is the view's.
     own = MapGeometry(map_geometry(Path(ws.root) / "cd_cache" / "input_model", ws.sparse).folder)
     registered = set(np.asarray(own.image_ids).tolist())
-    images, rows, points = [], [], []
+    out = []
     for image_id in sorted(point2D_idx):
         if image_id not in registered:
             continue
         stands_for = point2D_idx[image_id]
         _, xy, ids, _ = own.image(image_id)
         untied = np.setdiff1d(np.nonzero(ids >= 0)[0], stands_for[stands_for >= 0])
+        if len(untied):
+            out.append((image_id, np.asarray(xy[untied], np.float64), ids[untied].astype(np.int64)))
+    return out
+
+
+def extra_ties(store: Store, untied, radius_px: float = ASSOCIATION_RADIUS_PX):
+    """Each of the ``untied`` observations (``untied_observations``) with the view keypoint
+    nearest to it within ``radius_px`` in its image (which stands for another observation, or
+    none): (image_ids (E,), keypoint rows (E,), point3D_ids (E,)). Another detector puts several
+    observations beside one SIFT keypoint; a keypoint stands for one of them, and what its votes
+    say counts for the others too (``evidence``)."""
+    from scipy.spatial import cKDTree
+    images, rows, points = [], [], []
+    for image_id, xy, point_ids in untied:
         keypoints = store.keypoints(image_id)[:, :2]
-        if not len(untied) or not len(keypoints):
+        if not len(keypoints):
             continue
-        distance, nearest = cKDTree(keypoints).query(xy[untied], distance_upper_bound=radius_px)
+        distance, nearest = cKDTree(keypoints).query(xy, distance_upper_bound=radius_px)
         near = np.isfinite(distance)
         images.append(np.full(int(near.sum()), image_id, np.int64))
         rows.append(nearest[near].astype(np.int64))
-        points.append(ids[untied[near]].astype(np.int64))
+        points.append(point_ids[near])
     if not images:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
     return np.concatenate(images), np.concatenate(rows), np.concatenate(points)

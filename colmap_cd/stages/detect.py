@@ -307,6 +307,16 @@ def pair_masks(store: Store, side: str) -> list[PairMask]:
             for r in rows]
 
 
+def map_masks_of(store: Store, map_image_id: int) -> list[tuple[int, str, np.ndarray]]:
+    """(pair_id, its query's batch, (h, w) uint8 0/255 map-side mask) of one map image's
+    detected pairs, by pair id."""
+    rows = store.conn.execute(
+        "SELECT m.pair_id, q.batch, m.mask FROM cd_pair_masks m JOIN cd_pairs p USING (pair_id)"
+        " JOIN cd_queries q ON q.image_id = p.query_image_id"
+        " WHERE m.side = 'map' AND p.map_image_id = ? ORDER BY m.pair_id", (int(map_image_id),)).fetchall()
+    return [(r[0], r[1], decode_image(r[2])) for r in rows]
+
+
 def pair_mask(store: Store, pair_id: int, side: str) -> np.ndarray | None:
     """(h, w) uint8 0/255 mask of one side of a detected pair, or None."""
     row = store.conn.execute("SELECT mask FROM cd_pair_masks WHERE pair_id = ? AND side = ?",

@@ -45,6 +45,11 @@ it outnumber the aligned pairs that see it unchanged by three, one map image cou
 at most. Every batch's capped sum is kept in ``cd_point_evidence``; ``--drop-batch NAME``
 recomputes the states without the named batches' votes.
 
+On a map whose features are not SIFT (its SIFT view, colmap/sift_view.py) some of a point's
+observations have no view keypoint of their own: each takes the votes of the view keypoint
+nearest to it (``with_extra_ties``) and a vote inside the mask of every aligned pair of its image
+whose map-side mask covers it (``with_mask_votes``).
+
 A point no query judged (hidden behind a parked car in every query, or its votes too weak
 either way) takes the evidence around it: with at least ``min_neighbours`` judged points within
 ``neighbour_radius_m`` (the paper's 1 m search radius), its log-odds is the prior plus their mean
@@ -67,11 +72,12 @@ from typing import Iterator, NamedTuple
 import numpy as np
 
 from colmap_cd.colmap.map_geometry import MapGeometry, keypoint_images, map_geometry
-from colmap_cd.colmap.sift_view import extra_ties, stage_model_dir
+from colmap_cd.colmap.sift_view import extra_ties, stage_model_dir, untied_observations
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
 from colmap_cd.options import Options, StageOptions, option
+from colmap_cd.stages.detect import map_masks_of
 from colmap_cd.stages.stage import require_stage, rows_digest, run_stage
 
 log = logging.getLogger(__name__)
@@ -306,7 +312,7 @@ def significant_images(ws: Workspace, model_dir: Path, changed_points,
 
 
 def inputs_digest(store: Store) -> str:
-    """What evidence reads besides the model: the votes, the batches and the observation marks."""
+    """What evidence reads besides the model: the votes, the masks, the batches and the observation marks."""
     return rows_digest(evidence_inputs_summary(store))
 
 
@@ -331,9 +337,10 @@ def main(ws: Workspace, options: EvidenceOptions) -> dict:
         geometry = MapGeometry(map_geometry(ws.root / "cd_cache", model_dir).folder)
         votes = judged_votes(store)
         points = vote_points(geometry, votes["map_image_id"], votes["point2D_idx"])
-        extra = extra_ties(ws, store)
-        if extra is not None:  # a SIFT view: a keypoint's votes count for the observations beside it too
-            votes, points = with_extra_ties(votes, points, *extra)
+        untied = untied_observations(ws, store)
+        if untied is not None:  # a SIFT view: a keypoint's votes count for the observations beside it too
+            votes, points = with_extra_ties(votes, points, *extra_ties(store, untied))
+            votes, points = with_mask_votes(votes, points, store, untied)
         llr = options.vote_llrs()[vote_kinds(votes["changed"], votes["in_mask"], votes["probe"])]
         has = points >= 0
         fused_all = fuse(points[has], votes["map_image_id"][has], votes["batch"][has], llr[has], votes["changed"][has],
@@ -452,6 +459,35 @@ def with_extra_ties(votes: dict[str, np.ndarray], points: np.ndarray, image_ids:
             np.concatenate([points, added]))
 
 
+def with_mask_votes(votes: dict[str, np.ndarray], points: np.ndarray, store: Store,
+                    untied) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """``votes`` and their ``points`` (V,) with a vote of each aligned pair for each of its map
+    image's ``untied`` observations (sift_view.untied_observations) its map-side mask covers:
+    changed, inside the mask, no keypoint (point2D_idx -1); after the others. The mask is the
+    pair's decision over the observation's segment, which is what a vote inside it counts for;
+    outside it, with no test of its own, the observation gets no vote."""
+    batch_index = {b: i for i, b in enumerate(store.batches())}
+    pair_ids, image_ids, batches, added = [], [], [], []
+    for image_id, xy, point_ids in untied:
+        for pair_id, batch, mask in map_masks_of(store, image_id):
+            h, w = mask.shape
+            cols = np.clip(np.floor(xy[:, 0]).astype(np.int64), 0, w - 1)
+            rows = np.clip(np.floor(xy[:, 1]).astype(np.int64), 0, h - 1)
+            covered = point_ids[mask[rows, cols] > 0]
+            pair_ids.append(np.full(len(covered), pair_id, np.int64))
+            image_ids.append(np.full(len(covered), image_id, np.int64))
+            batches.append(np.full(len(covered), batch_index[batch], np.int64))
+            added.append(covered)
+    if not added:
+        return votes, points
+    n = sum(map(len, added))
+    extra = {"pair_id": np.concatenate(pair_ids), "map_image_id": np.concatenate(image_ids),
+             "point2D_idx": np.full(n, -1, np.int64), "changed": np.ones(n, bool), "in_mask": np.ones(n, bool),
+             "probe": np.zeros(n, bool), "batch": np.concatenate(batches)}
+    return ({name: np.concatenate([column, extra[name]]) for name, column in votes.items()},
+            np.concatenate([points, *added]))
+
+
 def judged_votes(store: Store) -> dict[str, np.ndarray]:
     """Every changed or unchanged vote, as arrays of one length V: pair_id, map_image_id,
     point2D_idx, changed (bool), in_mask (bool), probe (bool: of a rejected pair) and batch
@@ -471,11 +507,15 @@ def judged_votes(store: Store) -> dict[str, np.ndarray]:
 
 
 def evidence_inputs_summary(store: Store) -> list[tuple]:
-    """Rows that change whenever evidence's inputs do: the judged votes per pair, the
-    batches, the observation marks per image and source, and the count of invalidations."""
+    """Rows that change whenever evidence's inputs do: the judged votes per pair, the map-side
+    masks, the batches, the observation marks per image and source, and the count of
+    invalidations."""
     rows = store.conn.execute(
         "SELECT 'votes', pair_id, count(*), sum(state = 'changed'), sum(coalesce(in_mask, -1)), sum(point2D_idx)"
         " FROM cd_feature_votes WHERE state != 'ignored' GROUP BY pair_id ORDER BY pair_id").fetchall()
+    # A map without SIFT of its own also reads the map-side masks (with_mask_votes).
+    rows += store.conn.execute("SELECT 'masks', pair_id, changed_fraction, length(mask) FROM cd_pair_masks"
+                               " WHERE side = 'map' ORDER BY pair_id").fetchall()
     rows += store.conn.execute("SELECT 'batch', batch, count(*), min(image_id) FROM cd_queries GROUP BY batch"
                                " ORDER BY batch").fetchall()
     rows += store.conn.execute("SELECT 'marks', image_id, source, count(*) FROM cd_observation_changes"
