@@ -338,7 +338,7 @@ def main(ws: Workspace, options: EvidenceOptions) -> dict:
         votes = judged_votes(store)
         points = vote_points(geometry, votes["map_image_id"], votes["point2D_idx"])
         untied = untied_observations(ws, store)
-        if untied is not None:  # a SIFT view: a keypoint's votes count for the observations beside it too
+        if untied is not None:  # a SIFT view: votes for the observations no keypoint stands for
             votes, points = with_extra_ties(votes, points, *extra_ties(store, untied))
             votes, points = with_mask_votes(votes, points, store, untied)
         llr = options.vote_llrs()[vote_kinds(votes["changed"], votes["in_mask"], votes["probe"])]
