@@ -16,8 +16,11 @@ as a user with COLMAP's command line would:
 3. **A planted change**: a poster on the plane of the map's points that the most queries see
    (RANSAC), upright in the cameras' frame, rendered into every query through its true camera.
    A map point within 5 cm of the plane and inside the poster is changed; within 10 % of the
-   poster's size outside it, or inside its prism off the plane, nuisance; every other point
-   unchanged (``gt/points3D_state.txt``).
+   poster's size outside it, or inside its prism off the plane, nuisance; a point most of whose
+   observations lie on a vehicle that moves between the map photos (castle-P30's tractor, boxes
+   drawn by hand in ``annotations/<set>_tractor.txt``) nuisance, as the streets' moved cars;
+   every other point unchanged (``gt/points3D_state.txt``). The row gives the precision with
+   those points counted unchanged too.
 4. **A parked car**, for the unchanged batch: the side of a car in front of the wall beside the
    poster, in one query only (a transient object, not a change of the map).
 5. ``colmap-cd run`` on the batch with the posters and, in a copy of the map workspace, on the
@@ -69,6 +72,7 @@ DATA = Path(os.environ.get("STRECHA_DEV", harness.SHARED_DATA / "strecha_dev"))
 SIZE = (1024, 683)  # the photos' size in the data set
 ORIGINAL_WIDTH = 3072
 PLANE_TOLERANCE_M = 0.05
+ANNOTATIONS = Path(__file__).resolve().parent / "annotations"
 
 
 @dataclass
@@ -257,15 +261,41 @@ def hidden_points(model: pycolmap.Reconstruction, car: Poster, camera: TrueCamer
     return set(ids[inside].tolist())
 
 
-def point_states(model: pycolmap.Reconstruction, poster: Poster) -> dict[int, str]:
+def point_states(model: pycolmap.Reconstruction, poster: Poster, vehicle: dict[str, tuple] | None = None
+                 ) -> dict[int, str]:
     """changed: on the poster (within 5 cm of its plane); nuisance: within 10 % of its size
-    around it, or in its prism off the plane; unchanged: the rest."""
+    around it, or in its prism off the plane, or more than half of its observations inside the
+    ``vehicle``'s box of their photo (photo name -> x0, y0, x1, y1 pixels); unchanged: the rest."""
     ids = np.array(sorted(model.points3D), np.int64)
     s, t, dist = poster.plane_coords(np.array([model.points3D[i].xyz for i in ids]))
     inside = (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
     near = (s >= -0.1) & (s <= 1.1) & (t >= -0.1) & (t <= 1.1)
     states = np.where(inside & (np.abs(dist) < PLANE_TOLERANCE_M), "changed", np.where(near, "nuisance", "unchanged"))
+    if vehicle:
+        on = np.array([vehicle_share(model, model.points3D[i], vehicle) > 0.5 for i in ids])
+        states = np.where(on & (states == "unchanged"), "nuisance", states)
     return dict(zip(ids.tolist(), states.tolist()))
+
+
+def vehicle_share(model: pycolmap.Reconstruction, point: pycolmap.Point3D, vehicle: dict[str, tuple]) -> float:
+    """The share of a point's observations inside the vehicle's box of their photo."""
+    inside = 0
+    for element in point.track.elements:
+        image = model.images[element.image_id]
+        x, y = image.points2D[element.point2D_idx].xy
+        x0, y0, x1, y1 = vehicle.get(image.name, (0, 0, -1, -1))
+        inside += x0 <= x <= x1 and y0 <= y <= y1
+    return inside / point.track.length()
+
+
+def read_vehicle(name: str) -> dict[str, tuple]:
+    """The moving vehicle's boxes in a set's photos (``annotations/<set>_tractor.txt``: photo
+    x0 y0 x1 y1 a line, pixels of the 1024 x 683 photos), none when the set has no such file."""
+    path = ANNOTATIONS / f"{name}_tractor.txt"
+    if not path.is_file():
+        return {}
+    lines = [line.split() for line in path.read_text().splitlines() if line.strip() and not line.startswith("#")]
+    return {photo: tuple(map(float, box)) for photo, *box in lines}
 
 
 def run_batch(ws_root: Path, images: Path, poses: Path, intrinsics: Path, batch: str, config: Path | None) -> float:
@@ -336,9 +366,14 @@ def one_set(data: Path, name: str, work: Path, query_every: int, config: Path | 
     rng = np.random.default_rng(0)
     poster = plant_poster(model, {n: cameras[n] for n in query_names}, rng)
     (root / "gt").mkdir()
-    states = point_states(model, poster)
+    states = point_states(model, poster, read_vehicle(name))
     (root / "gt" / "points3D_state.txt").write_text("".join(f"{p} {s}\n" for p, s in states.items()))
+    # The same without the vehicle: its points counted unchanged.
+    counted = point_states(model, poster)
+    (root / "gt" / "points3D_state_vehicle_unchanged.txt").write_text(
+        "".join(f"{p} {s}\n" for p, s in counted.items()))
     row["changed_points"] = sum(s == "changed" for s in states.values())
+    row["vehicle_points"] = sum(s == "nuisance" and counted[p] == "unchanged" for p, s in states.items())
     transient = plant_transient(poster, {n: cameras[n] for n in query_names}, rng)
     hidden = hidden_points(model, *transient[:1], cameras[transient[1]]) if transient else set()
     hidden = {p for p in hidden if states[p] == "unchanged"}
@@ -380,6 +415,8 @@ def one_set(data: Path, name: str, work: Path, query_every: int, config: Path | 
     row["run_peak_mb"] = PEAK_MB.get("run", float("nan"))
     scores = evaluate_points(ws, root / "gt" / "points3D_state.txt")["all"]
     row.update(precision=scores["precision"], recall=scores["recall"], f1=scores["F1"])
+    row["precision_vehicle_unchanged"] = evaluate_points(
+        ws, root / "gt" / "points3D_state_vehicle_unchanged.txt")["all"]["precision"]
     # Nothing of the map changed; one query has a parked car in front of the wall.
     run_batch(clean_root, with_car / "images", root / "vps_localized.txt", root / "intrinsics.txt", "unchanged",
               config)
@@ -387,6 +424,8 @@ def one_set(data: Path, name: str, work: Path, query_every: int, config: Path | 
         marked = {r.point3D_id for r in point_changes(s, changed_only=True)}
     scored = [p for p, state in states.items() if state != "nuisance"]
     row["unchanged_marked"] = len(marked & set(scored)) / len(scored)
+    scored = [p for p, state in counted.items() if state != "nuisance"]
+    row["unchanged_marked_vehicle_unchanged"] = len(marked & set(scored)) / len(scored)
     row["car_marked"] = len(marked & hidden) / len(hidden) if hidden else float("nan")
     return row
 
@@ -418,7 +457,9 @@ def main() -> int:
         ("set", "set", "{}"), ("photos", "photos map / queries (registered)", "{} / {} ({})"),
         ("localised", "localised, VPS error", "{}, {:.1f} cm"), ("pairs", "pairs / aligned", "{} / {}"),
         ("changed", "changed points (GT)", "{}"), ("PRF", "P / R / F1", "{:.3f} / {:.3f} / {:.3f}"),
-        ("unchanged_marked", "unchanged photos: points marked", "{:.2f} %"), ("map_s", "map s", "{:.0f}"),
+        ("unchanged_marked", "unchanged photos: points marked", "{:.2f} %"),
+        ("vehicle", "the tractor's points (nuisance): counted unchanged, P / marked", "{} : {:.3f} / {:.2f} %"),
+        ("map_s", "map s", "{:.0f}"),
         ("localize_s", "localize s/query", "{:.1f}"), ("run_s", "run s", "{:.0f}"),
         ("stage_s", "ingest / align / detect s", "{:.0f} / {:.0f} / {:.0f}"), ("peak_mb", "run peak MB", "{:.0f}"),
         ("car", "car: points behind it marked", "{:.1f} % of {}")])
@@ -430,7 +471,9 @@ def main() -> int:
         table.add(set=r["set"], photos=(r["map"], r["queries"], r["registered"]),
                   localised=(r["localized"], 100 * r["vps_error_m"]), pairs=(r["pairs"], r["aligned"]),
                   changed=r["changed_points"], PRF=(r["precision"], r["recall"], r["f1"]),
-                  unchanged_marked=100 * r["unchanged_marked"], map_s=r["map_s"],
+                  unchanged_marked=100 * r["unchanged_marked"],
+                  vehicle=(r["vehicle_points"], r["precision_vehicle_unchanged"],
+                           100 * r["unchanged_marked_vehicle_unchanged"]), map_s=r["map_s"],
                   localize_s=r["localize_s_per_query"], run_s=r["run_s"],
                   stage_s=(stages["ingest"], stages.get("align", 0), stages.get("detect", 0)),
                   peak_mb=r["run_peak_mb"], car=(100 * r["car_marked"], r["car_points"]))
