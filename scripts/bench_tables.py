@@ -126,7 +126,8 @@ def headline(r: Results) -> list[tuple[str, str, str]]:
         ("the same on the hard preset (shadows, phones)", hard[0], f"{hard[1]}, {hard[2]}"),
         ("the same on a map whose 3D points hang on ORB keypoints (init's SIFT view of it)", orb[0],
          f"{orb[1]}, {orb[2]}"),
-        ("real photos (Strecha's fountain-P11 / castle-P30, a COLMAP 3.8 map, a planted poster): changed points F1",
+        ("real photos (Strecha's fountain-P11 / castle-P30, a COLMAP 3.8 map, a planted poster; castle's moving "
+         "tractor left out): changed points F1",
          " / ".join(f"{real[s]['PRF'][2]:.3f}" for s in ("fountain-P11", "castle-P30")), ""),
         ("3D points removed by `export` (the changed ones)", f"{update[0]['removed'][2]:.1f} %",
          " / ".join(f"{update[s]['removed'][2]:.1f} %" for s in (1, 2))),

@@ -71,3 +71,27 @@ def test_tables_are_written_from_the_files_and_a_hand_edit_is_found(on_path, tmp
     assert bench_tables.rewrite(written, files) == written  # what --check compares
     with pytest.raises(SystemExit, match="no such results file"):
         bench_tables.rewrite("<!-- results: nosuch.json t -->\n<!-- /results -->\n", files)
+
+
+def test_real_photos_leaves_out_the_points_mostly_on_castles_tractor(on_path):
+    import numpy as np
+    import pycolmap
+    import real_photos
+    boxes = real_photos.read_vehicle("castle-P30")
+    queries = {f"{i:04d}.jpg" for i in range(1, 30, 3)}  # real_photos' every third photo from the second
+    assert len(boxes) == 19 and not set(boxes) & queries
+    assert all(0 <= x0 < x1 <= 1024 and 0 <= y0 < y1 <= 683 for x0, y0, x1, y1 in boxes.values())
+    assert real_photos.read_vehicle("fountain-P11") == {}
+    # A point seen in three map photos: on the tractor in 0002 and 0003 (their boxes), not in 0005.
+    model = pycolmap.Reconstruction()
+    model.add_camera_with_trivial_rig(pycolmap.Camera.create_from_model_name(1, "SIMPLE_PINHOLE", 500.0, 1024, 683))
+    track = pycolmap.Track()
+    for image_id, (name, xy) in enumerate((("0002.jpg", (500, 500)), ("0003.jpg", (700, 500)),
+                                           ("0005.jpg", (100, 100))), start=1):
+        model.add_image_with_trivial_frame(pycolmap.Image(name=name, camera_id=1, image_id=image_id,
+                                                          points2D=[pycolmap.Point2D(np.array(xy, float))]),
+                                           pycolmap.Rigid3d())
+        track.add_element(image_id, 0)
+    point = model.points3D[model.add_point3D(np.array([0.0, 0.0, 5.0]), track)]
+    assert real_photos.vehicle_share(model, point, boxes) == 2 / 3
+    assert real_photos.vehicle_share(model, point, {}) == 0
