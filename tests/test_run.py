@@ -50,7 +50,8 @@ def test_a_small_first_batch_runs_every_stage(map_copy, query_subset, street, tm
     assert cli(["init", str(ws), "--quiet"]) == 0
     images, poses, intrinsics = query_subset(6)
     argv = ["run", str(ws), "--images", str(images), "--poses", str(poses), "--intrinsics", str(intrinsics),
-            "--semantics", f"labels:{street / 'gt' / 'semantics'}", "--batch", "first", "--workers", "1", "--quiet"]
+            "--semantics", f"labels:{street / 'gt' / 'semantics'}", "--batch", "first", "--workers", "1", "--quiet",
+            "--num-threads", "1", "--extraction-memory-gb", "2"]
     assert cli(argv) == 0
     out = capsys.readouterr().out
     assert "batch first: 6 queries" in out and " 0 master masks" in out and "| evidence |" in out
@@ -64,6 +65,17 @@ def test_a_small_first_batch_runs_every_stage(map_copy, query_subset, street, tm
     aggregate_runs = [r for r in runs if r["stage"] == "aggregate"]
     assert [r["options"]["min_pairs"] for r in aggregate_runs] == [20, 1]
     assert all(r["status"] == "finished" for r in runs)
+
+
+def test_a_bad_extraction_option_stops_run_before_any_work(map_copy, query_subset, capsys):
+    ws = map_copy.root
+    images, poses, intrinsics = query_subset(2)
+    assert cli(["run", str(ws), "--images", str(images), "--poses", str(poses), "--intrinsics", str(intrinsics),
+                "--extraction-memory-gb", "0", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--extraction-memory-gb must be positive" in err, err
+    with Store(ws / "database.db", readonly=True) as store:
+        assert store.schema_version() is None  # not even initialised
 
 
 def test_rerunning_a_batch_changes_nothing(propagated_street, copy_workspace, street):

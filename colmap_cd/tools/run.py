@@ -35,6 +35,8 @@ class BatchOptions(ExecutorOptions):
     poses: Path = option_of(QueryBatchOptions, "poses")
     intrinsics: Path | None = option_of(QueryBatchOptions, "intrinsics")
     batch: str | None = option_of(QueryBatchOptions, "batch")
+    num_threads: int = option_of(QueryBatchOptions, "num_threads")
+    extraction_memory_gb: float = option_of(QueryBatchOptions, "extraction_memory_gb")
     config: Path | None = option(None, "stage options, a table per stage with the flags as keys: [align] "
                                  "min-inliers = 80", metavar="FILE.toml")
     semantics: str | None = option(None, "detect's semantic backend (overrides [detect] semantics): none, geometry, "
@@ -73,6 +75,9 @@ def _run_batch(ws: Workspace, options: BatchOptions, before_stage=None) -> dict:
         if out:
             check_output_folder(out, options.overwrite)
 
+    ingest = QueryBatchOptions(options.images, options.poses, options.intrinsics, options.batch,
+                               num_threads=options.num_threads, extraction_memory_gb=options.extraction_memory_gb,
+                               progress=options.progress, **executor)
     stages = {}
     with Store(ws.database, readonly=True) as s:
         initialised = s.schema_version() is not None
@@ -83,8 +88,7 @@ def _run_batch(ws: Workspace, options: BatchOptions, before_stage=None) -> dict:
                  ws.root, summary["map_images"], summary["points3D"])
         stages["init"] = ({"map_images": summary["map_images"]}, time.perf_counter() - started)
     started = time.perf_counter()
-    result = add_queries(ws, QueryBatchOptions(options.images, options.poses, options.intrinsics, options.batch,
-                                               progress=options.progress, **executor))
+    result = add_queries(ws, ingest)
     stages["queries add"] = ({"added": len(result.added), "skipped": len(result.skipped)},
                              time.perf_counter() - started)
     for s in order:

@@ -35,7 +35,7 @@ from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
 from colmap_cd.formats import validate_image_name
-from colmap_cd.options import ExecutorOptions, Options, option
+from colmap_cd.options import ExecutorOptions, Options, option, option_of
 from colmap_cd.tools.run import BatchOptions, run_batch
 
 log = logging.getLogger(__name__)
@@ -61,6 +61,8 @@ class WatchOptions(ExecutorOptions):
     interval_s: float = option(10.0, "between looks at the inbox", unit="s", flag="--interval")
     config: Path | None = option(None, "run's options, a table per stage", metavar="FILE.toml")
     semantics: str | None = option(None, "detect's semantics for every batch", metavar="BACKEND")
+    num_threads: int = option_of(BatchOptions, "num_threads")
+    extraction_memory_gb: float = option_of(BatchOptions, "extraction_memory_gb")
     release_every: int = option(0, "release a map version after every N batches; 0: not by count", metavar="N")
     release_when_changed: float = option(0.0, "release when this share of the map's 3D points would change against "
                                          "the current version; 0: off", metavar="FRACTION")
@@ -167,6 +169,8 @@ def _process(ws: Workspace, inbox: Path, folder: Path, options: WatchOptions, ch
         result = run_batch(ws, BatchOptions(images=_kept_images(ws, folder), poses=folder / "poses.txt",
                                             intrinsics=intrinsics if intrinsics.is_file() else None, batch=name,
                                             config=options.config, semantics=options.semantics,
+                                            num_threads=options.num_threads,
+                                            extraction_memory_gb=options.extraction_memory_gb,
                                             num_workers=options.num_workers, executor=options.executor,
                                             scheduler=options.scheduler, progress=options.progress),
                            before_stage=check_stop)
