@@ -67,7 +67,7 @@ def test_a_small_first_batch_runs_every_stage(map_copy, query_subset, street, tm
     assert all(r["status"] == "finished" for r in runs)
 
 
-def test_a_bad_extraction_option_stops_run_before_any_work(map_copy, query_subset, capsys):
+def test_a_bad_extraction_option_stops_run_and_watch_before_any_work(map_copy, query_subset, capsys):
     ws = map_copy.root
     images, poses, intrinsics = query_subset(2)
     assert cli(["run", str(ws), "--images", str(images), "--poses", str(poses), "--intrinsics", str(intrinsics),
@@ -76,6 +76,10 @@ def test_a_bad_extraction_option_stops_run_before_any_work(map_copy, query_subse
     assert len(err.splitlines()) == 1 and "--extraction-memory-gb must be positive" in err, err
     with Store(ws / "database.db", readonly=True) as store:
         assert store.schema_version() is None  # not even initialised
+    # watch refuses it at its start, not batch after batch.
+    (inbox := ws.parent / "inbox").mkdir()
+    assert cli(["watch", str(ws), str(inbox), "--extraction-memory-gb", "0", "--once", "--quiet"]) == 2
+    assert "--extraction-memory-gb must be positive" in capsys.readouterr().err
 
 
 def test_rerunning_a_batch_changes_nothing(propagated_street, copy_workspace, street):

@@ -80,7 +80,12 @@ class QueryBatchOptions(ExecutorOptions):
                                          "about 3 GB)", unit="GB", runtime=True)
 
     def check(self) -> None:
-        self.require("extraction_memory_gb", self.extraction_memory_gb > 0, "must be positive")
+        check_extraction(self)
+
+
+def check_extraction(options) -> None:
+    """The checks of the extraction options, for every options class that takes them."""
+    options.require("extraction_memory_gb", options.extraction_memory_gb > 0, "must be positive")
 
 
 @dataclass

@@ -22,7 +22,7 @@ from colmap_cd.colmap.workspace import Workspace, init_workspace, workspace_lock
 from colmap_cd.config import read_config, stage_options
 from colmap_cd.db.store import Store
 from colmap_cd.options import ExecutorOptions, Options, json_option, option, option_of
-from colmap_cd.stages.queries import QueryBatchOptions, add_queries
+from colmap_cd.stages.queries import QueryBatchOptions, add_queries, check_extraction
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +44,9 @@ class BatchOptions(ExecutorOptions):
     export: Path | None = option(None, "also export the filtered model to this folder", metavar="OUT")
     remap: Path | None = option(None, "also re-map the changed areas into this model folder", metavar="OUT")
     overwrite: bool = option(False, "replace existing --export and --remap folders")
+
+    def check(self) -> None:
+        check_extraction(self)
 
 
 @dataclass

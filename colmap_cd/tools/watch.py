@@ -36,6 +36,7 @@ from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
 from colmap_cd.formats import validate_image_name
 from colmap_cd.options import ExecutorOptions, Options, option, option_of
+from colmap_cd.stages.queries import check_extraction
 from colmap_cd.tools.run import BatchOptions, run_batch
 
 log = logging.getLogger(__name__)
@@ -68,6 +69,7 @@ class WatchOptions(ExecutorOptions):
                                          "the current version; 0: off", metavar="FRACTION")
 
     def check(self):
+        check_extraction(self)
         self.require("interval_s", self.interval_s > 0, "must be positive")
         self.require("release_every", self.release_every >= 0, "must be at least 0")
         self.require("release_when_changed", 0 <= self.release_when_changed < 1, "must be in [0, 1)")
