@@ -59,6 +59,7 @@ CANDIDATES = {
     "the same, density 0.2, ratio 0.55 (best on TSUNAMI's even pairs)": {"segment_min_density": 0.2,
                                                                           "segment_change_ratio": 0.55},
     "the same, density 0.5": {"segment_min_density": 0.5},
+    "the same, votes smoothed 10 px": {"vote_blur_px": 10.0},
     "the same, one segment scale": {"segment_scales": ()},
     "issue 24's default (own votes, density 0.5, search 4 px)": {**BY_OWN_VOTES, "segment_min_density": 0.5},
     "density 0 (before issue 24)": {**BY_OWN_VOTES, "segment_min_density": 0.0},
