@@ -55,11 +55,11 @@ DIFF_THRESHOLDS = np.round(np.arange(0.0, 2.01, 0.1), 2)  # as compare_tsunami.p
 # after the densities with the density rule off, as they were tried.
 BY_OWN_VOTES = {"vote_blur_px": 0.0, "segment_scales": (), "segment_change_ratio": 0.7, "guided_search_px": 4.0}
 CANDIDATES = {
-    "default (votes smoothed 7 px at 3 segment scales, density 0.3, ratio 0.6, search 12 px)": {},
+    "default (votes smoothed 10 px at 3 segment scales, density 0.3, ratio 0.6, search 12 px)": {},
     "the same, density 0.2, ratio 0.55 (best on TSUNAMI's even pairs)": {"segment_min_density": 0.2,
                                                                           "segment_change_ratio": 0.55},
     "the same, density 0.5": {"segment_min_density": 0.5},
-    "the same, votes smoothed 10 px": {"vote_blur_px": 10.0},
+    "the same, votes smoothed 7 px (the default before)": {"vote_blur_px": 7.0},
     "the same, one segment scale": {"segment_scales": ()},
     "issue 24's default (own votes, density 0.5, search 4 px)": {**BY_OWN_VOTES, "segment_min_density": 0.5},
     "density 0 (before issue 24)": {**BY_OWN_VOTES, "segment_min_density": 0.0},

@@ -48,7 +48,7 @@ CANDIDATES = {
     "density 0.5": {"segment_min_density": 0.5},
     "one segment scale (400)": {"segment_scales": ()},
     "search 4 px": {"guided_search_px": 4.0},
-    "votes smoothed 10 px": {"vote_blur_px": 10.0},
+    "votes smoothed 7 px (the default before)": {"vote_blur_px": 7.0},
 }
 
 

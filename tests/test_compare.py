@@ -99,7 +99,7 @@ def test_the_same_masks_whichever_image_comes_first(street, aligned_street):
     assert ab.alignment in ("5dof", "8dof")
     assert f1 >= 0.9, f1
     one, other = (scores(confusion(gt, m, common))["F1"] for m in (ab.mask, back))
-    assert one > 0.7 and other > 0.7, (one, other)  # measured: 0.722 and 0.770
+    assert one > 0.7 and other > 0.7, (one, other)  # measured: 0.750 and 0.768
 
 
 @pytest.mark.skipif(not TSUNAMI.is_dir(), reason="the TSUNAMI dev pairs are not beside the repository")

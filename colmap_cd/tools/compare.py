@@ -9,7 +9,7 @@ is A's combined change mask.
 Some defaults differ from detect's (``COMPARE_DEFAULTS``): the guided test searches 3 x 3
 positions 12 px apart, because one homography (or none) leaves off-plane structure off by
 pixels, while detect places map keypoints by their 3D points; it samples descriptors at the
-frames' own octaves; and a segment is judged by the votes smoothed over 7 px, their changed
+frames' own octaves; and a segment is judged by the votes smoothed over 10 px, their changed
 share averaged over its pixels at three segment scales and taken as 0 where the votes are
 sparse (``vote_blur_px``, ``segment_scales``, ``segment_min_density``), because without
 semantics or 3D points a sky's or a bus's few changed keypoints would mark all of a wide
@@ -44,7 +44,7 @@ ALIGN_MODES = ("auto", "5dof", "8dof", "identity")
 # with the search, TSUNAMI's F1 was 0.573 at 0 and 0.562 at detect's 0.5. The segment rule (votes
 # smoothed, three segment scales, density, ratio) and the search: TSUNAMI's even pairs, the
 # synthetic streets and the planted posters (compare_tsunami.py, compare_sets.py).
-COMPARE_DEFAULTS = {"guided_search_px": 12.0, "guided_octave_shift": 0.0, "vote_blur_px": 7.0,
+COMPARE_DEFAULTS = {"guided_search_px": 12.0, "guided_octave_shift": 0.0, "vote_blur_px": 10.0,
                     "segment_scales": (100.0, 1600.0), "segment_min_density": 0.3, "segment_change_ratio": 0.6}
 # With label maps the excluded classes keep skies and roads out and segments judged by their own
 # votes do better (the sample street's pairs with its label maps: F1 0.800 against 0.699).
