@@ -261,20 +261,23 @@ def hidden_points(model: pycolmap.Reconstruction, car: Poster, camera: TrueCamer
     return set(ids[inside].tolist())
 
 
-def point_states(model: pycolmap.Reconstruction, poster: Poster, vehicle: dict[str, tuple] | None = None
-                 ) -> dict[int, str]:
+def point_states(model: pycolmap.Reconstruction, poster: Poster) -> dict[int, str]:
     """changed: on the poster (within 5 cm of its plane); nuisance: within 10 % of its size
-    around it, or in its prism off the plane, or more than half of its observations inside the
-    ``vehicle``'s box of their photo (photo name -> x0, y0, x1, y1 pixels); unchanged: the rest."""
+    around it, or in its prism off the plane; unchanged: the rest."""
     ids = np.array(sorted(model.points3D), np.int64)
     s, t, dist = poster.plane_coords(np.array([model.points3D[i].xyz for i in ids]))
     inside = (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
     near = (s >= -0.1) & (s <= 1.1) & (t >= -0.1) & (t <= 1.1)
     states = np.where(inside & (np.abs(dist) < PLANE_TOLERANCE_M), "changed", np.where(near, "nuisance", "unchanged"))
-    if vehicle:
-        on = np.array([vehicle_share(model, model.points3D[i], vehicle) > 0.5 for i in ids])
-        states = np.where(on & (states == "unchanged"), "nuisance", states)
     return dict(zip(ids.tolist(), states.tolist()))
+
+
+def without_vehicle(model: pycolmap.Reconstruction, states: dict[int, str], vehicle: dict[str, tuple]
+                    ) -> dict[int, str]:
+    """``states`` with the unchanged points more than half of whose observations lie inside the
+    ``vehicle``'s box of their photo (photo name -> x0, y0, x1, y1 pixels) made nuisance."""
+    return {p: "nuisance" if s == "unchanged" and vehicle_share(model, model.points3D[p], vehicle) > 0.5 else s
+            for p, s in states.items()}
 
 
 def vehicle_share(model: pycolmap.Reconstruction, point: pycolmap.Point3D, vehicle: dict[str, tuple]) -> float:
@@ -366,10 +369,9 @@ def one_set(data: Path, name: str, work: Path, query_every: int, config: Path | 
     rng = np.random.default_rng(0)
     poster = plant_poster(model, {n: cameras[n] for n in query_names}, rng)
     (root / "gt").mkdir()
-    states = point_states(model, poster, read_vehicle(name))
+    counted = point_states(model, poster)  # the vehicle's points counted unchanged
+    states = without_vehicle(model, counted, read_vehicle(name))
     (root / "gt" / "points3D_state.txt").write_text("".join(f"{p} {s}\n" for p, s in states.items()))
-    # The same without the vehicle: its points counted unchanged.
-    counted = point_states(model, poster)
     (root / "gt" / "points3D_state_vehicle_unchanged.txt").write_text(
         "".join(f"{p} {s}\n" for p, s in counted.items()))
     row["changed_points"] = sum(s == "changed" for s in states.values())
