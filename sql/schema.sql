@@ -71,7 +71,9 @@ CREATE TABLE IF NOT EXISTS cd_probes (
     num_candidates  INTEGER NOT NULL,  -- map keypoints tested
     num_matched     INTEGER NOT NULL,  -- descriptor matches that corrected the pose (0: not corrected)
     offset_x        REAL    NOT NULL,  -- the correction, query pixels
-    offset_y        REAL    NOT NULL
+    offset_y        REAL    NOT NULL,
+    mask            BLOB               -- PNG, uint8 0/255, map photo size: the probe's changed segments
+                                       -- (NULL: too few candidates for a mask, or written before schema 6)
 );
 
 CREATE TABLE IF NOT EXISTS cd_master_masks (

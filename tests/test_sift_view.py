@@ -121,17 +121,17 @@ def test_a_map_on_orb_keypoints_finds_the_changed_points_of_its_own_model(orb_wo
 
 def test_observations_without_a_view_keypoint_are_judged_by_the_masks_over_them(orb_workspace):
     """A 3D point no SIFT keypoint stands for, or lies near, in any of its images has no vote
-    of its own: the map-side masks of its images' aligned pairs judge it (one vote inside each,
-    none outside), as they judge the keypoints they cover."""
+    of its own: the map-side masks of its images' aligned and probed pairs judge it (one vote
+    inside each, none outside), as they judge the keypoints they cover."""
     ws = orb_workspace
     with Store(ws.database, readonly=True) as store:
         untied = untied_observations(ws, store)
         _, _, near_a_keypoint = extra_ties(store, untied)
         view = pycolmap.Reconstruction(stage_model_dir(ws, store))
         tied = {p for p, point in view.points3D.items() if point.track.length()}  # a view keypoint stands for it
-        covers = {}  # point -> map image -> aligned pairs whose map-side mask covers it
+        covers = {}  # point -> map image -> aligned or probed pairs whose map-side mask covers it
         for image_id, xy, point_ids in untied:
-            for _, _, mask in map_masks_of(store, image_id):
+            for _, _, _, mask in map_masks_of(store, image_id):
                 inside = mask[xy[:, 1].astype(int), xy[:, 0].astype(int)] > 0
                 for p in point_ids[inside].tolist():
                     covers.setdefault(p, {}).setdefault(image_id, 0)

@@ -28,7 +28,8 @@ segment, the map image's visual segments with at least ``min_segment_votes`` vot
 than ``probe_segment_ratio`` are changed form the probe's mask, less those whose grey levels still
 correlate with the query's warped by that homography (QMCHANGE's same-structure test) (a changed facade whose windows
 sit where the old ones did still changes a share of its keypoints far above an unchanged
-one's). Only the map side votes, and the mask is not stored: no homography holds over the pair.
+one's). Only the map side votes and has a mask: no homography holds over the pair to carry it
+to the query.
 """
 
 from __future__ import annotations
@@ -62,6 +63,7 @@ class ProbeResult:
     states: np.ndarray  # (N,) uint8 KeypointState
     reasons: np.ndarray  # (N,) uint8 IgnoredBecause
     in_mask: np.ndarray  # (N,) bool: in a segment the probe's votes say changed
+    mask: np.ndarray | None  # (H, W) uint8 0/255 the map image's changed segments; None: nothing tested
     num_candidates: int  # map keypoints tested
     num_matched: int  # agreeing descriptor matches the pose correction used (0: none applied)
     offset_px: tuple  # (dx, dy) median shift applied to the projections, query pixels
@@ -121,7 +123,7 @@ def probe_pair(map_image: SideInputs, query_image: SideInputs, query_cam_from_wo
     has = map_image.has_3d & np.all(np.isfinite(map_image.xyz), axis=1) if map_image.xyz is not None \
         else np.zeros(n, bool)
     if query_image.project is None or not has.any():
-        return ProbeResult(states, reasons, np.zeros(n, bool), 0, 0, (0.0, 0.0))
+        return ProbeResult(states, reasons, np.zeros(n, bool), None, 0, 0, (0.0, 0.0))
     reasons[has] = IgnoredBecause.JUDGED
     too_close = has & (map_image.depth < options.min_depth_m) if options.min_depth_m > 0 else np.zeros(n, bool)
     reasons[too_close] = IgnoredBecause.TOO_CLOSE
@@ -164,7 +166,7 @@ def probe_pair(map_image: SideInputs, query_image: SideInputs, query_cam_from_wo
         judged[idx[hidden]] = False
     idx = np.nonzero(judged)[0]
     if len(idx) < 2:
-        return ProbeResult(states, reasons, np.zeros(n, bool), 0, 0, (0.0, 0.0))
+        return ProbeResult(states, reasons, np.zeros(n, bool), None, 0, 0, (0.0, 0.0))
 
     offset, matched = _pose_offset(map_image.desc[idx], projected[idx], query_image.kp, query_image.desc,
                                    options.probe_search_px)
@@ -176,7 +178,7 @@ def probe_pair(map_image: SideInputs, query_image: SideInputs, query_cam_from_wo
     target = query_image.lens.to_pinhole(placed[idx]) if query_image.lens is not None else placed[idx]
     H = cv2.findHomography(source.astype(np.float64), target.astype(np.float64), 0)[0] if len(idx) >= 4 else None
     if H is None:
-        return ProbeResult(states, reasons, np.zeros(n, bool), 0, matched, tuple(map(float, offset)))
+        return ProbeResult(states, reasons, np.zeros(n, bool), None, 0, matched, tuple(map(float, offset)))
     query_from_map = ImageTransfer(H, map_image.lens, query_image.lens)
     candidate = np.zeros(n, bool)
     candidate[idx] = True
@@ -187,5 +189,5 @@ def probe_pair(map_image: SideInputs, query_image: SideInputs, query_cam_from_wo
         map_from_query = query_from_map.inverse()
         covered = map_from_query.footprint(query_image.size, map_image.size)
         mask &= ~_same_structure_here(map_image, query_image, map_from_query, covered, mask, options)
-    return ProbeResult(states, reasons, at_keypoints(mask, map_image.kp) & candidate, int(len(idx)), matched,
-                       tuple(map(float, offset)))
+    return ProbeResult(states, reasons, at_keypoints(mask, map_image.kp) & candidate, mask.astype(np.uint8) * 255,
+                       int(len(idx)), matched, tuple(map(float, offset)))

@@ -182,7 +182,8 @@ def detect_pair_unit(worker: DetectWorker, pair):
     if map_from_query is None:
         probed = probe_pair(map_image, query_image, worker.query_poses[query_id], worker.excluded,
                             worker.probe_options)
-        return pair_id, replace(probed, offset_px=offset_to_photo(probed.offset_px, query_image)), None
+        mask = None if probed.mask is None else mask_to_photo(probed.mask, map_image)
+        return pair_id, replace(probed, mask=mask, offset_px=offset_to_photo(probed.offset_px, query_image)), None
     map_side, query_side = detect_pair(map_image, query_image,
                                        homography_to_working(map_from_query, map_image, query_image),
                                        worker.excluded, worker.options)
@@ -264,7 +265,7 @@ def record_detections(store: Store, results) -> None:
     """Record ``(pair_id, map SideResult, query SideResult)`` of aligned pairs (both masks
     as PNG, the map keypoints' votes with whether the map-side mask covers them, the status
     ``detected``) and ``(pair_id, ProbeResult, None)`` of rejected pairs (the votes and a
-    cd_probes row; the status stays ``rejected``)."""
+    cd_probes row with the probe's map-side mask; the status stays ``rejected``)."""
     set_statuses(store, (("detected", None, pair_id) for pair_id, _, query_side in results if query_side is not None))
     for pair_id, map_side, query_side in results:
         if query_side is not None:
@@ -273,9 +274,10 @@ def record_detections(store: Store, results) -> None:
                                    " VALUES (?, ?, ?, ?)",
                                    (int(pair_id), side, encode_image(r.mask), r.changed_fraction))
         else:
+            mask = None if map_side.mask is None else encode_image(map_side.mask)
             store.conn.execute("INSERT OR REPLACE INTO cd_probes (pair_id, num_candidates, num_matched, offset_x,"
-                               " offset_y) VALUES (?, ?, ?, ?, ?)", (int(pair_id), map_side.num_candidates,
-                                                                    map_side.num_matched, *map_side.offset_px))
+                               " offset_y, mask) VALUES (?, ?, ?, ?, ?, ?)",
+                               (int(pair_id), map_side.num_candidates, map_side.num_matched, *map_side.offset_px, mask))
         store.conn.execute("DELETE FROM cd_feature_votes WHERE pair_id = ?", (int(pair_id),))
         # One statement per pair, its rows as a JSON array that SQLite unpacks: half the time
         # of binding ~3,000 rows one by one (the driver writes while the workers detect).
@@ -307,14 +309,16 @@ def pair_masks(store: Store, side: str) -> list[PairMask]:
             for r in rows]
 
 
-def map_masks_of(store: Store, map_image_id: int) -> list[tuple[int, str, np.ndarray]]:
-    """(pair_id, its query's batch, (h, w) uint8 0/255 map-side mask) of one map image's
-    detected pairs, by pair id."""
+def map_masks_of(store: Store, map_image_id: int) -> list[tuple[int, str, bool, np.ndarray]]:
+    """(pair_id, its query's batch, probed, (h, w) uint8 0/255 map-side mask) of one map image's
+    detected pairs and of its probed pairs that have a mask (probed True), by pair id."""
     rows = store.conn.execute(
-        "SELECT m.pair_id, q.batch, m.mask FROM cd_pair_masks m JOIN cd_pairs p USING (pair_id)"
-        " JOIN cd_queries q ON q.image_id = p.query_image_id"
-        " WHERE m.side = 'map' AND p.map_image_id = ? ORDER BY m.pair_id", (int(map_image_id),)).fetchall()
-    return [(r[0], r[1], decode_image(r[2])) for r in rows]
+        "SELECT m.pair_id, q.batch, 0, m.mask FROM cd_pair_masks m JOIN cd_pairs p USING (pair_id)"
+        " JOIN cd_queries q ON q.image_id = p.query_image_id WHERE m.side = 'map' AND p.map_image_id = ?"
+        " UNION ALL SELECT r.pair_id, q.batch, 1, r.mask FROM cd_probes r JOIN cd_pairs p USING (pair_id)"
+        " JOIN cd_queries q ON q.image_id = p.query_image_id WHERE r.mask IS NOT NULL AND p.map_image_id = ?"
+        " ORDER BY 1", (int(map_image_id), int(map_image_id))).fetchall()
+    return [(r[0], r[1], bool(r[2]), decode_image(r[3])) for r in rows]
 
 
 def pair_mask(store: Store, pair_id: int, side: str) -> np.ndarray | None:

@@ -461,15 +461,16 @@ def with_extra_ties(votes: dict[str, np.ndarray], points: np.ndarray, image_ids:
 
 def with_mask_votes(votes: dict[str, np.ndarray], points: np.ndarray, store: Store,
                     untied) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """``votes`` and their ``points`` (V,) with a vote of each aligned pair for each of its map
-    image's ``untied`` observations (sift_view.untied_observations) its map-side mask covers:
-    changed, inside the mask, no keypoint (point2D_idx -1); after the others. The mask is the
-    pair's decision over the observation's segment, which is what a vote inside it counts for;
-    outside it, with no test of its own, the observation gets no vote."""
+    """``votes`` and their ``points`` (V,) with a vote of each aligned or probed pair for each of
+    its map image's ``untied`` observations (sift_view.untied_observations) its map-side mask
+    covers: changed, inside the mask, no keypoint (point2D_idx -1), a probe's vote when the pair
+    was probed; after the others. The mask is the pair's decision over the observation's segment,
+    which is what a vote inside it counts for; outside it, with no test of its own, the
+    observation gets no vote."""
     batch_index = {b: i for i, b in enumerate(store.batches())}
-    pair_ids, image_ids, batches, added = [], [], [], []
+    pair_ids, image_ids, batches, probed, added = [], [], [], [], []
     for image_id, xy, point_ids in untied:
-        for pair_id, batch, mask in map_masks_of(store, image_id):
+        for pair_id, batch, is_probe, mask in map_masks_of(store, image_id):
             h, w = mask.shape
             cols = np.clip(np.floor(xy[:, 0]).astype(np.int64), 0, w - 1)
             rows = np.clip(np.floor(xy[:, 1]).astype(np.int64), 0, h - 1)
@@ -477,13 +478,14 @@ def with_mask_votes(votes: dict[str, np.ndarray], points: np.ndarray, store: Sto
             pair_ids.append(np.full(len(covered), pair_id, np.int64))
             image_ids.append(np.full(len(covered), image_id, np.int64))
             batches.append(np.full(len(covered), batch_index[batch], np.int64))
+            probed.append(np.full(len(covered), is_probe))
             added.append(covered)
     if not added:
         return votes, points
     n = sum(map(len, added))
     extra = {"pair_id": np.concatenate(pair_ids), "map_image_id": np.concatenate(image_ids),
              "point2D_idx": np.full(n, -1, np.int64), "changed": np.ones(n, bool), "in_mask": np.ones(n, bool),
-             "probe": np.zeros(n, bool), "batch": np.concatenate(batches)}
+             "probe": np.concatenate(probed), "batch": np.concatenate(batches)}
     return ({name: np.concatenate([column, extra[name]]) for name, column in votes.items()},
             np.concatenate([points, *added]))
 
@@ -513,9 +515,11 @@ def evidence_inputs_summary(store: Store) -> list[tuple]:
     rows = store.conn.execute(
         "SELECT 'votes', pair_id, count(*), sum(state = 'changed'), sum(coalesce(in_mask, -1)), sum(point2D_idx)"
         " FROM cd_feature_votes WHERE state != 'ignored' GROUP BY pair_id ORDER BY pair_id").fetchall()
-    # A map without SIFT of its own also reads the map-side masks (with_mask_votes).
+    # A map without SIFT of its own also reads the map-side masks, the probes' too (with_mask_votes).
     rows += store.conn.execute("SELECT 'masks', pair_id, changed_fraction, length(mask) FROM cd_pair_masks"
                                " WHERE side = 'map' ORDER BY pair_id").fetchall()
+    rows += store.conn.execute("SELECT 'probe masks', pair_id, length(mask) FROM cd_probes"
+                               " WHERE mask IS NOT NULL ORDER BY pair_id").fetchall()
     rows += store.conn.execute("SELECT 'batch', batch, count(*), min(image_id) FROM cd_queries GROUP BY batch"
                                " ORDER BY batch").fetchall()
     rows += store.conn.execute("SELECT 'marks', image_id, source, count(*) FROM cd_observation_changes"
