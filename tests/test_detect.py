@@ -387,3 +387,27 @@ def test_only_rejected_pairs_within_the_gates_are_probed(aligned_street, copy_wo
     counts = detect.main(ws, DetectOptions(progress=False, num_workers=1, probe_max_distance_m=2.0))
     with Store(ws.database, readonly=True) as s:
         assert [p.pair_id for p in probes(s)] == rejected
+
+
+def test_a_probe_keeps_the_map_side_mask_its_votes_were_read_from(detected_street):
+    """A probed pair's changed segments are stored at the map photo's size (cd_probes.mask), and
+    a tested keypoint's in_mask is that mask at the keypoint."""
+    ws = detected_street
+    with Store(ws.database, readonly=True) as s:
+        rows = s.conn.execute("SELECT r.pair_id, p.map_image_id, r.mask FROM cd_probes r JOIN cd_pairs p"
+                              " USING (pair_id) WHERE r.mask IS NOT NULL").fetchall()
+        assert len(rows) >= 3
+        images = s.images()
+        marked = 0
+        for pair_id, map_id, blob in rows:
+            mask = cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_UNCHANGED)
+            photo = cv2.imread(str(ws.images / images[map_id].name), cv2.IMREAD_GRAYSCALE)
+            assert mask.shape == photo.shape and set(np.unique(mask)) <= {0, 255}
+            kp = s.keypoints(map_id)[:, :2]
+            tested = [(k, in_mask) for k, state, _, in_mask in s.conn.execute(
+                "SELECT point2D_idx, state, reason, in_mask FROM cd_feature_votes WHERE pair_id = ?", (pair_id,))
+                if state != "ignored"]
+            at = np.array([mask[int(kp[k, 1]), int(kp[k, 0])] > 0 for k, _ in tested])
+            assert np.array_equal(at, np.array([bool(m) for _, m in tested]))
+            marked += int(at.sum())
+    assert marked > 0
