@@ -9,6 +9,7 @@ import pycolmap
 import pytest
 from helpers import cd_rows
 
+from colmap_cd.db.blobs import decode_image
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
 from colmap_cd.kernel import guided
@@ -400,7 +401,7 @@ def test_a_probe_keeps_the_map_side_mask_its_votes_were_read_from(detected_stree
         images = s.images()
         marked = 0
         for pair_id, map_id, blob in rows:
-            mask = cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_UNCHANGED)
+            mask = decode_image(blob)
             photo = cv2.imread(str(ws.images / images[map_id].name), cv2.IMREAD_GRAYSCALE)
             assert mask.shape == photo.shape and set(np.unique(mask)) <= {0, 255}
             kp = s.keypoints(map_id)[:, :2]
