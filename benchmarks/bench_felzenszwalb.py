@@ -2,10 +2,11 @@
 same algorithm) and OpenCV's (contrib's ximgproc), time per image and whether the segments are
 scikit-image's.
 
-    python benchmarks/bench_felzenszwalb.py [--work DIR] [--tsunami DIR] [--images N]
+    python benchmarks/bench_felzenszwalb.py [--work DIR] [--tsunami DIR] [--strecha DIR] [--images N]
 
 On N map and query images of the small sample street (built in --work, reused when there;
-640 x 480) and on the TSUNAMI dev pairs (1024 x 224) when present, at the
+640 x 480), on the TSUNAMI dev pairs (1024 x 224) and on every third of Strecha's photos
+(castle-P30, fountain-P11; 1024 x 683, where the merge's pixels no longer fit the caches) when present, at the
 detector's parameters (scale 400, sigma 0.8, min size 400); one thread each (the stages run one
 image per worker). "Same segments" counts images segmented into the same regions as by
 scikit-image (whatever their numbering), "same ids" those with scikit-image's ids at every pixel.
@@ -24,6 +25,7 @@ from colmap_cd.kernel.segmentation.felzenszwalb import felzenszwalb
 
 SCALE, SIGMA, MIN_SIZE = 400, 0.8, 400
 DEFAULT_TSUNAMI = harness.SHARED_DATA / "tsunami_dev"
+DEFAULT_STRECHA = harness.SHARED_DATA / "strecha_dev"
 
 
 def methods():
@@ -68,6 +70,8 @@ def main():
     parser = harness.parser(__doc__)
     parser.add_argument("--tsunami", type=Path, default=DEFAULT_TSUNAMI, metavar="DIR",
                         help="TSUNAMI pairs (default: ../shared/data/tsunami_dev)")
+    parser.add_argument("--strecha", type=Path, default=DEFAULT_STRECHA, metavar="DIR",
+                        help="Strecha's photos (default: ../shared/data/strecha_dev)")
     parser.add_argument("--images", type=int, default=30, metavar="N", help="street images (default: 30)")
     args = harness.parse(parser)
     results = harness.Results(__file__, args)
@@ -85,6 +89,9 @@ def main():
         tsunami = sorted(args.tsunami.glob("t[01]/*.jpg"))
         if tsunami:
             exact &= rows(table, "TSUNAMI dev", [np.ascontiguousarray(cv2.imread(str(p))[..., ::-1]) for p in tsunami])
+        strecha = sorted(args.strecha.glob("*/images/*.jpg"))[::3]
+        if strecha:
+            exact &= rows(table, "Strecha", [np.ascontiguousarray(cv2.imread(str(p))[..., ::-1]) for p in strecha])
     results.write()
     sys.exit(0 if exact else 1)  # colmap_cd's segments must be scikit-image's
 

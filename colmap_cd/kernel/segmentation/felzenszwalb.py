@@ -9,6 +9,9 @@ and its sort is an argsort of the weights. Here the sort is of one 64-bit key pe
 weight's float64 bits with the edge in its low bits (the weights lose their last 52 - b
 mantissa bits, b = bits of 4 x pixels: 21 for 640 x 480, a relative 5e-10), the union-find
 halves its paths, and the min_size pass looks only at edges touching a small segment.
+Kruskal's order visits the pixels at random, so the merge waits on memory (a 1024 x 683 image's
+forest and segment sizes, 14 MB, do not fit the caches): it prefetches the forest entries of the
+edges a few ahead, and the roots' sizes of those nearer, the results unchanged.
 
 The segments equal scikit-image's on every image compared (the sample street's, the TSUNAMI
 pairs'; ``tests/test_segmentation.py`` compares them on a synthetic street's images). Edges of
@@ -19,11 +22,31 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 # Offsets of an edge's two pixels from its pixel p = y * w + x, by direction:
 # right (p, p+1), down (p, p+w), down-right (p, p+w+1), up-right from below (p+1, p+w).
 _DIRECTIONS = 4
+# Edges ahead of the one merged whose roots' entries are fetched (and twice as far, their pixels'):
+# fewer leaves the loads in the way, more lets the cache drop them (benchmarks/README.md, "Issue 35").
+_PREFETCH_EDGES = 8
+
+
+@intrinsic
+def _prefetch(typingctx, array, index):
+    """Ask the CPU to bring array[index] (a 1-D array) into its caches; a hint, never a fault."""
+    def codegen(context, builder, signature, args):
+        data = context.make_array(signature.args[0])(context, builder, args[0]).data
+        byte_ptr, i32 = ir.IntType(8).as_pointer(), ir.IntType(32)
+        prefetch = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(ir.VoidType(), [byte_ptr, i32, i32, i32]), "llvm.prefetch.p0")
+        # read, the highest locality, the data cache
+        builder.call(prefetch, [builder.bitcast(builder.gep(data, [args[1]]), byte_ptr), i32(0), i32(3), i32(1)])
+        return context.get_dummy_value()
+    return types.void(array, index), codegen
 
 
 @njit(cache=True)
@@ -92,7 +115,20 @@ def _merge(keys: np.ndarray, weights: np.ndarray, index_bits: int, h: int, w: in
     parent = np.arange(num_pixels).astype(np.int32)
     internal_size = np.zeros((num_pixels, 2))  # per root: Int(C), |C|; side by side, one cache line
     internal_size[:, 1] = 1.0
+    flat_size = internal_size.reshape(-1)
+    ahead = _PREFETCH_EDGES
     for i in range(n):
+        if i + 2 * ahead < n:
+            a, b = _edge_ends(np.int64(keys[i + 2 * ahead] & low), w)
+            _prefetch(parent, a)
+            _prefetch(parent, b)
+        if i + ahead < n:
+            a, b = _edge_ends(np.int64(keys[i + ahead] & low), w)
+            a, b = parent[a], parent[b]  # fetched by now; mostly the roots already
+            _prefetch(parent, a)
+            _prefetch(parent, b)
+            _prefetch(flat_size, 2 * a)
+            _prefetch(flat_size, 2 * b)
         a, b = _edge_ends(np.int64(keys[i] & low), w)
         a, b = _find(parent, a), _find(parent, b)
         if a == b:
