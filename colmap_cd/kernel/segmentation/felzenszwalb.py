@@ -3,8 +3,8 @@
 The algorithm of scikit-image's ``skimage.segmentation.felzenszwalb`` (Gaussian smoothing, the
 8-connected pixel graph weighted by the colour difference, Kruskal order with the adaptive
 threshold ``Int(C) + k / |C|`` kept in float32 as scikit-image keeps it, then the merge of
-segments under ``min_size``), 6-7 times faster on a 640 x 480 image (0.044 s against 0.295 s
-in one run of benchmarks/bench_felzenszwalb.py): scikit-image's union-find compresses no paths,
+segments under ``min_size``), 8-9 times faster (benchmarks/bench_felzenszwalb.py, on the street's,
+TSUNAMI's and Strecha's images): scikit-image's union-find compresses no paths,
 and its sort is an argsort of the weights. Here the sort is of one 64-bit key per edge, the
 weight's float64 bits with the edge in its low bits (the weights lose their last 52 - b
 mantissa bits, b = bits of 4 x pixels: 21 for 640 x 480, a relative 5e-10), the union-find
