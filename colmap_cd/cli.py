@@ -413,6 +413,10 @@ def cmd_init(args, options) -> int:
               f"{100 * view['share_seen']:.1f} % of its {view['points3D']} 3D points seen "
               f"({view['observations_tied']} of {view['observations']} observations tied, median reprojection "
               f"error {view['median_reprojection_px']} px)")
+        if view.get("view_points"):
+            print(f"{args.workspace}: {view['view_points']} 3D points of the view's own, triangulated from "
+                  f"{view['view_point_observations']} of its keypoints that stand for no observation (they judge "
+                  f"the map's points around them)")
     agreement = summary["feature_agreement"]
     if agreement is not None:
         print(f"{args.workspace}: {agreement['images']} map images re-extracted as queries will be: "

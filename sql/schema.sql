@@ -175,3 +175,14 @@ CREATE TABLE IF NOT EXISTS cd_map_features (
     descriptors  BLOB    NOT NULL,  -- uint8 (rows, 128), COLMAP's SIFT
     point2D_idx  BLOB    NOT NULL   -- int32 (rows,): the model's point2D of this image it stands for, -1 none
 );
+
+-- The SIFT view's own points (init, sift_view.py): its keypoints that stand for no observation of
+-- the model, matched between co-visible map images and triangulated with the model's poses. Judged
+-- by detect like the model's points; evidence reads them as neighbours and reports only the model's.
+CREATE TABLE IF NOT EXISTS cd_view_points (
+    view_point_id INTEGER PRIMARY KEY NOT NULL,  -- its 3D point in the view model: view_point_ids_from + this
+    x             REAL    NOT NULL,  -- world position, the model's frame
+    y             REAL    NOT NULL,
+    z             REAL    NOT NULL,
+    observations  BLOB    NOT NULL   -- int32 (n, 2): (image_id, keypoint row of cd_map_features)
+);

@@ -13,12 +13,18 @@ import pycolmap
 import pytest
 from helpers import sparse_checksums
 
-from colmap_cd.colmap.sift_view import associate, extra_ties, stage_model_dir, untied_observations
+from colmap_cd.colmap.sift_view import (
+    associate,
+    extra_ties,
+    stage_model_dir,
+    untied_observations,
+    view_point_ids_from,
+)
 from colmap_cd.colmap.workspace import Workspace, init_workspace
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
 from colmap_cd.stages.detect import map_masks_of
-from colmap_cd.stages.evidence import EvidenceOptions, point_changes
+from colmap_cd.stages.evidence import EvidenceOptions, judged_votes, point_changes, point_evidence
 from colmap_cd.stages.evidence import main as evidence_main
 from colmap_cd.stages.export import ExportOptions
 from colmap_cd.stages.export import main as export
@@ -145,6 +151,36 @@ def test_observations_without_a_view_keypoint_are_judged_by_the_masks_over_them(
     assert all(p not in rows or rows[p].source != "pairs" for p in alone - set(covers))
 
 
+def test_the_views_own_points_are_judged_and_never_reported(orb_workspace, hloc_workspace):
+    """Its keypoints that stand for no ORB observation are triangulated into points of the
+    view's own: in the view model beside the model's, judged by detect, and kept out of the
+    point tables, whose ids are the model's."""
+    ws = orb_workspace
+    with Store(ws.database, readonly=True) as store:
+        own_points = store.view_points()
+        first = view_point_ids_from(store)
+        stands_for = store.view_point2D_idx()
+        view = pycolmap.Reconstruction(stage_model_dir(ws, store))
+        votes = judged_votes(store)
+        reported = {r.point3D_id for r in point_changes(store)}
+        evidence_ids = {row[0] for row in point_evidence(store)}
+        summary = json.loads(store.meta()["sift_view"])
+    model_ids = set(pycolmap.Reconstruction(ws.sparse).point3D_ids())
+    assert len(own_points) > 1000 and summary["view_points"] == len(own_points)
+    assert first == max(model_ids) + 1
+    assert set(view.point3D_ids()) == model_ids | {first + i for i, _, _ in own_points}
+    for view_point_id, xyz, observations in own_points[::97]:
+        assert len(observations) >= 2 and np.allclose(view.points3D[first + view_point_id].xyz, xyz)
+        assert all(stands_for[i][k] == -1 for i, k in observations.tolist())  # no observation of the model
+    keypoint_point = {(i, k): first + v for v, _, obs in own_points for i, k in obs.tolist()}
+    judged = sum((i, k) in keypoint_point for i, k in zip(votes["map_image_id"].tolist(),
+                                                           votes["point2D_idx"].tolist()))
+    assert judged > 0.2 * len(votes["map_image_id"])
+    assert reported and reported <= model_ids and evidence_ids <= model_ids
+    with Store(hloc_workspace.database, readonly=True) as store:  # the map's own SIFT: nothing to add
+        assert not store.view_points() and view_point_ids_from(store) is None
+
+
 def test_a_run_that_replaces_results_reads_the_view_as_the_first(orb_workspace, copy_workspace):
     """A second run of a stage computes in a staging database with the workspace's attached
     behind it: it reads the view there too (not the ORB model's keypoints), and a run back at
@@ -156,7 +192,7 @@ def test_a_run_that_replaces_results_reads_the_view_as_the_first(orb_workspace, 
             return {r.point3D_id for r in point_changes(store, changed_only=True)}
     first = changed()
     assert len(first) > 500
-    evidence_main(ws, EvidenceOptions(prior_log_odds=-0.3, progress=False))
+    evidence_main(ws, EvidenceOptions(min_confidence=0.7, progress=False))
     assert changed() != first
     evidence_main(ws, EvidenceOptions(progress=False))
     assert changed() == first

@@ -9,7 +9,12 @@ extracted with, each keypoint tied to the model's observation (a point2D with a 
 to it, mutual nearest within ``ASSOCIATION_RADIUS_PX``. Its rows are cd_map_features; COLMAP's
 rows and the model are never changed. An observation no keypoint stands for takes the votes of the
 keypoint nearest to it within the same radius (``extra_ties``) and the masks of its image's
-aligned pairs (``untied_observations``; both read by ``evidence``).
+aligned pairs (``untied_observations``; both read by ``evidence``). When the view stands for
+few of the model's observations (another detector's map), its keypoints that stand for none are
+matched between co-visible map images and triangulated with the model's poses into points of
+its own (``triangulate_view_points``, cd_view_points): detect judges them as it judges the
+model's points, and evidence reads them as the neighbours of the model's points, reporting only
+the model's.
 
 The stages read the view through ``Store.keypoints`` / ``Store.descriptors`` (the view's rows for
 its map images) and the view model (``stage_model_dir``): the workspace's model with each map
@@ -32,6 +37,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +46,8 @@ import pycolmap
 from colmap_cd.colmap.map_geometry import MapGeometry, ModelHeaders, cached_folder, headers_of, map_geometry, model_key
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
+
+log = logging.getLogger(__name__)
 
 SIFT_DIM = 128  # a COLMAP SIFT descriptor's bytes
 # A SIFT keypoint stands for an observation this close in the image (pixels). The same SIFT finds
@@ -51,6 +59,11 @@ ASSOCIATION_RADIUS_PX = 6.0
 SHAPE_WEIGHT = 0.05
 ASSOCIATION_ROUNDS = 4
 MIN_COVERAGE = 0.5  # below this share of 3D points with a SIFT observation init warns
+# The view gets points of its own when fewer of the model's observations than this have a SIFT
+# keypoint standing for them: the map's features are another detector's. A map of COLMAP's SIFT
+# (hloc's sift, a model folder) finds its own keypoints again and keeps its points as they are.
+OWN_POINTS_BELOW_TIED = 0.95
+MIN_SHARED_POINTS = 15  # map images matched for the view's own points: this many model points in both
 CHUNK = 32  # map images extracted and written per transaction (init resumes from the last)
 
 
@@ -127,7 +140,13 @@ def extract_view(ws, store: Store, model: pycolmap.Reconstruction, options: pyco
         _insert_rows(store, rows)
         bar.update(len(chunk))
     bar.close()
-    return _finish_view(store, model)
+    return finish_view_with_points(ws, store, model)
+
+
+def finish_view_with_points(ws, store: Store, model: pycolmap.Reconstruction, **extra) -> dict:
+    """Triangulate the view's own points (triangulate_view_points), then record the view
+    finished (cd_meta ``sift_view``, with ``extra``); returns that summary."""
+    return _finish_view(store, model, **extra, **triangulate_view_points(ws, store, model))
 
 
 H5_KEYPOINT_TOLERANCE_PX = 0.01  # features.h5's keypoints + 0.5 against the database's
@@ -170,10 +189,10 @@ def read_h5_view(store: Store, model: pycolmap.Reconstruction, path: Path) -> li
     return rows
 
 
-def write_h5_view(store: Store, model: pycolmap.Reconstruction, rows: list[tuple], path: Path) -> dict:
+def write_h5_view(ws, store: Store, model: pycolmap.Reconstruction, rows: list[tuple], path: Path) -> dict:
     """Write read_h5_view's rows in one transaction, then the coverage as extract_view does."""
     _insert_rows(store, rows)
-    return _finish_view(store, model, source=str(path))
+    return finish_view_with_points(ws, store, model, source=str(path))
 
 
 def _insert_rows(store: Store, rows: list[tuple]) -> None:
@@ -181,6 +200,92 @@ def _insert_rows(store: Store, rows: list[tuple]) -> None:
     with store.transaction():
         store.conn.executemany("INSERT OR REPLACE INTO cd_map_features (image_id, rows, keypoints, descriptors, "
                                "point2D_idx) VALUES (?, ?, ?, ?, ?)", rows)
+
+
+def covisible_image_pairs(model: pycolmap.Reconstruction, min_shared: int = MIN_SHARED_POINTS) -> list[tuple]:
+    """(image_id, image_id) pairs of registered map images that see at least ``min_shared`` of the
+    model's 3D points both, smaller id first, sorted."""
+    shared = {}
+    for point in model.points3D.values():
+        ids = sorted({el.image_id for el in point.track.elements})
+        for k, a in enumerate(ids):
+            for b in ids[k + 1:]:
+                shared[a, b] = shared.get((a, b), 0) + 1
+    return sorted(pair for pair, n in shared.items() if n >= min_shared)
+
+
+def triangulate_view_points(ws, store: Store, model: pycolmap.Reconstruction) -> dict:
+    """The view's own points (cd_view_points), when its keypoints stand for fewer than
+    OWN_POINTS_BELOW_TIED of the model's observations: its SIFT matched between co-visible map
+    images (covisible_image_pairs) and verified by COLMAP, triangulated with the model's poses
+    (pycolmap.triangulate_points, as COLMAP's point_triangulator); each track's keypoints that
+    stand for no observation, two or more, make one point. Detect judges them as it judges the
+    model's, and evidence reads their states as the neighbours of the model's points (a map of
+    ORB corners has few judged points around each; the view's SIFT has a SIFT map's). Returns
+    {"view_points", "view_point_observations", "view_point_ids_from"} for cd_meta's sift_view."""
+    import tempfile
+
+    stands_for = store.view_point2D_idx(complete=False)
+    tied = sum(int((p >= 0).sum()) for p in stands_for.values())
+    observations = int(model.compute_num_observations())
+    first_id = max(model.point3D_ids(), default=0) + 1
+    rows = []
+    if observations and tied < OWN_POINTS_BELOW_TIED * observations:
+        pairs = covisible_image_pairs(model)
+        log.info("the SIFT view's own points: matching %d co-visible map image pairs, then triangulating",
+                 len(pairs))
+        scratch = Path(ws.root) / "cd_cache"
+        scratch.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=scratch, prefix=".view-points-") as tmp:
+            tracks = _view_tracks(ws, store, model, pairs, Path(tmp))
+        for xyz, elements in tracks:
+            own = [(i, k) for i, k in elements if stands_for[i][k] < 0]
+            if len(own) >= 2:
+                rows.append((len(rows), *map(float, xyz), np.array(own, np.int32).tobytes()))
+    with store.transaction():
+        store.replace_view_points(rows)
+    return {"view_points": len(rows), "view_point_observations": sum(len(r[4]) // 8 for r in rows),
+            "view_point_ids_from": first_id}
+
+
+def _view_tracks(ws, store: Store, model: pycolmap.Reconstruction, pairs: list[tuple], tmp: Path) -> list[tuple]:
+    """[(xyz (3,), [(image_id, keypoint row), ...])]: the view's SIFT matched and verified over
+    ``pairs`` in a COLMAP database under ``tmp`` and triangulated with the model's fixed poses."""
+    from colmap_cd.colmap.models import write_model_rows
+    db_path, pairs_path = tmp / "database.db", tmp / "pairs.txt"
+    image_ids = sorted(model.reg_image_ids())
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        write_model_rows(db, model)
+        for image_id in image_ids:
+            db.write_keypoints(image_id, np.ascontiguousarray(store.view_keypoints(image_id)))
+            db.write_descriptors(image_id, pycolmap.FeatureDescriptors(
+                pycolmap.FeatureExtractorType.SIFT, np.ascontiguousarray(store.view_descriptors(image_id))))
+    finally:
+        db.close()
+    names = {i: model.images[i].name for i in image_ids}
+    pairs_path.write_text("".join(f"{names[a]} {names[b]}\n" for a, b in pairs if a in names and b in names))
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = 0
+    pycolmap.match_image_pairs(db_path, matching_options=pycolmap.FeatureMatchingOptions(),
+                               pairing_options=pycolmap.ImportedPairingOptions(match_list_path=str(pairs_path)),
+                               verification_options=verification, device=pycolmap.Device.cpu)
+    rec = pycolmap.Reconstruction()
+    for camera in model.cameras.values():
+        rec.add_camera_with_trivial_rig(camera)
+    for image_id in image_ids:
+        image = model.images[image_id]
+        xy = store.view_keypoints(image_id)[:, :2].astype(np.float64)
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=image.name, keypoints=xy, camera_id=image.camera_id,
+                                                        image_id=image_id), image.cam_from_world())
+    options = pycolmap.IncrementalPipelineOptions()
+    # One thread and fixed seeds: the same map gives the same points (synth/build.py, _colmap_map).
+    options.num_threads = 1
+    options.random_seed = options.mapper.random_seed = options.triangulation.random_seed = 0
+    (tmp / "sparse").mkdir()
+    rec = pycolmap.triangulate_points(rec, db_path, Path(ws.images), tmp / "sparse", options=options)
+    return [(point.xyz, [(el.image_id, el.point2D_idx) for el in point.track.elements])
+            for _, point in sorted(rec.points3D.items())]
 
 
 def _finish_view(store: Store, model: pycolmap.Reconstruction, **extra) -> dict:
@@ -281,7 +386,24 @@ def view_model(model: pycolmap.Reconstruction, store: Store) -> pycolmap.Reconst
             point2D = image.points2D[int(idx[k])]
             if point2D.has_point3D():
                 view.add_observation(point2D.point3D_id, pycolmap.TrackElement(image_id, k))
+    first_id = view_point_ids_from(store)
+    for view_point_id, xyz, observations in store.view_points() if first_id is not None else ():
+        point = pycolmap.Point3D()
+        point.xyz = xyz
+        view.add_point3D_with_id(first_id + view_point_id, point)
+        for image_id, row in observations.tolist():
+            view.add_observation(first_id + view_point_id, pycolmap.TrackElement(image_id, row))
     return view
+
+
+def view_point_ids_from(store: Store) -> int | None:
+    """The first 3D point id of the view's own points in the view model (the model's largest
+    id + 1; cd_meta ``sift_view``), or None when the map has none: a point id below it is the
+    model's."""
+    if not store.has_sift_view():
+        return None
+    summary = json.loads(store.meta()["sift_view"])
+    return summary.get("view_point_ids_from") if summary.get("view_points") else None
 
 
 def untied_observations(ws, store: Store):

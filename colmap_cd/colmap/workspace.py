@@ -30,6 +30,7 @@ from colmap_cd.colmap.sift_view import (
     MIN_COVERAGE,
     check_view_model,
     extract_view,
+    finish_view_with_points,
     read_h5_view,
     reason_for_view,
     write_h5_view,
@@ -327,7 +328,7 @@ def _init_workspace(ws: Workspace, extraction_options: dict | None, upgrade: boo
         state = create_or_migrate_schema(store, meta)
         coverage = None
         if h5_rows is not None:
-            coverage = write_h5_view(store, full_model, h5_rows, features)
+            coverage = write_h5_view(ws, store, full_model, h5_rows, features)
             # hloc's SIFT is not COLMAP's extractor: whether queries will find its keypoints again.
             agreement = map_feature_agreement(ws, store, model, extraction)
             with store.transaction():
@@ -342,6 +343,9 @@ def _init_workspace(ws: Workspace, extraction_options: dict | None, upgrade: boo
                             "judged from their neighbours'", 100 * coverage["share_seen"])
         elif store.has_sift_view():
             coverage = json.loads(store.meta()["sift_view"])
+            if "view_point_ids_from" not in coverage:  # a view made before its own points (cd_ schema 6)
+                kept = {"source": coverage["source"]} if "source" in coverage else {}
+                coverage = finish_view_with_points(ws, store, read_model(ws.sparse), **kept)
         summary["schema"] = state
         summary["schema_version"] = store.schema_version()
         summary["upgraded"] = upgraded

@@ -11,7 +11,7 @@ from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
 
 SQL_DIR = importlib.resources.files("colmap_cd.sql")  # sql/ of the repository (pyproject.toml)
-SCHEMA_VERSION = 6
+SCHEMA_VERSION = 7
 
 
 def create_or_migrate_schema(store: Store, meta: dict[str, str]) -> str:

@@ -275,6 +275,25 @@ class Store:
         """(N, 6) float32: the image's SIFT view keypoints written so far (None: none)."""
         return self._view_blob("keypoints", image_id, np.float32, 6, complete=False)
 
+    def view_descriptors(self, image_id: int) -> np.ndarray | None:
+        """(N, 128) uint8: the image's SIFT view descriptors written so far (None: none)."""
+        return self._view_blob("descriptors", image_id, np.uint8, 128, complete=False)
+
+    def view_points(self) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        """The SIFT view's own points (cd_view_points): [(view_point_id, xyz (3,) float64,
+        observations (n, 2) int32 image_id and keypoint row)], by id; empty without them."""
+        if not self._readable("cd_view_points"):
+            return []
+        return [(int(i), np.array([x, y, z], np.float64), np.frombuffer(blob, np.int32).reshape(-1, 2))
+                for i, x, y, z, blob in self.conn.execute(
+                    "SELECT view_point_id, x, y, z, observations FROM cd_view_points ORDER BY view_point_id")]
+
+    def replace_view_points(self, rows) -> None:
+        """Replace cd_view_points with ``rows`` (view_point_id, x, y, z, observations blob)."""
+        self.conn.execute("DELETE FROM cd_view_points")
+        self.conn.executemany("INSERT INTO cd_view_points (view_point_id, x, y, z, observations) "
+                              "VALUES (?, ?, ?, ?, ?)", rows)
+
     def database_keypoints(self, image_id: int) -> np.ndarray:
         """(N, cols) float32: the image's keypoints in COLMAP's keypoints table, whatever the view."""
         return self._feature_blob("keypoints", image_id, np.float32, 6)

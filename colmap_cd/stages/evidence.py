@@ -48,7 +48,9 @@ recomputes the states without the named batches' votes.
 On a map whose features are not SIFT (its SIFT view, colmap/sift_view.py) some of a point's
 observations have no view keypoint of their own: each takes the votes of the view keypoint
 nearest to it (``with_extra_ties``) and a vote inside the mask of every aligned pair of its image
-whose map-side mask covers it (``with_mask_votes``).
+whose map-side mask covers it (``with_mask_votes``). The view's own points (its SIFT triangulated
+where the model has no observation) are judged as the model's are and count as their
+neighbours below; cd_point_changes holds the model's points only.
 
 A point no query judged (hidden behind a parked car in every query, or its votes too weak
 either way) takes the evidence around it: with at least ``min_neighbours`` judged points within
@@ -72,7 +74,7 @@ from typing import Iterator, NamedTuple
 import numpy as np
 
 from colmap_cd.colmap.map_geometry import MapGeometry, keypoint_images, map_geometry
-from colmap_cd.colmap.sift_view import extra_ties, stage_model_dir, untied_observations
+from colmap_cd.colmap.sift_view import extra_ties, stage_model_dir, untied_observations, view_point_ids_from
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
@@ -365,7 +367,9 @@ def main(ws: Workspace, options: EvidenceOptions) -> dict:
                                               options.neighbour_radius_m, options.min_neighbours)
         log_odds[near] = near_log_odds
         source[near] = "neighbours"
-        rows_at = np.nonzero(source != "")[0]
+        # The SIFT view's own points judged the model's as neighbours; only the model's are reported.
+        first_view_id = view_point_ids_from(store)
+        rows_at = np.nonzero((source != "") & (ids < first_view_id if first_view_id is not None else True))[0]
         state = states_of(log_odds[rows_at], options.min_confidence)
         confidence = confidence_of(log_odds[rows_at])
         from colmap_cd.stages.aggregate import marked_points  # here: changes and export need not load detect
@@ -375,14 +379,16 @@ def main(ws: Workspace, options: EvidenceOptions) -> dict:
                 for k, s, cf in zip(rows_at, state, confidence)]
         evidence = [(int(p), batches[b], float(lo), int(c), int(u)) for p, b, lo, c, u in
                     zip(fused_all.batch_point, fused_all.batch_index, fused_all.batch_log_odds,
-                        fused_all.batch_changed, fused_all.batch_unchanged)]
+                        fused_all.batch_changed, fused_all.batch_unchanged)
+                    if first_view_id is None or p < first_view_id]
         with store.transaction():
             write_point_states(store, rows, evidence)
         significant = sum(s[3] for s in significant_images(ws, model_dir, ids[rows_at][state == 0]).values())
         ctx.counts.update(votes=int(has.sum()), votes_of_probes=int((has & votes["probe"]).sum()),
                           votes_dropped=int((has & dropped).sum()), batches=len(batches),
-                          dropped_batches=list(options.drop_batches), points_with_votes=len(fused.point_ids),
-                          points_from_neighbours=len(near),
+                          dropped_batches=list(options.drop_batches),
+                          points_with_votes=int(np.isin(fused.point_ids, ids[rows_at]).sum()),
+                          points_from_neighbours=int(np.isin(near, rows_at).sum()),
                           points_changed=int((state == 0).sum()), points_unchanged=int((state == 1).sum()),
                           points_unknown=int((state == 2).sum()), significant_images=significant,
                           points_changed_direct=sum(r[1] and r[2] == "direct" for r in rows),
