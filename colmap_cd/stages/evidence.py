@@ -291,23 +291,27 @@ def vote_points(geometry: MapGeometry, map_image_ids: np.ndarray, point2D_idx: n
     return out
 
 
-def image_shares(geometry: MapGeometry, changed_points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(image_ids (N,), 3D-backed features (N,), of those on changed points (N,)) per registered image."""
+def image_shares(geometry: MapGeometry, changed_points: np.ndarray,
+                 view_points_from: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(image_ids (N,), 3D-backed features (N,), of those on changed points (N,)) per registered
+    image; the features on the SIFT view's own points (ids from ``view_points_from``) left out."""
     ids = np.asarray(geometry.point3D_ids)
     image_of = keypoint_images(geometry)
-    backed = ids >= 0
+    backed = (ids >= 0) & (ids < view_points_from if view_points_from is not None else True)
     changed = backed & np.isin(ids, changed_points)
     n = len(geometry.image_ids)
     return (np.asarray(geometry.image_ids), np.bincount(image_of[backed], minlength=n),
             np.bincount(image_of[changed], minlength=n))
 
 
-def significant_images(ws: Workspace, model_dir: Path, changed_points,
-                       fraction: float = SIGNIFICANT_FRACTION) -> dict[int, tuple]:
+def significant_images(ws: Workspace, model_dir: Path, changed_points, fraction: float = SIGNIFICANT_FRACTION,
+                       view_points_from: int | None = None) -> dict[int, tuple]:
     """Registered image id -> (3D-backed features, of those on changed_points, share, share >=
-    fraction), from the cached arrays of the model in model_dir (sift_view.stage_model_dir)."""
+    fraction), from the cached arrays of the model in model_dir (sift_view.stage_model_dir); the
+    features on the SIFT view's own points (ids from ``view_points_from``, view_point_ids_from)
+    are not counted."""
     image_ids, backed, on_changed = image_shares(map_geometry(ws.root / "cd_cache", model_dir),
-                                                 np.fromiter(changed_points, np.int64))
+                                                 np.fromiter(changed_points, np.int64), view_points_from)
     share = np.divide(on_changed, backed, out=np.zeros(len(backed)), where=backed > 0)
     return {int(i): (int(b), int(c), float(f), bool(f >= fraction))
             for i, b, c, f in zip(image_ids, backed, on_changed, share)}
@@ -383,7 +387,8 @@ def main(ws: Workspace, options: EvidenceOptions) -> dict:
                     if first_view_id is None or p < first_view_id]
         with store.transaction():
             write_point_states(store, rows, evidence)
-        significant = sum(s[3] for s in significant_images(ws, model_dir, ids[rows_at][state == 0]).values())
+        significant = sum(s[3] for s in significant_images(ws, model_dir, ids[rows_at][state == 0],
+                                                           view_points_from=first_view_id).values())
         ctx.counts.update(votes=int(has.sum()), votes_of_probes=int((has & votes["probe"]).sum()),
                           votes_dropped=int((has & dropped).sum()), batches=len(batches),
                           dropped_batches=list(options.drop_batches),
@@ -410,11 +415,11 @@ def summarise_changes(ws: Workspace, significant_fraction: float = SIGNIFICANT_F
         require_stage(store, "changes", "evidence")
         stale = store.last_finished_run_options("evidence", {}).get("inputs") != inputs_digest(store)
         rows = point_changes(store)
-        model_dir = stage_model_dir(ws, store)
+        model_dir, view_points_from = stage_model_dir(ws, store), view_point_ids_from(store)
     finally:
         store.close()
     changed = (r.point3D_id for r in rows if r.state == "changed")
-    shares = significant_images(ws, model_dir, changed, significant_fraction)
+    shares = significant_images(ws, model_dir, changed, significant_fraction, view_points_from)
     images = [{"image_id": image_id, "name": model.images[image_id].name, "features_3d": backed, "changed": on_changed,
                "fraction": fraction, "significant": significant}
               for image_id, (backed, on_changed, fraction, significant) in sorted(shares.items())]

@@ -52,7 +52,7 @@ import pycolmap
 
 from colmap_cd.colmap.models import filter_model, observations_of, write_model_atomically
 from colmap_cd.colmap.outputs import check_output_folder
-from colmap_cd.colmap.sift_view import stage_model_dir
+from colmap_cd.colmap.sift_view import stage_model_dir, view_point_ids_from
 from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import CAMERA_SENSOR, Store, storage_faults
 from colmap_cd.errors import DegenerateError, InputError
@@ -209,7 +209,7 @@ def icp_refine(source: np.ndarray, target: np.ndarray, cameras: np.ndarray, max_
 def changed_area(ws: Workspace, store: Store, fraction: float) -> tuple[list[int], list[int]]:
     """(significantly changed map image ids, query image ids paired with them)."""
     changed_points = (r.point3D_id for r in point_changes(store, changed_only=True))
-    shares = significant_images(ws, stage_model_dir(ws, store), changed_points, fraction)
+    shares = significant_images(ws, stage_model_dir(ws, store), changed_points, fraction, view_point_ids_from(store))
     changed = sorted(i for i, share in shares.items() if share[3])
     changed_set = set(changed)
     queries = sorted({q for q, m in store.pair_image_ids() if m in changed_set})

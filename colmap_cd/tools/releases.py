@@ -36,7 +36,7 @@ from colmap_cd import __version__
 from colmap_cd.colmap.model_records import Change, apply, delta, model_records, records_digest, records_model
 from colmap_cd.colmap.models import filter_model, observations_of
 from colmap_cd.colmap.outputs import folder_written_atomically
-from colmap_cd.colmap.sift_view import stage_model_dir
+from colmap_cd.colmap.sift_view import stage_model_dir, view_point_ids_from
 from colmap_cd.colmap.workspace import Workspace, open_workspace, read_model, workspace_lock
 from colmap_cd.db.store import Store, utc_now
 from colmap_cd.errors import InputError
@@ -148,7 +148,8 @@ def _release(ctx, options: ReleaseOptions, remapped: dict | None, merged: Path |
         return
     records = apply(parent_records, changes)
     version = max([r.version for r in read_releases(store)], default=0) + 1
-    significant = significant_images(ws, stage_model_dir(ws, store), points)
+    significant = significant_images(ws, stage_model_dir(ws, store), points,
+                                     view_points_from=view_point_ids_from(store))
     names = {i: image.name for i, image in ctx.input_model.images.items()}
     remap_counts = {k: remapped[k] for k in ("remapped", "sites", "sub_models", "registered_queries",
                                              "nothing_to_remap") if k in remapped} if remapped is not None else None
