@@ -33,7 +33,7 @@ COLMAP_TABLES = frozenset({"cameras", "images", "keypoints", "descriptors", "mat
 CD_TABLES = ("cd_meta", "cd_queries", "cd_pairs", "cd_alignments", "cd_pair_masks",
              "cd_feature_votes", "cd_master_masks", "cd_global_descriptors", "cd_retrieval_models",
              "cd_observation_changes", "cd_point_changes", "cd_runs", "cd_probes", "cd_point_evidence",
-             "cd_releases", "cd_release_changes", "cd_map_features")
+             "cd_releases", "cd_release_changes", "cd_map_features", "cd_view_points")
 CAMERA_SENSOR = int(pycolmap.SensorType.CAMERA.value)
 
 #: The results a stage writes, by name (registry.StageSpec.results): (table, the condition of
