@@ -253,31 +253,23 @@ def _view_tracks(ws, store: Store, model: pycolmap.Reconstruction, pairs: list[t
     ``pairs`` in a COLMAP database under ``tmp`` and triangulated with the model's fixed poses."""
     from colmap_cd.colmap.models import write_model_rows
     db_path, pairs_path = tmp / "database.db", tmp / "pairs.txt"
-    image_ids = sorted(model.reg_image_ids())
+    keypoints = {i: store.view_keypoints(i) for i in sorted(model.reg_image_ids())}
     db = pycolmap.Database.open(str(db_path))
     try:
         write_model_rows(db, model)
-        for image_id in image_ids:
-            db.write_keypoints(image_id, np.ascontiguousarray(store.view_keypoints(image_id)))
+        for image_id, image_keypoints in keypoints.items():
+            db.write_keypoints(image_id, np.ascontiguousarray(image_keypoints))
             db.write_descriptors(image_id, pycolmap.FeatureDescriptors(
                 pycolmap.FeatureExtractorType.SIFT, np.ascontiguousarray(store.view_descriptors(image_id))))
     finally:
         db.close()
-    names = {i: model.images[i].name for i in image_ids}
-    pairs_path.write_text("".join(f"{names[a]} {names[b]}\n" for a, b in pairs if a in names and b in names))
+    pairs_path.write_text("".join(f"{model.images[a].name} {model.images[b].name}\n" for a, b in pairs))
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = 0
     pycolmap.match_image_pairs(db_path, matching_options=pycolmap.FeatureMatchingOptions(),
                                pairing_options=pycolmap.ImportedPairingOptions(match_list_path=str(pairs_path)),
                                verification_options=verification, device=pycolmap.Device.cpu)
-    rec = pycolmap.Reconstruction()
-    for camera in model.cameras.values():
-        rec.add_camera_with_trivial_rig(camera)
-    for image_id in image_ids:
-        image = model.images[image_id]
-        xy = store.view_keypoints(image_id)[:, :2].astype(np.float64)
-        rec.add_image_with_trivial_frame(pycolmap.Image(name=image.name, keypoints=xy, camera_id=image.camera_id,
-                                                        image_id=image_id), image.cam_from_world())
+    rec = _posed_images(model, keypoints)
     options = pycolmap.IncrementalPipelineOptions()
     # One thread and fixed seeds: the same map gives the same points (synth/build.py, _colmap_map).
     options.num_threads = 1
@@ -361,21 +353,29 @@ def coverage(model: pycolmap.Reconstruction, store: Store) -> dict:
             "mean_reprojection_px": round(float(np.mean(errors)), 3) if len(errors) else None}
 
 
+def _posed_images(model: pycolmap.Reconstruction, keypoints: dict[int, np.ndarray]) -> pycolmap.Reconstruction:
+    """The model's cameras and its registered images at their poses, image_id's points2D
+    ``keypoints[image_id]`` ((N, 2 or more) pixels), and no 3D points."""
+    out = pycolmap.Reconstruction()
+    for camera in model.cameras.values():
+        out.add_camera_with_trivial_rig(camera)
+    for image_id, image_keypoints in keypoints.items():
+        image = model.images[image_id]
+        xy = image_keypoints[:, :2].astype(np.float64)
+        out.add_image_with_trivial_frame(pycolmap.Image(name=image.name, keypoints=xy, camera_id=image.camera_id,
+                                                        image_id=image_id), image.cam_from_world())
+    return out
+
+
 def view_model(model: pycolmap.Reconstruction, store: Store) -> pycolmap.Reconstruction:
     """The model with its registered images' points2D replaced by their SIFT view, each keypoint
     carrying the 3D point of the observation it stands for (module docstring)."""
-    view = pycolmap.Reconstruction()
-    for camera in model.cameras.values():
-        view.add_camera_with_trivial_rig(camera)
     point2D_idx = store.view_point2D_idx()
     for image_id in sorted(model.reg_image_ids()):
-        image = model.images[image_id]
         if image_id not in point2D_idx:
-            raise InputError(f"map image {image.name!r} has no SIFT view; run 'colmap-cd init' again",
-                             path=store.path)
-        xy = store.keypoints(image_id)[:, :2].astype(np.float64)
-        view.add_image_with_trivial_frame(pycolmap.Image(name=image.name, keypoints=xy, camera_id=image.camera_id,
-                                                         image_id=image_id), image.cam_from_world())
+            raise InputError(f"map image {model.images[image_id].name!r} has no SIFT view; run 'colmap-cd init' "
+                             "again", path=store.path)
+    view = _posed_images(model, {i: store.keypoints(i) for i in sorted(model.reg_image_ids())})
     for point_id, point in model.points3D.items():
         copy = pycolmap.Point3D()
         copy.xyz, copy.color = point.xyz, point.color
