@@ -106,6 +106,22 @@ def test_changed_points_lie_at_the_changes(street):
     assert (np.abs(nuisance[:, 1]) < 7.9).mean() > 0.95  # cars, trees, road, pavement: not facades
 
 
+def _colmap_rows(db_path) -> dict:
+    """The map database's keypoints, descriptors and verified matches, by image and pair name."""
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        names = {img.image_id: img.name for img in db.read_all_images()}
+        pair_ids, geometries = db.read_two_view_geometries()
+        return {
+            "keypoints": {n: db.read_keypoints(i).tobytes() for i, n in names.items()},
+            "descriptors": {n: db.read_descriptors(i).data.tobytes() for i, n in names.items()},
+            "verified matches": {tuple(names[i] for i in pycolmap.pair_id_to_image_pair(p)): g.inlier_matches.tobytes()
+                                 for p, g in zip(pair_ids, geometries)},
+        }
+    finally:
+        db.close()
+
+
 def test_same_seed_same_dataset_through_the_command_line(street, tmp_path, capsys):
     again = tmp_path / "again"
     assert cli(["synth", str(again), "--seed", "0", "--size", "small", "--workers", "2", "--quiet"]) == 0
@@ -117,6 +133,10 @@ def test_same_seed_same_dataset_through_the_command_line(street, tmp_path, capsy
         assert names == sorted(p.name for p in (again / sub).iterdir())
         match, mismatch, errors = filecmp.cmpfiles(street / sub, again / sub, names, shallow=False)
         assert not mismatch and not errors, (sub, mismatch[:3])
+    # Then COLMAP's rows, step by step: a failure names the first step whose output differs.
+    rows = [_colmap_rows(d / "map" / "database.db") for d in (street, again)]
+    for step in ("keypoints", "descriptors", "verified matches"):
+        assert rows[0][step] == rows[1][step], f"COLMAP's {step} differ"
     # The counts are the street's own, not figures of one machine: the last bits of rendering
     # follow the CPU's SIMD, so another CPU draws a street with a few points more or fewer.
     n_points = len(pycolmap.Reconstruction(street / "map" / "sparse" / "0").points3D)

@@ -206,9 +206,11 @@ def _map_pairs(maps: list[cams.View]) -> list[tuple[str, str]]:
     return pairs
 
 
-def _colmap_map(map_dir: Path, maps: list[cams.View], num_threads: int, seed: int) -> dict:
+def _colmap_map(map_dir: Path, maps: list[cams.View], seed: int) -> dict:
     """Extract SIFT, match the spatial pairs, verify them and triangulate with known poses.
-    RANSAC and triangulation are seeded so that a seed gives the same model."""
+    RANSAC and triangulation are seeded and every step runs on one thread, so that a seed gives
+    the same model: on two threads, a build on a loaded machine once kept 26 points fewer from
+    the same rendered images (one thread writes the same rows as two on a quiet one)."""
     pycolmap.set_random_seed(seed)
     db_path = map_dir / "database.db"
     image_dir = map_dir / "images"
@@ -217,7 +219,7 @@ def _colmap_map(map_dir: Path, maps: list[cams.View], num_threads: int, seed: in
     reader.camera_model = cam["model"]
     reader.camera_params = ",".join(f"{p:g}" for p in cam["params"])
     extraction = pycolmap.FeatureExtractionOptions()
-    extraction.num_threads = num_threads
+    extraction.num_threads = 1
     # Importing first, in order, fixes the image ids (threaded extraction inserts in any order).
     pycolmap.Database.open(str(db_path)).close()  # creates COLMAP's schema
     pycolmap.import_images(db_path, image_dir, camera_mode=pycolmap.CameraMode.SINGLE,
@@ -229,7 +231,7 @@ def _colmap_map(map_dir: Path, maps: list[cams.View], num_threads: int, seed: in
     pairs = _map_pairs(maps)
     pairs_path.write_text("".join(f"{a} {b}\n" for a, b in pairs))
     matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = num_threads
+    matching.num_threads = 1
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = seed
     pycolmap.match_image_pairs(db_path, matching_options=matching,
@@ -258,8 +260,7 @@ def _colmap_map(map_dir: Path, maps: list[cams.View], num_threads: int, seed: in
     sparse = map_dir / "sparse" / "0"
     sparse.mkdir(parents=True, exist_ok=True)
     options = pycolmap.IncrementalPipelineOptions()
-    # One thread: Ceres sums the bundle adjustment's cost over threads in whatever order they
-    # finish, so on a loaded machine two runs could keep a few points apart (0.7 s either way).
+    # Ceres sums the bundle adjustment's cost over threads in whatever order they finish.
     options.num_threads = 1
     options.random_seed = seed
     options.mapper.random_seed = seed
@@ -388,7 +389,7 @@ def build_dataset(out: Path, options: SynthOptions) -> dict:
                              gt / "change_masks" / _label_name(v.name), ids, [options.seed, len(jobs)]))
         _render_all(scene, jobs, num_workers, options.progress, "render")
         log.info("running COLMAP feature extraction, matching and triangulation")
-        colmap = _colmap_map(tmp / "map", maps, num_workers, options.seed)
+        colmap = _colmap_map(tmp / "map", maps, options.seed)
         rec = colmap["reconstruction"]
 
         for folder in sorted(set(query_folders)):
