@@ -1,6 +1,8 @@
 """`colmap-cd run`: one command for a batch, options from TOML, and `colmap-cd runs`."""
 
 import json
+import subprocess
+import sys
 
 import pytest
 from helpers import cd_rows
@@ -99,3 +101,38 @@ def test_rerunning_a_batch_changes_nothing(propagated_street, copy_workspace, st
     assert (s["pairs"], s["aligned"], s["masks"], s["master_masks"]) == (198, 163, 163, 5)
     with Store(ws.database) as store:
         assert s["points_changed"] == len(point_changes(store, changed_only=True)) > 1000
+
+
+_SIGNATURES_AFTER_A_RUN = r"""
+import json, sys
+from numba.core.registry import CPUDispatcher
+from colmap_cd.cli import main
+from colmap_cd.kernel.preload import preload_worker_code
+
+def signatures():
+    return {f"{m}.{n}": sorted(map(str, d.signatures)) for m, mod in list(sys.modules.items())
+            if m.startswith("colmap_cd.") for n, d in vars(mod).items() if isinstance(d, CPUDispatcher)}
+
+preload_worker_code()
+before = signatures()
+code = main(sys.argv[1:])
+print(json.dumps({"code": code, "before": before, "after": signatures()}))
+"""
+
+
+def test_the_preloaded_code_is_what_a_runs_stages_call(map_copy, query_subset, tmp_path):
+    """The loops the driver preloads for its pool workers (kernel/preload.py) are every compiled
+    loop, in every signature, that a run's stages call: in a fresh process that preloads and then
+    runs a batch in process (--workers 1), no compiled loop gains a signature."""
+    images, poses, intrinsics = query_subset(6)
+    command = ["run", str(map_copy.root), "--images", str(images), "--poses", str(poses), "--intrinsics",
+               str(intrinsics), "--batch", "b", "--workers", "1", "--quiet"]
+    done = subprocess.run([sys.executable, "-c", _SIGNATURES_AFTER_A_RUN, *command], capture_output=True, text=True,
+                          cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-2000:]
+    out = json.loads(done.stdout.splitlines()[-1])
+    assert out["code"] == 0
+    loaded = {name for name, signatures in out["before"].items() if signatures}
+    assert {"colmap_cd.kernel.matching_loops.fold_two_nearest", "colmap_cd.kernel.segmentation.felzenszwalb._merge",
+            "colmap_cd.kernel.segmentation.felzenszwalb._edge_keys"} <= loaded
+    assert out["after"] == out["before"]

@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from colmap_cd.colmap.workspace import forget_inherited_locks
 from colmap_cd.errors import InputError
+from colmap_cd.kernel.preload import wait_for_preload
 
 MIN_ITEMS_FOR_POOL = 4
 PR_SET_PDEATHSIG = 1  # prctl(2)
@@ -63,6 +64,7 @@ class LocalExecutor:
         bar = tqdm(total=len(items), desc=desc, unit=unit, disable=not progress)
         try:
             if use_pool:
+                wait_for_preload()
                 key = uuid.uuid4().hex
                 pool = multiprocessing.get_context("fork").Pool(
                     self.num_workers, initializer=_start_pool_worker, initargs=(key, task, make_state, os.getpid()))

@@ -21,6 +21,7 @@ from colmap_cd.colmap.outputs import check_output_folder
 from colmap_cd.colmap.workspace import Workspace, init_workspace, workspace_lock
 from colmap_cd.config import read_config, stage_options
 from colmap_cd.db.store import Store
+from colmap_cd.kernel.preload import preload_in_background
 from colmap_cd.options import ExecutorOptions, Options, json_option, option, option_of
 from colmap_cd.stages.queries import QueryBatchOptions, add_queries, check_extraction
 
@@ -90,6 +91,8 @@ def _run_batch(ws: Workspace, options: BatchOptions, before_stage=None) -> dict:
         log.info("%s: no cd_ tables yet: initialised the workspace (%d map images, %d 3D points)",
                  ws.root, summary["map_images"], summary["points3D"])
         stages["init"] = ({"map_images": summary["map_images"]}, time.perf_counter() - started)
+    if options.executor == "local":  # the stages' pool workers, forked from this process, inherit it
+        preload_in_background()
     started = time.perf_counter()
     result = add_queries(ws, ingest)
     stages["queries add"] = ({"added": len(result.added), "skipped": len(result.skipped)},
