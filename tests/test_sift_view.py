@@ -23,7 +23,8 @@ from colmap_cd.colmap.sift_view import (
 from colmap_cd.colmap.workspace import Workspace, init_workspace
 from colmap_cd.db.store import Store
 from colmap_cd.errors import InputError
-from colmap_cd.stages.detect import map_masks_of
+from colmap_cd.stages.detect import DetectOptions, map_masks_of
+from colmap_cd.stages.detect import main as detect_main
 from colmap_cd.stages.evidence import EvidenceOptions, judged_votes, point_changes, point_evidence
 from colmap_cd.stages.evidence import main as evidence_main
 from colmap_cd.stages.export import ExportOptions
@@ -196,6 +197,34 @@ def test_a_run_that_replaces_results_reads_the_view_as_the_first(orb_workspace, 
     assert changed() != first
     evidence_main(ws, EvidenceOptions(progress=False))
     assert changed() == first
+
+
+def test_a_view_that_gains_its_own_points_is_judged_again(orb_workspace, quarter_street, copy_workspace):
+    """A view made before its own points (cd_ schema 6) gets them at the next init; detect's
+    results then stand for another view, and its next run judges every pair again."""
+    ws = copy_workspace(orb_workspace)
+    detect = DetectOptions(semantics=f"labels:{quarter_street / 'gt' / 'semantics'}", progress=False)
+
+    def votes_on_untied_keypoints() -> int:
+        """Judged votes on view keypoints that stand for no observation of the model: only the
+        view's own points give those a 3D point."""
+        with Store(ws.database, readonly=True) as store:
+            stands_for = store.view_point2D_idx()
+            votes = judged_votes(store)
+        return sum(stands_for[i][k] == -1 for i, k in zip(votes["map_image_id"].tolist(),
+                                                           votes["point2D_idx"].tolist()))
+    assert votes_on_untied_keypoints() > 1000
+    with Store(ws.database) as store:
+        summary = json.loads(store.meta()["sift_view"])
+        with store.transaction():  # the view as cd_ schema 6 made it
+            store.replace_view_points([])
+            store.set_meta("sift_view", json.dumps({k: v for k, v in summary.items() if not k.startswith("view_point")},
+                                                   sort_keys=True))
+    detect_main(ws, detect)
+    assert votes_on_untied_keypoints() == 0
+    assert init_workspace(ws)["sift_view"]["view_points"] == summary["view_points"]
+    detect_main(ws, detect)
+    assert votes_on_untied_keypoints() > 1000
 
 
 def test_localize_matches_queries_against_the_views_points(orb_workspace, quarter_street, tmp_path):

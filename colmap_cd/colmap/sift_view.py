@@ -449,14 +449,21 @@ def extra_ties(store: Store, untied, radius_px: float = ASSOCIATION_RADIUS_PX):
     return np.concatenate(images), np.concatenate(rows), np.concatenate(points)
 
 
+def view_key(store: Store) -> str | None:
+    """A digest of the SIFT view as init recorded it (cd_meta ``sift_view``), None without one:
+    it changes when the view does (its own points added to a view made before them)."""
+    if not store.has_sift_view():
+        return None
+    return hashlib.sha1(store.meta()["sift_view"].encode()).hexdigest()[:8]
+
+
 def stage_model_dir(ws, store: Store) -> Path:
     """The model folder whose points2D the map keypoints the stages read index: the view model
     (built under WS/cd_cache/sift_view/ when missing or stale) when the map has a SIFT view,
     else the workspace's model."""
     if not store.has_sift_view():
         return Path(ws.sparse)
-    view = hashlib.sha1(store.meta()["sift_view"].encode()).hexdigest()[:8]
-    folder = Path(ws.root) / "cd_cache" / "sift_view" / f"{model_key(ws.sparse)}-{view}"
+    folder = Path(ws.root) / "cd_cache" / "sift_view" / f"{model_key(ws.sparse)}-{view_key(store)}"
     return cached_folder(folder, lambda staging: view_model(pycolmap.Reconstruction(str(ws.sparse)), store)
                          .write_binary(str(staging)), "points3D.bin")
 

@@ -20,7 +20,7 @@ import numpy as np
 import pycolmap
 
 from colmap_cd.colmap.map_geometry import MapGeometry, map_geometry
-from colmap_cd.colmap.sift_view import stage_model_dir
+from colmap_cd.colmap.sift_view import stage_model_dir, view_key
 from colmap_cd.colmap.workspace import ImageReader, Workspace
 from colmap_cd.db.blobs import decode_homography, decode_image, encode_image
 from colmap_cd.db.store import Store
@@ -235,6 +235,8 @@ def main(ws: Workspace, options: DetectOptions) -> dict:
 
     def identity(store: Store) -> dict:
         out = {"semantics_backend": semantics.spec, "segments_backend": segments.spec}
+        if store.has_sift_view():  # the view's keypoints and points are what detect judges
+            out["sift_view"] = view_key(store)
         if hasattr(semantics, "digest"):  # the label maps the detected pairs were computed with
             images = store.images()
             out["label_maps"] = semantics.digest({images[i].name for i in detected_image_ids(store)})
