@@ -235,8 +235,9 @@ def main(ws: Workspace, options: DetectOptions) -> dict:
 
     def identity(store: Store) -> dict:
         out = {"semantics_backend": semantics.spec, "segments_backend": segments.spec}
-        if store.has_sift_view():  # the view's keypoints and points are what detect judges
-            out["sift_view"] = view_key(store)
+        view = view_key(store)
+        if view is not None:  # the view's keypoints and points are what detect judges
+            out["sift_view"] = view
         if hasattr(semantics, "digest"):  # the label maps the detected pairs were computed with
             images = store.images()
             out["label_maps"] = semantics.digest({images[i].name for i in detected_image_ids(store)})
