@@ -211,6 +211,20 @@ def test_felzenszwalb_gives_scikit_images_segments(street):
                                       skimage_felzenszwalb(grey, scale=400, sigma=0.8, min_size=400, channel_axis=None))
 
 
+@pytest.mark.parametrize("num_pixels", [0, 1, 300, 640 * 480, 1024 * 683])
+def test_felzenszwalb_sorts_its_edges_as_numpy_does(num_pixels):
+    """The radix sort of the edge keys gives numpy's order: by weight, equal weights (most of a
+    flat image's edges are 0) in edge order, whatever the number of index bits."""
+    from colmap_cd.kernel.segmentation.felzenszwalb import _sorted_keys
+    num_edges = 4 * num_pixels
+    index_bits = num_edges.bit_length()
+    rng = np.random.default_rng(num_pixels)
+    weights = np.where(rng.random(num_edges) < 0.4, 0.0, rng.exponential(0.05, num_edges)).round(rng.integers(2, 9))
+    keys = (weights.view(np.uint64) & ~np.uint64((1 << index_bits) - 1)) | np.arange(num_edges, dtype=np.uint64)
+    expected = np.sort(keys.view(np.float64)).view(np.uint64)
+    np.testing.assert_array_equal(_sorted_keys(keys.copy(), index_bits), expected)
+
+
 def test_felzenszwalb_in_opencv_and_here(monkeypatch):
     from colmap_cd.kernel.segmentation import visual
     image = _image()

@@ -7,8 +7,9 @@ segments under ``min_size``), 8-9 times faster (benchmarks/bench_felzenszwalb.py
 TSUNAMI's and Strecha's images): scikit-image's union-find compresses no paths,
 and its sort is an argsort of the weights. Here the sort is of one 64-bit key per edge, the
 weight's float64 bits with the edge in its low bits (the weights lose their last 52 - b
-mantissa bits, b = bits of 4 x pixels: 21 for 640 x 480, a relative 5e-10), the union-find
-halves its paths, and the min_size pass looks only at edges touching a small segment.
+mantissa bits, b = bits of 4 x pixels: 21 for 640 x 480, a relative 5e-10), by a radix sort of
+the weight's bits alone (the keys are made in edge order), the union-find halves its paths, and
+the min_size pass looks only at edges touching a small segment.
 Kruskal's order visits the pixels at random, so the merge waits on memory (a 1024 x 683 image's
 forest and segment sizes, 14 MB, do not fit the caches): it prefetches the forest entries of the
 edges a few ahead, and the roots' sizes of those nearer, the results unchanged.
@@ -33,6 +34,10 @@ _DIRECTIONS = 4
 # Edges ahead of the one merged whose roots' entries are fetched (and twice as far, their pixels'):
 # fewer leaves the loads in the way, more lets the cache drop them (benchmarks/README.md, "Issue 35").
 _PREFETCH_EDGES = 8
+# Bits of the radix sort's digits: three passes over the weight bits of an image of 2^16 pixels
+# or more (45 bits or fewer above its index bits), and the 2^15 buckets' offsets (256 kB) stay
+# in the core's cache; 14 and 16 bits were slower.
+_RADIX_BITS = 15
 
 
 @intrinsic
@@ -86,6 +91,40 @@ def _edge_keys(image: np.ndarray, index_bits: int) -> np.ndarray:
                 keys[k] = (bits & ~low) | np.uint64((y * w + x) * _DIRECTIONS + d)
                 k += 1
     return keys
+
+
+@njit(cache=True)
+def _sorted_keys(keys: np.ndarray, index_bits: int) -> np.ndarray:
+    """keys (E,) uint64 in increasing order of their low ``index_bits`` bits (as _edge_keys
+    makes them), sorted: a stable least-significant-digit radix sort of the bits above, so equal
+    weights stay in edge order and the order is that of the whole keys; keys is overwritten.
+    numpy sorts 64-bit values by comparisons, 3-4 times slower on a 1024 x 683 image's 2.8
+    million keys (benchmarks/README.md, "Issue 35")."""
+    n = keys.size
+    num_digits = (64 - index_bits + _RADIX_BITS - 1) // _RADIX_BITS
+    buckets = 1 << _RADIX_BITS
+    digit_mask = np.uint64(buckets - 1)
+    counts = np.zeros((num_digits, buckets), np.int64)
+    for i in range(n):
+        high = keys[i] >> np.uint64(index_bits)
+        for d in range(num_digits):
+            counts[d, (high >> np.uint64(_RADIX_BITS * d)) & digit_mask] += 1
+    src, dst = keys, np.empty_like(keys)
+    offsets = np.empty(buckets, np.int64)
+    for d in range(num_digits):
+        if counts[d].max() == n:  # every key has this digit: already in order
+            continue
+        total = 0
+        for b in range(buckets):
+            offsets[b] = total
+            total += counts[d, b]
+        shift = np.uint64(index_bits + _RADIX_BITS * d)
+        for i in range(n):
+            b = (src[i] >> shift) & digit_mask
+            dst[offsets[b]] = src[i]
+            offsets[b] += 1
+        src, dst = dst, src
+    return src
 
 
 @njit(cache=True)
@@ -184,8 +223,7 @@ def felzenszwalb(image: np.ndarray, scale: float, sigma: float, min_size: int) -
         if smoothed.ndim == 2:
             smoothed = smoothed[..., None]
     index_bits = int(h * w * _DIRECTIONS).bit_length()
-    keys = _edge_keys(np.ascontiguousarray(smoothed), index_bits)
-    # Non-negative float64 values sort as their bits do; numpy's float sort is vectorised.
-    keys = np.sort(keys.view(np.float64)).view(np.uint64)
+    # Non-negative float64 values sort as their bits do.
+    keys = _sorted_keys(_edge_keys(np.ascontiguousarray(smoothed), index_bits), index_bits)
     weights = (keys & ~np.uint64((1 << index_bits) - 1)).view(np.float64)
     return _merge(keys, weights, index_bits, h, w, scale / 255.0, min_size).reshape(h, w)
