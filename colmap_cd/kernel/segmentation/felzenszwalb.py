@@ -3,7 +3,7 @@
 The algorithm of scikit-image's ``skimage.segmentation.felzenszwalb`` (Gaussian smoothing, the
 8-connected pixel graph weighted by the colour difference, Kruskal order with the adaptive
 threshold ``Int(C) + k / |C|`` kept in float32 as scikit-image keeps it, then the merge of
-segments under ``min_size``), 8-9 times faster (benchmarks/bench_felzenszwalb.py, on the street's,
+segments under ``min_size``), 8-12 times faster (benchmarks/bench_felzenszwalb.py, on the street's,
 TSUNAMI's and Strecha's images): scikit-image's union-find compresses no paths,
 and its sort is an argsort of the weights. Here the sort is of one 64-bit key per edge, the
 weight's float64 bits with the edge in its low bits (the weights lose their last 52 - b
