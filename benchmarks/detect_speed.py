@@ -6,7 +6,8 @@ on an image of the same scene, and where the time goes.
 Builds (or reuses, under --work) the small street with ``--preset hard`` (640 x 480 images, a
 distorted map camera), ingests its queries, runs pairs and align once, then times, in this run:
   - OpenCV SIFT (``cv2.SIFT_create().detectAndCompute``, default threads) on 40 of its images,
-    the median of 3 rounds;
+    the median of 3 rounds, before and after each detect run (this machine's speed drifts by
+    up to 2 x within minutes: the ratio is to the mean of the two);
   - the detect stage (label-map semantics) with --workers workers: from scratch, again with
     every segmentation cached, and from scratch with OpenCV's Felzenszwalb; wall time per aligned
     pair, its ratio to one SIFT extraction, and map-side F1 over the full image;
@@ -120,18 +121,22 @@ def main():
         with Store(base.database, readonly=True) as store:
             num_pairs = len(aligned_pairs_with_H(store))
             num_images = len({i for _, q, m, _ in aligned_pairs_with_H(store) for i in (q, m)})
-        sift = sift_seconds(base)
+        sift = [sift_seconds(base)]
         runs = [("detect, from scratch", False, {}),
                 ("detect, segmentations cached", True, {}),
                 ("detect --segments felzenszwalb-opencv, from scratch", False, dict(segments="felzenszwalb-opencv"))]
         print(f"hard street seed {args.seed}: {num_pairs} aligned pairs, {num_images} images, "
-              f"{args.workers or 'all'} workers; one OpenCV SIFT extraction: {sift:.3f} s")
+              f"{args.workers or 'all'} workers")
         table = results.table("runs", [("run", "run", "{}"), ("s_per_pair", "s per pair", "{:.3f}"),
+                                       ("sift_s", "one SIFT extraction s (before / after)", "{}"),
                                        ("x_sift", "x one SIFT extraction", "{:.1f}"),
                                        ("map_F1", "map F1 full", "{:.3f}")])
         for label, keep, kw in runs:
             seconds, f1 = timed_detect(base, work / "ws_speed_run", street, keep, num_workers=args.workers, **kw)
-            table.add(run=label, s_per_pair=seconds / num_pairs, x_sift=seconds / num_pairs / sift, map_F1=f1)
+            sift.append(sift_seconds(base))
+            around = (sift[-2] + sift[-1]) / 2
+            table.add(run=label, s_per_pair=seconds / num_pairs, sift_s=f"{sift[-2]:.3f} / {sift[-1]:.3f}",
+                      x_sift=seconds / num_pairs / around, map_F1=f1)
         per_pair, rows = profile(base, street, args.profile_pairs, work / "profile_cache")
         parts = results.table("profile", [("part", "part", "{}"), ("s_per_pair", "s per pair", "{:.3f}"),
                                           ("share", "share", "{:.0f} %")],
