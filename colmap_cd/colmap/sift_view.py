@@ -461,9 +461,10 @@ def stage_model_dir(ws, store: Store) -> Path:
     """The model folder whose points2D the map keypoints the stages read index: the view model
     (built under WS/cd_cache/sift_view/ when missing or stale) when the map has a SIFT view,
     else the workspace's model."""
-    if not store.has_sift_view():
+    view = view_key(store)
+    if view is None:
         return Path(ws.sparse)
-    folder = Path(ws.root) / "cd_cache" / "sift_view" / f"{model_key(ws.sparse)}-{view_key(store)}"
+    folder = Path(ws.root) / "cd_cache" / "sift_view" / f"{model_key(ws.sparse)}-{view}"
     return cached_folder(folder, lambda staging: view_model(pycolmap.Reconstruction(str(ws.sparse)), store)
                          .write_binary(str(staging)), "points3D.bin")
 
