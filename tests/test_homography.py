@@ -76,6 +76,28 @@ def test_refinement_improves_the_fit():
     assert err[1] < err[0]
 
 
+def test_polish_reaches_scipys_least_squares_minimum():
+    """The Levenberg-Marquardt polish lands where MINPACK's (scipy's least_squares, which it
+    replaced) does, from a minimal sample's fit to noisy matches with a strong projective term."""
+    from scipy.optimize import least_squares
+
+    from colmap_cd.kernel.homography import _polish, _transfer_jacobian, _transfer_residuals
+    rng = np.random.default_rng(4)
+    truth = np.array([0.9, 20.0, 1.1, -8.0, 8.0e-4])
+    q = _points(rng, 300) - [320.0, 240.0]
+    t = transfer(params_to_H(truth), q) + rng.normal(0, 2.0, (300, 2))
+    start = fit_5dof(q[:3], t[:3])
+    args = (q[:, 0], q[:, 1], t[:, 0], t[:, 1])
+    polished = _polish(start, *args)
+    reference = least_squares(_transfer_residuals, start, jac=lambda p, *a: _transfer_jacobian(p, *a[:2]),
+                              args=args, method="lm", xtol=1e-14, ftol=1e-14, gtol=1e-14).x
+    assert not np.allclose(polished, start)
+    np.testing.assert_allclose(transfer(params_to_H(polished), q), transfer(params_to_H(reference), q), atol=1e-6)
+    gradient = _transfer_jacobian(polished, *args[:2]).T @ _transfer_residuals(polished, *args)
+    assert np.abs(gradient).max() < 1e-6 * np.abs(_transfer_jacobian(start, *args[:2]).T
+                                                @ _transfer_residuals(start, *args)).max()
+
+
 def test_principal_point_centred_model_maps_pixels_to_pixels():
     """Fitted on centred coordinates, the returned H still maps pixels to pixels."""
     rng = np.random.default_rng(5)

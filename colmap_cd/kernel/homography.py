@@ -279,24 +279,61 @@ def _refine(params, inliers, xq, yq, xt, yt, thr2, max_rounds: int = 20):
     return params, inliers
 
 
+def _transfer_residuals(p, xq, yq, xt, yt):
+    """(2N,) transfer errors of the centred 5-DOF model p (5,) on N matches: u's, then v's."""
+    w = p[4] * xq + 1.0
+    return np.concatenate([(p[0] * xq + p[1]) / w - xt, (p[2] * yq + p[3]) / w - yt])
+
+
+def _transfer_jacobian(p, xq, yq):
+    """(2N, 5) derivatives of _transfer_residuals by (a, b, c, d, e)."""
+    w = p[4] * xq + 1.0
+    zero = np.zeros_like(xq)
+    du = np.stack([xq / w, 1 / w, zero, zero, -(p[0] * xq + p[1]) * xq / w ** 2], axis=1)
+    dv = np.stack([zero, zero, yq / w, 1 / w, -(p[2] * yq + p[3]) * xq / w ** 2], axis=1)
+    return np.concatenate([du, dv])
+
+
+# The polish stops when a step lowers the squared transfer error by less than this share, or moves
+# the parameters by less than this share of their norm; without either within _POLISH_EVALUATIONS
+# trial steps it keeps the RANSAC fit. It replaced scipy's least_squares (MINPACK's LM), whose
+# import alone took 0.4 s of every align process: the same transfers within 2e-8 px on 236 pairs
+# of castle-P30, fountain-P11 and the hard street (benchmarks/README.md, "Issue 35").
+_POLISH_TOLERANCE = 1e-10
+_POLISH_EVALUATIONS = 50
+
+
 def _polish(params, xq, yq, xt, yt):
-    """Minimise the transfer error sum over (a, b, c, d, e) by Levenberg-Marquardt."""
-    from scipy.optimize import least_squares
-    def residuals(p):
-        w = p[4] * xq + 1.0
-        return np.concatenate([(p[0] * xq + p[1]) / w - xt, (p[2] * yq + p[3]) / w - yt])
-
-    def jacobian(p):
-        w = p[4] * xq + 1.0
-        zero = np.zeros_like(xq)
-        du = np.stack([xq / w, 1 / w, zero, zero, -(p[0] * xq + p[1]) * xq / w ** 2], axis=1)
-        dv = np.stack([zero, zero, yq / w, 1 / w, -(p[2] * yq + p[3]) * xq / w ** 2], axis=1)
-        return np.concatenate([du, dv])
-
+    """Minimise the transfer error sum over (a, b, c, d, e) by Levenberg-Marquardt (Marquardt's
+    scaling of the damping by the normal matrix's diagonal)."""
     if len(xq) < MIN_SAMPLE_5DOF + 1:
         return params
-    result = least_squares(residuals, params, jac=jacobian, method="lm", max_nfev=50)
-    return result.x if result.success and np.all(np.isfinite(result.x)) else params
+    p = np.asarray(params, np.float64)
+    r = _transfer_residuals(p, xq, yq, xt, yt)
+    J = _transfer_jacobian(p, xq, yq)
+    cost, normal, gradient = r @ r, J.T @ J, J.T @ r
+    damping = 1e-3 * np.max(np.diag(normal))
+    for _ in range(_POLISH_EVALUATIONS):
+        try:
+            step = np.linalg.solve(normal + damping * np.diag(np.maximum(np.diag(normal), 1e-30)), -gradient)
+        except np.linalg.LinAlgError:
+            return params
+        trial = p + step
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            r = _transfer_residuals(trial, xq, yq, xt, yt)
+            trial_cost = r @ r
+        if not (np.isfinite(trial_cost) and trial_cost <= cost):
+            damping *= 10.0
+            continue
+        converged = (cost - trial_cost <= _POLISH_TOLERANCE * cost
+                     or np.linalg.norm(step) <= _POLISH_TOLERANCE * (_POLISH_TOLERANCE + np.linalg.norm(trial)))
+        p, cost = trial, trial_cost
+        if converged:
+            return p
+        J = _transfer_jacobian(p, xq, yq)
+        normal, gradient = J.T @ J, J.T @ r
+        damping *= 0.1
+    return params
 
 
 def _iterations_needed(inlier_ratio: float, confidence: float, sample_size: int) -> int:

@@ -1,6 +1,6 @@
-"""What the stages' pool workers load on their first work unit (numba's compiled loops: align's
-descriptor matching and detect's Felzenszwalb; scipy's least squares: align's 5-DOF refinement),
-loaded once into the process that forks them.
+"""What the stages' pool workers load on their first work unit (numba and its compiled loops:
+align's descriptor matching and detect's Felzenszwalb), loaded once into the process that forks
+them.
 
 A worker that loads them itself pays about 1 s of its first unit, and every stage's pool pays
 it again, batch after batch. Loaded once in the driver, every worker forked after it inherits
@@ -25,8 +25,6 @@ _lock = threading.Lock()
 def preload_worker_code() -> None:
     """Import the workers' lazy imports and run each compiled loop once, on a tiny input of the
     dtypes and layouts the stages pass (numba compiles or loads one signature at a time)."""
-    import scipy.optimize  # noqa: F401
-
     from colmap_cd.kernel.matching import mutual_ratio_matches
     from colmap_cd.kernel.segmentation.visual import segmentations_at
 
