@@ -1,8 +1,14 @@
 """colmap_cd: crowd-sourced scene change detection and local map update for COLMAP maps."""
 
-# OpenCV must be loaded before pycolmap: pycolmap's wheel carries its own zlib, and writing a
-# PNG with OpenCV after pycolmap was imported first aborts the process (free(): invalid pointer).
-import cv2  # noqa: F401
+import sys
+
+# OpenCV must be loaded before pycolmap: pycolmap's wheel carries its own zlib, and the system's
+# zlib loaded after it binds to that copy, so OpenCV's first PNG aborts the process (free():
+# invalid pointer), a pool worker's included, which leaves its pool waiting (colmap/colmap#3477).
+if "pycolmap" in sys.modules and "cv2" not in sys.modules:
+    raise ImportError("import colmap_cd (or cv2) before pycolmap: with pycolmap imported first, OpenCV "
+                      "aborts the process on the first PNG it writes (pycolmap's wheel carries its own zlib)")
+import cv2  # noqa: E402, F401
 
 __version__ = "0.1.0"
 

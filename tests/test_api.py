@@ -2,6 +2,10 @@
 sample street's workspace (the process_batch example runs the stages through it)."""
 
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -42,3 +46,17 @@ def test_the_functions_return_what_the_commands_print(propagated_street, copy_wo
 def _run_json(capsys, *argv) -> str:
     assert cli([*map(str, argv), "--format", "json"]) == 0
     return capsys.readouterr().out
+
+
+def test_importing_pycolmap_first_is_refused_with_the_order_to_use():
+    """pycolmap imported first breaks OpenCV's PNG writer (the process aborts): colmap_cd says so
+    on import; OpenCV, then pycolmap, then colmap_cd works and writes PNGs."""
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    refused = subprocess.run([sys.executable, "-c", "import pycolmap, colmap_cd"], capture_output=True, text=True,
+                             env=env)
+    assert refused.returncode == 1
+    assert "ImportError: import colmap_cd (or cv2) before pycolmap" in refused.stderr
+    works = subprocess.run([sys.executable, "-c", "import cv2, pycolmap, numpy\nfrom colmap_cd.db.blobs import "
+                            "encode_image\nprint(len(encode_image(numpy.zeros((8, 8), numpy.uint8))))"],
+                           capture_output=True, text=True, env=env)
+    assert works.returncode == 0 and int(works.stdout) > 0, works.stderr
