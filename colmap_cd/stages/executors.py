@@ -104,10 +104,17 @@ def _while_workers_live(chunk_results, workers: list) -> Iterator:
         except multiprocessing.TimeoutError:
             dead = next((w for w in workers if w.exitcode is not None), None)
             if dead is not None:
-                how = (f"was killed by {signal.Signals(-dead.exitcode).name}" if dead.exitcode < 0
+                how = (f"was killed by {_signal_name(-dead.exitcode)}" if dead.exitcode < 0
                        else f"exited with status {dead.exitcode}")
                 raise WorkerDiedError(f"a worker process {how} in the middle of its work (out of memory? "
                                       "fewer --workers need less)") from None
+
+
+def _signal_name(number: int) -> str:
+    try:
+        return signal.Signals(number).name
+    except ValueError:  # a real-time signal
+        return f"signal {number}"
 
 
 @dataclass
