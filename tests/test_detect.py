@@ -390,6 +390,30 @@ def test_only_rejected_pairs_within_the_gates_are_probed(aligned_street, copy_wo
         assert [p.pair_id for p in probes(s)] == rejected
 
 
+def test_a_query_met_only_in_probes_is_never_segmented(aligned_street, copy_workspace):
+    """A probe reads the map image's segments and the query's grey levels only: a query whose
+    pairs were all rejected is not segmented (no segmentation in the cache), one with an aligned
+    pair is, and so is every map image of either kind of pair."""
+    from colmap_cd.kernel.segmentation.visual import segment_backend
+    from colmap_cd.stages.segmentation_cache import segment_cache
+    ws = copy_workspace(aligned_street)
+    with Store(ws.database) as s, s.transaction():
+        aligned, rejected = s.pairs("aligned")[:4], s.pairs("rejected")
+        with_aligned = {p.query_image_id for p in s.pairs("aligned")}
+        probe_only = [p for p in rejected if p.query_image_id not in with_aligned][:2]
+        assert len(probe_only) == 2
+        kept = [p.pair_id for p in aligned + probe_only]
+        others = f"SELECT pair_id FROM cd_pairs WHERE pair_id NOT IN ({','.join(map(str, kept))})"
+        for table in ("cd_alignments", "cd_pairs"):
+            s.conn.execute(f"DELETE FROM {table} WHERE pair_id IN ({others})")
+    options = DetectOptions(progress=False, num_workers=1)
+    counts = detect.main(ws, options)
+    assert counts["detected"] == 4 and counts["probed"] == 2
+    cache = segment_cache(ws.root, segment_backend(options.segments, options.superpixels), options.working_size)
+    assert all(cache.has(p.query_image_id) and cache.has(p.map_image_id) for p in aligned)
+    assert all(not cache.has(p.query_image_id) and cache.has(p.map_image_id) for p in probe_only)
+
+
 def test_a_probe_keeps_the_map_side_mask_its_votes_were_read_from(detected_street):
     """A probed pair's changed segments are stored at the map photo's size (cd_probes.mask), and
     a tested keypoint's in_mask is that mask at the keypoint."""

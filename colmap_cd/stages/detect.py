@@ -118,22 +118,31 @@ class DetectWorker(WorkerState):
         self.segment_cache = segment_cache(ws.root, segments, options.working_size)
         self.map_inputs: dict[int, SideInputs] = {}
         self.query_inputs: dict[int, SideInputs] = {}
+        self.segmented: set[int] = set()  # images whose cached inputs hold their segmentations
         self.lens = lenses_by_image(self.store.images(), self.store.cameras())
         ids, rotations, translations = self.store.query_poses()
         self.query_poses = {int(i): (R, t) for i, R, t in zip(ids, rotations, translations)}
 
-    def side_inputs(self, image_id: int) -> SideInputs:
+    def side_inputs(self, image_id: int, segmented: bool = True) -> SideInputs:
+        """The image's inputs, with its segmentations unless ``segmented`` is False (a rejected
+        pair's probe reads none of the query's: a query met only in probes is never segmented)."""
         cache, size = ((self.map_inputs, self.CACHE_MAP_IMAGES) if image_id in self.geometry
                        else (self.query_inputs, self.CACHE_QUERIES))
-        if image_id in cache:
-            return cache[image_id]
-        if len(cache) >= size:
-            cache.pop(next(iter(cache)))
-        cache[image_id] = self._read(image_id)
-        return cache[image_id]
+        side, image = cache.get(image_id), None
+        if side is None:
+            if len(cache) >= size:
+                evicted = next(iter(cache))
+                cache.pop(evicted)
+                self.segmented.discard(evicted)
+            side, image = self._read(image_id)
+            cache[image_id] = side
+        if segmented and image_id not in self.segmented:
+            self._segment(image_id, side, image)
+        return side
 
-    def _read(self, image_id: int) -> SideInputs:
-        """The image's inputs in its working frame (working_size.py)."""
+    def _read(self, image_id: int) -> tuple[SideInputs, np.ndarray]:
+        """The image's inputs in its working frame (working_size.py), segmentations left out, and
+        its working image (h, w, 3) uint8 BGR."""
         image, name = self.reader.read(image_id)
         keypoints = self.store.keypoints(image_id)
         kp = keypoints[:, :2].astype(np.float64)
@@ -155,10 +164,18 @@ class DetectWorker(WorkerState):
         side = to_working(photo, self.options.working_size)
         # Segments and grey levels from the working image itself, not resized from the photo's.
         image = resized(image, side.size)
-        segments = self.segment_cache.get(image_id, lambda: self.segments.predict(image))
         gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
-        more = segmentations_at(image, self.options.segment_scales, self.options.superpixels.felzenszwalb_sigma)
-        return replace(side, segments=segments, gray=gray, more_segments=more)
+        return replace(side, gray=gray), image
+
+    def _segment(self, image_id: int, side: SideInputs, image: np.ndarray | None) -> None:
+        """Add the image's segmentations to its cached inputs, from its working image (read
+        again when None: a query met first in a probe)."""
+        if image is None:
+            image = resized(self.reader.read(image_id)[0], side.size)
+        side.segments = self.segment_cache.get(image_id, lambda: self.segments.predict(image))
+        side.more_segments = segmentations_at(image, self.options.segment_scales,
+                                              self.options.superpixels.felzenszwalb_sigma)
+        self.segmented.add(image_id)
 
 
 def _project(cam_from_world: tuple, camera: pycolmap.Camera, xyz: np.ndarray) -> np.ndarray:
@@ -178,7 +195,8 @@ def detect_pair_unit(worker: DetectWorker, pair):
     """One work unit: (pair_id, query_image_id, map_image_id, H) of an aligned pair -> (pair_id,
     map SideResult, query SideResult); with H None, a rejected pair -> (pair_id, ProbeResult, None)."""
     pair_id, query_id, map_id, map_from_query = pair
-    map_image, query_image = worker.side_inputs(map_id), worker.side_inputs(query_id)
+    map_image = worker.side_inputs(map_id)
+    query_image = worker.side_inputs(query_id, segmented=map_from_query is not None)
     if map_from_query is None:
         probed = probe_pair(map_image, query_image, worker.query_poses[query_id], worker.excluded,
                             worker.probe_options)
