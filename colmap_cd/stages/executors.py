@@ -23,13 +23,10 @@ from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from colmap_cd.colmap.workspace import forget_inherited_locks
-from colmap_cd.errors import InputError, WorkerDiedError
+from colmap_cd.errors import InputError
 from colmap_cd.kernel.preload import wait_for_preload
 
 MIN_ITEMS_FOR_POOL = 4
-# How often a pool waiting for results looks whether a worker died (a pool replaces a dead worker
-# and would wait for its unit's result for ever).
-WORKER_CHECK_SECONDS = 0.5
 PR_SET_PDEATHSIG = 1  # prctl(2)
 DASK_CONNECT_TIMEOUT = "10s"
 DASK_UNITS_IN_FLIGHT_PER_THREAD = 4  # submitted ahead of the results: bounds the driver's memory
@@ -69,12 +66,9 @@ class LocalExecutor:
             if use_pool:
                 wait_for_preload()
                 key = uuid.uuid4().hex
-                children = set(multiprocessing.active_children())
                 pool = multiprocessing.get_context("fork").Pool(
                     self.num_workers, initializer=_start_pool_worker, initargs=(key, task, make_state, os.getpid()))
-                workers = [p for p in multiprocessing.active_children() if p not in children]
-                chunks = [items[i:i + chunksize] for i in range(0, len(items), chunksize)]
-                results = _while_workers_live(pool.imap_unordered(partial(_run_pool_chunk, key), chunks), workers)
+                results = pool.imap_unordered(partial(_run_pool_unit, key), items, chunksize=chunksize)
             else:
                 slot = _WorkerSlot.start(task, make_state, single_threaded=False)
                 results = map(slot.run, items)
@@ -91,30 +85,6 @@ class LocalExecutor:
                 pool.terminate()
             if slot is not None:
                 slot.close()
-
-
-def _while_workers_live(chunk_results, workers: list) -> Iterator:
-    """The results of the pool's chunks one by one, or WorkerDiedError once one of its worker
-    processes has ended."""
-    while True:
-        try:
-            yield from chunk_results.next(timeout=WORKER_CHECK_SECONDS)
-        except StopIteration:
-            return
-        except multiprocessing.TimeoutError:
-            dead = next((w for w in workers if w.exitcode is not None), None)
-            if dead is not None:
-                how = (f"was killed by {_signal_name(-dead.exitcode)}" if dead.exitcode < 0
-                       else f"exited with status {dead.exitcode}")
-                raise WorkerDiedError(f"a worker process {how} in the middle of its work (out of memory? "
-                                      "fewer --workers need less)") from None
-
-
-def _signal_name(number: int) -> str:
-    try:
-        return signal.Signals(number).name
-    except ValueError:  # a real-time signal
-        return f"signal {number}"
 
 
 @dataclass
@@ -170,8 +140,8 @@ def _start_pool_worker(key: str, task: Callable, make_state: Callable[[], Worker
     _POOL_SLOTS[key] = _WorkerSlot.start(task, make_state, single_threaded=True)
 
 
-def _run_pool_chunk(key: str, items: list) -> list:
-    return [_POOL_SLOTS[key].run(item) for item in items]
+def _run_pool_unit(key: str, item):
+    return _POOL_SLOTS[key].run(item)
 
 
 @dataclass
