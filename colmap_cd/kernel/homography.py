@@ -297,8 +297,7 @@ def _transfer_jacobian(p, xq, yq):
 # The polish stops when a step lowers the squared transfer error by less than this share, or moves
 # the parameters by less than this share of their norm; without either within _POLISH_EVALUATIONS
 # trial steps it keeps the RANSAC fit. It replaced scipy's least_squares (MINPACK's LM), whose
-# import alone took 0.4 s of every align process: the same transfers within 2e-8 px on 236 pairs
-# of castle-P30, fountain-P11 and the hard street (benchmarks/README.md, "Issue 35").
+# import every align process paid; the comparison is in benchmarks/README.md, "Issue 35".
 _POLISH_TOLERANCE = 1e-10
 _POLISH_EVALUATIONS = 50
 
