@@ -26,14 +26,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from colmap_cd import __version__, registry
-from colmap_cd.errors import InputError, StorageError
+from colmap_cd.errors import InputError, StorageError, WorkerDiedError
 from colmap_cd.options import field_flag
 
 log = logging.getLogger("colmap_cd")
 
-EXIT_STORAGE, EXIT_INPUT, EXIT_INTERRUPTED, EXIT_CLOSED_PIPE = 1, 2, 130, 141
+EXIT_STORAGE, EXIT_INPUT, EXIT_WORKER, EXIT_INTERRUPTED, EXIT_CLOSED_PIPE = 1, 2, 3, 130, 141
 EXIT_STATUS = ("Exit status: 0 done, 1 the workspace cannot be written, 2 bad input or a missing earlier stage, "
-               "130 interrupted, 141 the reader of the output closed it.")
+               "3 a worker process died, 130 interrupted, 141 the reader of the output closed it.")
 
 #: Flags renamed since 0.1: what to use instead (so a script's old flag gets a precise error).
 RENAMED_FLAGS = {
@@ -758,6 +758,9 @@ def main(argv=None) -> int:
             raise
         print(f"colmap-cd: error: {message}", file=sys.stderr)
         return EXIT_STORAGE
+    except WorkerDiedError as e:
+        print(f"colmap-cd: error: {e}; what was committed stays, the next run goes on from there", file=sys.stderr)
+        return EXIT_WORKER
     except KeyboardInterrupt:
         # A second Ctrl-C while we say so is ignored; the handler comes back after, for a caller
         # of main() in its own process (an ignored SIGINT would also reach every child it starts).

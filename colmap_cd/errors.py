@@ -35,6 +35,12 @@ class StorageError(Exception):
         super().__init__(f"{path}: {message}" if path is not None else message)
 
 
+class WorkerDiedError(Exception):
+    """A worker process of the local pool ended in the middle of the work (killed, most often by
+    the kernel's out-of-memory killer, or aborted): what was committed stays; the CLI says so on
+    one line, exit 3."""
+
+
 class DegenerateError(Exception):
     """Data computed on the way that a step cannot use (a sub-model whose cameras all sit at one
     point): the step drops that item and counts it; never the user's input."""

@@ -1,6 +1,7 @@
 """Crash safety: a stage killed with SIGKILL in the middle of its work leaves a consistent
 database, and the next run finishes the rest with the results of an uninterrupted run."""
 
+import os
 import signal
 import subprocess
 import sys
@@ -123,3 +124,41 @@ def test_a_stage_killed_midway_resumes_to_the_uninterrupted_result(stage, when, 
         # The killed run is recorded failed (interrupted) by the next one.
         assert [r["status"] for r in runs[-2:]] == ["failed", "finished"]
         assert runs[-2]["counts"].get("interrupted") is True
+
+
+def _children(pid: int) -> list[int]:
+    with open(f"/proc/{pid}/task/{pid}/children") as f:
+        return [int(c) for c in f.read().split()]
+
+
+def test_a_worker_killed_midway_ends_the_command_with_exit_3(before_stage):
+    """A pool worker SIGKILLed (as the out-of-memory killer does) while align runs: the command
+    ends at once with one line and exit status 3 instead of waiting for ever for the unit the
+    worker held; what was committed stays and the next run finishes the rest."""
+    ws, reference = before_stage("align")
+    cmd = [sys.executable, "-m", "colmap_cd.cli", "align", str(ws.root), "--workers", "2", "--write-batch", "8",
+           "--quiet"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        started = time.monotonic()
+        while _count(ws.database, RESULTS["align"]) < 1 and time.monotonic() - started < 300:
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.02)
+        workers = _children(proc.pid)
+        assert len(workers) == 2
+        os.kill(workers[0], signal.SIGKILL)
+        killed = time.monotonic()
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 3, err
+    assert time.monotonic() - killed < 60
+    assert err.strip().splitlines() == [
+        "colmap-cd: error: a worker process was killed by SIGKILL in the middle of its work (out of memory? "
+        "fewer --workers need less); what was committed stays, the next run goes on from there"]
+    with Store(ws.database, readonly=True) as s:
+        assert s.integrity_check() == "ok"
+    assert subprocess.run(cmd, capture_output=True, timeout=600).returncode == 0
+    assert _compared(ws.database, "align") == _compared(reference.database, "align")

@@ -161,7 +161,7 @@ def test_ctrl_c_is_exit_130_without_worker_tracebacks(aligned_street, copy_works
     os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole process group
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130
-    assert "Traceback" not in err and "ForkPoolWorker" not in err, err
+    assert "Traceback" not in err and "Process-" not in err, err
     assert err.strip().startswith("colmap-cd: interrupted")
 
 

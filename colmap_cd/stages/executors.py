@@ -10,20 +10,22 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import multiprocessing
+import multiprocessing.connection
 import os
+import pickle
 import signal
 import sys
 import threading
+import traceback
 import uuid
 from dataclasses import dataclass
-from functools import partial
 from typing import Callable, Iterator
 
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from colmap_cd.colmap.workspace import forget_inherited_locks
-from colmap_cd.errors import InputError
+from colmap_cd.errors import InputError, WorkerDiedError
 from colmap_cd.kernel.preload import wait_for_preload
 
 MIN_ITEMS_FOR_POOL = 4
@@ -65,10 +67,8 @@ class LocalExecutor:
         try:
             if use_pool:
                 wait_for_preload()
-                key = uuid.uuid4().hex
-                pool = multiprocessing.get_context("fork").Pool(
-                    self.num_workers, initializer=_start_pool_worker, initargs=(key, task, make_state, os.getpid()))
-                results = pool.imap_unordered(partial(_run_pool_unit, key), items, chunksize=chunksize)
+                pool = _ForkedPool(self.num_workers, task, make_state)
+                results = pool.map_unordered([items[i:i + chunksize] for i in range(0, len(items), chunksize)])
             else:
                 slot = _WorkerSlot.start(task, make_state, single_threaded=False)
                 results = map(slot.run, items)
@@ -77,7 +77,6 @@ class LocalExecutor:
                 yield result
             if pool is not None:
                 pool.close()
-                pool.join()
                 pool = None
         finally:
             bar.close()
@@ -87,11 +86,114 @@ class LocalExecutor:
                 slot.close()
 
 
+class _ForkedPool:
+    """Worker processes forked from this one, each with its own task queue and result pipe, so
+    that a worker that dies (the out-of-memory killer, an abort in a library) is seen at once and
+    holds no lock another process waits for: multiprocessing's Pool replaces a dead worker and
+    waits for ever for the chunk it held, and its terminate() waits for the shared queue's lock
+    the dead worker may hold."""
+
+    def __init__(self, num_workers: int, task: Callable, make_state: Callable[[], WorkerState]):
+        context = multiprocessing.get_context("fork")
+        self.workers: list[_Worker] = []
+        try:
+            for _ in range(num_workers):
+                tasks = context.Queue()
+                results, results_in_child = context.Pipe(duplex=False)
+                process = context.Process(target=_serve, daemon=True,
+                                          args=(tasks, results_in_child, task, make_state, os.getpid()))
+                process.start()
+                results_in_child.close()
+                self.workers.append(_Worker(process, tasks, results))
+        except BaseException:  # no fork left (out of memory), or an interrupt: no worker stays behind
+            self.terminate()
+            raise
+
+    def map_unordered(self, chunks: list[list]) -> Iterator:
+        """The results of every chunk's items, a chunk at a time as workers finish them; the first
+        error of a work unit is raised after the results before it in its chunk, and a worker
+        that ends raises WorkerDiedError."""
+        waiting = iter(chunks)
+        left = len(chunks)
+
+        def feed(worker: _Worker) -> None:
+            # Two chunks ahead while there are enough for every worker: a worker then has its next
+            # chunk while this process writes; one at the end, so that no worker holds a chunk
+            # another one, idle, could run.
+            nonlocal left
+            while worker.in_flight < (2 if left > len(self.workers) else 1) and left:
+                worker.tasks.put(next(waiting))
+                worker.in_flight += 1
+                left -= 1
+
+        for worker in self.workers:
+            feed(worker)
+        by_handle = {h: w for w in self.workers for h in (w.results, w.process.sentinel)}
+        while any(w.in_flight for w in self.workers):
+            busy = [h for w in self.workers if w.in_flight for h in (w.results, w.process.sentinel)]
+            for handle in multiprocessing.connection.wait(busy):
+                worker = by_handle[handle]
+                if worker.in_flight == 0 or (handle is worker.process.sentinel and worker.results.poll()):
+                    continue  # already read, or its result is read through its pipe
+                try:
+                    results, error = worker.results.recv()
+                except EOFError:
+                    raise WorkerDiedError(_how_it_died(worker.process)) from None
+                worker.in_flight -= 1
+                feed(worker)
+                yield from results
+                if error is not None:
+                    raise error[0] from _RemoteTraceback(error[1])
+
+    def close(self) -> None:
+        """Let the workers finish (they close their states) and reap them."""
+        for worker in self.workers:
+            worker.tasks.put(None)
+        for worker in self.workers:
+            worker.process.join()
+            worker.close()
+
+    def terminate(self) -> None:
+        """Stop the workers now (SIGTERM) and reap them."""
+        for worker in self.workers:
+            worker.process.terminate()
+        for worker in self.workers:
+            worker.process.join()
+            worker.tasks.cancel_join_thread()  # what was still to send goes with the worker
+            worker.close()
+
+
+@dataclass
+class _Worker:
+    process: multiprocessing.Process
+    tasks: object  # multiprocessing Queue: chunks (lists of items), None to stop
+    results: multiprocessing.connection.Connection  # (results, None or (error, its traceback))
+    in_flight: int = 0
+
+    def close(self) -> None:
+        self.tasks.close()
+        self.results.close()
+
+
+class _RemoteTraceback(Exception):
+    """The traceback of an error in a worker process, as the cause of the error raised here."""
+
+    def __str__(self) -> str:
+        return self.args[0]
+
+
+def _how_it_died(process: multiprocessing.Process) -> str:
+    process.join()
+    how = (f"was killed by {signal.Signals(-process.exitcode).name}" if process.exitcode < 0
+           else f"exited with status {process.exitcode}")
+    return f"a worker process {how} in the middle of its work (out of memory? fewer --workers need less)"
+
+
 @dataclass
 class _WorkerSlot:
     """One map()'s task and the state a worker built for it (or the error building it raised,
-    raised from each work unit instead: an initialiser that raises makes a pool start new
-    workers for ever), with the BLAS limiter kept for the worker's life."""
+    raised from each work unit instead, so that it reaches the driver as a unit's error would),
+    with the BLAS limiter kept for the worker's life."""
 
     task: Callable
     state: WorkerState | Exception
@@ -118,12 +220,9 @@ class _WorkerSlot:
             self.state.close()
 
 
-# In a pool's worker process: its slot for each map() it serves, by the map's key (a worker
-# process serves one pool, and a pool one map).
-_POOL_SLOTS: dict[str, _WorkerSlot] = {}
-
-
-def _start_pool_worker(key: str, task: Callable, make_state: Callable[[], WorkerState], parent_pid: int) -> None:
+def _serve(tasks, results, task: Callable, make_state: Callable[[], WorkerState], parent_pid: int) -> None:
+    """A pool's worker process: runs the chunks of ``tasks`` and sends each one's results (and the
+    first error of its units, with its traceback) through ``results``, until None comes."""
     # pycolmap installs glog's failure handler, which prints a stack trace on SIGTERM; the
     # pool terminates its workers with SIGTERM after an error, and the user should see only
     # the error. Ctrl-C reaches the whole process group: the driver stops the pool, and a
@@ -137,11 +236,31 @@ def _start_pool_worker(key: str, task: Callable, make_state: Callable[[], Worker
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
     if os.getppid() != parent_pid:  # the parent died before prctl
         os._exit(1)
-    _POOL_SLOTS[key] = _WorkerSlot.start(task, make_state, single_threaded=True)
+    slot = _WorkerSlot.start(task, make_state, single_threaded=True)
+    try:
+        while (chunk := tasks.get()) is not None:
+            done, error = [], None
+            try:
+                for item in chunk:
+                    done.append(slot.run(item))
+            except Exception as e:  # noqa: BLE001 - raised again in the driver
+                error = (_picklable(e), traceback.format_exc())
+            try:
+                results.send((done, error))
+            except (pickle.PicklingError, TypeError, AttributeError) as e:
+                results.send(([], (RuntimeError(f"a work unit's result cannot be sent back: {e}"),
+                                   traceback.format_exc())))
+    finally:
+        slot.close()
 
 
-def _run_pool_unit(key: str, item):
-    return _POOL_SLOTS[key].run(item)
+def _picklable(error: Exception) -> Exception:
+    """The error itself when it crosses processes whole, else a RuntimeError that names it."""
+    try:
+        pickle.loads(pickle.dumps(error))
+    except Exception:  # noqa: BLE001
+        return RuntimeError(f"{type(error).__name__}: {error}")
+    return error
 
 
 @dataclass
