@@ -18,8 +18,9 @@ over one, the changed-point precision and recall (``evaluate points``; the same 
 executor), the peak resident memory of the driver (the ``run`` process) and of the largest
 worker process (sampled every 50 ms), and the machines of this size that 10^6 queries a day
 would need at that rate. Table ``steps`` (the local pool's run of each workload) puts each step
-beside its baseline, measured in the same run: ``queries add`` against pycolmap's own
-extraction of the same photos; ``align`` against OpenCV (its SIFT, brute-force k = 2 both ways
+beside its baseline, measured in the same run: ``queries add`` (within ``run``, where the
+stages' compiled code loads on a thread beside it, and alone) against pycolmap's own extraction
+of the same photos; ``align`` against OpenCV (its SIFT, brute-force k = 2 both ways
 with the ratio test, and a MAGSAC++ homography, on the same pairs, one process); ``detect``
 against one OpenCV SIFT extraction of a query photo. Table ``align_profile``: where align's
 time goes on those pairs (its kernel's parts, one process, one thread, as a pool worker runs
@@ -195,6 +196,22 @@ def local_cluster(workers: int):
         yield cluster.scheduler_address, pids
 
 
+def ingest_alone_seconds(load: Workload, root: Path) -> float:
+    """Seconds per query of ``colmap-cd queries add`` alone (every core) on a fresh copy of the
+    map at root, initialised first: in ``run`` the workers' code loads on a thread beside it."""
+    shutil.rmtree(root, ignore_errors=True)
+    shutil.copytree(load.map_dir, root, symlinks=True)
+    subprocess.run([sys.executable, "-m", "colmap_cd.cli", "init", str(root), "--quiet"], check=True,
+                   stdout=subprocess.DEVNULL)
+    started = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "colmap_cd.cli", "queries", "add", str(root), "--images", str(load.images),
+                    "--poses", str(load.poses), "--intrinsics", str(load.intrinsics), "--batch", "throughput",
+                    "--quiet"], check=True, stdout=subprocess.DEVNULL)
+    seconds = time.perf_counter() - started
+    shutil.rmtree(root)
+    return seconds / len(load.names)
+
+
 def extraction_seconds(ws: Workspace, load: Workload) -> float:
     """Seconds per photo of pycolmap's own SIFT extraction of the batch (the options ``ws``
     records for its map, every core), into a scratch database."""
@@ -310,8 +327,8 @@ def main() -> int:
             ("machines", "machines for 10^6 a day", "{:.0f}")])
         step_rows, profile_rows = [], []
         step_columns = [
-            ("workload", "workload", "{}"), ("ingest", "queries add s/query (pycolmap's extraction)",
-                                             "{:.2f} ({:.2f})"),
+            ("workload", "workload", "{}"),
+            ("ingest", "queries add s/query in run, alone (pycolmap's extraction)", "{:.2f}, {:.2f} ({:.2f})"),
             ("align", "align s/pair (OpenCV SIFT + BF k=2 + MAGSAC, keypoints)", "{:.3f} ({:.3f}, {:.0f})"),
             ("detect", "detect s/pair (one OpenCV SIFT extraction)", "{:.3f} ({:.3f})"),
             ("others", "the other stages s", "{:.1f}")]
@@ -341,9 +358,10 @@ def main() -> int:
                     base = opencv_chain(Workspace.at(root), load)
                     stages = r["stages"]
                     extraction = extraction_seconds(Workspace.at(root), load)
+                    alone = ingest_alone_seconds(load, root.with_name(root.name + "_ingest"))
                     profile_rows.append({"workload": load.name, **align_profile(Workspace.at(root))})
                     step_rows.append(dict(
-                        workload=load.name, ingest=(r["ingest_s"] / r["queries"], extraction),
+                        workload=load.name, ingest=(r["ingest_s"] / r["queries"], alone, extraction),
                         align=(stages.get("align", 0) / r["pairs"], base["match_s"], base["keypoints"]),
                         detect=(stages.get("detect", 0) / r["pairs"], base["one_sift_s"]),
                         others=sum(v for k, v in stages.items() if k not in ("queries add", "align", "detect"))))
