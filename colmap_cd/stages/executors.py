@@ -122,7 +122,9 @@ class _ForkedPool:
             # another one, idle, could run.
             nonlocal left
             while worker.in_flight < (2 if left > len(self.workers) else 1) and left:
-                worker.tasks.put(next(waiting))
+                # Pickled here: the queue's feeder thread would drop a chunk it cannot pickle, and
+                # this process would wait for its results for ever.
+                worker.tasks.put(pickle.dumps(next(waiting), pickle.HIGHEST_PROTOCOL))
                 worker.in_flight += 1
                 left -= 1
 
@@ -166,7 +168,7 @@ class _ForkedPool:
 @dataclass
 class _Worker:
     process: multiprocessing.Process
-    tasks: object  # multiprocessing Queue: chunks (lists of items), None to stop
+    tasks: object  # multiprocessing Queue: pickled chunks (lists of items), None to stop
     results: multiprocessing.connection.Connection  # (results, None or (error, its traceback))
     in_flight: int = 0
 
@@ -238,7 +240,8 @@ def _serve(tasks, results, task: Callable, make_state: Callable[[], WorkerState]
         os._exit(1)
     slot = _WorkerSlot.start(task, make_state, single_threaded=True)
     try:
-        while (chunk := tasks.get()) is not None:
+        while (pickled := tasks.get()) is not None:
+            chunk = pickle.loads(pickled)
             done, error = [], None
             try:
                 for item in chunk:
@@ -289,6 +292,8 @@ class DaskExecutor:
             unit: str = "item", desc: str = "", chunksize: int = 2) -> Iterator:
         """Yield ``task(state, item)`` for every item, in any order, computed on the cluster."""
         from distributed import Client, as_completed
+        from distributed.client import FutureCancelledError
+        from distributed.scheduler import KilledWorker
 
         if not items:
             return
@@ -308,7 +313,15 @@ class DaskExecutor:
                                     for _, chunk in zip(range(DASK_UNITS_IN_FLIGHT_PER_THREAD * threads), chunks)],
                                    loop=client.loop)
             for future in running:
-                results = future.result()
+                try:
+                    results = future.result()
+                except KilledWorker as e:  # the scheduler gave up after allowed-failures deaths
+                    last = getattr(e.last_worker, "address", e.last_worker)
+                    raise WorkerDiedError(f"{e.allowed_failures + 1} dask workers died running one work unit, the "
+                                          f"last {last} (out of memory? their logs say)") from None
+                except FutureCancelledError as e:  # e.g. the workers holding the scattered task died
+                    raise WorkerDiedError(f"dask cancelled a work unit ({e.reason}): did its workers die? "
+                                          "their logs say") from None
                 future.release()
                 chunk = next(chunks, None)
                 if chunk is not None:
