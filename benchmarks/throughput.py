@@ -48,9 +48,10 @@ import pycolmap
 import real_photos
 
 from colmap_cd.colmap.features import extraction_options_from_dict
-from colmap_cd.colmap.workspace import Workspace
+from colmap_cd.colmap.workspace import Workspace, init_workspace
 from colmap_cd.db.store import Store
 from colmap_cd.formats import read_intrinsics, write_intrinsics
+from colmap_cd.stages.queries import QueryBatchOptions, add_queries
 from colmap_cd.tools.evaluate import evaluate_points
 
 QUERIES_PER_DAY = 1_000_000
@@ -197,16 +198,16 @@ def local_cluster(workers: int):
 
 
 def ingest_alone_seconds(load: Workload, root: Path) -> float:
-    """Seconds per query of ``colmap-cd queries add`` alone (every core) on a fresh copy of the
-    map at root, initialised first: in ``run`` the workers' code loads on a thread beside it."""
+    """Seconds per query of ``queries add`` alone (``add_queries`` in this process, every core, as
+    pycolmap's extraction below) on a fresh copy of the map at root, initialised first: within
+    ``run`` the workers' code loads on a thread beside it."""
     shutil.rmtree(root, ignore_errors=True)
     shutil.copytree(load.map_dir, root, symlinks=True)
-    subprocess.run([sys.executable, "-m", "colmap_cd.cli", "init", str(root), "--quiet"], check=True,
-                   stdout=subprocess.DEVNULL)
+    ws = Workspace.at(root)
+    init_workspace(ws)
+    options = QueryBatchOptions(load.images, load.poses, load.intrinsics, "throughput", progress=False)
     started = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "colmap_cd.cli", "queries", "add", str(root), "--images", str(load.images),
-                    "--poses", str(load.poses), "--intrinsics", str(load.intrinsics), "--batch", "throughput",
-                    "--quiet"], check=True, stdout=subprocess.DEVNULL)
+    add_queries(ws, options)
     seconds = time.perf_counter() - started
     shutil.rmtree(root)
     return seconds / len(load.names)
