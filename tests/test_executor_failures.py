@@ -5,6 +5,7 @@ unit whose workers die is the same WorkerDiedError."""
 
 import multiprocessing
 import os
+import pickle
 import signal
 import time
 
@@ -33,53 +34,60 @@ def _map(items, workers=2, chunksize=2):
     return LocalExecutor(workers).map(items, _square, _Counter, progress=False, chunksize=chunksize)
 
 
-def _no_workers_left(timeout=10.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while multiprocessing.active_children() and time.monotonic() < deadline:
-        time.sleep(0.05)
-    return not multiprocessing.active_children()
+@pytest.fixture
+def no_workers_left():
+    """A check that every child process started since the test began has ended (other tests'
+    clusters may still run)."""
+    before = set(multiprocessing.active_children())
+
+    def check(timeout=10.0) -> bool:
+        deadline = time.monotonic() + timeout
+        while set(multiprocessing.active_children()) - before and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return not set(multiprocessing.active_children()) - before
+    return check
 
 
-def test_every_item_once_on_worker_processes_that_keep_their_state():
+def test_every_item_once_on_worker_processes_that_keep_their_state(no_workers_left):
     results = list(_map(list(range(40)), chunksize=3))
     assert sorted(r[0] for r in results) == [i * i for i in range(40)]
     pids = {r[1] for r in results}
     assert os.getpid() not in pids and 1 <= len(pids) <= 2
     for pid in pids:  # each worker's state counted its own units, one state per worker
         assert sorted(r[2] for r in results if r[1] == pid) == list(range(1, sum(r[1] == pid for r in results) + 1))
-    assert _no_workers_left()
+    assert no_workers_left()
 
 
-def test_a_units_error_reaches_the_driver_with_its_type_and_the_workers_stop():
+def test_a_units_error_reaches_the_driver_with_its_type_and_the_workers_stop(no_workers_left):
     items = [1, 2, 3, 4, 5, "bad", 7, 8, 9, 10]
     seen = []
     with pytest.raises(InputError, match="item 'bad' is bad input") as caught:
         for result in _map(items, chunksize=3):
             seen.append(result[0])
-    assert 16 in seen or 9 in seen  # the chunk's units before the bad one came first
+    assert {16, 25} <= set(seen)  # the units before the bad one in its chunk came first
     assert "_square" in str(caught.value.__cause__)  # the worker's traceback, as the cause
-    assert _no_workers_left()
+    assert no_workers_left()
 
 
-def test_a_worker_that_dies_ends_the_map_at_once():
+def test_a_worker_that_dies_ends_the_map_at_once(no_workers_left):
     started = time.monotonic()
     with pytest.raises(WorkerDiedError, match="a worker process was killed by SIGKILL in the middle of its work"):
         list(_map([1, 2, 3, "die", 5, 6, 7, 8], chunksize=1))
     assert time.monotonic() - started < 30
-    assert _no_workers_left()
+    assert no_workers_left()
 
 
-def test_an_item_that_cannot_be_sent_is_an_error_here_not_a_wait():
-    with pytest.raises((TypeError, AttributeError, Exception), match="pickle"):
+def test_an_item_that_cannot_be_sent_is_an_error_here_not_a_wait(no_workers_left):
+    with pytest.raises((TypeError, AttributeError, pickle.PicklingError), match="pickle"):
         list(_map([1, 2, 3, lambda: None, 5, 6]))
-    assert _no_workers_left()
+    assert no_workers_left()
 
 
-def test_a_map_left_unfinished_stops_its_workers():
+def test_a_map_left_unfinished_stops_its_workers(no_workers_left):
     results = _map(list(range(100)), chunksize=1)
     next(results)
     results.close()
-    assert _no_workers_left()
+    assert no_workers_left()
 
 
 @pytest.mark.parametrize("workers, message", [
