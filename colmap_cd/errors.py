@@ -36,9 +36,10 @@ class StorageError(Exception):
 
 
 class WorkerDiedError(Exception):
-    """A worker process of the local pool ended in the middle of the work (killed, most often by
-    the kernel's out-of-memory killer, or aborted): what was committed stays; the CLI says so on
-    one line, exit 3."""
+    """A worker process ended in the middle of the work (killed, most often by the kernel's
+    out-of-memory killer, or aborted): one of the local pool, or dask's workers for one unit as
+    many times as its scheduler allows. What was committed stays; the CLI says so on one line,
+    exit 3."""
 
 
 class DegenerateError(Exception):

@@ -91,10 +91,11 @@ def test_a_map_left_unfinished_stops_its_workers(no_workers_left):
 
 
 @pytest.mark.parametrize("workers, message", [
-    (2, r"^1 dask workers died running one work unit, the last tcp://"),
+    (2, r"^the dask workers running one work unit died 1 times, the last tcp://"),
     # The only worker held the scattered task: whether the scheduler first sees the unit's death or
     # the lost task (a cancelled unit) varies from run to run.
-    (1, r"^(1 dask workers died running one work unit|dask cancelled a work unit \(.*\): did its workers die\?)"),
+    (1, r"^(the dask workers running one work unit died 1 times"
+        r"|dask cancelled a work unit \(.*\): did its workers die\?)"),
 ])
 def test_a_dask_unit_that_kills_its_workers_is_a_worker_died_error(workers, message):
     """On dask the scheduler runs a unit whose worker died on another one; once it gave up

@@ -317,8 +317,8 @@ class DaskExecutor:
                     results = future.result()
                 except KilledWorker as e:  # the scheduler gave up after allowed-failures deaths
                     last = getattr(e.last_worker, "address", e.last_worker)
-                    raise WorkerDiedError(f"{e.allowed_failures + 1} dask workers died running one work unit, the "
-                                          f"last {last} (out of memory? their logs say)") from None
+                    raise WorkerDiedError(f"the dask workers running one work unit died {e.allowed_failures + 1} "
+                                          f"times, the last {last} (out of memory? their logs say)") from None
                 except FutureCancelledError as e:  # e.g. the workers holding the scattered task died
                     raise WorkerDiedError(f"dask cancelled a work unit ({e.reason}): did its workers die? "
                                           "their logs say") from None
