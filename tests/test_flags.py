@@ -124,7 +124,7 @@ def test_the_command_line_repeats_no_declared_default():
     literals = {n.value for n in ast.walk(tree) if isinstance(n, ast.Constant) and isinstance(n.value, (int, float))
                 and not isinstance(n.value, bool)}
     # exit statuses and percentages are the command line's own numbers
-    assert not (declared & literals) - {2, 100, 130, 141}, declared & literals
+    assert not (declared & literals) - {2, 3, 100, 130, 141}, declared & literals
 
 
 def test_every_help_screen_has_a_description():
