@@ -2,7 +2,7 @@
 object (the dataclasses the command line fills, with the paper's values by default) and
 returning what the command prints, as data. Errors are the command line's: an ``InputError``
 (exit status 2 there) names the file, line or flag; ``StorageError`` a database that cannot take
-writes.
+writes; ``WorkerDiedError`` (exit status 3) a worker process that died in the middle of the work.
 
     from colmap_cd import api
 
@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:  # loaded on first use by __getattr__ below
     from colmap_cd.colmap.workspace import InitOptions, Workspace
-    from colmap_cd.errors import InputError, StorageError
+    from colmap_cd.errors import InputError, StorageError, WorkerDiedError
     from colmap_cd.stages.aggregate import AggregateOptions
     from colmap_cd.stages.align import AlignOptions
     from colmap_cd.stages.describe import DescribeOptions
@@ -64,7 +64,7 @@ __all__ = [
     "RunsOptions", "ChangesOptions", "WatchOptions", "ReleaseOptions", "LocalizeInputs", "LocalizeOptions",
     "EvaluateMasksOptions", "CompareOptions", "ReportOptions", "SynthOptions", "DemoOptions",
     # errors
-    "InputError", "StorageError",
+    "InputError", "StorageError", "WorkerDiedError",
 ]
 
 # name -> "module:attribute", loaded on first use.
@@ -95,6 +95,7 @@ _LAZY = {
     "DemoOptions": "colmap_cd.tools.demo:DemoOptions",
     "InputError": "colmap_cd.errors:InputError",
     "StorageError": "colmap_cd.errors:StorageError",
+    "WorkerDiedError": "colmap_cd.errors:WorkerDiedError",
 }
 
 
