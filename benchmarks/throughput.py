@@ -48,7 +48,7 @@ import pycolmap
 import real_photos
 
 from colmap_cd.colmap.features import extraction_options_from_dict
-from colmap_cd.colmap.workspace import Workspace, init_workspace
+from colmap_cd.colmap.workspace import Workspace
 from colmap_cd.db.store import Store
 from colmap_cd.formats import read_intrinsics, write_intrinsics
 from colmap_cd.stages.queries import QueryBatchOptions, add_queries
@@ -150,14 +150,20 @@ def stage_seconds(table: str) -> dict[str, float]:
     return out
 
 
-def timed_run(load: Workload, root: Path, executor: str, workers: int, scheduler: str | None = None,
-              worker_pids: set = frozenset()) -> dict:
-    """``colmap-cd run`` of the workload on a fresh copy of its map at root, initialised first
-    (untimed: a service initialises its map once)."""
+def fresh_map(load: Workload, root: Path) -> Workspace:
+    """A fresh copy of the workload's map at root, initialised (``colmap-cd init``)."""
     shutil.rmtree(root, ignore_errors=True)
     shutil.copytree(load.map_dir, root, symlinks=True)
     subprocess.run([sys.executable, "-m", "colmap_cd.cli", "init", str(root), "--quiet"], check=True,
                    stdout=subprocess.DEVNULL)
+    return Workspace.at(root)
+
+
+def timed_run(load: Workload, root: Path, executor: str, workers: int, scheduler: str | None = None,
+              worker_pids: set = frozenset()) -> dict:
+    """``colmap-cd run`` of the workload on a fresh copy of its map at root, initialised first
+    (untimed: a service initialises its map once)."""
+    fresh_map(load, root)
     command = [sys.executable, "-m", "colmap_cd.cli", "run", str(root), "--images", str(load.images),
                "--poses", str(load.poses), "--intrinsics", str(load.intrinsics), "--batch", "throughput",
                "--quiet", "--workers", str(workers), "--executor", executor]
@@ -201,10 +207,7 @@ def ingest_alone_seconds(load: Workload, root: Path) -> float:
     """Seconds per query of ``queries add`` alone (``add_queries`` in this process, every core, as
     pycolmap's extraction below) on a fresh copy of the map at root, initialised first: within
     ``run`` the workers' code loads on a thread beside it."""
-    shutil.rmtree(root, ignore_errors=True)
-    shutil.copytree(load.map_dir, root, symlinks=True)
-    ws = Workspace.at(root)
-    init_workspace(ws)
+    ws = fresh_map(load, root)
     options = QueryBatchOptions(load.images, load.poses, load.intrinsics, "throughput", progress=False)
     started = time.perf_counter()
     add_queries(ws, options)
